@@ -1,0 +1,36 @@
+"""Small shared helpers for writing scalar-convertible LeafSystems."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.framework import BasicVector_
+
+
+def declare_parameter(system, T, values) -> int:
+    """Declare a numeric parameter (a vector of floats) and return its index."""
+    return system.DeclareNumericParameter(BasicVector_[T](np.asarray(values, dtype=float)))
+
+
+def unpack(x, count: int):
+    """Split a port vector into ``count`` equal blocks.
+
+    With one entry per block (a single sample of a one-joint arm) the blocks
+    are Python scalars, which the calcs' arithmetic handles far faster than
+    one-element arrays; otherwise they are array views.
+    """
+    if len(x) == count:
+        return x.tolist()
+    size = len(x) // count
+    return [x[i * size:(i + 1) * size] for i in range(count)]
+
+
+def pack(parts) -> np.ndarray:
+    """Inverse of :func:`unpack`: scalars or equal-length arrays to one vector."""
+    if isinstance(parts[0], np.ndarray):
+        return np.concatenate(parts)
+    return np.array(parts)
+
+
+def parameters(context, index: int) -> list:
+    """A numeric parameter's values as a list of scalars."""
+    return context.get_numeric_parameter(index).CopyToVector().tolist()

@@ -1,0 +1,128 @@
+"""Step 1 signals and the adaptation law (2.14b) of Case 2.
+
+    e1 = q1 - q1d,  v = q1d' - lambda e1,  r = q1' - v = e1' + lambda e1,  a = v'
+    theta_hat' = -Gamma^-1 Y^T r,   Y = [a, sin q1]   (Section 3: th1' = -g1 a r,
+                                                       th2' = -g2 sin(q1) r)
+
+The estimator owns the regressor: it computes the tracking errors once and
+passes them on (port ``tracking_error``) to the reference generator and the
+Lyapunov monitor, together with theta_hat and its first two time derivatives
+(port ``theta_hat``), which zd' and zd'' need.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pydrake.systems.framework import NumericParameterIndex, BasicVector_, LeafSystem_
+from pydrake.systems.scalar_conversion import TemplateSystem
+
+from . import _math as m
+from ._drake import declare_parameter, pack, parameters, unpack
+from .config import Gains
+
+__all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adaptation_law",
+           "dead_zone_radius", "TRACKING_NAMES", "THETA_NAMES"]
+
+TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "a", "a_dot")
+THETA_NAMES = ("theta_hat_1", "theta_hat_2", "theta_hat_1_dot", "theta_hat_2_dot",
+               "theta_hat_1_ddot", "theta_hat_2_ddot")
+
+
+def tracking_errors(q1, q1dot, q1ddot, qd, lam):
+    """[e1, e1', e1'', r, r', a, a'] from the measurement and q1d derivatives ``qd``."""
+    e1, e1dot, e1ddot = q1 - qd[0], q1dot - qd[1], q1ddot - qd[2]
+    return (e1, e1dot, e1ddot,
+            e1dot + lam * e1, e1ddot + lam * e1dot,      # r, r'
+            qd[2] - lam * e1dot, qd[3] - lam * e1ddot)   # a = v', a'
+
+
+def adaptation_law(q1, q1dot, tracking, g1, g2, dead_zone):
+    """(th1', th2', th1'', th2'') of (2.14b) and its time derivative.
+
+    With ``dead_zone`` > 0 (Remark 2) adaptation stops while
+    ||[e1, e1']|| <= dead_zone.
+    """
+    e1, e1dot, _, r, rdot, a, adot = tracking
+    s, c = m.sin(q1), m.cos(q1)
+    out = (-g1 * a * r, -g2 * s * r,
+           -g1 * (adot * r + a * rdot), -g2 * (c * q1dot * r + s * rdot))
+    if dead_zone > 0.0:
+        inside = m.value(e1 * e1 + e1dot * e1dot) <= dead_zone * dead_zone
+        out = tuple(m.where(inside, x * 0.0, x) for x in out)
+    return out
+
+
+def dead_zone_radius(gains: Gains) -> float:
+    """Smallest ||y||, y = [e1, e1'], beyond which V' < 0 despite the boundary layer.
+
+    In the layer |eta| <= delta/phi (after the transient, (2.11)), and for Case 2
+    V' = -y^T H y + r eta with H = diag(k_D lambda^2, k_D), r = [lambda, 1] y, so
+    V' <= -lmin(H) |y|^2 + sqrt(1 + lambda^2) |y| delta/phi, which is <= 0 once
+    |y| >= sqrt(1 + lambda^2) (delta/phi) / lmin(H). (Remark 2, for one link.)
+    """
+    lmin = min(gains.k_D * gains.lam**2, gains.k_D)
+    return math.sqrt(1.0 + gains.lam**2) * (gains.delta / gains.phi) / lmin
+
+
+@TemplateSystem.define("AdaptiveEstimator_")
+def AdaptiveEstimator_(T):
+
+    class Impl(LeafSystem_[T]):
+        """theta_hat as continuous state, driven by the adaptation law (2.14b).
+
+        .. pydrake_system::
+
+            name: AdaptiveEstimator
+            input_ports:
+            - measurement
+            - q1d
+            output_ports:
+            - tracking_error
+            - theta_hat
+
+        ``tracking_error`` = [e1, e1', e1'', r, r', a, a'];
+        ``theta_hat`` = [th1, th2, th1', th2', th1'', th2''].
+        Numeric parameter: [lambda, g1, g2, dead_zone].
+        """
+
+        def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), converter=None):
+            LeafSystem_[T].__init__(self, converter)
+            self.gains, self.theta_hat0 = gains, tuple(theta_hat0)
+            self._p = declare_parameter(self, T, [gains.lam, *gains.gamma_inv, gains.dead_zone])
+            self.DeclareContinuousState(BasicVector_[T](np.asarray(self.theta_hat0, dtype=float)))
+            self._meas = self.DeclareVectorInputPort("measurement", 5)
+            self._qd = self.DeclareVectorInputPort("q1d", 5)
+            params = self.numeric_parameter_ticket(NumericParameterIndex(self._p))
+            self._tracking = self.DeclareVectorOutputPort(
+                "tracking_error", 7, self._calc_tracking,
+                prerequisites_of_calc={self.all_input_ports_ticket(), params})
+            self._theta = self.DeclareVectorOutputPort(
+                "theta_hat", 6, self._calc_theta,
+                prerequisites_of_calc={self.all_input_ports_ticket(), self.all_state_ticket(), params})
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, other.gains, other.theta_hat0, converter=converter)
+
+        def _calc_tracking(self, context, output):
+            lam = context.get_numeric_parameter(self._p).GetAtIndex(0)
+            q1, q1dot, q1ddot, _, _ = unpack(self._meas.Eval(context), 5)
+            qd = unpack(self._qd.Eval(context), 5)
+            output.SetFromVector(pack(tracking_errors(q1, q1dot, q1ddot, qd, lam)))
+
+        def _calc_theta(self, context, output):
+            _, g1, g2, dz = parameters(context, self._p)
+            q1, q1dot, _, _, _ = unpack(self._meas.Eval(context), 5)
+            tracking = unpack(self._tracking.Eval(context), 7)
+            theta = unpack(context.get_continuous_state_vector().CopyToVector(), 2)
+            rates = adaptation_law(q1, q1dot, tracking, g1, g2, m.value(dz))
+            output.SetFromVector(pack((*theta, *rates)))
+
+        def DoCalcTimeDerivatives(self, context, derivatives):
+            derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[2:4])
+
+    return Impl
+
+
+AdaptiveEstimator = AdaptiveEstimator_[None]

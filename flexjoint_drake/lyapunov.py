@@ -1,0 +1,94 @@
+"""Step 3: the closed-loop Lyapunov function of the one-link example (Case 2).
+
+    V  = 1/2 (I/k) r^2 + lambda k_D e1^2 + 1/2 (th~1^2/g1 + th~2^2/g2),  th~ = theta_hat - theta
+    V' = -k_D e1'^2 - k_D lambda^2 e1^2 + r eta          (exact, along the plant)
+
+Derivation: (I/k) r' = (I/k)(q1'' - a) = z - (MgL/k) sin q1 - (I/k) a
+= zd + eta - Y theta = Y th~ - k_D r + eta; the adaptation law cancels r Y th~;
+P = 2 lambda k_D gives d/dt(lambda k_D e1^2) = 2 lambda k_D e1 e1'. In ideal
+sliding eta = 0 and V' <= 0 ((2.9b)); with the boundary layer |eta| <= delta/phi
+and r eta is the term that can make V rise.
+"""
+
+from __future__ import annotations
+
+from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
+from pydrake.systems.scalar_conversion import TemplateSystem
+
+from ._drake import declare_parameter, pack, parameters, unpack
+from .config import Gains
+
+__all__ = ["LyapunovMonitor", "LyapunovMonitor_", "lyapunov_function", "lyapunov_derivative",
+           "LYAPUNOV_NAMES"]
+
+LYAPUNOV_NAMES = ("V", "V_dot", "r_eta")
+
+
+def lyapunov_function(e1, r, theta_hat, true_params, lam, k_D, g1, g2):
+    """V of the one-link example; ``true_params`` = (I, J, MgL, k)."""
+    I, _, MgL, k = true_params
+    t1, t2 = theta_hat[0] - I / k, theta_hat[1] - MgL / k
+    return 0.5 * (I / k) * r * r + lam * k_D * e1 * e1 + 0.5 * (t1 * t1 / g1 + t2 * t2 / g2)
+
+
+def lyapunov_derivative(e1, e1dot, r, eta, lam, k_D):
+    """(V', r eta): the exact V' along the plant, and its boundary-layer term."""
+    r_eta = r * eta
+    return -k_D * e1dot * e1dot - k_D * lam * lam * e1 * e1 + r_eta, r_eta
+
+
+@TemplateSystem.define("LyapunovMonitor_")
+def LyapunovMonitor_(T):
+
+    class Impl(LeafSystem_[T]):
+        """V(t), the exact V'(t) and the boundary-layer term r eta, as a port.
+
+        .. pydrake_system::
+
+            name: LyapunovMonitor
+            input_ports:
+            - tracking_error
+            - theta_hat
+            - sliding
+            - true_parameters
+            output_ports:
+            - lyapunov
+
+        ``lyapunov`` = [V, V', r eta]. Numeric parameter: [lambda, k_D, g1, g2]
+        (the same gains as the controller's; the diagram builder keeps them equal).
+        """
+
+        def _construct(self, gains: Gains = Gains(), converter=None):
+            LeafSystem_[T].__init__(self, converter)
+            self.gains = gains
+            self._p = declare_parameter(self, T, [gains.lam, gains.k_D, *gains.gamma_inv])
+            self.DeclareVectorInputPort("tracking_error", 7)
+            self.DeclareVectorInputPort("theta_hat", 6)
+            self.DeclareVectorInputPort("sliding", 6)
+            self.DeclareVectorInputPort("true_parameters", 4)
+            self.DeclareVectorOutputPort(
+                "lyapunov", 3, self._calc,
+                prerequisites_of_calc={self.all_input_ports_ticket(),
+                                       self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, other.gains, converter=converter)
+
+        def set_gains(self, context, gains: Gains) -> None:
+            context.get_mutable_numeric_parameter(self._p).SetFromVector(
+                [gains.lam, gains.k_D, *gains.gamma_inv])
+
+        def _calc(self, context, output):
+            lam, k_D, g1, g2 = parameters(context, self._p)
+            e1, e1dot, _, r, _, _, _ = unpack(self.get_input_port(0).Eval(context), 7)
+            theta = unpack(self.get_input_port(1).Eval(context), 6)[:2]
+            eta = unpack(self.get_input_port(2).Eval(context), 6)[1]
+            params = self.get_input_port(3).Eval(context).tolist()
+            V = lyapunov_function(e1, r, theta, params, lam, k_D, g1, g2)
+            V_dot, r_eta = lyapunov_derivative(e1, e1dot, r, eta, lam, k_D)
+            output.SetFromVector(pack((V, V_dot, r_eta)))
+
+    return Impl
+
+
+LyapunovMonitor = LyapunovMonitor_[None]

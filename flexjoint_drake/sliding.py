@@ -1,0 +1,156 @@
+"""Step 2: the sliding controller that drives eta = z - zd to zero, (2.4)-(2.7), (3.4)-(3.5).
+
+    eta = z - zd,  z = q2 - q1,  sigma = eta' + phi eta                     (3.4)
+    sigma' = phi eta' + z'' - zd'',  z'' = q2'' - q1'' = J^-1 (u + d - k z) - q1''
+           = f + J^-1 (u - k z + d),   f = phi eta' - q1'' - zd''           (3.5)
+    f0 = phi eta' - q1'' - zd''_0   (nominal link jerk; see reference.py)
+    u  = k0 z + J0 (-f0 - k_s sw(sigma)),   sw = sat(sigma/delta) or sgn(sigma)
+
+The term -q1'' comes from z'' = q2'' - q1''. Switching gain (derived here; the
+print is garbled): multiplying sigma' by J/J0 > 0,
+
+    (J/J0) sigma' = (J/J0)(f - f0) + (J/J0 - 1) f0 + ((k0 - k) z + d)/J0 - k_s sw,
+
+so with |f - f0| <= F (over the box), J <= Jmax, |J - J0| <= dJ, |k - k0| <= dk,
+|d| <= d_bound, the gain
+
+    k_s = (Jmax/J0)(F + eps) + (dJ/J0)|f0| + (dk |z| + d_bound)/J0
+
+gives sigma sigma' <= -(J0/J)(Jmax/J0) eps |sigma| <= -eps |sigma| wherever
+sw = sgn(sigma) (outside the boundary layer): the reaching condition, for every
+plant in the box.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.framework import (
+    NumericParameterIndex,
+    EventStatus, LeafSystem_, UnrestrictedUpdateEvent_, WitnessFunctionDirection)
+from pydrake.systems.scalar_conversion import TemplateSystem
+
+from . import _math as m
+from ._drake import declare_parameter, pack, parameters, unpack
+from .config import Gains, ParameterBox
+
+__all__ = ["SlidingController", "SlidingController_", "switching_gain", "sliding_control",
+           "SLIDING_NAMES"]
+
+SLIDING_NAMES = ("sigma", "eta", "eta_dot", "k_s", "f0", "u")
+
+
+def switching_gain(F, f0, z, d_bound, J0, dJ, Jmax, dk, eps):
+    """k_s = (Jmax/J0)(F + eps) + (dJ/J0)|f0| + (dk |z| + d_bound)/J0."""
+    return (Jmax / J0) * (F + eps) + (dJ / J0) * m.abs(f0) + (dk * m.abs(z) + d_bound) / J0
+
+
+def sliding_control(meas, zd_port, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk, switching):
+    """(u, sigma, eta, eta', k_s, f0) of the Kwan-Yeung sliding law."""
+    q1, q1dot, q1ddot, q2, q2dot = meas
+    zd, zd_dot, zd_ddot0, F = zd_port
+    z, zdot = q2 - q1, q2dot - q1dot
+    eta, eta_dot = z - zd, zdot - zd_dot
+    sigma = eta_dot + phi * eta
+    f0 = phi * eta_dot - q1ddot - zd_ddot0
+    k_s = switching_gain(F, f0, z, d_bound, J0, dJ, Jmax, dk, eps)
+    sw = m.sat(sigma / delta) if switching == "sat" else m.sign(sigma)
+    u = k0 * z + J0 * (-f0 - k_s * sw)
+    return u, sigma, eta, eta_dot, k_s, f0
+
+
+def _parameter_values(gains: Gains, box: ParameterBox):
+    nom, lo, hi = box.nominal, box.lower, box.upper
+    dJ = max(nom.J - lo.J, hi.J - nom.J)
+    dk = max(nom.k - lo.k, hi.k - nom.k)
+    return [gains.phi, gains.delta, gains.eps, nom.J, dJ, hi.J, nom.k, dk]
+
+
+@TemplateSystem.define("SlidingController_")
+def SlidingController_(T):
+
+    class Impl(LeafSystem_[T]):
+        """The robust sliding law u of (2.7)/(3.5) with boundary layer or ideal sgn.
+
+        .. pydrake_system::
+
+            name: SlidingController
+            input_ports:
+            - measurement
+            - zd
+            - d_bound
+            output_ports:
+            - u
+            - sliding
+
+        ``u`` motor torque [N m]; ``sliding`` = [sigma, eta, eta', k_s, f0, u]
+        (everything is computed once per context, in ``sliding``; ``u`` is its
+        last entry).
+        Numeric parameter: [phi, delta, eps, J0, dJ, Jmax, k0, dk].
+        Discrete state: the reaching time (NaN until |sigma| <= delta first
+        holds), set by a witness function on |sigma| - delta.
+        """
+
+        def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
+                       converter=None):
+            LeafSystem_[T].__init__(self, converter)
+            self.gains, self.box, self.switching = gains, box, gains.switching
+            self._p = declare_parameter(self, T, _parameter_values(gains, box))
+            self._meas = self.DeclareVectorInputPort("measurement", 5)
+            self._zd = self.DeclareVectorInputPort("zd", 4)
+            self._d_bound = self.DeclareVectorInputPort("d_bound", 1)
+            ticket = {self.all_input_ports_ticket(), self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
+            self.DeclareVectorOutputPort("u", 1, self._calc_u, prerequisites_of_calc=ticket)
+            self._sliding = self.DeclareVectorOutputPort("sliding", 6, self._calc_sliding, prerequisites_of_calc=ticket)
+            self._reach = self.DeclareDiscreteState(np.array([np.nan]))
+            self._witness = self.MakeWitnessFunction(
+                "reaching |sigma| <= delta", WitnessFunctionDirection.kPositiveThenNonPositive,
+                self._reaching_margin, UnrestrictedUpdateEvent_[T](self._on_reached))
+            self.DeclareInitializationUnrestrictedUpdateEvent(self._on_initialize)
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, other.gains, other.box, converter=converter)
+
+        def set_design(self, context, gains: Gains, box: ParameterBox) -> None:
+            """Write new gains / parameter box into this system's ``context``."""
+            context.get_mutable_numeric_parameter(self._p).SetFromVector(_parameter_values(gains, box))
+
+        def _calc_sliding(self, context, output):
+            phi, delta, eps, J0, dJ, Jmax, k0, dk = parameters(context, self._p)
+            meas = unpack(self._meas.Eval(context), 5)
+            zd = unpack(self._zd.Eval(context), 4)
+            d_bound = unpack(self._d_bound.Eval(context), 1)[0]
+            u, *rest = sliding_control(meas, zd, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk,
+                                       self.switching)
+            output.SetFromVector(pack((*rest, u)))
+
+        def _calc_u(self, context, output):
+            output.SetFromVector(self._sliding.Eval(context)[5:6])
+
+        # -- reaching time (witness) -------------------------------------------
+        def reaching_time(self, context) -> float:
+            """First time |sigma| <= delta held (NaN if not yet)."""
+            return float(m.value(context.get_discrete_state(self._reach).CopyToVector())[0])
+
+        def _reaching_margin(self, context):
+            sigma = self._sliding.Eval(context)[0]
+            delta = context.get_numeric_parameter(self._p).GetAtIndex(1)
+            return abs(sigma) - delta
+
+        def _on_reached(self, context, event, state):
+            state.get_mutable_discrete_state(self._reach).SetAtIndex(0, context.get_time())
+            return EventStatus.Succeeded()
+
+        def _on_initialize(self, context, state):
+            if m.value(self._reaching_margin(context)) <= 0.0:
+                state.get_mutable_discrete_state(self._reach).SetAtIndex(0, context.get_time())
+            return EventStatus.Succeeded()
+
+        def DoGetWitnessFunctions(self, context):
+            if np.isnan(self.reaching_time(context)):
+                return [self._witness]
+            return []
+
+    return Impl
+
+
+SlidingController = SlidingController_[None]
