@@ -413,7 +413,7 @@ class KwanYeungConfig(_Replaceable):
         if outside and not self.allow_outside_box:
             raise ConfigError(
                 "true plant lies outside the parameter box (" + "; ".join(outside) +
-                "); pass allow_outside_box=True to simulate it anyway")
+                "); pass allow_outside_box=True (CLI: --allow-outside-box) to simulate it anyway")
 
     @property
     def theta_hat0(self) -> tuple[float, float]:

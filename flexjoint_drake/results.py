@@ -21,6 +21,7 @@ from .lyapunov import LYAPUNOV_NAMES
 from .plant import MEASUREMENT_NAMES
 from .reference import ZD_NAMES
 from .sliding import SLIDING_NAMES
+from .testing import largest_rise
 
 __all__ = ["SimulationResult", "collect_result", "write_summary", "CSV_COLUMNS",
            "max_rise", "load_trajectory_csv"]
@@ -43,8 +44,7 @@ def max_rise(t, V, t_from: float | None = None) -> float:
     sel = t >= t_from
     if not np.any(sel):
         return float("nan")
-    v = V[sel]
-    return float(max(0.0, np.max(v - np.minimum.accumulate(v))))
+    return largest_rise(t[sel], V[sel])[0]
 
 
 def _window_max(t, x, t_lo):

@@ -1,0 +1,74 @@
+"""Shared runs and numerical helpers for the tests.
+
+Simulations are the expensive part of the suite; each distinct run is made
+once per session here and reused by every test that reads it.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+from flexjoint_drake import (InitialState, KwanYeungConfig, NOMINAL, Gains,  # noqa: E402
+                             SimulationOptions, simulate)
+
+
+def central_difference(t, x):
+    """Central difference of x(t) at the interior samples (t[1:-1])."""
+    return (x[2:] - x[:-2]) / (t[2:] - t[:-2])
+
+
+def central_difference_error_bound(t, x, safety=4.0):
+    """Pointwise bound on the truncation error of :func:`central_difference`.
+
+    For a central difference with step h the error is h^2/6 |x'''(xi)| for some
+    xi within one step. x''' is estimated from the samples themselves (third
+    differences) and its largest magnitude within two samples either side is
+    taken; ``safety`` covers the estimate's own error.
+    """
+    h = np.diff(t).mean()
+    x3 = np.abs(np.diff(x, 3)) / h**3           # ~ |x'''| at t[1.5 .. n-2.5]
+    x3 = np.concatenate(([x3[0]], x3, [x3[-1]]))  # align with the interior samples
+    x3 = x3[: len(t) - 2]
+    local = np.max(np.stack([np.roll(x3, s) for s in (-2, -1, 0, 1, 2)]), axis=0)
+    return safety * h**2 / 6.0 * local
+
+
+@pytest.fixture(scope="session")
+def paper_run():
+    """The paper's example from the all-zero state (the default configuration)."""
+    return simulate(KwanYeungConfig())
+
+
+@pytest.fixture(scope="session")
+def surface_run():
+    """Started on the sliding surface with the link on the trajectory (sat switching)."""
+    return simulate(KwanYeungConfig(initial=InitialState(q1dot=1.0, on_surface=True)),
+                    name="on_surface")
+
+
+@pytest.fixture(scope="session")
+def fine_reaching_run():
+    """First 4 s of the paper's run, logged every 1 ms (for finite differences)."""
+    cfg = KwanYeungConfig(simulation=SimulationOptions(t_final=4.0, log_period=1e-3, accuracy=1e-8))
+    return simulate(cfg, name="fine")
+
+
+@pytest.fixture(scope="session")
+def nominal_fine_run():
+    """As fine_reaching_run, with the true plant equal to the nominal model."""
+    cfg = KwanYeungConfig(plant=NOMINAL,
+                          simulation=SimulationOptions(t_final=4.0, log_period=1e-3, accuracy=1e-8))
+    return simulate(cfg, name="nominal")
+
+
+def sign_surface_config(h: float, t_final: float = 2.0) -> KwanYeungConfig:
+    """Ideal sgn switching, started on the surface, fixed step h."""
+    return KwanYeungConfig(
+        gains=Gains(switching="sign"),
+        initial=InitialState(q1dot=1.0, on_surface=True),
+        simulation=SimulationOptions(t_final=t_final, log_period=0.01, fixed_step=h))
