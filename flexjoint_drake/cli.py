@@ -170,7 +170,7 @@ def config_from_args(a: argparse.Namespace) -> KwanYeungConfig:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="flexjoint-drake",
+        prog="flexjoint-drake", allow_abbrev=False,
         description="Kwan & Yeung (1993) robust adaptive sliding control of a flexible joint, "
                     "simulated as a Drake diagram.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "fig1_kwan_yeung.png, summary.json and <run>/trajectory.csv.")
     r.add_argument("--out", default="results", help="output directory (default ./results)")
     r.add_argument("--no-plot", action="store_true", help="do not write figures")
-    s = sub.add_parser("simulate", help="one configurable simulation",
+    s = sub.add_parser("simulate", help="one configurable simulation", allow_abbrev=False,
                        description="One closed-loop run; writes <out>/<name>/trajectory.csv, "
                                    "<out>/<name>.png and the run in <out>/summary.json.")
     _add_simulation_options(s)

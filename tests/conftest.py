@@ -67,8 +67,8 @@ def nominal_fine_run():
 
 
 def sign_surface_config(h: float, t_final: float = 2.0) -> KwanYeungConfig:
-    """Ideal sgn switching, started on the surface, fixed step h."""
+    """Ideal sgn switching, started on the surface 0.2 rad off the trajectory, fixed step h."""
     return KwanYeungConfig(
         gains=Gains(switching="sign"),
-        initial=InitialState(q1dot=1.0, on_surface=True),
+        initial=InitialState(q1=0.2, q1dot=1.0, on_surface=True),
         simulation=SimulationOptions(t_final=t_final, log_period=0.01, fixed_step=h))

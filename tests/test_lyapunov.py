@@ -1,0 +1,115 @@
+"""Step 3 of the paper: the closed-loop Lyapunov function V, eq. (2.9), Case 2."""
+
+import numpy as np
+import pytest
+
+from flexjoint_drake import LyapunovIncreaseError, assert_lyapunov_nonincreasing, simulate
+from flexjoint_drake.verification import lyapunov_rate_on_surface
+
+from conftest import central_difference, central_difference_error_bound, sign_surface_config
+
+
+@pytest.fixture(scope="module")
+def surface_samples():
+    # 16 box corners + 16 random plants, 30 states each = 960 samples.
+    return lyapunov_rate_on_surface(parameter_samples=16, state_samples=30, seed=1)
+
+
+def test_samples_lie_on_the_surface(surface_samples):
+    # eta = z - zd is computed from q2 = q1 + zd: rounding only (|zd| ~ 1e2).
+    assert np.max(np.abs(surface_samples.eta)) < 1e-11
+
+
+def test_V_nonincreasing_on_sliding_surface_across_the_box(surface_samples):
+    """The Lyapunov claim (2.9b): V' <= 0 wherever eta = 0, every plant in the box.
+
+    V' here is d/dt V(x(t), t) along the closed loop's own time derivatives
+    (BatchEvalTimeDerivatives on the diagram), by automatic differentiation of
+    the monitor's V, so neither the V' formula nor the hand derivation enters.
+    """
+    c = surface_samples
+    assert np.all(c.V_dot_autodiff <= 1e-12)  # 1e-12: rounding of the AD sums (|terms| <= 1e3)
+    # strictly negative away from e1 = e1' = 0, and equal to the theory's quadratic form
+    away = np.hypot(c.e1, c.e1_dot) > 1e-3
+    assert away.sum() > 0.9 * len(c.e1)
+    assert np.all(c.V_dot_autodiff[away] < 0.0)
+    # AD and -k_D e1'^2 - k_D lambda^2 e1^2 are both exact: they agree to rounding,
+    # relative to the size of the terms (up to ~3e2).
+    scale = np.maximum(1.0, np.abs(c.V_dot_theory))
+    assert np.max(np.abs(c.V_dot_autodiff - c.V_dot_theory) / scale) < 1e-10
+
+
+def test_exact_V_dot_identity_off_the_surface():
+    """Off the surface V' = -k_D e1'^2 - k_D lambda^2 e1^2 + r eta (the monitor's V_dot)."""
+    c = lyapunov_rate_on_surface(parameter_samples=4, state_samples=25, seed=2, off_surface=0.5)
+    assert np.max(np.abs(c.eta)) > 0.1  # really off the surface
+    scale = np.maximum(1.0, np.abs(c.V_dot_monitor))
+    # both sides exact; rounding relative to the terms' size
+    assert np.max(np.abs(c.V_dot_autodiff - c.V_dot_monitor) / scale) < 1e-10
+    # and the boundary-layer term is what separates it from the surface's quadratic form
+    assert np.max(np.abs(c.V_dot_monitor - c.V_dot_theory)) > 1e-2
+
+
+def test_monitor_V_dot_equals_finite_difference_of_V(fine_reaching_run):
+    """Along a simulated run (1 ms log), V_dot from the monitor = dV/dt by central differences."""
+    r = fine_reaching_run
+    fd = central_difference(r.t, r["V"])
+    # truncation bound h^2/6 |V'''| (estimated from the data), plus the integrator's
+    # error (accuracy 1e-8 relative on states, V ~ 6: contributes < 1e-6 over 2h)
+    tol = central_difference_error_bound(r.t, r["V"]) + 1e-6
+    err = np.abs(fd - r["V_dot"][1:-1])
+    assert np.all(err <= tol), f"worst at t = {r.t[1:-1][np.argmax(err - tol)]:.3f}"
+    assert np.max(np.abs(r["V_dot"])) > 1.0  # a real signal, not a flat line
+
+
+def test_V_nonincreasing_in_ideal_sliding_from_the_surface():
+    """sgn switching started on the surface: ideal sliding, V' <= 0 up to the chattering band.
+
+    A fixed step h leaves sigma chattering in a band about 0 instead of sigma = 0
+    exactly; then |eta| <= max|sigma|/phi (eta' + phi eta = sigma) and V can rise at
+    most by the integral of |r||eta| <= T max|r| max|sigma| / phi. The band (and so
+    the tolerance) must shrink with h.
+    """
+    bands = []
+    for h in (2e-4, 1e-4):
+        res = simulate(sign_surface_config(h), name=f"sign_h{h}")
+        assert not res.diverged
+        g = res.config.gains
+        band = np.max(np.abs(res["sigma"]))
+        bands.append(band)
+        T = res.t[-1] - res.t[0]
+        tol = T * np.max(np.abs(res["r"])) * band / g.phi
+        assert_lyapunov_nonincreasing(res, atol=tol)
+        assert res["V"][-1] < 0.5 * res["V"][0]  # V really decreases: not a flat signal
+        assert res.reaching_time == 0.0
+    # chattering band scales with the step (ideal sliding recovered as h -> 0)
+    assert bands[1] < 0.75 * bands[0]
+
+
+def test_V_after_reaching_with_boundary_layer(paper_run, surface_run):
+    """With sat(sigma/delta) V' = (<= 0) + r eta: V may rise, by at most the integral of (r eta)+.
+
+    The bound uses r and eta from the estimator's and controller's ports, not V.
+    """
+    for res in (paper_run, surface_run):
+        assert res.reaching_time is not None
+        sel = res.t >= res.reaching_time
+        t, r_eta = res.t[sel], res["r_eta"][sel]
+        # trapezoid integral of the positive part; + 1e-9: integrator/log rounding of V
+        allowed = np.trapezoid(np.maximum(r_eta, 0.0), t) + 1e-9
+        assert_lyapunov_nonincreasing(res, after_reaching=True, atol=allowed)
+
+
+def test_V_rises_during_reaching_so_the_helper_can_fail(paper_run):
+    """From the all-zero state V rises during reaching: the helper must report it."""
+    with pytest.raises(LyapunovIncreaseError, match=r"V rose by .* from V\(.* s\)"):
+        assert_lyapunov_nonincreasing(paper_run, atol=1e-3)
+
+
+def test_helper_argument_errors(paper_run):
+    with pytest.raises(TypeError):
+        assert_lyapunov_nonincreasing(t=[0, 1])
+    with pytest.raises(LyapunovIncreaseError, match="no samples"):
+        assert_lyapunov_nonincreasing(paper_run, t_from=50.0)
+    with pytest.raises(LyapunovIncreaseError, match="not finite"):
+        assert_lyapunov_nonincreasing(t=[0.0, 1.0], V=[1.0, np.nan])

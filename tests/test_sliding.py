@@ -1,0 +1,128 @@
+"""Step 2: sigma' = f + J^-1 (u - k z + d), f0, the bound F >= |f - f0|, the switching gain."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from flexjoint_drake import (KwanYeungConfig, NOMINAL, PAPER_BOX, PlantParameters,
+                             SimulationOptions, build_kwan_yeung_diagram, simulate)
+from flexjoint_drake.model import jerk_deviation_coefficients
+from flexjoint_drake.verification import (box_plants, evaluate_ports, port_rate, random_states,
+                                          time_derivatives)
+
+from conftest import central_difference, central_difference_error_bound
+
+SLIDING = ("sigma", "eta", "eta_dot", "k_s", "f0", "u")
+
+
+def sampled(plant: PlantParameters, n: int = 40, seed: int = 0, off_surface: float = 2.0):
+    """sigma' by AD along the closed loop, and the controller's signals, at random states."""
+    rng = np.random.default_rng(seed)
+    system = build_kwan_yeung_diagram(KwanYeungConfig(plant=plant, allow_outside_box=True))
+    ctx = system.diagram.CreateDefaultContext()
+    system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(ctx), plant)
+    t, x = random_states(system, ctx, rng, n, PAPER_BOX, off_surface=off_surface)
+    xdot = time_derivatives(system, ctx, t, x)
+    sigma_dot = port_rate(system, ctx, t, x, xdot, "controller", "sliding", 0)
+    vals = evaluate_ports(system, ctx, t, x, ["controller.sliding", "reference.zd",
+                                              "plant.measurement", "disturbance.d",
+                                              "estimator.theta_hat"])
+    sl = dict(zip(SLIDING, vals["controller.sliding"]))
+    q1, q1dot, q1ddot, q2, q2dot = vals["plant.measurement"]
+    return dict(sigma_dot=sigma_dot, z=q2 - q1, zdot=q2dot - q1dot, q1=q1, q1dot=q1dot,
+                d=vals["disturbance.d"][0], F=vals["reference.zd"][3],
+                th1=vals["estimator.theta_hat"][0], **sl)
+
+
+def test_f0_is_sigma_dot_of_the_nominal_plant():
+    """With the true plant = the nominal model, sigma' = f0 + J0^-1 (u - k0 z + d) exactly."""
+    s = sampled(NOMINAL)
+    pred = s["f0"] + (s["u"] - NOMINAL.k * s["z"] + s["d"]) / NOMINAL.J
+    # both sides exact (AD vs formula); rounding relative to |terms| up to ~1e4
+    assert np.max(np.abs(s["sigma_dot"] - pred) / np.maximum(1.0, np.abs(pred))) < 1e-9
+    assert np.max(np.abs(s["sigma_dot"])) > 10.0
+
+
+def test_f0_along_a_nominal_run(nominal_fine_run):
+    """The same identity by central differences of the logged sigma along a run (1 ms log)."""
+    r = nominal_fine_run
+    pred = r["f0"] + (r["u"] - NOMINAL.k * (r["q2"] - r["q1"]) + r["d"]) / NOMINAL.J
+    fd = central_difference(r.t, r["sigma"])
+    # truncation bound h^2/6 |sigma'''| from the data, + integrator error (accuracy 1e-8
+    # on states of size <= 1e2, divided by 2h = 2e-3: < 1e-3)
+    tol = central_difference_error_bound(r.t, r["sigma"]) + 1e-3
+    err = np.abs(fd - pred[1:-1])
+    assert np.all(err <= tol), f"worst at t = {r.t[1:-1][np.argmax(err - tol)]:.3f} s"
+
+
+@pytest.mark.parametrize("plant", [PlantParameters(1.1, 1.1, 15.0, 7.5), PlantParameters(0.9, 0.9, 5.0, 2.5),
+                                   PlantParameters(0.9, 1.0, 15.0, 7.5)])
+def test_structure_of_f_minus_f0(plant):
+    """f - f0 = (lambda th1 + k_D) [(k/I - k0/I0) z' - (MgL/I - MgL0/I0) cos(q1) q1'] (reading guide)."""
+    s = sampled(plant, seed=3)
+    f = s["sigma_dot"] - (s["u"] - plant.k * s["z"] + s["d"]) / plant.J
+    nom = NOMINAL
+    expected = (1.0 * s["th1"] + 10.0) * ((plant.k / plant.I - nom.k / nom.I) * s["zdot"]
+                                          - (plant.MgL / plant.I - nom.MgL / nom.I)
+                                          * np.cos(s["q1"]) * s["q1dot"])
+    # exact identity up to rounding of terms up to ~1e4
+    assert np.max(np.abs((f - s["f0"]) - expected) / np.maximum(1.0, np.abs(f))) < 1e-9
+    assert np.max(np.abs(expected)) > 1.0
+
+
+def test_jerk_deviation_coefficients_cover_the_whole_box():
+    """A_z, A_g are the max of |k/I - k0/I0|, |MgL/I - MgL0/I0| over a dense grid of the box."""
+    a_z, a_g = jerk_deviation_coefficients(PAPER_BOX)
+    grid = np.linspace(0, 1, 11)
+    lo, hi = PAPER_BOX.lower, PAPER_BOX.upper
+    best_z = best_g = 0.0
+    for fi, fm, fk in itertools.product(grid, grid, grid):
+        I = lo.I + fi * (hi.I - lo.I)
+        MgL = lo.MgL + fm * (hi.MgL - lo.MgL)
+        k = lo.k + fk * (hi.k - lo.k)
+        best_z = max(best_z, abs(k / I - 5.0))
+        best_g = max(best_g, abs(MgL / I - 10.0))
+    assert a_z == pytest.approx(best_z, rel=1e-12)  # vertices are on the grid
+    assert a_g == pytest.approx(best_g, rel=1e-12)
+    # The print's 0.5 k0/I0 and 0.5 MgL0/I0 hold I at I0 and miss part of the box:
+    assert a_z > 0.5 * 5.0 and a_g > 0.5 * 10.0
+
+
+@pytest.mark.parametrize("plant", box_plants(PAPER_BOX, np.random.default_rng(0), 4))
+def test_F_bounds_f_minus_f0_and_reaching_condition_at_sampled_states(plant):
+    """For every plant of the box: |f - f0| <= F, and sigma sigma' <= -eps |sigma| outside the layer."""
+    s = sampled(plant, n=30, seed=5)
+    f = s["sigma_dot"] - (s["u"] - plant.k * s["z"] + s["d"]) / plant.J
+    assert np.all(np.abs(f - s["f0"]) <= s["F"] * (1 + 1e-9) + 1e-9)  # rounding only
+    outside = np.abs(s["sigma"]) > 0.1
+    assert outside.sum() > 20
+    eps = KwanYeungConfig().gains.eps
+    lhs = s["sigma"][outside] * s["sigma_dot"][outside]
+    # the derivation gives <= -(Jmax/J) eps |sigma|; exact, rounding relative to |lhs|
+    assert np.all(lhs <= -eps * np.abs(s["sigma"][outside]) + 1e-9 * np.abs(lhs))
+
+
+@pytest.fixture(scope="module")
+def corner_runs():
+    cfg = KwanYeungConfig(simulation=SimulationOptions(t_final=3.0, log_period=2e-3, accuracy=1e-7))
+    return [simulate(cfg.replace(plant=p), name=str(p.as_tuple())) for p in PAPER_BOX.corners()]
+
+
+def test_reaching_condition_along_runs_at_box_corners(corner_runs, paper_run):
+    """sigma sigma' <= -eps |sigma| outside the boundary layer along runs of all 16 corners.
+
+    (The paper's true plant is one of the corners.) sigma' by central differences;
+    samples whose neighbours lie inside the layer are skipped (the difference would
+    straddle the kink of sat at |sigma| = delta).
+    """
+    assert any(r.config.plant == paper_run.config.plant for r in corner_runs)
+    eps, delta = paper_run.config.gains.eps, paper_run.config.gains.delta
+    for r in corner_runs:
+        s = r["sigma"]
+        fd = central_difference(r.t, s)
+        tol = central_difference_error_bound(r.t, s) + 1e-3  # truncation + integrator error
+        outside = (np.abs(s[:-2]) > delta) & (np.abs(s[1:-1]) > delta) & (np.abs(s[2:]) > delta)
+        assert outside.sum() > 100
+        margin = (np.sign(s[1:-1]) * fd + eps)[outside]
+        assert np.all(margin <= tol[outside]), f"{r.name}: reaching condition fails"
