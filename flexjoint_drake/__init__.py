@@ -42,6 +42,7 @@ from .simulation import DivergenceGuard, make_simulator, simulate
 from .sliding import SlidingController
 from .testing import LyapunovIncreaseError, assert_lyapunov_nonincreasing
 from .trajectories import DesiredTrajectory
+from .visualization import save_diagram, show_diagram
 
 __version__ = "0.1.0"
 
@@ -54,4 +55,5 @@ __all__ = [
     "FlexibleJointPlant", "ReferenceGenerator", "SimulationResult", "load_trajectory_csv",
     "write_summary", "DivergenceGuard", "make_simulator", "simulate", "SlidingController",
     "LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "DesiredTrajectory",
+    "save_diagram", "show_diagram",
 ]

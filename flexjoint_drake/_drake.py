@@ -31,6 +31,7 @@ def pack(parts) -> np.ndarray:
     return np.array(parts)
 
 
-def parameters(context, index: int) -> list:
-    """A numeric parameter's values as a list of scalars."""
-    return context.get_numeric_parameter(index).CopyToVector().tolist()
+def parameters(context, index: int, count: int | None = None) -> list:
+    """A numeric parameter's values: a list of scalars, or ``count`` blocks (see unpack)."""
+    values = context.get_numeric_parameter(index).CopyToVector()
+    return values.tolist() if count is None else unpack(values, count)

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
+import numpy as np
+
 from .config import InitialState, KwanYeungConfig
 from .disturbance import DisturbanceSource
 from .estimator import AdaptiveEstimator
@@ -49,22 +51,35 @@ class KwanYeungDiagram:
         self.set_initial_state(context, self.config.initial)
         return context
 
-    def set_initial_state(self, context, initial: InitialState) -> None:
-        """Set plant state and estimates; with ``on_surface``, put sigma(0) on 0."""
+    @property
+    def batch_size(self) -> int:
+        """Number of samples simulated together (1 for a single run)."""
+        return self.plant.batch_size
+
+    def set_initial_state(self, context, initial: InitialState, samples=None) -> None:
+        """Set plant state and estimates; with ``on_surface``, put sigma(0) on 0.
+
+        ``samples`` (indices) restricts the change to those samples of an ensemble.
+        """
+        N = self.batch_size
+        idx = np.arange(N) if samples is None else np.asarray(samples, int)
         plant_ctx = self.plant.GetMyMutableContextFromRoot(context)
-        plant_ctx.SetContinuousState([initial.q1, initial.q1dot, initial.q2, initial.q2dot])
+        x = plant_ctx.get_continuous_state_vector().CopyToVector().reshape(4, N)
+        x[:, idx] = np.array([[initial.q1], [initial.q1dot], [initial.q2], [initial.q2dot]])
+        est_ctx = self.estimator.GetMyMutableContextFromRoot(context)
+        th = est_ctx.get_continuous_state_vector().CopyToVector().reshape(2, N)
         theta0 = initial.theta_hat if initial.theta_hat is not None else self.config.box.nominal.theta
-        self.estimator.GetMyMutableContextFromRoot(context).SetContinuousState(list(theta0))
+        th[:, idx] = np.asarray(theta0, float).reshape(2, 1)
+        est_ctx.SetContinuousState(th.ravel())
+        plant_ctx.SetContinuousState(x.ravel())
         if initial.on_surface:
             # zd does not depend on q2 or q2'; zd' depends on q2 only (through q1''),
             # so q2 = q1 + zd, then q2' = q1' + zd' make eta = eta' = 0, hence sigma = 0.
-            zd = self.reference.get_output_port(0).Eval(
-                self.reference.GetMyContextFromRoot(context))
-            plant_ctx.SetContinuousState([initial.q1, initial.q1dot, initial.q1 + zd[0], 0.0])
-            zd = self.reference.get_output_port(0).Eval(
-                self.reference.GetMyContextFromRoot(context))
-            plant_ctx.SetContinuousState(
-                [initial.q1, initial.q1dot, initial.q1 + zd[0], initial.q1dot + zd[1]])
+            zd_port, ref_ctx = self.reference.get_output_port(0), self.reference.GetMyContextFromRoot(context)
+            x[2, idx] = initial.q1 + zd_port.Eval(ref_ctx).reshape(4, N)[0, idx]
+            plant_ctx.SetContinuousState(x.ravel())
+            x[3, idx] = initial.q1dot + zd_port.Eval(ref_ctx).reshape(4, N)[1, idx]
+            plant_ctx.SetContinuousState(x.ravel())
 
     def state_names(self) -> list[str]:
         """Names of the diagram's continuous state entries, in order."""
@@ -73,10 +88,12 @@ class KwanYeungDiagram:
             n = system.num_continuous_states()
             if n == 0:
                 continue
+            N = self.batch_size
+            suffix = (lambda name: [name]) if N == 1 else (lambda name: [f"{name}[{i}]" for i in range(N)])
             if system is self.plant:
-                names += ["q1", "q1_dot", "q2", "q2_dot"]
+                names += [x for s in ("q1", "q1_dot", "q2", "q2_dot") for x in suffix(s)]
             elif system is self.estimator:
-                names += ["theta_hat_1", "theta_hat_2"]
+                names += [x for s in ("theta_hat_1", "theta_hat_2") for x in suffix(s)]
             else:
                 names += [f"{system.get_name()}[{i}]" for i in range(n)]
         return names
@@ -97,16 +114,24 @@ LOGGED_PORTS = {
 }
 
 
-def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig) -> dict:
-    """Add the closed loop's systems to ``builder``, connect them, return them by name."""
+def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig, plants=None,
+                   detect_reaching: bool = True) -> dict:
+    """Add the closed loop's systems to ``builder``, connect them, return them by name.
+
+    ``plants``: a list of N true-plant parameter sets simulates an ensemble of N
+    samples in this one diagram (every port carries N entries per signal);
+    default: the single ``config.plant``.
+    """
     g, box = config.gains, config.box
-    plant = builder.AddNamedSystem("plant", FlexibleJointPlant(config.plant))
+    plants = [config.plant] if plants is None else list(plants)
+    N = len(plants)
+    plant = builder.AddNamedSystem("plant", FlexibleJointPlant(plants if N > 1 else plants[0]))
     trajectory = builder.AddNamedSystem("trajectory", DesiredTrajectory(config.trajectory))
-    disturbance = builder.AddNamedSystem("disturbance", DisturbanceSource(config.disturbance))
-    estimator = builder.AddNamedSystem("estimator", AdaptiveEstimator(g, config.theta_hat0))
-    reference = builder.AddNamedSystem("reference", ReferenceGenerator(g, box))
-    controller = builder.AddNamedSystem("controller", SlidingController(g, box))
-    monitor = builder.AddNamedSystem("monitor", LyapunovMonitor(g))
+    disturbance = builder.AddNamedSystem("disturbance", DisturbanceSource(config.disturbance, N))
+    estimator = builder.AddNamedSystem("estimator", AdaptiveEstimator(g, config.theta_hat0, N))
+    reference = builder.AddNamedSystem("reference", ReferenceGenerator(g, box, N))
+    controller = builder.AddNamedSystem("controller", SlidingController(g, box, N, detect_reaching))
+    monitor = builder.AddNamedSystem("monitor", LyapunovMonitor(g, N))
     wires = [
         (trajectory, "q1d", estimator, "q1d"),
         (plant, "measurement", estimator, "measurement"),
@@ -132,18 +157,22 @@ def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig) -> dict:
 
 
 def build_kwan_yeung_diagram(config: KwanYeungConfig = KwanYeungConfig(),
-                             log_period: float | None = None) -> KwanYeungDiagram:
+                             log_period: float | None = None, plants=None,
+                             logged=None, detect_reaching: bool = True) -> KwanYeungDiagram:
     """Build the paper example's closed loop from ``config``.
 
-    With ``log_period`` [s], every port of :data:`LOGGED_PORTS` is logged at
-    that period (``KwanYeungDiagram.logs``). Note that a logging period makes
-    the integrator stop at every publish time.
+    With ``log_period`` [s], the ports of :data:`LOGGED_PORTS` (or the names in
+    ``logged``) are logged at that period (``KwanYeungDiagram.logs``). Note
+    that a logging period makes the integrator stop at every publish time.
+    ``plants``: see :func:`add_kwan_yeung` (ensembles).
     """
     builder = DiagramBuilder()
-    handles = add_kwan_yeung(builder, config)
+    handles = add_kwan_yeung(builder, config, plants, detect_reaching)
     logs = {}
     if log_period is not None:
         for name, (system, port) in LOGGED_PORTS.items():
+            if logged is not None and name not in logged:
+                continue
             logs[name] = LogVectorOutput(handles[system].GetOutputPort(port), builder, log_period)
             logs[name].set_name(f"log_{name}")
     diagram = builder.Build()

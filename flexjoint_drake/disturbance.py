@@ -28,31 +28,34 @@ def DisturbanceSource_(T):
 
         ``d`` [N m]; ``d_bound`` = |offset| + |amplitude| [N m], the bound the
         switching gain k_s uses. Numeric parameter: [amplitude, frequency
-        (rad/s), phase (rad), offset (N m)].
+        (rad/s), phase (rad), offset (N m)]. With ``batch_size`` N both ports
+        repeat the same value N times (one per sample of an ensemble).
         """
 
-        def _construct(self, config: DisturbanceConfig = DisturbanceConfig(), converter=None):
+        def _construct(self, config: DisturbanceConfig = DisturbanceConfig(), batch_size: int = 1,
+                       converter=None):
             LeafSystem_[T].__init__(self, converter)
-            self.config = config
+            self.config, self.batch_size = config, int(batch_size)
+            N = self.batch_size
             self._p = declare_parameter(
                 self, T, [config.amplitude, config.frequency, config.phase, config.offset])
             self.DeclareVectorOutputPort(
-                "d", 1, self._calc_d,
+                "d", N, self._calc_d,
                 prerequisites_of_calc={self.time_ticket(), self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
             self.DeclareVectorOutputPort(
-                "d_bound", 1, self._calc_bound,
+                "d_bound", N, self._calc_bound,
                 prerequisites_of_calc={self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.config, converter=converter)
+            Impl._construct(self, other.config, other.batch_size, converter=converter)
 
         def _calc_d(self, context, output):
             A, w, ph, off = parameters(context, self._p)
-            output.SetFromVector(np.array([off + A * m.sin(w * context.get_time() + ph)]))
+            output.SetFromVector(np.array([off + A * m.sin(w * context.get_time() + ph)] * self.batch_size))
 
         def _calc_bound(self, context, output):
             A, _, _, off = parameters(context, self._p)
-            output.SetFromVector(np.array([abs(off) + abs(A)]))
+            output.SetFromVector(np.array([abs(off) + abs(A)] * self.batch_size))
 
         def set_disturbance(self, context, config: DisturbanceConfig) -> None:
             """Write a new disturbance into ``context`` (this system's context)."""

@@ -84,26 +84,30 @@ def AdaptiveEstimator_(T):
 
         ``tracking_error`` = [e1, e1', e1'', r, r', a, a'];
         ``theta_hat`` = [th1, th2, th1', th2', th1'', th2''].
-        Numeric parameter: [lambda, g1, g2, dead_zone].
+        Numeric parameter: [lambda, g1, g2, dead_zone]. With ``batch_size`` N
+        (an ensemble) every signal has N entries; ``q1d`` is shared.
         """
 
-        def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), converter=None):
+        def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), batch_size: int = 1,
+                       converter=None):
             LeafSystem_[T].__init__(self, converter)
-            self.gains, self.theta_hat0 = gains, tuple(theta_hat0)
+            self.gains, self.theta_hat0, self.batch_size = gains, tuple(theta_hat0), int(batch_size)
+            N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, *gains.gamma_inv, gains.dead_zone])
-            self.DeclareContinuousState(BasicVector_[T](np.asarray(self.theta_hat0, dtype=float)))
-            self._meas = self.DeclareVectorInputPort("measurement", 5)
+            self._active = declare_parameter(self, T, np.ones(N)) if N > 1 else None
+            self.DeclareContinuousState(BasicVector_[T](np.repeat(np.asarray(self.theta_hat0, float), N)))
+            self._meas = self.DeclareVectorInputPort("measurement", 5 * N)
             self._qd = self.DeclareVectorInputPort("q1d", 5)
             params = self.numeric_parameter_ticket(NumericParameterIndex(self._p))
             self._tracking = self.DeclareVectorOutputPort(
-                "tracking_error", 7, self._calc_tracking,
+                "tracking_error", 7 * N, self._calc_tracking,
                 prerequisites_of_calc={self.all_input_ports_ticket(), params})
             self._theta = self.DeclareVectorOutputPort(
-                "theta_hat", 6, self._calc_theta,
+                "theta_hat", 6 * N, self._calc_theta,
                 prerequisites_of_calc={self.all_input_ports_ticket(), self.all_state_ticket(), params})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, other.theta_hat0, converter=converter)
+            Impl._construct(self, other.gains, other.theta_hat0, other.batch_size, converter=converter)
 
         def _calc_tracking(self, context, output):
             lam = context.get_numeric_parameter(self._p).GetAtIndex(0)
@@ -120,7 +124,19 @@ def AdaptiveEstimator_(T):
             output.SetFromVector(pack((*theta, *rates)))
 
         def DoCalcTimeDerivatives(self, context, derivatives):
-            derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[2:4])
+            N = self.batch_size
+            rates = self._theta.Eval(context)[2 * N:4 * N]
+            if self._active is not None:
+                rates = rates * np.tile(context.get_numeric_parameter(self._active).CopyToVector(), 2)
+            derivatives.get_mutable_vector().SetFromVector(rates)
+
+        def freeze(self, context, samples) -> None:
+            """Stop adaptation for the given samples of an ensemble."""
+            if self._active is None:
+                raise ValueError("freeze needs an ensemble (batch_size > 1)")
+            mask = context.get_numeric_parameter(self._active).CopyToVector()
+            mask[list(samples)] = 0.0
+            context.get_mutable_numeric_parameter(self._active).SetFromVector(mask)
 
     return Impl
 

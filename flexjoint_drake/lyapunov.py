@@ -56,23 +56,25 @@ def LyapunovMonitor_(T):
 
         ``lyapunov`` = [V, V', r eta]. Numeric parameter: [lambda, k_D, g1, g2]
         (the same gains as the controller's; the diagram builder keeps them equal).
+        With ``batch_size`` N every signal has N entries (one V per sample).
         """
 
-        def _construct(self, gains: Gains = Gains(), converter=None):
+        def _construct(self, gains: Gains = Gains(), batch_size: int = 1, converter=None):
             LeafSystem_[T].__init__(self, converter)
-            self.gains = gains
+            self.gains, self.batch_size = gains, int(batch_size)
+            N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, gains.k_D, *gains.gamma_inv])
-            self.DeclareVectorInputPort("tracking_error", 7)
-            self.DeclareVectorInputPort("theta_hat", 6)
-            self.DeclareVectorInputPort("sliding", 6)
-            self.DeclareVectorInputPort("true_parameters", 4)
+            self.DeclareVectorInputPort("tracking_error", 7 * N)
+            self.DeclareVectorInputPort("theta_hat", 6 * N)
+            self.DeclareVectorInputPort("sliding", 6 * N)
+            self.DeclareVectorInputPort("true_parameters", 4 * N)
             self.DeclareVectorOutputPort(
-                "lyapunov", 3, self._calc,
+                "lyapunov", 3 * N, self._calc,
                 prerequisites_of_calc={self.all_input_ports_ticket(),
                                        self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, converter=converter)
+            Impl._construct(self, other.gains, other.batch_size, converter=converter)
 
         def set_gains(self, context, gains: Gains) -> None:
             context.get_mutable_numeric_parameter(self._p).SetFromVector(
@@ -83,7 +85,7 @@ def LyapunovMonitor_(T):
             e1, e1dot, _, r, _, _, _ = unpack(self.get_input_port(0).Eval(context), 7)
             theta = unpack(self.get_input_port(1).Eval(context), 6)[:2]
             eta = unpack(self.get_input_port(2).Eval(context), 6)[1]
-            params = self.get_input_port(3).Eval(context).tolist()
+            params = unpack(self.get_input_port(3).Eval(context), 4)
             V = lyapunov_function(e1, r, theta, params, lam, k_D, g1, g2)
             V_dot, r_eta = lyapunov_derivative(e1, e1dot, r, eta, lam, k_D)
             output.SetFromVector(pack((V, V_dot, r_eta)))

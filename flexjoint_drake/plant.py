@@ -5,6 +5,8 @@ State x = [q1, q1', q2, q2'] (one block of n entries each; n = 1 here).
 
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
@@ -44,13 +46,23 @@ def FlexibleJointPlant_(T):
         ``true_parameters`` = [I, J, MgL, k], read by the Lyapunov monitor
         (V needs the true parameters). The true parameters are a numeric
         parameter of the Context: set them with :meth:`set_parameters`.
+
+        Ensembles: given a list of N parameter sets, the plant simulates N
+        independent copies (one per sample); every port and the state then
+        hold N entries per signal, signal by signal ([q1 of all samples, q1'
+        of all samples, ...]).
         """
 
-        def _construct(self, parameters: PlantParameters = PlantParameters(), converter=None):
+        def _construct(self, parameters: PlantParameters | Sequence[PlantParameters] = PlantParameters(),
+                       converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.parameters = parameters
-            n = model.N_JOINTS
-            self._p = declare_parameter(self, T, parameters.as_tuple())
+            self.samples = _as_list(parameters)
+            N = len(self.samples)
+            n = model.N_JOINTS * N
+            self._p = declare_parameter(self, T, _stack(self.samples))
+            # Ensembles: a 0/1 mask per sample; a frozen sample (0) keeps its state.
+            self._active = declare_parameter(self, T, np.ones(N)) if N > 1 else None
             self.DeclareContinuousState(4 * n)
             self._u = self.DeclareVectorInputPort("u", n)
             self._d = self.DeclareVectorInputPort("d", n)
@@ -59,22 +71,32 @@ def FlexibleJointPlant_(T):
                                          prerequisites_of_calc=state_and_params)
             self.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
                                          prerequisites_of_calc={self.all_state_ticket()})
-            self.DeclareVectorOutputPort("true_parameters", 4, self._calc_parameters,
+            self.DeclareVectorOutputPort("true_parameters", 4 * N, self._calc_parameters,
                                          prerequisites_of_calc={self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.parameters, converter=converter)
 
-        def set_parameters(self, context, parameters: PlantParameters) -> None:
-            """Write true parameters into this system's ``context``."""
-            context.get_mutable_numeric_parameter(self._p).SetFromVector(parameters.as_tuple())
+        @property
+        def batch_size(self) -> int:
+            return len(self.samples)
 
-        def get_parameters(self, context) -> PlantParameters:
-            vals = m.value(context.get_numeric_parameter(self._p).CopyToVector())
-            return PlantParameters(*map(float, vals))
+        def set_parameters(self, context, parameters) -> None:
+            """Write true parameters (one set, or one per sample) into this system's ``context``."""
+            samples = _as_list(parameters)
+            if len(samples) != self.batch_size:
+                raise ValueError(f"plant simulates {self.batch_size} samples, got {len(samples)} "
+                                 "parameter sets")
+            context.get_mutable_numeric_parameter(self._p).SetFromVector(_stack(samples))
+
+        def get_parameters(self, context):
+            """The true parameters in ``context`` (a list when batch_size > 1)."""
+            vals = np.asarray(m.value(context.get_numeric_parameter(self._p).CopyToVector()))
+            out = [PlantParameters(*map(float, col)) for col in vals.reshape(4, -1).T]
+            return out[0] if self.batch_size == 1 else out
 
         def _calc_measurement(self, context, output):
-            I, J, MgL, k = parameters(context, self._p)
+            I, J, MgL, k = parameters(context, self._p, 4)
             q1, q1dot, q2, q2dot = unpack(context.get_continuous_state_vector().CopyToVector(), 4)
             q1ddot = model.link_acceleration(I, MgL, k, q1, q2 - q1)
             output.SetFromVector(pack((q1, q1dot, q1ddot, q2, q2dot)))
@@ -86,16 +108,40 @@ def FlexibleJointPlant_(T):
             output.SetFromVector(context.get_numeric_parameter(self._p).CopyToVector())
 
         def DoCalcTimeDerivatives(self, context, derivatives):
-            I, J, MgL, k = parameters(context, self._p)
+            I, J, MgL, k = parameters(context, self._p, 4)
             q1, q1dot, q2, q2dot = unpack(context.get_continuous_state_vector().CopyToVector(), 4)
             u = unpack(self._u.Eval(context), 1)[0]
             d = unpack(self._d.Eval(context), 1)[0]
             z = q2 - q1
-            derivatives.get_mutable_vector().SetFromVector(pack((
-                q1dot, model.link_acceleration(I, MgL, k, q1, z),
-                q2dot, model.motor_acceleration(J, k, z, u, d))))
+            xdot = pack((q1dot, model.link_acceleration(I, MgL, k, q1, z),
+                         q2dot, model.motor_acceleration(J, k, z, u, d)))
+            if self._active is not None:
+                xdot = xdot * np.tile(context.get_numeric_parameter(self._active).CopyToVector(), 4)
+            derivatives.get_mutable_vector().SetFromVector(xdot)
+
+        def freeze(self, context, samples) -> None:
+            """Stop the dynamics of the given samples of an ensemble (their state is kept)."""
+            if self._active is None:
+                raise ValueError("freeze needs an ensemble (batch_size > 1)")
+            mask = context.get_numeric_parameter(self._active).CopyToVector()
+            mask[list(samples)] = 0.0
+            context.get_mutable_numeric_parameter(self._active).SetFromVector(mask)
 
     return Impl
 
 
 FlexibleJointPlant = FlexibleJointPlant_[None]
+
+
+def _as_list(parameters) -> list:
+    if isinstance(parameters, PlantParameters):
+        return [parameters]
+    samples = list(parameters)
+    if not samples or not all(isinstance(p, PlantParameters) for p in samples):
+        raise TypeError("parameters must be a PlantParameters or a non-empty sequence of them")
+    return samples
+
+
+def _stack(samples) -> list:
+    """[I of every sample, J of every sample, MgL ..., k ...]."""
+    return [getattr(p, name) for name in ("I", "J", "MgL", "k") for p in samples]

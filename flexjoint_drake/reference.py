@@ -79,23 +79,25 @@ def ReferenceGenerator_(T):
         ``zd`` = [zd, zd', zd''_0, F]: the reference, its first derivative, its
         second derivative with the nominal-model link jerk, and the bound F on
         |zd'' - zd''_0| over the parameter box. Numeric parameter:
-        [lambda, k_D, I0, MgL0, k0, A_z, A_g].
+        [lambda, k_D, I0, MgL0, k0, A_z, A_g]. With ``batch_size`` N every signal
+        has N entries (``q1d`` is shared).
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
-                       converter=None):
+                       batch_size: int = 1, converter=None):
             LeafSystem_[T].__init__(self, converter)
-            self.gains, self.box = gains, box
+            self.gains, self.box, self.batch_size = gains, box, int(batch_size)
+            N = self.batch_size
             self._p = declare_parameter(self, T, _parameter_values(gains, box))
             self._inputs = [self.DeclareVectorInputPort(name, size) for name, size in (
-                ("measurement", 5), ("q1d", 5), ("tracking_error", 7), ("theta_hat", 6))]
+                ("measurement", 5 * N), ("q1d", 5), ("tracking_error", 7 * N), ("theta_hat", 6 * N))]
             self.DeclareVectorOutputPort(
-                "zd", 4, self._calc,
+                "zd", 4 * N, self._calc,
                 prerequisites_of_calc={self.all_input_ports_ticket(),
                                        self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, other.box, converter=converter)
+            Impl._construct(self, other.gains, other.box, other.batch_size, converter=converter)
 
         def set_design(self, context, gains: Gains, box: ParameterBox) -> None:
             """Write new gains / parameter box into this system's ``context``."""

@@ -13,13 +13,15 @@ import time
 from dataclasses import dataclass
 
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorConfig
+import numpy as np
 from pydrake.systems.framework import EventStatus
 
 from .config import DivergenceBounds, KwanYeungConfig, SimulationOptions
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
 from .results import SimulationResult, collect_result
 
-__all__ = ["simulate", "make_simulator", "DivergenceGuard", "SIGN_FIXED_STEP"]
+__all__ = ["simulate", "advance", "RunOutcome", "make_simulator", "DivergenceGuard",
+           "SIGN_FIXED_STEP"]
 
 #: Fixed step [s] used for the ideal ``sign`` switching when none is given.
 #: The discontinuity of sgn(sigma) is not located by events (on the surface it
@@ -33,49 +35,85 @@ SIGN_FIXED_STEP = 2e-4
 class DivergenceGuard:
     """Ends a run when a state or the torque leaves its bound or is not finite.
 
-    Call :meth:`__call__` as the Simulator's monitor. After the run,
-    ``tripped`` tells whether it fired, ``time`` when and ``reason`` which
-    signal crossed which bound.
+    ``system`` is any diagram handle with ``plant`` (its state is checked),
+    ``estimator`` (its state, the estimates, is checked; may be None) and
+    ``controller`` (its ``u`` output port is checked): a
+    :class:`KwanYeungDiagram` or a :class:`~flexjoint_drake.spong.SpongDiagram`.
+    Call :meth:`__call__` as the Simulator's monitor (after every step). After
+    the run, ``tripped`` tells whether it fired, ``time`` when and ``reason``
+    which signal crossed which bound.
+
+    States are checked after every step. The torque is checked every
+    ``torque_period`` seconds of simulated time (default: every step): reading
+    u costs a fresh evaluation of the controller chain, except at logging
+    times, where the loggers have just computed it, so ``torque_period`` =
+    the log period makes the check nearly free. A non-finite u shows up in
+    the very next step's state in any case.
+
+    Ensembles (plant.batch_size = N > 1): each sample is checked on its own;
+    ``samples`` maps a diverged sample's index to (time, reason), and samples
+    listed in ``ignore`` (already frozen) are skipped.
     """
 
-    system: KwanYeungDiagram
+    system: object
     bounds: DivergenceBounds
+    torque_period: float = 0.0
     tripped: bool = False
     time: float | None = None
     reason: str | None = None
 
     def __post_init__(self):
         self._plant = self.system.plant
-        self._estimator = self.system.estimator
+        self._estimator = getattr(self.system, "estimator", None)
         self._u_port = self.system.controller.GetOutputPort("u")
         self._controller = self.system.controller
+        self._N = getattr(self._plant, "batch_size", 1)
+        self._next_torque = -math.inf
+        self.samples: dict[int, tuple[float, str]] = {}
+        self.ignore: set[int] = set()
+
+    def check_samples(self, context) -> dict[int, str]:
+        """{sample index: reason} for every sample not finite or out of bounds at ``context``."""
+        N, b = self._N, self.bounds
+        x = self._plant.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
+        rows = [("q1", b.angle), ("q1_dot", b.velocity), ("q2", b.angle), ("q2_dot", b.velocity)]
+        values = list(x.reshape(4, N))
+        if self._estimator is not None:
+            th = self._estimator.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
+            values += list(th.reshape(-1, N))
+            rows += [(f"theta_hat_{j + 1}", b.theta_hat) for j in range(len(th) // N)]
+        t = context.get_time()
+        if t >= self._next_torque:
+            self._next_torque = t + self.torque_period
+            rows.append(("u", b.torque))
+            values.append(self._u_port.Eval(self._controller.GetMyContextFromRoot(context)))
+        found: dict[int, str] = {}
+        for (name, bound), v in zip(rows, values):
+            unit = " N m" if name == "u" else ""
+            bad = ~np.isfinite(v) | (np.abs(v) > bound)
+            for i in np.flatnonzero(bad):
+                if i in found or i in self.ignore:
+                    continue
+                found[int(i)] = (f"{name} is not finite ({v[i]})" if not math.isfinite(v[i]) else
+                                 f"|{name}| = {abs(v[i]):.3g}{unit} exceeds the bound {bound:.3g}{unit}")
+        return found
 
     def check(self, context) -> str | None:
-        """The reason the state at ``context`` counts as diverged, or None."""
-        x = self._plant.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
-        th = self._estimator.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
-        b = self.bounds
-        for name, value, bound in (("q1", x[0], b.angle), ("q1_dot", x[1], b.velocity),
-                                   ("q2", x[2], b.angle), ("q2_dot", x[3], b.velocity),
-                                   ("theta_hat_1", th[0], b.theta_hat),
-                                   ("theta_hat_2", th[1], b.theta_hat)):
-            if not math.isfinite(value):
-                return f"{name} is not finite ({value})"
-            if abs(value) > bound:
-                return f"|{name}| = {abs(value):.3g} exceeds the bound {bound:.3g}"
-        u = self._u_port.Eval(self._controller.GetMyContextFromRoot(context))[0]
-        if not math.isfinite(u):
-            return f"u is not finite ({u})"
-        if abs(u) > b.torque:
-            return f"|u| = {abs(u):.3g} N m exceeds the bound {b.torque:.3g} N m"
-        return None
+        """The reason the state at ``context`` counts as diverged (first sample), or None."""
+        self._next_torque = -math.inf  # always include the torque here
+        found = self.check_samples(context)
+        return found[min(found)] if found else None
 
     def __call__(self, context):
-        reason = self.check(context)
-        if reason is None:
+        found = self.check_samples(context)
+        if not found:
             return EventStatus.Succeeded()
-        self.tripped, self.time, self.reason = True, context.get_time(), reason
-        return EventStatus.ReachedTermination(self._controller, reason)
+        t = context.get_time()
+        for i, reason in found.items():
+            self.samples.setdefault(i, (t, reason))
+        i0 = min(found)
+        self.tripped, self.time, self.reason = True, t, found[i0]
+        return EventStatus.ReachedTermination(self._controller, found[i0])
 
 
 def make_simulator(system: KwanYeungDiagram, context, options: SimulationOptions,
@@ -97,25 +135,32 @@ def make_simulator(system: KwanYeungDiagram, context, options: SimulationOptions
     return simulator
 
 
-def simulate(config: KwanYeungConfig = KwanYeungConfig(), *, name: str = "kwan_yeung",
-             system: KwanYeungDiagram | None = None) -> SimulationResult:
-    """Simulate one closed-loop run described by ``config``.
+@dataclass
+class RunOutcome:
+    """How a guarded run ended (see :func:`advance`)."""
 
-    Returns a :class:`SimulationResult` with the logged arrays, the reaching
-    time (from the controller's witness function), and the divergence report.
+    diverged: bool
+    divergence_time: float | None
+    divergence_reason: str | None
+    wall_time: float
+    steps: int
+
+
+def advance(system, context, options: SimulationOptions, switching: str = "sat") -> RunOutcome:
+    """Advance ``system`` from ``context`` to ``options.t_final`` under a :class:`DivergenceGuard`.
+
+    ``system`` is any diagram handle the guard accepts. The run ends early,
+    cleanly, when the guard fires or the integrator fails; ``context`` (and
+    the logs in it) then holds everything up to that moment.
     """
-    opts = config.simulation
-    if system is None:
-        system = build_kwan_yeung_diagram(config, log_period=opts.log_period)
-    context = system.create_context()
-    simulator = make_simulator(system, context, opts, config.gains.switching)
-    guard = DivergenceGuard(system, opts.divergence)
+    simulator = make_simulator(system, context, options, switching)
+    guard = DivergenceGuard(system, options.divergence, torque_period=options.log_period)
     simulator.set_monitor(guard)
     start = time.perf_counter()
     failure = None
     try:
         simulator.Initialize()
-        simulator.AdvanceTo(opts.t_final)
+        simulator.AdvanceTo(options.t_final)
     except RuntimeError as exc:  # integrator gave up (step size, non-finite derivative)
         failure = f"integrator failure: {str(exc).splitlines()[0]}"
     wall = time.perf_counter() - start
@@ -124,9 +169,32 @@ def simulate(config: KwanYeungConfig = KwanYeungConfig(), *, name: str = "kwan_y
         # Which signal went wrong? Check the last state the integrator reached.
         reason = guard.check(context)
         guard.time, guard.reason = context.get_time(), failure + (f" ({reason})" if reason else "")
+    return RunOutcome(diverged=diverged, divergence_time=guard.time if diverged else None,
+                      divergence_reason=guard.reason if diverged else None, wall_time=wall,
+                      steps=simulator.get_num_steps_taken())
+
+
+def simulate(config: KwanYeungConfig = KwanYeungConfig(), *, name: str | None = None,
+             system: KwanYeungDiagram | None = None) -> SimulationResult:
+    """Simulate one closed-loop run described by ``config``.
+
+    Returns a :class:`SimulationResult` with the logged arrays, the reaching
+    time (from the controller's witness function), and the divergence report.
+    A :class:`~flexjoint_drake.spong.SpongConfig` runs Spong's controller
+    instead (:func:`~flexjoint_drake.spong.simulate_spong`). ``name``
+    defaults to ``"kwan_yeung"`` (``"spong"``).
+    """
+    if getattr(config, "controller", "kwan_yeung") == "spong":
+        from .spong import simulate_spong
+        return simulate_spong(config, name=name or "spong", system=system)
+    name = name or "kwan_yeung"
+    opts = config.simulation
+    if system is None:
+        system = build_kwan_yeung_diagram(config, log_period=opts.log_period)
+    context = system.create_context()
+    outcome = advance(system, context, opts, config.gains.switching)
     return collect_result(
-        name=name, system=system, context=context, config=config, wall_time=wall,
-        steps=simulator.get_num_steps_taken(), diverged=diverged,
-        divergence_time=guard.time if diverged else None,
-        divergence_reason=guard.reason if diverged else None)
+        name=name, system=system, context=context, config=config, wall_time=outcome.wall_time,
+        steps=outcome.steps, diverged=outcome.diverged,
+        divergence_time=outcome.divergence_time, divergence_reason=outcome.divergence_reason)
 

@@ -86,29 +86,40 @@ def SlidingController_(T):
         (everything is computed once per context, in ``sliding``; ``u`` is its
         last entry).
         Numeric parameter: [phi, delta, eps, J0, dJ, Jmax, k0, dk].
-        Discrete state: the reaching time (NaN until |sigma| <= delta first
-        holds), set by a witness function on |sigma| - delta.
+        Discrete state: the reaching time of each sample (NaN until
+        |sigma| <= delta first holds), set by one witness function: the
+        smallest |sigma_i| - delta over the samples not yet reached (for a
+        single run, simply |sigma| - delta). With ``batch_size`` N every
+        signal has N entries. ``detect_reaching=False`` removes the witness
+        (an ensemble whose samples must not share event times: each witness
+        isolation adds a step boundary for every sample).
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
-                       converter=None):
+                       batch_size: int = 1, detect_reaching: bool = True, converter=None):
             LeafSystem_[T].__init__(self, converter)
             self.gains, self.box, self.switching = gains, box, gains.switching
+            self.batch_size = N = int(batch_size)
+            self.detect_reaching = bool(detect_reaching)
             self._p = declare_parameter(self, T, _parameter_values(gains, box))
-            self._meas = self.DeclareVectorInputPort("measurement", 5)
-            self._zd = self.DeclareVectorInputPort("zd", 4)
-            self._d_bound = self.DeclareVectorInputPort("d_bound", 1)
-            ticket = {self.all_input_ports_ticket(), self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
-            self.DeclareVectorOutputPort("u", 1, self._calc_u, prerequisites_of_calc=ticket)
-            self._sliding = self.DeclareVectorOutputPort("sliding", 6, self._calc_sliding, prerequisites_of_calc=ticket)
-            self._reach = self.DeclareDiscreteState(np.array([np.nan]))
+            self._meas = self.DeclareVectorInputPort("measurement", 5 * N)
+            self._zd = self.DeclareVectorInputPort("zd", 4 * N)
+            self._d_bound = self.DeclareVectorInputPort("d_bound", N)
+            ticket = {self.all_input_ports_ticket(),
+                      self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
+            self.DeclareVectorOutputPort("u", N, self._calc_u, prerequisites_of_calc=ticket)
+            self._sliding = self.DeclareVectorOutputPort("sliding", 6 * N, self._calc_sliding,
+                                                         prerequisites_of_calc=ticket)
+            self._reach = self.DeclareDiscreteState(np.full(N, np.nan))
             self._witness = self.MakeWitnessFunction(
                 "reaching |sigma| <= delta", WitnessFunctionDirection.kPositiveThenNonPositive,
                 self._reaching_margin, UnrestrictedUpdateEvent_[T](self._on_reached))
-            self.DeclareInitializationUnrestrictedUpdateEvent(self._on_initialize)
+            if self.detect_reaching:
+                self.DeclareInitializationUnrestrictedUpdateEvent(self._on_reached)
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, other.box, converter=converter)
+            Impl._construct(self, other.gains, other.box, other.batch_size, other.detect_reaching,
+                            converter=converter)
 
         def set_design(self, context, gains: Gains, box: ParameterBox) -> None:
             """Write new gains / parameter box into this system's ``context``."""
@@ -124,29 +135,36 @@ def SlidingController_(T):
             output.SetFromVector(pack((*rest, u)))
 
         def _calc_u(self, context, output):
-            output.SetFromVector(self._sliding.Eval(context)[5:6])
+            N = self.batch_size
+            output.SetFromVector(self._sliding.Eval(context)[5 * N:6 * N])
 
         # -- reaching time (witness) -------------------------------------------
+        def reaching_times(self, context) -> np.ndarray:
+            """First time |sigma_i| <= delta held, per sample (NaN where not yet)."""
+            return np.asarray(m.value(context.get_discrete_state(self._reach).CopyToVector()), float)
+
         def reaching_time(self, context) -> float:
-            """First time |sigma| <= delta held (NaN if not yet)."""
-            return float(m.value(context.get_discrete_state(self._reach).CopyToVector())[0])
+            """First time |sigma| <= delta held (NaN if not yet); the first sample's for ensembles."""
+            return float(self.reaching_times(context)[0])
+
+        def _margins(self, context):
+            sigma = self._sliding.Eval(context)[:self.batch_size]
+            return np.abs(sigma) - context.get_numeric_parameter(self._p).GetAtIndex(1)
 
         def _reaching_margin(self, context):
-            sigma = self._sliding.Eval(context)[0]
-            delta = context.get_numeric_parameter(self._p).GetAtIndex(1)
-            return abs(sigma) - delta
+            g = self._margins(context)[np.isnan(self.reaching_times(context))]
+            return g.min() if g.dtype == object else float(g.min())
 
-        def _on_reached(self, context, event, state):
-            state.get_mutable_discrete_state(self._reach).SetAtIndex(0, context.get_time())
-            return EventStatus.Succeeded()
-
-        def _on_initialize(self, context, state):
-            if m.value(self._reaching_margin(context)) <= 0.0:
-                state.get_mutable_discrete_state(self._reach).SetAtIndex(0, context.get_time())
+        def _on_reached(self, context, *args):
+            state = args[-1]
+            new = np.isnan(self.reaching_times(context)) & (m.value(self._margins(context)) <= 0.0)
+            reach = state.get_mutable_discrete_state(self._reach)
+            for i in np.flatnonzero(new):
+                reach.SetAtIndex(int(i), context.get_time())
             return EventStatus.Succeeded()
 
         def DoGetWitnessFunctions(self, context):
-            if np.isnan(self.reaching_time(context)):
+            if self.detect_reaching and np.any(np.isnan(self.reaching_times(context))):
                 return [self._witness]
             return []
 
