@@ -259,7 +259,10 @@ class InitialState(_Replaceable):
 
     ``theta_hat=None`` starts the estimates at the nominal theta0 = [I0/k0, MgL0/k0].
     ``on_surface=True`` overrides q2 and q2' so that eta(0) = eta'(0) = 0
-    (sigma(0) = 0: ideal sliding from t = 0).
+    (sigma(0) = 0: ideal sliding from t = 0). Note that q2 = q1 + zd and
+    q2' = q1' + zd': with the paper's q1d'(0) = 1 and q1'(0) = 0, r(0) = -1 and
+    zd'(0) ~ -k_D q1''(0) is large (q2'(0) ~ -700 rad/s, u(0) ~ 3e4 N m for a few
+    ms); start the link on the trajectory (``q1dot=1``) for a gentle start.
     """
 
     q1: float = 0.0

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-if matplotlib.get_backend().lower() not in ("module://matplotlib_inline.backend_inline",
-                                            "nbagg", "widget", "ipympl"):
-    matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+# No backend is forced here: matplotlib falls back to Agg on a machine without a
+# display, honours MPLBACKEND, and keeps Jupyter's inline backend in notebooks.
+import matplotlib.pyplot as plt
+import numpy as np
 
 __all__ = ["plot_run", "plot_runs"]
 

@@ -132,7 +132,8 @@ class SimulationResult:
             ("run", self.name),
             ("diverged", f"{s['diverged']}" + (f" at t = {fmt(s['divergence_time'], '.3f')} s: "
                                               f"{s['divergence_reason']}" if s["diverged"] else "")),
-            ("reaching time |sigma|<=delta", f"{fmt(s['reaching_time'], '.3f')} s"),
+            ("reaching time |sigma|<=delta", "not reached" if s["reaching_time"] is None
+             else f"{s['reaching_time']:.3f} s"),
             ("max |e1| whole / last half / last second",
              f"{fmt(e['whole'])} / {fmt(e['last_half'])} / {fmt(e['last_second'])} rad"),
             ("torque range u", f"[{fmt(s['u_range'][0])}, {fmt(s['u_range'][1])}] N m"),

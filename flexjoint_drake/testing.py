@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "largest_rise"]
+__all__ = ["LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "largest_rise",
+           "boundary_layer_allowance"]
 
 
 class LyapunovIncreaseError(AssertionError):
@@ -20,6 +21,21 @@ def largest_rise(t, V):
     j = int(np.argmax(rise))
     i = int(np.argmin(V[: j + 1]))
     return float(rise[j]), float(t[i]), float(t[j])
+
+
+def boundary_layer_allowance(result, t_from=None) -> float:
+    """How much V may rise with a boundary layer: the integral of max(r eta, 0) dt.
+
+    V' = -k_D e1'^2 - k_D lambda^2 e1^2 + r eta exactly, so V can rise only through
+    the boundary-layer term r eta; its positive part integrated over the window
+    (from ``t_from``, default the reaching time) bounds any rise. The integrand
+    comes from the estimator's r and the controller's eta, not from V.
+    """
+    t_from = result.reaching_time if t_from is None else t_from
+    if t_from is None:
+        raise LyapunovIncreaseError(f"run {result.name!r} never reached the boundary layer")
+    sel = result.t >= t_from
+    return float(np.trapezoid(np.maximum(result["r_eta"][sel], 0.0), result.t[sel]))
 
 
 def assert_lyapunov_nonincreasing(result=None, *, t=None, V=None, t_from=None, t_to=None,

@@ -50,6 +50,7 @@ from flexjoint_drake import (Gains, InitialState, KwanYeungConfig, LyapunovIncre
                              build_kwan_yeung_diagram, dead_zone_radius, show_diagram,
                              simulate)
 from flexjoint_drake.simulation import SIGN_FIXED_STEP
+from flexjoint_drake.testing import boundary_layer_allowance
 
 # The test suite sets FLEXJOINT_NOTEBOOK_SHORT=1: the fixed-step sgn run is the
 # expensive one, so the sat-versus-sgn comparison gets shorter.
@@ -175,12 +176,6 @@ else:
 # in `tests/`; here it is just called.
 
 # %%
-def boundary_layer_allowance(result):
-    """Largest rise of V that the r*eta term allows after the reaching time."""
-    window = result.t >= result.reaching_time
-    return integral(result.t[window], np.maximum(result["r_eta"][window], 0.0))
-
-
 def test_lyapunov_nonincreasing_after_reaching():
     result = simulate(KwanYeungConfig(), name="paper")
     assert_lyapunov_nonincreasing(result, after_reaching=True,

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from flexjoint_drake import LyapunovIncreaseError, assert_lyapunov_nonincreasing, simulate
+from flexjoint_drake.testing import boundary_layer_allowance
 from flexjoint_drake.verification import lyapunov_rate_on_surface
 
 from conftest import central_difference, central_difference_error_bound, sign_surface_config
@@ -93,10 +94,8 @@ def test_V_after_reaching_with_boundary_layer(paper_run, surface_run):
     """
     for res in (paper_run, surface_run):
         assert res.reaching_time is not None
-        sel = res.t >= res.reaching_time
-        t, r_eta = res.t[sel], res["r_eta"][sel]
-        # trapezoid integral of the positive part; + 1e-9: integrator/log rounding of V
-        allowed = np.trapezoid(np.maximum(r_eta, 0.0), t) + 1e-9
+        # integral of (r eta)+ after reaching; + 1e-9: integrator/log rounding of V
+        allowed = boundary_layer_allowance(res) + 1e-9
         assert_lyapunov_nonincreasing(res, after_reaching=True, atol=allowed)
 
 
