@@ -66,25 +66,23 @@ def test_monitor_V_dot_equals_finite_difference_of_V(fine_reaching_run):
 def test_V_nonincreasing_in_ideal_sliding_from_the_surface():
     """sgn switching started on the surface: ideal sliding, V' <= 0 up to the chattering band.
 
-    A fixed step h leaves sigma chattering in a band about 0 instead of sigma = 0
-    exactly; then |eta| <= max|sigma|/phi (eta' + phi eta = sigma) and V can rise at
-    most by the integral of |r||eta| <= T max|r| max|sigma| / phi. The band (and so
-    the tolerance) must shrink with h.
+    A fixed step h leaves sigma chattering about 0 instead of sigma = 0 exactly, so
+    eta (eta' + phi eta = sigma) is not exactly 0; V' = (<= 0) + r eta, so V can rise
+    at most by T max|r| max|eta| (both from the ports, not from V). The band must
+    shrink with h: ideal sliding is recovered as h -> 0.
     """
-    bands = []
+    etas = []
     for h in (2e-4, 1e-4):
         res = simulate(sign_surface_config(h), name=f"sign_h{h}")
         assert not res.diverged
-        g = res.config.gains
-        band = np.max(np.abs(res["sigma"]))
-        bands.append(band)
+        eta = np.max(np.abs(res["eta"]))
+        etas.append(eta)
         T = res.t[-1] - res.t[0]
-        tol = T * np.max(np.abs(res["r"])) * band / g.phi
-        assert_lyapunov_nonincreasing(res, atol=tol)
-        assert res["V"][-1] < 0.5 * res["V"][0]  # V really decreases: not a flat signal
+        assert_lyapunov_nonincreasing(res, atol=T * np.max(np.abs(res["r"])) * eta)
+        assert res["V"][-1] < 0.1 * res["V"][0]  # V really decreases: not a flat signal
         assert res.reaching_time == 0.0
-    # chattering band scales with the step (ideal sliding recovered as h -> 0)
-    assert bands[1] < 0.75 * bands[0]
+    # measured: max|eta| = 4.8e-3 at h = 2e-4 and 2.5e-3 at 1e-4 (first order in h)
+    assert etas[1] < 0.75 * etas[0]
 
 
 def test_V_after_reaching_with_boundary_layer(paper_run, surface_run):
