@@ -19,6 +19,8 @@ q1''' (elimination)         model.link_jerk (nominal, in reference_signal)
 (2.7) u, k_s                sliding.sliding_control, sliding.switching_gain
 reaching time               sliding.SlidingController (witness function)
 (2.9a) V, (2.9b) V'         lyapunov.lyapunov_function, lyapunov.lyapunov_derivative
+Fig. 2, Spong (1989) law    spong.spong_control, spong.SpongController, spong.SpongConfig
+closed-loop eigenvalues     analysis.linearize_closed_loop, analysis.stability_map
 ==========================  ==================================================
 
 Quick use::
@@ -39,6 +41,8 @@ from .plant import FlexibleJointPlant
 from .reference import ReferenceGenerator
 from .results import SimulationResult, load_trajectory_csv, write_summary
 from .simulation import DivergenceGuard, make_simulator, simulate
+from .spong import SpongConfig, SpongController, SpongGains, build_spong_diagram
+from .analysis import linearize_closed_loop, stability_map
 from .sliding import SlidingController
 from .testing import LyapunovIncreaseError, assert_lyapunov_nonincreasing
 from .trajectories import DesiredTrajectory
@@ -56,4 +60,6 @@ __all__ = [
     "write_summary", "DivergenceGuard", "make_simulator", "simulate", "SlidingController",
     "LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "DesiredTrajectory",
     "save_diagram", "show_diagram",
+    "SpongConfig", "SpongController", "SpongGains", "build_spong_diagram",
+    "linearize_closed_loop", "stability_map",
 ]

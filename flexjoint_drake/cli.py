@@ -1,4 +1,4 @@
-"""Command line: ``flexjoint-drake reproduce`` and ``flexjoint-drake simulate``.
+"""Command line: ``flexjoint-drake reproduce``, ``simulate`` and ``stability-map``.
 
 Also ``python -m flexjoint_drake ...``. Every option's default is the paper's value.
 """
@@ -13,8 +13,10 @@ from .config import (ConfigError, DisturbanceConfig, Gains, INTEGRATORS, Initial
                      KwanYeungConfig, PAPER_BOX, SimulationOptions, TRAJECTORY_KINDS, TRUE_PLANT,
                      TrajectoryConfig)
 from .estimator import dead_zone_radius
+from .analysis import nominal_stiffness_box
+from .spong import SpongConfig, SpongGains
 
-__all__ = ["main", "reproduce", "build_parser", "config_from_args"]
+__all__ = ["main", "reproduce", "build_parser", "config_from_args", "stability_map_command"]
 
 
 def _run_and_save(config, name, out: Path, plot: bool):
@@ -22,13 +24,19 @@ def _run_and_save(config, name, out: Path, plot: bool):
     from .simulation import simulate
     print(f"[{name}] simulating {config.simulation.t_final:g} s ...", flush=True)
     res = simulate(config, name=name)
+    from .analysis import eigenvalue_record
+    res.extra.update(eigenvalue_record(config))
     csv_path = res.to_csv(out / name / "trajectory.csv")
     write_summary(out / "summary.json", {name: res.summary()})
     print(res.table())
     print(f"[{name}] wrote {csv_path}")
     if plot:
         import matplotlib.pyplot as plt
-        plt.close(res.plot(out / f"{name}.png"))
+        if res.controller == "spong":
+            from .spong import plot_fig2
+            plt.close(plot_fig2([res], out / f"{name}.png", title=f"Spong's controller: {name}"))
+        else:
+            plt.close(res.plot(out / f"{name}.png"))
         print(f"[{name}] wrote {out / f'{name}.png'}")
     return res
 
@@ -38,8 +46,13 @@ def reproduce(out="results", plot: bool = True) -> dict:
 
     Runs: ``kwan_yeung`` (the paper's example from the all-zero initial state,
     theta_hat(0) nominal) and ``kwan_yeung_on_surface`` (link on the desired
-    trajectory, q1'(0) = q1d'(0) = 1, and q2, q2' set so that sigma(0) = 0).
+    trajectory, q1'(0) = q1d'(0) = 1, and q2, q2' set so that sigma(0) = 0);
+    then the Fig. 2 comparison ``spong_k7.5``, ``spong_k1600``,
+    ``kwan_yeung_k1600`` (:mod:`flexjoint_drake.comparison`, ``fig2_spong.png``).
+    Every run's summary has ``closed_loop_eigenvalues`` (:mod:`flexjoint_drake.analysis`).
     """
+    from .analysis import eigenvalue_record
+    from .comparison import run_comparison
     from .plotting import plot_runs
     from .results import write_summary
     from .simulation import simulate
@@ -56,6 +69,7 @@ def reproduce(out="results", plot: bool = True) -> dict:
     for name, cfg in runs.items():
         print(f"[{name}] simulating {cfg.simulation.t_final:g} s ...", flush=True)
         res = simulate(cfg, name=name)
+        res.extra.update(eigenvalue_record(cfg))
         res.to_csv(out / name / "trajectory.csv")
         write_summary(summary_path, {name: res.summary()})
         print(res.table(), flush=True)
@@ -65,6 +79,7 @@ def reproduce(out="results", plot: bool = True) -> dict:
         fig = plot_runs(list(results.values()), out / "fig1_kwan_yeung.png")
         plt.close(fig)
         print(f"wrote {out / 'fig1_kwan_yeung.png'}")
+    results.update(run_comparison(out, summary_path, plot=plot, reference=results["kwan_yeung"]))
     print(f"wrote {summary_path} and {out}/<run>/trajectory.csv")
     return results
 
@@ -85,6 +100,10 @@ def _add_simulation_options(p: argparse.ArgumentParser) -> None:
                        help=f"true gravity moment MgL [N m] (default {true.MgL})")
     plant.add_argument("--allow-outside-box", action="store_true",
                        help="simulate a true plant outside the parameter box (no reaching guarantee)")
+    plant.add_argument("--box-k0", type=float, default=None, metavar="K0",
+                       help="nominal stiffness k0 of the parameter box, with delta k = k0/2 (the "
+                            "paper's ratio); e.g. 1066.67 for k = 1600 (default the paper's box, "
+                            "k0 = 5)")
     init = p.add_argument_group("initial state")
     init.add_argument("--q1-0", type=float, default=0.0, help="link angle q1(0) [rad] (default 0)")
     init.add_argument("--q1dot-0", type=float, default=0.0, help="link velocity q1'(0) [rad/s] (default 0)")
@@ -92,9 +111,14 @@ def _add_simulation_options(p: argparse.ArgumentParser) -> None:
     init.add_argument("--q2dot-0", type=float, default=0.0, help="motor velocity q2'(0) [rad/s] (default 0)")
     init.add_argument("--theta-hat-0", type=float, nargs=2, metavar=("TH1", "TH2"), default=None,
                       help="initial estimates of [I/k, MgL/k] [kg m^2/(N m), rad] "
-                           "(default nominal: I0/k0, MgL0/k0 = 0.2, 2)")
+                           "(default nominal: I0/k0, MgL0/k0 = 0.2, 2); with --controller spong "
+                           "the estimates of [I + J, MgL] (default I0 + J0, MgL0 = 2, 10)")
     init.add_argument("--on-surface", action="store_true",
                       help="override q2(0), q2'(0) so that eta(0) = eta'(0) = 0, i.e. sigma(0) = 0")
+    p.add_argument("--controller", choices=("kwan-yeung", "spong"), default="kwan-yeung",
+                   help="Kwan-Yeung's sliding design or Spong's (1989) adaptive design (default "
+                        "kwan-yeung); the sliding options (--phi, --boundary-layer, --eps, "
+                        "--switching, --on-surface) do not apply to spong and are ignored")
     ctl = p.add_argument_group("controller gains")
     ctl.add_argument("--lambda", dest="lam", type=float, default=g.lam, help=f"lambda [1/s] (default {g.lam})")
     ctl.add_argument("--kd", type=float, default=g.k_D, help=f"k_D (default {g.k_D})")
@@ -111,6 +135,16 @@ def _add_simulation_options(p: argparse.ArgumentParser) -> None:
     ctl.add_argument("--dead-zone", default="0", metavar="RADIUS|auto",
                      help="Remark 2 dead zone on ||[e1, e1']|| [rad]: a radius, 'auto' for the "
                           "radius from delta/phi, or 0 for none (default 0)")
+    sg = SpongGains()
+    sp = p.add_argument_group("Spong's controller (--controller spong; also uses --lambda, --gamma-inv, "
+                              "--dead-zone RADIUS)")
+    sp.add_argument("--spong-kd", type=float, default=sg.K_D, metavar="K_D",
+                    help=f"torque gain K_D on r [N m s/rad] (default {sg.K_D:g} = k0 k_D)")
+    sp.add_argument("--kv", type=float, default=None,
+                    help="fast damping Kv in u_f = Kv (q1' - q2') [N m s/rad] (default: critical "
+                         "damping of the nominal fast mode, 2 zeta_f J0 sqrt(k0 (1/I0 + 1/J0)))")
+    sp.add_argument("--zeta-f", type=float, default=sg.zeta_f,
+                    help=f"fast-mode damping ratio used when --kv is not given (default {sg.zeta_f:g})")
     dist = p.add_argument_group("disturbance d = offset + amplitude sin(frequency t)")
     dist.add_argument("--disturbance-amplitude", type=float, default=d.amplitude,
                       help=f"[N m] (default {d.amplitude})")
@@ -140,10 +174,15 @@ def _add_simulation_options(p: argparse.ArgumentParser) -> None:
     out.add_argument("--no-plot", action="store_true", help="do not write the figure")
 
 
-def config_from_args(a: argparse.Namespace) -> KwanYeungConfig:
-    """The :class:`KwanYeungConfig` that ``simulate``'s options describe."""
+def config_from_args(a: argparse.Namespace) -> KwanYeungConfig | SpongConfig:
+    """The :class:`KwanYeungConfig` (or, ``--controller spong``, :class:`SpongConfig`)
+    that ``simulate``'s options describe."""
     gains = Gains(lam=a.lam, k_D=a.kd, gamma_inv=tuple(a.gamma_inv), phi=a.phi,
                   delta=a.boundary_layer, eps=a.eps, switching=a.switching)
+    spong = getattr(a, "controller", "kwan-yeung") == "spong"
+    if spong and a.dead_zone == "auto":
+        raise ConfigError("--dead-zone auto is the Kwan-Yeung boundary-layer radius; "
+                          "give a radius for --controller spong")
     if a.dead_zone == "auto":
         gains = gains.replace(dead_zone=dead_zone_radius(gains))
     else:
@@ -153,8 +192,12 @@ def config_from_args(a: argparse.Namespace) -> KwanYeungConfig:
             raise ConfigError(f"--dead-zone must be a number or 'auto', got {a.dead_zone!r}") from None
         gains = gains.replace(dead_zone=dz)
     plant = TRUE_PLANT.replace(I=a.link_inertia, J=a.motor_inertia, MgL=a.mgl, k=a.stiffness)
-    return KwanYeungConfig(
-        plant=plant, box=PAPER_BOX, gains=gains,
+    box = PAPER_BOX if getattr(a, "box_k0", None) is None else nominal_stiffness_box(a.box_k0)
+    if spong:
+        gains = SpongGains(lam=a.lam, K_D=a.spong_kd, gamma_inv=tuple(a.gamma_inv), Kv=a.kv,
+                           zeta_f=a.zeta_f, dead_zone=gains.dead_zone)
+    return (SpongConfig if spong else KwanYeungConfig)(
+        plant=plant, box=box, gains=gains,
         initial=InitialState(q1=a.q1_0, q1dot=a.q1dot_0, q2=a.q2_0, q2dot=a.q2dot_0,
                              theta_hat=tuple(a.theta_hat_0) if a.theta_hat_0 else None,
                              on_surface=a.on_surface),
@@ -174,16 +217,76 @@ def build_parser() -> argparse.ArgumentParser:
         description="Kwan & Yeung (1993) robust adaptive sliding control of a flexible joint, "
                     "simulated as a Drake diagram.")
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("reproduce", help="reproduce the paper's figures (Fig. 1) into --out",
-                       description="Simulate Section 3's one-link example and write "
-                                   "fig1_kwan_yeung.png, summary.json and <run>/trajectory.csv.")
+    r = sub.add_parser("reproduce", help="reproduce the paper's figures (Fig. 1, Fig. 2) into --out",
+                       description="Simulate Section 3's one-link example with Kwan-Yeung's and "
+                                   "Spong's controllers and write fig1_kwan_yeung.png, "
+                                   "fig2_spong.png, summary.json and <run>/trajectory.csv.")
     r.add_argument("--out", default="results", help="output directory (default ./results)")
     r.add_argument("--no-plot", action="store_true", help="do not write figures")
     s = sub.add_parser("simulate", help="one configurable simulation", allow_abbrev=False,
                        description="One closed-loop run; writes <out>/<name>/trajectory.csv, "
                                    "<out>/<name>.png and the run in <out>/summary.json.")
     _add_simulation_options(s)
+    m = sub.add_parser("stability-map", allow_abbrev=False,
+                       help="sweep the joint stiffness: closed-loop eigenvalues and divergence",
+                       description="For each k (log-spaced) and both controllers: linearise the "
+                                   "closed loop at its settled operating point (largest real part "
+                                   "of the eigenvalues, estimates frozen and with adaptation) and "
+                                   "run the paper's task; writes stability_map.json and "
+                                   "stability_map.png into --out.")
+    m.add_argument("--k-min", type=float, default=2.0, help="smallest stiffness [N m/rad] (default 2)")
+    m.add_argument("--k-max", type=float, default=5000.0,
+                   help="largest stiffness [N m/rad] (default 5000)")
+    m.add_argument("--points", type=int, default=13, help="number of k values (default 13)")
+    m.add_argument("--spong-kd", type=float, default=SpongGains().K_D, metavar="K_D",
+                   help=f"Spong's K_D [N m s/rad] (default {SpongGains().K_D:g})")
+    m.add_argument("--kv", type=float, default=None,
+                   help="Spong's fixed Kv [N m s/rad] (default: critical fast damping at each k0)")
+    m.add_argument("--zeta-f", type=float, default=SpongGains().zeta_f,
+                   help="fast-mode damping ratio when --kv is not given (default 1)")
+    m.add_argument("--t-final", type=float, default=10.0,
+                   help="duration of each nonlinear run [s] (default 10)")
+    m.add_argument("--no-simulate", action="store_true",
+                   help="eigenvalues only (no nonlinear runs; a few seconds in all)")
+    m.add_argument("--out", default="results", help="output directory (default ./results)")
+    _add_montecarlo_parser(sub)
     return p
+
+
+def _add_montecarlo_parser(sub) -> None:
+    from .montecarlo import add_cli_arguments
+    mc = sub.add_parser("montecarlo", allow_abbrev=False,
+                        help="Monte Carlo study over the parameter box (samples.csv, summary.json, "
+                             "figures)",
+                        description="Simulate --samples plants drawn from the parameter box "
+                                    "(uniform by default), in batches (one diagram per batch), "
+                                    "serially, on all cores or on a Dask cluster; the same --seed "
+                                    "gives the same samples.csv byte for byte. Ctrl-C leaves a "
+                                    "consistent study; --resume finishes it.")
+    add_cli_arguments(mc)
+
+
+def stability_map_command(args) -> dict:
+    """Run ``flexjoint-drake stability-map`` with parsed ``args``; returns the map."""
+    import numpy as np
+    from .analysis import save_stability_map, stability_map
+    if not 0.0 < args.k_min < args.k_max:
+        raise ConfigError(f"need 0 < --k-min < --k-max, got {args.k_min} and {args.k_max}")
+    if args.points < 2:
+        raise ConfigError(f"--points must be >= 2, got {args.points}")
+    gains = SpongGains(K_D=args.spong_kd, Kv=args.kv, zeta_f=args.zeta_f)
+    ks = np.geomspace(args.k_min, args.k_max, args.points)
+    print(f"stability map: {args.points} stiffnesses in [{args.k_min:g}, {args.k_max:g}] N m/rad, "
+          f"2 controllers{'' if args.no_simulate else f', {args.t_final:g} s runs'}", flush=True)
+    result = stability_map(ks, spong_gains=gains, simulate=not args.no_simulate,
+                           simulation=SimulationOptions(t_final=args.t_final),
+                           progress=lambda msg: print(msg, flush=True))
+    json_path, png_path = save_stability_map(result, args.out)
+    for name, k in result["threshold"].items():
+        print(f"{name}: " + ("unstable at the stiffest k of the sweep" if k is None else
+                             f"linearly stable (estimates frozen) for every swept k >= {k:.4g} N m/rad"))
+    print(f"wrote {json_path} and {png_path}")
+    return result
 
 
 def main(argv=None) -> int:
@@ -191,10 +294,15 @@ def main(argv=None) -> int:
     try:
         if args.command == "reproduce":
             reproduce(args.out, plot=not args.no_plot)
+        elif args.command == "stability-map":
+            stability_map_command(args)
         elif args.command == "simulate":
             cfg = config_from_args(args)
             res = _run_and_save(cfg, args.name, Path(args.out), plot=not args.no_plot)
             return 1 if res.diverged else 0
+        elif args.command == "montecarlo":
+            from .montecarlo import cli_main
+            return cli_main(args)
     except ConfigError as exc:
         print(f"flexjoint-drake: error: {exc}", file=sys.stderr)
         return 2

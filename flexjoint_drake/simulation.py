@@ -128,7 +128,8 @@ def make_simulator(system: KwanYeungDiagram, context, options: SimulationOptions
         max_step_size=fixed if fixed is not None else options.max_step,
         accuracy=options.accuracy,
         use_error_control=fixed is None,
-        publish_every_time_step=False)
+        publish_every_time_step=False,
+        start_time=context.get_time())  # (SimulatorConfig would otherwise reset the time to 0)
     ApplySimulatorConfig(cfg, simulator)
     # Witness isolation (the reaching time) reads the accuracy from the context.
     context.SetAccuracy(options.accuracy)

@@ -1,0 +1,513 @@
+"""Spong's (1989) adaptive controller for flexible joints, the comparison of the paper's Fig. 2.
+
+M.W. Spong, *Adaptive control of flexible joint manipulators*, Systems & Control
+Letters 13 (1989) 15-21: a composite (singular-perturbation) design. The slow
+part is the Slotine-Li adaptive law for the *rigid* model the flexible arm
+tends to as k -> infinity; the fast part damps the elastic mode.
+
+Rigid model (k -> infinity, q2 = q1), one link::
+
+    (I + J) q1'' + MgL sin q1 = u                        theta_s = [I + J, MgL]
+
+Slotine-Li on it, with the same e1, v, r, a as Kwan-Yeung (estimator.py)::
+
+    e1 = q1 - q1d,  v = q1d' - lambda e1,  r = q1' - v,  a = v'
+    u_s = Y_s theta_s_hat - K_D r,     Y_s = [a, sin q1]
+    theta_s_hat' = -Gamma^-1 Y_s^T r   (th1' = -g1 a r,  th2' = -g2 sin(q1) r)
+    u_f = Kv (q1' - q2')               fast damping of the deflection q2 - q1
+    u   = u_s + u_f
+
+Y_s is the Kwan-Yeung regressor Y = [a, sin q1] itself and the adaptation law
+has the same form, so the Spong diagram reuses :class:`AdaptiveEstimator`
+(its ``theta_hat`` is here [(I+J)^, MgL^]); only the torque law differs
+(:func:`spong_control`, :class:`SpongController`). For the rigid model,
+V_s = 1/2 (I+J) r^2 + lambda K_D e1^2 + 1/2 thetã^T Gamma thetã has
+V_s' = -K_D e1'^2 - K_D lambda^2 e1^2 (the same form as (2.9b)). Along the
+flexible plant exactly
+
+    V_s' = -K_D e1'^2 - K_D lambda^2 e1^2 + r ((I + J) q1'' + MgL sin q1 - u_s),
+
+the last term being the rigid model's torque error, which the rigid design
+does not control (u_f only damps it): :func:`spong_lyapunov` computes V_s and
+this V_s' from the logged signals.
+
+Gains (:class:`SpongGains`) and where each comes from
+-----------------------------------------------------
+
+* ``lam`` = 1, ``gamma_inv`` = (g1, g2) = (1, 80), trajectory q1d = 1 - exp(-t),
+  disturbance 0.5 sin t: the Kwan-Yeung run's values (Section 3), unchanged.
+  (Spong's theta_s is k times Kwan-Yeung's theta, so the *torque-equivalent*
+  adaptation gains would be k0 g = (5, 400); we keep the printed numbers.)
+* ``K_D`` = 50 N m s/rad = k0 k_D. Kwan-Yeung's k_D = 10 multiplies r in
+  zd = theta^T Y - k_D r, a *deflection*; the spring turns a deflection into a
+  link torque k zd, so at the torque level the Kwan-Yeung loop applies
+  k k_D r, ~ k0 k_D = 50 with the stiffness the designer knows (k0 = 5).
+  Taking K_D = 10 literally (torque units) is the other reading.
+* ``Kv``: by default (``Kv=None``) the fast subsystem is critically damped
+  at the nominal stiffness: with the slow variables frozen the deflection
+  w = q2 - q1 obeys w'' + (Kv/J) w' + k (1/I + 1/J) w = ..., so
+
+      Kv = 2 zeta_f J0 omega_f0,   omega_f0 = sqrt(k0 (1/I0 + 1/J0)),   zeta_f = 1
+
+  (:meth:`SpongConfig.fast_damping`). This is Spong's singular-perturbation
+  scaling u_f = K eps z' (eps = 1/sqrt(k), z = k w): a fixed damping of the
+  fast time scale is a torque gain growing like sqrt(k0). Paper's box
+  (k0 = 5): Kv = 6.32 N m s/rad; the k = 1600 runs' box (k0 = 1066.7): 92.4.
+  A number given as ``Kv`` is used as is, for every stiffness.
+
+  History of this choice (reported, not hidden): the first documented choice
+  was a fixed Kv = 10. It makes the paper's plant blow up within 4 s, but
+  Spong's own plant (k = 1600) too: the linearised loop (estimates frozen,
+  gravity neglected) has the characteristic polynomial
+  J I s^4 + Kv I s^3 + (J (k + g) + k I) s^2 + (Kv g + k b) s + k lambda K_D,
+  b = (I + J) lambda + K_D, g = MgL cos q1, and Routh's condition
+  a3 a2 > a4 a1 needs, as k -> infinity, Kv > J (lambda + K_D/(I + J)) = 26
+  for K_D = 50. A fixed Kv cannot serve both ends of the stiffness range the
+  way a sqrt(k0)-scaled one does; the stability map shows both.
+* theta_s_hat(0) = [I0 + J0, MgL0] = [2, 10] (nominal, as Kwan-Yeung's
+  theta_hat(0) = [I0/k0, MgL0/k0]).
+
+Spong's torque law needs no bound on the parameters: of the configuration's
+parameter box it uses only the nominal values (theta_s_hat(0), and k0, I0, J0
+in the default Kv).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydrake.systems.framework import DiagramBuilder, LeafSystem_, NumericParameterIndex
+from pydrake.systems.primitives import LogVectorOutput
+from pydrake.systems.scalar_conversion import TemplateSystem
+
+from ._drake import declare_parameter, pack, parameters, unpack
+from . import _math as m
+from .config import (ConfigError, DisturbanceConfig, Gains, InitialState, PAPER_BOX,
+                     ParameterBox, PlantParameters, SimulationOptions, TRUE_PLANT,
+                     TrajectoryConfig, _Replaceable, _nonnegative, _positive)
+from .disturbance import DisturbanceSource
+from .estimator import THETA_NAMES, TRACKING_NAMES, AdaptiveEstimator
+from .plant import MEASUREMENT_NAMES, FlexibleJointPlant
+from .trajectories import DesiredTrajectory
+
+__all__ = ["SpongGains", "SpongConfig", "critical_fast_damping", "SpongController",
+           "SpongController_", "spong_control",
+           "spong_lyapunov", "SpongDiagram", "build_spong_diagram", "add_spong", "simulate_spong",
+           "plot_fig2", "SPONG_NAMES", "SPONG_LOGGED_PORTS"]
+
+SPONG_NAMES = ("u_s", "u_f", "u")
+
+
+@dataclass(frozen=True)
+class SpongGains(_Replaceable):
+    """Gains of Spong's composite adaptive law (see the module docstring for their origin).
+
+    Parameters
+    ----------
+    lam : float
+        lambda in v = q1d' - lambda e1 [1/s], > 0 (Kwan-Yeung's value).
+    K_D : float
+        Torque-level gain on r [N m s/rad], > 0; default k0 k_D = 5 * 10.
+    gamma_inv : tuple of float
+        Adaptation gains (g1, g2) of theta_s_hat' = -Gamma^-1 Y_s^T r, each > 0.
+    Kv : float or None
+        Fast damping u_f = Kv (q1' - q2') [N m s/rad], >= 0 (0: no fast term);
+        None: critical damping of the nominal fast mode (``zeta_f``).
+    zeta_f : float
+        Damping ratio of the nominal fast mode used when ``Kv`` is None, > 0.
+    dead_zone : float
+        Radius of an adaptation dead zone on ||[e1, e1']|| [rad] (0 = off), as
+        the shared estimator offers it.
+    """
+
+    lam: float = 1.0
+    K_D: float = 50.0
+    gamma_inv: tuple[float, ...] = (1.0, 80.0)
+    Kv: float | None = None
+    zeta_f: float = 1.0
+    dead_zone: float = 0.0
+
+    def __post_init__(self):
+        object.__setattr__(self, "lam", _positive("gain lambda", self.lam))
+        object.__setattr__(self, "K_D", _positive("Spong gain K_D", self.K_D))
+        if self.Kv is not None:
+            object.__setattr__(self, "Kv", _nonnegative("Spong fast damping Kv", self.Kv))
+        object.__setattr__(self, "zeta_f", _positive("fast-mode damping ratio zeta_f", self.zeta_f))
+        object.__setattr__(self, "dead_zone", _nonnegative("dead_zone", self.dead_zone))
+        g = tuple(self.gamma_inv)
+        if len(g) != 2:
+            raise ConfigError(
+                f"gamma_inv must have 2 entries (g1, g2) for theta_s = [I + J, MgL], got {len(g)}")
+        object.__setattr__(self, "gamma_inv",
+                           tuple(_positive(f"adaptation gain g{i + 1}", x) for i, x in enumerate(g)))
+
+    def estimator_gains(self) -> Gains:
+        """The shared estimator's gains (lambda, Gamma^-1, dead zone); the rest unused."""
+        return Gains(lam=self.lam, gamma_inv=self.gamma_inv, dead_zone=self.dead_zone)
+
+
+def critical_fast_damping(box: ParameterBox, zeta_f: float = 1.0) -> float:
+    """Kv = 2 zeta_f J0 sqrt(k0 (1/I0 + 1/J0)) [N m s/rad] from the box's nominal values."""
+    nom = box.nominal
+    return 2.0 * zeta_f * nom.J * math.sqrt(nom.k * (1.0 / nom.I + 1.0 / nom.J))
+
+
+@dataclass(frozen=True)
+class SpongConfig(_Replaceable):
+    """One Spong closed-loop run; fields as :class:`~flexjoint_drake.config.KwanYeungConfig`.
+
+    ``initial.theta_hat`` (if given) is theta_s_hat(0) = [(I+J)^, MgL^];
+    ``initial.on_surface`` has no meaning here (no sliding surface) and is ignored.
+    """
+
+    plant: PlantParameters = TRUE_PLANT
+    box: ParameterBox = PAPER_BOX
+    gains: SpongGains = field(default_factory=SpongGains)
+    initial: InitialState = field(default_factory=InitialState)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    simulation: SimulationOptions = field(default_factory=SimulationOptions)
+    allow_outside_box: bool = False
+
+    controller = "spong"
+
+    def __post_init__(self):
+        for name, typ in (("plant", PlantParameters), ("box", ParameterBox), ("gains", SpongGains),
+                          ("initial", InitialState), ("disturbance", DisturbanceConfig),
+                          ("trajectory", TrajectoryConfig), ("simulation", SimulationOptions)):
+            if not isinstance(getattr(self, name), typ):
+                raise ConfigError(f"{name} must be a {typ.__name__}, "
+                                  f"got {type(getattr(self, name)).__name__}")
+        outside = self.box.contains(self.plant)
+        if outside and not self.allow_outside_box:
+            raise ConfigError(
+                "true plant lies outside the parameter box (" + "; ".join(outside) +
+                "); pass allow_outside_box=True (CLI: --allow-outside-box) to simulate it anyway")
+
+    @property
+    def fast_damping(self) -> float:
+        """The Kv used: ``gains.Kv``, or :func:`critical_fast_damping` of the box."""
+        if self.gains.Kv is not None:
+            return self.gains.Kv
+        return critical_fast_damping(self.box, self.gains.zeta_f)
+
+    @property
+    def resolved_gains(self) -> SpongGains:
+        """``gains`` with Kv set to :attr:`fast_damping`."""
+        return self.gains.replace(Kv=self.fast_damping)
+
+    @property
+    def theta_hat0(self) -> tuple[float, float]:
+        """theta_s_hat(0): the given one, or the nominal [I0 + J0, MgL0]."""
+        if self.initial.theta_hat is not None:
+            return self.initial.theta_hat
+        nom = self.box.nominal
+        return (nom.I + nom.J, nom.MgL)
+
+
+def spong_control(meas, tracking, theta, K_D, Kv):
+    """(u, u_s, u_f) of Spong's law: u_s = th1 a + th2 sin q1 - K_D r, u_f = Kv (q1' - q2')."""
+    _, q1dot, _, _, q2dot = meas
+    r, a = tracking[3], tracking[5]
+    q1 = meas[0]
+    u_s = theta[0] * a + theta[1] * m.sin(q1) - K_D * r
+    u_f = Kv * (q1dot - q2dot)
+    return u_s + u_f, u_s, u_f
+
+
+@TemplateSystem.define("SpongController_")
+def SpongController_(T):
+
+    class Impl(LeafSystem_[T]):
+        """Spong's composite torque u = u_s + u_f (rigid Slotine-Li + fast damping).
+
+        .. pydrake_system::
+
+            name: SpongController
+            input_ports:
+            - measurement
+            - tracking_error
+            - theta_hat
+            output_ports:
+            - u
+            - spong
+
+        ``measurement`` = [q1, q1', q1'', q2, q2'] (only q1, q1', q2' are used);
+        ``tracking_error`` = [e1, e1', e1'', r, r', a, a'] and ``theta_hat`` =
+        [th1, th2, th1', th2', th1'', th2''] from :class:`AdaptiveEstimator`
+        (th = [(I+J)^, MgL^]). ``u`` motor torque [N m]; ``spong`` = [u_s, u_f, u]
+        (computed once; ``u`` is its last entry). Numeric parameter: [K_D, Kv].
+        No direct feedthrough path reaches the plant's state-only measurement,
+        so the loop has no algebraic cycle.
+        """
+
+        def _construct(self, gains: SpongGains = SpongConfig().resolved_gains, converter=None):
+            LeafSystem_[T].__init__(self, converter)
+            if gains.Kv is None:
+                raise ConfigError("SpongController needs a numeric Kv; use SpongConfig.resolved_gains")
+            self.gains = gains
+            self._p = declare_parameter(self, T, [gains.K_D, gains.Kv])
+            self._inputs = [self.DeclareVectorInputPort(name, size) for name, size in (
+                ("measurement", 5), ("tracking_error", 7), ("theta_hat", 6))]
+            ticket = {self.all_input_ports_ticket(),
+                      self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
+            self.DeclareVectorOutputPort("u", 1, self._calc_u, prerequisites_of_calc=ticket)
+            self._spong = self.DeclareVectorOutputPort("spong", 3, self._calc_spong,
+                                                       prerequisites_of_calc=ticket)
+
+        def _construct_copy(self, other, converter=None):
+            Impl._construct(self, other.gains, converter=converter)
+
+        def set_gains(self, context, gains: SpongGains) -> None:
+            """Write K_D and Kv into this system's ``context``."""
+            context.get_mutable_numeric_parameter(self._p).SetFromVector([gains.K_D, gains.Kv])
+
+        def _calc_spong(self, context, output):
+            K_D, Kv = parameters(context, self._p)
+            meas, tracking, theta = (unpack(port.Eval(context), size)
+                                     for port, size in zip(self._inputs, (5, 7, 6)))
+            u, u_s, u_f = spong_control(meas, tracking, theta, K_D, Kv)
+            output.SetFromVector(pack((u_s, u_f, u)))
+
+        def _calc_u(self, context, output):
+            output.SetFromVector(self._spong.Eval(context)[2:3])
+
+    return Impl
+
+
+SpongController = SpongController_[None]
+
+
+SPONG_LOGGED_PORTS = {
+    "measurement": ("plant", "measurement"),
+    "q1d": ("trajectory", "q1d"),
+    "d": ("disturbance", "d"),
+    "tracking_error": ("estimator", "tracking_error"),
+    "theta_hat": ("estimator", "theta_hat"),
+    "spong": ("controller", "spong"),
+}
+
+_LOG_NAMES = {
+    "measurement": MEASUREMENT_NAMES,
+    "q1d": ("q1d", "q1d_dot", "q1d_ddot", "q1d_dddot", "q1d_ddddot"),
+    "d": ("d",),
+    "tracking_error": TRACKING_NAMES,
+    "theta_hat": THETA_NAMES,
+    "spong": SPONG_NAMES,
+}
+
+
+@dataclass
+class SpongDiagram:
+    """The built Spong closed loop and handles to its systems.
+
+    It has the attributes the divergence guard and the simulator helpers read
+    (``diagram``, ``plant``, ``estimator``, ``controller`` with its ``u`` port).
+    """
+
+    diagram: object
+    plant: object
+    trajectory: object
+    disturbance: object
+    estimator: object
+    controller: object
+    config: SpongConfig
+    logs: dict
+
+    def create_context(self):
+        """A context with the configuration's initial state set."""
+        context = self.diagram.CreateDefaultContext()
+        self.set_initial_state(context, self.config.initial)
+        return context
+
+    def set_initial_state(self, context, initial: InitialState) -> None:
+        """Plant state from ``initial``, estimates theta_s_hat(0) (``on_surface`` ignored)."""
+        self.plant.GetMyMutableContextFromRoot(context).SetContinuousState(
+            [initial.q1, initial.q1dot, initial.q2, initial.q2dot])
+        theta0 = initial.theta_hat if initial.theta_hat is not None else self.config.theta_hat0
+        self.estimator.GetMyMutableContextFromRoot(context).SetContinuousState(list(theta0))
+
+    def state_names(self) -> list[str]:
+        """Names of the diagram's continuous state entries, in order."""
+        names = []
+        for system in self.diagram.GetSystems():
+            if system is self.plant:
+                names += ["q1", "q1_dot", "q2", "q2_dot"]
+            elif system is self.estimator:
+                names += ["theta_hat_1", "theta_hat_2"]
+            else:
+                names += [f"{system.get_name()}[{i}]" for i in range(system.num_continuous_states())]
+        return names
+
+
+def add_spong(builder: DiagramBuilder, config: SpongConfig) -> dict:
+    """Add the Spong closed loop's systems to ``builder``, connect them, return them by name."""
+    g = config.gains
+    plant = builder.AddNamedSystem("plant", FlexibleJointPlant(config.plant))
+    trajectory = builder.AddNamedSystem("trajectory", DesiredTrajectory(config.trajectory))
+    disturbance = builder.AddNamedSystem("disturbance", DisturbanceSource(config.disturbance))
+    estimator = builder.AddNamedSystem(
+        "estimator", AdaptiveEstimator(g.estimator_gains(), config.theta_hat0))
+    controller = builder.AddNamedSystem("controller", SpongController(config.resolved_gains))
+    wires = [
+        (trajectory, "q1d", estimator, "q1d"),
+        (plant, "measurement", estimator, "measurement"),
+        (plant, "measurement", controller, "measurement"),
+        (estimator, "tracking_error", controller, "tracking_error"),
+        (estimator, "theta_hat", controller, "theta_hat"),
+        (controller, "u", plant, "u"),
+        (disturbance, "d", plant, "d"),
+    ]
+    for src, out, dst, inp in wires:
+        builder.Connect(src.GetOutputPort(out), dst.GetInputPort(inp))
+    return dict(plant=plant, trajectory=trajectory, disturbance=disturbance,
+                estimator=estimator, controller=controller)
+
+
+def build_spong_diagram(config: SpongConfig = SpongConfig(),
+                        log_period: float | None = None) -> SpongDiagram:
+    """Build Spong's closed loop from ``config`` (logging :data:`SPONG_LOGGED_PORTS` if asked)."""
+    builder = DiagramBuilder()
+    handles = add_spong(builder, config)
+    logs = {}
+    if log_period is not None:
+        for name, (system, port) in SPONG_LOGGED_PORTS.items():
+            logs[name] = LogVectorOutput(handles[system].GetOutputPort(port), builder, log_period)
+            logs[name].set_name(f"log_{name}")
+    diagram = builder.Build()
+    diagram.set_name("spong")
+    return SpongDiagram(diagram=diagram, config=config, logs=logs, **handles)
+
+
+def spong_lyapunov(signals: dict, plant: PlantParameters, gains: SpongGains):
+    """(V_s, V_s', V_s' + K_D e1'^2 + K_D lambda^2 e1^2) from logged signals.
+
+    V_s = 1/2 (I+J) r^2 + lambda K_D e1^2 + 1/2 sum_j thetã_j^2 / g_j with the
+    true theta_s = [I + J, MgL]; V_s' is its exact derivative along the
+    flexible plant (from the logged r', e1', theta_hat'); the last value is
+    the part of V_s' the rigid design does not make non-positive,
+    r ((I + J) q1'' + MgL sin q1 - u_s) (zero on the rigid model).
+    """
+    H, MgL = plant.I + plant.J, plant.MgL
+    lam, K_D, (g1, g2) = gains.lam, gains.K_D, gains.gamma_inv
+    e1, e1dot, r, rdot = (signals[k] for k in ("e1", "e1_dot", "r", "r_dot"))
+    t1, t2 = signals["theta_hat_1"] - H, signals["theta_hat_2"] - MgL
+    with np.errstate(over="ignore", invalid="ignore"):
+        V = 0.5 * H * r * r + lam * K_D * e1 * e1 + 0.5 * (t1 * t1 / g1 + t2 * t2 / g2)
+        V_dot = (H * r * rdot + 2.0 * lam * K_D * e1 * e1dot
+                 + t1 * signals["theta_hat_1_dot"] / g1 + t2 * signals["theta_hat_2_dot"] / g2)
+        flex = V_dot + K_D * e1dot * e1dot + K_D * lam * lam * e1 * e1
+    return V, V_dot, flex
+
+
+def collect_spong_result(*, name, system: SpongDiagram, context, config: SpongConfig, outcome):
+    """Copy the logs out of ``context`` into a :class:`~flexjoint_drake.results.SimulationResult`.
+
+    The Kwan-Yeung-only signals of the CSV contract (sigma, eta, zd, r_eta)
+    are NaN: they have no meaning for this controller.
+    """
+    from .results import SimulationResult
+    signals, t = {}, None
+    for key, sink in system.logs.items():
+        log = sink.FindLog(context)
+        data = np.array(log.data(), copy=True)  # the log's view dies with the simulator
+        times = np.array(log.sample_times(), copy=True)
+        t = times if t is None else t[:min(len(t), len(times))]
+        for i, sig in enumerate(_LOG_NAMES[key]):
+            signals[sig] = data[i]
+    t = np.zeros(0) if t is None else t
+    signals = {k: v[:len(t)] for k, v in signals.items()}
+    if signals:
+        signals["V"], signals["V_dot"], signals["V_dot_flex"] = spong_lyapunov(
+            signals, config.plant, config.gains)
+        nan = np.full(len(t), np.nan)
+        for k in ("sigma", "eta", "eta_dot", "zd", "r_eta"):
+            signals[k] = nan
+    extra = {"spong_gains": {"K_D": config.gains.K_D, "Kv": config.fast_damping},
+             "allow_outside_box": bool(config.allow_outside_box),
+             "peak_abs": _peaks(signals)}
+    return SimulationResult(
+        name=name, t=t, signals=signals, config=config, reaching_time=None,
+        diverged=outcome.diverged, divergence_time=outcome.divergence_time,
+        divergence_reason=outcome.divergence_reason, wall_time=outcome.wall_time,
+        steps=outcome.steps, controller="spong", extra=extra)
+
+
+def _peaks(signals: dict) -> dict:
+    """Largest |value| of q1, q2, u and theta_hat over the logged samples."""
+    out = {}
+    for k in ("q1", "q2", "u", "theta_hat_1", "theta_hat_2"):
+        x = signals.get(k)
+        finite = x[np.isfinite(x)] if x is not None else np.zeros(0)
+        out[k] = float(np.max(np.abs(finite))) if len(finite) else None
+    return out
+
+
+def simulate_spong(config: SpongConfig = SpongConfig(), *, name: str = "spong",
+                   system: SpongDiagram | None = None):
+    """Simulate one Spong run (same integrator set-up and divergence guard as Kwan-Yeung)."""
+    from .simulation import advance
+    opts = config.simulation
+    if system is None:
+        system = build_spong_diagram(config, log_period=opts.log_period)
+    context = system.create_context()
+    outcome = advance(system, context, opts)
+    return collect_spong_result(name=name, system=system, context=context, config=config,
+                                outcome=outcome)
+
+
+def plot_fig2(results, path=None, title="Kwan & Yeung (1993), Fig. 2: Spong's adaptive controller"):
+    """Fig. 2 panels: q1, q2, the estimates, u and q1'', signed and as |value| on a log axis.
+
+    ``results`` is a list of :class:`~flexjoint_drake.results.SimulationResult`
+    (Spong runs and, for contrast, Kwan-Yeung runs). The right column shows
+    |value| on a log axis, where a blow-up is a straight line whose slope is
+    the growth rate; the left column the signed values, clipped to the
+    tracking scale. A cross marks where the divergence guard ended a run.
+    Saves a PNG to ``path`` when given; returns the figure.
+    """
+    from .plotting import plt
+    panels = [("q1", "link angle q1 [rad]", 3.0), ("q2", "motor angle q2 [rad]", 5.0),
+              ("theta_hat_1", "estimates th1 (solid), th2 (dashed): Spong [I+J, MgL], "
+               "K-Y [I/k, MgL/k]", 30.0),
+              ("u", "control torque u [N m]", 200.0),
+              ("q1_ddot", "link acceleration q1'' [rad/s^2]", 50.0)]
+    fig, axes = plt.subplots(len(panels), 2, figsize=(11, 13), sharex=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    top = np.full(len(panels), 1.0)
+    for i, res in enumerate(results):
+        c = colors[i % len(colors)]
+        lab = res.name + (f" (diverged at {res.divergence_time:.2f} s)" if res.diverged else "")
+        for row, (key, _, _) in enumerate(panels):
+            keys = [key, "theta_hat_2"] if key == "theta_hat_1" else [key]
+            for key_, ls in zip(keys, ("-", "--")):
+                x = res[key_]
+                ax_ = np.abs(x)
+                if np.any(np.isfinite(ax_)):
+                    top[row] = max(top[row], float(np.nanmax(ax_)))
+                axes[row, 0].plot(res.t, x, color=c, ls=ls, label=lab if ls == "-" else None)
+                axes[row, 1].semilogy(res.t, np.where(ax_ > 0.0, ax_, np.nan), color=c, ls=ls,
+                                      label=lab if ls == "-" else None)
+                if res.diverged and len(res.t):
+                    axes[row, 1].plot(res.t[-1], abs(x[-1]), "x", color=c, ms=8)
+    for row, (key, label, lim) in enumerate(panels):
+        axes[row, 0].set_title(label + " (clipped)", fontsize=10)
+        axes[row, 0].set_ylim(-lim, lim)
+        axes[row, 1].set_title(f"|{key}|" + (", |theta_hat_2|" if key == "theta_hat_1" else "")
+                               + " (log scale)", fontsize=10)
+        axes[row, 1].set_ylim(1e-3, 10.0 * top[row])
+        for ax in axes[row]:
+            ax.grid(True, alpha=0.3)
+    axes[0, 1].legend(fontsize=7, loc="upper left")
+    for ax in axes[-1]:
+        ax.set_xlabel("time t [s]")
+    fig.suptitle(title + "\n(paper's Fig. 2: link angle ~4e4 rad, torque ~2e8 N m within 5 s)",
+                 fontsize=11)
+    fig.tight_layout()
+    if path is not None:
+        from pathlib import Path
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=100)
+    return fig

@@ -1,0 +1,414 @@
+"""Summary and figures of a Monte Carlo study (:mod:`flexjoint_drake.montecarlo`).
+
+Everything here reads the study's files back (``samples.csv``, the time-major
+``e1_<controller>.npy``), so a finished or resumed study can be summarised
+again without simulating: :func:`summarize_study`.
+
+* ``summary.json``: counts per status, fraction diverged, the failures (first
+  :data:`MAX_LISTED` per controller), quantiles of each metric over the ``ok``
+  samples, the worst sample of each metric, Spearman rank correlations of each
+  metric (and of divergence) with each varied parameter ("which parameter
+  drives the worst case"), and the run's timing (wall time, samples/s).
+* ``envelope.csv``: per controller, quantiles of e1 across samples at every
+  grid time, over the samples still running then (a diverged sample drops out
+  at its divergence time; ``error`` samples never count), and that count.
+* ``e1_envelope.png``, ``metric_histograms.png``, ``metric_vs_parameter.png``,
+  and with several controllers ``controllers.png`` (fraction diverged against
+  each parameter, side by side on the same samples).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .config import NAMES
+from .ensemble import METRIC_NAMES
+
+__all__ = ["summarize_study", "envelope", "spearman", "MAX_LISTED", "ENVELOPE_QUANTILES"]
+
+MAX_LISTED = 50
+ENVELOPE_QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+SUMMARY_QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
+METRIC_LABELS = {
+    "max_abs_e1": "max |e1| [rad]",
+    "max_abs_e1_last_second": "max |e1|, last second [rad]",
+    "rms_e1": "RMS e1 [rad]",
+    "max_abs_u": "max |u| [N m]",
+    "tv_u": "total variation of u [N m]",
+    "reaching_time": "reaching time |sigma| <= delta [s]",
+    "V_rise_after_reaching": "largest rise of V after reaching",
+}
+LABELS = {"kwan_yeung": "Kwan-Yeung", "spong": "Spong"}
+SHORT = {"kwan_yeung": "KY", "spong": "Sp"}
+
+
+def spearman(x, y) -> float | None:
+    """Spearman rank correlation of two samples (None with fewer than 3 or a constant one)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    keep = np.isfinite(x) & np.isfinite(y)
+    x, y = x[keep], y[keep]
+    if len(x) < 3:
+        return None
+    rx, ry = _ranks(x), _ranks(y)
+    sx, sy = rx.std(), ry.std()
+    if sx == 0 or sy == 0:
+        return None
+    return float(np.mean((rx - rx.mean()) * (ry - ry.mean())) / (sx * sy))
+
+
+def _ranks(x):
+    order = np.argsort(x, kind="stable")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(len(x))
+    # average ranks of ties (e.g. a metric that is 0 for most samples)
+    xs = x[order]
+    starts = np.flatnonzero(np.r_[True, xs[1:] != xs[:-1]])
+    ends = np.r_[starts[1:], len(xs)]
+    for a, b in zip(starts, ends):
+        if b - a > 1:
+            ranks[order[a:b]] = 0.5 * (a + b - 1)
+    return ranks
+
+
+def envelope(out, spec, controller: str):
+    """(t, quantiles (len(ENVELOPE_QUANTILES), len(t)), running count (len(t))) of e1.
+
+    Reads ``e1_<controller>.npy`` one time point at a time (memory O(samples)).
+    """
+    path = Path(out) / f"e1_{controller}.npy"
+    mm = np.load(path, mmap_mode="r")
+    offset, (n_t, S) = mm.offset, mm.shape
+    del mm
+    q = np.full((len(ENVELOPE_QUANTILES), n_t), np.nan)
+    alive = np.zeros(n_t, int)
+    with open(path, "rb") as fh, warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN time points
+        for j in range(n_t):
+            fh.seek(offset + 4 * j * S)
+            row = np.fromfile(fh, dtype=np.float32, count=S).astype(float)
+            alive[j] = int(np.count_nonzero(np.isfinite(row)))
+            if alive[j]:
+                q[:, j] = np.nanquantile(row, ENVELOPE_QUANTILES)
+    return spec.grid, q, alive
+
+
+def _trace(out, controller: str, index: int) -> np.ndarray:
+    """e1 of one sample on the grid."""
+    mm = np.load(Path(out) / f"e1_{controller}.npy", mmap_mode="r")
+    x = np.array(mm[:, index], dtype=float)
+    del mm
+    return x
+
+
+def _clean(x):
+    """JSON-ready: NaN/inf -> None, numpy scalars -> Python."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+def _quantiles(v) -> dict:
+    v = v[np.isfinite(v)]
+    if len(v) == 0:
+        return {"n": 0}
+    qs = np.quantile(v, SUMMARY_QUANTILES)
+    d = {"n": int(len(v)), "mean": float(np.mean(v))}
+    d.update({("min" if p == 0 else "max" if p == 1 else f"q{int(round(100 * p)):02d}"): float(x)
+              for p, x in zip(SUMMARY_QUANTILES, qs)})
+    return d
+
+
+def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True) -> dict:
+    """Write ``summary.json``, ``envelope.csv`` (and the figures) of the study in ``out``."""
+    from .montecarlo import load_samples
+    out = Path(out)
+    data = load_samples(out)
+    n_rows = len(data["index"])
+    done = n_rows // len(spec.controllers)
+    per = {c: {k: v[data["controller"] == c] for k, v in data.items()} for c in spec.controllers}
+    summary: dict = {
+        "study": {"samples": spec.samples, "completed": done, "seed": spec.seed,
+                  "controllers": list(spec.controllers),
+                  "distributions": {n: spec.distributions[n].to_dict() for n in NAMES},
+                  "t_final": spec.base.simulation.t_final, "fixed_step": spec.fixed_step,
+                  "integrator": spec.integrator, "log_period": spec.base.simulation.log_period,
+                  "allow_outside_box": spec.allow_outside_box},
+        "counts": {}, "fraction_diverged": {}, "failures": {}, "quantiles": {}, "worst": {},
+        "drivers": {},
+    }
+    for c, d in per.items():
+        status = d["status"]
+        counts = {s: int(np.count_nonzero(status == s)) for s in ("ok", "diverged", "error")}
+        summary["counts"][c] = counts
+        summary["fraction_diverged"][c] = counts["diverged"] / len(status) if len(status) else None
+        bad = np.flatnonzero(status != "ok")
+        summary["failures"][c] = {
+            "total": int(len(bad)),
+            "listed": [{"index": int(d["index"][i]), "seed": int(d["seed"][i]),
+                        "status": str(status[i]), "reason": str(d["reason"][i]),
+                        "divergence_time": float(d["divergence_time"][i]),
+                        "parameters": {n: float(d[n][i]) for n in NAMES}}
+                       for i in bad[:MAX_LISTED]]}
+        ok = status == "ok"
+        summary["quantiles"][c] = {m: _quantiles(d[m][ok]) for m in METRIC_NAMES}
+        worst = {}
+        for m in METRIC_NAMES:
+            v = np.where(ok & np.isfinite(d[m]), d[m], -np.inf)
+            if len(v) and np.isfinite(v.max()):
+                i = int(np.argmax(v))
+                worst[m] = {"index": int(d["index"][i]), "seed": int(d["seed"][i]),
+                            "value": float(v[i]), "parameters": {n: float(d[n][i]) for n in NAMES}}
+        summary["worst"][c] = worst
+        drivers = {m: {n: spearman(d[n][ok], d[m][ok]) for n in spec.varied} for m in METRIC_NAMES}
+        valid = status != "error"
+        drivers["diverged"] = {n: spearman(d[n][valid], (status[valid] == "diverged").astype(float))
+                               for n in spec.varied}
+        summary["drivers"][c] = drivers
+    if len(spec.controllers) > 1:
+        a, b = spec.controllers[:2]
+        da, db = per[a]["status"] == "diverged", per[b]["status"] == "diverged"
+        summary["comparison"] = {
+            "same_samples": True,
+            f"diverged_{a}_only": int(np.count_nonzero(da & ~db)),
+            f"diverged_{b}_only": int(np.count_nonzero(db & ~da)),
+            "diverged_both": int(np.count_nonzero(da & db)),
+            "diverged_neither": int(np.count_nonzero(~da & ~db)),
+        }
+    envelopes = {c: envelope(out, spec, c) for c in spec.controllers}
+    _write_envelope_csv(out / "envelope.csv", envelopes)
+    timing = dict(timing or {})
+    summary["wall_time_s"] = timing.get("wall_time_s")
+    summary["samples_per_s"] = timing.get("samples_per_s")
+    summary["timing"] = timing
+    files = ["samples.csv", "study.json", "envelope.csv"] + [f"e1_{c}.npy" for c in spec.controllers]
+    if plot:
+        files += _plot_all(out, spec, per, envelopes, summary)
+    summary["files"] = files
+    summary = _clean(summary)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    return summary
+
+
+def _write_envelope_csv(path: Path, envelopes: dict):
+    cols, arrays = ["t"], []
+    t = next(iter(envelopes.values()))[0]
+    arrays.append(t)
+    for c, (_, q, alive) in envelopes.items():
+        for p, row in zip(ENVELOPE_QUANTILES, q):
+            cols.append(f"{c}_e1_q{int(round(100 * p)):02d}")
+            arrays.append(row)
+        cols.append(f"{c}_running")
+        arrays.append(alive)
+    with open(path, "w") as fh:
+        fh.write(",".join(cols) + "\n")
+        for row in zip(*arrays):
+            fh.write(",".join(repr(float(x)) for x in row) + "\n")
+
+
+# ---------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------
+
+def _plot_all(out, spec, per, envelopes, summary) -> list[str]:
+    from .plotting import plt
+    written = []
+    for name, fn in (("e1_envelope.png", _plot_envelope), ("metric_histograms.png", _plot_histograms),
+                     ("metric_vs_parameter.png", _plot_scatter)):
+        fig = fn(out, spec, per, envelopes, summary)
+        fig.savefig(out / name, dpi=100)
+        plt.close(fig)
+        written.append(name)
+    if len(spec.controllers) > 1:
+        fig = _plot_controllers(out, spec, per, envelopes, summary)
+        fig.savefig(out / "controllers.png", dpi=100)
+        plt.close(fig)
+        written.append("controllers.png")
+    return written
+
+
+def _colors():
+    from .plotting import plt
+    return plt.rcParams["axes.prop_cycle"].by_key()["color"]
+
+
+def _title(spec, done) -> str:
+    return (f"{done} samples, seed {spec.seed}, t_final {spec.base.simulation.t_final:g} s, "
+            f"varied: {', '.join(spec.varied) or 'none'}")
+
+
+def _plot_envelope(out, spec, per, envelopes, summary):
+    from .plotting import plt
+    cs = spec.controllers
+    fig, axes = plt.subplots(2, len(cs), figsize=(6.5 * len(cs), 7), sharex=True, squeeze=False,
+                             gridspec_kw={"height_ratios": [3, 1]})
+    for k, c in enumerate(cs):
+        t, q, alive = envelopes[c]
+        n = max(1, len(per[c]["status"]))
+        # quantiles of a handful of survivors are noise: drawn where >= 10 % (and 3) still run
+        q = np.where(alive >= max(3, 0.1 * n), q, np.nan)
+        ax = axes[0, k]
+        ax.fill_between(t, q[0], q[4], color="C0", alpha=0.25, label="5-95 %")
+        ax.fill_between(t, q[1], q[3], color="C0", alpha=0.45, label="25-75 %")
+        ax.plot(t, q[2], color="C0", lw=1.5, label="median")
+        worst = summary["worst"][c].get("max_abs_e1")
+        if worst is not None:
+            ax.plot(t, _trace(out, c, worst["index"]), color="C3", lw=0.8,
+                    label=f"worst max|e1| (sample {worst['index']})")
+        if np.nanmax(np.abs(q), initial=0.0) > 10.0:
+            ax.set_yscale("symlog", linthresh=1e-2)
+        ax.set_title(f"{LABELS.get(c, c)}: tracking error e1 across samples", fontsize=10)
+        ax.set_ylabel("e1 = q1 - q1d [rad]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+        ax2 = axes[1, k]
+        ax2.plot(t, alive / n, color="k")
+        ax2.set_ylim(-0.02, 1.02)
+        ax2.set_ylabel("fraction running")
+        ax2.set_xlabel("time t [s]")
+        ax2.grid(True, alpha=0.3)
+        frac = summary["fraction_diverged"][c]
+        ax2.set_title(f"not diverged (fraction diverged by t_final: {frac:.3f})", fontsize=9)
+    fig.suptitle("e1(t) envelope: quantiles over the samples still running (where >= 10 % "
+                 "of them run)\n" +
+                 _title(spec, len(per[cs[0]]["status"])), fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def _hist_values(v):
+    v = v[np.isfinite(v)]
+    return v
+
+
+def _plot_histograms(out, spec, per, envelopes, summary):
+    from .plotting import plt
+    cs, colors = spec.controllers, _colors()
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7.5))
+    axes = axes.ravel()
+    for k, m in enumerate(METRIC_NAMES):
+        ax = axes[k]
+        vals = {c: _hist_values(per[c][m][per[c]["status"] == "ok"]) for c in cs}
+        allv = np.concatenate([v for v in vals.values()]) if vals else np.zeros(0)
+        if len(allv) == 0:
+            ax.text(0.5, 0.5, "no ok samples with a value", ha="center", transform=ax.transAxes)
+        else:
+            lo, hi = float(allv.min()), float(allv.max())
+            log = lo > 0 and hi / lo > 1e3
+            bins = (np.geomspace(lo, hi, 41) if log else
+                    np.linspace(lo, hi if hi > lo else lo + 1e-12, 41))
+            for i, c in enumerate(cs):
+                if len(vals[c]):
+                    ax.hist(vals[c], bins=bins, color=colors[i], alpha=0.6,
+                            label=f"{LABELS.get(c, c)} ({len(vals[c])})")
+            if log:
+                ax.set_xscale("log")
+        ax.set_title(METRIC_LABELS[m], fontsize=10)
+        ax.set_ylabel("samples")
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    ax = axes[-1]
+    width = 0.8 / len(cs)
+    for i, c in enumerate(cs):
+        counts = summary["counts"][c]
+        n = max(1, sum(counts.values()))
+        x = np.arange(3) + (i - (len(cs) - 1) / 2) * width
+        ax.bar(x, [counts[s] / n for s in ("ok", "diverged", "error")], width, color=colors[i],
+               label=LABELS.get(c, c))
+    ax.set_xticks(range(3), ["ok", "diverged", "error"])
+    ax.set_ylim(0, 1.05)
+    ax.set_title("fraction of samples by status", fontsize=10)
+    ax.grid(True, alpha=0.3, axis="y")
+    ax.legend(fontsize=7)
+    fig.suptitle("Metric histograms over the ok samples\n" + _title(spec, len(per[cs[0]]["status"])),
+                 fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def _plot_scatter(out, spec, per, envelopes, summary):
+    from .plotting import plt
+    cs, colors = spec.controllers, _colors()
+    params = spec.varied or NAMES
+    rows = list(METRIC_NAMES) + ["divergence_time"]
+    fig, axes = plt.subplots(len(rows), len(params), figsize=(3.3 * len(params), 2.1 * len(rows)),
+                             squeeze=False, sharex="col")
+    for r, m in enumerate(rows):
+        for k, n in enumerate(params):
+            ax = axes[r, k]
+            rhos = []
+            for i, c in enumerate(cs):
+                d = per[c]
+                sel = (d["status"] == "diverged") if m == "divergence_time" else (d["status"] == "ok")
+                ax.scatter(d[n][sel], d[m][sel], s=3, color=colors[i], alpha=0.5, lw=0,
+                           rasterized=True, label=LABELS.get(c, c))
+                rho = (summary["drivers"][c]["diverged"].get(n) if m == "divergence_time"
+                       else summary["drivers"][c][m].get(n))
+                if rho is not None:
+                    rhos.append(f"{SHORT.get(c, c)} {rho:+.2f}")
+            if m == "divergence_time" and not any(np.any(per[c]["status"] == "diverged")
+                                                  for c in cs):
+                ax.text(0.5, 0.5, "no diverged samples", ha="center", va="center",
+                        transform=ax.transAxes, fontsize=8)
+            ax.set_title(("rho(div) " if m == "divergence_time" else "rho ") + ", ".join(rhos),
+                         fontsize=7)
+            ax.grid(True, alpha=0.3)
+            if k == 0:
+                ax.set_ylabel(METRIC_LABELS.get(m, "divergence time [s]\n(diverged samples)"),
+                              fontsize=7)
+            if r == len(rows) - 1:
+                ax.set_xlabel(n)
+    axes[0, 0].legend(fontsize=7, markerscale=3)
+    fig.suptitle("Each metric against each varied parameter (ok samples; last row: diverged "
+                 "samples); rho = Spearman rank correlation\n" +
+                 _title(spec, len(per[cs[0]]["status"])), fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _plot_controllers(out, spec, per, envelopes, summary):
+    from .plotting import plt
+    cs, colors = spec.controllers, _colors()
+    params = spec.varied or NAMES
+    fig, axes = plt.subplots(1, len(params) + 1, figsize=(3.6 * (len(params) + 1), 3.8))
+    ax = axes[0]
+    for i, c in enumerate(cs):
+        ax.bar(i, summary["fraction_diverged"][c], color=colors[i])
+    ax.set_xticks(range(len(cs)), [LABELS.get(c, c) for c in cs])
+    ax.set_ylim(0, 1.05)
+    ax.set_title("fraction diverged (same samples)", fontsize=10)
+    ax.grid(True, alpha=0.3, axis="y")
+    for k, n in enumerate(params):
+        ax = axes[k + 1]
+        x = per[cs[0]][n]
+        edges = np.unique(np.quantile(x, np.linspace(0, 1, 11))) if len(x) else np.zeros(0)
+        if len(edges) < 2:
+            continue
+        mid = 0.5 * (edges[1:] + edges[:-1])
+        for i, c in enumerate(cs):
+            d = per[c]
+            b = np.clip(np.searchsorted(edges, d[n], side="right") - 1, 0, len(edges) - 2)
+            div = d["status"] == "diverged"
+            frac = [np.mean(div[b == j]) if np.any(b == j) else np.nan for j in range(len(mid))]
+            ax.plot(mid, frac, "o-", color=colors[i], label=LABELS.get(c, c))
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_xlabel(n)
+        ax.set_title(f"fraction diverged vs {n} (deciles)", fontsize=10)
+        ax.grid(True, alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
+    fig.suptitle("Kwan-Yeung and Spong on the same samples: " + _title(spec, len(per[cs[0]]["status"])),
+                 fontsize=10)
+    fig.tight_layout()
+    return fig

@@ -1,0 +1,193 @@
+"""Spong's (1989) controller beside Kwan-Yeung: Fig. 2 divergence, tracking on a stiff joint,
+the divergence guard on a second diagram, the summary contract and the CLI."""
+
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+from pydrake.systems.framework import OutputPortIndex
+from pydrake.systems.primitives import FirstOrderTaylorApproximation
+
+from flexjoint_drake import (DivergenceBounds, DivergenceGuard, PAPER_BOX, SimulationOptions,
+                             load_trajectory_csv, simulate)
+from flexjoint_drake.cli import build_parser, config_from_args, main
+from flexjoint_drake.comparison import comparison_configs
+from flexjoint_drake.results import CSV_COLUMNS
+from flexjoint_drake.spong import (SpongConfig, SpongController, SpongGains, build_spong_diagram,
+                                   critical_fast_damping)
+
+# A diverging run's state explodes; what must be true of the log up to the guard.
+BOUND_PATTERN = (r"\|(q1|q1_dot|q2|q2_dot|theta_hat_[12]|u)\| = [0-9.e+]+( N m)? exceeds the bound "
+                 r"[0-9.e+]+( N m)?")
+
+
+@pytest.fixture(scope="session")
+def spong_paper_run():
+    """Spong's controller, default gains, on the paper's plant (k = 7.5)."""
+    return simulate(SpongConfig(), name="spong_k7.5")
+
+
+@pytest.fixture(scope="session")
+def spong_stiff_run():
+    return simulate(comparison_configs()["spong_k1600"], name="spong_k1600")
+
+
+@pytest.fixture(scope="session")
+def kwan_yeung_stiff_run():
+    return simulate(comparison_configs()["kwan_yeung_k1600"], name="kwan_yeung_k1600")
+
+
+def test_spong_diverges_on_the_paper_plant(spong_paper_run):
+    """Fig. 2: the paper reports a blow-up within 5 s at k = 7.5; the guard stops it cleanly."""
+    r = spong_paper_run
+    assert r.diverged
+    assert r.divergence_time < 5.0  # "within 5 s" (Fig. 2); well before the 10 s run ends
+    assert re.fullmatch(BOUND_PATTERN, r.divergence_reason), r.divergence_reason
+    # Not a crawl into a wall: the explosion is real (|u| grew by > 4 decades from ~50 N m).
+    assert np.max(np.abs(r["u"])) > 1e6
+
+
+def test_diverged_run_keeps_everything_logged_before(spong_paper_run, tmp_path):
+    """No sample lost: the log runs from 0 to the divergence time at the log period, all finite."""
+    r = spong_paper_run
+    period = r.config.simulation.log_period
+    n_expected = math.floor(r.divergence_time / period + 1e-9) + 1
+    assert len(r.t) == n_expected
+    assert r.t[-1] <= r.divergence_time < r.t[-1] + period
+    np.testing.assert_allclose(np.diff(r.t), period, rtol=1e-9)  # uniform: nothing dropped
+    for key in ("q1", "q1_dot", "q2", "q2_dot", "u", "theta_hat_1", "theta_hat_2", "V"):
+        assert np.all(np.isfinite(r[key])), key
+    cols = load_trajectory_csv(r.to_csv(tmp_path / "spong" / "trajectory.csv"))
+    assert list(cols) == CSV_COLUMNS
+    np.testing.assert_array_equal(cols["u_1"], r["u"])
+    assert np.all(np.isnan(cols["sigma_1"]))  # no sliding variable in Spong's design
+
+
+def test_spong_tracks_on_spongs_own_plant(spong_stiff_run):
+    """k = 1600 (Spong's example): no divergence, and e1 settles to the disturbance's imprint.
+
+    d = 0.5 sin t acts through the torque-level loop stiffness lambda K_D = 50
+    N m/rad, which leaves |e1| ~ 0.5/50 = 0.01 rad: the bound.
+    """
+    r = spong_stiff_run
+    assert not r.diverged
+    assert r.summary()["max_abs_e1"]["last_second"] < 0.01
+
+
+@pytest.mark.parametrize("which", ["paper", "stiff"])
+def test_kwan_yeung_tracks_at_both_stiffnesses(which, paper_run, kwan_yeung_stiff_run):
+    """Kwan-Yeung on the same two plants: no divergence; e1 under 1 % of the 1 rad step at the end."""
+    r = paper_run if which == "paper" else kwan_yeung_stiff_run
+    assert not r.diverged
+    assert r.summary()["max_abs_e1"]["last_second"] < 0.01
+
+
+def test_spong_summary_has_the_kwan_yeung_run_contract(spong_paper_run, paper_run):
+    s, ref = spong_paper_run.summary(), paper_run.summary()
+    assert set(ref) <= set(s)
+    assert s["controller"] == "spong" and s["diverged"] is True
+    assert s["divergence_time"] == pytest.approx(spong_paper_run.divergence_time)
+    assert s["spong_gains"] == {"K_D": 50.0, "Kv": pytest.approx(2.0 * math.sqrt(10.0))}
+    json.dumps(s, allow_nan=False)  # the contract: strict JSON
+
+
+def test_default_fast_damping_is_critical_at_the_nominal_stiffness():
+    """Kv = 2 J0 omega_f0: the nominal fast mode w'' + (Kv/J0) w' + k0 (1/I0 + 1/J0) w has a double root."""
+    kv = critical_fast_damping(PAPER_BOX)
+    nom = PAPER_BOX.nominal
+    roots = np.roots([1.0, kv / nom.J, nom.k * (1.0 / nom.I + 1.0 / nom.J)])
+    assert roots[0] == pytest.approx(roots[1], abs=1e-6)  # np.roots' error at a double root ~ sqrt(eps)
+    assert SpongConfig().fast_damping == kv
+    assert SpongConfig(gains=SpongGains(Kv=3.0)).fast_damping == 3.0
+
+
+def test_spong_torque_law_jacobian_by_hand():
+    """d u / d inputs of u = th1 a + th2 sin q1 - K_D r + Kv (q1' - q2'), via Drake's linearisation."""
+    gains = SpongGains(K_D=7.0, Kv=3.0)
+    ctl = SpongController(gains)
+    ctx = ctl.CreateDefaultContext()
+    meas = np.array([0.3, -0.4, 0.5, 0.7, 1.1])     # q1, q1', q1'', q2, q2'
+    track = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])  # e1, e1', e1'', r, r', a, a'
+    theta = np.array([2.5, 12.0, 0.1, 0.2, 0.3, 0.4])
+    for port, value in zip(range(3), (meas, track, theta)):
+        ctl.get_input_port(port).FixValue(ctx, value)
+    u = ctl.GetOutputPort("u").Eval(ctx)[0]
+    q1, r, a = meas[0], track[3], track[5]
+    assert u == pytest.approx(theta[0] * a + theta[1] * math.sin(q1) - 7.0 * r + 3.0 * (meas[1] - meas[4]))
+    expected = {
+        0: [theta[1] * math.cos(q1), 3.0, 0.0, 0.0, -3.0],
+        1: [0.0, 0.0, 0.0, -7.0, 0.0, theta[0], 0.0],
+        2: [a, math.sin(q1), 0.0, 0.0, 0.0, 0.0],
+    }
+    u_port = OutputPortIndex(ctl.GetOutputPort("u").get_index())
+    for port, row in expected.items():
+        lin = FirstOrderTaylorApproximation(ctl, ctx, ctl.get_input_port(port).get_index(), u_port)
+        np.testing.assert_allclose(lin.D(), [row], atol=1e-12)  # exact AD: round-off only
+
+
+def test_divergence_guard_works_on_the_spong_diagram():
+    """The guard reads any handle with plant, estimator, controller: non-finite and bound checks."""
+    system = build_spong_diagram(SpongConfig())
+    ctx = system.create_context()
+    guard = DivergenceGuard(system, DivergenceBounds(torque=10.0))
+    # At t = 0, r = -q1d'(0) = -1, so u = K_D = 50 N m: above a 10 N m bound.
+    assert guard.check(ctx) == "|u| = 50 N m exceeds the bound 10 N m"
+    system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState([0.0, 0.0, math.nan, 0.0])
+    assert guard.check(ctx) == "q2 is not finite (nan)"
+
+
+def test_guard_bound_ends_a_spong_run_through_the_simulator():
+    """A torque bound: the monitor ends the run at the first check that sees |u| > bound."""
+    cfg = SpongConfig(simulation=SimulationOptions(
+        t_final=2.0, divergence=DivergenceBounds(torque=60.0)))
+    r = simulate(cfg)
+    assert r.diverged and r.divergence_reason.startswith("|u| = ")
+    assert np.max(np.abs(r["u"][:-1])) <= 60.0  # every logged sample before the trip is in bounds
+    assert r.t[-1] <= r.divergence_time < 2.0
+
+
+def test_cli_simulate_spong_takes_every_simulate_option(tmp_path):
+    """Each option of ``simulate`` is accepted with --controller spong and lands in the config."""
+    argv = ["simulate", "--controller", "spong",
+            "--stiffness", "8", "--link-inertia", "1.05", "--motor-inertia", "1.02", "--mgl", "12",
+            "--allow-outside-box", "--box-k0", "6",
+            "--q1-0", "0.1", "--q1dot-0", "0.2", "--q2-0", "0.3", "--q2dot-0", "0.4",
+            "--theta-hat-0", "2.1", "11", "--on-surface",
+            "--lambda", "1.5", "--kd", "12", "--gamma-inv", "2", "90", "--phi", "20",
+            "--boundary-layer", "0.2", "--eps", "5", "--switching", "sign", "--dead-zone", "0.01",
+            "--spong-kd", "40", "--kv", "20", "--zeta-f", "0.7",
+            "--disturbance-amplitude", "0.3", "--disturbance-frequency", "2",
+            "--disturbance-offset", "0.1", "--trajectory", "sinusoid", "--amplitude", "0.4",
+            "--frequency", "1.5", "--t-final", "0.5", "--log-period", "0.05",
+            "--integrator", "runge_kutta5", "--accuracy", "1e-5", "--fixed-step", "1e-3",
+            "--out", str(tmp_path), "--name", "sp", "--no-plot"]
+    parser = build_parser()
+    simulate_parser = parser._subparsers._group_actions[0].choices["simulate"]
+    given = {a for a in argv if a.startswith("--")}
+    every = {s for act in simulate_parser._actions for s in act.option_strings if s.startswith("--")}
+    assert every - given == {"--help"}  # the argv above really uses every option
+    cfg = config_from_args(parser.parse_args(argv))
+    assert isinstance(cfg, SpongConfig)
+    assert cfg.plant.as_tuple() == (1.05, 1.02, 12.0, 8.0) and cfg.box.nominal.k == 6.0
+    assert cfg.gains == SpongGains(lam=1.5, K_D=40.0, gamma_inv=(2.0, 90.0), Kv=20.0, zeta_f=0.7,
+                                   dead_zone=0.01)
+    assert cfg.theta_hat0 == (2.1, 11.0)
+    assert (cfg.initial.q1, cfg.initial.q2dot) == (0.1, 0.4)
+    assert cfg.disturbance.offset == 0.1 and cfg.trajectory.kind == "sinusoid"
+    assert cfg.simulation.fixed_step == 1e-3 and cfg.simulation.integrator == "runge_kutta5"
+    assert main(argv) == 0
+    run = json.loads((tmp_path / "summary.json").read_text())["runs"]["sp"]
+    assert run["controller"] == "spong" and run["t_end"] == pytest.approx(0.5)
+    assert "closed_loop_eigenvalues" not in run  # a sinusoid does not settle: no operating point
+
+
+def test_lyapunov_flexibility_term_is_the_rigid_torque_error(spong_paper_run):
+    """V_s' + K_D e1'^2 + K_D lambda^2 e1^2 = r ((I + J) q1'' + MgL sin q1 - u_s) (derived in spong.py)."""
+    r, p = spong_paper_run, spong_paper_run.config.plant
+    rigid_error = r["r"] * ((p.I + p.J) * r["q1_ddot"] + p.MgL * np.sin(r["q1"]) - r["u_s"])
+    early = r.t < 2.0  # before the blow-up, where both sides are O(1e3) at most
+    scale = np.max(np.abs(rigid_error[early]))
+    np.testing.assert_allclose(r["V_dot_flex"][early], rigid_error[early], rtol=0,
+                               atol=1e-9 * scale)  # two evaluations of one identity: round-off
