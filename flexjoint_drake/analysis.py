@@ -131,7 +131,9 @@ def build_closed_loop(config, log_period=None):
         from .spong import build_spong_diagram
         return build_spong_diagram(config, log_period=log_period)
     from .diagram import build_kwan_yeung_diagram
-    return build_kwan_yeung_diagram(config, log_period=log_period)
+    # no reaching-time witness: its discrete state would keep Drake's
+    # FirstOrderTaylorApproximation from applying
+    return build_kwan_yeung_diagram(config, log_period=log_period, detect_reaching=False)
 
 
 def _ideal_estimates(config) -> tuple[float, float]:

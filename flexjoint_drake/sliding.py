@@ -91,8 +91,10 @@ def SlidingController_(T):
         smallest |sigma_i| - delta over the samples not yet reached (for a
         single run, simply |sigma| - delta). With ``batch_size`` N every
         signal has N entries. ``detect_reaching=False`` removes the witness
-        (an ensemble whose samples must not share event times: each witness
-        isolation adds a step boundary for every sample).
+        and the discrete state (for an ensemble, whose samples must not share
+        event times: each witness isolation adds a step boundary for every
+        sample; and for Drake's linearisation, which needs a purely
+        continuous-state diagram).
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
@@ -110,11 +112,11 @@ def SlidingController_(T):
             self.DeclareVectorOutputPort("u", N, self._calc_u, prerequisites_of_calc=ticket)
             self._sliding = self.DeclareVectorOutputPort("sliding", 6 * N, self._calc_sliding,
                                                          prerequisites_of_calc=ticket)
-            self._reach = self.DeclareDiscreteState(np.full(N, np.nan))
-            self._witness = self.MakeWitnessFunction(
-                "reaching |sigma| <= delta", WitnessFunctionDirection.kPositiveThenNonPositive,
-                self._reaching_margin, UnrestrictedUpdateEvent_[T](self._on_reached))
             if self.detect_reaching:
+                self._reach = self.DeclareDiscreteState(np.full(N, np.nan))
+                self._witness = self.MakeWitnessFunction(
+                    "reaching |sigma| <= delta", WitnessFunctionDirection.kPositiveThenNonPositive,
+                    self._reaching_margin, UnrestrictedUpdateEvent_[T](self._on_reached))
                 self.DeclareInitializationUnrestrictedUpdateEvent(self._on_reached)
 
         def _construct_copy(self, other, converter=None):
@@ -140,7 +142,9 @@ def SlidingController_(T):
 
         # -- reaching time (witness) -------------------------------------------
         def reaching_times(self, context) -> np.ndarray:
-            """First time |sigma_i| <= delta held, per sample (NaN where not yet)."""
+            """First time |sigma_i| <= delta held, per sample (NaN where not yet or not detected)."""
+            if not self.detect_reaching:
+                return np.full(self.batch_size, np.nan)
             return np.asarray(m.value(context.get_discrete_state(self._reach).CopyToVector()), float)
 
         def reaching_time(self, context) -> float:

@@ -81,9 +81,17 @@ def test_taylor_approximation_and_autodiff_jacobian_agree():
     f2, A2 = taylor_jacobian(system, ctx, "autodiff")
     np.testing.assert_allclose(A1, A2, rtol=0, atol=1e-12)
     np.testing.assert_allclose(f1, f2, rtol=0, atol=1e-12)
+    # Kwan-Yeung's linearisation diagram has no reaching-time witness, so Drake's tool applies
     kwan = build_closed_loop(config_for_stiffness("kwan-yeung", 7.5))
-    with pytest.raises(ValueError, match="only continuous"):  # discrete reaching time: refused
-        taylor_jacobian(kwan, operating_point(kwan).context, "taylor")
+    kctx = operating_point(kwan).context
+    _, K1 = taylor_jacobian(kwan, kctx, "taylor")
+    _, K2 = taylor_jacobian(kwan, kctx, "autodiff")
+    np.testing.assert_allclose(K1, K2, rtol=1e-12, atol=1e-9)  # same AD, entries up to ~1e4
+    # a diagram with the witness's discrete state is refused (Drake's tool would abort)
+    from flexjoint_drake import build_kwan_yeung_diagram
+    witness = build_kwan_yeung_diagram(config_for_stiffness("kwan-yeung", 7.5))
+    with pytest.raises(ValueError, match="only continuous"):
+        taylor_jacobian(witness, witness.create_context(), "taylor")
 
 
 def test_kwan_yeung_operating_point_lies_inside_the_boundary_layer():
