@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 __all__ = [
     "ConfigError",
@@ -39,6 +39,7 @@ __all__ = [
     "TrajectoryConfig",
     "SimulationOptions",
     "DivergenceBounds",
+    "ClosedLoopConfig",
     "KwanYeungConfig",
     "NOMINAL",
     "DELTA",
@@ -390,26 +391,30 @@ class SimulationOptions(_Replaceable):
 
 
 @dataclass(frozen=True)
-class KwanYeungConfig(_Replaceable):
-    """Everything one closed-loop run needs; the defaults are the paper's example.
+class ClosedLoopConfig(_Replaceable):
+    """What every closed-loop run needs; subclasses fix the controller and its gains type.
 
     ``allow_outside_box=True`` lets the true plant leave the parameter box (the
-    switching gain then no longer guarantees the reaching condition).
+    controller's robustness bounds then no longer cover it).
     """
 
     plant: PlantParameters = TRUE_PLANT
     box: ParameterBox = PAPER_BOX
-    gains: Gains = field(default_factory=Gains)
+    gains: Any = None
     initial: InitialState = field(default_factory=InitialState)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     simulation: SimulationOptions = field(default_factory=SimulationOptions)
     allow_outside_box: bool = False
 
+    controller: ClassVar[str] = ""
+    gains_type: ClassVar[type] = object
+
     def __post_init__(self):
-        for name, typ in (("plant", PlantParameters), ("box", ParameterBox), ("gains", Gains),
-                          ("initial", InitialState), ("disturbance", DisturbanceConfig),
-                          ("trajectory", TrajectoryConfig), ("simulation", SimulationOptions)):
+        for name, typ in (("plant", PlantParameters), ("box", ParameterBox),
+                          ("gains", self.gains_type), ("initial", InitialState),
+                          ("disturbance", DisturbanceConfig), ("trajectory", TrajectoryConfig),
+                          ("simulation", SimulationOptions)):
             if not isinstance(getattr(self, name), typ):
                 raise ConfigError(f"{name} must be a {typ.__name__}, got {type(getattr(self, name)).__name__}")
         outside = self.box.contains(self.plant)
@@ -417,6 +422,20 @@ class KwanYeungConfig(_Replaceable):
             raise ConfigError(
                 "true plant lies outside the parameter box (" + "; ".join(outside) +
                 "); pass allow_outside_box=True (CLI: --allow-outside-box) to simulate it anyway")
+
+
+@dataclass(frozen=True)
+class KwanYeungConfig(ClosedLoopConfig):
+    """Everything one Kwan-Yeung run needs; the defaults are the paper's example.
+
+    ``allow_outside_box=True`` lets the true plant leave the parameter box (the
+    switching gain then no longer guarantees the reaching condition).
+    """
+
+    gains: Gains = field(default_factory=Gains)
+
+    controller: ClassVar[str] = "kwan_yeung"
+    gains_type: ClassVar[type] = Gains
 
     @property
     def theta_hat0(self) -> tuple[float, float]:

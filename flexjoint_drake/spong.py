@@ -76,6 +76,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from pydrake.systems.framework import DiagramBuilder, LeafSystem_, NumericParameterIndex
@@ -84,9 +85,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ._drake import declare_parameter, pack, parameters, unpack
 from . import _math as m
-from .config import (ConfigError, DisturbanceConfig, Gains, InitialState, PAPER_BOX,
-                     ParameterBox, PlantParameters, SimulationOptions, TRUE_PLANT,
-                     TrajectoryConfig, _Replaceable, _nonnegative, _positive)
+from .config import (ClosedLoopConfig, ConfigError, Gains, InitialState, ParameterBox, PlantParameters, _Replaceable, _nonnegative, _positive)
 from .disturbance import DisturbanceSource
 from .estimator import THETA_NAMES, TRACKING_NAMES, AdaptiveEstimator
 from .plant import MEASUREMENT_NAMES, FlexibleJointPlant
@@ -155,36 +154,17 @@ def critical_fast_damping(box: ParameterBox, zeta_f: float = 1.0) -> float:
 
 
 @dataclass(frozen=True)
-class SpongConfig(_Replaceable):
+class SpongConfig(ClosedLoopConfig):
     """One Spong closed-loop run; fields as :class:`~flexjoint_drake.config.KwanYeungConfig`.
 
     ``initial.theta_hat`` (if given) is theta_s_hat(0) = [(I+J)^, MgL^];
     ``initial.on_surface`` has no meaning here (no sliding surface) and is ignored.
     """
 
-    plant: PlantParameters = TRUE_PLANT
-    box: ParameterBox = PAPER_BOX
     gains: SpongGains = field(default_factory=SpongGains)
-    initial: InitialState = field(default_factory=InitialState)
-    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
-    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
-    simulation: SimulationOptions = field(default_factory=SimulationOptions)
-    allow_outside_box: bool = False
 
-    controller = "spong"
-
-    def __post_init__(self):
-        for name, typ in (("plant", PlantParameters), ("box", ParameterBox), ("gains", SpongGains),
-                          ("initial", InitialState), ("disturbance", DisturbanceConfig),
-                          ("trajectory", TrajectoryConfig), ("simulation", SimulationOptions)):
-            if not isinstance(getattr(self, name), typ):
-                raise ConfigError(f"{name} must be a {typ.__name__}, "
-                                  f"got {type(getattr(self, name)).__name__}")
-        outside = self.box.contains(self.plant)
-        if outside and not self.allow_outside_box:
-            raise ConfigError(
-                "true plant lies outside the parameter box (" + "; ".join(outside) +
-                "); pass allow_outside_box=True (CLI: --allow-outside-box) to simulate it anyway")
+    controller: ClassVar[str] = "spong"
+    gains_type: ClassVar[type] = SpongGains
 
     @property
     def fast_damping(self) -> float:
