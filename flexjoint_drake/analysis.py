@@ -36,13 +36,14 @@ the *whole diagram* at that point, by scalar conversion to AutoDiffXd:
   theta_hat' and theta_hat'' from zd' and zd''.
 
 Drake's :func:`~pydrake.systems.primitives.FirstOrderTaylorApproximation`
-is used when the diagram has only continuous state (Spong). It refuses (it
-aborts the process, so it is not even tried) a diagram with discrete state:
-the Kwan-Yeung controller keeps its reaching time as discrete state. For that
-diagram the same Jacobian is computed directly: ``ToAutoDiffXd()``, the
-continuous state seeded with unit derivatives, ``EvalTimeDerivatives`` (the
-discrete reaching time is a constant of the dynamics). A test checks that
-both routes agree on the Spong diagram.
+linearises both loops. It needs a diagram with only continuous state (with
+discrete state it aborts the process, so :func:`taylor_jacobian` refuses
+such a diagram up front): :func:`build_closed_loop` therefore builds the
+Kwan-Yeung loop without its reaching-time witness (``detect_reaching=False``),
+whose discrete state is not part of the dynamics. ``taylor_jacobian(...,
+"autodiff")`` computes the same Jacobian directly (``ToAutoDiffXd()``, state
+seeded with unit derivatives, ``EvalTimeDerivatives``); a test checks that
+both routes agree on both loops.
 
 Kwan-Yeung's k_s contains |z'|, |q1'| and |f0|, all zero at the operating
 point: its vector field is not differentiable there (one-sided derivatives
