@@ -29,6 +29,7 @@ from .simulation import DivergenceGuard, make_simulator
 from .testing import largest_rise
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "EnsembleResult", "simulate_ensemble",
+           "build_ensemble_system",
            "reaching_time_from_log"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
@@ -75,12 +76,28 @@ class EnsembleResult:
         return len(self.plants)
 
 
+def build_ensemble_system(config: KwanYeungConfig, plants):
+    """The diagram :func:`simulate_ensemble` builds for ``len(plants)`` samples.
+
+    Pass it back as ``system=`` to simulate other plants (same count, same
+    ``config``) without building again: Python LeafSystems in a Diagram are
+    never freed by pydrake (each diagram keeps its log sinks' preallocated
+    logs, ~0.15 MB per sample), so a loop over batches should reuse one.
+    """
+    return build_kwan_yeung_diagram(
+        config.replace(allow_outside_box=True), log_period=config.simulation.log_period,
+        plants=list(plants), logged=("tracking_error", "sliding", "lyapunov"),
+        detect_reaching=False)
+
+
 def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | None = None,
-                      integrator: str = "runge_kutta3") -> EnsembleResult:
+                      integrator: str = "runge_kutta3", system=None) -> EnsembleResult:
     """Simulate one closed loop per entry of ``plants`` (PlantParameters), all in one diagram.
 
     ``config`` supplies everything but the true plant (gains, box, initial state,
     disturbance, trajectory, t_final, log period, divergence bounds).
+    ``system``: a diagram from :func:`build_ensemble_system` for the same
+    ``config`` and number of plants, reused (a fresh context carries ``plants``).
     """
     plants = list(plants)
     if not plants or not all(isinstance(p, PlantParameters) for p in plants):
@@ -89,10 +106,15 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     opts = config.simulation
     h = fixed_step or opts.fixed_step or ENSEMBLE_FIXED_STEP
     sim_opts = opts.replace(fixed_step=h, integrator=integrator)
-    system = build_kwan_yeung_diagram(
-        config.replace(allow_outside_box=True), log_period=opts.log_period, plants=plants,
-        logged=("tracking_error", "sliding", "lyapunov"), detect_reaching=False)
-    context = system.create_context()
+    if system is None:
+        system = build_ensemble_system(config, plants)
+        context = system.create_context()
+    else:
+        if system.batch_size != N:
+            raise ValueError(f"system was built for {system.batch_size} samples, got {N} plants")
+        context = system.diagram.CreateDefaultContext()
+        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
+        system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
     simulator = make_simulator(system, context, sim_opts, config.gains.switching)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
     simulator.set_monitor(guard)

@@ -13,13 +13,24 @@ written to the CSV); parameter ``j`` of that sample is drawn from
 which batches finish, nor the distributions of the other parameters.
 
 Batches. Work goes out as contiguous index ranges; each range is simulated
-by :func:`run_batch` in whatever process runs it: one diagram per controller
-and batch (:func:`~flexjoint_drake.ensemble.simulate_ensemble`, fixed-step RK3,
+by :func:`run_batch` in whatever process runs it: all its samples in one
+diagram (:func:`~flexjoint_drake.ensemble.simulate_ensemble`, fixed-step RK3,
 whose samples evolve bitwise as they would alone). Workers receive only the
 spec and the range (plain data) and build their own diagrams; no Drake object
-crosses a process boundary. Spong's controller has no batch-capable diagram
-(its :class:`~flexjoint_drake.spong.SpongController` has one-sample ports), so
-it runs sample by sample (N = 1) with the same fixed step and metrics.
+crosses a process boundary. A worker builds one diagram per batch size and
+reuses it (a fresh context per batch carries the plants): pydrake never frees
+a Diagram of Python LeafSystems, so a new one per batch would leak (~0.15 MB
+per sample, the log sinks' preallocated logs). Spong's controller has no
+batch-capable diagram (its :class:`~flexjoint_drake.spong.SpongController` has
+one-sample ports), so it runs sample by sample (N = 1, one reused diagram)
+with the same fixed step and metrics (no sliding surface: its reaching time
+and V rise after reaching are NaN).
+
+Integrator. Fixed-step RK3, h = 2e-3, chosen over error control on the batch
+(one stiff sample would set every sample's steps, and results would depend
+on the batch): tests/test_montecarlo.py checks the metrics against
+error-controlled single runs at accuracy 1e-8, and benchmarks/montecarlo.py
+the e1 trajectories against a 1e-12 scipy reference (max error ~3e-7 rad).
 
 Backends: ``serial`` (in-process), ``processes`` (a forkserver
 ``ProcessPoolExecutor``; the fork server preloads this module, so workers
@@ -75,12 +86,13 @@ import warnings
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any, Mapping
 
 import numpy as np
 
 from .config import NAMES, ConfigError, KwanYeungConfig, PlantParameters, _finite, _positive
-from .ensemble import ENSEMBLE_FIXED_STEP, METRIC_NAMES, _metrics, simulate_ensemble
+from .ensemble import (ENSEMBLE_FIXED_STEP, METRIC_NAMES, _metrics, build_ensemble_system,
+                       simulate_ensemble)
 from .spong import SpongGains
 
 __all__ = ["Uniform", "TruncatedNormal", "Fixed", "parse_distribution", "StudySpec",
@@ -453,11 +465,27 @@ def _on_grid(t, x, grid) -> np.ndarray:
     return np.interp(grid, t, x, left=np.nan, right=np.nan).astype(np.float32)
 
 
+#: Diagrams built in this process, reused by later batches of the same size: pydrake
+#: never frees a Diagram of Python LeafSystems (nor its log sinks' preallocated logs,
+#: ~0.15 MB per sample), so building one per batch would grow a worker without bound.
+#: Bounded: one per (configuration, batch size) seen, typically B, the last batch's
+#: size and 1 (per-sample re-runs).
+_SYSTEMS: dict = {}
+
+
+def _cached_system(key, build):
+    if key not in _SYSTEMS:
+        _SYSTEMS[key] = build()
+    return _SYSTEMS[key]
+
+
 def _kwan_yeung_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
     """Simulate ``plants`` in one ensemble; if it raises, each sample alone."""
     try:
+        system = _cached_system(("kwan_yeung", spec.base, len(plants)),
+                                lambda: build_ensemble_system(spec.base, plants))
         res = simulate_ensemble(spec.base, plants, fixed_step=spec.fixed_step,
-                                integrator=spec.integrator)
+                                integrator=spec.integrator, system=system)
     except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
         if len(plants) == 1:
             return [_error_outcome(spec, _reason(exc))]
@@ -474,7 +502,8 @@ def _kwan_yeung_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
 
 def _spong_outcome(spec: StudySpec, plant: PlantParameters) -> _Outcome:
     """One Spong run (N = 1: Spong's diagram has no batch dimension), same metrics."""
-    from .spong import SpongConfig, simulate_spong
+    from .simulation import advance
+    from .spong import SpongConfig, build_spong_diagram, collect_spong_result
     base = spec.base
     try:
         cfg = SpongConfig(plant=plant, box=base.box, gains=spec.spong_gains,
@@ -483,7 +512,14 @@ def _spong_outcome(spec: StudySpec, plant: PlantParameters) -> _Outcome:
                           simulation=base.simulation.replace(fixed_step=spec.fixed_step,
                                                              integrator=spec.integrator),
                           allow_outside_box=True)
-        res = simulate_spong(cfg)
+        # simulate_spong(cfg), on a reused diagram: the context carries the plant
+        system = _cached_system(("spong", cfg.replace(plant=PlantParameters())),
+                                lambda: build_spong_diagram(cfg, log_period=cfg.simulation.log_period))
+        context = system.create_context()
+        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plant)
+        outcome = advance(system, context, cfg.simulation)
+        res = collect_spong_result(name="spong", system=system, context=context, config=cfg,
+                                   outcome=outcome)
     except Exception as exc:  # noqa: BLE001
         return _error_outcome(spec, _reason(exc))
     t, e1 = res.t, res["e1"]
@@ -671,8 +707,16 @@ def _dask_batches(spec, ranges, workers, scheduler=None):
     if scheduler:
         client = Client(scheduler)
     else:
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.WARNING)
+        # Spawned with SIGINT ignored (inherited through exec): Ctrl-C reaches only this
+        # process, which cancels the batches and closes the cluster.
+        main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                   dashboard_address=None, silence_logs=logging.WARNING)
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
         client = Client(cluster)
     futures: dict = {}
     try:
@@ -699,11 +743,17 @@ def _dask_batches(spec, ranges, workers, scheduler=None):
                 submit()
             yield res
     finally:
-        if futures:
+        quiet = logging.getLogger("distributed")
+        level = quiet.level
+        if futures:  # interrupted: batches cancelled mid-run are expected, not news
+            quiet.setLevel(logging.ERROR)
             client.cancel([f for f, _ in futures.values()])
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        try:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+        finally:
+            quiet.setLevel(level)
 
 
 # ---------------------------------------------------------------------------
@@ -783,35 +833,37 @@ class _StudyFiles:
                               f"specification (differs in: {', '.join(diff)})")
 
     def _recover(self) -> int:
-        """Keep the longest prefix of complete samples; truncate the rest. Returns its length."""
+        """Keep the longest prefix of complete samples; truncate the rest. Returns its length.
+
+        Streams the file (memory O(one row)); a torn last line (no newline, from a
+        hard kill) and any row out of sequence end the prefix.
+        """
         if not self.csv_path.exists():
             self.csv_path.write_text(self.header)
             return 0
-        data = self.csv_path.read_bytes()
-        if not data.startswith(self.header.encode()):
-            raise ConfigError(f"cannot resume: {self.csv_path} does not start with the expected "
-                              "header")
-        pos, keep, done = len(self.header), len(self.header), 0
         ctrls, n_c = self.spec.controllers, len(self.spec.controllers)
-        group: list = []
-        while True:
-            nl = data.find(b"\n", pos)
-            if nl < 0:
-                break  # torn last line (no newline): dropped
-            row = next(csv.reader([data[pos:nl].decode()]))
-            pos = nl + 1
-            expect_ctrl = ctrls[len(group)]
-            if len(row) != len(COLUMNS) or row[0] != str(done) or row[1] != expect_ctrl \
-                    or row[3] not in STATUSES:
-                break
-            group.append(row)
-            if len(group) == n_c:
-                for r in group:
-                    self.counts[r[1]][r[3]] += 1
-                done, keep, group = done + 1, pos, []
-                if done == self.spec.samples:
+        with open(self.csv_path, "rb") as fh:
+            if fh.readline() != self.header.encode():
+                raise ConfigError(f"cannot resume: {self.csv_path} does not start with the "
+                                  "expected header")
+            keep = pos = fh.tell()
+            done, group = 0, []
+            while done < self.spec.samples:
+                line = fh.readline()
+                if not line.endswith(b"\n"):
                     break
-        if keep != len(data):
+                pos += len(line)
+                row = next(csv.reader([line.decode()]))
+                if len(row) != len(COLUMNS) or row[0] != str(done) \
+                        or row[1] != ctrls[len(group)] or row[3] not in STATUSES:
+                    break
+                group.append(row)
+                if len(group) == n_c:
+                    for r in group:
+                        self.counts[r[1]][r[3]] += 1
+                    done, keep, group = done + 1, pos, []
+            size = fh.seek(0, os.SEEK_END)
+        if keep != size:
             with open(self.csv_path, "r+b") as fh:
                 fh.truncate(keep)
         return done
@@ -842,14 +894,16 @@ class _StudyFiles:
 def load_samples(path) -> dict:
     """``samples.csv`` (a path or a study directory) as {column: array}.
 
-    Numeric columns are float arrays (``index`` and ``seed``: int arrays), the
-    others arrays of str.
+    Numeric columns are float arrays (``index`` and ``seed``: int arrays),
+    ``controller`` and ``status`` str arrays, ``reason`` an object array of str.
     """
     path = Path(path)
     if path.is_dir():
         path = path / "samples.csv"
-    text_cols = {"controller", "status", "reason"}
-    cols: dict = {c: [] for c in COLUMNS}
+    from array import array
+    text_cols = ("controller", "status", "reason")
+    cols: dict = {c: ([] if c in text_cols else array("q") if c == "index"
+                      else array("Q") if c == "seed" else array("d")) for c in COLUMNS}
     with open(path, newline="") as fh:
         reader = csv.reader(fh)
         header = next(reader)
@@ -857,16 +911,12 @@ def load_samples(path) -> dict:
             raise ConfigError(f"{path}: unexpected columns {header}")
         for row in reader:
             for c, v in zip(COLUMNS, row):
-                cols[c].append(v)
-    out = {}
-    for c, vals in cols.items():
-        if c in text_cols:
-            out[c] = np.array(vals, dtype=str)
-        elif c in ("index", "seed"):
-            out[c] = np.array([int(v) for v in vals], dtype=np.uint64 if c == "seed" else np.int64)
-        else:
-            out[c] = np.array(vals, dtype=float)
-    return out
+                cols[c].append(v if c in text_cols else int(v) if c in ("index", "seed")
+                               else float(v))
+    # numeric columns arrive as typed arrays (8 bytes a value), not lists of objects
+    # (reasons as objects: a fixed-width str array would take 4 bytes x the longest reason)
+    return {c: np.array(v, dtype=object if c == "reason" else str if c in text_cols else None)
+            for c, v in cols.items()}
 
 
 # ---------------------------------------------------------------------------
@@ -975,7 +1025,7 @@ def run_study(spec: StudySpec, out, *, backend: str = "serial", workers: int | N
     run_now = files.done - done0
     timing = {"wall_time_s": round(wall, 3), "samples_this_run": run_now,
               "samples_per_s": round(run_now / wall, 3) if wall > 0 and run_now else None,
-              "batch_cpu_s": round(sim_time, 3), "backend": backend, "workers": workers,
+              "worker_busy_s": round(sim_time, 3), "backend": backend, "workers": workers,
               "batch_size": B, "batches": len(ranges), "resumed_from": done0,
               "peak_rss_mb": {"this_process": round(_peak_rss_mb(), 1),
                               "largest_worker": round(worker_rss, 1) if ranges else None}}

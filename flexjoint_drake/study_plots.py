@@ -174,6 +174,9 @@ def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True)
         valid = status != "error"
         drivers["diverged"] = {n: spearman(d[n][valid], (status[valid] == "diverged").astype(float))
                                for n in spec.varied}
+        div = status == "diverged"
+        drivers["divergence_time"] = {n: spearman(d[n][div], d["divergence_time"][div])
+                                      for n in spec.varied}
         summary["drivers"][c] = drivers
     if len(spec.controllers) > 1:
         a, b = spec.controllers[:2]
@@ -353,16 +356,14 @@ def _plot_scatter(out, spec, per, envelopes, summary):
                 sel = (d["status"] == "diverged") if m == "divergence_time" else (d["status"] == "ok")
                 ax.scatter(d[n][sel], d[m][sel], s=3, color=colors[i], alpha=0.5, lw=0,
                            rasterized=True, label=LABELS.get(c, c))
-                rho = (summary["drivers"][c]["diverged"].get(n) if m == "divergence_time"
-                       else summary["drivers"][c][m].get(n))
+                rho = summary["drivers"][c][m].get(n)
                 if rho is not None:
                     rhos.append(f"{SHORT.get(c, c)} {rho:+.2f}")
             if m == "divergence_time" and not any(np.any(per[c]["status"] == "diverged")
                                                   for c in cs):
                 ax.text(0.5, 0.5, "no diverged samples", ha="center", va="center",
                         transform=ax.transAxes, fontsize=8)
-            ax.set_title(("rho(div) " if m == "divergence_time" else "rho ") + ", ".join(rhos),
-                         fontsize=7)
+            ax.set_title("rho " + ", ".join(rhos), fontsize=7)
             ax.grid(True, alpha=0.3)
             if k == 0:
                 ax.set_ylabel(METRIC_LABELS.get(m, "divergence time [s]\n(diverged samples)"),

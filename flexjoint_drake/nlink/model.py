@@ -1,0 +1,305 @@
+"""Case 2 (K = k I, k unknown) of Kwan & Yeung (1993) on an n-link arm: the math.
+
+Everything here is plain float numpy on one sample (joint axis last). The
+rigid dynamics come from the machine-derived base-parameter regressor of
+:mod:`flexjoint_drake.rigid` (``reg(q, q', v, a) theta = D a + C(q, q') v + G``),
+so nothing is typed per robot. Notation: theta_r are the *rigid* base
+parameters (kg m^2, kg m, ...); Case 2 estimates theta = theta_r / k (2.13).
+
+Equations as implemented
+------------------------
+Step 1 (2.14), with Lambda, K_D, Gamma diagonal::
+
+    e1 = q1 - q1d,  v = q1d' - Lambda e1,  r = e1' + Lambda e1,  a = v' = q1d'' - Lambda e1'
+    zd = Y(q1, q1', v, a) theta_hat - K_D r                              (2.14a)
+    theta_hat'  = -Gamma^-1 Y^T r                                         (2.14b)
+    theta_hat'' = -Gamma^-1 (Y'^T r + Y^T r')
+    zd'  = Y' theta_hat + Y theta_hat' - K_D r'
+    zd'' = Y'' theta_hat + 2 Y' theta_hat' + Y theta_hat'' - K_D r''
+
+Y', Y'' are exact Taylor jets of the regressor along the trajectory
+(:meth:`Regressor.jet`) with the derivative stacks q1: [q1, q1', q1''],
+q1': [q1', q1'', j], v: [v, a, a'], a: [a, a', a''], where
+a' = q1d''' - Lambda e1'', a'' = q1d'''' - Lambda (j - q1d'''),
+r'' = (j - q1d''') + Lambda e1''; j = q1''' is the link jerk.
+
+Jerk elimination. j is not measured. Differentiating the link equation
+D q1'' + C q1' + G = k z once,
+
+    D j = k z' - b,   b = D' q1'' + (C q1')' + G' = d/dt[Y(q1, q1', q1', q1'') theta_r] |_(q1'''=0)
+
+and ``b`` is computed *by machine*: it is row 1 of the regressor jet with the
+stacks q1: [q1, q1'], q1': [q1', q1''], v: [q1', q1''], a: [q1'', 0], times
+theta_r (:func:`jerk_bias_regressor`; the a-row 1 = q1''' part is D j, left
+out). The controller uses the nominal model, j0 = D0^-1 (k0 z' - b0), which
+gives zd''_0. zd'' is affine in j (:func:`reference_signals`):
+
+    zd'' - zd''_0 = Psi (j - j0),    Psi = d zd'' / d j   (n x n, exact: two jet rows)
+
+Psi is obtained exactly from the same jet by evaluating zd'' at j0 and at
+j0 + e_i (one batched call).
+
+Bound F >= |f - f0| (f - f0 = -(zd'' - zd''_0), sliding.py). Split
+
+    j - j0 = (k D^-1 - k0 D0^-1) z'  -  (D^-1 b - D0^-1 b0)
+
+and bound each joint's two parts by their largest magnitude over the
+*vertices* of the parameter box (theta_r box x k interval; see
+:class:`NLinkBox`), at the current state:
+
+    F = |Psi| (max_c |(k_c D_c^-1 - k0 D0^-1) z'| + max_c |D_c^-1 b_c - D0^-1 b0|)
+
+For n = 1 this is exactly the one-link bound |lambda th1 + k_D| (A_z |z'| +
+A_g |cos q1 q1'|) of reference.py (the ratios k/I, MgL/I are monotone, so
+vertices give their extremes). For n > 1 D^-1 is not monotone in theta_r,
+so the vertex maximum is **not a proof** of a bound over the interior of the
+box; it is a conservative sampled bound (the split into two maxima and |Psi|
+summed by absolute values add margin). tests/test_nlink.py checks the
+reaching condition per joint along runs with interior plants.
+
+The switching gain per joint (the coupled inequality after (2.7) with
+M = diag(|J0^-1 dJ|): J diagonal, so it decouples) is sliding.switching_gain:
+
+    k_s,i = (Jmax_i/J0_i)(F_i + eps_i) + (dJ_i/J0_i)|f0_i| + (dk |z_i| + d_bound_i)/J0_i
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import ConfigError
+from ..rigid.base import ModelError
+
+__all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "jerk_bias_regressor",
+           "link_acceleration", "nominal_jerk", "jerk_deviation_bound", "reference_signals",
+           "lyapunov_function", "MAX_CORNERS"]
+
+#: Above this many box vertices, a fixed random subset of vertices is used (chain7: 2^43).
+MAX_CORNERS = 256
+
+
+def _per_joint(name, value, n, positive=True) -> np.ndarray:
+    arr = np.array(value, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ConfigError(f"{name} must be a scalar or have {n} entries (one per joint), "
+                          f"got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or (positive and np.any(arr <= 0.0)):
+        raise ConfigError(f"{name} must be finite{' and > 0' if positive else ''}, got {arr}")
+    return arr
+
+
+@dataclass(frozen=True)
+class NLinkGains:
+    """Design gains of the n-link Case 2 controller; scalars apply to every joint.
+
+    ``lam``, ``k_D``, ``phi``, ``delta``, ``eps``: per joint (n); ``gamma_inv``:
+    per base parameter (p) or a scalar; ``switching``: "sat" or "sign".
+    Call :meth:`resolved` to get validated arrays for an arm.
+    """
+
+    lam: object = 1.0
+    k_D: object = 10.0
+    gamma_inv: object = 1.0
+    phi: object = 25.0
+    delta: object = 0.1
+    eps: object = 10.0
+    switching: str = "sat"
+
+    def resolved(self, n: int, p: int) -> dict:
+        if self.switching not in ("sat", "sign"):
+            raise ConfigError(f"switching must be 'sat' or 'sign', got {self.switching!r}")
+        out = {k: _per_joint(f"gain {k}", getattr(self, k), n)
+               for k in ("lam", "k_D", "phi", "delta", "eps")}
+        g = np.array(self.gamma_inv, dtype=float)
+        g = np.full(p, float(g)) if g.ndim == 0 else g
+        if g.shape != (p,) or not np.all(g > 0.0):
+            raise ConfigError(f"gamma_inv must be a positive scalar or have {p} entries "
+                              f"(one per base parameter), got {self.gamma_inv!r}")
+        out["gamma_inv"] = g
+        return out
+
+
+@dataclass(frozen=True, eq=False)
+class NLinkBox:
+    """Known parameter bounds (Assumption 1) for Case 2 and the nominal model.
+
+    ``theta0`` (p) nominal rigid base parameters with elementwise bounds
+    ``theta_lower`` <= theta0 <= ``theta_upper``; motor inertias J0 (n) in
+    [J_lower, J_upper]; stiffness k0 in [k_lower, k_upper] (K = k I).
+    The box is on the base parameters (not on masses and lengths): make it
+    small enough that D stays positive definite at every vertex.
+    """
+
+    theta0: np.ndarray
+    theta_lower: np.ndarray
+    theta_upper: np.ndarray
+    J0: np.ndarray
+    J_lower: np.ndarray
+    J_upper: np.ndarray
+    k0: float
+    k_lower: float
+    k_upper: float
+
+    def __post_init__(self):
+        p = np.asarray(self.theta0).shape[-1:]
+        for name in ("theta0", "theta_lower", "theta_upper"):
+            arr = np.array(getattr(self, name), dtype=float)
+            if arr.shape != p:
+                raise ConfigError(f"{name} must have {p[0]} entries, got shape {arr.shape}")
+            object.__setattr__(self, name, arr)
+        n = np.asarray(self.J0).shape
+        for name in ("J0", "J_lower", "J_upper"):
+            object.__setattr__(self, name, _per_joint(name, getattr(self, name), n[0]))
+        if not np.all((self.theta_lower <= self.theta0) & (self.theta0 <= self.theta_upper)):
+            raise ConfigError("theta box does not contain theta0")
+        if not np.all((self.J_lower <= self.J0) & (self.J0 <= self.J_upper)):
+            raise ConfigError("J box does not contain J0")
+        if not 0.0 < self.k_lower <= self.k0 <= self.k_upper:
+            raise ConfigError(f"need 0 < k_lower <= k0 <= k_upper, got {self.k_lower}, "
+                              f"{self.k0}, {self.k_upper}")
+
+    @classmethod
+    def around(cls, theta0, J0, k0, theta_rel=0.1, J_rel=0.1, k_rel=0.5):
+        """theta0 (1 +/- theta_rel), J0 (1 +/- J_rel), k0 (1 +/- k_rel) (relative widths)."""
+        theta0, J0 = np.asarray(theta0, float), np.asarray(J0, float)
+        w = np.abs(theta0) * theta_rel
+        return cls(theta0, theta0 - w, theta0 + w, J0, J0 * (1 - J_rel), J0 * (1 + J_rel),
+                   float(k0), k0 * (1 - k_rel), k0 * (1 + k_rel))
+
+    @property
+    def n(self) -> int:
+        return len(self.J0)
+
+    @property
+    def p(self) -> int:
+        return len(self.theta0)
+
+    def contains(self, theta_r, J, k, rtol=1e-12) -> list[str]:
+        """Names of the true parameters outside the box (empty if inside)."""
+        out = []
+        for name, x, lo, hi in (("theta_r", theta_r, self.theta_lower, self.theta_upper),
+                                ("J", J, self.J_lower, self.J_upper),
+                                ("k", k, self.k_lower, self.k_upper)):
+            x, lo, hi = (np.atleast_1d(np.asarray(y, float)) for y in (x, lo, hi))
+            tol = rtol * np.maximum(1.0, np.maximum(abs(lo), abs(hi)))
+            for i in np.flatnonzero((x < lo - tol) | (x > hi + tol)):
+                out.append(f"{name}[{i}] = {x[i]:.6g} not in [{lo[i]:.6g}, {hi[i]:.6g}]")
+        return out
+
+    def corners(self, max_corners: int = MAX_CORNERS, seed: int = 0):
+        """Vertices (theta_r (m, p), k (m,), exhaustive) of the theta_r x k box.
+
+        Parameters of zero width are held. With more than ``max_corners``
+        vertices, a fixed random subset of that many vertices (plus the two
+        with all-lower and all-upper values) is returned: then the bound is
+        sampled, not a vertex maximum (``exhaustive`` is False).
+        """
+        lo = np.append(self.theta_lower, self.k_lower)
+        hi = np.append(self.theta_upper, self.k_upper)
+        free = np.flatnonzero(hi - lo > 1e-12 * np.maximum(1.0, np.abs(hi)))
+        if 2 ** len(free) <= max_corners:
+            picks = np.array(list(itertools.product((0, 1), repeat=len(free))), dtype=bool)
+            exhaustive = True
+        else:
+            rng = np.random.default_rng(seed)
+            picks = rng.integers(0, 2, (max_corners - 2, len(free))).astype(bool)
+            picks = np.vstack([np.zeros(len(free), bool), np.ones(len(free), bool), picks])
+            exhaustive = False
+        pts = np.tile(lo, (len(picks), 1))
+        pts[:, free] = np.where(picks, hi[free], lo[free])
+        return pts[:, :-1], pts[:, -1], exhaustive
+
+
+# ---- rigid model pieces, linear in theta_r --------------------------------------------
+def mass_and_bias_regressors(reg, q, qdot):
+    """(T, Yg, Yh): D(theta)[i, k] = T[i, k] . theta, G = Yg theta, C(q, q') q' + G = Yh theta.
+
+    One batched regressor call: Y(q, 0, 0, 0) (gravity), Y(q, 0, 0, e_k) - that
+    (column k of D), Y(q, q', q', 0) (bias).
+    """
+    n = reg.n
+    zero = np.zeros(n)
+    qq = np.broadcast_to(q, (n + 2, n))
+    w = np.vstack([np.zeros((n + 1, n)), qdot])
+    a = np.vstack([zero, np.eye(n), zero])
+    Y = reg(qq, w, w, a)                         # (n + 2, n, p)
+    T = np.swapaxes(Y[1:n + 1] - Y[0], 0, 1)     # T[i, k] = column k's row i
+    return T, Y[0], Y[n + 1]
+
+
+def jerk_bias_regressor(reg, q, qdot, qddot):
+    """Yb with Yb theta_r = b = D' q'' + (C q')' + G' (the jerk-free part of d/dt (D q'' + Cq' + G))."""
+    zero = np.zeros_like(q)
+    jet = reg.jet(np.stack([q, qdot]), np.stack([qdot, qddot]), np.stack([qdot, qddot]),
+                  np.stack([qddot, zero]))
+    return jet[1]
+
+
+def link_acceleration(T, Yh, theta_r, k, z):
+    """q1'' = D^-1 (k z - C q1' - G) for rigid parameters theta_r."""
+    return np.linalg.solve(T @ theta_r, k * z - Yh @ theta_r)
+
+
+def nominal_jerk(T, Yb, theta_r, k, zdot):
+    """j = D^-1 (k z' - b) for parameters (theta_r, k); batches of theta_r (m, p), k (m,) allowed."""
+    D = np.einsum("ikp,...p->...ik", T, theta_r)
+    rhs = np.asarray(k)[..., None] * zdot - np.einsum("ip,...p->...i", Yb, theta_r)
+    return np.linalg.solve(D, rhs[..., None])[..., 0]
+
+
+def jerk_deviation_bound(T, Yb, zdot, theta0, k0, corners):
+    """Per joint: max_c |(k_c D_c^-1 - k0 D0^-1) z'| + max_c |D_c^-1 b_c - D0^-1 b0| (see module doc)."""
+    theta_c, k_c = corners[0], corners[1]
+    th = np.vstack([theta0, theta_c])
+    D = np.einsum("ikp,mp->mik", T, th)
+    rhs = np.stack([np.outer(np.append(k0, k_c), zdot), np.einsum("ip,mp->mi", Yb, th)], -1)
+    sol = np.linalg.solve(D, rhs)                # (m+1, n, 2): D^-1 k z', D^-1 b
+    dev = np.abs(sol[1:] - sol[0])
+    return dev[..., 0].max(axis=0) + dev[..., 1].max(axis=0)
+
+
+def reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, j0):
+    """(zd, zd', zd''_0, Psi, theta_hat''): Step 1 signals with the link jerk j0 (see module doc).
+
+    ``meas`` = (q1, q1', q1'', q2, q2'); ``qd`` = (5, n) stack [q1d, ..., q1d''''].
+    """
+    n = reg.n
+    q, qdot, qddot = meas[0], meas[1], meas[2]
+    e1, e1dot, e1ddot = q - qd[0], qdot - qd[1], qddot - qd[2]
+    v, a, adot = qd[1] - lam * e1, qd[2] - lam * e1dot, qd[3] - lam * e1ddot
+    r, rdot = e1dot + lam * e1, e1ddot + lam * e1dot
+    jerks = j0 + np.vstack([np.zeros(n), np.eye(n)])            # (n + 1, n)
+    addot = qd[4] - lam * (jerks - qd[3])
+    b = np.broadcast_to
+    Yj = reg.jet(b(np.stack([q, qdot, qddot])[:, None], (3, n + 1, n)),
+                 np.stack([b(qdot, (n + 1, n)), b(qddot, (n + 1, n)), jerks]),
+                 b(np.stack([v, a, adot])[:, None], (3, n + 1, n)),
+                 np.stack([b(a, (n + 1, n)), b(adot, (n + 1, n)), addot]))
+    Y, Yd, Ydd = Yj[0, 0], Yj[1, 0], Yj[2]                       # Y, Y' do not depend on j
+    theta_hat_ddot = -gamma_inv * (Yd.T @ r + Y.T @ rdot)
+    zd = Y @ theta_hat - k_D * r
+    zd_dot = Yd @ theta_hat + Y @ theta_hat_dot - k_D * rdot
+    rddot = (jerks - qd[3]) + lam * e1ddot
+    zd_ddot = (Ydd @ theta_hat + 2.0 * Yd @ theta_hat_dot + Y @ theta_hat_ddot - k_D * rddot)
+    Psi = (zd_ddot[1:] - zd_ddot[0]).T                           # column i: d zd''/d j_i
+    return zd, zd_dot, zd_ddot[0], Psi, theta_hat_ddot
+
+
+def lyapunov_function(T, theta_r, k, e1, r, theta_hat, lam, k_D, gamma_inv):
+    """V = 1/2 r^T (D/k) r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~, th~ = theta_hat - theta_r/k."""
+    D = T @ theta_r
+    tt = theta_hat - theta_r / k
+    return 0.5 * r @ D @ r / k + e1 @ (lam * k_D * e1) + 0.5 * tt @ (tt / gamma_inv)
+
+
+def check_joint_vector(name, x, n):
+    """``x`` as a float array of n entries, or a ModelError naming it."""
+    arr = np.array(x, dtype=float)
+    if arr.shape != (n,):
+        raise ModelError(f"{name} must have {n} entries (one per joint), got shape {arr.shape}")
+    return arr

@@ -1,0 +1,377 @@
+"""The n-link Case 2 closed loop as LeafSystems (float only; see __init__ for why).
+
+Every port vector is stacked signal by signal, each signal a block of n
+joint entries (e.g. ``measurement`` = [q1 (n), q1' (n), q1'' (n), q2 (n), q2' (n)]),
+as the one-link systems stack theirs. Numeric parameters live in the Context.
+The math is in :mod:`.model`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
+
+from ..config import DisturbanceConfig, TrajectoryConfig
+from ..estimator import tracking_errors
+from ..rigid.base import ModelError
+from ..sliding import sliding_control
+from ..trajectories import trajectory_derivatives
+from . import model
+
+__all__ = ["NLinkPlant", "NLinkTrajectory", "NLinkDisturbance", "NLinkEstimator",
+           "NLinkReference", "NLinkSlidingController", "NLinkLyapunovMonitor"]
+
+
+def _param(system, values):
+    return system.DeclareNumericParameter(BasicVector(np.asarray(values, dtype=float)))
+
+
+def _ticket(system, index):
+    return system.numeric_parameter_ticket(NumericParameterIndex(index))
+
+
+def _blocks(x, n):
+    return np.asarray(x).reshape(-1, n)
+
+
+def _split(context, index, sizes):
+    v = context.get_numeric_parameter(index).get_value()
+    return np.split(v, np.cumsum(sizes)[:-1])
+
+
+class NLinkPlant(LeafSystem):
+    """Spong's flexible-joint arm (2.1)-(2.2) with K = k I and true parameters in the Context.
+
+    .. pydrake_system::
+
+        name: NLinkPlant
+        input_ports:
+        - u
+        - d
+        output_ports:
+        - measurement
+        - state
+        - true_parameters
+
+    State [q1, q1', q2, q2'] (4n). ``measurement`` = [q1, q1', q1'', q2, q2']
+    (q1'' from the state: no feedthrough from ``u``). ``true_parameters`` =
+    [theta_r (p), J (n), k]: rigid base parameters in the regressor's basis.
+    """
+
+    def __init__(self, regressor, theta_r, J, k):
+        super().__init__()
+        self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
+        n, p = self.n, self.p
+        self._p = _param(self, self._values(theta_r, J, k))
+        self.DeclareContinuousState(4 * n)
+        self._u = self.DeclareVectorInputPort("u", n)
+        self._d = self.DeclareVectorInputPort("d", n)
+        deps = {self.all_state_ticket(), _ticket(self, self._p)}
+        self.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
+                                     prerequisites_of_calc=deps)
+        self.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
+                                     prerequisites_of_calc={self.all_state_ticket()})
+        self.DeclareVectorOutputPort("true_parameters", p + n + 1, self._calc_parameters,
+                                     prerequisites_of_calc={_ticket(self, self._p)})
+
+    def _values(self, theta_r, J, k):
+        theta_r = np.array(theta_r, dtype=float)
+        if theta_r.shape != (self.p,):
+            raise ModelError(f"theta_r must have {self.p} entries (base parameters), "
+                             f"got shape {theta_r.shape}")
+        J = model.check_joint_vector("J (motor inertia)", J, self.n)
+        k = float(k)
+        if k <= 0.0 or np.any(J <= 0.0):
+            raise ModelError(f"J and k must be > 0, got J = {J}, k = {k}")
+        return np.concatenate([theta_r, J, [k]])
+
+    def set_parameters(self, context, theta_r, J, k) -> None:
+        """Write true parameters into this system's ``context``."""
+        context.get_mutable_numeric_parameter(self._p).SetFromVector(self._values(theta_r, J, k))
+
+    def get_parameters(self, context):
+        """(theta_r, J, k) in ``context``."""
+        theta_r, J, k = _split(context, self._p, (self.p, self.n, 1))
+        return theta_r.copy(), J.copy(), float(k[0])
+
+    def _accelerations(self, context):
+        theta_r, J, k = _split(context, self._p, (self.p, self.n, 1))
+        q1, q1dot, q2, q2dot = _blocks(context.get_continuous_state_vector().CopyToVector(), self.n)
+        T, _, Yh = model.mass_and_bias_regressors(self.reg, q1, q1dot)
+        return q1, q1dot, q2, q2dot, model.link_acceleration(T, Yh, theta_r, k[0], q2 - q1), J, k[0]
+
+    def _calc_measurement(self, context, output):
+        q1, q1dot, q2, q2dot, q1ddot, _, _ = self._accelerations(context)
+        output.SetFromVector(np.concatenate([q1, q1dot, q1ddot, q2, q2dot]))
+
+    def _calc_state(self, context, output):
+        output.SetFromVector(context.get_continuous_state_vector().CopyToVector())
+
+    def _calc_parameters(self, context, output):
+        output.SetFromVector(context.get_numeric_parameter(self._p).get_value())
+
+    def DoCalcTimeDerivatives(self, context, derivatives):
+        q1, q1dot, q2, q2dot, q1ddot, J, k = self._accelerations(context)
+        u, d = self._u.Eval(context), self._d.Eval(context)
+        q2ddot = (u + d - k * (q2 - q1)) / J
+        derivatives.get_mutable_vector().SetFromVector(np.concatenate([q1dot, q1ddot, q2dot, q2ddot]))
+
+
+class NLinkTrajectory(LeafSystem):
+    """q1d per joint and its four derivatives: ``q1d`` = [q1d, q1d', ..., q1d''''] (5n).
+
+    ``configs``: one :class:`~flexjoint_drake.config.TrajectoryConfig` per joint.
+    """
+
+    def __init__(self, configs):
+        super().__init__()
+        self.configs = list(configs)
+        if not all(isinstance(c, TrajectoryConfig) for c in self.configs):
+            raise ModelError("trajectories must be TrajectoryConfig objects, one per joint")
+        self.n = len(self.configs)
+        self.DeclareVectorOutputPort("q1d", 5 * self.n, self._calc,
+                                     prerequisites_of_calc={self.time_ticket()})
+
+    def _calc(self, context, output):
+        t = context.get_time()
+        rows = np.array([trajectory_derivatives(c, t) for c in self.configs], dtype=float)
+        output.SetFromVector(rows.T.ravel())
+
+
+class NLinkDisturbance(LeafSystem):
+    """d_i(t) = offset + amplitude sin(frequency t + phase) per joint; ``d_bound`` its bound.
+
+    Numeric parameter: [amplitude (n), frequency (n), phase (n), offset (n)].
+    """
+
+    def __init__(self, configs):
+        super().__init__()
+        configs = list(configs)
+        if not all(isinstance(c, DisturbanceConfig) for c in configs):
+            raise ModelError("disturbances must be DisturbanceConfig objects, one per joint")
+        self.n = n = len(configs)
+        self._p = _param(self, [getattr(c, f) for f in ("amplitude", "frequency", "phase", "offset")
+                                for c in configs])
+        self.DeclareVectorOutputPort("d", n, self._calc_d,
+                                     prerequisites_of_calc={self.time_ticket(), _ticket(self, self._p)})
+        self.DeclareVectorOutputPort("d_bound", n, self._calc_bound,
+                                     prerequisites_of_calc={_ticket(self, self._p)})
+
+    def _calc_d(self, context, output):
+        A, w, ph, off = _blocks(context.get_numeric_parameter(self._p).get_value(), self.n)
+        output.SetFromVector(off + A * np.sin(w * context.get_time() + ph))
+
+    def _calc_bound(self, context, output):
+        A, _, _, off = _blocks(context.get_numeric_parameter(self._p).get_value(), self.n)
+        output.SetFromVector(np.abs(off) + np.abs(A))
+
+
+class NLinkEstimator(LeafSystem):
+    """theta_hat (p) as continuous state, driven by the adaptation law (2.14b).
+
+    .. pydrake_system::
+
+        name: NLinkEstimator
+        input_ports:
+        - measurement
+        - q1d
+        output_ports:
+        - tracking_error
+        - theta_hat
+
+    ``tracking_error`` = [e1, e1', e1'', r, r', v, a, a'] (8n; the one-link
+    port has no v); ``theta_hat`` = [theta_hat, theta_hat'] (2p; theta_hat''
+    needs Y', which the reference generator computes anyway, so it lives
+    there). Numeric parameter: [lambda (n), gamma_inv (p)].
+    """
+
+    def __init__(self, regressor, gains: dict, theta_hat0):
+        super().__init__()
+        self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
+        n, p = self.n, self.p
+        theta_hat0 = np.array(theta_hat0, dtype=float)
+        if theta_hat0.shape != (p,):
+            raise ModelError(f"theta_hat0 must have {p} entries, got shape {theta_hat0.shape}")
+        self._p = _param(self, np.concatenate([gains["lam"], gains["gamma_inv"]]))
+        self.DeclareContinuousState(BasicVector(theta_hat0))
+        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
+        deps = {self.all_input_ports_ticket(), _ticket(self, self._p)}
+        self._tracking = self.DeclareVectorOutputPort("tracking_error", 8 * n, self._calc_tracking,
+                                                      prerequisites_of_calc=deps)
+        self._theta = self.DeclareVectorOutputPort(
+            "theta_hat", 2 * p, self._calc_theta,
+            prerequisites_of_calc=deps | {self.all_state_ticket()})
+
+    def _calc_tracking(self, context, output):
+        lam, _ = _split(context, self._p, (self.n, self.p))
+        q1, q1dot, q1ddot, _, _ = _blocks(self._meas.Eval(context), self.n)
+        qd = _blocks(self._qd.Eval(context), self.n)
+        e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
+        output.SetFromVector(np.concatenate([e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot]))
+
+    def _calc_theta(self, context, output):
+        _, gamma_inv = _split(context, self._p, (self.n, self.p))
+        q1, q1dot = _blocks(self._meas.Eval(context), self.n)[:2]
+        tr = _blocks(self._tracking.Eval(context), self.n)
+        rate = -gamma_inv * self.reg.transpose_times(q1, q1dot, tr[5], tr[6], tr[3])
+        output.SetFromVector(np.concatenate([context.get_continuous_state_vector().CopyToVector(), rate]))
+
+    def DoCalcTimeDerivatives(self, context, derivatives):
+        derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[self.p:])
+
+
+class NLinkReference(LeafSystem):
+    """zd (2.14a), zd', zd''_0 (nominal link jerk) and the bound F on |f - f0| (see model.py).
+
+    .. pydrake_system::
+
+        name: NLinkReference
+        input_ports:
+        - measurement
+        - q1d
+        - theta_hat
+        output_ports:
+        - zd
+
+    ``zd`` = [zd, zd', zd''_0, F] (4n). Numeric parameter: [lambda (n),
+    k_D (n), gamma_inv (p), theta0 (p), k0]. The box vertices used by F are
+    fixed at construction from ``box`` (``exhaustive`` tells whether all of
+    them are used, see :meth:`NLinkBox.corners`).
+    """
+
+    def __init__(self, regressor, gains: dict, box: model.NLinkBox):
+        super().__init__()
+        self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
+        n, p = self.n, self.p
+        if box.n != n or box.p != p:
+            raise ModelError(f"parameter box is for n = {box.n}, p = {box.p}; arm has n = {n}, p = {p}")
+        self._p = _param(self, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"],
+                                               box.theta0, [box.k0]]))
+        theta_c, k_c, self.exhaustive = box.corners()
+        self.corners = (theta_c, k_c)
+        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
+        self._theta = self.DeclareVectorInputPort("theta_hat", 2 * p)
+        self.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
+            self.all_input_ports_ticket(), _ticket(self, self._p)})
+
+    def signals(self, context):
+        """Everything the reference computes: dict of zd, zd_dot, zd_ddot0, Psi, j0, F, ..."""
+        n, p = self.n, self.p
+        lam, k_D, gamma_inv, theta0, k0 = _split(context, self._p, (n, n, p, p, 1))
+        meas = _blocks(self._meas.Eval(context), n)
+        qd = _blocks(self._qd.Eval(context), n)
+        th = self._theta.Eval(context)
+        q1, q1dot, q1ddot, q2, q2dot = meas
+        zdot = q2dot - q1dot
+        T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
+        Yb = model.jerk_bias_regressor(self.reg, q1, q1dot, q1ddot)
+        j0 = model.nominal_jerk(T, Yb, theta0, k0[0], zdot)
+        zd, zd_dot, zd_ddot0, Psi, th_ddot = model.reference_signals(
+            self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], j0)
+        dev = model.jerk_deviation_bound(T, Yb, zdot, theta0, k0[0], self.corners)
+        F = np.abs(Psi) @ dev
+        return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0,
+                    theta_hat_ddot=th_ddot, T=T, Yb=Yb)
+
+    def _calc(self, context, output):
+        s = self.signals(context)
+        output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
+
+
+class NLinkSlidingController(LeafSystem):
+    """The sliding law u = k0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint (sliding.py's math).
+
+    .. pydrake_system::
+
+        name: NLinkSlidingController
+        input_ports:
+        - measurement
+        - zd
+        - d_bound
+        output_ports:
+        - u
+        - sliding
+
+    ``sliding`` = [sigma, eta, eta', k_s, f0, u] (6n). Numeric parameter:
+    [phi, delta, eps, J0, dJ, Jmax (n each), k0, dk]. No reaching-time witness
+    (unlike the one-link controller): read it from the log.
+    """
+
+    def __init__(self, gains: dict, box: model.NLinkBox):
+        super().__init__()
+        self.n = n = box.n
+        self.switching = gains.get("switching", "sat")
+        dJ = np.maximum(box.J0 - box.J_lower, box.J_upper - box.J0)
+        dk = max(box.k0 - box.k_lower, box.k_upper - box.k0)
+        self._p = _param(self, np.concatenate([gains["phi"], gains["delta"], gains["eps"],
+                                               box.J0, dJ, box.J_upper, [box.k0, dk]]))
+        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
+        self._zd = self.DeclareVectorInputPort("zd", 4 * n)
+        self._d_bound = self.DeclareVectorInputPort("d_bound", n)
+        deps = {self.all_input_ports_ticket(), _ticket(self, self._p)}
+        self.DeclareVectorOutputPort("u", n, self._calc_u, prerequisites_of_calc=deps)
+        self._sliding = self.DeclareVectorOutputPort("sliding", 6 * n, self._calc_sliding,
+                                                     prerequisites_of_calc=deps)
+
+    def _calc_sliding(self, context, output):
+        n = self.n
+        phi, delta, eps, J0, dJ, Jmax, k = _split(context, self._p, (n,) * 6 + (2,))
+        u, *rest = sliding_control(list(_blocks(self._meas.Eval(context), n)),
+                                   list(_blocks(self._zd.Eval(context), n)),
+                                   self._d_bound.Eval(context), phi, delta, eps, J0, dJ, Jmax,
+                                   k[0], k[1], self.switching)
+        output.SetFromVector(np.concatenate([*rest, u]))
+
+    def _calc_u(self, context, output):
+        output.SetFromVector(self._sliding.Eval(context)[5 * self.n:])
+
+
+class NLinkLyapunovMonitor(LeafSystem):
+    """V, the exact V' and the boundary-layer term r^T eta (Case 2 on n links).
+
+    .. pydrake_system::
+
+        name: NLinkLyapunovMonitor
+        input_ports:
+        - measurement
+        - tracking_error
+        - theta_hat
+        - sliding
+        - true_parameters
+        output_ports:
+        - lyapunov
+
+    V  = 1/2 r^T (D/k) r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~,  th~ = theta_hat - theta_r/k
+    V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T eta     (exact along the plant)
+
+    Derivation: (D/k) r' + (C/k) r = z - (D a + C v + G)/k = Y th~ - K_D r + eta;
+    D' - 2C skew removes 1/2 r^T (D'/k) r - r^T (C/k) r; (2.14b) cancels r^T Y th~.
+    ``lyapunov`` = [V, V', r^T eta]. Numeric parameter: [lambda, k_D (n), gamma_inv (p)].
+    """
+
+    def __init__(self, regressor, gains: dict):
+        super().__init__()
+        self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
+        n, p = self.n, self.p
+        self._p = _param(self, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"]]))
+        self._ports = [self.DeclareVectorInputPort(name, size) for name, size in (
+            ("measurement", 5 * n), ("tracking_error", 8 * n), ("theta_hat", 2 * p),
+            ("sliding", 6 * n), ("true_parameters", p + n + 1))]
+        self.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
+            self.all_input_ports_ticket(), _ticket(self, self._p)})
+
+    def _calc(self, context, output):
+        n, p = self.n, self.p
+        lam, k_D, gamma_inv = _split(context, self._p, (n, n, p))
+        meas, tr, th, sl, par = (port.Eval(context) for port in self._ports)
+        q1, q1dot = _blocks(meas, n)[:2]
+        e1, e1dot, _, r = _blocks(tr, n)[:4]
+        eta = _blocks(sl, n)[1]
+        theta_r, k = par[:p], par[-1]
+        T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
+        V = model.lyapunov_function(T, theta_r, k, e1, r, th[:p], lam, k_D, gamma_inv)
+        r_eta = float(r @ eta)
+        V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta
+        output.SetFromVector([V, V_dot, r_eta])

@@ -1,0 +1,269 @@
+"""Monte Carlo studies: reproducibility across backends and batch sizes, failures, resume.
+
+One small study (12 samples, 2 s each) is the reference; every other way of
+running it must give the same ``samples.csv`` byte for byte. Its spec makes
+all three statuses appear deterministically: I is drawn from [-0.2, 1.1]
+outside the box, so a draw I <= 0 is an ``error`` row, and the estimate bound
+|theta_hat| <= 6.1 is crossed near t = 2 s by about half the samples, which
+are ``diverged`` rows (the divergence guard's bound, as a runaway estimate
+would cross it).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from flexjoint_drake import (ConfigError, DivergenceBounds, KwanYeungConfig, PlantParameters,
+                             SimulationOptions, simulate)
+from flexjoint_drake import montecarlo as mc
+from flexjoint_drake.cli import main as cli_main
+from flexjoint_drake.ensemble import METRIC_NAMES, simulate_ensemble
+from flexjoint_drake.montecarlo import (COLUMNS, Fixed, StudySpec, TruncatedNormal, Uniform,
+                                        load_samples, run_study, sample_rows)
+
+SPEC = StudySpec(
+    samples=12, seed=5, distributions={"I": Uniform(-0.2, 1.1)}, allow_outside_box=True,
+    base=KwanYeungConfig(simulation=SimulationOptions(
+        t_final=2.0, divergence=DivergenceBounds(theta_hat=6.1))))
+
+
+def _study(path, **kw):
+    kw.setdefault("progress", False)
+    kw.setdefault("plot", False)
+    return run_study(SPEC, path, **kw)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The study run in-process, one batch of all 12 samples."""
+    out = tmp_path_factory.mktemp("mc_ref")
+    summary = _study(out, batch_size=12)
+    return out, summary
+
+
+def _same_files(a, b):
+    assert (a / "samples.csv").read_bytes() == (b / "samples.csv").read_bytes()
+    assert (a / "e1_kwan_yeung.npy").read_bytes() == (b / "e1_kwan_yeung.npy").read_bytes()
+
+
+def test_reference_has_every_status_and_complete_rows(reference):
+    out, summary = reference
+    lines = (out / "samples.csv").read_text().splitlines()
+    assert lines[0] == ",".join(COLUMNS)
+    rows = list(csv.DictReader(io.StringIO("\n".join(lines))))
+    assert [int(r["index"]) for r in rows] == list(range(12))
+    assert [int(r["seed"]) for r in rows] == [SPEC.sample_seed(i) for i in range(12)]
+    status = [r["status"] for r in rows]
+    assert {"ok", "diverged", "error"} <= set(status)
+    for r in rows:
+        if r["status"] == "ok":
+            assert r["reason"] == "" and math.isnan(float(r["divergence_time"]))
+            assert all(math.isfinite(float(r[m])) for m in ("max_abs_e1", "rms_e1", "tv_u"))
+        elif r["status"] == "diverged":  # recorded with time and reason; metrics up to then
+            assert "theta_hat" in r["reason"] and 0 < float(r["divergence_time"]) <= 2.0
+            assert math.isfinite(float(r["max_abs_e1"]))
+        else:  # the invalid draw I <= 0, recorded with its seed and parameters
+            assert float(r["I"]) <= 0 and "I (link inertia)" in r["reason"]
+    assert summary["counts"]["kwan_yeung"] == {s: status.count(s) for s in ("ok", "diverged", "error")}
+    assert summary["failures"]["kwan_yeung"]["total"] == 12 - status.count("ok")
+    assert summary["samples_per_s"] > 0 and summary["wall_time_s"] > 0
+    assert set(summary["quantiles"]["kwan_yeung"]) == set(METRIC_NAMES)
+
+
+@pytest.mark.parametrize("batch_size", [1, 5])
+def test_same_csv_across_batch_sizes(reference, tmp_path, batch_size):
+    _study(tmp_path, batch_size=batch_size)
+    _same_files(reference[0], tmp_path)
+
+
+def test_same_csv_with_process_pool(reference, tmp_path):
+    _study(tmp_path, backend="processes", workers=2, batch_size=5)
+    _same_files(reference[0], tmp_path)
+
+
+def test_same_csv_on_dask_cluster(reference, tmp_path):
+    distributed = pytest.importorskip("dask.distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        _study(tmp_path, backend="dask", scheduler=cluster.scheduler_address, batch_size=4)
+    _same_files(reference[0], tmp_path)
+
+
+def test_one_sample_rerun_alone_equals_its_row(reference):
+    lines = (reference[0] / "samples.csv").read_text().splitlines(keepends=True)
+    status = [line.split(",")[3] for line in lines[1:]]
+    picks = {s: status.index(s) for s in ("ok", "diverged", "error")}
+    for i in picks.values():
+        assert sample_rows(SPEC, i) == lines[1 + i]
+
+
+def test_raising_batch_is_retried_per_sample(reference, tmp_path, monkeypatch):
+    """A batch whose simulation raises: only the samples that raise alone become errors."""
+    real = mc.simulate_ensemble
+
+    def flaky(config, plants, **kw):
+        if any(p.k > 5.0 for p in plants):
+            raise RuntimeError("injected failure\nsecond line")
+        return real(config, plants, **kw)
+
+    monkeypatch.setattr(mc, "simulate_ensemble", flaky)
+    _study(tmp_path, batch_size=6)
+    ref = list(csv.DictReader(io.StringIO((reference[0] / "samples.csv").read_text())))
+    got = list(csv.DictReader(io.StringIO((tmp_path / "samples.csv").read_text())))
+    assert len(got) == 12
+    for r, g in zip(ref, got):
+        if r["status"] != "error" and float(r["k"]) > 5.0:
+            assert g["status"] == "error" and g["reason"] == "RuntimeError: injected failure second line"
+        else:
+            assert g == r
+
+
+def test_resume_after_interrupt(reference, tmp_path, monkeypatch):
+    """Ctrl-C while the third batch runs: whole rows on disk; --resume completes the study."""
+    real = mc.run_batch
+
+    def interrupted(spec, a, b):
+        res = real(spec, a, b)
+        if a >= 6:
+            os.kill(os.getpid(), signal.SIGINT)
+        return res
+
+    monkeypatch.setattr(mc, "run_batch", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        _study(tmp_path, batch_size=3)
+    monkeypatch.setattr(mc, "run_batch", real)
+    text = (tmp_path / "samples.csv").read_text()
+    assert text.endswith("\n") and len(text.splitlines()) == 1 + 6
+    assert not (tmp_path / "summary.json").exists()
+    with open(tmp_path / "samples.csv", "a") as fh:  # a row torn by a hard kill
+        fh.write("6,kwan_yeung,123,ok,,0.9")
+    with pytest.raises(ConfigError, match="resume"):
+        _study(tmp_path)
+    summary = _study(tmp_path, resume=True, batch_size=5)
+    _same_files(reference[0], tmp_path)
+    assert summary["timing"]["resumed_from"] == 6 and summary["timing"]["samples_this_run"] == 6
+    with pytest.raises(ConfigError, match="different specification"):
+        run_study(SPEC.replace(seed=6), tmp_path, resume=True, progress=False, plot=False)
+
+
+def test_ensemble_matches_tight_single_runs():
+    """Fixed-step RK3 (h = 2e-3) over a batch against error-controlled runs at accuracy 1e-8.
+
+    Both log on the same 0.01 s grid, so the metrics differ by integration
+    error only (measured: 1e-8..5e-7 relative for the e1 metrics, 4e-6 for
+    max|u|, 3e-4..9e-4 for the total variation of u, whose sum over 700
+    differences of a fast-varying u amplifies step-level differences; 1e-3 s
+    for the reaching time, interpolated from the log by the ensemble and
+    located by a witness function in the single run). Accuracy 1e-9 changes
+    the references by < 1e-9 in these metrics. k is drawn low so that both
+    samples reach the boundary layer before t_final = 7 s.
+    """
+    spec = StudySpec(samples=2, seed=11, distributions={"k": Uniform(2.5, 3.5)},
+                     base=KwanYeungConfig(simulation=SimulationOptions(t_final=7.0)))
+    plants = [PlantParameters(**spec.sample_parameters(i)) for i in range(2)]
+    ens = simulate_ensemble(spec.base, plants)
+    rtol = {"max_abs_e1": 1e-6, "max_abs_e1_last_second": 5e-6, "rms_e1": 1e-6,
+            "max_abs_u": 5e-5, "tv_u": 5e-3}
+    for i, p in enumerate(plants):
+        r = simulate(KwanYeungConfig(plant=p, simulation=SimulationOptions(t_final=7.0,
+                                                                            accuracy=1e-8)))
+        s, e1, u = r.summary(), r["e1"], r["u"]
+        ref = {"max_abs_e1": s["max_abs_e1"]["whole"],
+               "max_abs_e1_last_second": s["max_abs_e1"]["last_second"],
+               "rms_e1": float(np.sqrt(np.mean(e1 * e1))), "max_abs_u": float(np.max(np.abs(u))),
+               "tv_u": float(np.sum(np.abs(np.diff(u))))}
+        for m, tol in rtol.items():
+            assert ens.metrics[m][i] == pytest.approx(ref[m], rel=tol), m
+        assert r.reaching_time is not None
+        assert abs(ens.metrics["reaching_time"][i] - r.reaching_time) <= spec.base.simulation.log_period
+        assert ens.metrics["V_rise_after_reaching"][i] == pytest.approx(
+            s["V"]["max_rise_after_reaching"], abs=1e-9)
+
+
+def test_sample_parameters_depend_on_seed_and_index_only():
+    a = StudySpec(samples=100, seed=3)
+    b = StudySpec(samples=7, seed=3, distributions={"J": Fixed(1.0)})
+    for i in range(7):
+        pa, pb = a.sample_parameters(i), b.sample_parameters(i)
+        assert pb["J"] == 1.0
+        assert {n: pa[n] for n in ("I", "MgL", "k")} == {n: pb[n] for n in ("I", "MgL", "k")}
+    assert StudySpec(samples=7, seed=4).sample_parameters(0) != a.sample_parameters(0)
+    box = a.base.box
+    draws = [a.sample_parameters(i) for i in range(100)]
+    for n in ("I", "J", "MgL", "k"):
+        v = [d[n] for d in draws]
+        assert getattr(box.lower, n) <= min(v) and max(v) <= getattr(box.upper, n)
+    tn = StudySpec(samples=50, seed=0, distributions={"k": TruncatedNormal(5.0, 3.0)})
+    ks = [tn.sample_parameters(i)["k"] for i in range(50)]
+    assert 2.5 <= min(ks) and max(ks) <= 7.5  # truncated to the box by default
+
+
+def test_spec_round_trips_and_validates():
+    spec = StudySpec(samples=3, seed=1, distributions={"MgL": TruncatedNormal(10, 2)},
+                     controllers=("kwan-yeung", "spong"))
+    assert spec.controllers == ("kwan_yeung", "spong")
+    again = StudySpec.from_dict(json.loads(json.dumps(spec.to_dict())))
+    assert again == spec.replace(distributions=again.distributions) and \
+        again.to_dict() == spec.to_dict()
+    with pytest.raises(ConfigError, match="outside the parameter box"):
+        StudySpec(samples=3, distributions={"k": Uniform(1.0, 9.0)})
+    with pytest.raises(ConfigError, match="unknown parameter"):
+        StudySpec(samples=3, distributions={"m": Fixed(1.0)})
+    with pytest.raises(ConfigError, match="samples"):
+        StudySpec(samples=0)
+    with pytest.raises(ConfigError, match="controller"):
+        StudySpec(samples=3, controllers=("pid",))
+    with pytest.raises(ConfigError, match="mass"):
+        StudySpec(samples=3, distributions={"k": TruncatedNormal(100.0, 1.0)})
+    assert mc.parse_distribution("normal:5:1") == TruncatedNormal(5.0, 1.0)
+    assert mc.parse_distribution("7.5") == Fixed(7.5)
+    with pytest.raises(ConfigError, match="distribution"):
+        mc.parse_distribution("gamma:1")
+
+
+def test_cli_both_controllers_with_figures(tmp_path):
+    """Kwan-Yeung and Spong on the same samples (Spong sample by sample), figures written."""
+    out = tmp_path / "mc"
+    rc = cli_main(["montecarlo", "--samples", "4", "--seed", "2", "--t-final", "2",
+                   "--controller", "both", "--backend", "serial", "--batch-size", "3",
+                   "--param", "J=fixed:1.0", "--no-progress", "--out", str(out)])
+    assert rc == 0
+    data = load_samples(out)
+    assert list(data["controller"]) == ["kwan_yeung", "spong"] * 4
+    assert np.array_equal(data["seed"][0::2], data["seed"][1::2])  # same samples
+    assert np.array_equal(data["k"][0::2], data["k"][1::2]) and np.all(data["J"] == 1.0)
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["fraction_diverged"]) == {"kwan_yeung", "spong"}
+    for name in ("e1_envelope.png", "metric_histograms.png", "metric_vs_parameter.png",
+                 "controllers.png", "envelope.csv"):
+        assert (out / name).stat().st_size > 0
+    assert cli_main(["montecarlo", "--samples", "4", "--out", str(out), "--no-progress"]) == 2
+
+
+def test_reused_ensemble_diagram_is_bitwise_fresh():
+    """A worker reuses one diagram per batch size; a fresh context must carry the new plants
+    (also for on_surface, whose initial q2, q2' depend on the true parameters)."""
+    from flexjoint_drake import InitialState
+    from flexjoint_drake.ensemble import build_ensemble_system
+    cfg = KwanYeungConfig(initial=InitialState(q1dot=1.0, on_surface=True),
+                          simulation=SimulationOptions(t_final=1.0))
+    spec = StudySpec(samples=6, seed=9)
+    first = [PlantParameters(**spec.sample_parameters(i)) for i in range(3)]
+    second = [PlantParameters(**spec.sample_parameters(i)) for i in range(3, 6)]
+    system = build_ensemble_system(cfg, first)
+    simulate_ensemble(cfg, first, system=system)
+    reused = simulate_ensemble(cfg, second, system=system)
+    fresh = simulate_ensemble(cfg, second)
+    assert np.array_equal(reused.e1, fresh.e1)
+    for m in METRIC_NAMES:
+        assert np.array_equal(reused.metrics[m], fresh.metrics[m], equal_nan=True)
+    with pytest.raises(ValueError, match="built for 3 samples"):
+        simulate_ensemble(cfg, second[:2], system=system)

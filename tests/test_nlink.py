@@ -1,0 +1,241 @@
+"""Case 2 on n links (flexjoint_drake.nlink): identities, sliding, tracking, n = 1 vs one-link code.
+
+The systems are float-only (see flexjoint_drake.nlink), so derivatives are
+checked by central differences of the diagram's own outputs along its own
+time derivatives: x(t +/- h) = x +/- h x' (exact to O(h^2) for smooth signals).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flexjoint_drake import KwanYeungConfig, simulate
+from flexjoint_drake.config import SimulationOptions, TrajectoryConfig
+from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, simulate_nlink
+from flexjoint_drake.rigid import (FlexibleArm, ModelError, MultibodyArm, PlanarTwoLinkParameters,
+                                   planar_two_link_urdf)
+
+NOM = PlanarTwoLinkParameters()
+TRUE = NOM.replace(m1=1.02, m2=1.02, I1=0.085)   # inside the +/-3 % box below
+K0 = 20.0
+
+
+@pytest.fixture(scope="module")
+def arms():
+    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(NOM)), J=[1.0, 1.0], K=K0)
+    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(TRUE)), J=[1.03, 1.03], K=21.0)
+    # +/-3 % on the base parameters: at q2 = 0 the planar D is poorly conditioned, and
+    # +/-10 % vertices give det D 3x smaller than nominal, i.e. a far larger (but valid) F.
+    box = NLinkBox.around(nominal.rigid.theta(), nominal.J, K0, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
+    return nominal, true, box
+
+
+def _derivative_of(system, context, read, h=1e-6):
+    """d/dt read(context) along the closed loop's own derivatives, by central differences."""
+    x = context.get_continuous_state_vector().CopyToVector()
+    xdot = system.diagram.EvalTimeDerivatives(context).CopyToVector()
+    t = context.get_time()
+    vals = []
+    for s in (h, -h):
+        c = context.Clone()
+        c.SetTime(t + s)
+        c.SetContinuousState(x + s * xdot)
+        vals.append(read(c))
+    return (vals[0] - vals[1]) / (2 * h)
+
+
+def _random_context(system, rng, scale=0.3):
+    n = system.n
+    q1, q1dot = rng.uniform(-1, 1, (2, n))
+    ctx = system.create_context(q1=q1, q1dot=q1dot, q2=q1 + scale * rng.standard_normal(n),
+                                q2dot=q1dot + scale * rng.standard_normal(n))
+    ctx.SetTime(rng.uniform(0, 2))
+    est = system.estimator.GetMyMutableContextFromRoot(ctx)
+    th = est.get_continuous_state_vector().CopyToVector()
+    est.SetContinuousState(th * (1 + 0.2 * rng.standard_normal(len(th))))
+    return ctx
+
+
+def _port(system, name, port):
+    sys_ = getattr(system, name)
+    return lambda c: sys_.GetOutputPort(port).Eval(sys_.GetMyContextFromRoot(c)).copy()
+
+
+def test_sigma_dot_equals_nominal_model_with_nominal_plant(arms):
+    """With plant = nominal model, q1''' = j0 exactly, so sigma' = f0 + J0^-1 (u - k0 z + d)."""
+    nominal, _, box = arms
+    system = build_nlink_diagram(nominal, nominal, box=box)
+    rng = np.random.default_rng(3)
+    n = system.n
+    for _ in range(5):
+        ctx = _random_context(system, rng)
+        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
+        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
+        d = _port(system, "disturbance", "d")(ctx)
+        z = meas[3] - meas[0]
+        model = sl[4] + (sl[5] - K0 * z + d) / nominal.J
+        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        # central difference error h^2/6 |sigma'''| + rounding eps |sigma| / h: with
+        # h = 1e-6, |sigma| <~ 1e2 and |sigma'''| <~ 1e6 both are <~ 1e-5; relative 1e-5 of
+        # the terms (|u|/J0 up to ~1e3) leaves margin while any missing term (>= 1e-2) fails.
+        scale = max(1.0, np.max(np.abs(sl[5])))
+        assert np.max(np.abs(fd - model)) <= 1e-5 * scale
+
+
+def test_V_dot_identity_off_nominal_plant(arms):
+    """V' = -e1'^T K_D e1' - e1^T Lam K_D Lam e1 + r^T eta exactly, at random states, true plant != model."""
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box)
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        ctx = _random_context(system, rng)
+        lyap = _port(system, "monitor", "lyapunov")
+        fd = _derivative_of(system, ctx, lambda c: lyap(c)[0])
+        V_dot = lyap(ctx)[1]
+        # same error budget as above (V ~ 1..1e2, |V'| ~ 1e1..1e3)
+        assert abs(fd - V_dot) <= 1e-5 * max(1.0, abs(V_dot))
+
+
+@pytest.fixture(scope="module")
+def sliding_run(arms):
+    """2-link, true plant in the box, started on the surface, sat with delta = 0.1, lambda = 2, 0.5 s.
+
+    (0.5 s, not longer: the float-only n-link systems cost ~2-3 ms per evaluation.)
+    """
+    nominal, true, box = arms
+    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, 0.5)),
+            TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, -0.4))]
+    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(delta=0.1, lam=2.0),
+                                 trajectories=traj, log_period=0.01)
+    ctx = system.create_context(q1=[0.05, -0.05], on_surface=True)
+    return system, simulate_nlink(system, 0.5, ctx)
+
+
+def test_tracking_converges_on_two_link_arm(sliding_run):
+    _, r = sliding_run
+    e1 = np.abs(r.block("tracking_error", 0))
+    assert e1[0].max() > 0.04                          # started 0.05 rad off
+    # after 0.5 s the error decays at rates ~lambda = 2/s (0.05 e^-1 ~ 1.8e-2) and the layer
+    # |eta| <= delta/phi = 4e-3 rad adds at most that much: 2.5e-2 is half the start.
+    assert e1[-1].max() < 2.5e-2
+    assert np.all(np.isfinite(r.data["measurement"]))
+
+
+def test_sigma_stays_in_the_boundary_layer(sliding_run):
+    system, r = sliding_run
+    # started on sigma = 0: sat keeps |sigma| <= delta (reaching condition outside the layer);
+    # 1.05 delta allows the integrator's local error at the layer's edge.
+    assert np.max(np.abs(r.sigma)) <= 1.05 * 0.1
+
+
+def test_V_nonincreasing_in_sliding_up_to_boundary_layer_term(sliding_run):
+    """V' = (<= 0) + r^T eta: V may rise at most by the integral of max(r^T eta, 0)."""
+    _, r = sliding_run
+    V, r_eta = r.V, r.data["lyapunov"][:, 2]
+    rise = V - np.minimum.accumulate(V)
+    allowance = np.trapezoid(np.maximum(r_eta, 0.0), r.t)
+    # + 1e-6 V(0): the integrator's relative accuracy on V
+    assert rise.max() <= allowance + 1e-6 * V[0]
+    assert V[-1] < V[0]
+
+
+def test_reaching_condition_and_bound_along_run(sliding_run):
+    """|f - f0| <= F per joint along the run (true plant interior, bound from vertices).
+
+    f - f0 = -(zd'' - zd''_0) = -Psi (j - j0), with the true jerk j = D^-1 (k z' - b).
+    """
+    from flexjoint_drake.nlink import model
+    system, r = sliding_run
+    n = system.n
+    theta_r, J, k = system.plant.get_parameters(system.plant.GetMyContextFromRoot(system.diagram.CreateDefaultContext()))
+    ref = system.reference
+    ctx = system.diagram.CreateDefaultContext()
+    worst = 0.0
+    for i in range(0, len(r.t), 20):
+        x = np.concatenate([r.data["measurement"][i].reshape(5, n)[[0, 1, 3, 4]].ravel()])
+        pc = system.plant.GetMyMutableContextFromRoot(ctx)
+        pc.SetContinuousState(x)
+        system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(
+            r.data["theta_hat"][i][:system.estimator.p])
+        ctx.SetTime(r.t[i])
+        s = ref.signals(ref.GetMyContextFromRoot(ctx))
+        meas = r.data["measurement"][i].reshape(5, n)
+        j = model.nominal_jerk(s["T"], s["Yb"], theta_r, k, meas[4] - meas[1])
+        dev = np.abs(s["Psi"] @ (j - s["j0"]))
+        assert np.all(dev <= s["F"] + 1e-9), (r.t[i], dev, s["F"])   # 1e-9: rounding of D^-1
+        worst = max(worst, float(np.max(dev / np.maximum(s["F"], 1e-300))))
+    assert worst > 0.0
+
+
+def _one_link_arm(I, MgL, J, k):
+    """A 1-link pendulum URDF with I about the joint and G = MgL sin q (gravity 1 m/s^2)."""
+    lc = 0.05
+    m = MgL / lc
+    Icom = I - m * lc * lc
+    urdf = f"""<?xml version="1.0"?><robot name="pendulum"><link name="base"/>
+<joint name="weld" type="fixed"><parent link="world"/><child link="base"/></joint>
+<link name="link"><inertial><origin xyz="0 0 {-lc!r}"/><mass value="{m!r}"/>
+<inertia ixx="{Icom!r}" iyy="{Icom!r}" izz="{Icom!r}" ixy="0" ixz="0" iyz="0"/></inertial></link>
+<joint name="j" type="continuous"><parent link="base"/><child link="link"/><axis xyz="0 1 0"/></joint>
+</robot>"""
+    return FlexibleArm(MultibodyArm.from_string(urdf, gravity=[0, 0, -1.0]), J=[J], K=k)
+
+
+def test_one_link_through_general_code_matches_one_link_example():
+    cfg = KwanYeungConfig(simulation=SimulationOptions(t_final=2.0, accuracy=1e-7))
+    ref = simulate(cfg)
+    nominal, true = _one_link_arm(1.0, 10.0, 1.0, 5.0), _one_link_arm(1.1, 15.0, 1.1, 7.5)
+    reg = nominal.rigid.regressor_model
+    th0 = reg.theta(nominal.rigid.lumped_parameters())
+    # G = MgL sin q must come out of the URDF (sign and size): the test's premise
+    G = nominal.rigid.gravity(np.array([0.7]))
+    assert np.allclose(G, 10.0 * np.sin(0.7), rtol=1e-12)
+    # the one-link box: I in [0.9, 1.1], MgL in [5, 15] (the m c parameter), k in [2.5, 7.5]
+    th_true = reg.theta(true.rigid.lumped_parameters())
+    lo, hi = np.minimum(th0 * 0.9, th0), np.maximum(th0 * 1.1, th0)
+    iI = int(np.argmin(np.abs(th0 - 1.0)))
+    imc = [i for i in range(len(th0)) if abs(th0[i]) > 1e-9 and i != iI]
+    lo[imc] = np.minimum(th0[imc] * 0.5, th0[imc] * 1.5)
+    hi[imc] = np.maximum(th0[imc] * 0.5, th0[imc] * 1.5)
+    box = NLinkBox(th0, lo, hi, [1.0], [0.9], [1.1], 5.0, 2.5, 7.5)
+    assert not box.contains(th_true, [1.1], 7.5)
+    g = cfg.gains
+    # The URDF's regressor also has m cx (Y = -cos q, true value 0), which the one-link
+    # model omits; adaptation gain 1e-12 keeps its estimate at 0 (|change| < 1e-9).
+    gamma = np.where(np.arange(len(th0)) == iI, g.gamma_inv[0], g.gamma_inv[1])
+    gamma[[i for i in range(len(th0)) if i != iI and i not in imc]] = 1e-12
+    system = build_nlink_diagram(true, nominal, box=box, trajectories=[cfg.trajectory],
+                                 disturbances=[cfg.disturbance],
+                                 gains=NLinkGains(lam=g.lam, k_D=g.k_D, gamma_inv=gamma, phi=g.phi,
+                                                  delta=g.delta, eps=g.eps),
+                                 log_period=cfg.simulation.log_period)
+    res = simulate_nlink(system, 2.0, accuracy=1e-7)
+    q_ref = np.interp(res.t, ref.t, ref["q1"])
+    # Same equations, same integrator, accuracy 1e-7: the runs differ by their step
+    # sequences (the one-link run also stops at its reaching-time witness), i.e. by the
+    # integrator's error ~1e-7 per unit time on O(1) states; 1e-4 rad leaves 1e2-1e3
+    # margin and is far below a modelling difference (a wrong k_s term gives >1e-3).
+    assert np.max(np.abs(res.q1[:, 0] - q_ref)) < 1e-4
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(trajectories=[TrajectoryConfig()]), "one entry per joint (2)"),
+    (dict(theta_hat0=[1.0, 2.0]), "theta_hat0 must have 6 entries"),
+    (dict(gains=NLinkGains(lam=[1.0, 2.0, 3.0])), "gain lam must be a scalar or have 2 entries"),
+    (dict(gains=NLinkGains(gamma_inv=[1.0, 2.0])), "gamma_inv must be a positive scalar or have 6"),
+])
+def test_wrong_vector_lengths_give_clear_errors(arms, kwargs, words):
+    nominal, true, _ = arms
+    with pytest.raises(ValueError, match=words.replace("(", r"\(").replace(")", r"\)")):
+        build_nlink_diagram(true, nominal, **kwargs)
+
+
+def test_wrong_initial_state_and_stiffness(arms):
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box)
+    with pytest.raises(ModelError, match="initial q1 must have 2 entries"):
+        system.create_context(q1=[0.0, 0.0, 0.0])
+    uneven = FlexibleArm(nominal.rigid, J=[1.0, 1.0], K=[10.0, 20.0])
+    with pytest.raises(ModelError, match="Case 2 needs K = k I"):
+        build_nlink_diagram(uneven, nominal)
