@@ -31,6 +31,23 @@ def pack(parts) -> np.ndarray:
     return np.array(parts)
 
 
+def apply_mask(context, index, rates, count: int):
+    """``rates`` times an ensemble's 0/1 sample mask (parameter ``index``), repeated over
+    ``count`` signal blocks; unchanged when ``index`` is None (no mask declared)."""
+    if index is None:
+        return rates
+    return rates * np.tile(context.get_numeric_parameter(index).CopyToVector(), count)
+
+
+def freeze_samples(context, index, samples) -> None:
+    """Zero the ensemble mask (parameter ``index``) of the given samples."""
+    if index is None:
+        raise ValueError("freeze needs an ensemble (batch_size > 1)")
+    mask = context.get_numeric_parameter(index).CopyToVector()
+    mask[list(samples)] = 0.0
+    context.get_mutable_numeric_parameter(index).SetFromVector(mask)
+
+
 def parameters(context, index: int, count: int | None = None) -> list:
     """A numeric parameter's values: a list of scalars, or ``count`` blocks (see unpack)."""
     values = context.get_numeric_parameter(index).CopyToVector()

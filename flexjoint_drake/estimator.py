@@ -19,7 +19,7 @@ from pydrake.systems.framework import NumericParameterIndex, BasicVector_, LeafS
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _math as m
-from ._drake import declare_parameter, pack, parameters, unpack
+from ._drake import apply_mask, declare_parameter, freeze_samples, pack, parameters, unpack
 from .config import Gains
 
 __all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adaptation_law",
@@ -126,17 +126,11 @@ def AdaptiveEstimator_(T):
         def DoCalcTimeDerivatives(self, context, derivatives):
             N = self.batch_size
             rates = self._theta.Eval(context)[2 * N:4 * N]
-            if self._active is not None:
-                rates = rates * np.tile(context.get_numeric_parameter(self._active).CopyToVector(), 2)
-            derivatives.get_mutable_vector().SetFromVector(rates)
+            derivatives.get_mutable_vector().SetFromVector(apply_mask(context, self._active, rates, 2))
 
         def freeze(self, context, samples) -> None:
             """Stop adaptation for the given samples of an ensemble."""
-            if self._active is None:
-                raise ValueError("freeze needs an ensemble (batch_size > 1)")
-            mask = context.get_numeric_parameter(self._active).CopyToVector()
-            mask[list(samples)] = 0.0
-            context.get_mutable_numeric_parameter(self._active).SetFromVector(mask)
+            freeze_samples(context, self._active, samples)
 
     return Impl
 

@@ -13,7 +13,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _math as m
 from . import model
-from ._drake import declare_parameter, pack, parameters, unpack
+from ._drake import apply_mask, declare_parameter, freeze_samples, pack, parameters, unpack
 from .config import PlantParameters
 
 __all__ = ["FlexibleJointPlant", "FlexibleJointPlant_", "MEASUREMENT_NAMES", "STATE_NAMES"]
@@ -115,17 +115,11 @@ def FlexibleJointPlant_(T):
             z = q2 - q1
             xdot = pack((q1dot, model.link_acceleration(I, MgL, k, q1, z),
                          q2dot, model.motor_acceleration(J, k, z, u, d)))
-            if self._active is not None:
-                xdot = xdot * np.tile(context.get_numeric_parameter(self._active).CopyToVector(), 4)
-            derivatives.get_mutable_vector().SetFromVector(xdot)
+            derivatives.get_mutable_vector().SetFromVector(apply_mask(context, self._active, xdot, 4))
 
         def freeze(self, context, samples) -> None:
             """Stop the dynamics of the given samples of an ensemble (their state is kept)."""
-            if self._active is None:
-                raise ValueError("freeze needs an ensemble (batch_size > 1)")
-            mask = context.get_numeric_parameter(self._active).CopyToVector()
-            mask[list(samples)] = 0.0
-            context.get_mutable_numeric_parameter(self._active).SetFromVector(mask)
+            freeze_samples(context, self._active, samples)
 
     return Impl
 
