@@ -115,7 +115,25 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
         context = system.diagram.CreateDefaultContext()
         system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
         system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
-    simulator = make_simulator(system, context, sim_opts, config.gains.switching)
+    div_t, reasons, steps, wall = _advance_ensemble(
+        system, context, config, sim_opts, getattr(config.gains, "switching", "sat"))
+    t, e1, sigma, u, V = _logged(system, context, N)
+    metrics = _metrics(t, e1, sigma, u, V, div_t, config)
+    e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
+    return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
+                          divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
+                          steps=steps, wall_time=wall,
+                          extra={"fixed_step": h, "integrator": integrator})
+
+
+def _advance_ensemble(system, context, config, sim_opts, switching="sat"):
+    """Advance an ensemble to t_final, freezing each sample that diverges (the others go on).
+
+    Returns (divergence times (N,), NaN where none; reasons; steps; wall time).
+    Shared by :func:`simulate_ensemble` and :func:`~flexjoint_drake.spong.simulate_spong_ensemble`.
+    """
+    N, opts = system.batch_size, config.simulation
+    simulator = make_simulator(system, context, sim_opts, switching)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
     simulator.set_monitor(guard)
     start = time.perf_counter()
@@ -132,6 +150,8 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
             break
         _freeze(system, context, new, config)
         guard.ignore.update(new)
+        if len(guard.ignore) == N:  # every sample diverged: nothing left to integrate
+            break
     wall = time.perf_counter() - start
     div_t = np.full(N, np.nan)
     reasons = [None] * N
@@ -141,13 +161,7 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
         for i in range(N):
             if np.isnan(div_t[i]):
                 div_t[i], reasons[i] = context.get_time(), failure
-    t, e1, sigma, u, V = _logged(system, context, N)
-    metrics = _metrics(t, e1, sigma, u, V, div_t, config)
-    e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
-    return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
-                          divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
-                          steps=simulator.get_num_steps_taken(), wall_time=wall,
-                          extra={"fixed_step": h, "integrator": integrator})
+    return div_t, reasons, simulator.get_num_steps_taken(), wall
 
 
 def _freeze(system, context, samples, config):
@@ -179,7 +193,7 @@ def _logged(system, context, N):
 def _metrics(t, e1, sigma, u, V, div_t, config):
     N = e1.shape[0]
     T = config.simulation.t_final
-    delta = config.gains.delta
+    delta = getattr(config.gains, "delta", math.nan)  # Spong: no sliding layer
     out = {name: np.full(N, np.nan) for name in METRIC_NAMES}
     for i in range(N):
         valid = t <= div_t[i] if np.isfinite(div_t[i]) else np.ones(len(t), bool)

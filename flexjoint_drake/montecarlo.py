@@ -20,11 +20,10 @@ spec and the range (plain data) and build their own diagrams; no Drake object
 crosses a process boundary. A worker builds one diagram per batch size and
 reuses it (a fresh context per batch carries the plants): pydrake never frees
 a Diagram of Python LeafSystems, so a new one per batch would leak (~0.15 MB
-per sample, the log sinks' preallocated logs). Spong's controller has no
-batch-capable diagram (its :class:`~flexjoint_drake.spong.SpongController` has
-one-sample ports), so it runs sample by sample (N = 1, one reused diagram)
-with the same fixed step and metrics (no sliding surface: its reaching time
-and V rise after reaching are NaN).
+per sample, the log sinks' preallocated logs). Spong's controller runs the
+same way (:func:`~flexjoint_drake.spong.simulate_spong_ensemble`: one diagram
+per batch, the same fixed step, per-sample freeze and metrics; no sliding
+surface: its reaching time and V rise after reaching are NaN).
 
 Integrator. Fixed-step RK3, h = 2e-3, chosen over error control on the batch
 (one stiff sample would set every sample's steps, and results would depend
@@ -91,7 +90,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .config import NAMES, ConfigError, KwanYeungConfig, PlantParameters, _finite, _positive
-from .ensemble import (ENSEMBLE_FIXED_STEP, METRIC_NAMES, _metrics, build_ensemble_system,
+from .ensemble import (ENSEMBLE_FIXED_STEP, METRIC_NAMES, build_ensemble_system,
                        simulate_ensemble)
 from .spong import SpongGains
 
@@ -490,8 +489,13 @@ def _kwan_yeung_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
         if len(plants) == 1:
             return [_error_outcome(spec, _reason(exc))]
         return [o for p in plants for o in _kwan_yeung_outcomes(spec, [p])]
+    return _ensemble_outcomes(spec, res)
+
+
+def _ensemble_outcomes(spec: StudySpec, res) -> list[_Outcome]:
+    """One :class:`_Outcome` per sample of an :class:`~flexjoint_drake.ensemble.EnsembleResult`."""
     grid, out = spec.grid, []
-    for i in range(len(plants)):
+    for i in range(res.batch_size):
         div = bool(res.diverged[i])
         out.append(_Outcome(
             "diverged" if div else "ok", (res.divergence_reason[i] or "") if div else "",
@@ -500,37 +504,34 @@ def _kwan_yeung_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
     return out
 
 
-def _spong_outcome(spec: StudySpec, plant: PlantParameters) -> _Outcome:
-    """One Spong run (N = 1: Spong's diagram has no batch dimension), same metrics."""
-    from .simulation import advance
-    from .spong import SpongConfig, build_spong_diagram, collect_spong_result
+def _spong_config(spec: StudySpec):
+    """The Spong configuration of a study (its true plant is set per sample)."""
+    from .spong import SpongConfig
     base = spec.base
+    return SpongConfig(box=base.box, gains=spec.spong_gains,
+                       initial=base.initial.replace(theta_hat=None, on_surface=False),
+                       disturbance=base.disturbance, trajectory=base.trajectory,
+                       simulation=base.simulation.replace(fixed_step=spec.fixed_step,
+                                                          integrator=spec.integrator),
+                       allow_outside_box=True)
+
+
+def _spong_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
+    """Spong on ``plants`` in one ensemble (same fixed step, freeze and metrics as
+    Kwan-Yeung; no sliding surface: reaching time and V rise NaN); if it raises,
+    each sample alone."""
+    from .spong import build_spong_ensemble_system, simulate_spong_ensemble
     try:
-        cfg = SpongConfig(plant=plant, box=base.box, gains=spec.spong_gains,
-                          initial=base.initial.replace(theta_hat=None, on_surface=False),
-                          disturbance=base.disturbance, trajectory=base.trajectory,
-                          simulation=base.simulation.replace(fixed_step=spec.fixed_step,
-                                                             integrator=spec.integrator),
-                          allow_outside_box=True)
-        # simulate_spong(cfg), on a reused diagram: the context carries the plant
-        system = _cached_system(("spong", cfg.replace(plant=PlantParameters())),
-                                lambda: build_spong_diagram(cfg, log_period=cfg.simulation.log_period))
-        context = system.create_context()
-        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plant)
-        outcome = advance(system, context, cfg.simulation)
-        res = collect_spong_result(name="spong", system=system, context=context, config=cfg,
-                                   outcome=outcome)
-    except Exception as exc:  # noqa: BLE001
-        return _error_outcome(spec, _reason(exc))
-    t, e1 = res.t, res["e1"]
-    div_t = np.array([res.divergence_time if res.diverged else math.nan], float)
-    # No sliding surface: sigma NaN, so reaching time and V rise after reaching are NaN.
-    metrics = _metrics(t, e1[None], np.full((1, len(t)), np.nan), res["u"][None], res["V"][None],
-                       div_t, base)
-    e1_grid = np.where(t > div_t[0], np.nan, e1) if res.diverged else e1
-    return _Outcome("diverged" if res.diverged else "ok",
-                    (res.divergence_reason or "") if res.diverged else "", float(div_t[0]),
-                    {m: float(metrics[m][0]) for m in METRIC_NAMES}, _on_grid(t, e1_grid, spec.grid))
+        cfg = _spong_config(spec)
+        system = _cached_system(("spong", cfg, len(plants)),
+                                lambda: build_spong_ensemble_system(cfg, plants))
+        res = simulate_spong_ensemble(cfg, plants, fixed_step=spec.fixed_step,
+                                      integrator=spec.integrator, system=system)
+    except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
+        if len(plants) == 1:
+            return [_error_outcome(spec, _reason(exc))]
+        return [o for p in plants for o in _spong_outcomes(spec, [p])]
+    return _ensemble_outcomes(spec, res)
 
 
 def _fmt(x) -> str:
@@ -585,7 +586,7 @@ def run_batch(spec: StudySpec, start: int, stop: int) -> BatchResult:
             if ctrl == "kwan_yeung":
                 sims = _kwan_yeung_outcomes(spec, [plants[k] for k in valid])
             else:
-                sims = [_spong_outcome(spec, plants[k]) for k in valid]
+                sims = _spong_outcomes(spec, [plants[k] for k in valid])
             for k, o in zip(valid, sims):
                 got[k] = o
         outcomes[ctrl] = got
@@ -1050,8 +1051,7 @@ def add_cli_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="study seed; sample i's seed derives from "
                                                       "(seed, i) (default 0)")
     p.add_argument("--controller", choices=("kwan-yeung", "spong", "both"), default="kwan-yeung",
-                   help="controller(s) run on the same samples (default kwan-yeung); spong runs "
-                        "sample by sample (its diagram has no batch dimension)")
+                   help="controller(s) run on the same samples (default kwan-yeung)")
     p.add_argument("--backend", choices=BACKENDS, default="processes",
                    help="serial (this process), processes (all cores) or dask (default processes)")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: all cores)")

@@ -94,6 +94,7 @@ from .trajectories import DesiredTrajectory
 __all__ = ["SpongGains", "SpongConfig", "critical_fast_damping", "SpongController",
            "SpongController_", "spong_control",
            "spong_lyapunov", "SpongDiagram", "build_spong_diagram", "add_spong", "simulate_spong",
+           "build_spong_ensemble_system", "simulate_spong_ensemble",
            "plot_fig2", "SPONG_NAMES", "SPONG_LOGGED_PORTS"]
 
 SPONG_NAMES = ("u_s", "u_f", "u")
@@ -219,26 +220,32 @@ def SpongController_(T):
         [th1, th2, th1', th2', th1'', th2''] from :class:`AdaptiveEstimator`
         (th = [(I+J)^, MgL^]). ``u`` motor torque [N m]; ``spong`` = [u_s, u_f, u]
         (computed once; ``u`` is its last entry). Numeric parameter: [K_D, Kv].
+        With ``batch_size`` N (an ensemble) every signal has N entries, signal
+        by signal, as in the other systems; the gains are shared.
         No direct feedthrough path reaches the plant's state-only measurement,
         so the loop has no algebraic cycle.
         """
 
-        def _construct(self, gains: SpongGains = SpongConfig().resolved_gains, converter=None):
+        def _construct(self, gains: SpongGains = SpongConfig().resolved_gains, batch_size: int = 1,
+                       converter=None):
             LeafSystem_[T].__init__(self, converter)
             if gains.Kv is None:
                 raise ConfigError("SpongController needs a numeric Kv; use SpongConfig.resolved_gains")
-            self.gains = gains
+            self.gains, self.batch_size = gains, int(batch_size)
+            N = self.batch_size
+            if N < 1:
+                raise ValueError(f"batch_size must be >= 1, got {batch_size}")
             self._p = declare_parameter(self, T, [gains.K_D, gains.Kv])
-            self._inputs = [self.DeclareVectorInputPort(name, size) for name, size in (
+            self._inputs = [self.DeclareVectorInputPort(name, size * N) for name, size in (
                 ("measurement", 5), ("tracking_error", 7), ("theta_hat", 6))]
             ticket = {self.all_input_ports_ticket(),
                       self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
-            self.DeclareVectorOutputPort("u", 1, self._calc_u, prerequisites_of_calc=ticket)
-            self._spong = self.DeclareVectorOutputPort("spong", 3, self._calc_spong,
+            self.DeclareVectorOutputPort("u", N, self._calc_u, prerequisites_of_calc=ticket)
+            self._spong = self.DeclareVectorOutputPort("spong", 3 * N, self._calc_spong,
                                                        prerequisites_of_calc=ticket)
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, converter=converter)
+            Impl._construct(self, other.gains, other.batch_size, converter=converter)
 
         def set_gains(self, context, gains: SpongGains) -> None:
             """Write K_D and Kv into this system's ``context``."""
@@ -252,7 +259,8 @@ def SpongController_(T):
             output.SetFromVector(pack((u_s, u_f, u)))
 
         def _calc_u(self, context, output):
-            output.SetFromVector(self._spong.Eval(context)[2:3])
+            N = self.batch_size
+            output.SetFromVector(self._spong.Eval(context)[2 * N:3 * N])
 
     return Impl
 
@@ -302,35 +310,64 @@ class SpongDiagram:
         self.set_initial_state(context, self.config.initial)
         return context
 
-    def set_initial_state(self, context, initial: InitialState) -> None:
-        """Plant state from ``initial``, estimates theta_s_hat(0) (``on_surface`` ignored)."""
-        self.plant.GetMyMutableContextFromRoot(context).SetContinuousState(
-            [initial.q1, initial.q1dot, initial.q2, initial.q2dot])
+    @property
+    def batch_size(self) -> int:
+        """Number of samples simulated together (1 for a single run)."""
+        return self.plant.batch_size
+
+    def set_initial_state(self, context, initial: InitialState, samples=None) -> None:
+        """Plant state from ``initial``, estimates theta_s_hat(0) (``on_surface`` ignored).
+
+        ``samples`` (indices) restricts the change to those samples of an ensemble.
+        """
         theta0 = initial.theta_hat if initial.theta_hat is not None else self.config.theta_hat0
-        self.estimator.GetMyMutableContextFromRoot(context).SetContinuousState(list(theta0))
+        x0 = [initial.q1, initial.q1dot, initial.q2, initial.q2dot]
+        N = self.batch_size
+        plant_ctx = self.plant.GetMyMutableContextFromRoot(context)
+        est_ctx = self.estimator.GetMyMutableContextFromRoot(context)
+        if N == 1 and samples is None:
+            plant_ctx.SetContinuousState(x0)
+            est_ctx.SetContinuousState(list(theta0))
+            return
+        idx = np.arange(N) if samples is None else np.asarray(samples, int)
+        x = plant_ctx.get_continuous_state_vector().CopyToVector().reshape(4, N)
+        x[:, idx] = np.asarray(x0, float).reshape(4, 1)
+        th = est_ctx.get_continuous_state_vector().CopyToVector().reshape(2, N)
+        th[:, idx] = np.asarray(theta0, float).reshape(2, 1)
+        plant_ctx.SetContinuousState(x.ravel())
+        est_ctx.SetContinuousState(th.ravel())
 
     def state_names(self) -> list[str]:
         """Names of the diagram's continuous state entries, in order."""
         names = []
+        N = self.batch_size
+        suffix = (lambda name: [name]) if N == 1 else (lambda name: [f"{name}[{i}]" for i in range(N)])
         for system in self.diagram.GetSystems():
             if system is self.plant:
-                names += ["q1", "q1_dot", "q2", "q2_dot"]
+                names += [x for s in ("q1", "q1_dot", "q2", "q2_dot") for x in suffix(s)]
             elif system is self.estimator:
-                names += ["theta_hat_1", "theta_hat_2"]
+                names += [x for s in ("theta_hat_1", "theta_hat_2") for x in suffix(s)]
             else:
                 names += [f"{system.get_name()}[{i}]" for i in range(system.num_continuous_states())]
         return names
 
 
-def add_spong(builder: DiagramBuilder, config: SpongConfig) -> dict:
-    """Add the Spong closed loop's systems to ``builder``, connect them, return them by name."""
+def add_spong(builder: DiagramBuilder, config: SpongConfig, plants=None) -> dict:
+    """Add the Spong closed loop's systems to ``builder``, connect them, return them by name.
+
+    ``plants``: a list of N true-plant parameter sets simulates an ensemble of N
+    samples in this one diagram (every port carries N entries per signal), as
+    :func:`~flexjoint_drake.diagram.add_kwan_yeung`; default: the single ``config.plant``.
+    """
     g = config.gains
-    plant = builder.AddNamedSystem("plant", FlexibleJointPlant(config.plant))
+    plants = [config.plant] if plants is None else list(plants)
+    N = len(plants)
+    plant = builder.AddNamedSystem("plant", FlexibleJointPlant(plants if N > 1 else plants[0]))
     trajectory = builder.AddNamedSystem("trajectory", DesiredTrajectory(config.trajectory))
-    disturbance = builder.AddNamedSystem("disturbance", DisturbanceSource(config.disturbance))
+    disturbance = builder.AddNamedSystem("disturbance", DisturbanceSource(config.disturbance, N))
     estimator = builder.AddNamedSystem(
-        "estimator", AdaptiveEstimator(g.estimator_gains(), config.theta_hat0))
-    controller = builder.AddNamedSystem("controller", SpongController(config.resolved_gains))
+        "estimator", AdaptiveEstimator(g.estimator_gains(), config.theta_hat0, N))
+    controller = builder.AddNamedSystem("controller", SpongController(config.resolved_gains, N))
     wires = [
         (trajectory, "q1d", estimator, "q1d"),
         (plant, "measurement", estimator, "measurement"),
@@ -347,13 +384,20 @@ def add_spong(builder: DiagramBuilder, config: SpongConfig) -> dict:
 
 
 def build_spong_diagram(config: SpongConfig = SpongConfig(),
-                        log_period: float | None = None) -> SpongDiagram:
-    """Build Spong's closed loop from ``config`` (logging :data:`SPONG_LOGGED_PORTS` if asked)."""
+                        log_period: float | None = None, plants=None,
+                        logged=None) -> SpongDiagram:
+    """Build Spong's closed loop from ``config`` (logging :data:`SPONG_LOGGED_PORTS` if asked).
+
+    ``plants``: see :func:`add_spong` (ensembles); ``logged``: log only these
+    names of :data:`SPONG_LOGGED_PORTS`.
+    """
     builder = DiagramBuilder()
-    handles = add_spong(builder, config)
+    handles = add_spong(builder, config, plants)
     logs = {}
     if log_period is not None:
         for name, (system, port) in SPONG_LOGGED_PORTS.items():
+            if logged is not None and name not in logged:
+                continue
             logs[name] = LogVectorOutput(handles[system].GetOutputPort(port), builder, log_period)
             logs[name].set_name(f"log_{name}")
     diagram = builder.Build()
@@ -436,6 +480,65 @@ def simulate_spong(config: SpongConfig = SpongConfig(), *, name: str = "spong",
     outcome = advance(system, context, opts)
     return collect_spong_result(name=name, system=system, context=context, config=config,
                                 outcome=outcome)
+
+
+def build_spong_ensemble_system(config: SpongConfig, plants) -> SpongDiagram:
+    """The diagram :func:`simulate_spong_ensemble` builds for ``len(plants)`` samples.
+
+    Pass it back as ``system=`` to simulate other plants (same count, same
+    ``config``) without building again (pydrake never frees a Diagram of
+    Python LeafSystems; see :func:`~flexjoint_drake.ensemble.build_ensemble_system`).
+    """
+    return build_spong_diagram(config.replace(allow_outside_box=True),
+                               log_period=config.simulation.log_period, plants=list(plants),
+                               logged=("tracking_error", "spong"))
+
+
+def simulate_spong_ensemble(config: SpongConfig, plants, *, fixed_step: float | None = None,
+                            integrator: str = "runge_kutta3", system=None):
+    """Spong's closed loop on every entry of ``plants`` in one diagram: the Spong counterpart
+    of :func:`~flexjoint_drake.ensemble.simulate_ensemble`.
+
+    Same fixed step (default :data:`~flexjoint_drake.ensemble.ENSEMBLE_FIXED_STEP`,
+    RK3), the same per-sample freeze on divergence (the others go on), and an
+    :class:`~flexjoint_drake.ensemble.EnsembleResult` with the same metrics; with
+    no sliding surface, ``reaching_time`` and ``V_rise_after_reaching`` are NaN.
+    Each sample evolves bitwise as it would alone (N = 1). ``config`` supplies
+    everything but the true plant; ``system``: a diagram from
+    :func:`build_spong_ensemble_system` for the same ``config`` and count, reused.
+    """
+    from .ensemble import ENSEMBLE_FIXED_STEP, EnsembleResult, _advance_ensemble, _metrics
+    plants = list(plants)
+    if not plants or not all(isinstance(p, PlantParameters) for p in plants):
+        raise TypeError("plants must be a non-empty list of PlantParameters")
+    N = len(plants)
+    opts = config.simulation
+    h = fixed_step or opts.fixed_step or ENSEMBLE_FIXED_STEP
+    sim_opts = opts.replace(fixed_step=h, integrator=integrator)
+    if system is None:
+        system = build_spong_ensemble_system(config, plants)
+    elif system.batch_size != N:
+        raise ValueError(f"system was built for {system.batch_size} samples, got {N} plants")
+    context = system.diagram.CreateDefaultContext()
+    system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
+    system.set_initial_state(context, config.initial)
+    div_t, reasons, steps, wall = _advance_ensemble(system, context, config, sim_opts)
+
+    def logged(name):
+        log = system.logs[name].FindLog(context)
+        t = np.array(log.sample_times(), copy=True)
+        t, keep = np.unique(t, return_index=True)  # a resumed run may log its stop time twice
+        return t, np.array(log.data(), copy=True)[:, keep]
+    t, tracking = logged("tracking_error")
+    _, spong = logged("spong")
+    e1, u = tracking[:N], spong[2 * N:3 * N]
+    nan = np.full(e1.shape, np.nan)  # no sliding variable (and V only serves after reaching)
+    metrics = _metrics(t, e1, nan, u, nan, div_t, config)
+    e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
+    return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
+                          divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
+                          steps=steps, wall_time=wall,
+                          extra={"fixed_step": h, "integrator": integrator, "controller": "spong"})
 
 
 def plot_fig2(results, path=None, title="Kwan & Yeung (1993), Fig. 2: Spong's adaptive controller"):

@@ -191,3 +191,114 @@ def test_lyapunov_flexibility_term_is_the_rigid_torque_error(spong_paper_run):
     scale = np.max(np.abs(rigid_error[early]))
     np.testing.assert_allclose(r["V_dot_flex"][early], rigid_error[early], rtol=0,
                                atol=1e-9 * scale)  # two evaluations of one identity: round-off
+
+
+# ---------------------------------------------------------------------------
+# Ensembles: Spong's loop on N plants in one diagram (Monte Carlo batches)
+# ---------------------------------------------------------------------------
+
+def _box_plants(n, seed=1):
+    from flexjoint_drake import PlantParameters
+    from flexjoint_drake.montecarlo import StudySpec
+    spec = StudySpec(samples=n, seed=seed)
+    return [PlantParameters(**spec.sample_parameters(i)) for i in range(n)]
+
+
+def test_batched_spong_controller_is_the_one_sample_law_per_entry():
+    """batch_size N: ports of N entries per signal (signal-major); entry i is the N = 1 law
+    on sample i's inputs, bitwise; scalar conversion keeps the batch size."""
+    gains = SpongGains(K_D=7.0, Kv=3.0)
+    N = 3
+    rng = np.random.default_rng(0)
+    meas, track, theta = rng.normal(size=(5, N)), rng.normal(size=(7, N)), rng.normal(size=(6, N))
+    batch = SpongController(gains, N)
+    assert [batch.get_input_port(i).size() for i in range(3)] == [5 * N, 7 * N, 6 * N]
+    assert [batch.GetOutputPort(n).size() for n in ("u", "spong")] == [N, 3 * N]
+    ctx = batch.CreateDefaultContext()
+    for port, value in enumerate((meas, track, theta)):
+        batch.get_input_port(port).FixValue(ctx, value.ravel())
+    u, sp = batch.GetOutputPort("u").Eval(ctx), batch.GetOutputPort("spong").Eval(ctx).reshape(3, N)
+    one = SpongController(gains)
+    assert one.GetOutputPort("u").size() == 1 and one.batch_size == 1
+    for i in range(N):
+        c1 = one.CreateDefaultContext()
+        for port, value in enumerate((meas, track, theta)):
+            one.get_input_port(port).FixValue(c1, value[:, i])
+        assert one.GetOutputPort("u").Eval(c1)[0] == u[i]
+        assert np.array_equal(one.GetOutputPort("spong").Eval(c1), sp[:, i])
+    ad = batch.ToAutoDiffXd()
+    assert ad.batch_size == N and ad.GetOutputPort("u").size() == N
+
+
+@pytest.fixture(scope="module")
+def spong_box_ensemble():
+    """Six samples of the paper's box, t_final 3.5 s: about half diverge before the end."""
+    from flexjoint_drake.spong import simulate_spong_ensemble
+    cfg = SpongConfig(simulation=SimulationOptions(t_final=3.5), allow_outside_box=True)
+    plants = _box_plants(6)
+    return cfg, plants, simulate_spong_ensemble(cfg, plants)
+
+
+def test_spong_ensemble_equals_each_sample_alone_bitwise(spong_box_ensemble):
+    """Each sample of a batch evolves bitwise as alone (N = 1): e1, metrics, divergence."""
+    from flexjoint_drake.ensemble import METRIC_NAMES
+    from flexjoint_drake.spong import simulate_spong_ensemble
+    cfg, plants, ens = spong_box_ensemble
+    for i, p in enumerate(plants):
+        one = simulate_spong_ensemble(cfg, [p])
+        n = len(one.t)  # an N = 1 run stops at its divergence; the batch goes on
+        assert np.array_equal(one.t, ens.t[:n])
+        assert np.array_equal(one.e1[0], ens.e1[i, :n], equal_nan=True)
+        assert np.all(np.isnan(ens.e1[i, n:]))
+        assert np.array_equal(one.divergence_time, ens.divergence_time[i:i + 1], equal_nan=True)
+        assert one.divergence_reason[0] == ens.divergence_reason[i]
+        for m in METRIC_NAMES:
+            assert np.array_equal(one.metrics[m], ens.metrics[m][i:i + 1], equal_nan=True), m
+    for m in ("reaching_time", "V_rise_after_reaching"):  # no sliding surface
+        assert np.all(np.isnan(ens.metrics[m]))
+
+
+def test_one_spong_divergence_does_not_stop_the_others(spong_box_ensemble):
+    """Diverged samples are frozen at their own times; the others run to t_final."""
+    cfg, plants, ens = spong_box_ensemble
+    T = cfg.simulation.t_final
+    assert 0 < ens.diverged.sum() < len(plants)  # both kinds in this batch
+    div = ens.divergence_time[ens.diverged]
+    assert len(set(div)) == len(div) and np.all(div < T)  # each at its own time
+    assert all(re.fullmatch(BOUND_PATTERN, ens.divergence_reason[i])
+               for i in np.flatnonzero(ens.diverged))
+    assert ens.t[-1] == pytest.approx(T)
+    for i in np.flatnonzero(~ens.diverged):  # survivors: whole log, all metrics
+        assert np.all(np.isfinite(ens.e1[i])) and ens.divergence_reason[i] is None
+        assert np.isfinite(ens.metrics["max_abs_e1_last_second"][i])
+    for i in np.flatnonzero(ens.diverged):  # metrics up to the divergence; e1 NaN after it
+        assert np.isfinite(ens.metrics["max_abs_e1"][i])
+        after = ens.t > ens.divergence_time[i]
+        assert np.any(after) and np.all(np.isnan(ens.e1[i, after]))
+
+
+def test_spong_reused_ensemble_diagram_is_bitwise_fresh(spong_box_ensemble):
+    from flexjoint_drake.spong import build_spong_ensemble_system, simulate_spong_ensemble
+    cfg, plants, ens = spong_box_ensemble
+    system = build_spong_ensemble_system(cfg, plants[3:])
+    simulate_spong_ensemble(cfg, plants[3:], system=system)
+    reused = simulate_spong_ensemble(cfg, plants[:3], system=system)
+    assert np.array_equal(reused.e1, ens.e1[:3], equal_nan=True)
+    assert np.array_equal(reused.divergence_time, ens.divergence_time[:3], equal_nan=True)
+    with pytest.raises(ValueError, match="built for 3 samples"):
+        simulate_spong_ensemble(cfg, plants[:2], system=system)
+
+
+def test_montecarlo_spong_sample_rerun_alone_equals_its_row(tmp_path):
+    """Spong runs in batches now: a sample re-run alone (N = 1) gives its samples.csv row."""
+    from flexjoint_drake import KwanYeungConfig
+    from flexjoint_drake.montecarlo import StudySpec, load_samples, run_study, sample_rows
+    spec = StudySpec(samples=5, seed=1, controllers=("kwan_yeung", "spong"),
+                     base=KwanYeungConfig(simulation=SimulationOptions(t_final=3.5)))
+    run_study(spec, tmp_path, batch_size=5, progress=False, plot=False)
+    lines = (tmp_path / "samples.csv").read_text().splitlines()[1:]
+    data = load_samples(tmp_path)
+    status = data["status"][data["controller"] == "spong"]
+    assert "diverged" in status and "ok" in status
+    for i in range(spec.samples):
+        assert sample_rows(spec, i).splitlines() == lines[2 * i:2 * i + 2], i
