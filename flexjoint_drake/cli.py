@@ -1,4 +1,4 @@
-"""Command line: ``flexjoint-drake reproduce``, ``simulate`` and ``stability-map``.
+"""Command line: ``flexjoint-drake reproduce``, ``simulate``, ``stability-map``, ``montecarlo``, ``nlink``.
 
 Also ``python -m flexjoint_drake ...``. Every option's default is the paper's value.
 """
@@ -250,7 +250,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="eigenvalues only (no nonlinear runs; a few seconds in all)")
     m.add_argument("--out", default="results", help="output directory (default ./results)")
     _add_montecarlo_parser(sub)
+    _add_nlink_parser(sub)
     return p
+
+
+def _add_nlink_parser(sub) -> None:
+    from .nlink.cli import __doc__ as doc, add_cli_arguments
+    nl = sub.add_parser("nlink", allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter,
+                        help="one n-link Case 1 / Case 2 run (<name>.json, <name>.png: q1 vs q1d)",
+                        description=doc)
+    add_cli_arguments(nl)
 
 
 def _add_montecarlo_parser(sub) -> None:
@@ -303,6 +312,9 @@ def main(argv=None) -> int:
         elif args.command == "montecarlo":
             from .montecarlo import cli_main
             return cli_main(args)
+        elif args.command == "nlink":
+            from .nlink.cli import cli_main as nlink_main
+            return nlink_main(args)
     except ConfigError as exc:
         print(f"flexjoint-drake: error: {exc}", file=sys.stderr)
         return 2

@@ -1,4 +1,4 @@
-"""Case 2 on n links (flexjoint_drake.nlink): identities, sliding, tracking, n = 1 vs one-link code.
+"""Cases 1 and 2 on n links (flexjoint_drake.nlink): identities, sliding, tracking, n = 1 vs one-link code.
 
 The systems are float-only (see flexjoint_drake.nlink), so derivatives are
 checked by central differences of the diagram's own outputs along its own
@@ -148,7 +148,7 @@ def test_reaching_condition_and_bound_along_run(sliding_run):
     from flexjoint_drake.nlink import model
     system, r = sliding_run
     n = system.n
-    theta_r, J, k = system.plant.get_parameters(system.plant.GetMyContextFromRoot(system.diagram.CreateDefaultContext()))
+    theta_r, J, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(system.diagram.CreateDefaultContext()))
     ref = system.reference
     ctx = system.diagram.CreateDefaultContext()
     worst = 0.0
@@ -161,7 +161,7 @@ def test_reaching_condition_and_bound_along_run(sliding_run):
         ctx.SetTime(r.t[i])
         s = ref.signals(ref.GetMyContextFromRoot(ctx))
         meas = r.data["measurement"][i].reshape(5, n)
-        j = model.nominal_jerk(s["T"], s["Yb"], theta_r, k, meas[4] - meas[1])
+        j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
         dev = np.abs(s["Psi"] @ (j - s["j0"]))
         assert np.all(dev <= s["F"] + 1e-9), (r.t[i], dev, s["F"])   # 1e-9: rounding of D^-1
         worst = max(worst, float(np.max(dev / np.maximum(s["F"], 1e-300))))
@@ -239,3 +239,146 @@ def test_wrong_initial_state_and_stiffness(arms):
     uneven = FlexibleArm(nominal.rigid, J=[1.0, 1.0], K=[10.0, 20.0])
     with pytest.raises(ModelError, match="Case 2 needs K = k I"):
         build_nlink_diagram(uneven, nominal)
+
+
+# ---- Case 1 (K known, (2.3)): identities at random states, no long runs ---------------
+K1 = np.array([20.0, 30.0])        # unequal: Case 1 allows any known diagonal K
+
+
+@pytest.fixture(scope="module")
+def arms1():
+    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(NOM)), J=[1.0, 1.0], K=K1)
+    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(TRUE)), J=[1.03, 1.03], K=K1)
+    box = NLinkBox.around(nominal.rigid.theta(), nominal.J, 25.0, theta_rel=0.03, J_rel=0.05)
+    return nominal, true, box
+
+
+def test_case1_zd_is_K_inverse_of_rigid_regressor_law(arms1):
+    """(2.3a): K zd = Y(q1, q1', v, a) theta_hat - K_D r, theta_hat estimating theta_r itself."""
+    nominal, true, box = arms1
+    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(case=1, k_D=[10.0, 7.0]))
+    assert system.diagram.get_name() == "kwan_yeung_nlink_case1"
+    reg, n, p = system.estimator.reg, system.n, system.estimator.p
+    est0 = system.estimator.GetMyContextFromRoot(system.diagram.CreateDefaultContext())
+    assert np.allclose(est0.get_continuous_state_vector().CopyToVector(), nominal.rigid.theta())
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        ctx = _random_context(system, rng)
+        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
+        tr = _port(system, "estimator", "tracking_error")(ctx).reshape(8, n)
+        th = _port(system, "estimator", "theta_hat")(ctx)[:p]
+        zd = _port(system, "reference", "zd")(ctx)[:n]
+        rhs = reg(meas[0], meas[1], tr[5], tr[6]) @ th - np.array([10.0, 7.0]) * tr[3]
+        assert np.allclose(K1 * zd, rhs, rtol=1e-12, atol=1e-12)
+
+
+def test_case1_sigma_dot_equals_nominal_model_with_nominal_plant(arms1):
+    """Case 1, plant = nominal model: sigma' = f0 + J0^-1 (u - K z + d) (K the known diagonal)."""
+    nominal, _, box = arms1
+    system = build_nlink_diagram(nominal, nominal, box=box, gains=NLinkGains(case=1))
+    rng = np.random.default_rng(5)
+    n = system.n
+    for _ in range(4):
+        ctx = _random_context(system, rng)
+        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
+        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
+        d = _port(system, "disturbance", "d")(ctx)
+        model = sl[4] + (sl[5] - K1 * (meas[3] - meas[0]) + d) / nominal.J
+        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        # error budget as in the Case 2 test above
+        assert np.max(np.abs(fd - model)) <= 1e-5 * max(1.0, np.max(np.abs(sl[5])))
+
+
+def test_case1_V_dot_identity_off_nominal_plant(arms1):
+    """Case 1: V' = -e1'^T K_D e1' - e1^T Lam K_D Lam e1 + r^T K eta exactly (true plant != model)."""
+    nominal, true, box = arms1
+    system = build_nlink_diagram(true, nominal, box=box,
+                                 gains=NLinkGains(case=1, lam=[1.0, 2.0], k_D=[10.0, 5.0]))
+    rng = np.random.default_rng(6)
+    n = system.n
+    for _ in range(4):
+        ctx = _random_context(system, rng)
+        lyap = _port(system, "monitor", "lyapunov")
+        out = lyap(ctx)
+        eta = _port(system, "controller", "sliding")(ctx).reshape(6, n)[1]
+        r = _port(system, "estimator", "tracking_error")(ctx).reshape(8, n)[3]
+        assert np.isclose(out[2], r @ (K1 * eta), rtol=1e-12, atol=1e-12)
+        assert abs(out[2]) > 1e-3                       # the K eta term is exercised
+        fd = _derivative_of(system, ctx, lambda c: lyap(c)[0])
+        assert abs(fd - out[1]) <= 1e-5 * max(1.0, abs(out[1]))
+
+
+def test_case1_bound_covers_true_jerk_deviation_at_random_states(arms1):
+    """|f - f0| = |Psi (j - j0)| <= F with the true (interior) plant, Case 1 (only theta_r varies)."""
+    from flexjoint_drake.nlink import model
+    nominal, true, box = arms1
+    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(case=1))
+    ref = system.reference
+    # only the theta_r vertices (half of the theta_r x k box's), all with k ratio 1
+    assert 2 * len(ref.corners[1]) == len(box.corners()[1]) and np.all(ref.corners[1] == 1.0)
+    rng = np.random.default_rng(7)
+    n = system.n
+    for _ in range(5):
+        ctx = _random_context(system, rng)
+        theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
+        s = ref.signals(ref.GetMyContextFromRoot(ctx))
+        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
+        j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
+        dev = np.abs(s["Psi"] @ (j - s["j0"]))
+        assert np.all(dev <= s["F"] + 1e-9) and np.all(dev > 0.0)
+    # k_s has no stiffness-mismatch term: dK = 0 in the controller's parameters
+    par = system.controller.GetMyContextFromRoot(ctx).get_numeric_parameter(0).get_value()
+    assert np.allclose(par[-2 * n:], np.concatenate([K1, np.zeros(n)]))
+
+
+def test_case1_equals_case2_rescaled_when_k_is_known():
+    """K = k I known: Case 1 with (k theta_hat, k K_D, k Gamma^-1) is Case 2 with a zero-width k box.
+
+    Both run the same reference code with different scalings, so u, sigma, k_s and
+    the adaptation rates (theta_1' = k theta_2') must agree to rounding.
+    """
+    k = 20.0
+    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(NOM)), J=[1.0, 1.0], K=k)
+    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(TRUE)), J=[1.03, 1.03], K=k)
+    theta0 = nominal.rigid.theta()
+    box = NLinkBox.around(theta0, nominal.J, k, theta_rel=0.03, J_rel=0.05, k_rel=0.0)
+    s2 = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(case=2, k_D=10.0, gamma_inv=0.5))
+    s1 = build_nlink_diagram(true, nominal, box=box,
+                             gains=NLinkGains(case=1, k_D=10.0 * k, gamma_inv=0.5 * k))
+    rng = np.random.default_rng(8)
+    p = s1.estimator.p
+    for _ in range(3):
+        c2 = _random_context(s2, rng)
+        c1 = s1.diagram.CreateDefaultContext()
+        c1.SetTime(c2.get_time())       # (not the parameters: those are the cases' own)
+        c1.SetContinuousState(c2.get_continuous_state_vector().CopyToVector())
+        est = s1.estimator.GetMyMutableContextFromRoot(c1)
+        est.SetContinuousState(k * est.get_continuous_state_vector().CopyToVector())
+        sl1, sl2 = _port(s1, "controller", "sliding")(c1), _port(s2, "controller", "sliding")(c2)
+        assert np.allclose(sl1, sl2, rtol=1e-9, atol=1e-9)
+        th1, th2 = _port(s1, "estimator", "theta_hat")(c1), _port(s2, "estimator", "theta_hat")(c2)
+        assert np.allclose(th1[p:], k * th2[p:], rtol=1e-9, atol=1e-12)
+
+
+def test_case1_needs_known_K_and_valid_case(arms1):
+    nominal, true, _ = arms1
+    wrong = FlexibleArm(true.rigid, J=true.J, K=[20.0, 31.0])
+    with pytest.raises(ModelError, match="Case 1 assumes K known"):
+        build_nlink_diagram(wrong, nominal, gains=NLinkGains(case=1))
+    with pytest.raises(ValueError, match="case must be 1"):
+        build_nlink_diagram(true, nominal, gains=NLinkGains(case=3))
+    with pytest.raises(ModelError, match="Case 2 needs K = k I"):     # unequal K: Case 1 only
+        build_nlink_diagram(true, nominal, gains=NLinkGains(case=2))
+
+
+def test_cli_nlink_writes_summary_and_figure(tmp_path):
+    """`flexjoint-drake nlink` end to end for a very short run (the start is stiff: ~2e-7 s steps)."""
+    import json
+    from flexjoint_drake.cli import main
+    assert main(["nlink", "--model", "two-link", "--case", "1", "--t-final", "5e-5",
+                 "--log-period", "2.5e-5", "--name", "c1", "--out", str(tmp_path)]) == 0
+    run = json.loads((tmp_path / "c1.json").read_text())
+    assert run["case"] == 1 and run["n"] == 2 and run["finite"] is True
+    assert abs(run["t_final"] - 5e-5) < 1e-12 and len(run["max_abs_e1"]) == 2
+    assert (tmp_path / "c1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["nlink", "--case", "2", "--stiffness", "20", "30", "--out", str(tmp_path)]) == 2

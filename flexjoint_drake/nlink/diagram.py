@@ -1,4 +1,4 @@
-"""Wiring the n-link Case 2 closed loop, and running it.
+"""Wiring the n-link Case 1 / Case 2 closed loop, and running it.
 
     NLinkTrajectory --q1d--> NLinkEstimator --theta_hat--> NLinkReference --zd--> NLinkSlidingController
     NLinkPlant --measurement--> (estimator, reference, controller, monitor)
@@ -24,7 +24,8 @@ from .model import NLinkBox, NLinkGains
 from .systems import (NLinkDisturbance, NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
                       NLinkReference, NLinkSlidingController, NLinkTrajectory)
 
-__all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness"]
+__all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness",
+           "case1_stiffness"]
 
 LOGGED = {"measurement": ("plant", "measurement"), "q1d": ("trajectory", "q1d"),
           "tracking_error": ("estimator", "tracking_error"), "theta_hat": ("estimator", "theta_hat"),
@@ -38,6 +39,15 @@ def case2_stiffness(arm: FlexibleArm) -> float:
     if not np.allclose(K, K[0], rtol=0.0, atol=0.0):
         raise ModelError(f"Case 2 needs K = k I (equal stiffness at every joint), got K = {K}")
     return float(K[0])
+
+
+def case1_stiffness(true_arm: FlexibleArm, nominal_arm: FlexibleArm) -> np.ndarray:
+    """The known diagonal K (n) of Case 1: the nominal arm's, which must equal the true arm's."""
+    K_true, K_nom = np.asarray(true_arm.K, float), np.asarray(nominal_arm.K, float)
+    if not np.allclose(K_true, K_nom, rtol=1e-12, atol=0.0):
+        raise ModelError(f"Case 1 assumes K known: true K = {K_true} differs from the "
+                         f"controller's K = {K_nom} (use case 2 for an unknown k)")
+    return K_nom.copy()
 
 
 def true_theta(regressor, rigid) -> np.ndarray:
@@ -92,21 +102,24 @@ class NLinkDiagram:
 def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NLinkBox | None = None,
                         gains: NLinkGains = NLinkGains(), trajectories=None, disturbances=None,
                         theta_hat0=None, log_period: float | None = None) -> NLinkDiagram:
-    """Build the Case 2 closed loop for an n-link flexible-joint arm.
+    """Build the Case 1 or Case 2 closed loop (``gains.case``) for an n-link flexible-joint arm.
 
     Parameters
     ----------
     true_arm, nominal_arm : FlexibleArm
         The simulated plant and the controller's model; same geometry (joint
-        frames), other inertias allowed; both with K = k I.
+        frames), other inertias allowed. Case 2: both with K = k I. Case 1:
+        any diagonal K, the same in both (K known).
     box : NLinkBox, optional
         Parameter bounds; default :meth:`NLinkBox.around` the nominal arm
-        (+/-10 % theta_r and J, +/-50 % k).
+        (+/-10 % theta_r and J, +/-50 % k; Case 1 ignores the k fields).
     gains : NLinkGains
+        ``gains.case`` selects Case 1 (2.3) or Case 2 (2.14).
     trajectories, disturbances : sequences of n TrajectoryConfig / DisturbanceConfig
         Default: smooth 0 -> 0.5 rad steps (9th-order smoothstep over 2 s) and no disturbance.
     theta_hat0 : array (p,), optional
-        Initial estimate of theta = theta_r/k; default the nominal theta0/k0.
+        Initial estimate of theta = theta_r/k (Case 2; default theta0/k0) or of
+        theta = theta_r (Case 1; default theta0), theta0 the nominal arm's.
     log_period : float, optional
         Log every port of :data:`LOGGED` at this period [s].
     """
@@ -115,7 +128,13 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         raise ModelError(f"true arm has {true_arm.n} joints, nominal arm {n}")
     reg = nominal_arm.rigid.regressor_model
     theta0 = true_theta(reg, nominal_arm.rigid)
-    k0 = case2_stiffness(nominal_arm)
+    g = gains.resolved(n, reg.n_theta)      # validates gains.case first
+    case = gains.case
+    if case == 1:
+        K = case1_stiffness(true_arm, nominal_arm)
+        k0 = float(np.mean(K))           # only a placeholder for the box's (ignored) k fields
+    else:
+        K, k0 = None, case2_stiffness(nominal_arm)
     box = box if box is not None else NLinkBox.around(theta0, nominal_arm.J, k0)
     trajectories = (list(trajectories) if trajectories is not None else
                     [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, 0.5))] * n)
@@ -124,20 +143,20 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     for name, seq in (("trajectories", trajectories), ("disturbances", disturbances)):
         if len(seq) != n:
             raise ModelError(f"{name} must have one entry per joint ({n}), got {len(seq)}")
-    g = gains.resolved(n, reg.n_theta)
-    g["switching"] = gains.switching
-    theta_hat0 = theta0 / k0 if theta_hat0 is None else theta_hat0
+    g["switching"], g["case"] = gains.switching, case
+    if theta_hat0 is None:
+        theta_hat0 = theta0 if case == 1 else theta0 / k0
 
     b = DiagramBuilder()
     add = b.AddNamedSystem
     h = dict(
         plant=add("plant", NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J,
-                                      case2_stiffness(true_arm))),
+                                      K if case == 1 else case2_stiffness(true_arm))),
         trajectory=add("trajectory", NLinkTrajectory(trajectories)),
         disturbance=add("disturbance", NLinkDisturbance(disturbances)),
         estimator=add("estimator", NLinkEstimator(reg, g, theta_hat0)),
-        reference=add("reference", NLinkReference(reg, g, box)),
-        controller=add("controller", NLinkSlidingController(g, box)),
+        reference=add("reference", NLinkReference(reg, g, box, K)),
+        controller=add("controller", NLinkSlidingController(g, box, K)),
         monitor=add("monitor", NLinkLyapunovMonitor(reg, g)))
     wires = [("trajectory", "q1d", "estimator", "q1d"), ("plant", "measurement", "estimator", "measurement"),
              ("plant", "measurement", "reference", "measurement"), ("trajectory", "q1d", "reference", "q1d"),
@@ -155,7 +174,7 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         for name, (sys, port) in LOGGED.items():
             logs[name] = LogVectorOutput(h[sys].GetOutputPort(port), b, log_period)
     diagram = b.Build()
-    diagram.set_name("kwan_yeung_nlink_case2")
+    diagram.set_name(f"kwan_yeung_nlink_case{case}")
     return NLinkDiagram(diagram=diagram, logs=logs, **h)
 
 

@@ -1,4 +1,4 @@
-"""Case 2 (K = k I, k unknown) of Kwan & Yeung (1993) on an n-link arm: the math.
+"""Cases 1 (K known) and 2 (K = k I, k unknown) of Kwan & Yeung (1993) on n links: the math.
 
 Everything here is plain float numpy on one sample (joint axis last). The
 rigid dynamics come from the machine-derived base-parameter regressor of
@@ -61,10 +61,31 @@ The switching gain per joint (the coupled inequality after (2.7) with
 M = diag(|J0^-1 dJ|): J diagonal, so it decouples) is sliding.switching_gain:
 
     k_s,i = (Jmax_i/J0_i)(F_i + eps_i) + (dJ_i/J0_i)|f0_i| + (dk |z_i| + d_bound_i)/J0_i
+
+Case 1 (K = diag(K_i) known, (2.3)) on the same code path
+------------------------------------------------------------
+theta_hat estimates the rigid theta_r itself (not theta_r / k) and
+
+    zd = K^-1 (Y(q1, q1', v, a) theta_hat - K_D r)                       (2.3a)
+    theta_hat' = -Gamma^-1 Y^T r                                          (2.3b)
+    u = J0 (-f0 - k_s sat(sigma/delta)) + K z                             (2.7), K known
+
+K^-1 is constant, so zd', zd'' and Psi are the Case 2 expressions (with
+theta_hat = rigid estimate) times K^-1: :func:`reference_signals` is reused
+unchanged and its outputs are scaled row-wise (``zscale`` = K^-1; Case 2:
+1). The jerk is j = D^-1 (K z' - b) in both cases, so the code works on
+K0 z' (K0 = k0 1 in Case 2, K in Case 1) with unit stiffness in
+:func:`nominal_jerk` / :func:`jerk_deviation_bound`; a Case 2 vertex k_c
+enters as the ratio k_c / k0 (k_c D^-1 z' = (k_c / k0) D^-1 (k0 z')), a
+Case 1 vertex has ratio 1 (only theta_r varies). k_s has dk = 0 (no K
+mismatch). V (2.9a) is :func:`lyapunov_function` with k = 1 and
+V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T K eta (systems.NLinkLyapunovMonitor).
+See :func:`case_stiffness`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 
@@ -74,7 +95,7 @@ from ..config import ConfigError
 from ..rigid.base import ModelError
 
 __all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "jerk_bias_regressor",
-           "link_acceleration", "nominal_jerk", "jerk_deviation_bound", "reference_signals",
+           "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound", "reference_signals",
            "lyapunov_function", "MAX_CORNERS"]
 
 #: Above this many box vertices, a fixed random subset of vertices is used (chain7: 2^43).
@@ -98,7 +119,9 @@ class NLinkGains:
     """Design gains of the n-link Case 2 controller; scalars apply to every joint.
 
     ``lam``, ``k_D``, ``phi``, ``delta``, ``eps``: per joint (n); ``gamma_inv``:
-    per base parameter (p) or a scalar; ``switching``: "sat" or "sign".
+    per base parameter (p) or a scalar; ``switching``: "sat" or "sign";
+    ``case``: 1 (K known, (2.3): theta = theta_r, zd = K^-1 (...)) or 2
+    (K = k I, k unknown, (2.14): theta = theta_r / k).
     Call :meth:`resolved` to get validated arrays for an arm.
     """
 
@@ -109,10 +132,14 @@ class NLinkGains:
     delta: object = 0.1
     eps: object = 10.0
     switching: str = "sat"
+    case: int = 2
 
     def resolved(self, n: int, p: int) -> dict:
         if self.switching not in ("sat", "sign"):
             raise ConfigError(f"switching must be 'sat' or 'sign', got {self.switching!r}")
+        if self.case not in (1, 2):
+            raise ConfigError(f"case must be 1 (K known) or 2 (K = k I, k unknown), "
+                              f"got {self.case!r}")
         out = {k: _per_joint(f"gain {k}", getattr(self, k), n)
                for k in ("lam", "k_D", "phi", "delta", "eps")}
         g = np.array(self.gamma_inv, dtype=float)
@@ -291,10 +318,32 @@ def reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_d
 
 
 def lyapunov_function(T, theta_r, k, e1, r, theta_hat, lam, k_D, gamma_inv):
-    """V = 1/2 r^T (D/k) r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~, th~ = theta_hat - theta_r/k."""
+    """V = 1/2 r^T (D/k) r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~, th~ = theta_hat - theta_r/k.
+
+    Case 2 (2.9 divided by k); ``k = 1`` gives Case 1's V (2.9a), P = 2 Lambda K_D.
+    """
     D = T @ theta_r
     tt = theta_hat - theta_r / k
     return 0.5 * r @ D @ r / k + e1 @ (lam * k_D * e1) + 0.5 * tt @ (tt / gamma_inv)
+
+
+def case_stiffness(case, box, K, n):
+    """(K0 (n), zscale (n), box for the vertices) of Case 1 or 2 (see module doc, "Case 1").
+
+    Case 2: K0 = k0 (box nominal), zscale = 1, the box as given. Case 1: K0 = ``K``
+    (known, required), zscale = K^-1, the box with its k interval collapsed to k0
+    (its k fields are otherwise ignored).
+    """
+    if case == 2:
+        return np.full(n, float(box.k0)), np.ones(n), box
+    if case != 1:
+        raise ConfigError(f"case must be 1 or 2, got {case!r}")
+    if K is None:
+        raise ModelError("Case 1 needs the known stiffness K (n entries)")
+    K = check_joint_vector("K (known stiffness)", np.broadcast_to(K, (n,)) if np.ndim(K) == 0 else K, n)
+    if np.any(K <= 0.0):
+        raise ModelError(f"K must be > 0, got {K}")
+    return K, 1.0 / K, dataclasses.replace(box, k_lower=box.k0, k_upper=box.k0)
 
 
 def check_joint_vector(name, x, n):

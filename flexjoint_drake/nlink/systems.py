@@ -1,4 +1,4 @@
-"""The n-link Case 2 closed loop as LeafSystems (float only; see __init__ for why).
+"""The n-link Case 1 / Case 2 closed loop as LeafSystems (float only; see __init__ for why).
 
 Every port vector is stacked signal by signal, each signal a block of n
 joint entries (e.g. ``measurement`` = [q1 (n), q1' (n), q1'' (n), q2 (n), q2' (n)]),
@@ -40,7 +40,7 @@ def _split(context, index, sizes):
 
 
 class NLinkPlant(LeafSystem):
-    """Spong's flexible-joint arm (2.1)-(2.2) with K = k I and true parameters in the Context.
+    """Spong's flexible-joint arm (2.1)-(2.2), K diagonal, true parameters in the Context.
 
     .. pydrake_system::
 
@@ -55,14 +55,15 @@ class NLinkPlant(LeafSystem):
 
     State [q1, q1', q2, q2'] (4n). ``measurement`` = [q1, q1', q1'', q2, q2']
     (q1'' from the state: no feedthrough from ``u``). ``true_parameters`` =
-    [theta_r (p), J (n), k]: rigid base parameters in the regressor's basis.
+    [theta_r (p), J (n), K (n)]: rigid base parameters in the regressor's basis,
+    motor inertias, joint stiffnesses (``K`` a scalar means K = k I).
     """
 
-    def __init__(self, regressor, theta_r, J, k):
+    def __init__(self, regressor, theta_r, J, K):
         super().__init__()
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
-        self._p = _param(self, self._values(theta_r, J, k))
+        self._p = _param(self, self._values(theta_r, J, K))
         self.DeclareContinuousState(4 * n)
         self._u = self.DeclareVectorInputPort("u", n)
         self._d = self.DeclareVectorInputPort("d", n)
@@ -71,34 +72,35 @@ class NLinkPlant(LeafSystem):
                                      prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
                                      prerequisites_of_calc={self.all_state_ticket()})
-        self.DeclareVectorOutputPort("true_parameters", p + n + 1, self._calc_parameters,
+        self.DeclareVectorOutputPort("true_parameters", p + 2 * n, self._calc_parameters,
                                      prerequisites_of_calc={_ticket(self, self._p)})
 
-    def _values(self, theta_r, J, k):
+    def _values(self, theta_r, J, K):
         theta_r = np.array(theta_r, dtype=float)
         if theta_r.shape != (self.p,):
             raise ModelError(f"theta_r must have {self.p} entries (base parameters), "
                              f"got shape {theta_r.shape}")
         J = model.check_joint_vector("J (motor inertia)", J, self.n)
-        k = float(k)
-        if k <= 0.0 or np.any(J <= 0.0):
-            raise ModelError(f"J and k must be > 0, got J = {J}, k = {k}")
-        return np.concatenate([theta_r, J, [k]])
+        K = model.check_joint_vector("K (joint stiffness)", np.broadcast_to(K, (self.n,))
+                                     if np.ndim(K) == 0 else K, self.n)
+        if np.any(K <= 0.0) or np.any(J <= 0.0):
+            raise ModelError(f"J and K must be > 0, got J = {J}, K = {K}")
+        return np.concatenate([theta_r, J, K])
 
-    def set_parameters(self, context, theta_r, J, k) -> None:
-        """Write true parameters into this system's ``context``."""
-        context.get_mutable_numeric_parameter(self._p).SetFromVector(self._values(theta_r, J, k))
+    def set_parameters(self, context, theta_r, J, K) -> None:
+        """Write true parameters into this system's ``context`` (``K`` scalar: K = k I)."""
+        context.get_mutable_numeric_parameter(self._p).SetFromVector(self._values(theta_r, J, K))
 
     def get_parameters(self, context):
-        """(theta_r, J, k) in ``context``."""
-        theta_r, J, k = _split(context, self._p, (self.p, self.n, 1))
-        return theta_r.copy(), J.copy(), float(k[0])
+        """(theta_r, J, K) in ``context``; K is the (n,) diagonal."""
+        theta_r, J, K = _split(context, self._p, (self.p, self.n, self.n))
+        return theta_r.copy(), J.copy(), K.copy()
 
     def _accelerations(self, context):
-        theta_r, J, k = _split(context, self._p, (self.p, self.n, 1))
+        theta_r, J, K = _split(context, self._p, (self.p, self.n, self.n))
         q1, q1dot, q2, q2dot = _blocks(context.get_continuous_state_vector().CopyToVector(), self.n)
         T, _, Yh = model.mass_and_bias_regressors(self.reg, q1, q1dot)
-        return q1, q1dot, q2, q2dot, model.link_acceleration(T, Yh, theta_r, k[0], q2 - q1), J, k[0]
+        return q1, q1dot, q2, q2dot, model.link_acceleration(T, Yh, theta_r, K, q2 - q1), J, K
 
     def _calc_measurement(self, context, output):
         q1, q1dot, q2, q2dot, q1ddot, _, _ = self._accelerations(context)
@@ -222,7 +224,7 @@ class NLinkEstimator(LeafSystem):
 
 
 class NLinkReference(LeafSystem):
-    """zd (2.14a), zd', zd''_0 (nominal link jerk) and the bound F on |f - f0| (see model.py).
+    """zd ((2.3a) or (2.14a)), zd', zd''_0 (nominal link jerk) and the bound F on |f - f0|.
 
     .. pydrake_system::
 
@@ -235,21 +237,30 @@ class NLinkReference(LeafSystem):
         - zd
 
     ``zd`` = [zd, zd', zd''_0, F] (4n). Numeric parameter: [lambda (n),
-    k_D (n), gamma_inv (p), theta0 (p), k0]. The box vertices used by F are
-    fixed at construction from ``box`` (``exhaustive`` tells whether all of
-    them are used, see :meth:`NLinkBox.corners`).
+    k_D (n), gamma_inv (p), theta0 (p), K0 (n), zscale (n)]: the nominal
+    stiffness per joint (Case 2: k0; Case 1: the known K) and the output
+    scale (Case 2: 1; Case 1: K^-1). The box vertices used by F are fixed at
+    construction from ``box`` (``exhaustive`` tells whether all of them are
+    used, see :meth:`NLinkBox.corners`); their stiffness enters as the ratio
+    k_c / k0 (Case 1: 1, the box's k fields are ignored).
+
+    One code path for both cases (see model.py, "Case 1"): Step 1 runs on
+    Y theta_hat - K_D r, the jerk on K0 z', and zd, zd', zd''_0 and Psi are
+    multiplied by ``zscale``.
     """
 
-    def __init__(self, regressor, gains: dict, box: model.NLinkBox):
+    def __init__(self, regressor, gains: dict, box: model.NLinkBox, K=None):
         super().__init__()
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         if box.n != n or box.p != p:
             raise ModelError(f"parameter box is for n = {box.n}, p = {box.p}; arm has n = {n}, p = {p}")
+        self.case = gains.get("case", 2)
+        K0, zscale, box = model.case_stiffness(self.case, box, K, n)
         self._p = _param(self, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"],
-                                               box.theta0, [box.k0]]))
+                                               box.theta0, K0, zscale]))
         theta_c, k_c, self.exhaustive = box.corners()
-        self.corners = (theta_c, k_c)
+        self.corners = (theta_c, k_c / box.k0)
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 2 * p)
@@ -259,18 +270,19 @@ class NLinkReference(LeafSystem):
     def signals(self, context):
         """Everything the reference computes: dict of zd, zd_dot, zd_ddot0, Psi, j0, F, ..."""
         n, p = self.n, self.p
-        lam, k_D, gamma_inv, theta0, k0 = _split(context, self._p, (n, n, p, p, 1))
+        lam, k_D, gamma_inv, theta0, K0, zscale = _split(context, self._p, (n, n, p, p, n, n))
         meas = _blocks(self._meas.Eval(context), n)
         qd = _blocks(self._qd.Eval(context), n)
         th = self._theta.Eval(context)
         q1, q1dot, q1ddot, q2, q2dot = meas
-        zdot = q2dot - q1dot
+        Kzdot = K0 * (q2dot - q1dot)                 # K0 z': the jerk's stiffness term
         T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
         Yb = model.jerk_bias_regressor(self.reg, q1, q1dot, q1ddot)
-        j0 = model.nominal_jerk(T, Yb, theta0, k0[0], zdot)
+        j0 = model.nominal_jerk(T, Yb, theta0, 1.0, Kzdot)
         zd, zd_dot, zd_ddot0, Psi, th_ddot = model.reference_signals(
             self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], j0)
-        dev = model.jerk_deviation_bound(T, Yb, zdot, theta0, k0[0], self.corners)
+        zd, zd_dot, zd_ddot0, Psi = zscale * zd, zscale * zd_dot, zscale * zd_ddot0, zscale[:, None] * Psi
+        dev = model.jerk_deviation_bound(T, Yb, Kzdot, theta0, 1.0, self.corners)
         F = np.abs(Psi) @ dev
         return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0,
                     theta_hat_ddot=th_ddot, T=T, Yb=Yb)
@@ -281,7 +293,7 @@ class NLinkReference(LeafSystem):
 
 
 class NLinkSlidingController(LeafSystem):
-    """The sliding law u = k0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint (sliding.py's math).
+    """The sliding law u = K0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint (sliding.py's math).
 
     .. pydrake_system::
 
@@ -295,18 +307,22 @@ class NLinkSlidingController(LeafSystem):
         - sliding
 
     ``sliding`` = [sigma, eta, eta', k_s, f0, u] (6n). Numeric parameter:
-    [phi, delta, eps, J0, dJ, Jmax (n each), k0, dk]. No reaching-time witness
-    (unlike the one-link controller): read it from the log.
+    [phi, delta, eps, J0, dJ, Jmax, K0, dK (n each)]: Case 2 K0 = k0,
+    dK = max |k - k0| over the box; Case 1 K0 = K (known), dK = 0 (u = ... + K z,
+    no stiffness-mismatch term in k_s). No reaching-time witness (unlike the
+    one-link controller): read it from the log.
     """
 
-    def __init__(self, gains: dict, box: model.NLinkBox):
+    def __init__(self, gains: dict, box: model.NLinkBox, K=None):
         super().__init__()
         self.n = n = box.n
         self.switching = gains.get("switching", "sat")
+        self.case = gains.get("case", 2)
+        K0, _, _ = model.case_stiffness(self.case, box, K, n)
         dJ = np.maximum(box.J0 - box.J_lower, box.J_upper - box.J0)
-        dk = max(box.k0 - box.k_lower, box.k_upper - box.k0)
+        dk = np.full(n, max(box.k0 - box.k_lower, box.k_upper - box.k0) if self.case == 2 else 0.0)
         self._p = _param(self, np.concatenate([gains["phi"], gains["delta"], gains["eps"],
-                                               box.J0, dJ, box.J_upper, [box.k0, dk]]))
+                                               box.J0, dJ, box.J_upper, K0, dk]))
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._zd = self.DeclareVectorInputPort("zd", 4 * n)
         self._d_bound = self.DeclareVectorInputPort("d_bound", n)
@@ -317,11 +333,11 @@ class NLinkSlidingController(LeafSystem):
 
     def _calc_sliding(self, context, output):
         n = self.n
-        phi, delta, eps, J0, dJ, Jmax, k = _split(context, self._p, (n,) * 6 + (2,))
+        phi, delta, eps, J0, dJ, Jmax, K0, dK = _split(context, self._p, (n,) * 8)
         u, *rest = sliding_control(list(_blocks(self._meas.Eval(context), n)),
                                    list(_blocks(self._zd.Eval(context), n)),
                                    self._d_bound.Eval(context), phi, delta, eps, J0, dJ, Jmax,
-                                   k[0], k[1], self.switching)
+                                   K0, dK, self.switching)
         output.SetFromVector(np.concatenate([*rest, u]))
 
     def _calc_u(self, context, output):
@@ -329,7 +345,7 @@ class NLinkSlidingController(LeafSystem):
 
 
 class NLinkLyapunovMonitor(LeafSystem):
-    """V, the exact V' and the boundary-layer term r^T eta (Case 2 on n links).
+    """V, the exact V' and the boundary-layer term (Case 2: r^T eta; Case 1: r^T K eta).
 
     .. pydrake_system::
 
@@ -348,17 +364,25 @@ class NLinkLyapunovMonitor(LeafSystem):
 
     Derivation: (D/k) r' + (C/k) r = z - (D a + C v + G)/k = Y th~ - K_D r + eta;
     D' - 2C skew removes 1/2 r^T (D'/k) r - r^T (C/k) r; (2.14b) cancels r^T Y th~.
-    ``lyapunov`` = [V, V', r^T eta]. Numeric parameter: [lambda, k_D (n), gamma_inv (p)].
+
+    Case 1 (2.9), th~ = theta_hat - theta_r, P = 2 Lambda K_D:
+
+    V  = 1/2 r^T D r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~
+    V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T K eta
+
+    from D r' + C r = K z - (D a + C v + G) = Y th~ - K_D r + K eta (zd of (2.3a)).
+    ``lyapunov`` = [V, V', boundary-layer term]. Numeric parameter: [lambda, k_D (n), gamma_inv (p)].
     """
 
     def __init__(self, regressor, gains: dict):
         super().__init__()
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
+        self.case = gains.get("case", 2)
         self._p = _param(self, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"]]))
         self._ports = [self.DeclareVectorInputPort(name, size) for name, size in (
             ("measurement", 5 * n), ("tracking_error", 8 * n), ("theta_hat", 2 * p),
-            ("sliding", 6 * n), ("true_parameters", p + n + 1))]
+            ("sliding", 6 * n), ("true_parameters", p + 2 * n))]
         self.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
             self.all_input_ports_ticket(), _ticket(self, self._p)})
 
@@ -369,9 +393,11 @@ class NLinkLyapunovMonitor(LeafSystem):
         q1, q1dot = _blocks(meas, n)[:2]
         e1, e1dot, _, r = _blocks(tr, n)[:4]
         eta = _blocks(sl, n)[1]
-        theta_r, k = par[:p], par[-1]
+        theta_r, K = par[:p], par[p + n:]
+        # Case 2: V divided by k, term r^T eta; Case 1: k -> 1, term r^T K eta
+        k, w = (K[0], np.ones(n)) if self.case == 2 else (1.0, K)
         T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
         V = model.lyapunov_function(T, theta_r, k, e1, r, th[:p], lam, k_D, gamma_inv)
-        r_eta = float(r @ eta)
+        r_eta = float(r @ (w * eta))
         V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta
         output.SetFromVector([V, V_dot, r_eta])
