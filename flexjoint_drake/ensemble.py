@@ -29,7 +29,7 @@ from .simulation import DivergenceGuard, make_simulator
 from .testing import largest_rise
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "EnsembleResult", "simulate_ensemble",
-           "build_ensemble_system",
+           "build_ensemble_system", "run_ensemble", "logged_signal",
            "reaching_time_from_log"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
@@ -99,6 +99,18 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     ``system``: a diagram from :func:`build_ensemble_system` for the same
     ``config`` and number of plants, reused (a fresh context carries ``plants``).
     """
+    return run_ensemble(config, plants, build_ensemble_system, _kwan_yeung_signals,
+                        fixed_step=fixed_step, integrator=integrator, system=system)
+
+
+def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator="runge_kutta3",
+                 system=None, extra=None) -> EnsembleResult:
+    """The ensemble run shared by both controllers.
+
+    ``build(config, plants)`` makes the diagram (unless ``system`` is given);
+    ``signals(system, context, N)`` returns the logged (t, e1, sigma, u, V), each
+    signal (N, len(t)), NaN where a controller has no such signal.
+    """
     plants = list(plants)
     if not plants or not all(isinstance(p, PlantParameters) for p in plants):
         raise TypeError("plants must be a non-empty list of PlantParameters")
@@ -107,23 +119,21 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     h = fixed_step or opts.fixed_step or ENSEMBLE_FIXED_STEP
     sim_opts = opts.replace(fixed_step=h, integrator=integrator)
     if system is None:
-        system = build_ensemble_system(config, plants)
-        context = system.create_context()
-    else:
-        if system.batch_size != N:
-            raise ValueError(f"system was built for {system.batch_size} samples, got {N} plants")
-        context = system.diagram.CreateDefaultContext()
-        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
-        system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
+        system = build(config, plants)
+    elif system.batch_size != N:
+        raise ValueError(f"system was built for {system.batch_size} samples, got {N} plants")
+    context = system.diagram.CreateDefaultContext()
+    system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
+    system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
     div_t, reasons, steps, wall = _advance_ensemble(
         system, context, config, sim_opts, getattr(config.gains, "switching", "sat"))
-    t, e1, sigma, u, V = _logged(system, context, N)
+    t, e1, sigma, u, V = signals(system, context, N)
     metrics = _metrics(t, e1, sigma, u, V, div_t, config)
     e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
     return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
                           divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
                           steps=steps, wall_time=wall,
-                          extra={"fixed_step": h, "integrator": integrator})
+                          extra={"fixed_step": h, "integrator": integrator, **(extra or {})})
 
 
 def _advance_ensemble(system, context, config, sim_opts, switching="sat"):
@@ -177,16 +187,17 @@ def _freeze(system, context, samples, config):
                 system.set_initial_state(context, config.initial.replace(on_surface=False), bad)
 
 
-def _logged(system, context, N):
-    def get(name):
-        log = system.logs[name].FindLog(context)
-        t = np.array(log.sample_times(), copy=True)
-        data = np.array(log.data(), copy=True)
-        t, keep = np.unique(t, return_index=True)  # a resumed run may log its stop time twice
-        return t, data[:, keep]
-    t, tracking = get("tracking_error")
-    _, sliding = get("sliding")
-    _, lyap = get("lyapunov")
+def logged_signal(system, context, name):
+    """(t, data) of the log ``name``; a resumed run may log its stop time twice (dropped)."""
+    log = system.logs[name].FindLog(context)
+    t, keep = np.unique(np.array(log.sample_times(), copy=True), return_index=True)
+    return t, np.array(log.data(), copy=True)[:, keep]
+
+
+def _kwan_yeung_signals(system, context, N):
+    t, tracking = logged_signal(system, context, "tracking_error")
+    _, sliding = logged_signal(system, context, "sliding")
+    _, lyap = logged_signal(system, context, "lyapunov")
     return t, tracking[:N], sliding[:N], sliding[5 * N:6 * N], lyap[:N]
 
 

@@ -507,38 +507,21 @@ def simulate_spong_ensemble(config: SpongConfig, plants, *, fixed_step: float | 
     everything but the true plant; ``system``: a diagram from
     :func:`build_spong_ensemble_system` for the same ``config`` and count, reused.
     """
-    from .ensemble import ENSEMBLE_FIXED_STEP, EnsembleResult, _advance_ensemble, _metrics
-    plants = list(plants)
-    if not plants or not all(isinstance(p, PlantParameters) for p in plants):
-        raise TypeError("plants must be a non-empty list of PlantParameters")
-    N = len(plants)
-    opts = config.simulation
-    h = fixed_step or opts.fixed_step or ENSEMBLE_FIXED_STEP
-    sim_opts = opts.replace(fixed_step=h, integrator=integrator)
-    if system is None:
-        system = build_spong_ensemble_system(config, plants)
-    elif system.batch_size != N:
-        raise ValueError(f"system was built for {system.batch_size} samples, got {N} plants")
-    context = system.diagram.CreateDefaultContext()
-    system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
-    system.set_initial_state(context, config.initial)
-    div_t, reasons, steps, wall = _advance_ensemble(system, context, config, sim_opts)
+    from .ensemble import run_ensemble
+    return run_ensemble(config, plants, build_spong_ensemble_system, _spong_signals,
+                        fixed_step=fixed_step, integrator=integrator, system=system,
+                        extra={"controller": "spong"})
 
-    def logged(name):
-        log = system.logs[name].FindLog(context)
-        t = np.array(log.sample_times(), copy=True)
-        t, keep = np.unique(t, return_index=True)  # a resumed run may log its stop time twice
-        return t, np.array(log.data(), copy=True)[:, keep]
-    t, tracking = logged("tracking_error")
-    _, spong = logged("spong")
+
+def _spong_signals(system, context, N):
+    """Logged (t, e1, sigma, u, V) of a Spong ensemble: no sliding variable, and V
+    (only used after reaching) is not defined, so both are NaN."""
+    from .ensemble import logged_signal
+    t, tracking = logged_signal(system, context, "tracking_error")
+    _, spong = logged_signal(system, context, "spong")
     e1, u = tracking[:N], spong[2 * N:3 * N]
-    nan = np.full(e1.shape, np.nan)  # no sliding variable (and V only serves after reaching)
-    metrics = _metrics(t, e1, nan, u, nan, div_t, config)
-    e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
-    return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
-                          divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
-                          steps=steps, wall_time=wall,
-                          extra={"fixed_step": h, "integrator": integrator, "controller": "spong"})
+    nan = np.full(e1.shape, np.nan)
+    return t, e1, nan, u, nan
 
 
 def plot_fig2(results, path=None, title="Kwan & Yeung (1993), Fig. 2: Spong's adaptive controller"):
