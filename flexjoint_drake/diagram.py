@@ -27,23 +27,15 @@ from .reference import ReferenceGenerator
 from .sliding import SlidingController
 from .trajectories import DesiredTrajectory
 
-__all__ = ["KwanYeungDiagram", "build_kwan_yeung_diagram", "add_kwan_yeung", "LOGGED_PORTS"]
+__all__ = ["ClosedLoopHandles", "KwanYeungDiagram", "build_kwan_yeung_diagram", "add_kwan_yeung", "LOGGED_PORTS"]
 
 
-@dataclass
-class KwanYeungDiagram:
-    """The built diagram and handles to its systems."""
+class ClosedLoopHandles:
+    """What every built closed loop offers (Kwan-Yeung's and Spong's).
 
-    diagram: object
-    plant: object
-    trajectory: object
-    disturbance: object
-    estimator: object
-    reference: object
-    controller: object
-    monitor: object
-    config: KwanYeungConfig
-    logs: dict
+    Subclasses are dataclasses with at least ``diagram``, ``plant``,
+    ``estimator`` and ``config`` (whose ``theta_hat0`` gives the initial estimates).
+    """
 
     def create_context(self):
         """A context with the configuration's initial state set."""
@@ -57,7 +49,7 @@ class KwanYeungDiagram:
         return self.plant.batch_size
 
     def set_initial_state(self, context, initial: InitialState, samples=None) -> None:
-        """Set plant state and estimates; with ``on_surface``, put sigma(0) on 0.
+        """Plant state and estimates from ``initial`` (estimates default: ``config.theta_hat0``).
 
         ``samples`` (indices) restricts the change to those samples of an ensemble.
         """
@@ -68,38 +60,62 @@ class KwanYeungDiagram:
         x[:, idx] = np.array([[initial.q1], [initial.q1dot], [initial.q2], [initial.q2dot]])
         est_ctx = self.estimator.GetMyMutableContextFromRoot(context)
         th = est_ctx.get_continuous_state_vector().CopyToVector().reshape(2, N)
-        theta0 = initial.theta_hat if initial.theta_hat is not None else self.config.box.nominal.theta
+        theta0 = initial.theta_hat if initial.theta_hat is not None else self.config.theta_hat0
         th[:, idx] = np.asarray(theta0, float).reshape(2, 1)
         est_ctx.SetContinuousState(th.ravel())
         plant_ctx.SetContinuousState(x.ravel())
-        if initial.on_surface:
-            # zd does not depend on q2 or q2'; zd' depends on q2 only (through q1''),
-            # so q2 = q1 + zd, then q2' = q1' + zd' make eta = eta' = 0, hence sigma = 0.
-            zd_port, ref_ctx = self.reference.get_output_port(0), self.reference.GetMyContextFromRoot(context)
-            x[2, idx] = initial.q1 + zd_port.Eval(ref_ctx).reshape(4, N)[0, idx]
-            plant_ctx.SetContinuousState(x.ravel())
-            x[3, idx] = initial.q1dot + zd_port.Eval(ref_ctx).reshape(4, N)[1, idx]
-            plant_ctx.SetContinuousState(x.ravel())
 
     def state_names(self) -> list[str]:
         """Names of the diagram's continuous state entries, in order."""
+        N = self.batch_size
+        suffix = (lambda name: [name]) if N == 1 else (lambda name: [f"{name}[{i}]" for i in range(N)])
         names = []
         for system in self.diagram.GetSystems():
-            n = system.num_continuous_states()
-            if n == 0:
-                continue
-            N = self.batch_size
-            suffix = (lambda name: [name]) if N == 1 else (lambda name: [f"{name}[{i}]" for i in range(N)])
             if system is self.plant:
                 names += [x for s in ("q1", "q1_dot", "q2", "q2_dot") for x in suffix(s)]
             elif system is self.estimator:
                 names += [x for s in ("theta_hat_1", "theta_hat_2") for x in suffix(s)]
             else:
-                names += [f"{system.get_name()}[{i}]" for i in range(n)]
+                names += [f"{system.get_name()}[{i}]" for i in range(system.num_continuous_states())]
         return names
 
     def state_index(self, name: str) -> int:
         return self.state_names().index(name)
+
+
+@dataclass
+class KwanYeungDiagram(ClosedLoopHandles):
+    """The built diagram and handles to its systems."""
+
+    diagram: object
+    plant: object
+    trajectory: object
+    disturbance: object
+    estimator: object
+    reference: object
+    controller: object
+    monitor: object
+    config: KwanYeungConfig
+    logs: dict
+
+    def set_initial_state(self, context, initial: InitialState, samples=None) -> None:
+        """Set plant state and estimates; with ``on_surface``, put sigma(0) on 0.
+
+        ``samples`` (indices) restricts the change to those samples of an ensemble.
+        """
+        super().set_initial_state(context, initial, samples)
+        if initial.on_surface:
+            # zd does not depend on q2 or q2'; zd' depends on q2 only (through q1''),
+            # so q2 = q1 + zd, then q2' = q1' + zd' make eta = eta' = 0, hence sigma = 0.
+            N = self.batch_size
+            idx = np.arange(N) if samples is None else np.asarray(samples, int)
+            plant_ctx = self.plant.GetMyMutableContextFromRoot(context)
+            x = plant_ctx.get_continuous_state_vector().CopyToVector().reshape(4, N)
+            zd_port, ref_ctx = self.reference.get_output_port(0), self.reference.GetMyContextFromRoot(context)
+            x[2, idx] = initial.q1 + zd_port.Eval(ref_ctx).reshape(4, N)[0, idx]
+            plant_ctx.SetContinuousState(x.ravel())
+            x[3, idx] = initial.q1dot + zd_port.Eval(ref_ctx).reshape(4, N)[1, idx]
+            plant_ctx.SetContinuousState(x.ravel())
 
 
 LOGGED_PORTS = {

@@ -85,7 +85,8 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from ._drake import declare_parameter, pack, parameters, unpack
 from . import _math as m
-from .config import (ClosedLoopConfig, ConfigError, Gains, InitialState, ParameterBox, PlantParameters, _Replaceable, _nonnegative, _positive)
+from .config import (ClosedLoopConfig, ConfigError, Gains, ParameterBox, PlantParameters, _Replaceable, _nonnegative, _positive)
+from .diagram import ClosedLoopHandles
 from .disturbance import DisturbanceSource
 from .estimator import THETA_NAMES, TRACKING_NAMES, AdaptiveEstimator
 from .plant import MEASUREMENT_NAMES, FlexibleJointPlant
@@ -288,11 +289,13 @@ _LOG_NAMES = {
 
 
 @dataclass
-class SpongDiagram:
+class SpongDiagram(ClosedLoopHandles):
     """The built Spong closed loop and handles to its systems.
 
     It has the attributes the divergence guard and the simulator helpers read
     (``diagram``, ``plant``, ``estimator``, ``controller`` with its ``u`` port).
+    ``set_initial_state`` sets the plant state and theta_s_hat(0);
+    ``initial.on_surface`` has no meaning here and is ignored.
     """
 
     diagram: object
@@ -303,53 +306,6 @@ class SpongDiagram:
     controller: object
     config: SpongConfig
     logs: dict
-
-    def create_context(self):
-        """A context with the configuration's initial state set."""
-        context = self.diagram.CreateDefaultContext()
-        self.set_initial_state(context, self.config.initial)
-        return context
-
-    @property
-    def batch_size(self) -> int:
-        """Number of samples simulated together (1 for a single run)."""
-        return self.plant.batch_size
-
-    def set_initial_state(self, context, initial: InitialState, samples=None) -> None:
-        """Plant state from ``initial``, estimates theta_s_hat(0) (``on_surface`` ignored).
-
-        ``samples`` (indices) restricts the change to those samples of an ensemble.
-        """
-        theta0 = initial.theta_hat if initial.theta_hat is not None else self.config.theta_hat0
-        x0 = [initial.q1, initial.q1dot, initial.q2, initial.q2dot]
-        N = self.batch_size
-        plant_ctx = self.plant.GetMyMutableContextFromRoot(context)
-        est_ctx = self.estimator.GetMyMutableContextFromRoot(context)
-        if N == 1 and samples is None:
-            plant_ctx.SetContinuousState(x0)
-            est_ctx.SetContinuousState(list(theta0))
-            return
-        idx = np.arange(N) if samples is None else np.asarray(samples, int)
-        x = plant_ctx.get_continuous_state_vector().CopyToVector().reshape(4, N)
-        x[:, idx] = np.asarray(x0, float).reshape(4, 1)
-        th = est_ctx.get_continuous_state_vector().CopyToVector().reshape(2, N)
-        th[:, idx] = np.asarray(theta0, float).reshape(2, 1)
-        plant_ctx.SetContinuousState(x.ravel())
-        est_ctx.SetContinuousState(th.ravel())
-
-    def state_names(self) -> list[str]:
-        """Names of the diagram's continuous state entries, in order."""
-        names = []
-        N = self.batch_size
-        suffix = (lambda name: [name]) if N == 1 else (lambda name: [f"{name}[{i}]" for i in range(N)])
-        for system in self.diagram.GetSystems():
-            if system is self.plant:
-                names += [x for s in ("q1", "q1_dot", "q2", "q2_dot") for x in suffix(s)]
-            elif system is self.estimator:
-                names += [x for s in ("theta_hat_1", "theta_hat_2") for x in suffix(s)]
-            else:
-                names += [f"{system.get_name()}[{i}]" for i in range(system.num_continuous_states())]
-        return names
 
 
 def add_spong(builder: DiagramBuilder, config: SpongConfig, plants=None) -> dict:
