@@ -152,13 +152,26 @@ def planar_two_link_urdf(params: PlanarTwoLinkParameters | None = None,
     """
     p = params if params is not None else PlanarTwoLinkParameters()
 
-    def link(label, m, lc, I):
+    def link(label, m, lc, I, length, rgba):
+        # The <visual> elements only draw the link (a bar from its joint along
+        # x, and a disc on the joint axis); they do not enter the dynamics.
+        r = 0.04 * max(p.l1, p.l2)
         return f"""  <link name="{label}">
     <inertial>
       <origin xyz="{lc!r} 0 0"/>
       <mass value="{m!r}"/>
       <inertia ixx="{0.1 * I!r}" iyy="{I!r}" izz="{I!r}" ixy="0" ixz="0" iyz="0"/>
     </inertial>
+    <visual>
+      <origin xyz="{0.5 * length!r} 0 0" rpy="0 1.5707963267948966 0"/>
+      <geometry><cylinder radius="{r!r}" length="{length!r}"/></geometry>
+      <material name="{label}_color"><color rgba="{rgba}"/></material>
+    </visual>
+    <visual>
+      <origin rpy="1.5707963267948966 0 0"/>
+      <geometry><cylinder radius="{1.6 * r!r}" length="{3.0 * r!r}"/></geometry>
+      <material name="{label}_joint_color"><color rgba="0.25 0.25 0.3 1"/></material>
+    </visual>
   </link>"""
 
     def joint(label, parent, child, x):
@@ -177,8 +190,8 @@ def planar_two_link_urdf(params: PlanarTwoLinkParameters | None = None,
         '    <parent link="world"/>',
         '    <child link="base"/>',
         '  </joint>',
-        link("link1", p.m1, p.lc1, p.I1),
-        link("link2", p.m2, p.lc2, p.I2),
+        link("link1", p.m1, p.lc1, p.I1, p.l1, "0.95 0.5 0.1 1"),
+        link("link2", p.m2, p.lc2, p.I2, p.l2, "0.2 0.5 0.9 1"),
         joint("joint1", "base", "link1", 0.0),
         joint("joint2", "link1", "link2", p.l1),
         '</robot>',
