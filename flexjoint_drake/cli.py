@@ -1,4 +1,5 @@
-"""Command line: ``flexjoint-drake reproduce``, ``simulate``, ``stability-map``, ``montecarlo``, ``nlink``.
+"""Command line: ``flexjoint-drake reproduce``, ``simulate``, ``stability-map``, ``montecarlo``,
+``two-link-example``, ``nlink``.
 
 Also ``python -m flexjoint_drake ...``. Every option's default is the paper's value.
 """
@@ -223,9 +224,18 @@ def build_parser() -> argparse.ArgumentParser:
                                    "fig2_spong.png, summary.json and <run>/trajectory.csv.")
     r.add_argument("--out", default="results", help="output directory (default ./results)")
     r.add_argument("--no-plot", action="store_true", help="do not write figures")
-    s = sub.add_parser("simulate", help="one configurable simulation", allow_abbrev=False,
+    s = sub.add_parser("simulate", help="one configurable simulation (one-link, two-link or a URDF arm)",
+                       allow_abbrev=False,
                        description="One closed-loop run; writes <out>/<name>/trajectory.csv, "
-                                   "<out>/<name>.png and the run in <out>/summary.json.")
+                                   "<out>/<name>.png and the run in <out>/summary.json. The options "
+                                   "below are the one-link example's; with --model two-link or "
+                                   "--model-file ARM.urdf the n-link options apply instead "
+                                   "(--case 1|2|3, per-joint --stiffness and --motor-inertia, ...): "
+                                   "see `flexjoint-drake simulate --model two-link --help`.")
+    s.add_argument("--model", choices=("one-link", "two-link"), default="one-link",
+                   help="one-link: the paper's example (default); two-link: the planar 2-link arm")
+    s.add_argument("--model-file", default=None, metavar="ARM.urdf",
+                   help="a serial revolute arm from URDF or SDFormat (n-link options apply)")
     _add_simulation_options(s)
     m = sub.add_parser("stability-map", allow_abbrev=False,
                        help="sweep the joint stiffness: closed-loop eigenvalues and divergence",
@@ -251,15 +261,46 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--out", default="results", help="output directory (default ./results)")
     _add_montecarlo_parser(sub)
     _add_nlink_parser(sub)
+    _add_example_parser(sub)
     return p
 
 
 def _add_nlink_parser(sub) -> None:
     from .nlink.cli import __doc__ as doc, add_cli_arguments
     nl = sub.add_parser("nlink", allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter,
-                        help="one n-link Case 1 / Case 2 run (<name>.json, <name>.png: q1 vs q1d)",
+                        help="alias of `simulate --model two-link|FILE`: one n-link run, Case 1, 2 or 3",
                         description=doc)
     add_cli_arguments(nl)
+
+
+def _add_example_parser(sub) -> None:
+    from .nlink.example import __doc__ as doc
+    ex = sub.add_parser("two-link-example", allow_abbrev=False,
+                        formatter_class=argparse.RawDescriptionHelpFormatter,
+                        help="the planar 2-link arm, Cases 1-3 side by side (two_link_cases.png)",
+                        description=doc)
+    ex.add_argument("--t-final", type=float, default=8.0, help="duration [s] (default 8)")
+    ex.add_argument("--cases", type=int, nargs="+", choices=(1, 2, 3), default=[1, 2, 3],
+                    help="which cases (default 1 2 3)")
+    ex.add_argument("--out", default="results", help="output directory (default ./results)")
+    ex.add_argument("--no-plot", action="store_true", help="do not write the figure")
+
+
+def _nlink_simulate_argv(argv):
+    """``simulate --model two-link ...`` / ``simulate --model-file F ...`` as ``nlink`` argv, else None."""
+    if not argv or argv[0] != "simulate":
+        return None
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--model", default="one-link")
+    pre.add_argument("--model-file", default=None)
+    known, rest = pre.parse_known_args(argv[1:])
+    if known.model_file is not None:
+        if known.model != "one-link":
+            raise SystemExit("flexjoint-drake simulate: error: give --model or --model-file, not both")
+        return ["nlink", "--model", known.model_file] + rest
+    if known.model == "two-link":
+        return ["nlink", "--model", "two-link"] + rest
+    return None
 
 
 def _add_montecarlo_parser(sub) -> None:
@@ -299,7 +340,11 @@ def stability_map_command(args) -> dict:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    nlink_argv = _nlink_simulate_argv(argv)
+    args = build_parser().parse_args(nlink_argv if nlink_argv is not None else argv)
+    if nlink_argv is not None:
+        args.command = "nlink"
     try:
         if args.command == "reproduce":
             reproduce(args.out, plot=not args.no_plot)
@@ -312,6 +357,13 @@ def main(argv=None) -> int:
         elif args.command == "montecarlo":
             from .montecarlo import cli_main
             return cli_main(args)
+        elif args.command == "two-link-example":
+            from .nlink.example import run_example
+            if not args.t_final > 0.0:
+                raise ConfigError(f"--t-final must be > 0, got {args.t_final}")
+            results = run_example(args.t_final, cases=tuple(args.cases), out=args.out,
+                                  plot=not args.no_plot)
+            return 1 if any(res.diverged for res, _ in results.values()) else 0
         elif args.command == "nlink":
             from .nlink.cli import cli_main as nlink_main
             return nlink_main(args)

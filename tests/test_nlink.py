@@ -101,7 +101,8 @@ def test_V_dot_identity_off_nominal_plant(arms):
 def sliding_run(arms):
     """2-link, true plant in the box, started on the surface, sat with delta = 0.1, lambda = 2, 0.5 s.
 
-    (0.5 s, not longer: the float-only n-link systems cost ~2-3 ms per evaluation.)
+    (0.5 s, not longer: ~2.4e4 evaluations of ~0.5 ms (CasADi back end) to ~1.5 ms (numpy) each;
+    86 % of the steps are in the stiff first millisecond, see simulate_nlink.)
     """
     nominal, true, box = arms
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, 0.5)),
@@ -366,19 +367,87 @@ def test_case1_needs_known_K_and_valid_case(arms1):
     with pytest.raises(ModelError, match="Case 1 assumes K known"):
         build_nlink_diagram(wrong, nominal, gains=NLinkGains(case=1))
     with pytest.raises(ValueError, match="case must be 1"):
-        build_nlink_diagram(true, nominal, gains=NLinkGains(case=3))
+        build_nlink_diagram(true, nominal, gains=NLinkGains(case=4))
     with pytest.raises(ModelError, match="Case 2 needs K = k I"):     # unequal K: Case 1 only
         build_nlink_diagram(true, nominal, gains=NLinkGains(case=2))
 
 
-def test_cli_nlink_writes_summary_and_figure(tmp_path):
-    """`flexjoint-drake nlink` end to end for a very short run (the start is stiff: ~2e-7 s steps)."""
+@pytest.mark.parametrize("argv", [["nlink", "--model", "two-link", "--case", "1"],
+                                  ["simulate", "--model", "two-link", "--case", "3",
+                                   "--stiffness", "20", "15", "--motor-inertia", "1", "1.2"]])
+def test_cli_nlink_writes_summary_csv_and_figure(tmp_path, argv):
+    """`simulate --model two-link` (and its alias `nlink`) end to end for a very short run."""
     import json
     from flexjoint_drake.cli import main
-    assert main(["nlink", "--model", "two-link", "--case", "1", "--t-final", "5e-5",
-                 "--log-period", "2.5e-5", "--name", "c1", "--out", str(tmp_path)]) == 0
-    run = json.loads((tmp_path / "c1.json").read_text())
-    assert run["case"] == 1 and run["n"] == 2 and run["finite"] is True
+    from flexjoint_drake.results import load_trajectory_csv
+    assert main(argv + ["--t-final", "5e-5", "--log-period", "2.5e-5", "--name", "c",
+                        "--out", str(tmp_path)]) == 0
+    run = json.loads((tmp_path / "summary.json").read_text())["runs"]["c"]
+    assert run["case"] == int(argv[4]) and run["n"] == 2 and run["finite"] is True
     assert abs(run["t_final"] - 5e-5) < 1e-12 and len(run["max_abs_e1"]) == 2
-    assert (tmp_path / "c1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert main(["nlink", "--case", "2", "--stiffness", "20", "30", "--out", str(tmp_path)]) == 2
+    csv = load_trajectory_csv(tmp_path / "c" / "trajectory.csv")
+    assert {"t", "q1_1", "q1_2", "e1_2", "u_1", "sigma_2", "theta_hat_1", "V", "V_dot"} <= set(csv)
+    assert len(csv["t"]) == 3 and np.all(np.isfinite(csv["V"]))
+    assert (tmp_path / "c.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_nlink_bad_input_exits_2(tmp_path, capsys):
+    from flexjoint_drake.cli import main
+    out = ["--out", str(tmp_path)]
+    assert main(["nlink", "--case", "2", "--stiffness", "20", "30"] + out) == 2
+    assert main(["simulate", "--model", "two-link", "--motor-inertia", "1", "2", "3"] + out) == 2
+    assert "--motor-inertia takes 1 or 2 values" in capsys.readouterr().err
+    assert main(["simulate", "--model", "two-link", "--stiffness", "-1"] + out) == 2
+    assert "--stiffness must be finite and > 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("backend", ["numpy", "casadi"])
+def test_fused_reference_equals_the_step_by_step_route(arms, backend):
+    """NLinkReference.signals (one regressor call, Psi in closed form) and the plant's
+    q1'' (products with theta_r) equal the step-by-step route: mass_and_bias_regressors,
+    jerk_bias_regressor, nominal_jerk, reference_signals and link_acceleration.
+
+    Tolerance 1e-12 of each quantity's scale: both are the same double-precision sums in
+    another order (~1e-15 relative). For Psi the scale is |zd''|: the step-by-step Psi is a
+    difference zd''(j0 + e_i) - zd''(j0) of numbers ~1e2..1e6 times larger than Psi, so
+    its own rounding error is ~1e-16 |zd''| (measured 2e-10 absolute on chain7 with
+    |zd''| ~ 2e6, Psi ~ 10).
+    """
+    from flexjoint_drake.nlink import model
+    from flexjoint_drake.nlink.systems import _blocks, _split
+    from flexjoint_drake.rigid import fast
+    if backend == "casadi":
+        pytest.importorskip("casadi")
+    nominal, true, box = arms
+    fast.set_backend(backend)
+    try:
+        system = build_nlink_diagram(true, nominal, box=box)
+        ref, n = system.reference, system.n
+        p = ref.p
+        rng = np.random.default_rng(40)
+        for _ in range(4):
+            ctx = _random_context(system, rng)
+            rc = ref.GetMyContextFromRoot(ctx)
+            s = ref.signals(rc)
+            lam, k_D, gamma_inv, theta0, K0, zscale = _split(rc, ref._p, (n, n, p, p, n, n))
+            meas = _blocks(ref.get_input_port(0).Eval(rc), n)
+            qd = _blocks(ref.get_input_port(1).Eval(rc), n)
+            th = ref.get_input_port(2).Eval(rc)
+            T, _, Yh = model.mass_and_bias_regressors(ref.reg, meas[0], meas[1])
+            Yb = model.jerk_bias_regressor(ref.reg, meas[0], meas[1], meas[2])
+            j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0 * (meas[4] - meas[1]))
+            zd, zd_dot, zd_ddot0, Psi, th_ddot = model.reference_signals(
+                ref.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], j0)
+            zd_ddot_scale = max(1.0, np.abs(zd_ddot0).max())
+            for name, expected, scale in (("zd", zd, None), ("zd_dot", zd_dot, None),
+                                          ("zd_ddot0", zd_ddot0, None), ("theta_hat_ddot", th_ddot, None),
+                                          ("j0", j0, None), ("T", T, None), ("Yb", Yb, None),
+                                          ("Psi", Psi, zd_ddot_scale)):
+                scale = scale or max(1.0, np.abs(expected).max())
+                err = np.abs(s[name] - (zscale * expected if name in ("zd", "zd_dot", "zd_ddot0") else expected)).max()
+                assert err <= 1e-12 * scale, (name, err, scale)
+            theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
+            expected = model.link_acceleration(T, Yh, theta_r, K, meas[3] - meas[0])
+            assert np.abs(meas[2] - expected).max() <= 1e-12 * max(1.0, np.abs(expected).max())
+    finally:
+        fast.set_backend(None)

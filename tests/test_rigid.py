@@ -457,3 +457,77 @@ def test_flexible_parameters_are_validated(chain7, J, K, words):
 def test_flexible_arm_needs_a_rigid_arm():
     with pytest.raises(ModelError, match="RigidArm"):
         FlexibleArm(object(), J=[1.0], K=[1.0])
+
+
+# ---- fast paths: one configuration for a batch, and the optional CasADi back end -----------
+def test_at_configuration_equals_per_point_evaluation(chain7, urdf2):
+    """Shared-q batches (kinematics once) give each point's Y and jet.
+
+    The operations are the same, only broadcast, so the values agree to rounding:
+    RTOL (module docstring).
+    """
+    from flexjoint_drake.rigid import fast
+    fast.set_backend("numpy")
+    try:
+        for arm in (urdf2, chain7):
+            R, n = arm.regressor_model, arm.n
+            rng = np.random.default_rng(30)
+            qj = rng.standard_normal((3, n))
+            rows = rng.standard_normal((3, 3, 5, n))
+            Yj = R.at_configuration(qj, *rows, order=2)
+            Y0 = R.at_configuration(qj[0], *rows[:, 0])
+            th = R.theta()
+            tau = R.times_at_configuration(qj[0], *rows[:, 0], th)
+            for b in range(5):
+                close(Yj[:, b], R.jet(qj, *rows[:, :, b]))
+                close(Y0[b], R(qj[0], *rows[:, 0, b]))
+                close(tau[b], R(qj[0], *rows[:, 0, b]) @ th)
+    finally:
+        fast.set_backend(None)
+
+
+def test_backend_selection():
+    from flexjoint_drake.rigid import fast
+    with pytest.raises(ValueError, match="backend"):
+        fast.set_backend("fortran")
+    fast.set_backend("numpy")
+    try:
+        assert fast.for_regressor(MultibodyArm.from_string(planar_two_link_urdf()).regressor_model) is None
+    finally:
+        fast.set_backend(None)
+
+
+@pytest.mark.parametrize("which", ["urdf2", "chain7"])
+def test_casadi_back_end_equals_numpy(which, urdf2, chain7):
+    """The CasADi SX functions record the numpy code itself, so only the order of the
+    floating-point sums differs: measured <= 3e-15 relative to the largest entry
+    (2.4e-15 on chain7's mass-matrix regressor T, a difference of two Y evaluations);
+    1e-12 (RTOL's 1e-11 would do too) leaves over two orders of margin and is far below
+    any wrong term (>= 1e-3 relative).
+    """
+    pytest.importorskip("casadi")
+    from flexjoint_drake.nlink import model
+    from flexjoint_drake.rigid import fast
+    arm = {"urdf2": urdf2, "chain7": chain7}[which]
+    R, n = arm.regressor_model, arm.n
+    x = np.random.default_rng(31).standard_normal((7, n))
+    th = R.theta()
+    calls = {"Y": lambda: R(*x[:4]), "Y^T r": lambda: R.transpose_times(*x[:5]),
+             "jet": lambda: R.jet(x[:3], x[1:4], x[2:5], x[3:6]),
+             "mass_and_bias_regressors": lambda: model.mass_and_bias_regressors(R, x[0], x[1]),
+             "mass_and_bias": lambda: model.mass_and_bias(R, x[0], x[1], th),
+             "reference_regressors": lambda: model.reference_regressors(R, *x)}
+    try:
+        for name, call in calls.items():
+            fast.set_backend("numpy")
+            ref = call()
+            fast.set_backend("casadi")
+            got = call()
+            ref, got = (ref if isinstance(ref, tuple) else (ref,)), (got if isinstance(got, tuple) else (got,))
+            assert len(ref) == len(got), name
+            for a, b in zip(ref, got):
+                assert a.shape == b.shape, name
+                close(b, a, rtol=1e-12)
+        assert fast.for_regressor(R) is not None
+    finally:
+        fast.set_backend(None)

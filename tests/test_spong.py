@@ -150,7 +150,7 @@ def test_guard_bound_ends_a_spong_run_through_the_simulator():
 
 def test_cli_simulate_spong_takes_every_simulate_option(tmp_path):
     """Each option of ``simulate`` is accepted with --controller spong and lands in the config."""
-    argv = ["simulate", "--controller", "spong",
+    argv = ["simulate", "--model", "one-link", "--controller", "spong",
             "--stiffness", "8", "--link-inertia", "1.05", "--motor-inertia", "1.02", "--mgl", "12",
             "--allow-outside-box", "--box-k0", "6",
             "--q1-0", "0.1", "--q1dot-0", "0.2", "--q2-0", "0.3", "--q2dot-0", "0.4",
@@ -167,7 +167,8 @@ def test_cli_simulate_spong_takes_every_simulate_option(tmp_path):
     simulate_parser = parser._subparsers._group_actions[0].choices["simulate"]
     given = {a for a in argv if a.startswith("--")}
     every = {s for act in simulate_parser._actions for s in act.option_strings if s.startswith("--")}
-    assert every - given == {"--help"}  # the argv above really uses every option
+    # the argv above really uses every option (--model-file selects the n-link path instead)
+    assert every - given == {"--help", "--model-file"}
     cfg = config_from_args(parser.parse_args(argv))
     assert isinstance(cfg, SpongConfig)
     assert cfg.plant.as_tuple() == (1.05, 1.02, 12.0, 8.0) and cfg.box.nominal.k == 6.0

@@ -1,7 +1,11 @@
-"""Kwan & Yeung (1993) Cases 1 (K known) and 2 (K = k I, k unknown) on n-link flexible-joint arms.
+"""Kwan & Yeung (1993) Cases 1, 2 and 3 on n-link flexible-joint arms.
 
-Select the case with ``NLinkGains(case=1|2)`` (default 2). Case 1 reuses the
-Case 2 code paths (jerk elimination, F bound, k_s); see model.py, "Case 1".
+Select the case with ``NLinkGains(case=1|2|3)`` (default 2): 1, K known;
+2, K = k I with k unknown; 3, K diagonal and unknown (Craig's law with
+projection, :mod:`.case3`). Case 1 reuses the Case 2 code paths (jerk
+elimination, F bound, k_s); see model.py, "Case 1". Case 3 has its own
+estimator, reference generator and monitor and shares the plant, the
+sources and the sliding controller.
 
 Equation map (details and the derivations in :mod:`.model`):
 
@@ -15,7 +19,10 @@ elimination                                 model.case_stiffness, systems.NLinkR
 bound F >= |f - f0| (box vertices)          model.jerk_deviation_bound
 sigma, u (2.7), k_s (inequality after 2.7)  systems.NLinkSlidingController (sliding.py math)
 V, V' (2.9) (Case 2: divided by k)         systems.NLinkLyapunovMonitor
+Case 3: (2.16) zd, (2.23) + projection,     case3.Case3Reference, case3.Case3Estimator,
+(2.21) V, (2.24) V', P from Q               case3.Case3LyapunovMonitor, case3.lyapunov_matrix
 closed loop                                 diagram.build_nlink_diagram, simulate_nlink
+the 2-link example, Cases 1-3               example.run_example
 ==========================================  ==============================================
 
 Scalar type: float only. The regressor's Taylor jets (Y', Y'') take float
@@ -26,11 +33,12 @@ in tests use finite differences along runs instead.
 
 from .diagram import (NLinkDiagram, NLinkResult, build_nlink_diagram, case1_stiffness,
                       case2_stiffness, simulate_nlink)
+from .case3 import Case3Box
 from .model import NLinkBox, NLinkGains
 from .systems import (NLinkDisturbance, NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
                       NLinkReference, NLinkSlidingController, NLinkTrajectory)
 
-__all__ = ["NLinkBox", "NLinkDiagram", "NLinkDisturbance", "NLinkEstimator", "NLinkGains",
+__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkDisturbance", "NLinkEstimator", "NLinkGains",
            "NLinkLyapunovMonitor", "NLinkPlant", "NLinkReference", "NLinkResult",
            "NLinkSlidingController", "NLinkTrajectory", "build_nlink_diagram", "case1_stiffness",
            "case2_stiffness",

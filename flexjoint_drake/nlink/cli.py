@@ -1,4 +1,8 @@
-"""``flexjoint-drake nlink``: one n-link Case 1 or Case 2 run, summary JSON and figure.
+"""``flexjoint-drake simulate --model two-link|FILE`` (alias ``nlink``): one n-link run, Case 1, 2 or 3.
+
+Outputs follow the one-link contract: ``<out>/summary.json`` (``runs[name]``),
+``<out>/<name>/trajectory.csv`` (per joint i the one-link columns with the
+suffix ``_i``, then theta_hat_j, V, V_dot) and ``<out>/<name>.png``.
 
 Models: ``two-link`` (the planar 2-link arm of :mod:`flexjoint_drake.rigid.planar`;
 the true plant is a perturbed arm inside the +/-3 % base-parameter box, as in
@@ -6,17 +10,28 @@ tests/test_nlink.py) or a ``.urdf`` / ``.sdf`` file (the true plant is the
 file's arm itself: no inertia mismatch; only J differs, by half the J box).
 
 Desired trajectories: joint i moves 0 -> +/-``--step`` rad (alternating sign)
-with a C^4 rest-to-rest segment over 2 s. The run starts with q1(0) = 0.05
-rad (alternating sign) off the trajectory and on the sliding surface
-(sigma(0) = 0), unless ``--off-surface``.
+with a C^4 rest-to-rest segment over 2 s. ``--start``: ``rest`` (default) at
+rest with q1(0) = q1d(0) + --q1-offset (alternating sign) and the springs
+pre-tensioned, q2 = q1 + zd(0), motors at rest (sigma(0) = -zd'(0), a short
+reaching phase); ``surface``: the same q1 and sigma(0) = 0 exactly (needs a
+motor-speed step q2'(0) = q1'(0) + zd'(0): a torque spike at t = 0, huge on
+big arms); ``unloaded``: q2 = q1, q2' = 0.
 
 Gains default to the Case 2 values (k_D = 10, gamma_inv = 1). For Case 1 the
 defaults are those rescaled by the stiffness (k_D,i = 10 K_i, gamma_inv =
 1 x mean K), which for K = k I is the same closed loop (see
 tests/test_nlink.py::test_case1_equals_case2_rescaled_when_k_is_known).
+Case 3 (Craig's law): Kp = lambda^2, Kv = 2 lambda, Q = I, gamma_inv = 0.005
+(its rate is driven by w = D1^^-T B^T P x, about K D^-1 times Case 2's r,
+so the Case 2 value would be ~100x too fast on the planar arm), projection on.
+Case 3 takes any diagonal K (one --stiffness value per joint); the true K is
+K (1 + --k-error), inside the per-joint +/-10 % box.
 
-The float-only n-link systems cost a few ms per evaluation: a 2-link run
-takes ~2-3 min per simulated second.
+Cost: about 0.3 ms per derivative evaluation for the 2-link arm with CasADi
+installed (``pip install -e ".[fast]"``; 1.4 ms with numpy only): a 10 s
+2-link run takes about 20 s (85 s with numpy), see benchmarks/nlink.py. The
+``--start surface --q1-offset 0.05`` start makes the first millisecond
+stiff: the motors must start at |z'| ~ 1e3 rad/s, k_s(0) ~ 1e6.
 """
 
 from __future__ import annotations
@@ -27,40 +42,57 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError, TrajectoryConfig
+from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
+from ..results import write_summary
 
-__all__ = ["add_cli_arguments", "cli_main", "run_nlink"]
+__all__ = ["add_cli_arguments", "cli_main", "run_nlink", "trajectory_columns", "write_trajectory_csv",
+           "plot_nlink_run"]
 
 
 def add_cli_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default="two-link", metavar="two-link|FILE",
                    help="'two-link' (planar 2-link arm) or a .urdf/.sdf file (default two-link)")
-    p.add_argument("--case", type=int, choices=(1, 2), default=2,
-                   help="1: K known (2.3); 2: K = k I, k unknown (2.14) (default 2)")
+    p.add_argument("--case", type=int, choices=(1, 2, 3), default=2,
+                   help="1: K known (2.3); 2: K = k I, k unknown (2.14); 3: K diagonal, unknown, "
+                        "Craig's law (2.16)-(2.23) (default 2)")
     p.add_argument("--stiffness", type=float, nargs="+", default=None, metavar="K",
                    help="joint stiffness [N m/rad]: one value (K = k I) or one per joint "
-                        "(Case 1 only); nominal k0 in Case 2, the true k is k0 (1 + --k-error) "
-                        "(default 20)")
+                        "(Cases 1 and 3); nominal in Cases 2 and 3, where the true K is "
+                        "K (1 + --k-error) (default 20)")
     p.add_argument("--k-error", type=float, default=0.05,
-                   help="Case 2: relative error of the true k against k0, inside the +/-10 %% "
-                        "k box (default 0.05)")
-    p.add_argument("--motor-inertia", type=float, default=1.0, metavar="J0",
-                   help="nominal motor inertia [kg m^2] of every joint (default 1)")
+                   help="Cases 2 and 3: relative error of the true K against the nominal, inside "
+                        "the +/-10 %% K box (default 0.05)")
+    p.add_argument("--motor-inertia", type=float, nargs="+", default=[1.0], metavar="J0",
+                   help="nominal motor inertia [kg m^2]: one value (every joint) or one per joint "
+                        "(default 1); the true J is 1.03 J0")
     p.add_argument("--lambda", dest="lam", type=float, default=2.0, help="lambda [1/s] (default 2)")
     p.add_argument("--kd", type=float, default=None,
                    help="k_D (default Case 2: 10; Case 1: 10 K_i)")
     p.add_argument("--gamma-inv", type=float, default=None,
                    help="adaptation gain, every base parameter (default Case 2: 1; Case 1: mean K)")
+    p.add_argument("--kp", type=float, default=None, help="Case 3: Kp (default lambda^2)")
+    p.add_argument("--kv", type=float, default=None, help="Case 3: Kv (default 2 lambda)")
+    p.add_argument("--no-projection", action="store_true",
+                   help="Case 3: adapt without parameter projection (D1_hat may become singular)")
     p.add_argument("--phi", type=float, default=25.0, help="sliding slope phi [1/s] (default 25)")
     p.add_argument("--boundary-layer", type=float, default=0.1, metavar="DELTA",
                    help="boundary-layer width delta [rad/s] (default 0.1)")
+    p.add_argument("--ripple", type=float, default=0.0, metavar="AMPLITUDE",
+                   help="torque ripple d_i = AMPLITUDE sin(--ripple-frequency t + i) [N m] at every "
+                        "joint (default 0)")
+    p.add_argument("--ripple-frequency", type=float, default=1.0, help="[rad/s] (default 1)")
     p.add_argument("--step", type=float, default=0.5,
                    help="size of the desired 2 s rest-to-rest move [rad] (default 0.5)")
-    p.add_argument("--off-surface", action="store_true",
-                   help="start with q2 = q1, q2' = q1' instead of on the sliding surface")
+    p.add_argument("--start", choices=("rest", "surface", "unloaded"), default="rest",
+                   help="initial state: rest (pre-tensioned, motors at rest; default), surface "
+                        "(sigma(0) = 0) or unloaded (q2 = q1)")
+    p.add_argument("--q1-offset", type=float, default=0.0,
+                   help="|q1(0) - q1d(0)| [rad], alternating sign per joint (default 0)")
     p.add_argument("--t-final", type=float, default=0.5, help="duration [s] (default 0.5)")
     p.add_argument("--log-period", type=float, default=0.01, help="logging period [s] (default 0.01)")
-    p.add_argument("--accuracy", type=float, default=1e-6, help="integrator accuracy (default 1e-6)")
+    p.add_argument("--accuracy", type=float, default=1e-4,
+                   help="integrator accuracy (default 1e-4: within 1e-9 rad of a 1e-10 reference on "
+                        "the 2-link arm, see simulate_nlink)")
     p.add_argument("--out", default="results", help="output directory (default ./results)")
     p.add_argument("--name", default=None, help="run name (default nlink_<model>_case<case>)")
     p.add_argument("--no-plot", action="store_true", help="do not write the figure")
@@ -68,8 +100,8 @@ def add_cli_arguments(p: argparse.ArgumentParser) -> None:
 
 def _arms(args):
     from ..rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
+    from .case3 import Case3Box
     from .model import NLinkBox
-    J0 = args.motor_inertia
     if args.model == "two-link":
         nom = PlanarTwoLinkParameters()
         rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))
@@ -79,18 +111,25 @@ def _arms(args):
         rigid_nom = rigid_true = MultibodyArm.from_file(args.model)
     n = rigid_nom.n
     K = np.array(args.stiffness if args.stiffness is not None else [20.0], dtype=float)
-    if K.shape not in ((1,), (n,)):
-        raise ConfigError(f"--stiffness takes 1 or {n} values, got {len(K)}")
+    J0 = np.array(args.motor_inertia, dtype=float)
+    for name, x in (("--stiffness", K), ("--motor-inertia", J0)):
+        if x.shape not in ((1,), (n,)):
+            raise ConfigError(f"{name} takes 1 or {n} values (one per joint), got {len(x)}")
+        if not np.all(np.isfinite(x)) or np.any(x <= 0.0):
+            raise ConfigError(f"{name} must be finite and > 0, got {x.tolist()}")
     if args.case == 2 and K.shape != (1,) and not np.all(K == K[0]):
-        raise ConfigError("Case 2 needs K = k I: give one --stiffness (or use --case 1)")
-    K = np.broadcast_to(K, (n,)).copy()
-    if args.case == 2 and not abs(args.k_error) <= 0.1:
-        raise ConfigError(f"--k-error must lie in the +/-10 % k box, got {args.k_error}")
-    K_true = K * (1.0 + args.k_error) if args.case == 2 else K
-    nominal = FlexibleArm(rigid_nom, J=np.full(n, J0), K=K)
-    true = FlexibleArm(rigid_true, J=np.full(n, 1.03 * J0), K=K_true)
-    box = NLinkBox.around(rigid_nom.theta(), nominal.J, float(np.mean(K)), theta_rel=0.03,
-                          J_rel=0.05, k_rel=0.1)
+        raise ConfigError("Case 2 needs K = k I: give one --stiffness (or use --case 1 or 3)")
+    K, J0 = np.broadcast_to(K, (n,)).copy(), np.broadcast_to(J0, (n,)).copy()
+    if args.case in (2, 3) and not abs(args.k_error) <= 0.1:
+        raise ConfigError(f"--k-error must lie in the +/-10 % K box, got {args.k_error}")
+    K_true = K * (1.0 + args.k_error) if args.case in (2, 3) else K
+    nominal = FlexibleArm(rigid_nom, J=J0, K=K)
+    true = FlexibleArm(rigid_true, J=1.03 * J0, K=K_true)
+    if args.case == 3:
+        box = Case3Box.around(rigid_nom.theta(), nominal.J, K, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
+    else:
+        box = NLinkBox.around(rigid_nom.theta(), nominal.J, float(np.mean(K)), theta_rel=0.03,
+                              J_rel=0.05, k_rel=0.1)
     return nominal, true, box
 
 
@@ -102,16 +141,21 @@ def run_nlink(args) -> dict:
         raise ConfigError("--t-final and --log-period must be > 0")
     nominal, true, box = _arms(args)
     n, K = nominal.n, np.asarray(nominal.K, float)
-    kd = args.kd if args.kd is not None else (10.0 if args.case == 2 else 10.0 * K)
-    gi = args.gamma_inv if args.gamma_inv is not None else (1.0 if args.case == 2 else float(np.mean(K)))
+    kd = args.kd if args.kd is not None else (10.0 * K if args.case == 1 else 10.0)
+    default_gi = {1: float(np.mean(K)), 2: 1.0, 3: 0.005}[args.case]
+    gi = args.gamma_inv if args.gamma_inv is not None else default_gi
     gains = NLinkGains(case=args.case, lam=args.lam, k_D=kd, gamma_inv=gi, phi=args.phi,
-                       delta=args.boundary_layer)
+                       delta=args.boundary_layer, kp=args.kp, kv=args.kv,
+                       projection=not args.no_projection)
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(s * args.step)))
             for s in sign]
+    dist = [DisturbanceConfig(amplitude=args.ripple, frequency=args.ripple_frequency, phase=float(i))
+            for i in range(n)]
     system = build_nlink_diagram(true, nominal, box=box, gains=gains, trajectories=traj,
-                                 log_period=args.log_period)
-    ctx = system.create_context(q1=0.05 * sign, on_surface=not args.off_surface)
+                                 disturbances=dist, log_period=args.log_period)
+    ctx = system.create_context(q1=args.q1_offset * sign, on_surface=args.start == "surface",
+                                pretension=args.start == "rest")
     print(f"[nlink] {args.model}, n = {n}, case {args.case}: simulating {args.t_final:g} s ...",
           flush=True)
     res = simulate_nlink(system, args.t_final, ctx, accuracy=args.accuracy)
@@ -125,36 +169,93 @@ def run_nlink(args) -> dict:
     finite = bool(all(np.all(np.isfinite(v)) for v in res.data.values()))
     name = args.name or f"nlink_{Path(args.model).stem}_case{args.case}"
     summary = dict(model=args.model, case=args.case, n=n, t_final=float(res.t[-1]),
-                   stiffness=K.tolist(), wall_time=res.wall_time, steps=res.steps, finite=finite,
+                   stiffness=K.tolist(), true_stiffness=np.asarray(true.K, float).tolist(),
+                   wall_time=res.wall_time, steps=res.steps, finite=finite, diverged=res.diverged,
+                   divergence_time=res.divergence_time, divergence_reason=res.divergence_reason,
                    max_abs_e1=np.abs(e1).max(axis=0).tolist(), final_abs_e1=np.abs(e1[-1]).tolist(),
+                   max_abs_u=np.abs(res.block("sliding", 5)).max(axis=0).tolist(),
                    max_abs_sigma=np.abs(sigma).max(axis=0).tolist(), reaching_time=reach,
                    V_initial=float(res.V[0]), V_final=float(res.V[-1]),
+                   V_max_rise=float(np.max(res.V - np.minimum.accumulate(res.V))),
                    vertex_bound_exhaustive=bool(system.reference.exhaustive))
     if not finite:
         summary = {k: v for k, v in summary.items() if not k.startswith(("max", "final", "V_"))}
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    csv_path = write_trajectory_csv(res, system, out / name / "trajectory.csv")
+    write_summary(out / "summary.json", {name: summary})
     print(json.dumps(summary, indent=2))
-    print(f"[nlink] wrote {out / f'{name}.json'}")
+    print(f"[nlink] wrote {csv_path} and run {name!r} in {out / 'summary.json'}")
     if not args.no_plot:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        q1d = res.data["q1d"][:, :n]
-        fig, axes = plt.subplots(n, 1, figsize=(7, 2.2 * n + 0.8), sharex=True, squeeze=False)
-        for i, ax in enumerate(axes[:, 0]):
-            ax.plot(res.t, res.q1[:, i], label="q1")
-            ax.plot(res.t, q1d[:, i], "--", label="q1d")
-            ax.set_ylabel(f"joint {i + 1} [rad]")
-            ax.legend(loc="best")
-        axes[-1, 0].set_xlabel("t [s]")
-        fig.suptitle(f"Kwan-Yeung Case {args.case}, {args.model} (n = {n})")
-        fig.tight_layout()
+        fig = plot_nlink_run(res, title=f"Kwan-Yeung Case {args.case}, {args.model} (n = {n})")
         fig.savefig(out / f"{name}.png", dpi=100)
         plt.close(fig)
         print(f"[nlink] wrote {out / f'{name}.png'}")
     return summary
+
+
+def trajectory_columns(res, system) -> dict:
+    """{column: array} of an n-link run: the one-link columns with a joint suffix, theta_hat_j, V, V_dot."""
+    n = res.n
+    est = system.estimator
+    p = getattr(est, "m", getattr(est, "p", 0))
+    blocks = {"q1": ("measurement", 0), "q1_dot": ("measurement", 1), "q1_ddot": ("measurement", 2),
+              "q2": ("measurement", 3), "q2_dot": ("measurement", 4), "q1d": ("q1d", 0),
+              "e1": ("tracking_error", 0), "u": ("sliding", 5), "d": ("d", 0), "sigma": ("sliding", 0),
+              "eta": ("sliding", 1), "zd": ("zd", 0)}
+    cols = {"t": res.t}
+    for i in range(n):
+        for c, (port, k) in blocks.items():
+            cols[f"{c}_{i + 1}"] = res.block(port, k)[:, i]
+    for j in range(p):
+        cols[f"theta_hat_{j + 1}"] = res.data["theta_hat"][:, j]
+    cols["V"], cols["V_dot"] = res.data["lyapunov"][:, 0], res.data["lyapunov"][:, 1]
+    return cols
+
+
+def write_trajectory_csv(res, system, path) -> Path:
+    """``trajectory.csv`` of an n-link run (columns :func:`trajectory_columns`, header row)."""
+    import csv
+    cols = trajectory_columns(res, system)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(list(cols))
+        for row in np.column_stack(list(cols.values())):
+            w.writerow([repr(float(x)) for x in row])
+    return path
+
+
+def plot_nlink_run(res, title: str = "", axes=None):
+    """Per joint: q1 against q1d, e1, u and sigma; and V. Returns the figure."""
+    import matplotlib.pyplot as plt
+    n = res.n
+    if axes is None:
+        fig, axes = plt.subplots(5, 1, figsize=(8, 10), sharex=True)
+    else:
+        fig = axes[0].figure
+    q1d, e1 = res.block("q1d", 0), res.block("tracking_error", 0)
+    u, sigma = res.block("sliding", 5), res.sigma
+    for i in range(n):
+        line, = axes[0].plot(res.t, res.q1[:, i], label=f"q1,{i + 1}")
+        axes[0].plot(res.t, q1d[:, i], "--", color=line.get_color(), lw=1, label=f"q1d,{i + 1}")
+        axes[1].plot(res.t, e1[:, i], label=f"joint {i + 1}")
+        axes[2].plot(res.t, u[:, i], label=f"joint {i + 1}")
+        axes[3].plot(res.t, sigma[:, i], label=f"joint {i + 1}")
+    axes[4].semilogy(res.t, np.maximum(res.V, 1e-300))
+    for ax, lab in zip(axes, ("q1, q1d [rad]", "e1 [rad]", "u [N m]", "sigma", "V")):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=7, ncol=2)
+    axes[1].legend(loc="best", fontsize=7)
+    axes[-1].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
 
 
 def cli_main(args) -> int:
@@ -163,4 +264,4 @@ def cli_main(args) -> int:
         summary = run_nlink(args)
     except ModelError as exc:
         raise ConfigError(str(exc)) from exc
-    return 0 if summary["finite"] else 1
+    return 0 if summary["finite"] and not summary["diverged"] else 1

@@ -13,10 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorConfig
+from pydrake.systems.framework import EventStatus
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
+from ..config import ConfigError, DisturbanceConfig, DivergenceBounds, TrajectoryConfig
 from ..rigid import FlexibleArm
 from ..rigid.base import ModelError
 from . import model
@@ -73,12 +74,18 @@ class NLinkDiagram:
     def n(self) -> int:
         return self.plant.n
 
-    def create_context(self, q1=None, q1dot=None, q2=None, q2dot=None, on_surface=False):
+    def create_context(self, q1=None, q1dot=None, q2=None, q2dot=None, on_surface=False,
+                       pretension=False):
         """A context with the given initial state (default 0; q2 = q1 when q2 is None).
 
         ``on_surface``: overwrite q2, q2' so that eta = eta' = 0 (sigma = 0) at t = 0:
         zd does not depend on q2 or q2'; zd' depends on q2 only (through q1''), so
-        q2 = q1 + zd, then q2' = q1' + zd'.
+        q2 = q1 + zd, then q2' = q1' + zd'. Off the trajectory or with a model
+        error this asks for a motor-speed step (zd' ~ -K_D q1''), which costs
+        a torque spike at t = 0.
+        ``pretension``: overwrite q2 only, q2 = q1 + zd (eta(0) = 0, springs
+        loaded as the controller wants), keeping q2' (default 0, motors at
+        rest): sigma(0) = -zd'(0) is small and the reaching phase short.
         """
         n = self.n
         vec = {name: model.check_joint_vector(f"initial {name}", np.zeros(n) if x is None else x, n)
@@ -89,6 +96,10 @@ class NLinkDiagram:
         pc = self.plant.GetMyMutableContextFromRoot(context)
         x = np.concatenate([vec["q1"], vec["q1dot"], vec["q2"], vec["q2dot"]])
         pc.SetContinuousState(x)
+        if pretension and not on_surface:
+            port = self.reference.get_output_port(0)
+            x[2 * n:3 * n] = vec["q1"] + port.Eval(self.reference.GetMyContextFromRoot(context))[:n]
+            pc.SetContinuousState(x)
         if on_surface:
             port = self.reference.get_output_port(0)
             rc = self.reference.GetMyContextFromRoot(context)
@@ -128,6 +139,9 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         raise ModelError(f"true arm has {true_arm.n} joints, nominal arm {n}")
     reg = nominal_arm.rigid.regressor_model
     theta0 = true_theta(reg, nominal_arm.rigid)
+    if gains.case == 3:
+        return _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories,
+                            disturbances, theta_hat0, log_period)
     g = gains.resolved(n, reg.n_theta)      # validates gains.case first
     case = gains.case
     if case == 1:
@@ -136,6 +150,18 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     else:
         K, k0 = None, case2_stiffness(nominal_arm)
     box = box if box is not None else NLinkBox.around(theta0, nominal_arm.J, k0)
+    g["switching"], g["case"] = gains.switching, case
+    if theta_hat0 is None:
+        theta_hat0 = theta0 if case == 1 else theta0 / k0
+    systems = dict(
+        plant=NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J,
+                         K if case == 1 else case2_stiffness(true_arm)),
+        estimator=NLinkEstimator(reg, g, theta_hat0), reference=NLinkReference(reg, g, box, K),
+        controller=NLinkSlidingController(g, box, K), monitor=NLinkLyapunovMonitor(reg, g))
+    return _wire(systems, trajectories, disturbances, log_period, case)
+
+
+def _defaults(n, trajectories, disturbances):
     trajectories = (list(trajectories) if trajectories is not None else
                     [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, 0.5))] * n)
     disturbances = (list(disturbances) if disturbances is not None else
@@ -143,21 +169,56 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     for name, seq in (("trajectories", trajectories), ("disturbances", disturbances)):
         if len(seq) != n:
             raise ModelError(f"{name} must have one entry per joint ({n}), got {len(seq)}")
-    g["switching"], g["case"] = gains.switching, case
-    if theta_hat0 is None:
-        theta_hat0 = theta0 if case == 1 else theta0 / k0
+    return trajectories, disturbances
 
+
+def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, disturbances,
+                 theta_hat0, log_period):
+    """Case 3 (K diagonal, unknown; Craig's law with projection): see :mod:`.case3`."""
+    from . import case3
+    n = nominal_arm.n
+    K0 = np.asarray(nominal_arm.K, float)
+    if box is None:
+        box = case3.Case3Box.around(theta0, nominal_arm.J, K0)
+    elif isinstance(box, NLinkBox):           # its relative k width, per joint around K0
+        box = case3.Case3Box(box, K0, K0 * box.k_lower / box.k0, K0 * box.k_upper / box.k0)
+    if not isinstance(box, case3.Case3Box):
+        raise ConfigError(f"Case 3 needs a Case3Box or an NLinkBox, got {type(box).__name__}")
+    mask = case3.active_columns(reg)
+    m = int(mask.sum())
+    g = gains.resolved(n, m)
+    g["P"], _ = case3.lyapunov_matrix(g["kp"], g["kv"], g["Q"])
+    g["switching"], g["case"] = gains.switching, 3
+    lower, upper = case3.parameter_bounds(mask, box)
+    adapt, band = case3.projection_band(lower, upper)
+    lo_w, hi_w = lower - np.where(adapt, band, 0.0), upper + np.where(adapt, band, 0.0)
+    if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
+        case3.check_invertible_over_box(reg, mask, lo_w, hi_w)
+    theta_hat0 = case3.case3_theta(mask, box.theta0, box.K0) if theta_hat0 is None else theta_hat0
+    theta_hat0 = np.array(theta_hat0, dtype=float)
+    if theta_hat0.shape != (m,):
+        raise ModelError(f"Case 3 theta_hat0 must have {m} entries (active blocks of theta_r / K_i), "
+                         f"got shape {theta_hat0.shape}")
+    if g["projection"] and np.any((theta_hat0 < lo_w) | (theta_hat0 > hi_w)):
+        bad = np.flatnonzero((theta_hat0 < lo_w) | (theta_hat0 > hi_w))
+        raise ConfigError(f"Case 3 theta_hat0 entries {bad.tolist()} lie outside the projection box "
+                          f"(theta_r bounds / K bounds, widened by the projection band): start the "
+                          f"estimate inside it")
+    systems = dict(
+        plant=NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J, true_arm.K),
+        estimator=case3.Case3Estimator(reg, mask, g, theta_hat0, lower, upper, g["projection"]),
+        reference=case3.Case3Reference(reg, mask, g, box),
+        controller=NLinkSlidingController(g, box), monitor=case3.Case3LyapunovMonitor(reg, mask, g))
+    return _wire(systems, trajectories, disturbances, log_period, 3)
+
+
+def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram:
+    trajectories, disturbances = _defaults(systems["plant"].n, trajectories, disturbances)
     b = DiagramBuilder()
     add = b.AddNamedSystem
-    h = dict(
-        plant=add("plant", NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J,
-                                      K if case == 1 else case2_stiffness(true_arm))),
-        trajectory=add("trajectory", NLinkTrajectory(trajectories)),
-        disturbance=add("disturbance", NLinkDisturbance(disturbances)),
-        estimator=add("estimator", NLinkEstimator(reg, g, theta_hat0)),
-        reference=add("reference", NLinkReference(reg, g, box, K)),
-        controller=add("controller", NLinkSlidingController(g, box, K)),
-        monitor=add("monitor", NLinkLyapunovMonitor(reg, g)))
+    systems = dict(systems, trajectory=NLinkTrajectory(trajectories),
+                   disturbance=NLinkDisturbance(disturbances))
+    h = {name: add(name, system) for name, system in systems.items()}
     wires = [("trajectory", "q1d", "estimator", "q1d"), ("plant", "measurement", "estimator", "measurement"),
              ("plant", "measurement", "reference", "measurement"), ("trajectory", "q1d", "reference", "q1d"),
              ("estimator", "theta_hat", "reference", "theta_hat"),
@@ -187,6 +248,9 @@ class NLinkResult:
     n: int
     wall_time: float
     steps: int
+    diverged: bool = False
+    divergence_time: float | None = None
+    divergence_reason: str | None = None
 
     def block(self, port: str, index: int) -> np.ndarray:
         """Signal ``index`` (block of n joints) of a logged port, shape (time, n)."""
@@ -205,22 +269,83 @@ class NLinkResult:
         return self.data["lyapunov"][:, 0]
 
 
-def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy: float = 1e-6,
-                   max_step: float = 0.01, integrator: str = "runge_kutta3") -> NLinkResult:
-    """Integrate ``system`` (built with a ``log_period``) to ``t_final`` [s]."""
+def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy: float = 1e-4,
+                   max_step: float = 0.01, integrator: str = "runge_kutta3",
+                   bounds: DivergenceBounds | None = None) -> NLinkResult:
+    """Integrate ``system`` (built with a ``log_period``) to ``t_final`` [s].
+
+    A run that diverges ends cleanly: a state that is not finite or leaves
+    ``bounds`` (:class:`~flexjoint_drake.config.DivergenceBounds`, checked after
+    every step), or an integrator failure, stops it and sets ``diverged``,
+    ``divergence_time`` and ``divergence_reason``; the logs up to then are kept.
+
+    Defaults (measured on the 2-link Case 2 run of tests/test_nlink.py, 0.5 s, against
+    runge_kutta5 at accuracy 1e-10): runge_kutta3 at accuracy 1e-4 is within 1.1e-9 rad
+    in q1 and 1.5e-8 in theta_hat of the reference with 23 % fewer evaluations than
+    at 1e-6 (1.1e-11 rad); 1e-3 saves nothing more (2.3e4 evaluations either way).
+    The steps are not set by the accuracy but by stability: inside the boundary layer
+    sigma has the pole -(J0/J) k_s / delta, and from an on-surface start k_s(0) is
+    ~1e6 (F(0) from the motor speed z'(0) = zd'(0) ~ 1e3 rad/s), so RK3 runs at its
+    stability limit h (J0/J) k_s / delta ~ 2.5 with h ~ 1e-7 s for the first
+    millisecond (86 % of the steps of a 0.5 s run) until k_s decays. Implicit
+    schemes cost more here (radau3 at 1e-6: 1.7x the evaluations; implicit_euler at
+    1e-4: 3x; radau3 at 1e-4 had not covered 0.02 s after 4 min, > 10x): their
+    Jacobians are finite differences of these Python systems.
+    """
     if not system.logs:
         raise ConfigError("build the diagram with a log_period to simulate_nlink it")
     context = system.create_context() if context is None else context
     sim = Simulator(system.diagram, context)
     ApplySimulatorConfig(SimulatorConfig(integration_scheme=integrator, max_step_size=max_step,
                                          accuracy=accuracy, publish_every_time_step=False), sim)
+    guard = _NLinkGuard(system, DivergenceBounds() if bounds is None else bounds)
+    sim.set_monitor(guard)
     start = time.perf_counter()
-    sim.Initialize()
-    sim.AdvanceTo(t_final)
+    failure = None
+    try:
+        sim.Initialize()
+        sim.AdvanceTo(t_final)
+    except RuntimeError as exc:       # integrator gave up: report it, keep the logs
+        failure = f"integrator failure at t = {context.get_time():.6g} s: {str(exc).splitlines()[0]}"
     wall = time.perf_counter() - start
     data = {}
     for name, log in system.logs.items():
         lg = log.FindLog(context)
         data[name] = lg.data().T.copy()
         t = lg.sample_times().copy()
-    return NLinkResult(t=t, data=data, n=system.n, wall_time=wall, steps=sim.get_num_steps_taken())
+    diverged = guard.reason is not None or failure is not None
+    if failure is not None and guard.reason is None:
+        guard.time = context.get_time()
+        found = guard.check(context)
+        guard.reason = failure + (f" ({found})" if found else "")
+    return NLinkResult(t=t, data=data, n=system.n, wall_time=wall, steps=sim.get_num_steps_taken(),
+                       diverged=diverged, divergence_time=guard.time if diverged else None,
+                       divergence_reason=guard.reason if diverged else None)
+
+
+class _NLinkGuard:
+    """Simulator monitor: ends the run cleanly when a state is not finite or leaves its bound."""
+
+    def __init__(self, system, bounds):
+        self.system, self.bounds = system, bounds
+        self.time, self.reason = None, None
+
+    def check(self, context) -> str | None:
+        n, b = self.system.n, self.bounds
+        x = self.system.plant.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
+        th = self.system.estimator.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
+        rows = [("q1", x[:n], b.angle), ("q1_dot", x[n:2 * n], b.velocity), ("q2", x[2 * n:3 * n], b.angle),
+                ("q2_dot", x[3 * n:], b.velocity), ("theta_hat", th, b.theta_hat)]
+        for name, v, bound in rows:
+            bad = np.flatnonzero(~np.isfinite(v) | (np.abs(v) > bound))
+            if len(bad):
+                i = int(bad[0])
+                return f"{name}[{i}] = {v[i]:.6g} is not finite or exceeds the bound {bound:g}"
+        return None
+
+    def __call__(self, context):
+        reason = self.check(context)
+        if reason is None:
+            return EventStatus.Succeeded()
+        self.time, self.reason = context.get_time(), reason
+        return EventStatus.ReachedTermination(self.system.diagram, reason)

@@ -92,9 +92,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import ConfigError
+from ..rigid import fast
 from ..rigid.base import ModelError
 
-__all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "jerk_bias_regressor",
+__all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias", "jerk_bias_regressor",
+           "reference_regressors", "fast_reference_signals",
            "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound", "reference_signals",
            "lyapunov_function", "MAX_CORNERS"]
 
@@ -120,8 +122,13 @@ class NLinkGains:
 
     ``lam``, ``k_D``, ``phi``, ``delta``, ``eps``: per joint (n); ``gamma_inv``:
     per base parameter (p) or a scalar; ``switching``: "sat" or "sign";
-    ``case``: 1 (K known, (2.3): theta = theta_r, zd = K^-1 (...)) or 2
-    (K = k I, k unknown, (2.14): theta = theta_r / k).
+    ``case``: 1 (K known, (2.3): theta = theta_r, zd = K^-1 (...)), 2
+    (K = k I, k unknown, (2.14): theta = theta_r / k) or 3 (K diagonal
+    unknown, Craig's law (2.16)-(2.23), see :mod:`.case3`).
+    Case 3 only: ``kp``, ``kv`` (per joint; default lambda^2 and 2 lambda,
+    critical damping of e1'' + Kv e1' + Kp e1 = 0), ``Q`` (> 0: a scalar,
+    2n diagonal entries or a 2n x 2n SPD matrix; default 1, P then solves
+    A^T P + P A = -Q), ``projection`` (keep theta_hat in the box, default True).
     Call :meth:`resolved` to get validated arrays for an arm.
     """
 
@@ -133,15 +140,32 @@ class NLinkGains:
     eps: object = 10.0
     switching: str = "sat"
     case: int = 2
+    kp: object = None
+    kv: object = None
+    Q: object = 1.0
+    projection: bool = True
 
     def resolved(self, n: int, p: int) -> dict:
+        """Validated per-joint arrays; ``p``: number of adapted parameters (Case 3: active blocks)."""
         if self.switching not in ("sat", "sign"):
             raise ConfigError(f"switching must be 'sat' or 'sign', got {self.switching!r}")
-        if self.case not in (1, 2):
-            raise ConfigError(f"case must be 1 (K known) or 2 (K = k I, k unknown), "
-                              f"got {self.case!r}")
+        if self.case not in (1, 2, 3):
+            raise ConfigError(f"case must be 1 (K known), 2 (K = k I, k unknown) or 3 (K diagonal, "
+                              f"unknown), got {self.case!r}")
         out = {k: _per_joint(f"gain {k}", getattr(self, k), n)
                for k in ("lam", "k_D", "phi", "delta", "eps")}
+        if self.case == 3:
+            out["kp"] = _per_joint("gain kp", out["lam"] ** 2 if self.kp is None else self.kp, n)
+            out["kv"] = _per_joint("gain kv", 2.0 * out["lam"] if self.kv is None else self.kv, n)
+            Q = np.array(self.Q, dtype=float)
+            if Q.ndim == 0 or Q.ndim == 1:
+                Q = np.diag(_per_joint("gain Q", Q, 2 * n))
+            if Q.shape != (2 * n, 2 * n) or not np.all(np.isfinite(Q)) or not np.allclose(Q, Q.T) \
+                    or np.linalg.eigvalsh(0.5 * (Q + Q.T)).min() <= 0.0:
+                raise ConfigError(f"gain Q must be a positive scalar, {2 * n} positive entries or a "
+                                  f"{2 * n} x {2 * n} symmetric positive definite matrix")
+            out["Q"] = 0.5 * (Q + Q.T)
+            out["projection"] = bool(self.projection)
         g = np.array(self.gamma_inv, dtype=float)
         g = np.full(p, float(g)) if g.ndim == 0 else g
         if g.shape != (p,) or not np.all(g > 0.0):
@@ -226,37 +250,60 @@ class NLinkBox:
         with all-lower and all-upper values) is returned: then the bound is
         sampled, not a vertex maximum (``exhaustive`` is False).
         """
-        lo = np.append(self.theta_lower, self.k_lower)
-        hi = np.append(self.theta_upper, self.k_upper)
-        free = np.flatnonzero(hi - lo > 1e-12 * np.maximum(1.0, np.abs(hi)))
-        if 2 ** len(free) <= max_corners:
-            picks = np.array(list(itertools.product((0, 1), repeat=len(free))), dtype=bool)
-            exhaustive = True
-        else:
-            rng = np.random.default_rng(seed)
-            picks = rng.integers(0, 2, (max_corners - 2, len(free))).astype(bool)
-            picks = np.vstack([np.zeros(len(free), bool), np.ones(len(free), bool), picks])
-            exhaustive = False
-        pts = np.tile(lo, (len(picks), 1))
-        pts[:, free] = np.where(picks, hi[free], lo[free])
+        pts, exhaustive = box_vertices(np.append(self.theta_lower, self.k_lower),
+                                       np.append(self.theta_upper, self.k_upper), max_corners, seed)
         return pts[:, :-1], pts[:, -1], exhaustive
+
+
+def box_vertices(lo, hi, max_corners: int = MAX_CORNERS, seed: int = 0):
+    """(vertices (m, len(lo)), exhaustive) of the box [lo, hi]; zero-width entries are held.
+
+    With more than ``max_corners`` vertices: a fixed random subset of that
+    many (plus the all-lower and all-upper ones), ``exhaustive`` False.
+    """
+    free = np.flatnonzero(hi - lo > 1e-12 * np.maximum(1.0, np.abs(hi)))
+    if 2 ** len(free) <= max_corners:
+        picks = np.array(list(itertools.product((0, 1), repeat=len(free))), dtype=bool)
+        exhaustive = True
+    else:
+        rng = np.random.default_rng(seed)
+        picks = rng.integers(0, 2, (max_corners - 2, len(free))).astype(bool)
+        picks = np.vstack([np.zeros(len(free), bool), np.ones(len(free), bool), picks])
+        exhaustive = False
+    pts = np.tile(lo, (len(picks), 1))
+    pts[:, free] = np.where(picks, hi[free], lo[free])
+    return pts, exhaustive
 
 
 # ---- rigid model pieces, linear in theta_r --------------------------------------------
 def mass_and_bias_regressors(reg, q, qdot):
     """(T, Yg, Yh): D(theta)[i, k] = T[i, k] . theta, G = Yg theta, C(q, q') q' + G = Yh theta.
 
-    One batched regressor call: Y(q, 0, 0, 0) (gravity), Y(q, 0, 0, e_k) - that
-    (column k of D), Y(q, q', q', 0) (bias).
+    One batched regressor call at the one configuration q (kinematics shared):
+    Y(q, 0, 0, 0) (gravity), Y(q, 0, 0, e_k) - that (column k of D), Y(q, q', q', 0) (bias).
     """
+    f = fast.for_regressor(reg)
+    if f is not None:
+        return f.mass_and_bias_regressors(q, qdot)
     n = reg.n
     zero = np.zeros(n)
-    qq = np.broadcast_to(q, (n + 2, n))
     w = np.vstack([np.zeros((n + 1, n)), qdot])
     a = np.vstack([zero, np.eye(n), zero])
-    Y = reg(qq, w, w, a)                         # (n + 2, n, p)
+    Y = reg.at_configuration(q, w, w, a)         # (n + 2, n, p)
     T = np.swapaxes(Y[1:n + 1] - Y[0], 0, 1)     # T[i, k] = column k's row i
     return T, Y[0], Y[n + 1]
+
+
+def mass_and_bias(reg, q, qdot, theta_r):
+    """(D, C(q, q') q' + G) for parameters theta_r: the plant's products, without forming Y."""
+    f = fast.for_regressor(reg)
+    if f is not None:
+        return f.mass_and_bias(q, qdot, theta_r)
+    n = reg.n
+    w = np.vstack([np.zeros((n + 1, n)), qdot])
+    a = np.vstack([np.zeros(n), np.eye(n), np.zeros(n)])
+    tau = reg.times_at_configuration(q, w, w, a, theta_r)   # (n + 2, n)
+    return (tau[1:n + 1] - tau[0]).T, tau[n + 1]
 
 
 def jerk_bias_regressor(reg, q, qdot, qddot):
@@ -272,10 +319,23 @@ def link_acceleration(T, Yh, theta_r, k, z):
     return np.linalg.solve(T @ theta_r, k * z - Yh @ theta_r)
 
 
+def _rows_times(x, M):
+    """x @ M.T for x (..., p), M (k, p): the same sums as einsum, as a stack of vector products.
+
+    Not one matrix product: for chain7's 257 vertices (257 x 43 times 43 x 49) that
+    is a gemm, which multithreaded OpenBLAS runs on its threads; woken between the
+    Python calls of a simulation it costs ~1 ms, against ~0.07 ms for the stack of
+    row products (measured, 2 shared cores); einsum costs ~0.14-0.5 ms.
+    """
+    return np.matmul(x[..., None, :], M.T)[..., 0, :]
+
+
 def nominal_jerk(T, Yb, theta_r, k, zdot):
     """j = D^-1 (k z' - b) for parameters (theta_r, k); batches of theta_r (m, p), k (m,) allowed."""
-    D = np.einsum("ikp,...p->...ik", T, theta_r)
-    rhs = np.asarray(k)[..., None] * zdot - np.einsum("ip,...p->...i", Yb, theta_r)
+    theta_r = np.asarray(theta_r)
+    n = T.shape[0]
+    D = _rows_times(theta_r, T.reshape(n * n, -1)).reshape(theta_r.shape[:-1] + (n, n))
+    rhs = np.asarray(k)[..., None] * zdot - _rows_times(theta_r, Yb)
     return np.linalg.solve(D, rhs[..., None])[..., 0]
 
 
@@ -283,8 +343,9 @@ def jerk_deviation_bound(T, Yb, zdot, theta0, k0, corners):
     """Per joint: max_c |(k_c D_c^-1 - k0 D0^-1) z'| + max_c |D_c^-1 b_c - D0^-1 b0| (see module doc)."""
     theta_c, k_c = corners[0], corners[1]
     th = np.vstack([theta0, theta_c])
-    D = np.einsum("ikp,mp->mik", T, th)
-    rhs = np.stack([np.outer(np.append(k0, k_c), zdot), np.einsum("ip,mp->mi", Yb, th)], -1)
+    n = T.shape[0]
+    D = _rows_times(th, T.reshape(n * n, -1)).reshape(-1, n, n)
+    rhs = np.stack([np.outer(np.append(k0, k_c), zdot), _rows_times(th, Yb)], -1)
     sol = np.linalg.solve(D, rhs)                # (m+1, n, 2): D^-1 k z', D^-1 b
     dev = np.abs(sol[1:] - sol[0])
     return dev[..., 0].max(axis=0) + dev[..., 1].max(axis=0)
@@ -315,6 +376,70 @@ def reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_d
     zd_ddot = (Ydd @ theta_hat + 2.0 * Yd @ theta_hat_dot + Y @ theta_hat_ddot - k_D * rddot)
     Psi = (zd_ddot[1:] - zd_ddot[0]).T                           # column i: d zd''/d j_i
     return zd, zd_dot, zd_ddot[0], Psi, theta_hat_ddot
+
+
+def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0):
+    """Every regressor the reference needs at one sample, from one batched jet call.
+
+    Returns (T, Yg, Yb, Y, Yd, Ydd0, Yq): T, Yg as :func:`mass_and_bias_regressors`;
+    Yb as :func:`jerk_bias_regressor`; Y, Y', Y'' of the Step 1 trajectory
+    (:func:`reference_signals`) at link jerk j = 0 (a'' = ``addot0``);
+    Yq (n, n, p) with Yq[i] = Y(q, e_i, v, 0) - Yg, the regressor of C(q, e_i) v.
+
+    Y'' is affine in j, which enters only through the jerk row of q1' and through
+    a'' = addot0 - Lambda j: Y''(j) = Ydd0 + sum_i j_i (Yq[i] - lambda_i T[:, i])
+    (Y is linear in a and bilinear in (q', v)), so one jet at j = 0 and the
+    plain points Yq replace the n + 1 jets of :func:`reference_signals`. All
+    points share the configuration jet [q, q', q''] (kinematics once); a plain
+    point is a jet with constant rows, whose row 0 is the plain Y.
+    """
+    f = fast.for_regressor(reg)
+    if f is not None:                     # CasADi SX virtual machine (rigid/fast.py)
+        return f.reference_regressors(q, qdot, qddot, v, a, adot, addot0)
+    n = reg.n
+    B = 2 * n + 3
+    eye = np.eye(n)
+    w, vv, aa = np.zeros((3, 3, B, n))
+    aa[0, 1:n + 1] = eye                                  # T columns
+    w[0, n + 1:2 * n + 1] = eye                           # C(q, e_i) v
+    vv[0, n + 1:2 * n + 1] = v
+    w[:2, 2 * n + 1:] = np.stack([qdot, qddot])[:, None]  # the Yb point and the Step 1 point
+    vv[:2, 2 * n + 1] = np.stack([qdot, qddot])
+    aa[0, 2 * n + 1] = qddot
+    vv[:, 2 * n + 2] = np.stack([v, a, adot])
+    aa[:, 2 * n + 2] = np.stack([a, adot, addot0])
+    Yj = reg.at_configuration(np.stack([q, qdot, qddot]), w, vv, aa, order=2)
+    Y0 = Yj[0]
+    Yg = Y0[0]
+    T = np.swapaxes(Y0[1:n + 1] - Yg, 0, 1)
+    Yq = Y0[n + 1:2 * n + 1] - Yg
+    return T, Yg, Yj[1, 2 * n + 1], Y0[2 * n + 2], Yj[1, 2 * n + 2], Yj[2, 2 * n + 2], Yq
+
+
+def fast_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, theta0,
+                           Kzdot):
+    """:func:`reference_signals` with j0 = :func:`nominal_jerk` (T, Yb, theta0, 1, Kzdot), fused.
+
+    Returns (zd, zd', zd''_0, Psi, theta_hat'', j0, T, Yb) from one regressor
+    call (:func:`reference_regressors`); the same values to rounding
+    (tests/test_nlink.py). Psi = d zd''/d j has columns
+    Yq[i] theta_hat - lambda_i D_hat[:, i] - K_D e_i, D_hat = T theta_hat.
+    """
+    q, qdot, qddot = meas[0], meas[1], meas[2]
+    e1, e1dot, e1ddot = q - qd[0], qdot - qd[1], qddot - qd[2]
+    v, a, adot = qd[1] - lam * e1, qd[2] - lam * e1dot, qd[3] - lam * e1ddot
+    r, rdot = e1dot + lam * e1, e1ddot + lam * e1dot
+    addot0 = qd[4] + lam * qd[3]                   # a'' at j = 0
+    T, _, Yb, Y, Yd, Ydd0, Yq = reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0)
+    j0 = nominal_jerk(T, Yb, theta0, 1.0, Kzdot)
+    theta_hat_ddot = -gamma_inv * (Yd.T @ r + Y.T @ rdot)
+    zd = Y @ theta_hat - k_D * r
+    zd_dot = Yd @ theta_hat + Y @ theta_hat_dot - k_D * rdot
+    PsiY = (Yq @ theta_hat).T - (T @ theta_hat) * lam[None, :]   # d (Y'' theta_hat) / d j
+    rddot = (j0 - qd[3]) + lam * e1ddot
+    zd_ddot0 = (Ydd0 @ theta_hat + PsiY @ j0 + 2.0 * Yd @ theta_hat_dot
+                + Y @ theta_hat_ddot - k_D * rddot)
+    return zd, zd_dot, zd_ddot0, PsiY - np.diag(k_D), theta_hat_ddot, j0, T, Yb
 
 
 def lyapunov_function(T, theta_r, k, e1, r, theta_hat, lam, k_D, gamma_inv):

@@ -35,8 +35,13 @@ def _blocks(x, n):
 
 
 def _split(context, index, sizes):
+    # Plain slices: np.split costs ~10-20 us per call (it is called ~6 times per evaluation).
     v = context.get_numeric_parameter(index).get_value()
-    return np.split(v, np.cumsum(sizes)[:-1])
+    out, start = [], 0
+    for size in sizes:
+        out.append(v[start:start + size])
+        start += size
+    return out
 
 
 class NLinkPlant(LeafSystem):
@@ -68,8 +73,8 @@ class NLinkPlant(LeafSystem):
         self._u = self.DeclareVectorInputPort("u", n)
         self._d = self.DeclareVectorInputPort("d", n)
         deps = {self.all_state_ticket(), _ticket(self, self._p)}
-        self.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
-                                     prerequisites_of_calc=deps)
+        self._meas = self.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
+                                                  prerequisites_of_calc=deps)
         self.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
                                      prerequisites_of_calc={self.all_state_ticket()})
         self.DeclareVectorOutputPort("true_parameters", p + 2 * n, self._calc_parameters,
@@ -97,13 +102,19 @@ class NLinkPlant(LeafSystem):
         return theta_r.copy(), J.copy(), K.copy()
 
     def _accelerations(self, context):
-        theta_r, J, K = _split(context, self._p, (self.p, self.n, self.n))
-        q1, q1dot, q2, q2dot = _blocks(context.get_continuous_state_vector().CopyToVector(), self.n)
-        T, _, Yh = model.mass_and_bias_regressors(self.reg, q1, q1dot)
-        return q1, q1dot, q2, q2dot, model.link_acceleration(T, Yh, theta_r, K, q2 - q1), J, K
+        """(q1, q1', q2, q2', q1'', J, K) from the cached measurement port."""
+        q1, q1dot, q1ddot, q2, q2dot = _blocks(self._meas.Eval(context), self.n)
+        _, J, K = _split(context, self._p, (self.p, self.n, self.n))
+        return q1, q1dot, q2, q2dot, q1ddot, J, K
 
     def _calc_measurement(self, context, output):
-        q1, q1dot, q2, q2dot, q1ddot, _, _ = self._accelerations(context)
+        # q1'' = D^-1 (K z - C q1' - G) (model.link_acceleration), with D and C q1' + G
+        # formed as products with theta_r (model.mass_and_bias: one regressor call).
+        theta_r, _, K = _split(context, self._p, (self.p, self.n, self.n))
+        x = context.get_continuous_state_vector().CopyToVector()
+        q1, q1dot, q2, q2dot = _blocks(x, self.n)
+        D, h = model.mass_and_bias(self.reg, q1, q1dot, theta_r)
+        q1ddot = np.linalg.solve(D, K * (q2 - q1) - h)
         output.SetFromVector(np.concatenate([q1, q1dot, q1ddot, q2, q2dot]))
 
     def _calc_state(self, context, output):
@@ -113,7 +124,10 @@ class NLinkPlant(LeafSystem):
         output.SetFromVector(context.get_numeric_parameter(self._p).get_value())
 
     def DoCalcTimeDerivatives(self, context, derivatives):
-        q1, q1dot, q2, q2dot, q1ddot, J, k = self._accelerations(context)
+        # The cached measurement port: q1'' is computed once per evaluation (the
+        # controller evaluated it already through its inputs).
+        q1, q1dot, q1ddot, q2, q2dot = _blocks(self._meas.Eval(context), self.n)
+        _, J, k = _split(context, self._p, (self.p, self.n, self.n))
         u, d = self._u.Eval(context), self._d.Eval(context)
         q2ddot = (u + d - k * (q2 - q1)) / J
         derivatives.get_mutable_vector().SetFromVector(np.concatenate([q1dot, q1ddot, q2dot, q2ddot]))
@@ -274,13 +288,11 @@ class NLinkReference(LeafSystem):
         meas = _blocks(self._meas.Eval(context), n)
         qd = _blocks(self._qd.Eval(context), n)
         th = self._theta.Eval(context)
-        q1, q1dot, q1ddot, q2, q2dot = meas
-        Kzdot = K0 * (q2dot - q1dot)                 # K0 z': the jerk's stiffness term
-        T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
-        Yb = model.jerk_bias_regressor(self.reg, q1, q1dot, q1ddot)
-        j0 = model.nominal_jerk(T, Yb, theta0, 1.0, Kzdot)
-        zd, zd_dot, zd_ddot0, Psi, th_ddot = model.reference_signals(
-            self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], j0)
+        Kzdot = K0 * (meas[4] - meas[1])             # K0 z': the jerk's stiffness term
+        # One regressor call for T, Yb, Y, Y', Y'' and Psi (model.fast_reference_signals; it
+        # equals the jerk_bias_regressor + nominal_jerk + reference_signals route).
+        zd, zd_dot, zd_ddot0, Psi, th_ddot, j0, T, Yb = model.fast_reference_signals(
+            self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], theta0, Kzdot)
         zd, zd_dot, zd_ddot0, Psi = zscale * zd, zscale * zd_dot, zscale * zd_ddot0, zscale[:, None] * Psi
         dev = model.jerk_deviation_bound(T, Yb, Kzdot, theta0, 1.0, self.corners)
         F = np.abs(Psi) @ dev
@@ -309,7 +321,8 @@ class NLinkSlidingController(LeafSystem):
     ``sliding`` = [sigma, eta, eta', k_s, f0, u] (6n). Numeric parameter:
     [phi, delta, eps, J0, dJ, Jmax, K0, dK (n each)]: Case 2 K0 = k0,
     dK = max |k - k0| over the box; Case 1 K0 = K (known), dK = 0 (u = ... + K z,
-    no stiffness-mismatch term in k_s). No reaching-time witness (unlike the
+    no stiffness-mismatch term in k_s); Case 3 (``box`` a :class:`~.case3.Case3Box`)
+    K0 and dK per joint. No reaching-time witness (unlike the
     one-link controller): read it from the log.
     """
 
@@ -318,9 +331,12 @@ class NLinkSlidingController(LeafSystem):
         self.n = n = box.n
         self.switching = gains.get("switching", "sat")
         self.case = gains.get("case", 2)
-        K0, _, _ = model.case_stiffness(self.case, box, K, n)
+        if self.case == 3:                   # Case3Box: per-joint K0 and K bounds
+            K0, dk = box.K0, np.maximum(box.K0 - box.K_lower, box.K_upper - box.K0)
+        else:
+            K0, _, _ = model.case_stiffness(self.case, box, K, n)
+            dk = np.full(n, max(box.k0 - box.k_lower, box.k_upper - box.k0) if self.case == 2 else 0.0)
         dJ = np.maximum(box.J0 - box.J_lower, box.J_upper - box.J0)
-        dk = np.full(n, max(box.k0 - box.k_lower, box.k_upper - box.k0) if self.case == 2 else 0.0)
         self._p = _param(self, np.concatenate([gains["phi"], gains["delta"], gains["eps"],
                                                box.J0, dJ, box.J_upper, K0, dk]))
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)

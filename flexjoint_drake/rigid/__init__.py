@@ -21,6 +21,8 @@ Y', Y'' (exact), dY/dq                Regressor.jet, Regressor.dq (jet.JetOps)
 Y theta and Y^T r without forming Y   Regressor.times, Regressor.transpose_times
 D, C v, G of an estimate theta_hat    Regressor.mass_matrix/coriolis_times/gravity
 motor inertia J, stiffness K (2.1)    flexible.FlexibleArm
+one-sample fast path (optional       fast (CasADi SX virtual machine; numpy fallback;
+CasADi)                               ``FLEXJOINT_DRAKE_REGRESSOR``), Regressor.at_configuration
 timings                               ``python -m flexjoint_drake.rigid.benchmark``
 ====================================  =============================================
 

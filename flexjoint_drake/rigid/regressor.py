@@ -24,6 +24,13 @@ Derivatives. Y is linear in a and bilinear in (q', v); its derivatives in q
 (and time derivatives along a trajectory) come exactly from Taylor jets
 (:class:`.jet.JetOps`): :meth:`Regressor.jet` and :meth:`Regressor.dq`.
 
+One sample of a closed loop (``python benchmarks/nlink.py``):
+:meth:`Regressor.at_configuration` evaluates a batch of points at one q
+with the kinematics done once, and for single float samples ``__call__``,
+``jet`` (two time derivatives) and ``transpose_times`` go through the
+optional CasADi SX virtual machine of :mod:`.fast` when CasADi is installed
+(same numbers to ~1e-15; numpy otherwise).
+
 Cost (``python -m flexjoint_drake.rigid.benchmark``). Vectorised numpy: a
 batch of N samples costs little more per call than one sample, so per
 sample it is cheap in ensembles, while one sample at a time pays numpy's
@@ -34,10 +41,12 @@ generation), because it uses only arithmetic, matmul, sin and cos.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
 
+from . import fast
 from .base import ModelError, joint_array, joint_arrays
 from .chain import N_LUMPED, SerialChain, _Terms
 from .jet import PLAIN, JetOps, from_taylor, to_taylor
@@ -51,6 +60,11 @@ from .jet import PLAIN, JetOps, from_taylor, to_taylor
 #: than tol times the longest are parameters that never act (measured: exactly
 #: 0 or ~1e-17 of the longest; the shortest acting one is ~0.06).
 RANK_TOL = 1e-8
+
+
+@functools.cache
+def _jet_ops(order: int) -> JetOps:
+    return JetOps(order)
 
 
 def sample_points(n: int, count: int, seed: int = 0):
@@ -149,6 +163,10 @@ class Regressor:
         self.n_theta = len(self.independent)
         self.derivation_time = time.perf_counter() - start
 
+    def __getstate__(self):
+        # The recorded CasADi functions (fast.py) hold raw buffers: rebuild them on demand.
+        return {k: v for k, v in self.__dict__.items() if k != "_casadi"}
+
     # ---- parameters -------------------------------------------------------------------
     def theta(self, lumped=None) -> np.ndarray:
         """Base parameters of a lumped vector pi (10 per body; None: the chain's own)."""
@@ -188,8 +206,18 @@ class Regressor:
     def _args(self, q, qdot, v, a):
         return joint_arrays(self.n, q=q, qdot=qdot, v=v, a=a)
 
+    def _single(self, *args):
+        # The CasADi back end (fast.py) for one float sample, or None (numpy path).
+        if all(isinstance(x, np.ndarray) and x.shape == (self.n,) and x.dtype == float
+               for x in args):
+            return fast.for_regressor(self)
+        return None
+
     def __call__(self, q, qdot, v, a) -> np.ndarray:
         """Y(q, q', v, a), shape (..., n, n_theta)."""
+        f = self._single(q, qdot, v, a)
+        if f is not None:
+            return f.regressor(q, qdot, v, a)
         return self.lumped(q, qdot, v, a)[..., self.independent]
 
     def lumped(self, q, qdot, v, a) -> np.ndarray:
@@ -207,6 +235,9 @@ class Regressor:
 
     def transpose_times(self, q, qdot, v, a, r) -> np.ndarray:
         """Y(q, q', v, a)^T r without forming Y (the adaptation law's product), (..., n_theta)."""
+        f = self._single(q, qdot, v, a, r)
+        if f is not None:
+            return f.transpose_times(q, qdot, v, a, r)
         q, qdot, v, a, r = joint_arrays(self.n, q=q, qdot=qdot, v=v, a=a, r=r)
         return _Terms(self.chain, q, qdot, v, a, PLAIN).transpose_times(r)[..., self.independent]
 
@@ -221,6 +252,8 @@ class Regressor:
         ``jet(...)`` with that row minus the same with it zero.
         """
         args = [np.asarray(x, dtype=float) for x in (q, qdot, v, a)]
+        if all(x.shape == (3, self.n) for x in args) and fast.for_regressor(self) is not None:
+            return fast.for_regressor(self).jet2(*args)
         K = args[0].shape[0] - 1
         if K < 1 or any(x.shape[0] != K + 1 for x in args):
             raise ModelError("jet arguments need the same number (>= 2) of derivative rows, "
@@ -228,8 +261,40 @@ class Regressor:
         for name, x in zip(("q", "qdot", "v", "a"), args):
             joint_array(name, x, self.n)
         args = np.broadcast_arrays(*[to_taylor(x) for x in args])
-        Y = _Terms(self.chain, *args, JetOps(K)).regressor()
+        Y = _Terms(self.chain, *args, _jet_ops(K)).regressor()
         return from_taylor(Y[..., self.independent])
+
+    def at_configuration(self, q, qdot, v, a, order: int = 0) -> np.ndarray:
+        """Y (or its Taylor jet) at one configuration q and a batch of (q', v, a).
+
+        The fast path for one sample of a closed loop: the kinematics of q (and
+        the body Jacobians) are computed once and broadcast over the batch,
+        where ``__call__``/``jet`` would repeat them per point. Values are the
+        same as ``self(q, qdot[b], v[b], a[b])`` / ``self.jet(...)`` for each b
+        (to rounding: the operations are the same, only broadcast).
+
+        ``order`` 0: q (n,), qdot, v, a (B, n); returns (B, n, n_theta).
+        ``order`` K >= 1: q a derivative stack (K+1, n), qdot, v, a (K+1, B, n)
+        derivative stacks (see :meth:`jet`); returns (K+1, B, n, n_theta). Row 0
+        of a point whose own rows are constant (rows >= 1 zero) is the plain Y
+        at that point, so plain points can share one jet call with moving ones.
+        """
+        if order == 0:
+            args = [np.asarray(x, dtype=float) for x in (q, qdot, v, a)]
+            Y = _Terms(self.chain, args[0][None, :], *args[1:], PLAIN).regressor()
+            return Y[..., self.independent]
+        qj = to_taylor(np.asarray(q, dtype=float))[:, None, :]
+        rest = [to_taylor(np.asarray(x, dtype=float)) for x in (qdot, v, a)]
+        if qj.shape[0] != order + 1 or any(x.shape[0] != order + 1 for x in rest):
+            raise ModelError(f"at_configuration(order={order}) needs {order + 1} derivative rows")
+        Y = _Terms(self.chain, qj, *rest, _jet_ops(order)).regressor()
+        return from_taylor(Y[..., self.independent])
+
+    def times_at_configuration(self, q, qdot, v, a, theta) -> np.ndarray:
+        """Y(q, q'[b], v[b], a[b]) theta for one q (n,) and a batch (B, n): shape (B, n)."""
+        args = [np.asarray(x, dtype=float) for x in (q, qdot, v, a)]
+        pi = self.lumped_from_theta(np.asarray(theta, dtype=float))
+        return _Terms(self.chain, args[0][None, :], *args[1:], PLAIN).times(pi)
 
     def dq(self, q, qdot, v, a) -> np.ndarray:
         """Partial derivatives dY/dq_k: shape (..., n, n_theta, n), k in the last axis."""
@@ -238,7 +303,7 @@ class Regressor:
         # One jet of order 1 per direction e_k, the directions as a batch axis.
         jets = [np.stack(np.broadcast_arrays(x[..., None, :], d)) for x, d in
                 ((q, eye), (qdot, 0 * eye), (v, 0 * eye), (a, 0 * eye))]
-        Y = _Terms(self.chain, *jets, JetOps(1)).regressor()[1][..., self.independent]
+        Y = _Terms(self.chain, *jets, _jet_ops(1)).regressor()[1][..., self.independent]
         return np.moveaxis(Y, -3, -1)
 
     # ---- dynamics from theta (e.g. an estimate theta_hat) -------------------------------

@@ -1,0 +1,210 @@
+#!/usr/bin/env python
+"""Cost of the n-link closed loop: per derivative evaluation, and a 10 s 2-link run vs the one-link example.
+
+    python benchmarks/nlink.py [--t-final 10] [--evals 300] [--skip-runs] [--backends numpy casadi]
+
+What it measures, in one process (the machine is noisy, +-30 % run to run: the
+one-link reference run is made in the same process and ratios are against it):
+
+1. Per derivative evaluation, for the planar 2-link arm and the 7-joint chain7
+   (Case 2, started on the sliding surface, the states of a short run), for each
+   regressor back end (``numpy``; ``casadi`` when importable, see
+   flexjoint_drake/rigid/fast.py):
+
+   - ``controller``: the estimator, reference and sliding calcs (the controller's
+     ``u`` with the plant's measurement and the sources' outputs already cached),
+   - ``diagram``: one whole ``CalcTimeDerivatives`` after a change of state,
+   - the same split by system (plant measurement, estimator, reference).
+
+   Best of 3 passes over ``--evals`` evaluations [us].
+2. Wall time of the one-link paper example (``simulate(KwanYeungConfig())``, default
+   options, 10 s) and of a 2-link Case 2 run over ``--t-final`` s with
+   ``simulate_nlink``'s default integrator settings, the default back end.
+   Reported: wall, steps, derivative evaluations, the ratio to the one-link run.
+3. What dominates: the top functions of a cProfile of 2-link evaluations.
+
+The last line of stdout is one JSON object with every figure. Not collected by pytest.
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import pstats
+import time
+
+import numpy as np
+
+from flexjoint_drake import KwanYeungConfig, simulate
+from flexjoint_drake.config import TrajectoryConfig
+from flexjoint_drake.nlink import (
+    NLinkBox,
+    NLinkGains,
+    build_nlink_diagram,
+    simulate_nlink,
+)
+from flexjoint_drake.rigid import (
+    FlexibleArm,
+    MultibodyArm,
+    PlanarTwoLinkParameters,
+    fast,
+    planar_two_link_urdf,
+)
+
+
+def two_link_system(log_period=0.01):
+    """The CLI's / tests' 2-link Case 2 setup: true plant inside a +/-3 % box, on the surface."""
+    nom = PlanarTwoLinkParameters()
+    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(nom)), J=[1.0, 1.0], K=20.0)
+    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.02, m2=1.02,
+                                                                                 I1=0.085))),
+                       J=[1.03, 1.03], K=21.0)
+    box = NLinkBox.around(nominal.rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05,
+                          k_rel=0.1)
+    return _system(nominal, true, box, log_period)
+
+
+def chain7_system(log_period=0.01):
+    rigid = MultibodyArm.chain7()
+    n = rigid.n
+    nominal = FlexibleArm(rigid, J=np.ones(n), K=20.0)
+    true = FlexibleArm(rigid, J=np.full(n, 1.03), K=21.0)
+    box = NLinkBox.around(rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
+    return _system(nominal, true, box, log_period)
+
+
+def _system(nominal, true, box, log_period):
+    n = nominal.n
+    sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
+    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(0.5 * s)))
+            for s in sign]
+    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(lam=2.0),
+                                 trajectories=traj, log_period=log_period)
+    return system, system.create_context(q1=0.05 * sign, on_surface=True)
+
+
+def _states(system, context, count):
+    """``count`` (t, x) along the first 0.2 s of the run, as a simulation visits them."""
+    n = system.n
+    x0 = context.get_continuous_state_vector().CopyToVector()
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(count):
+        x = x0.copy()
+        x[:4 * n] += 1e-3 * rng.standard_normal(4 * n)   # plant states
+        out.append((0.2 * i / count, x))
+    return out
+
+
+def per_evaluation(system, context, evals):
+    """Best-of-3 mean cost [us] of the controller calcs, the whole diagram and each system."""
+    d = system.diagram
+    c = context.Clone()
+    deriv = d.AllocateTimeDerivatives()
+    states = _states(system, c, evals)
+    subs = {name: (getattr(system, name), port) for name, port in (
+        ("plant", "measurement"), ("trajectory", "q1d"), ("disturbance", "d_bound"),
+        ("estimator", "theta_hat"), ("reference", "zd"), ("controller", "u"))}
+    ctxs = {name: s.GetMyContextFromRoot(c) for name, (s, _) in subs.items()}
+    ports = {name: s.GetOutputPort(port) for name, (s, port) in subs.items()}
+
+    def set_state(t, x):
+        c.SetTime(t)
+        c.SetContinuousState(x)
+
+    best = {}
+    for _ in range(3):
+        acc = {"diagram": 0.0, "controller": 0.0, "plant": 0.0, "estimator": 0.0, "reference": 0.0}
+        for t, x in states:
+            set_state(t, x)
+            s = time.perf_counter()
+            d.CalcTimeDerivatives(c, deriv)
+            acc["diagram"] += time.perf_counter() - s
+            set_state(t, x)
+            s = time.perf_counter()
+            ports["plant"].Eval(ctxs["plant"])
+            acc["plant"] += time.perf_counter() - s
+            ports["trajectory"].Eval(ctxs["trajectory"])      # sources: not the controller
+            ports["disturbance"].Eval(ctxs["disturbance"])
+            s = time.perf_counter()
+            ports["controller"].Eval(ctxs["controller"])     # estimator + reference + sliding
+            acc["controller"] += time.perf_counter() - s
+            set_state(t, x)
+            ports["plant"].Eval(ctxs["plant"])
+            ports["trajectory"].Eval(ctxs["trajectory"])
+            s = time.perf_counter()
+            ports["estimator"].Eval(ctxs["estimator"])
+            acc["estimator"] += time.perf_counter() - s
+            s = time.perf_counter()
+            ports["reference"].Eval(ctxs["reference"])
+            acc["reference"] += time.perf_counter() - s
+        for k, v in acc.items():
+            best[k] = min(best.get(k, np.inf), v / len(states) * 1e6)
+    return best
+
+
+def profile_top(system, context, evals, top=12):
+    d = system.diagram
+    c = context.Clone()
+    deriv = d.AllocateTimeDerivatives()
+    states = _states(system, c, evals)
+    pr = cProfile.Profile()
+    pr.enable()
+    for t, x in states:
+        c.SetTime(t)
+        c.SetContinuousState(x)
+        d.CalcTimeDerivatives(c, deriv)
+    pr.disable()
+    buf = io.StringIO()
+    pstats.Stats(pr, stream=buf).sort_stats("tottime").print_stats(top)
+    return buf.getvalue()
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--t-final", type=float, default=10.0, help="2-link run length [s] (default 10)")
+    parser.add_argument("--evals", type=int, default=300, help="evaluations per timing pass (default 300)")
+    parser.add_argument("--skip-runs", action="store_true", help="only the per-evaluation costs")
+    parser.add_argument("--backends", nargs="+", default=None,
+                        help="regressor back ends to time (default: numpy, and casadi if importable)")
+    args = parser.parse_args(argv)
+    backends = args.backends or (["numpy"] + (["casadi"] if fast.casadi_available() else []))
+    out = {"backends": backends,
+           "default_backend": "casadi" if fast.casadi_available() else "numpy", "per_eval_us": {}}
+    for backend in backends:
+        fast.set_backend(backend)
+        for name, make in (("two-link", two_link_system), ("chain7", chain7_system)):
+            start = time.perf_counter()
+            system, context = make()
+            system.diagram.CalcTimeDerivatives(context, system.diagram.AllocateTimeDerivatives())
+            setup = time.perf_counter() - start      # build + (casadi) recording
+            cost = per_evaluation(system, context, args.evals)
+            cost["setup_s"] = setup
+            out["per_eval_us"][f"{name}/{backend}"] = cost
+            print(f"[{name}, {backend}] setup {setup:.2f} s; per evaluation [us]: "
+                  + ", ".join(f"{k} {v:.0f}" for k, v in cost.items() if k != "setup_s"), flush=True)
+    fast.set_backend(None)
+    system, context = two_link_system()
+    print(f"\nprofile of 2-link evaluations ({out['default_backend']} back end):")
+    print(profile_top(system, context, args.evals))
+    if not args.skip_runs:
+        one = simulate(KwanYeungConfig())
+        out["one_link"] = {"wall_s": one.wall_time, "steps": one.steps, "t_final": 10.0}
+        print(f"one-link paper example, 10 s: {one.wall_time:.2f} s wall, {one.steps} steps", flush=True)
+        system, context = two_link_system()
+        res = simulate_nlink(system, args.t_final, context)
+        out["two_link"] = {
+            "wall_s": res.wall_time, "steps": res.steps, "t_final": args.t_final,
+            "ratio_to_one_link": res.wall_time / one.wall_time,
+            "ratio_per_simulated_second": (res.wall_time / args.t_final) / (one.wall_time / 10.0),
+            "max_abs_e1_final": float(np.abs(res.block("tracking_error", 0)[-1]).max())}
+        print(f"2-link Case 2, {args.t_final:g} s: {res.wall_time:.2f} s wall, {res.steps} steps, "
+              f"{out['two_link']['ratio_to_one_link']:.1f} x the one-link run", flush=True)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,508 @@
+"""Case 3 of Kwan & Yeung (1993): K diagonal, every parameter unknown; Craig's adaptive law.
+
+Step 1 (Section 2.3). Multiply the link equation by K^-1:
+D1 q1'' + C1 q1' + G1 = z with D1 = K^-1 D, C1 = K^-1 C, G1 = K^-1 G. Row i
+of it is (1/K_i) Y_i(q1, q1', q1', q1'') theta_r, so the unknown parameter
+vector of Case 3 is the blocks theta_i = theta_r / K_i (one block per joint),
+and Y1 is block diagonal: row i of Y1 is Y_i in block i. Columns of Y that
+are identically zero in row i (found by sampling, :func:`active_columns`)
+are dropped, so theta has ``mask.sum()`` entries, joint-major.
+
+    zd  = D1^ (q1d'' - Kv e1' - Kp e1) + C1^ q1' + G1^ = Y1(q1, q1', q1', a_c) theta^   (2.16)
+    a_c = q1d'' - Kv e1' - Kp e1
+    e1'' + Kv e1' + Kp e1 = D1^^-1 (Y1(q1, q1', q1', q1'') th~ + eta),  th~ = theta^ - theta   (2.19)
+    x = [e1; e1'],  x' = A x + B D1^^-1 (Y1 th~ + eta),  A = [[0, I], [-Kp, -Kv]],  B = [0; I]
+    A^T P + P A = -Q   (P from Drake's RealContinuousLyapunovEquation)
+    s = B^T P x,  w = D1^^-T s
+    theta^' = Proj(-Gamma^-1 Y1^T w)                                                     (2.23)
+    V  = 1/2 x^T P x + 1/2 th~^T Gamma th~                                               (2.21)
+    V' = -1/2 x^T Q x + w^T eta + th~^T Gamma (theta^' - (-Gamma^-1 Y1^T w))           (2.24)
+
+(eta = z - zd enters as in (2.26a); it is 0 in ideal sliding.) The last term
+is the projection's: zero while no bound is active, and <= 0 when one is,
+because the true theta lies in the box and Gamma is diagonal. So in sliding
+V' <= -1/2 x^T Q x + w^T eta.
+
+Parameter projection (Craig; "needed to ensure the invertibility of D1^"):
+theta^ is kept in the box the parameter bounds give, theta_i in
+[theta_r lower, upper] / [K_i lower, upper] (interval division); a component
+at a bound whose unprojected rate points out of the box is frozen. The box
+guarantees D1^ invertible only if D1 is invertible for every theta in it:
+:func:`check_invertible_over_box` samples that (random q and theta in the
+box), and the builder refuses a box where the sampled D1^ gets singular. It
+is a sampled check, not a proof.
+
+Step 2 (sliding) is the code of Cases 1 and 2 with per-joint nominal
+stiffness K0 and mismatch dK_i = max |K_i - K0_i| over the box:
+u = J0 (-f0 - k_s sat(sigma/delta)) + K0 z. The jerk j = D^-1 (K z' - b)
+enters zd'' affinely (through a_c'', Y1'' and theta^''), so, as in Cases 1
+and 2, zd'' is evaluated exactly at the nominal jerk j0 = D0^-1 (K0 z' - b0)
+and at j0 + e_i, giving zd''_0 and Psi = d zd''/dj, and
+F = |Psi| (max_c |(D_c^-1 K_c - D0^-1 K0) z'| + max_c |D_c^-1 b_c - D0^-1 b0|)
+over the vertices c of the theta_r x K box (:meth:`Case3Box.corners`).
+
+Time derivatives (all exact, from the regressor's Taylor jets):
+D1^' = T'(q1, q1') theta^ + T theta^' (T: Y's mass columns),
+w' = D1^^-T (s' - D1^'^T w), s' = B^T P x',
+theta^'' = Proj-mask (-Gamma^-1 (Y1'^T w + Y1^T w')), Y1' with the jerk in its a slot,
+zd' = Y1c' theta^ + Y1c theta^', zd'' = Y1c'' theta^ + 2 Y1c' theta^' + Y1c theta^''.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydrake.math import RealContinuousLyapunovEquation
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+from ..config import ConfigError
+from ..estimator import tracking_errors
+from ..rigid.base import ModelError
+from ..rigid.regressor import sample_points
+from . import model
+from .model import MAX_CORNERS, NLinkBox
+from .systems import _blocks, _param, _split
+
+#: Width of the projection band outside the parameter box, relative to the box width.
+PROJECTION_BAND = 0.1
+
+__all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
+           "check_invertible_over_box", "craig_reference_signals", "jerk_deviation_bound_diag",
+           "Case3Estimator", "Case3Reference", "Case3LyapunovMonitor", "case3_theta"]
+
+
+@dataclass(frozen=True, eq=False)
+class Case3Box:
+    """Known bounds for Case 3: the rigid theta_r and J bounds of ``rigid`` and per-joint K.
+
+    ``rigid`` is an :class:`NLinkBox` (its scalar k fields are ignored);
+    ``K0`` (n) nominal stiffnesses in [``K_lower``, ``K_upper``] (n each).
+    """
+
+    rigid: NLinkBox
+    K0: np.ndarray
+    K_lower: np.ndarray
+    K_upper: np.ndarray
+
+    def __post_init__(self):
+        n = self.rigid.n
+        for name in ("K0", "K_lower", "K_upper"):
+            object.__setattr__(self, name, model._per_joint(name, getattr(self, name), n))
+        if not np.all((self.K_lower <= self.K0) & (self.K0 <= self.K_upper)):
+            raise ConfigError(f"K box [{self.K_lower}, {self.K_upper}] does not contain K0 = {self.K0}")
+
+    @classmethod
+    def around(cls, theta0, J0, K0, theta_rel=0.1, J_rel=0.1, k_rel=0.5):
+        """theta0 (1 +/- theta_rel), J0 (1 +/- J_rel), K0 (1 +/- k_rel) per joint."""
+        K0 = np.asarray(K0, float)
+        rigid = NLinkBox.around(theta0, J0, float(np.mean(K0)), theta_rel, J_rel, 0.0)
+        return cls(rigid, K0, K0 * (1 - k_rel), K0 * (1 + k_rel))
+
+    # the rigid box's fields, so the sliding controller can take either box
+    n = property(lambda self: self.rigid.n)
+    p = property(lambda self: self.rigid.p)
+    theta0 = property(lambda self: self.rigid.theta0)
+    J0 = property(lambda self: self.rigid.J0)
+    J_lower = property(lambda self: self.rigid.J_lower)
+    J_upper = property(lambda self: self.rigid.J_upper)
+
+    def contains(self, theta_r, J, K, rtol=1e-12) -> list[str]:
+        """Names of the true parameters outside the box (empty if inside)."""
+        out = [s for s in self.rigid.contains(theta_r, J, self.rigid.k0, rtol)]
+        K = np.asarray(K, float)
+        tol = rtol * np.maximum(1.0, self.K_upper)
+        for i in np.flatnonzero((K < self.K_lower - tol) | (K > self.K_upper + tol)):
+            out.append(f"K[{i}] = {K[i]:.6g} not in [{self.K_lower[i]:.6g}, {self.K_upper[i]:.6g}]")
+        return out
+
+    def corners(self, max_corners: int = MAX_CORNERS, seed: int = 0):
+        """Vertices (theta_r (m, p), K (m, n), exhaustive) of the theta_r x K box (as NLinkBox.corners)."""
+        r = self.rigid
+        pts, exhaustive = model.box_vertices(np.concatenate([r.theta_lower, self.K_lower]),
+                                             np.concatenate([r.theta_upper, self.K_upper]), max_corners, seed)
+        return pts[:, :r.p], pts[:, r.p:], exhaustive
+
+
+def active_columns(reg, samples: int = 64, seed: int = 1, tol: float = 1e-12) -> np.ndarray:
+    """(n, p) bool: base parameter k appears in row i of Y (sampled at random points)."""
+    Y = reg(*sample_points(reg.n, samples, seed))
+    scale = np.abs(Y).max()
+    return np.abs(Y).max(axis=0) > tol * max(scale, 1.0)
+
+
+def case3_theta(mask, theta_r, K) -> np.ndarray:
+    """The Case 3 parameter vector: blocks theta_r / K_i, active entries, joint-major."""
+    K = np.asarray(K, float)
+    return (np.asarray(theta_r, float)[None, :] / K[:, None])[mask]
+
+
+def parameter_bounds(mask, box: Case3Box):
+    """(lower, upper) of the Case 3 parameters: theta_r bounds divided by K_i bounds."""
+    r = box.rigid
+    c = np.stack([r.theta_lower[None, :] / box.K_lower[:, None], r.theta_lower[None, :] / box.K_upper[:, None],
+                  r.theta_upper[None, :] / box.K_lower[:, None], r.theta_upper[None, :] / box.K_upper[:, None]])
+    return c.min(axis=0)[mask], c.max(axis=0)[mask]
+
+
+def lyapunov_matrix(kp, kv, Q):
+    """P solving A^T P + P A = -Q, A = [[0, I], [-Kp, -Kv]] (Drake's RealContinuousLyapunovEquation)."""
+    n = len(kp)
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.diag(kp), -np.diag(kv)]])
+    P = RealContinuousLyapunovEquation(A, Q)
+    return 0.5 * (P + P.T), A
+
+
+def _scatter(mask, values):
+    out = np.zeros(mask.shape + np.shape(values)[1:]) if np.ndim(values) > 1 else np.zeros(mask.shape)
+    out[mask] = values
+    return out
+
+
+def d1_hat(T, th_blocks):
+    """D1^ (n, n): row i = T[i] theta_i (T[i, k] = mass column k's row i of Y)."""
+    return np.einsum("ikp,ip->ik", T, th_blocks)
+
+
+def check_invertible_over_box(reg, mask, lower, upper, samples: int = 256, seed: int = 2,
+                              min_rcond: float = 1e-6) -> float:
+    """Smallest sampled 1/cond(D1^) over random q and theta in [lower, upper].
+
+    ConfigError if it is below ``min_rcond`` or det D1^ takes both signs
+    among the samples (then, by continuity, D1^ is singular somewhere in the box).
+
+    A sampled check (random q; half the points uniform in the box, half at
+    random vertices, plus the all-lower and all-upper corners), not a proof
+    that D1^ is invertible on the whole box.
+    """
+    rng = np.random.default_rng(seed)
+    n = reg.n
+    q = rng.uniform(-np.pi, np.pi, (samples, n))
+    t = rng.uniform(0.0, 1.0, (samples, len(lower)))
+    t[samples // 2:] = rng.integers(0, 2, t[samples // 2:].shape)   # half of them at vertices
+    t[0], t[1] = 0.0, 1.0
+    th = lower + t * (upper - lower)
+    zero = np.zeros((samples, n + 1, n))
+    a = np.broadcast_to(np.vstack([np.zeros(n), np.eye(n)]), (samples, n + 1, n))
+    Y = reg(np.broadcast_to(q[:, None], (samples, n + 1, n)), zero, zero, a)
+    T = np.swapaxes(Y[:, 1:] - Y[:, :1], 1, 2)            # (s, i, k, p)
+    blocks = np.zeros((samples,) + mask.shape)
+    blocks[:, mask] = th
+    M = np.einsum("sikp,sip->sik", T, blocks)
+    rcond = 1.0 / np.linalg.cond(M)
+    worst = float(np.min(rcond))
+    sign = np.sign(np.linalg.det(M))
+    # det D1^ is continuous on the connected set (q, theta in the box): both signs => a zero
+    if not worst > min_rcond or np.any(sign != sign[0]):
+        raise ConfigError(f"Case 3 parameter box too wide: D1_hat = K^-1 D gets singular inside it "
+                          f"(sampled: det D1_hat changes sign: {bool(np.any(sign != sign[0]))}, "
+                          f"smallest 1/cond = {worst:.3g}, limit {min_rcond:g}); narrow the "
+                          f"theta_r or K bounds")
+    return worst
+
+
+def projection_band(lower, upper, band=PROJECTION_BAND):
+    """(adapt, width): which parameters adapt (box width > 0) and each one's band width."""
+    width = upper - lower
+    adapt = width > 1e-12 * np.maximum(1.0, np.abs(upper))
+    return adapt, np.where(adapt, band * width, 1.0)
+
+
+def project_rate(theta, raw, lower, upper, adapt, band):
+    """Smooth projection: (rate, c, dc/dtheta) with rate = c(theta, sign raw) raw.
+
+    c = 1 inside [lower, upper]; an outward rate is scaled down linearly to 0
+    across the band [upper, upper + band] (or [lower - band, lower]), so
+    theta^ stays in the widened box and theta^' is continuous (zd' and
+    sigma stay continuous). Because the band lies outside the true box,
+    theta^ - theta has the sign of the outward rate there, so
+    th~^T Gamma (rate - raw) <= 0 (Gamma diagonal). Parameters with zero box
+    width (``adapt`` False, e.g. centre-of-mass offsets known to be 0) do not
+    adapt: c = 0.
+    """
+    out = raw > 0.0
+    hi, lo = upper + band, lower - band
+    cu = np.clip((hi - theta) / band, 0.0, 1.0)
+    cl = np.clip((theta - lo) / band, 0.0, 1.0)
+    dcu = np.where((theta > upper) & (theta < hi), -1.0 / band, 0.0)
+    dcl = np.where((theta < lower) & (theta > lo), 1.0 / band, 0.0)
+    c = np.where(adapt, np.where(out, cu, cl), 0.0)
+    dc = np.where(adapt, np.where(out, dcu, dcl), 0.0)
+    return c * raw, c, dc
+
+
+def _mass_jets(reg, q, qdot):
+    """(T, T') with T[i, k] = row i of Y(q, 0, 0, e_k) - Y(q, 0, 0, 0) and T' its time derivative."""
+    n = reg.n
+    a0 = np.vstack([np.zeros(n), np.eye(n)])                        # (n + 1, n)
+    b = np.broadcast_to
+    zero = np.zeros((2, n + 1, n))
+    jet = reg.jet(np.stack([b(q, (n + 1, n)), b(qdot, (n + 1, n))]), zero, zero,
+                  np.stack([a0, np.zeros((n + 1, n))]))              # (2, n + 1, n, p)
+    T = np.swapaxes(jet[0, 1:] - jet[0, 0], 0, 1)
+    Td = np.swapaxes(jet[1, 1:] - jet[1, 0], 0, 1)
+    return T, Td
+
+
+def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, upper, band, projection=True):
+    """Step 1 of Case 3 at one state: dict of x, s, w, D1^, Y1 (measured), rates (see module doc)."""
+    n = reg.n
+    q, qdot, qddot = meas[0], meas[1], meas[2]
+    e, ed = q - qd[0], qdot - qd[1]
+    x = np.concatenate([e, ed])
+    s = P[n:] @ x
+    T, _, _ = model.mass_and_bias_regressors(reg, q, qdot)
+    blocks = _scatter(mask, theta)
+    M = d1_hat(T, blocks)
+    w = np.linalg.solve(M.T, s)
+    Y1 = reg(q, qdot, qdot, qddot)                                  # rows Y_i(q, q', q', q'')
+    raw = -gamma_inv * (Y1 * w[:, None])[mask]
+    if projection:
+        adapt, width = projection_band(lower, upper, band)
+        rate, c, dc = project_rate(theta, raw, lower, upper, adapt, width)
+    else:
+        rate, c, dc = raw, np.ones_like(raw), np.zeros_like(raw)
+    return dict(x=x, s=s, w=w, M=M, Y1=Y1, T=T, raw_rate=raw, rate=rate, c=c, dc=dc)
+
+
+def craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, raw, c, dc, w,
+                            gamma_inv, j0):
+    """(zd, zd', zd''_0, Psi, theta^'') of Case 3 with the link jerk j0 (see module doc).
+
+    ``w`` = D1^^-T B^T P x, ``raw`` the unprojected rate, ``c``, ``dc`` the
+    projection's factor and its theta-derivative, all from the estimator
+    (:func:`adaptation_terms`): theta^'' = c raw' + dc theta^' raw.
+    """
+    n = reg.n
+    q, qdot, qddot = meas[0], meas[1], meas[2]
+    e, ed, edd = q - qd[0], qdot - qd[1], qddot - qd[2]
+    jerks = j0 + np.vstack([np.zeros(n), np.eye(n)])                 # (n + 1, n)
+    eddd = jerks - qd[3]
+    ac, acd = qd[2] - kv * ed - kp * e, qd[3] - kv * edd - kp * ed
+    acdd = qd[4] - kv * eddd - kp * edd
+    P21, P22 = P[n:, :n], P[n:, n:]
+    sd = P21 @ ed + P22 @ edd
+    th, thd = _scatter(mask, theta), _scatter(mask, theta_dot)
+    T, Td = _mass_jets(reg, q, qdot)
+    M = d1_hat(T, th)
+    Md = d1_hat(Td, th) + d1_hat(T, thd)
+    wd = np.linalg.solve(M.T, sd - Md.T @ w)
+    b = np.broadcast_to
+    N = (n + 1, n)
+    # Y1(q, q', q', q'') and its derivative, the jerk in the a slot (one row per jerk)
+    Ym = reg.jet(np.stack([b(q, N), b(qdot, N)]), np.stack([b(qdot, N), b(qddot, N)]),
+                 np.stack([b(qdot, N), b(qddot, N)]), np.stack([b(qddot, N), jerks]))
+    gi = _scatter(mask, gamma_inv)
+    raw_dot = -gi * (Ym[1] * w[:, None] + Ym[0] * wd[:, None])       # (n + 1, n, p)
+    thdd = _scatter(mask, c) * raw_dot + _scatter(mask, dc * theta_dot * raw)
+    # Y1(q, q', q', a_c) and two derivatives (q' in the v slot: C1^ q1')
+    Yc = reg.jet(np.stack([b(q, N), b(qdot, N), b(qddot, N)]),
+                 np.stack([b(qdot, N), b(qddot, N), jerks]),
+                 np.stack([b(qdot, N), b(qddot, N), jerks]),
+                 np.stack([b(ac, N), b(acd, N), acdd]))
+    rows = lambda Y, t: np.einsum("...ip,...ip->...i", Y, t)        # noqa: E731
+    zd = rows(Yc[0, 0], th)
+    zd_dot = rows(Yc[1, 0], th) + rows(Yc[0, 0], thd)
+    zd_ddot = rows(Yc[2], th) + 2.0 * rows(Yc[1], thd) + rows(Yc[0], thdd)   # (n + 1, n)
+    Psi = (zd_ddot[1:] - zd_ddot[0]).T
+    return zd, zd_dot, zd_ddot[0], Psi, thdd[0][mask]
+
+
+def jerk_deviation_bound_diag(T, Yb, zdot, theta0, K0, corners):
+    """Per joint: max_c |(D_c^-1 K_c - D0^-1 K0) z'| + max_c |D_c^-1 b_c - D0^-1 b0| (K diagonal)."""
+    theta_c, K_c = corners
+    th = np.vstack([theta0, theta_c])
+    K = np.vstack([K0, K_c])
+    D = np.einsum("ikp,mp->mik", T, th)
+    rhs = np.stack([K * zdot, np.einsum("ip,mp->mi", Yb, th)], -1)
+    sol = np.linalg.solve(D, rhs)
+    dev = np.abs(sol[1:] - sol[0])
+    return dev[..., 0].max(axis=0) + dev[..., 1].max(axis=0)
+
+
+class Case3Estimator(LeafSystem):
+    """theta^ (Case 3, Craig's law (2.23) with projection) as continuous state.
+
+    .. pydrake_system::
+
+        name: Case3Estimator
+        input_ports:
+        - measurement
+        - q1d
+        output_ports:
+        - tracking_error
+        - theta_hat
+
+    ``tracking_error`` = [e1, e1', e1'', r, r', v, a, a'] (8n, the layout of
+    the other cases; r = e1' + lambda e1 is only logged here: with the
+    default Kv = 2 lambda, Kp = lambda^2, e1'' + Kv e1' + Kp e1 = r' + lambda r).
+    ``theta_hat`` = [theta^, theta^' (projected), unprojected rate, c,
+    dc/dtheta (the projection's factor, :func:`project_rate`), w] (5 m + n,
+    m = active parameters; w = D1^^-T B^T P x, computed here once for the
+    reference generator and the monitor).
+    """
+
+    def __init__(self, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
+                 band=PROJECTION_BAND):
+        super().__init__()
+        self.reg, self.n, self.mask = regressor, regressor.n, mask
+        self.m = m = int(mask.sum())
+        self.projection, self.band = bool(projection), float(band)
+        n = self.n
+        self._p = _param(self, np.concatenate([gains["lam"], gains["kp"], gains["kv"], gains["gamma_inv"],
+                                               lower, upper, np.ravel(gains["P"])]))
+        self._sizes = (n, n, n, m, m, m, 4 * n * n)
+        theta_hat0 = np.array(theta_hat0, dtype=float)
+        if theta_hat0.shape != (m,):
+            raise ModelError(f"Case 3 theta_hat0 must have {m} entries (active blocks of "
+                             f"theta_r / K_i), got shape {theta_hat0.shape}")
+        self.DeclareContinuousState(BasicVector(theta_hat0))
+        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
+        pdeps = {self.all_input_ports_ticket(), self.all_parameters_ticket()}
+        self._tracking = self.DeclareVectorOutputPort(
+            "tracking_error", 8 * n, self._calc_tracking, prerequisites_of_calc=pdeps)
+        deps = pdeps | {self.all_state_ticket()}
+        self._theta = self.DeclareVectorOutputPort("theta_hat", 5 * m + n, self._calc_theta,
+                                                   prerequisites_of_calc=deps)
+
+    def parameters(self, context) -> dict:
+        """lam, kp, kv, gamma_inv, lower, upper, P from ``context``."""
+        n = self.n
+        v = _split(context, self._p, self._sizes)
+        return dict(zip(("lam", "kp", "kv", "gamma_inv", "lower", "upper"), v[:6]), P=v[6].reshape(2 * n, 2 * n))
+
+    def terms(self, context) -> dict:
+        n, g = self.n, self.parameters(context)
+        return adaptation_terms(self.reg, self.mask, _blocks(self._meas.Eval(context), n),
+                                _blocks(self._qd.Eval(context), n), g["kp"], g["kv"], g["P"],
+                                context.get_continuous_state_vector().CopyToVector(), g["gamma_inv"],
+                                g["lower"], g["upper"], self.band, self.projection)
+
+    def _calc_tracking(self, context, output):
+        lam = _split(context, self._p, self._sizes)[0]
+        q1, q1dot, q1ddot, _, _ = _blocks(self._meas.Eval(context), self.n)
+        qd = _blocks(self._qd.Eval(context), self.n)
+        e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
+        output.SetFromVector(np.concatenate([e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot]))
+
+    def _calc_theta(self, context, output):
+        t = self.terms(context)
+        theta = context.get_continuous_state_vector().CopyToVector()
+        output.SetFromVector(np.concatenate([theta, t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]]))
+
+    def DoCalcTimeDerivatives(self, context, derivatives):
+        derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[self.m:2 * self.m])
+
+
+class Case3Reference(LeafSystem):
+    """zd (2.16), zd', zd''_0 (nominal link jerk) and the bound F on |f - f0| for Case 3.
+
+    .. pydrake_system::
+
+        name: Case3Reference
+        input_ports:
+        - measurement
+        - q1d
+        - theta_hat
+        output_ports:
+        - zd
+
+    ``zd`` = [zd, zd', zd''_0, F] (4n), the layout of the other cases.
+    Numeric parameter: [Kp, Kv (n), gamma_inv (m), theta0 (p), K0 (n), P (4 n^2)].
+    The box vertices of F are fixed at construction (``exhaustive`` as in
+    NLinkReference).
+    """
+
+    def __init__(self, regressor, mask, gains: dict, box: Case3Box):
+        super().__init__()
+        self.reg, self.n, self.p, self.mask = regressor, regressor.n, regressor.n_theta, mask
+        n, p, self.m = self.n, self.p, int(mask.sum())
+        if box.n != n or box.p != p:
+            raise ModelError(f"parameter box is for n = {box.n}, p = {box.p}; arm has n = {n}, p = {p}")
+        self._p = _param(self, np.concatenate([gains["kp"], gains["kv"], gains["gamma_inv"], box.theta0,
+                                               box.K0, np.ravel(gains["P"])]))
+        self._sizes = (n, n, self.m, p, n, 4 * n * n)
+        theta_c, K_c, self.exhaustive = box.corners()
+        self.corners = (theta_c, K_c)
+        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
+        self._theta = self.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
+        self.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
+            self.all_input_ports_ticket(), self.all_parameters_ticket()})
+
+    def signals(self, context) -> dict:
+        """Everything the reference computes: zd, zd_dot, zd_ddot0, F, Psi, j0, theta_hat_ddot, T, Yb."""
+        n, m = self.n, self.m
+        kp, kv, gi, theta0, K0, P = _split(context, self._p, self._sizes)
+        P = P.reshape(2 * n, 2 * n)
+        meas = _blocks(self._meas.Eval(context), n)
+        qd = _blocks(self._qd.Eval(context), n)
+        th = self._theta.Eval(context)
+        theta, rate, raw, c, dc = (th[i * m:(i + 1) * m] for i in range(5))
+        w = th[5 * m:]
+        q1, q1dot, q1ddot, q2, q2dot = meas
+        Kzdot = K0 * (q2dot - q1dot)
+        T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
+        Yb = model.jerk_bias_regressor(self.reg, q1, q1dot, q1ddot)
+        j0 = model.nominal_jerk(T, Yb, theta0, 1.0, Kzdot)
+        zd, zd_dot, zd_ddot0, Psi, thdd = craig_reference_signals(
+            self.reg, self.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc, w, gi, j0)
+        dev = jerk_deviation_bound_diag(T, Yb, q2dot - q1dot, theta0, K0, self.corners)
+        F = np.abs(Psi) @ dev
+        return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0, theta_hat_ddot=thdd,
+                    T=T, Yb=Yb)
+
+    def _calc(self, context, output):
+        s = self.signals(context)
+        output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
+
+
+class Case3LyapunovMonitor(LeafSystem):
+    """V (2.21), V' (2.24) with the boundary-layer and projection terms, for Case 3.
+
+    .. pydrake_system::
+
+        name: Case3LyapunovMonitor
+        input_ports:
+        - measurement
+        - tracking_error
+        - theta_hat
+        - sliding
+        - true_parameters
+        output_ports:
+        - lyapunov
+
+    V  = 1/2 x^T P x + 1/2 th~^T Gamma th~,  th~ = theta^ - theta (theta: blocks theta_r / K_i)
+    V' = -1/2 x^T Q x + w^T eta + th~^T Gamma (theta^' - unprojected rate)
+
+    ``lyapunov`` = [V, V', w^T eta] (the layout of the other cases: the
+    third entry is the boundary-layer term). Numeric parameter: [gamma_inv (m), P, Q (4 n^2 each)].
+    """
+
+    def __init__(self, regressor, mask, gains: dict):
+        super().__init__()
+        self.reg, self.n, self.p, self.mask = regressor, regressor.n, regressor.n_theta, mask
+        n, p, self.m = self.n, self.p, int(mask.sum())
+        self._p = _param(self, np.concatenate([gains["gamma_inv"], np.ravel(gains["P"]), np.ravel(gains["Q"])]))
+        self._sizes = (self.m, 4 * n * n, 4 * n * n)
+        self._ports = [self.DeclareVectorInputPort(name, size) for name, size in (
+            ("measurement", 5 * n), ("tracking_error", 8 * n), ("theta_hat", 5 * self.m + n),
+            ("sliding", 6 * n), ("true_parameters", p + 2 * n))]
+        self.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
+            self.all_input_ports_ticket(), self.all_parameters_ticket()})
+
+    def _calc(self, context, output):
+        n, p, m = self.n, self.p, self.m
+        gi, P, Q = _split(context, self._p, self._sizes)
+        P, Q = P.reshape(2 * n, 2 * n), Q.reshape(2 * n, 2 * n)
+        _, tr, th, sl, par = (port.Eval(context) for port in self._ports)
+        e1, e1dot = _blocks(tr, n)[:2]
+        eta = _blocks(sl, n)[1]
+        theta, rate, raw, w = th[:m], th[m:2 * m], th[2 * m:3 * m], th[5 * m:]
+        tt = theta - case3_theta(self.mask, par[:p], par[p + n:])
+        x = np.concatenate([e1, e1dot])
+        V = 0.5 * x @ P @ x + 0.5 * tt @ (tt / gi)
+        bl = float(w @ eta)
+        V_dot = -0.5 * x @ Q @ x + bl + tt @ ((rate - raw) / gi)
+        output.SetFromVector([V, V_dot, bl])

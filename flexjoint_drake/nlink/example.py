@@ -1,0 +1,171 @@
+"""The 2-link example: the planar arm tracking rest-to-rest joint moves, Cases 1, 2 and 3 side by side.
+
+One true arm for all three cases, so each case's assumption holds and the
+runs compare the controllers, not the plants:
+
+* true arm: the planar 2-link arm with link masses +2 % and link-1 inertia
+  +6 % against the nominal model (inside the +/-3 % base-parameter box), motor
+  inertias J = 1.03 J0, stiffness K = 21 I N m/rad, torque ripple
+  d_i = 0.5 sin(t + i) N m at each motor;
+* Case 1 knows K = 21 I exactly; Case 2 has k0 = 20 in [18, 22] (K = k I,
+  k unknown); Case 3 has K0 = diag(20, 20), each K_i in [18, 22], unknown;
+* desired moves: joint 1 0 -> 0.6 -> -0.3 -> 0 rad, joint 2 0 -> -0.5 -> 0.4
+  -> 0 rad, C^4 rest-to-rest segments of 2 s each (then held);
+* start at rest on the trajectory with the motors pre-tensioned against
+  gravity (q2 = q1 + zd(0), so eta(0) = 0) and at rest (q2' = 0): sigma(0) =
+  -zd'(0) is small but not 0, and the reaching phase is short. (Starting
+  exactly on the surface would need q2'(0) = zd'(0) = -K_D q1''(0), a motor
+  velocity step whose first instant costs a torque spike of ~1e4 N m.)
+
+``flexjoint-drake two-link-example --out DIR`` runs it and writes
+``two_link_cases.png``, ``summary.json`` (runs ``two_link_case1`` ...) and a
+``trajectory.csv`` per run.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..config import DisturbanceConfig, TrajectoryConfig
+
+__all__ = ["example_arms", "build_example", "run_example", "plot_cases", "CASES"]
+
+CASES = (1, 2, 3)
+K_TRUE = 21.0
+K_NOMINAL = 20.0
+TRAJECTORIES = (TrajectoryConfig(kind="waypoints", times=(0.0, 2.0, 4.0, 6.0), waypoints=(0.0, 0.6, -0.3, 0.0)),
+                TrajectoryConfig(kind="waypoints", times=(0.0, 2.0, 4.0, 6.0), waypoints=(0.0, -0.5, 0.4, 0.0)))
+RIPPLE = tuple(DisturbanceConfig(amplitude=0.5, frequency=1.0, phase=float(i)) for i in range(2))
+#: Per-case gains: Case 1 works on the torque scale (k_D, gamma_inv times K; the same closed
+#: loop as Case 2 for K = k I), Case 3 on Craig's (Kp = lambda^2, Kv = 2 lambda, see nlink.cli).
+GAINS = {1: dict(k_D=10.0 * K_TRUE, gamma_inv=K_TRUE), 2: dict(k_D=10.0, gamma_inv=1.0),
+         3: dict(gamma_inv=0.005, kp=100.0, kv=20.0)}
+
+
+def example_arms(case: int):
+    """(true arm, nominal arm, box) of the example for ``case``."""
+    from ..rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
+    from .case3 import Case3Box
+    from .model import NLinkBox
+    nom = PlanarTwoLinkParameters()
+    rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))
+    rigid_true = MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.02, m2=1.02, I1=0.085)))
+    J0 = np.ones(2)
+    K_nom = K_TRUE if case == 1 else K_NOMINAL
+    nominal = FlexibleArm(rigid_nom, J=J0, K=K_nom)
+    true = FlexibleArm(rigid_true, J=1.03 * J0, K=K_TRUE)
+    theta0 = rigid_nom.theta()
+    if case == 3:
+        box = Case3Box.around(theta0, J0, [K_NOMINAL] * 2, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
+    else:
+        box = NLinkBox.around(theta0, J0, K_nom, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
+    return true, nominal, box
+
+
+def build_example(case: int, log_period: float = 0.01, lam: float = 2.0, delta: float = 0.1):
+    """(NLinkDiagram, context) of the example for ``case``, ready to simulate."""
+    from .diagram import build_nlink_diagram
+    from .model import NLinkGains
+    true, nominal, box = example_arms(case)
+    gains = NLinkGains(case=case, lam=lam, delta=delta, **GAINS[case])
+    system = build_nlink_diagram(true, nominal, box=box, gains=gains, trajectories=TRAJECTORIES,
+                                 disturbances=RIPPLE, log_period=log_period)
+    # pre-tension: q2 = q1 + zd(0) (eta(0) = 0), motors at rest (q2' = 0, so sigma(0) = -zd'(0))
+    return system, system.create_context(pretension=True)
+
+
+def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float = 0.01,
+                plot: bool = True, progress=print) -> dict:
+    """Simulate each case for ``t_final`` s; returns {case: (NLinkResult, NLinkDiagram)}.
+
+    With ``out``: writes ``summary.json`` (runs ``two_link_case<c>``), each run's
+    ``trajectory.csv`` and ``two_link_cases.png``.
+    """
+    from .diagram import simulate_nlink
+    results = {}
+    for case in cases:
+        system, ctx = build_example(case, log_period=log_period)
+        start = time.perf_counter()
+        if progress:
+            progress(f"[two-link] Case {case}: simulating {t_final:g} s ...")
+        res = simulate_nlink(system, t_final, ctx)
+        if progress:
+            progress(f"[two-link] Case {case}: {res.steps} steps, {time.perf_counter() - start:.1f} s wall"
+                     + (f"; DIVERGED at t = {res.divergence_time:.4g} s: {res.divergence_reason}"
+                        if res.diverged else ""))
+        results[case] = (res, system)
+    if out is not None:
+        from ..results import write_summary
+        from .cli import write_trajectory_csv
+        out = Path(out)
+        runs = {}
+        for case, (res, system) in results.items():
+            name = f"two_link_case{case}"
+            write_trajectory_csv(res, system, out / name / "trajectory.csv")
+            runs[name] = summarize(res)
+        write_summary(out / "summary.json", runs)
+        if plot:
+            import matplotlib.pyplot as plt
+            fig = plot_cases(results)
+            fig.savefig(out / "two_link_cases.png", dpi=110)
+            plt.close(fig)
+            if progress:
+                progress(f"[two-link] wrote {out / 'two_link_cases.png'} and {out / 'summary.json'}")
+    return results
+
+
+def summarize(res) -> dict:
+    """Per-joint figures of one run (JSON-ready)."""
+    e1 = res.block("tracking_error", 0)
+    u = res.block("sliding", 5)
+    last = res.t >= res.t[-1] - 1.0
+    V = res.V
+    return dict(t_final=float(res.t[-1]), n=res.n, steps=res.steps, wall_time=res.wall_time,
+                diverged=res.diverged, divergence_time=res.divergence_time,
+                divergence_reason=res.divergence_reason,
+                max_abs_e1=np.abs(e1).max(axis=0).tolist(),
+                max_abs_e1_last_second=np.abs(e1[last]).max(axis=0).tolist(),
+                rms_e1=np.sqrt(np.mean(e1 ** 2, axis=0)).tolist(),
+                max_abs_u=np.abs(u).max(axis=0).tolist(),
+                max_abs_sigma=np.abs(res.sigma).max(axis=0).tolist(),
+                V_initial=float(V[0]), V_final=float(V[-1]),
+                V_max_rise=float(np.max(V - np.minimum.accumulate(V))))
+
+
+def plot_cases(results: dict):
+    """q1 against q1d, e1 per joint, u per joint and V for each case (columns: joints)."""
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(4, 2, figsize=(11, 10), sharex=True)
+    styles = {1: "-", 2: "--", 3: ":"}
+    first = True
+    for case, (res, _) in results.items():
+        q1d, e1, u = res.block("q1d", 0), res.block("tracking_error", 0), res.block("sliding", 5)
+        for i in range(res.n):
+            if first:
+                axes[0, i].plot(res.t, q1d[:, i], color="0.6", lw=3, label="q1d")
+            axes[0, i].plot(res.t, res.q1[:, i], styles[case], label=f"Case {case}")
+            axes[1, i].plot(res.t, e1[:, i], styles[case], label=f"Case {case}")
+            axes[2, i].plot(res.t, u[:, i], styles[case], label=f"Case {case}")
+        axes[3, 0].semilogy(res.t, np.maximum(res.V, 1e-300), styles[case], label=f"Case {case}")
+        axes[3, 1].plot(res.t, np.abs(res.sigma).max(axis=1),
+                        styles[case], label=f"Case {case}")
+        first = False
+    for i in range(2):
+        axes[0, i].set_title(f"joint {i + 1}")
+        axes[0, i].set_ylabel("q1, q1d [rad]")
+        axes[1, i].set_ylabel("e1 [rad]")
+        axes[2, i].set_ylabel("u [N m]")
+    axes[3, 0].set_ylabel("V (each case's own)")
+    axes[3, 1].set_ylabel("max_i |sigma_i|")
+    for ax in axes.ravel():
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle("Planar 2-link flexible-joint arm: Kwan-Yeung Cases 1-3, parameter uncertainty, "
+                 "torque ripple 0.5 N m")
+    fig.tight_layout()
+    return fig

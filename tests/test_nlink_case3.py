@@ -1,0 +1,273 @@
+"""Case 3 (K diagonal, unknown; Craig's law with projection) on the planar 2-link arm.
+
+Derivatives are checked by central differences of the diagram's own outputs
+along its own time derivatives (as in test_nlink.py): the systems are float-only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flexjoint_drake.config import ConfigError, TrajectoryConfig
+from flexjoint_drake.nlink import NLinkGains, build_nlink_diagram, case3, simulate_nlink
+from flexjoint_drake.nlink import model as nmodel
+from flexjoint_drake.rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
+from flexjoint_drake.rigid.regressor import sample_points
+
+NOM = PlanarTwoLinkParameters()
+TRUE = NOM.replace(m1=1.02, m2=1.02, I1=0.085)   # inside the +/-3 % base-parameter box
+K_NOM, K_TRUE = [20.0, 15.0], [21.0, 14.0]        # inside the +/-10 % K box, unequal: Case 3
+GAINS = NLinkGains(case=3, lam=2.0, delta=0.1, gamma_inv=0.005)
+TRAJ = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, 0.5)),
+        TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, -0.4))]
+
+
+@pytest.fixture(scope="module")
+def arms():
+    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(NOM)), J=[1.0, 1.0], K=K_NOM)
+    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(TRUE)), J=[1.03, 1.03], K=K_TRUE)
+    box = case3.Case3Box.around(nominal.rigid.theta(), nominal.J, K_NOM, theta_rel=0.03, J_rel=0.05,
+                                k_rel=0.1)
+    return nominal, true, box
+
+
+def _derivative_of(system, context, read, h=1e-6):
+    x = context.get_continuous_state_vector().CopyToVector()
+    xdot = system.diagram.EvalTimeDerivatives(context).CopyToVector()
+    vals = []
+    for s in (h, -h):
+        c = context.Clone()
+        c.SetTime(context.get_time() + s)
+        c.SetContinuousState(x + s * xdot)
+        vals.append(read(c))
+    return (vals[0] - vals[1]) / (2 * h)
+
+
+def _port(system, name, port):
+    sys_ = getattr(system, name)
+    return lambda c: sys_.GetOutputPort(port).Eval(sys_.GetMyContextFromRoot(c)).copy()
+
+
+def _random_context(system, rng, box):
+    """Random plant state and time; theta_hat uniform in the parameter box (projection inactive)."""
+    n = system.n
+    q1, q1dot = rng.uniform(-1, 1, (2, n))
+    ctx = system.create_context(q1=q1, q1dot=q1dot, q2=q1 + 0.3 * rng.standard_normal(n),
+                                q2dot=q1dot + 0.3 * rng.standard_normal(n))
+    ctx.SetTime(rng.uniform(0, 2))
+    lo, hi = case3.parameter_bounds(system.estimator.mask, box)
+    system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(lo + rng.uniform(0, 1, len(lo)) * (hi - lo))
+    return ctx
+
+
+def test_case3_parameters_reproduce_K_inverse_dynamics(arms):
+    """Y1 theta = K^-1 (D q'' + C q' + G): the blocks theta_r / K_i and the active-column mask."""
+    nominal, true, _ = arms
+    reg = nominal.rigid.regressor_model
+    mask = case3.active_columns(reg)
+    theta = case3.case3_theta(mask, reg.theta(true.rigid.lumped_parameters()), true.K)
+    q, qdot, _, qddot = sample_points(reg.n, 20, seed=7)
+    Y = reg(q, qdot, qdot, qddot)                                   # (20, n, p)
+    blocks = np.zeros(mask.shape)
+    blocks[mask] = theta
+    lhs = np.einsum("sip,ip->si", Y, blocks)
+    tau = true.rigid.regressor(q, qdot, qdot, qddot) @ true.rigid.theta()
+    # both sides are the same sums of O(1..10) terms evaluated two ways: rounding only
+    np.testing.assert_allclose(lhs, tau / np.asarray(K_TRUE), rtol=1e-10, atol=1e-12)
+    assert mask.sum() < mask.size                      # joint 2's row does not see link 1's parameters
+
+
+def test_lyapunov_matrix_solves_the_lyapunov_equation():
+    kp, kv = np.array([4.0, 9.0]), np.array([4.0, 6.0])
+    Q = np.diag([1.0, 2.0, 3.0, 4.0])
+    P, A = case3.lyapunov_matrix(kp, kv, Q)
+    # Drake's solver: residual at rounding level of |P| ~ 1
+    np.testing.assert_allclose(A.T @ P + P @ A, -Q, atol=1e-12)
+    assert np.linalg.eigvalsh(P).min() > 0.0
+
+
+def test_case3_sigma_dot_equals_nominal_model_with_nominal_plant(arms):
+    """Plant = nominal model: q1''' = j0, so sigma' = f0 + J0^-1 (u - K0 z + d) (zd'' by jets is exact)."""
+    nominal, _, box = arms
+    system = build_nlink_diagram(nominal, nominal, box=box, gains=GAINS)
+    rng = np.random.default_rng(3)
+    n = system.n
+    for _ in range(4):
+        ctx = _random_context(system, rng, box)
+        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
+        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
+        d = _port(system, "disturbance", "d")(ctx)
+        model = sl[4] + (sl[5] - np.asarray(K_NOM) * (meas[3] - meas[0]) + d) / nominal.J
+        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        # central differences with h = 1e-6: truncation h^2/6 |sigma'''| and rounding
+        # eps |sigma| / h are both <~ 1e-5 for |sigma| <~ 1e2, |sigma'''| <~ 1e6; 1e-5 relative to
+        # the torque scale leaves margin, while a missing term of zd'' (>= 1e-2) fails.
+        scale = max(1.0, np.max(np.abs(sl[5])))
+        assert np.max(np.abs(fd - model)) <= 1e-5 * scale
+
+
+def test_case3_V_dot_identity_off_nominal_plant(arms):
+    """V' = -1/2 x^T Q x + w^T eta + th~^T Gamma (rate - raw) against the FD of V (true plant != model)."""
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box, gains=GAINS)
+    rng = np.random.default_rng(4)
+    lyap = _port(system, "monitor", "lyapunov")
+    for _ in range(4):
+        ctx = _random_context(system, rng, box)
+        fd = _derivative_of(system, ctx, lambda c: lyap(c)[0])
+        # same error budget as above, V' ~ 0.1..10
+        assert abs(fd - lyap(ctx)[1]) <= 1e-5 * max(1.0, abs(lyap(ctx)[1]))
+
+
+def test_projection_is_smooth_and_keeps_the_sign_of_the_Lyapunov_term():
+    lo, hi = np.zeros(3), np.ones(3)
+    adapt, band = case3.projection_band(lo, hi)
+    theta = np.array([0.5, 1.05, -0.2])
+    raw = np.array([1.0, 1.0, -1.0])
+    rate, c, dc = case3.project_rate(theta, raw, lo, hi, adapt, band)
+    np.testing.assert_allclose(c, [1.0, 0.5, 0.0])      # inside, half-way across the band, beyond it
+    np.testing.assert_allclose(dc, [0.0, -10.0, 0.0])
+    # any true theta in [lo, hi]: th~ (rate - raw) <= 0 (Gamma = 1)
+    for true in (lo, hi, 0.5 * (lo + hi)):
+        assert np.all((theta - true) * (rate - raw) <= 0.0)
+    # continuity in theta across the box edge
+    r1, _, _ = case3.project_rate(np.array([1.0 - 1e-12]), np.array([1.0]), lo[:1], hi[:1], adapt[:1], band[:1])
+    r2, _, _ = case3.project_rate(np.array([1.0 + 1e-12]), np.array([1.0]), lo[:1], hi[:1], adapt[:1], band[:1])
+    assert abs(r1[0] - r2[0]) < 1e-10                   # c changes by 2e-12 / band = 2e-11
+
+
+@pytest.fixture(scope="module")
+def sliding_run(arms):
+    """True plant in the box, started 0.05 rad off and on the surface, sat (delta = 0.1), 0.3 s."""
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box, gains=GAINS, trajectories=TRAJ, log_period=0.01)
+    ctx = system.create_context(q1=[0.05, -0.05], on_surface=True)
+    return system, simulate_nlink(system, 0.3, ctx)
+
+
+def test_case3_V_nonincreasing_in_sliding_up_to_boundary_layer_term(sliding_run):
+    """V' <= w^T eta (sliding, projection term <= 0): V rises at most by the integral of max(w^T eta, 0)."""
+    _, r = sliding_run
+    V, bl = r.V, r.data["lyapunov"][:, 2]
+    assert np.all(r.data["lyapunov"][:, 1] - bl <= 1e-12)   # the rest of V' is <= 0 (rounding)
+    rise = V - np.minimum.accumulate(V)
+    allowance = np.trapezoid(np.maximum(bl, 0.0), r.t)
+    # + 1e-6 V(0): the integrator's relative accuracy (1e-6) on V
+    assert rise.max() <= allowance + 1e-6 * V[0]
+    assert V[-1] < 0.9 * V[0]
+
+
+def test_case3_tracking_converges_and_sigma_stays_in_layer(sliding_run):
+    _, r = sliding_run
+    e1 = np.abs(r.block("tracking_error", 0))
+    assert e1[0].max() > 0.04
+    # x = [e1, e1'] decays like the critically damped e1'' + 4 e1' + 4 e1 = 0 from 0.05 rad
+    # (0.05 (1 + 2t) e^-2t = 0.046 at 0.3 s) plus the layer's |eta| <= delta/phi = 4e-3:
+    # 0.048 would be no decay at all beyond the layer, so require below 0.045.
+    assert e1[-1].max() < 0.045
+    assert np.all(np.abs(r.sigma) <= 1.05 * 0.1)            # 5 %: integrator error at the layer edge
+
+
+def test_case3_reaching_bound_covers_true_jerk_along_run(sliding_run):
+    """|f - f0| = |Psi (j - j0)| <= F per joint with the true plant's jerk j = D^-1 (K z' - b)."""
+    system, r = sliding_run
+    n, m = system.n, system.estimator.m
+    ctx = system.diagram.CreateDefaultContext()
+    theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
+    ref = system.reference
+    for i in range(0, len(r.t), 5):
+        meas = r.data["measurement"][i].reshape(5, n)
+        system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
+        system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(r.data["theta_hat"][i][:m])
+        ctx.SetTime(r.t[i])
+        s = ref.signals(ref.GetMyContextFromRoot(ctx))
+        j = nmodel.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
+        assert np.all(np.abs(s["Psi"] @ (j - s["j0"])) <= s["F"] + 1e-9)   # 1e-9: rounding of D^-1
+
+
+def _min_rcond_along(system, r):
+    """Smallest 1/cond(D1_hat) over the logged run."""
+    n, m = system.n, system.estimator.m
+    reg, mask = system.estimator.reg, system.estimator.mask
+    worst = np.inf
+    for k in range(len(r.t)):
+        q = r.data["measurement"][k][:n]
+        T, _, _ = nmodel.mass_and_bias_regressors(reg, q, np.zeros(n))
+        blocks = np.zeros(mask.shape)
+        blocks[mask] = r.data["theta_hat"][k][:m]
+        worst = min(worst, 1.0 / np.linalg.cond(case3.d1_hat(T, blocks)))
+    return worst
+
+
+def test_projection_keeps_estimate_in_box_and_D1_hat_invertible_from_a_bad_start(arms):
+    """theta_hat(0) at the corner of the widened box farthest from the truth, 0.3 rad off.
+
+    With projection theta_hat stays in [lower - band, upper + band] (where the
+    builder's sampled check found D1_hat invertible) and the run completes.
+    Without projection the same start breaks down: measured, the integrator
+    gives up at t = 2.6 ms after 24,000 steps (4 min), too slow for the suite;
+    here the unprojected rate at t = 0 is shown to point out of the box.
+    """
+    nominal, true, box = arms
+    reg = nominal.rigid.regressor_model
+    mask = case3.active_columns(reg)
+    lo, hi = case3.parameter_bounds(mask, box)
+    adapt, band = case3.projection_band(lo, hi)
+    lo_w, hi_w = lo - np.where(adapt, band, 0.0), hi + np.where(adapt, band, 0.0)
+    truth = case3.case3_theta(mask, reg.theta(true.rigid.lumped_parameters()), true.K)
+    bad = np.where(truth > 0.5 * (lo + hi), lo_w, hi_w)     # the corner farthest from the truth
+    system = build_nlink_diagram(true, nominal, box=box, gains=GAINS, trajectories=TRAJ, theta_hat0=bad,
+                                 log_period=0.005)
+    ctx = system.create_context(q1=[0.3, -0.3], on_surface=True)
+    m = system.estimator.m
+    th0 = _port(system, "estimator", "theta_hat")(ctx)
+    raw0 = th0[2 * m:3 * m]
+    # not vacuous: the unprojected law (2.23) points out of the widened box at t = 0
+    assert np.any(((bad >= hi_w) & (raw0 > 0)) | ((bad <= lo_w) & (raw0 < 0)))
+    r = simulate_nlink(system, 0.1, ctx)
+    assert not r.diverged and abs(r.t[-1] - 0.1) < 1e-12
+    th, c = r.data["theta_hat"][:, :m], r.data["theta_hat"][:, 3 * m:4 * m]
+    assert np.any(c[:, adapt] < 1.0)                        # the projection acted along the run
+    # the band edge is reached only asymptotically (c -> 0 linearly): 1e-9 of a box width of ~1e-3
+    tol = 1e-9 * np.maximum(hi - lo, 1e-12)
+    assert np.all(th >= lo_w - tol) and np.all(th <= hi_w + tol)
+    # the sampled check at build time found 1/cond(D1_hat) >= 1e-6 on the widened box; along
+    # the run it stays far from singular (measured ~1e-2)
+    assert _min_rcond_along(system, r) > 1e-3
+
+
+def test_case3_bad_input_gives_clear_errors(arms):
+    nominal, true, box = arms
+    with pytest.raises(ConfigError, match="gain Q"):
+        build_nlink_diagram(true, nominal, box=box, gains=dataclasses.replace(GAINS, Q=[1.0, -1.0, 1.0, 1.0]))
+    with pytest.raises(ConfigError, match="gain kp"):
+        build_nlink_diagram(true, nominal, box=box, gains=dataclasses.replace(GAINS, kp=[1.0, 0.0]))
+    with pytest.raises(ConfigError, match="outside the projection box"):
+        build_nlink_diagram(true, nominal, box=box, gains=GAINS, theta_hat0=np.full(box.p + 3, 10.0))
+    with pytest.raises(ConfigError, match="does not contain K0"):
+        case3.Case3Box(box.rigid, K_NOM, [21.0, 10.0], [25.0, 20.0])
+    wide = case3.Case3Box.around(nominal.rigid.theta(), nominal.J, K_NOM, theta_rel=0.95, k_rel=0.9)
+    with pytest.raises(ConfigError, match="D1_hat"):
+        build_nlink_diagram(true, nominal, box=wide, gains=GAINS)
+    with pytest.raises(ConfigError, match="case must be 1"):
+        NLinkGains(case=4).resolved(2, 3)
+
+
+def test_two_link_example_command_writes_figure_summary_and_csv(tmp_path):
+    """`flexjoint-drake two-link-example` end to end, 0.05 s per case."""
+    import json
+    from flexjoint_drake.cli import main
+    from flexjoint_drake.results import load_trajectory_csv
+    assert main(["two-link-example", "--t-final", "0.05", "--out", str(tmp_path)]) == 0
+    runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
+    assert set(runs) == {"two_link_case1", "two_link_case2", "two_link_case3"}
+    for run in runs.values():
+        assert run["diverged"] is False and abs(run["t_final"] - 0.05) < 1e-12
+        assert len(run["max_abs_e1"]) == 2 and run["V_initial"] > 0.0
+    csv = load_trajectory_csv(tmp_path / "two_link_case3" / "trajectory.csv")
+    assert len(csv["t"]) == 6 and "theta_hat_9" in csv        # 9 active Case 3 parameters
+    assert (tmp_path / "two_link_cases.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["two-link-example", "--t-final", "-1", "--out", str(tmp_path)]) == 2
