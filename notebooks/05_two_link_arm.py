@@ -96,11 +96,14 @@ show_diagram(system3.diagram, hide_loggers=True)
 # ## The example: rest-to-rest moves with parameter uncertainty and torque ripple
 #
 # One true arm for all three cases (`flexjoint_drake.nlink.example`): link
-# masses +2 % and link-1 inertia +6 % against the model, motor inertias +3 %,
-# $K = 21 I$ N m/rad, ripple $d_i = 0.5\sin(t + i)$ N m. Case 1 is told $K$;
-# Case 2 knows only $k \in [18, 22]$ (and that $K = kI$); Case 3 knows only
-# each $K_i \in [18, 22]$. The arm starts at rest with the motors pre-tensioned
-# against gravity.
+# masses +1.5 % and link-1 inertia +1.4 % against the model, motor inertias
+# +3 %, $K = 21 I$ N m/rad, ripple $d_i = 0.5\sin(t + i)$ N m. Case 1 is told
+# $K$; Case 2 knows only $k \in [18, 22]$ (and that $K = kI$); Case 3 knows
+# only each $K_i \in [18.8, 21.2]$. Case 3 gets narrower bounds because its
+# parameter box (each row of $K^{-1}(Da + Cv + G)$ with its own unknown
+# $1/K_i$) is looser: on Case 2's box the estimated $\hat D_1$ could turn
+# singular near the stretched arm, which the builder detects and refuses.
+# The arm starts at rest with the motors pre-tensioned against gravity.
 
 # %%
 results = {}
@@ -119,9 +122,14 @@ plt.show()
 # fraction of a degree despite the wrong model and the ripple. Cases 1 and 2
 # feed back the torque-level error $K K_D r$; Case 3's Craig law feeds back
 # $\hat D_1 (K_v \dot e_1 + K_p e_1)$ through the estimated inertia and needs
-# larger $K_p$, $K_v$ (here 100 and 20) for comparable tracking. $\sigma$
-# leaves the boundary layer only in the first instants (the start is not on
-# the surface).
+# larger $K_p$, $K_v$ (here 100 and 20). Even so, over the full 8 s run
+# Case 3 keeps an error of about $2\cdot10^{-3}$ rad (0.1 degree) on joint 1,
+# against $10^{-6}$ rad for Cases 1 and 2: its error dynamics (2.19),
+# $\ddot e_1 + K_v\dot e_1 + K_p e_1 = \hat D_1^{-1} Y_1\tilde\theta$, are driven
+# by the parameter error, which Craig's law removes slowly at this gain (in 3 s
+# runs, a 40x larger $\Gamma^{-1}$ lowers it by a third at 2.3x the peak
+# torque). $\sigma$ leaves the boundary layer only in the first instants (the
+# start is not on the surface).
 #
 # ## Step 3 per case: $V$ is non-increasing in sliding, up to the boundary-layer term
 #

@@ -68,7 +68,8 @@ from .systems import _blocks, _param, _split
 PROJECTION_BAND = 0.1
 
 __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
-           "check_invertible_over_box", "craig_reference_signals", "jerk_deviation_bound_diag",
+           "check_invertible_over_box", "max_d1_hat_inverse_norm", "dead_zone_radius",
+           "craig_reference_signals", "jerk_deviation_bound_diag",
            "Case3Estimator", "Case3Reference", "Case3LyapunovMonitor", "case3_theta"]
 
 
@@ -164,17 +165,8 @@ def d1_hat(T, th_blocks):
     return np.einsum("ikp,ip->ik", T, th_blocks)
 
 
-def check_invertible_over_box(reg, mask, lower, upper, samples: int = 256, seed: int = 2,
-                              min_rcond: float = 1e-6) -> float:
-    """Smallest sampled 1/cond(D1^) over random q and theta in [lower, upper].
-
-    ConfigError if it is below ``min_rcond`` or det D1^ takes both signs
-    among the samples (then, by continuity, D1^ is singular somewhere in the box).
-
-    A sampled check (random q; half the points uniform in the box, half at
-    random vertices, plus the all-lower and all-upper corners), not a proof
-    that D1^ is invertible on the whole box.
-    """
+def _sampled_d1_hat(reg, mask, lower, upper, samples, seed):
+    """D1^ (samples, n, n) at random q and theta in [lower, upper] (half uniform, half vertices)."""
     rng = np.random.default_rng(seed)
     n = reg.n
     q = rng.uniform(-np.pi, np.pi, (samples, n))
@@ -188,7 +180,21 @@ def check_invertible_over_box(reg, mask, lower, upper, samples: int = 256, seed:
     T = np.swapaxes(Y[:, 1:] - Y[:, :1], 1, 2)            # (s, i, k, p)
     blocks = np.zeros((samples,) + mask.shape)
     blocks[:, mask] = th
-    M = np.einsum("sikp,sip->sik", T, blocks)
+    return np.einsum("sikp,sip->sik", T, blocks)
+
+
+def check_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, seed: int = 2,
+                              min_rcond: float = 1e-6) -> float:
+    """Smallest sampled 1/cond(D1^) over random q and theta in [lower, upper].
+
+    ConfigError if it is below ``min_rcond`` or det D1^ takes both signs
+    among the samples (then, by continuity, D1^ is singular somewhere in the box).
+
+    A sampled check (random q; half the points uniform in the box, half at
+    random vertices, plus the all-lower and all-upper corners), not a proof
+    that D1^ is invertible on the whole box.
+    """
+    M = _sampled_d1_hat(reg, mask, lower, upper, samples, seed)
     rcond = 1.0 / np.linalg.cond(M)
     worst = float(np.min(rcond))
     sign = np.sign(np.linalg.det(M))
@@ -199,6 +205,68 @@ def check_invertible_over_box(reg, mask, lower, upper, samples: int = 256, seed:
                           f"smallest 1/cond = {worst:.3g}, limit {min_rcond:g}); narrow the "
                           f"theta_r or K bounds")
     return worst
+
+
+def max_d1_hat_inverse_norm(reg, mask, lower, upper, samples: int = 4096, seed: int = 3) -> float:
+    """Largest sampled ||D1^^-1||_2 = 1 / sigma_min(D1^) over random q and theta in [lower, upper].
+
+    The samples of :func:`check_invertible_over_box` (random q; half uniform in
+    the box, half at random vertices, plus the two extreme corners), more of
+    them. A sampled maximum, **not a proven bound**: the supremum over the
+    box can be larger (sigma_min is not monotone in theta, and q is sampled).
+    ConfigError if det D1^ takes both signs among the samples (then D1^ is
+    singular in the box and the supremum is infinite). Measured on the planar
+    2-link arm (tests/test_nlink_dead_zone.py): on a +/-1 % theta_r, +/-5 % K
+    box 4096 samples give 652.5 against 655.2 with 65536; on the +/-3 %,
+    +/-10 % box of tests/test_nlink_case3.py det D1^ changes sign among 4096
+    samples (D1^ with independently estimated rows gets singular near
+    q2 = 0), which the 256 samples of :func:`check_invertible_over_box` miss.
+    Used by :func:`dead_zone_radius`.
+    """
+    M = _sampled_d1_hat(reg, mask, lower, upper, samples, seed)
+    smin = np.linalg.svd(M, compute_uv=False)[:, -1]
+    sign = np.sign(np.linalg.det(M))
+    if not np.all(smin > 0.0) or np.any(sign != sign[0]):
+        # continuity: det D1^ takes both signs, so it is 0 somewhere and ||D1^^-1|| is unbounded
+        raise ConfigError(f"Case 3: D1_hat gets singular inside the projection box (det D1_hat changes "
+                          f"sign among {samples} samples), so ||D1_hat^-1|| has no bound there and no "
+                          f"dead-zone radius follows; narrow the theta_r or K bounds or give a radius")
+    return float(1.0 / smin.min())
+
+
+def dead_zone_radius(P, Q, delta, phi, d1_inv_norm) -> float:
+    """Remark 3 (Case 3's version of Remark 2): the radius of ||x||, x = [e1; e1'], outside which V' <= 0.
+
+        R = 2 ||D1^^-1||_max ||B^T P||_2 sqrt(n) (delta/phi) / lmin(Q),   delta = max delta_i, phi = min phi_i
+
+    ``d1_inv_norm`` is ||D1^^-1||_max, a bound on ||D1^^-1||_2 over q and the
+    (widened) projection box; :func:`max_d1_hat_inverse_norm` gives a
+    *sampled* one, so the radius is as good as that sample.
+
+    Derivation. In the boundary layer x' = A x + B D1^^-1 (Y1 th~ + eta), and
+    with A^T P + P A = -Q and theta^' = Proj(raw), raw = -Gamma^-1 Y1^T w,
+
+        V' = -1/2 x^T Q x + w^T eta + th~^T Gamma (theta^' - raw),   w = D1^^-T B^T P x,
+
+    the last term <= 0 (projection, see :func:`project_rate`). With
+    ||eta|| <= sqrt(n) delta/phi (2.11b) and Cauchy-Schwarz,
+    |w^T eta| <= ||D1^^-1|| ||B^T P|| ||x|| ||eta||, so
+
+        V' <= -1/2 lmin(Q) ||x||^2 + ||D1^^-1|| ||B^T P|| ||x|| ||eta||
+            = -1/2 lmin(Q) ||x|| (||x|| - 2 ||D1^^-1|| ||B^T P|| ||eta|| / lmin(Q)),
+
+    <= 0 once ||x|| >= R. Here the factor 2 is real: it comes from the 1/2
+    of -1/2 x^T Q x (2.24). For Q = q I (the default Q = 1) the bound is
+    sharp in x (the top right singular vector of B^T P is an lmin(Q)
+    eigenvector); it is conservative in D1^, whose actual norm at the state is
+    used in place of the maximum. Inside the zone theta^' = 0, and the
+    th~^T Gamma (0 - raw) term of V' has no sign.
+    """
+    P, Q = np.asarray(P, float), np.asarray(Q, float)
+    n = P.shape[0] // 2
+    BtP = np.linalg.norm(P[n:], 2)
+    eta_bound = np.sqrt(n) * np.max(delta) / np.min(phi)
+    return float(2.0 * d1_inv_norm * BtP * eta_bound / np.linalg.eigvalsh(Q).min())
 
 
 def projection_band(lower, upper, band=PROJECTION_BAND):
@@ -244,8 +312,15 @@ def _mass_jets(reg, q, qdot):
     return T, Td
 
 
-def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, upper, band, projection=True):
-    """Step 1 of Case 3 at one state: dict of x, s, w, D1^, Y1 (measured), rates (see module doc)."""
+def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, upper, band, projection=True,
+                     dead_zone=0.0):
+    """Step 1 of Case 3 at one state: dict of x, s, w, D1^, Y1 (measured), rates (see module doc).
+
+    ``dead_zone`` (a radius, 0: off; Remark 2 / 3): while ||x|| <= dead_zone the
+    factor c and dc are 0, so theta^' = c raw = 0 and theta^'' = c raw' + dc theta^' raw
+    = 0 (:func:`craig_reference_signals` needs no change); ``adapting`` is False
+    there. theta^' jumps at the zone's edge (as in the one-link estimator).
+    """
     n = reg.n
     q, qdot, qddot = meas[0], meas[1], meas[2]
     e, ed = q - qd[0], qdot - qd[1]
@@ -262,7 +337,10 @@ def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, up
         rate, c, dc = project_rate(theta, raw, lower, upper, adapt, width)
     else:
         rate, c, dc = raw, np.ones_like(raw), np.zeros_like(raw)
-    return dict(x=x, s=s, w=w, M=M, Y1=Y1, T=T, raw_rate=raw, rate=rate, c=c, dc=dc)
+    adapting = not (dead_zone > 0.0 and x @ x <= dead_zone * dead_zone)
+    if not adapting:                         # Remark 2 dead zone folded into the factor c
+        rate, c, dc = np.zeros_like(raw), np.zeros_like(raw), np.zeros_like(raw)
+    return dict(x=x, s=s, w=w, M=M, Y1=Y1, T=T, raw_rate=raw, rate=rate, c=c, dc=dc, adapting=adapting)
 
 
 def craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, raw, c, dc, w,
@@ -339,7 +417,10 @@ class Case3Estimator(LeafSystem):
     ``theta_hat`` = [theta^, theta^' (projected), unprojected rate, c,
     dc/dtheta (the projection's factor, :func:`project_rate`), w] (5 m + n,
     m = active parameters; w = D1^^-T B^T P x, computed here once for the
-    reference generator and the monitor).
+    reference generator and the monitor). With ``gains["dead_zone"]`` > 0
+    (a radius; Remark 2) c = dc = 0 while ||[e1; e1']|| <= radius, so theta^' = 0
+    there and the reference's theta^'' = 0 (:func:`adaptation_terms`).
+    Numeric parameter: [lambda, Kp, Kv (n), gamma_inv, lower, upper (m), P (4 n^2), dead_zone (1)].
     """
 
     def __init__(self, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
@@ -349,9 +430,14 @@ class Case3Estimator(LeafSystem):
         self.m = m = int(mask.sum())
         self.projection, self.band = bool(projection), float(band)
         n = self.n
+        dz = model.check_dead_zone(gains.get("dead_zone", 0.0))
+        if dz == "auto":
+            raise ConfigError("dead_zone 'auto' must be resolved to a radius before building the "
+                              "estimator (build_nlink_diagram does it)")
+        self.dead_zone = dz
         self._p = _param(self, np.concatenate([gains["lam"], gains["kp"], gains["kv"], gains["gamma_inv"],
-                                               lower, upper, np.ravel(gains["P"])]))
-        self._sizes = (n, n, n, m, m, m, 4 * n * n)
+                                               lower, upper, np.ravel(gains["P"]), [dz]]))
+        self._sizes = (n, n, n, m, m, m, 4 * n * n, 1)
         theta_hat0 = np.array(theta_hat0, dtype=float)
         if theta_hat0.shape != (m,):
             raise ModelError(f"Case 3 theta_hat0 must have {m} entries (active blocks of "
@@ -370,14 +456,15 @@ class Case3Estimator(LeafSystem):
         """lam, kp, kv, gamma_inv, lower, upper, P from ``context``."""
         n = self.n
         v = _split(context, self._p, self._sizes)
-        return dict(zip(("lam", "kp", "kv", "gamma_inv", "lower", "upper"), v[:6]), P=v[6].reshape(2 * n, 2 * n))
+        return dict(zip(("lam", "kp", "kv", "gamma_inv", "lower", "upper"), v[:6]), P=v[6].reshape(2 * n, 2 * n),
+                    dead_zone=float(v[7][0]))
 
     def terms(self, context) -> dict:
         n, g = self.n, self.parameters(context)
         return adaptation_terms(self.reg, self.mask, _blocks(self._meas.Eval(context), n),
                                 _blocks(self._qd.Eval(context), n), g["kp"], g["kv"], g["P"],
                                 context.get_continuous_state_vector().CopyToVector(), g["gamma_inv"],
-                                g["lower"], g["upper"], self.band, self.projection)
+                                g["lower"], g["upper"], self.band, self.projection, g["dead_zone"])
 
     def _calc_tracking(self, context, output):
         lam = _split(context, self._p, self._sizes)[0]

@@ -17,15 +17,21 @@ reaching phase); ``surface``: the same q1 and sigma(0) = 0 exactly (needs a
 motor-speed step q2'(0) = q1'(0) + zd'(0): a torque spike at t = 0, huge on
 big arms); ``unloaded``: q2 = q1, q2' = 0.
 
-Gains default to the Case 2 values (k_D = 10, gamma_inv = 1). For Case 1 the
-defaults are those rescaled by the stiffness (k_D,i = 10 K_i, gamma_inv =
-1 x mean K), which for K = k I is the same closed loop (see
-tests/test_nlink.py::test_case1_equals_case2_rescaled_when_k_is_known).
+Gains: ``--kd auto`` (default) places the rigid loop's r-pole of each joint
+at ``--bandwidth`` (default 50 rad/s) for the nominal arm at q = 0:
+D_ii r_i' = -K_i k_D,i r_i (Case 2, zd on the z scale) gives
+k_D,i = bandwidth D_ii(0) / K_i, and Case 1 (zd = K^-1 (... - K_D r))
+k_D,i = bandwidth D_ii(0). A uniform k_D on an arm whose distal inertias
+are 1e3 times smaller than the proximal ones (the 7-joint chain) puts
+those poles at ~1e7 /s and the integrator at ~1e-6 s steps. gamma_inv
+defaults to 1 (Case 2) and mean K (Case 1: the same closed loop for
+K = k I, see tests/test_nlink.py::test_case1_equals_case2_rescaled_when_k_is_known).
 Case 3 (Craig's law): Kp = lambda^2, Kv = 2 lambda, Q = I, gamma_inv = 0.005
 (its rate is driven by w = D1^^-T B^T P x, about K D^-1 times Case 2's r,
 so the Case 2 value would be ~100x too fast on the planar arm), projection on.
 Case 3 takes any diagonal K (one --stiffness value per joint); the true K is
-K (1 + --k-error), inside the per-joint +/-10 % box.
+K (1 + --k-error), inside the per-joint +/-6 % box, with a +/-2 % base-parameter
+box (wider boxes make the sampled D1_hat = K^-1 D singular on the planar arm).
 
 Cost: about 0.3 ms per derivative evaluation for the 2-link arm with CasADi
 installed (``pip install -e ".[fast]"``; 1.4 ms with numpy only): a 10 s
@@ -66,14 +72,20 @@ def add_cli_arguments(p: argparse.ArgumentParser) -> None:
                    help="nominal motor inertia [kg m^2]: one value (every joint) or one per joint "
                         "(default 1); the true J is 1.03 J0")
     p.add_argument("--lambda", dest="lam", type=float, default=2.0, help="lambda [1/s] (default 2)")
-    p.add_argument("--kd", type=float, default=None,
-                   help="k_D (default Case 2: 10; Case 1: 10 K_i)")
+    p.add_argument("--kd", default="auto", metavar="KD|auto",
+                   help="k_D, every joint, or auto: per joint from --bandwidth (default auto)")
+    p.add_argument("--bandwidth", type=float, default=50.0,
+                   help="--kd auto: the r-pole of each joint [rad/s] (default 50)")
     p.add_argument("--gamma-inv", type=float, default=None,
                    help="adaptation gain, every base parameter (default Case 2: 1; Case 1: mean K)")
     p.add_argument("--kp", type=float, default=None, help="Case 3: Kp (default lambda^2)")
     p.add_argument("--kv", type=float, default=None, help="Case 3: Kv (default 2 lambda)")
     p.add_argument("--no-projection", action="store_true",
                    help="Case 3: adapt without parameter projection (D1_hat may become singular)")
+    p.add_argument("--dead-zone", default="0", metavar="RADIUS|auto",
+                   help="Remark 2 dead zone: no adaptation while ||[e1; e1']|| <= RADIUS [rad]; "
+                        "'auto' for the boundary-layer radius of the case (Case 3: with the sampled "
+                        "max ||D1_hat^-1|| over the projection box); 0 = off (default 0)")
     p.add_argument("--phi", type=float, default=25.0, help="sliding slope phi [1/s] (default 25)")
     p.add_argument("--boundary-layer", type=float, default=0.1, metavar="DELTA",
                    help="boundary-layer width delta [rad/s] (default 0.1)")
@@ -105,8 +117,8 @@ def _arms(args):
     if args.model == "two-link":
         nom = PlanarTwoLinkParameters()
         rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))
-        rigid_true = MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.02, m2=1.02,
-                                                                               I1=0.085)))
+        rigid_true = MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.015, m2=1.015,
+                                                                               I1=0.0845)))
     else:
         rigid_nom = rigid_true = MultibodyArm.from_file(args.model)
     n = rigid_nom.n
@@ -120,17 +132,34 @@ def _arms(args):
     if args.case == 2 and K.shape != (1,) and not np.all(K == K[0]):
         raise ConfigError("Case 2 needs K = k I: give one --stiffness (or use --case 1 or 3)")
     K, J0 = np.broadcast_to(K, (n,)).copy(), np.broadcast_to(J0, (n,)).copy()
-    if args.case in (2, 3) and not abs(args.k_error) <= 0.1:
-        raise ConfigError(f"--k-error must lie in the +/-10 % K box, got {args.k_error}")
+    k_rel = 0.06 if args.case == 3 else 0.1
+    if args.case in (2, 3) and not abs(args.k_error) <= k_rel:
+        raise ConfigError(f"--k-error must lie in the +/-{100 * k_rel:g} % K box of Case {args.case}, "
+                          f"got {args.k_error}")
     K_true = K * (1.0 + args.k_error) if args.case in (2, 3) else K
     nominal = FlexibleArm(rigid_nom, J=J0, K=K)
     true = FlexibleArm(rigid_true, J=1.03 * J0, K=K_true)
     if args.case == 3:
-        box = Case3Box.around(rigid_nom.theta(), nominal.J, K, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
+        box = Case3Box.around(rigid_nom.theta(), nominal.J, K, theta_rel=0.02, J_rel=0.05, k_rel=k_rel)
     else:
         box = NLinkBox.around(rigid_nom.theta(), nominal.J, float(np.mean(K)), theta_rel=0.03,
                               J_rel=0.05, k_rel=0.1)
     return nominal, true, box
+
+
+def _kd(args, nominal):
+    """k_D from --kd: a number, or auto (per joint, r-pole at --bandwidth; see the module doc)."""
+    if args.kd != "auto":
+        try:
+            kd = float(args.kd)
+        except ValueError:
+            raise ConfigError(f"--kd must be a number or 'auto', got {args.kd!r}") from None
+        return kd
+    if not args.bandwidth > 0.0:
+        raise ConfigError(f"--bandwidth must be > 0, got {args.bandwidth}")
+    K = np.asarray(nominal.K, float)
+    D0 = np.diag(nominal.rigid.mass_matrix(np.zeros(nominal.n)))
+    return args.bandwidth * D0 if args.case == 1 else args.bandwidth * D0 / K
 
 
 def run_nlink(args) -> dict:
@@ -141,12 +170,12 @@ def run_nlink(args) -> dict:
         raise ConfigError("--t-final and --log-period must be > 0")
     nominal, true, box = _arms(args)
     n, K = nominal.n, np.asarray(nominal.K, float)
-    kd = args.kd if args.kd is not None else (10.0 * K if args.case == 1 else 10.0)
+    kd = _kd(args, nominal)
     default_gi = {1: float(np.mean(K)), 2: 1.0, 3: 0.005}[args.case]
     gi = args.gamma_inv if args.gamma_inv is not None else default_gi
     gains = NLinkGains(case=args.case, lam=args.lam, k_D=kd, gamma_inv=gi, phi=args.phi,
                        delta=args.boundary_layer, kp=args.kp, kv=args.kv,
-                       projection=not args.no_projection)
+                       projection=not args.no_projection, dead_zone=_dead_zone_arg(getattr(args, "dead_zone", "0")))
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(s * args.step)))
             for s in sign]
@@ -170,6 +199,7 @@ def run_nlink(args) -> dict:
     name = args.name or f"nlink_{Path(args.model).stem}_case{args.case}"
     summary = dict(model=args.model, case=args.case, n=n, t_final=float(res.t[-1]),
                    stiffness=K.tolist(), true_stiffness=np.asarray(true.K, float).tolist(),
+                   k_D=np.broadcast_to(np.asarray(kd, float), (n,)).tolist(), gamma_inv=float(gi),
                    wall_time=res.wall_time, steps=res.steps, finite=finite, diverged=res.diverged,
                    divergence_time=res.divergence_time, divergence_reason=res.divergence_reason,
                    max_abs_e1=np.abs(e1).max(axis=0).tolist(), final_abs_e1=np.abs(e1[-1]).tolist(),
@@ -177,7 +207,8 @@ def run_nlink(args) -> dict:
                    max_abs_sigma=np.abs(sigma).max(axis=0).tolist(), reaching_time=reach,
                    V_initial=float(res.V[0]), V_final=float(res.V[-1]),
                    V_max_rise=float(np.max(res.V - np.minimum.accumulate(res.V))),
-                   vertex_bound_exhaustive=bool(system.reference.exhaustive))
+                   vertex_bound_exhaustive=bool(system.reference.exhaustive),
+                   dead_zone=float(system.estimator.dead_zone))
     if not finite:
         summary = {k: v for k, v in summary.items() if not k.startswith(("max", "final", "V_"))}
     out = Path(args.out)
@@ -194,6 +225,17 @@ def run_nlink(args) -> dict:
         plt.close(fig)
         print(f"[nlink] wrote {out / f'{name}.png'}")
     return summary
+
+
+def _dead_zone_arg(value):
+    """``--dead-zone``: 'auto' or a number (validated again by NLinkGains)."""
+    value = str(value)
+    if value == "auto":
+        return value
+    try:
+        return float(value)
+    except ValueError:
+        raise ConfigError(f"--dead-zone must be a radius [rad] or 'auto', got {value!r}") from None
 
 
 def trajectory_columns(res, system) -> dict:

@@ -1,6 +1,7 @@
 """Wiring the n-link Case 1 / Case 2 closed loop, and running it.
 
     NLinkTrajectory --q1d--> NLinkEstimator --theta_hat--> NLinkReference --zd--> NLinkSlidingController
+    NLinkEstimator --adaptation (0 in the Remark 2 dead zone)--> NLinkReference   (Cases 1, 2)
     NLinkPlant --measurement--> (estimator, reference, controller, monitor)
     NLinkSlidingController --u--> NLinkPlant <--d-- NLinkDisturbance --d_bound--> controller
     NLinkLyapunovMonitor <-- measurement, tracking_error, theta_hat, sliding, true_parameters
@@ -125,7 +126,11 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         Parameter bounds; default :meth:`NLinkBox.around` the nominal arm
         (+/-10 % theta_r and J, +/-50 % k; Case 1 ignores the k fields).
     gains : NLinkGains
-        ``gains.case`` selects Case 1 (2.3) or Case 2 (2.14).
+        ``gains.case`` selects Case 1 (2.3) or Case 2 (2.14). ``gains.dead_zone``
+        "auto" is resolved here to :func:`model.dead_zone_radius` (Case 1 with
+        W = K) or, Case 3, :func:`case3.dead_zone_radius` with the sampled
+        max ||D1_hat^-1|| over the widened projection box; the radius used is
+        ``estimator.dead_zone``.
     trajectories, disturbances : sequences of n TrajectoryConfig / DisturbanceConfig
         Default: smooth 0 -> 0.5 rad steps (9th-order smoothstep over 2 s) and no disturbance.
     theta_hat0 : array (p,), optional
@@ -151,6 +156,9 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         K, k0 = None, case2_stiffness(nominal_arm)
     box = box if box is not None else NLinkBox.around(theta0, nominal_arm.J, k0)
     g["switching"], g["case"] = gains.switching, case
+    if g["dead_zone"] == "auto":            # Remark 2: W = K (Case 1) or I (Case 2)
+        g["dead_zone"] = model.dead_zone_radius(g["lam"], g["k_D"], g["delta"], g["phi"],
+                                                K if case == 1 else None)
     if theta_hat0 is None:
         theta_hat0 = theta0 if case == 1 else theta0 / k0
     systems = dict(
@@ -194,6 +202,12 @@ def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, d
     lo_w, hi_w = lower - np.where(adapt, band, 0.0), upper + np.where(adapt, band, 0.0)
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
         case3.check_invertible_over_box(reg, mask, lo_w, hi_w)
+    if g["dead_zone"] == "auto":              # Remark 2 / 3 with the sampled max ||D1_hat^-1||
+        if not g["projection"]:
+            raise ConfigError("dead_zone 'auto' in Case 3 needs the projection: without it "
+                              "||D1_hat^-1|| has no bound (give a radius instead)")
+        g["d1_inv_norm"] = case3.max_d1_hat_inverse_norm(reg, mask, lo_w, hi_w)
+        g["dead_zone"] = case3.dead_zone_radius(g["P"], g["Q"], g["delta"], g["phi"], g["d1_inv_norm"])
     theta_hat0 = case3.case3_theta(mask, box.theta0, box.K0) if theta_hat0 is None else theta_hat0
     theta_hat0 = np.array(theta_hat0, dtype=float)
     if theta_hat0.shape != (m,):
@@ -228,6 +242,8 @@ def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram
              ("estimator", "tracking_error", "monitor", "tracking_error"),
              ("estimator", "theta_hat", "monitor", "theta_hat"), ("controller", "sliding", "monitor", "sliding"),
              ("plant", "true_parameters", "monitor", "true_parameters")]
+    if h["estimator"].HasOutputPort("adaptation") and h["reference"].HasInputPort("adaptation"):
+        wires.append(("estimator", "adaptation", "reference", "adaptation"))   # Remark 2 dead zone
     for src, out, dst, inp in wires:
         b.Connect(h[src].GetOutputPort(out), h[dst].GetInputPort(inp))
     logs = {}

@@ -3,12 +3,16 @@
 One true arm for all three cases, so each case's assumption holds and the
 runs compare the controllers, not the plants:
 
-* true arm: the planar 2-link arm with link masses +2 % and link-1 inertia
-  +6 % against the nominal model (inside the +/-3 % base-parameter box), motor
+* true arm: the planar 2-link arm with link masses +1.5 % and link-1 inertia
+  +1.4 % against the nominal model (base parameters within 1.5 %), motor
   inertias J = 1.03 J0, stiffness K = 21 I N m/rad, torque ripple
   d_i = 0.5 sin(t + i) N m at each motor;
 * Case 1 knows K = 21 I exactly; Case 2 has k0 = 20 in [18, 22] (K = k I,
-  k unknown); Case 3 has K0 = diag(20, 20), each K_i in [18, 22], unknown;
+  k unknown) and a +/-3 % base-parameter box; Case 3 has K0 = diag(20, 20),
+  each K_i in [18.8, 21.2], unknown, and a +/-2 % box (Case 3's box is the
+  interval quotient of the theta_r and K bounds, and on the +/-3 %, +/-10 %
+  box of Case 2 the sampled D1_hat turns singular near the stretched arm,
+  q2 = 0: see case3.check_invertible_over_box);
 * desired moves: joint 1 0 -> 0.6 -> -0.3 -> 0 rad, joint 2 0 -> -0.5 -> 0.4
   -> 0 rad, C^4 rest-to-rest segments of 2 s each (then held);
 * start at rest on the trajectory with the motors pre-tensioned against
@@ -34,6 +38,11 @@ from ..config import DisturbanceConfig, TrajectoryConfig
 __all__ = ["example_arms", "build_example", "run_example", "plot_cases", "CASES"]
 
 CASES = (1, 2, 3)
+
+
+def true_links(nom):
+    """The true links: masses +1.5 %, link-1 inertia 0.0845 (nominal 1/12)."""
+    return nom.replace(m1=1.015, m2=1.015, I1=0.0845)
 K_TRUE = 21.0
 K_NOMINAL = 20.0
 TRAJECTORIES = (TrajectoryConfig(kind="waypoints", times=(0.0, 2.0, 4.0, 6.0), waypoints=(0.0, 0.6, -0.3, 0.0)),
@@ -52,14 +61,14 @@ def example_arms(case: int):
     from .model import NLinkBox
     nom = PlanarTwoLinkParameters()
     rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))
-    rigid_true = MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.02, m2=1.02, I1=0.085)))
+    rigid_true = MultibodyArm.from_string(planar_two_link_urdf(true_links(nom)))
     J0 = np.ones(2)
     K_nom = K_TRUE if case == 1 else K_NOMINAL
     nominal = FlexibleArm(rigid_nom, J=J0, K=K_nom)
     true = FlexibleArm(rigid_true, J=1.03 * J0, K=K_TRUE)
     theta0 = rigid_nom.theta()
     if case == 3:
-        box = Case3Box.around(theta0, J0, [K_NOMINAL] * 2, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
+        box = Case3Box.around(theta0, J0, [K_NOMINAL] * 2, theta_rel=0.02, J_rel=0.05, k_rel=0.06)
     else:
         box = NLinkBox.around(theta0, J0, K_nom, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
     return true, nominal, box

@@ -81,6 +81,14 @@ Case 1 vertex has ratio 1 (only theta_r varies). k_s has dk = 0 (no K
 mismatch). V (2.9a) is :func:`lyapunov_function` with k = 1 and
 V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T K eta (systems.NLinkLyapunovMonitor).
 See :func:`case_stiffness`.
+
+Remark 2 dead zone (optional, ``NLinkGains.dead_zone``)
+------------------------------------------------------
+With sat(sigma/delta), ||eta|| <= sqrt(n) delta/phi only, and V' = -y^T H y + r^T W eta
+(y = [e1; e1'], W = K in Case 1, I in Case 2) is no longer <= 0 near y = 0. Adaptation
+stops (theta_hat' = 0, hence theta_hat'' = 0) while ||y|| <= radius; the estimator
+makes that test (port ``adaptation``) and the reference multiplies Gamma^-1 of
+theta_hat'' by it. ``"auto"``: :func:`dead_zone_radius` (derivation there; no factor 2).
 """
 
 from __future__ import annotations
@@ -98,7 +106,7 @@ from ..rigid.base import ModelError
 __all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias", "jerk_bias_regressor",
            "reference_regressors", "fast_reference_signals",
            "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound", "reference_signals",
-           "lyapunov_function", "MAX_CORNERS"]
+           "lyapunov_function", "dead_zone_radius", "check_dead_zone", "MAX_CORNERS"]
 
 #: Above this many box vertices, a fixed random subset of vertices is used (chain7: 2^43).
 MAX_CORNERS = 256
@@ -129,6 +137,10 @@ class NLinkGains:
     critical damping of e1'' + Kv e1' + Kp e1 = 0), ``Q`` (> 0: a scalar,
     2n diagonal entries or a 2n x 2n SPD matrix; default 1, P then solves
     A^T P + P A = -Q), ``projection`` (keep theta_hat in the box, default True).
+    ``dead_zone`` (Remark 2, every case): 0 (off, the default), a radius > 0,
+    or "auto": adaptation stops while ||[e1; e1']|| <= radius; "auto" is
+    :func:`dead_zone_radius` (Cases 1, 2) or :func:`.case3.dead_zone_radius`
+    (Case 3), computed by the diagram builder.
     Call :meth:`resolved` to get validated arrays for an arm.
     """
 
@@ -144,6 +156,7 @@ class NLinkGains:
     kv: object = None
     Q: object = 1.0
     projection: bool = True
+    dead_zone: object = 0.0
 
     def resolved(self, n: int, p: int) -> dict:
         """Validated per-joint arrays; ``p``: number of adapted parameters (Case 3: active blocks)."""
@@ -172,7 +185,69 @@ class NLinkGains:
             raise ConfigError(f"gamma_inv must be a positive scalar or have {p} entries "
                               f"(one per base parameter), got {self.gamma_inv!r}")
         out["gamma_inv"] = g
+        out["dead_zone"] = check_dead_zone(self.dead_zone)
         return out
+
+
+def check_dead_zone(value):
+    """``value`` as a float radius >= 0 (0: off) or the string "auto"; ConfigError naming dead_zone."""
+    if isinstance(value, str):
+        if value == "auto":
+            return value
+        raise ConfigError(f"dead_zone must be 0 (off), a radius > 0 or 'auto', got {value!r}")
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ConfigError(f"dead_zone must be 0 (off), a radius > 0 or 'auto', got {value!r}")
+    if not (np.isfinite(value) and value >= 0.0):
+        raise ConfigError(f"dead_zone must be finite and >= 0 (0: off) or 'auto', got {value!r}")
+    return float(value)
+
+
+def dead_zone_radius(lam, k_D, delta, phi, W=None) -> float:
+    """Remark 2 for n links: the radius of ||y||, y = [e1; e1'], outside which V' <= 0 (Cases 1, 2).
+
+    ``lam``, ``k_D``, ``delta``, ``phi``: per joint (n); ``W`` (n): the diagonal
+    of the boundary-layer coupling, Case 1 the known K, Case 2 None (= 1).
+
+        R = lmax(W) p sqrt(n) (delta/phi) / lmin(H),   p = ||[Lambda I]||_2 = max_i sqrt(1 + lambda_i^2)
+        H = diag(Lambda K_D Lambda, K_D),  lmin(H) = min_i k_D,i min(lambda_i^2, 1),
+        delta = max delta_i, phi = min phi_i  (2.11b)
+
+    Derivation. With sat(sigma/delta), sigma stays in the layer |sigma_i| <= delta_i
+    (after the reaching phase), so eta_i' + phi_i eta_i = sigma_i gives
+    |eta_i| <= e^(-phi_i t) |eta_i(0)| + delta_i/phi_i, i.e. (transient gone, or
+    eta(0) = 0 as the paper sets) ||eta|| <= sqrt(n) delta/phi (2.11b). Along the
+    plant (systems.NLinkLyapunovMonitor, Case 2 with V divided by k),
+
+        V' = -y^T H y + r^T W eta,   r = e1' + Lambda e1 = [Lambda I] y,   W = K (Case 1), I (Case 2)
+
+    and Cauchy-Schwarz with ||W r|| <= lmax(W) ||r|| <= lmax(W) p ||y|| gives
+
+        V' <= -lmin(H) ||y||^2 + lmax(W) p ||y|| ||eta||
+            = -lmin(H) ||y|| (||y|| - lmax(W) p ||eta|| / lmin(H)),
+
+    which is <= 0 as soon as ||y|| >= R. The factor 2 in the OCR text of
+    Remark 2 ("(2m,x(K) p sqrt(n) delta/phi)/Amin(H)") is the OCR of the
+    symbol lambda (lambda_max(K)): the same glyph "2m,~(K)" stands for
+    lambda_max(K) in the inequality line just above, where a factor 2 cannot
+    come from Cauchy-Schwarz. The derivation has no 2 (n = 1, Case 2: the
+    one-link estimator.dead_zone_radius, sqrt(1 + lambda^2) (delta/phi)/lmin(H)).
+
+    R is sharp (some y with ||y|| slightly below R and some admissible eta give
+    V' > 0) only when one joint attains lmin(H) and lmax(W) p with the same
+    direction, i.e. lambda_i = 1 there (then y_i ~ [1, 1] is both H's and
+    [Lambda I]'s extreme direction). Otherwise it is conservative: for
+    uniform lambda = 2 it is 1.81x the sharp radius e max_u ||W [Lambda I] u|| /
+    u^T H u (||u|| = 1, e = sqrt(n) delta/phi), measured by optimisation in
+    tests/test_nlink_dead_zone.py. The guarantee needs the bound on eta, so it
+    holds only after the reaching phase and the transient of eta.
+    """
+    lam, k_D, delta, phi = (np.asarray(x, float) for x in (lam, k_D, delta, phi))
+    n = len(lam)
+    W = np.ones(n) if W is None else np.asarray(W, float)
+    lmin_H = float(np.min(k_D * np.minimum(lam ** 2, 1.0)))
+    p = float(np.sqrt(1.0 + np.max(lam ** 2)))
+    eta_bound = np.sqrt(n) * np.max(delta) / np.min(phi)
+    return float(np.max(np.abs(W)) * p * eta_bound / lmin_H)
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
-from ..config import DisturbanceConfig, TrajectoryConfig
+from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
 from ..estimator import tracking_errors
 from ..rigid.base import ModelError
 from ..sliding import sliding_control
@@ -194,11 +194,20 @@ class NLinkEstimator(LeafSystem):
         output_ports:
         - tracking_error
         - theta_hat
+        - adaptation
 
     ``tracking_error`` = [e1, e1', e1'', r, r', v, a, a'] (8n; the one-link
     port has no v); ``theta_hat`` = [theta_hat, theta_hat'] (2p; theta_hat''
     needs Y', which the reference generator computes anyway, so it lives
-    there). Numeric parameter: [lambda (n), gamma_inv (p)].
+    there); ``adaptation`` = [1] while adapting, [0] inside the Remark 2 dead
+    zone ||[e1; e1']|| <= ``gains["dead_zone"]`` (a radius; 0: off), where
+    theta_hat' = 0. NLinkReference reads it for theta_hat''.
+    Numeric parameter: [lambda (n), gamma_inv (p), dead_zone (1)].
+
+    With the dead zone on, theta_hat' jumps between 0 and -Gamma^-1 Y^T r
+    where ||[e1; e1']|| crosses the radius (as in the one-link estimator), so
+    zd' and sigma jump there too; the integrator's error control has to
+    step over these instants.
     """
 
     def __init__(self, regressor, gains: dict, theta_hat0):
@@ -208,7 +217,8 @@ class NLinkEstimator(LeafSystem):
         theta_hat0 = np.array(theta_hat0, dtype=float)
         if theta_hat0.shape != (p,):
             raise ModelError(f"theta_hat0 must have {p} entries, got shape {theta_hat0.shape}")
-        self._p = _param(self, np.concatenate([gains["lam"], gains["gamma_inv"]]))
+        self.dead_zone = _dead_zone_radius_value(gains)
+        self._p = _param(self, np.concatenate([gains["lam"], gains["gamma_inv"], [self.dead_zone]]))
         self.DeclareContinuousState(BasicVector(theta_hat0))
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
@@ -218,23 +228,46 @@ class NLinkEstimator(LeafSystem):
         self._theta = self.DeclareVectorOutputPort(
             "theta_hat", 2 * p, self._calc_theta,
             prerequisites_of_calc=deps | {self.all_state_ticket()})
+        self._adaptation = self.DeclareVectorOutputPort("adaptation", 1, self._calc_adaptation,
+                                                        prerequisites_of_calc=deps)
 
     def _calc_tracking(self, context, output):
-        lam, _ = _split(context, self._p, (self.n, self.p))
+        lam, _, _ = _split(context, self._p, (self.n, self.p, 1))
         q1, q1dot, q1ddot, _, _ = _blocks(self._meas.Eval(context), self.n)
         qd = _blocks(self._qd.Eval(context), self.n)
         e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
         output.SetFromVector(np.concatenate([e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot]))
 
+    def _calc_adaptation(self, context, output):
+        dz = _split(context, self._p, (self.n, self.p, 1))[2][0]
+        inside = False
+        if dz > 0.0:
+            e1, e1dot = _blocks(self._tracking.Eval(context), self.n)[:2]
+            inside = bool(e1 @ e1 + e1dot @ e1dot <= dz * dz)
+        output.SetFromVector([0.0 if inside else 1.0])
+
     def _calc_theta(self, context, output):
-        _, gamma_inv = _split(context, self._p, (self.n, self.p))
+        _, gamma_inv, _ = _split(context, self._p, (self.n, self.p, 1))
+        theta = context.get_continuous_state_vector().CopyToVector()
+        if self._adaptation.Eval(context)[0] == 0.0:          # Remark 2 dead zone: no adaptation
+            output.SetFromVector(np.concatenate([theta, np.zeros(self.p)]))
+            return
         q1, q1dot = _blocks(self._meas.Eval(context), self.n)[:2]
         tr = _blocks(self._tracking.Eval(context), self.n)
         rate = -gamma_inv * self.reg.transpose_times(q1, q1dot, tr[5], tr[6], tr[3])
-        output.SetFromVector(np.concatenate([context.get_continuous_state_vector().CopyToVector(), rate]))
+        output.SetFromVector(np.concatenate([theta, rate]))
 
     def DoCalcTimeDerivatives(self, context, derivatives):
         derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[self.p:])
+
+
+def _dead_zone_radius_value(gains: dict) -> float:
+    """The resolved dead-zone radius in ``gains`` (0 when absent); "auto" must be resolved by the builder."""
+    dz = model.check_dead_zone(gains.get("dead_zone", 0.0))
+    if dz == "auto":
+        raise ConfigError("dead_zone 'auto' must be resolved to a radius before building the "
+                          "estimator (build_nlink_diagram does it)")
+    return dz
 
 
 class NLinkReference(LeafSystem):
@@ -247,8 +280,14 @@ class NLinkReference(LeafSystem):
         - measurement
         - q1d
         - theta_hat
+        - adaptation
         output_ports:
         - zd
+
+    ``adaptation`` is the estimator's port: [0] inside the Remark 2 dead zone,
+    where theta_hat' = 0 and so theta_hat'' = 0 (the Gamma^-1 of theta_hat'' is
+    multiplied by it; the dead-zone test itself is made once, in the
+    estimator). Left unconnected it counts as [1] (always adapting).
 
     ``zd`` = [zd, zd', zd''_0, F] (4n). Numeric parameter: [lambda (n),
     k_D (n), gamma_inv (p), theta0 (p), K0 (n), zscale (n)]: the nominal
@@ -278,6 +317,7 @@ class NLinkReference(LeafSystem):
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 2 * p)
+        self._adaptation = self.DeclareVectorInputPort("adaptation", 1)
         self.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
             self.all_input_ports_ticket(), _ticket(self, self._p)})
 
@@ -288,6 +328,8 @@ class NLinkReference(LeafSystem):
         meas = _blocks(self._meas.Eval(context), n)
         qd = _blocks(self._qd.Eval(context), n)
         th = self._theta.Eval(context)
+        if self._adaptation.HasValue(context):      # 0 in the dead zone: theta_hat'' = 0
+            gamma_inv = gamma_inv * self._adaptation.Eval(context)[0]
         Kzdot = K0 * (meas[4] - meas[1])             # K0 z': the jerk's stiffness term
         # One regressor call for T, Yb, Y, Y', Y'' and Psi (model.fast_reference_signals; it
         # equals the jerk_bias_regressor + nominal_jerk + reference_signals route).
@@ -377,6 +419,7 @@ class NLinkLyapunovMonitor(LeafSystem):
 
     V  = 1/2 r^T (D/k) r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~,  th~ = theta_hat - theta_r/k
     V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T eta     (exact along the plant)
+         + th~^T (Gamma theta_hat' + Y^T r)                        (0 except in the dead zone)
 
     Derivation: (D/k) r' + (C/k) r = z - (D a + C v + G)/k = Y th~ - K_D r + eta;
     D' - 2C skew removes 1/2 r^T (D'/k) r - r^T (C/k) r; (2.14b) cancels r^T Y th~.
@@ -415,5 +458,10 @@ class NLinkLyapunovMonitor(LeafSystem):
         T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
         V = model.lyapunov_function(T, theta_r, k, e1, r, th[:p], lam, k_D, gamma_inv)
         r_eta = float(r @ (w * eta))
-        V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta
+        # th~^T (Gamma theta_hat' + Y^T r): 0 while the law (2.14b)/(2.3b) runs, not in the
+        # dead zone (theta_hat' = 0 there)
+        v, a = _blocks(tr, n)[5:7]
+        tt = th[:p] - theta_r / k
+        frozen = float(tt @ (th[p:2 * p] / gamma_inv + self.reg.transpose_times(q1, q1dot, v, a, r)))
+        V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta + frozen
         output.SetFromVector([V, V_dot, r_eta])
