@@ -272,3 +272,33 @@ def test_two_link_example_command_writes_figure_summary_and_csv(tmp_path):
     assert len(csv["t"]) == 6 and "theta_hat_9" in csv        # 9 active Case 3 parameters
     assert (tmp_path / "two_link_cases.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["two-link-example", "--t-final", "-1", "--out", str(tmp_path)]) == 2
+
+
+def test_case3_sigma_dot_along_the_run_matches_f0_Psi_and_the_true_jerk(sliding_run):
+    """At logged states of the run (true plant != model): FD of sigma equals
+    f0 - Psi (j - j0) + J^-1 (u - K z + d), with the true J, K and jerk j = D^-1 (K z' - b).
+
+    This checks f0 (zd''_0 by jets), Psi and the jerk elimination along a simulated trajectory.
+    """
+    system, r = sliding_run
+    n, m = system.n, system.estimator.m
+    ctx = system.diagram.CreateDefaultContext()
+    theta_r, J, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
+    ref = system.reference
+    worst = 0.0
+    for i in range(1, len(r.t), 6):
+        meas = r.data["measurement"][i].reshape(5, n)
+        system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
+        system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(r.data["theta_hat"][i][:m])
+        ctx.SetTime(r.t[i])
+        s = ref.signals(ref.GetMyContextFromRoot(ctx))
+        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
+        d = _port(system, "disturbance", "d")(ctx)
+        j = nmodel.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
+        model = sl[4] - s["Psi"] @ (j - s["j0"]) + (sl[5] - K * (meas[3] - meas[0]) + d) / J
+        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        # the FD budget of test_case3_sigma_dot_equals_nominal_model_with_nominal_plant
+        scale = max(1.0, np.max(np.abs(sl[5])))
+        assert np.max(np.abs(fd - model)) <= 1e-5 * scale, r.t[i]
+        worst = max(worst, float(np.max(np.abs(s["Psi"] @ (j - s["j0"])))))
+    assert worst > 1e-3        # the model error term is not negligible: the check sees Psi (j - j0)
