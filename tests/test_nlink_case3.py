@@ -302,3 +302,18 @@ def test_case3_sigma_dot_along_the_run_matches_f0_Psi_and_the_true_jerk(sliding_
         assert np.max(np.abs(fd - model)) <= 1e-5 * scale, r.t[i]
         worst = max(worst, float(np.max(np.abs(s["Psi"] @ (j - s["j0"])))))
     assert worst > 1e-3        # the model error term is not negligible: the check sees Psi (j - j0)
+
+
+def test_user_assertion_helpers_take_n_link_runs(sliding_run):
+    """flexjoint_drake.testing works on NLinkResult: the assertion a user's pytest would make."""
+    from flexjoint_drake.testing import (LyapunovIncreaseError, assert_lyapunov_nonincreasing,
+                                         boundary_layer_allowance)
+    _, r = sliding_run
+    assert r.reaching_time == 0.0                        # started on the surface
+    # V may rise by the boundary-layer term's integral; + 1e-6 V(0) for the integrator's accuracy
+    assert_lyapunov_nonincreasing(r, after_reaching=True,
+                                  atol=boundary_layer_allowance(r) + 1e-6 * r["V"][0])
+    with pytest.raises(LyapunovIncreaseError):        # reversed in time V rises: the check can fail
+        assert_lyapunov_nonincreasing(t=r.t, V=r["V"][::-1])
+    with pytest.raises(KeyError, match="unknown signal"):
+        r["sigma"]

@@ -267,6 +267,21 @@ class NLinkResult:
     diverged: bool = False
     divergence_time: float | None = None
     divergence_reason: str | None = None
+    name: str = "nlink"
+    #: First logged time with |sigma_i| <= delta_i at every joint (None: never).
+    reaching_time: float | None = None
+
+    def __getitem__(self, signal: str) -> np.ndarray:
+        """``V``, ``V_dot`` and ``r_eta`` (the boundary-layer term), as for one-link results.
+
+        So :func:`flexjoint_drake.testing.assert_lyapunov_nonincreasing` and
+        :func:`~flexjoint_drake.testing.boundary_layer_allowance` take n-link runs too.
+        """
+        columns = {"V": 0, "V_dot": 1, "r_eta": 2}
+        if signal not in columns:
+            raise KeyError(f"unknown signal {signal!r}; n-link results have {sorted(columns)} "
+                           f"and the port blocks of .block(port, index)")
+        return self.data["lyapunov"][:, columns[signal]]
 
     def block(self, port: str, index: int) -> np.ndarray:
         """Signal ``index`` (block of n joints) of a logged port, shape (time, n)."""
@@ -334,9 +349,14 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
         guard.time = context.get_time()
         found = guard.check(context)
         guard.reason = failure + (f" ({found})" if found else "")
+    delta = np.asarray(system.controller.parameters(
+        system.controller.GetMyContextFromRoot(context))["delta"])
+    inside = np.all(np.abs(data["sliding"][:, :system.n]) <= delta, axis=1)
+    reaching = float(t[np.argmax(inside)]) if np.any(inside) else None
     return NLinkResult(t=t, data=data, n=system.n, wall_time=wall, steps=sim.get_num_steps_taken(),
                        diverged=diverged, divergence_time=guard.time if diverged else None,
-                       divergence_reason=guard.reason if diverged else None)
+                       divergence_reason=guard.reason if diverged else None,
+                       name=system.diagram.get_name(), reaching_time=reaching)
 
 
 class _NLinkGuard:

@@ -389,6 +389,11 @@ class NLinkSlidingController(LeafSystem):
         self._sliding = self.DeclareVectorOutputPort("sliding", 6 * n, self._calc_sliding,
                                                      prerequisites_of_calc=deps)
 
+    def parameters(self, context) -> dict:
+        """phi, delta, eps, J0, dJ, Jmax, K0, dK (n each) from ``context``."""
+        names = ("phi", "delta", "eps", "J0", "dJ", "Jmax", "K0", "dK")
+        return dict(zip(names, (v.copy() for v in _split(context, self._p, (self.n,) * 8))))
+
     def _calc_sliding(self, context, output):
         n = self.n
         phi, delta, eps, J0, dJ, Jmax, K0, dK = _split(context, self._p, (n,) * 8)
