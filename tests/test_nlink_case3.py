@@ -317,3 +317,43 @@ def test_user_assertion_helpers_take_n_link_runs(sliding_run):
         assert_lyapunov_nonincreasing(t=r.t, V=r["V"][::-1])
     with pytest.raises(KeyError, match="unknown signal"):
         r["sigma"]
+
+
+def test_fused_case3_reference_equals_the_step_by_step_route(arms):
+    """fast_craig_reference_signals (one regressor call, Psi in closed form) equals the route
+    mass_and_bias_regressors + jerk_bias_regressor + nominal_jerk + craig_reference_signals
+    (n + 1 jets, Psi as a difference of zd'' values).
+
+    Tolerance 1e-12 of each quantity's scale: the same double sums in another order. For Psi
+    the scale is |zd''|: the step-by-step Psi is a difference of zd'' values ~1e2..1e4 times
+    larger than Psi, so its own rounding is ~1e-16 |zd''|.
+    """
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box, gains=GAINS)
+    rng = np.random.default_rng(8)
+    est, ref = system.estimator, system.reference
+    m, n = est.m, system.n
+    for _ in range(4):
+        ctx = _random_context(system, rng, box)
+        rc = ref.GetMyContextFromRoot(ctx)
+        kp, kv, gi, theta0, K0, P = case3._split(rc, ref._p, ref._sizes)
+        P = P.reshape(2 * n, 2 * n)
+        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
+        qd = _port(system, "trajectory", "q1d")(ctx).reshape(5, n)
+        th = _port(system, "estimator", "theta_hat")(ctx)
+        theta, rate, raw, c, dc = (th[i * m:(i + 1) * m] for i in range(5))
+        w = th[5 * m:]
+        T, _, _ = nmodel.mass_and_bias_regressors(est.reg, meas[0], meas[1])
+        Yb = nmodel.jerk_bias_regressor(est.reg, meas[0], meas[1], meas[2])
+        j0 = nmodel.nominal_jerk(T, Yb, theta0, 1.0, K0 * (meas[4] - meas[1]))
+        slow = case3.craig_reference_signals(est.reg, est.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc,
+                                             w, gi, j0)
+        fast = case3.fast_craig_reference_signals(est.reg, est.mask, meas, qd, kp, kv, P, theta, rate, raw,
+                                                  c, dc, w, gi, theta0, K0 * (meas[4] - meas[1]))
+        zdd_scale = np.max(np.abs(slow[2]))
+        for k, (a, b) in enumerate(zip(slow, fast[:5])):
+            scale = zdd_scale if k == 3 else np.max(np.abs(a))
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(scale, 1.0), k
+        np.testing.assert_allclose(fast[5], j0, rtol=1e-12, atol=1e-12 * np.max(np.abs(j0)))
+        np.testing.assert_allclose(fast[6], T, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(fast[7], Yb, rtol=0, atol=1e-12 * np.max(np.abs(Yb)))

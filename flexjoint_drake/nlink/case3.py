@@ -69,7 +69,8 @@ PROJECTION_BAND = 0.1
 
 __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
            "check_invertible_over_box", "max_d1_hat_inverse_norm", "dead_zone_radius",
-           "craig_reference_signals", "jerk_deviation_bound_diag",
+           "craig_reference_signals", "craig_regressors", "fast_craig_reference_signals",
+           "jerk_deviation_bound_diag",
            "Case3Estimator", "Case3Reference", "Case3LyapunovMonitor", "case3_theta"]
 
 
@@ -386,6 +387,76 @@ def craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, ra
     return zd, zd_dot, zd_ddot[0], Psi, thdd[0][mask]
 
 
+def craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0):
+    """Every regressor Case 3's reference needs at one sample, from one batched jet call.
+
+    Returns a dict with T, Td (mass columns and their time derivative), Yb (the
+    jerk bias regressor, as :func:`model.jerk_bias_regressor`), Y1m = Y(q, q', q', q'')
+    and its derivative Y1m_d0 at link jerk j = 0, Yc = Y(q, q', q', a_c) with its
+    first two derivatives at j = 0, and Yqv[k], the regressor of C(q, e_k) q', and
+    Yvq[k], that of C(q, q') e_k.
+
+    Y is linear in a and bilinear in (q', v), so the jerk enters affinely:
+    dY1m/dt (j) = Y1m_d0 + sum_k j_k T[:, k] (through a' = j) and
+    d2Yc/dt2 (j) = Yc_dd0 + sum_k j_k (Yqv[k] + Yvq[k] - Kv_k T[:, k]) (through
+    q1'' -> j in the q' and v slots, and a_c'' = a_c''(0) - Kv j). All points
+    share the configuration jet [q, q', q''] (kinematics once).
+    """
+    n = reg.n
+    B = 3 * n + 3
+    eye = np.eye(n)
+    w, vv, aa = np.zeros((3, 3, B, n))
+    aa[0, :n] = eye                                       # T columns (point n: gravity only)
+    im, ic = n + 1, n + 2                                 # the Y1m and Yc points
+    w[:2, im], vv[:2, im] = np.stack([qdot, qddot]), np.stack([qdot, qddot])
+    aa[0, im] = qddot
+    w[:2, ic], vv[:2, ic] = np.stack([qdot, qddot]), np.stack([qdot, qddot])
+    aa[:, ic] = np.stack([ac, acd, acdd0])
+    w[0, n + 3:2 * n + 3], vv[0, n + 3:2 * n + 3] = eye, qdot    # C(q, e_k) q'
+    w[0, 2 * n + 3:], vv[0, 2 * n + 3:] = qdot, eye               # C(q, q') e_k
+    Yj = reg.at_configuration(np.stack([q, qdot, qddot]), w, vv, aa, order=2)
+    G, Gd = Yj[0, n], Yj[1, n]
+    return dict(T=np.swapaxes(Yj[0, :n] - G, 0, 1), Td=np.swapaxes(Yj[1, :n] - Gd, 0, 1),
+                Y1m=Yj[0, im], Y1m_d0=Yj[1, im], Yb=Yj[1, im],
+                Yc=Yj[0, ic], Yc_d=Yj[1, ic], Yc_dd0=Yj[2, ic],
+                Yqv=Yj[0, n + 3:2 * n + 3] - G, Yvq=Yj[0, 2 * n + 3:] - G)
+
+
+def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, raw, c, dc, w,
+                                 gamma_inv, theta0, K0zdot):
+    """:func:`craig_reference_signals` with j0 = the nominal jerk, fused (one regressor call).
+
+    Returns (zd, zd', zd''_0, Psi, theta^'', j0, T, Yb); the same values to
+    rounding (tests/test_nlink_case3.py). Psi = d zd''/dj in closed form:
+    Psi[i, k] = (Yqv[k] + Yvq[k] - Kv_k T[:, k])_i . theta_i
+                + Yc_i . (c_i (-Gamma_i^-1) T[i, k] w_i)     (the theta^'' part).
+    """
+    n = reg.n
+    q, qdot, qddot = meas[0], meas[1], meas[2]
+    e, ed, edd = q - qd[0], qdot - qd[1], qddot - qd[2]
+    ac, acd = qd[2] - kv * ed - kp * e, qd[3] - kv * edd - kp * ed
+    acdd0 = qd[4] + kv * qd[3] - kp * edd                  # a_c'' at j = 0
+    R = craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0)
+    T, Yb = R["T"], R["Yb"]
+    j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0zdot)
+    sd = P[n:, :n] @ ed + P[n:, n:] @ edd
+    th, thd = _scatter(mask, theta), _scatter(mask, theta_dot)
+    M = d1_hat(T, th)
+    Md = d1_hat(R["Td"], th) + d1_hat(T, thd)
+    wd = np.linalg.solve(M.T, sd - Md.T @ w)
+    gi, cf = _scatter(mask, gamma_inv), _scatter(mask, c)
+    Y1m_d = R["Y1m_d0"] + np.einsum("ikp,k->ip", T, j0)
+    thdd = cf * (-gi * (Y1m_d * w[:, None] + R["Y1m"] * wd[:, None])) + _scatter(mask, dc * theta_dot * raw)
+    A = R["Yqv"] + R["Yvq"] - kv[:, None, None] * np.moveaxis(T, 1, 0)   # (k, i, p)
+    Yc, Yc_d = R["Yc"], R["Yc_d"]
+    Psi = np.einsum("kip,ip->ik", A, th) + np.einsum("ip,ikp->ik", Yc * cf * (-gi), T) * w[:, None]
+    zd = np.einsum("ip,ip->i", Yc, th)
+    zd_dot = np.einsum("ip,ip->i", Yc_d, th) + np.einsum("ip,ip->i", Yc, thd)
+    zd_ddot0 = (np.einsum("ip,ip->i", R["Yc_dd0"] + np.einsum("kip,k->ip", A, j0), th)
+                + 2.0 * np.einsum("ip,ip->i", Yc_d, thd) + np.einsum("ip,ip->i", Yc, thdd))
+    return zd, zd_dot, zd_ddot0, Psi, thdd[mask], j0, T, Yb
+
+
 def jerk_deviation_bound_diag(T, Yb, zdot, theta0, K0, corners):
     """Per joint: max_c |(D_c^-1 K_c - D0^-1 K0) z'| + max_c |D_c^-1 b_c - D0^-1 b0| (K diagonal)."""
     theta_c, K_c = corners
@@ -529,12 +600,9 @@ class Case3Reference(LeafSystem):
         theta, rate, raw, c, dc = (th[i * m:(i + 1) * m] for i in range(5))
         w = th[5 * m:]
         q1, q1dot, q1ddot, q2, q2dot = meas
-        Kzdot = K0 * (q2dot - q1dot)
-        T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
-        Yb = model.jerk_bias_regressor(self.reg, q1, q1dot, q1ddot)
-        j0 = model.nominal_jerk(T, Yb, theta0, 1.0, Kzdot)
-        zd, zd_dot, zd_ddot0, Psi, thdd = craig_reference_signals(
-            self.reg, self.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc, w, gi, j0)
+        zd, zd_dot, zd_ddot0, Psi, thdd, j0, T, Yb = fast_craig_reference_signals(
+            self.reg, self.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc, w, gi, theta0,
+            K0 * (q2dot - q1dot))
         dev = jerk_deviation_bound_diag(T, Yb, q2dot - q1dot, theta0, K0, self.corners)
         F = np.abs(Psi) @ dev
         return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0, theta_hat_ddot=thdd,
