@@ -16,7 +16,11 @@ paper's box (StudySpec(seed=0)). What it measures, on this machine's cores:
    that of every tighter one, is <= E_ens on every checked sample, for the
    project's single-run diagram (``simulate``, error-controlled RK3) and for
    scipy (DOP853 and LSODA, both timed; the faster is the comparison).
-2. Throughput of the study (``run_study``, files written, no figures):
+2. Steppers: one ensemble (N = 1000 and 4000) advanced by Drake's Simulator
+   and by the ensemble's numpy RK3 loop (the study's default), interleaved
+   twice in one process, best of each; the per-sample results must be
+   bitwise equal (checked, and reported).
+3. Throughput of the study (``run_study``, files written, no figures):
    in-process at several batch sizes (growth with the batch size); then,
    interleaved twice so that both sides see the same load of this shared
    machine, the process backend (2 workers, batch 1000) against (a) a
@@ -24,8 +28,8 @@ paper's box (StudySpec(seed=0)). What it measures, on this machine's cores:
    both over the same 2 cores (a 2-process pool), best of each compared;
    then the Dask backend (LocalCluster, 2 workers). Wall times include
    starting the pools/cluster.
-3. Memory: peak RSS of the study's own process and of its largest worker,
-   for studies of 2,000 and 5,000 samples (flat: the parent keeps only the
+4. Memory: peak RSS of the study's own process and of its largest worker,
+   for studies of 4,000 and 10,000 samples (flat: the parent keeps only the
    batches in flight; a worker's peak grows with the batch size, not with
    the number of samples).
 
@@ -53,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from single_run import make_peer  # noqa: E402  (the scipy peer right-hand side)
 
 from flexjoint_drake import KwanYeungConfig, PlantParameters, SimulationOptions, simulate  # noqa: E402
-from flexjoint_drake.ensemble import simulate_ensemble  # noqa: E402
+from flexjoint_drake.ensemble import METRIC_NAMES, build_ensemble_system, simulate_ensemble  # noqa: E402
 from flexjoint_drake.montecarlo import StudySpec, run_study  # noqa: E402
 
 T_FINAL = 10.0
@@ -132,6 +136,25 @@ def study(samples: int, backend: str, batch_size: int, workers: int | None = Non
     return row
 
 
+def stepper_comparison(N: int) -> dict:
+    """One ensemble of N samples, Simulator vs numpy stepper, interleaved twice (best of each)."""
+    plants = [plant(i) for i in range(N)]
+    systems = {s: build_ensemble_system(SPEC.base, plants, s) for s in ("simulator", "numpy")}
+    best, results = {}, {}
+    for _ in range(2):
+        for s in ("simulator", "numpy"):
+            start = time.perf_counter()
+            results[s] = simulate_ensemble(SPEC.base, plants, system=systems[s], stepper=s)
+            best[s] = min(best.get(s, np.inf), time.perf_counter() - start)
+    a, b = results["simulator"], results["numpy"]
+    equal = bool(np.array_equal(a.e1, b.e1, equal_nan=True) and all(
+        np.array_equal(a.metrics[m], b.metrics[m], equal_nan=True) for m in METRIC_NAMES))
+    return {"N": N, "simulator_s": round(best["simulator"], 2), "numpy_s": round(best["numpy"], 2),
+            "simulator_samples_per_s": round(N / best["simulator"], 1),
+            "numpy_samples_per_s": round(N / best["numpy"], 1),
+            "speedup": round(best["simulator"] / best["numpy"], 2), "bitwise_equal": equal}
+
+
 def in_fresh_process(fn, *args):
     """fn(*args) in a new spawned process, so its peak RSS is its own."""
     ctx = multiprocessing.get_context("spawn")
@@ -198,12 +221,25 @@ def main(argv=None) -> int:
     print(f"    matched: simulate() accuracy {diag_acc:.0e} (err {diag_err[diag_acc]:.1e}); "
           f"scipy {s_method} rtol=atol={s_tol:.0e} (err {scipy_err[s_method][s_tol]:.1e})", flush=True)
 
-    # 2. throughput -------------------------------------------------------------------
+    # 2. steppers ---------------------------------------------------------------------
+    print("\n[steppers] one ensemble, Drake's Simulator vs the numpy RK3 loop, one process, "
+          "interleaved twice (best of each); fresh process per N", flush=True)
+    steppers = []
+    for N in (1000, 4000):
+        steppers.append(in_fresh_process(stepper_comparison, n(N)))
+        r = steppers[-1]
+        print(f"    N = {r['N']:5d}: simulator {r['simulator_s']:6.2f} s ({r['simulator_samples_per_s']:.1f}"
+              f" samples/s), numpy {r['numpy_s']:6.2f} s ({r['numpy_samples_per_s']:.1f} samples/s): "
+              f"x{r['speedup']:.2f}; per-sample e1 and metrics bitwise equal: {r['bitwise_equal']}",
+              flush=True)
+
+    # 3. throughput -------------------------------------------------------------------
     print("\n[ensemble study, batch size] run_study in one process (samples.csv + e1 files "
           "written, no figures); each row in a fresh process", flush=True)
     rows = []
-    for B, N in ((100, 300), (250, 500), (500, 1000), (1000, 1000), (2000, 2000)):
+    for B, N in ((250, 500), (500, 1000), (1000, 2000), (2000, 2000), (4000, 4000)):
         rows.append(in_fresh_process(study, n(N), "serial", min(B, n(N))))
+    batch_scan = list(rows)
 
     def scipy_loop(method):
         tol, per = scipy_choice[method]
@@ -224,7 +260,7 @@ def main(argv=None) -> int:
     for _ in range(2):
         for m in scipy_choice:
             loops[m].append(scipy_loop(m))
-        rows.append(in_fresh_process(study, n(2000), "processes", min(1000, n(2000) // WORKERS),
+        rows.append(in_fresh_process(study, n(4000), "processes", min(2000, n(4000) // WORKERS),
                                      WORKERS))
         d_loops.append(pool_loop(diagram_sample, [(i, diag_acc) for i in range(n(10))]))
         print(f"    simulate() per-sample loop (accuracy {diag_acc:.0e}): {d_loops[-1]['wall_s']} s "
@@ -236,8 +272,9 @@ def main(argv=None) -> int:
     s_method, s_tol = s_loop["method"], s_loop["tol"]
 
     print("\n[workers, backends, memory]", flush=True)
-    rows.append(in_fresh_process(study, n(2000), "dask", min(1000, n(2000) // WORKERS), WORKERS))
-    rows.append(in_fresh_process(study, n(5000), "processes", min(500, n(5000) // WORKERS), WORKERS))
+    rows.append(in_fresh_process(study, n(4000), "dask", min(2000, n(4000) // WORKERS), WORKERS))
+    rows.append(in_fresh_process(study, n(10000), "processes", min(2500, n(10000) // WORKERS),
+                                 WORKERS))
 
     best = max(rows, key=lambda r: r["samples_per_s"])
     best_2 = max((r for r in rows if r["workers"] == WORKERS), key=lambda r: r["samples_per_s"])
@@ -262,7 +299,14 @@ def main(argv=None) -> int:
                                     "max_err": scipy_err[s_method][s_tol],
                                     "sweep": {m: {str(k): v for k, v in e.items()}
                                               for m, e in scipy_err.items()}}},
+        "steppers": steppers,
+        "batch_scan": [{k: r[k] for k in ("batch_size", "samples", "samples_per_s",
+                                          "worker_peak_rss_mb")} for r in batch_scan],
         "study": rows,
+        "peak_rss_mb": {"largest_worker": max(r["worker_peak_rss_mb"] or 0 for r in rows),
+                        "largest_parent": max(r["parent_peak_rss_mb"] for r in rows)},
+        "best_2_workers": {k: best_2[k] for k in ("backend", "workers", "batch_size", "samples",
+                                                   "samples_per_s")},
         "simulate_loop": dict(d_loop, workers=WORKERS, accuracy=diag_acc),
         "scipy_loop": s_loop,
         "scipy_loops": scipy_loops,
@@ -272,6 +316,9 @@ def main(argv=None) -> int:
         "best_samples_per_s": best["samples_per_s"],
         "speedup_vs_simulate_loop": round(best_2["samples_per_s"] / d_loop["samples_per_s"], 1),
         "speedup_vs_scipy_loop": round(best_2["samples_per_s"] / s_loop["samples_per_s"], 2),
+        "targets": {"samples_per_s_ge_100": best["samples_per_s"] >= 100,
+                    "ge_10x_scipy_loop_same_cores":
+                        best_2["samples_per_s"] >= 10 * s_loop["samples_per_s"]},
         "cpus": os.cpu_count(), "loadavg_end": os.getloadavg()[0], "benchmark_s": round(total, 1),
         "quick": args.quick,
     }

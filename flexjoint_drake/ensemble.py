@@ -13,6 +13,25 @@ batch, so a sample re-run alone gives the identical trajectory.
 
 A sample that diverges is frozen (its dynamics masked off) and recorded with
 its time and reason; the others go on.
+
+Steppers. ``"numpy"`` (the default for RK3) steps the diagram's time
+derivatives with a numpy loop that repeats what Drake's Simulator does with
+``RungeKutta3Integrator`` in fixed-step mode operation for operation: the
+same Butcher tableau summed in the same order (``VectorBase::PlusEqScaled``
+on the diagram's Supervector state), the same step sizes (steps of h, a step
+stretched by up to 1 % or shortened to land on each log time, the time then
+set to the log time exactly), the log times of Drake's periodic events
+(``ceil(t / period) * period``), and the divergence guard called as the
+Simulator's monitor (at initialization and after every step; a sample found
+is frozen where the Simulator's run would stop and be frozen). So it gives
+bitwise the Simulator's trajectories, logs and metrics (tests check it),
+while skipping the integrator's element-by-element updates of the Supervector
+state (at N = 4000 they cost as much as the model's calcs: the numpy loop
+was 2.0x faster, 1.5x at N = 1000, benchmarks/montecarlo.py); and it needs
+no log sinks (their preallocated logs cost ~0.12 MB per sample and context):
+it reads e1, sigma, u and V from the ports at the log times. ``"simulator"``,
+the reference, runs Drake's Simulator with log sinks; it is the only choice
+for the other integrators.
 """
 
 from __future__ import annotations
@@ -28,9 +47,9 @@ from .diagram import build_kwan_yeung_diagram
 from .simulation import DivergenceGuard, make_simulator
 from .testing import largest_rise
 
-__all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "EnsembleResult", "simulate_ensemble",
-           "build_ensemble_system", "run_ensemble", "logged_signal",
-           "reaching_time_from_log"]
+__all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
+           "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
+           "reaching_time_from_log", "default_stepper"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
 #: inside the boundary layer, is near -(J0/J) k_s/delta (a few hundred 1/s for
@@ -41,6 +60,26 @@ ENSEMBLE_FIXED_STEP = 2e-3
 #: Per-sample metrics of :func:`simulate_ensemble`.
 METRIC_NAMES = ("max_abs_e1", "max_abs_e1_last_second", "rms_e1", "max_abs_u", "tv_u",
                 "reaching_time", "V_rise_after_reaching")
+
+
+#: How an ensemble is advanced (see the module notes): the numpy RK3 loop or Drake's Simulator.
+STEPPERS = ("numpy", "simulator")
+
+#: Drake's IntegratorBase stretch factor (not exposed to Python): a fixed step that would
+#: end within 1 % of h before an event is stretched to end on the event.
+_STRETCH = 1.01
+
+
+def default_stepper(integrator: str = "runge_kutta3", stepper: str | None = None) -> str:
+    """The stepper used for ``integrator``: ``stepper`` if given (checked), else ``"numpy"``
+    for RK3 and ``"simulator"`` for every other integrator."""
+    if stepper is None:
+        return "numpy" if integrator == "runge_kutta3" else "simulator"
+    if stepper not in STEPPERS:
+        raise ValueError(f"stepper must be one of {STEPPERS}, got {stepper!r}")
+    if stepper == "numpy" and integrator != "runge_kutta3":
+        raise ValueError(f"the numpy stepper is fixed-step RK3 only, not {integrator!r}")
+    return stepper
 
 
 def reaching_time_from_log(t, sigma, delta) -> float:
@@ -76,40 +115,66 @@ class EnsembleResult:
         return len(self.plants)
 
 
-def build_ensemble_system(config: KwanYeungConfig, plants):
+def _divergence_report(guard, N, failure, t_now):
+    """(divergence time per sample (NaN: none), reason per sample) after a batch run."""
+    div_t = np.full(N, np.nan)
+    reasons = [None] * N
+    for i, (t_i, why) in guard.samples.items():
+        div_t[i], reasons[i] = t_i, why
+    if failure is not None:
+        for i in range(N):
+            if np.isnan(div_t[i]):
+                div_t[i], reasons[i] = t_now, failure
+    return div_t, reasons
+
+
+def build_ensemble_system(config: KwanYeungConfig, plants, stepper: str = "numpy"):
     """The diagram :func:`simulate_ensemble` builds for ``len(plants)`` samples.
 
     Pass it back as ``system=`` to simulate other plants (same count, same
-    ``config``) without building again: Python LeafSystems in a Diagram are
-    never freed by pydrake (each diagram keeps its log sinks' preallocated
-    logs, ~0.15 MB per sample), so a loop over batches should reuse one.
+    ``config``, same ``stepper``) without building again: Python LeafSystems
+    in a Diagram are never freed by pydrake, so a loop over batches should
+    reuse one. ``stepper="simulator"`` adds the log sinks that stepper reads
+    (each context then holds their preallocated logs, ~0.13 MB per sample);
+    the numpy stepper reads the ports and needs none.
     """
+    logged = stepper == "simulator"
     return build_kwan_yeung_diagram(
-        config.replace(allow_outside_box=True), log_period=config.simulation.log_period,
+        config.replace(allow_outside_box=True),
+        log_period=config.simulation.log_period if logged else None,
         plants=list(plants), logged=("tracking_error", "sliding", "lyapunov"),
         detect_reaching=False)
 
 
 def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | None = None,
-                      integrator: str = "runge_kutta3", system=None) -> EnsembleResult:
+                      integrator: str = "runge_kutta3", system=None,
+                      stepper: str | None = None) -> EnsembleResult:
     """Simulate one closed loop per entry of ``plants`` (PlantParameters), all in one diagram.
 
     ``config`` supplies everything but the true plant (gains, box, initial state,
     disturbance, trajectory, t_final, log period, divergence bounds).
     ``system``: a diagram from :func:`build_ensemble_system` for the same
-    ``config`` and number of plants, reused (a fresh context carries ``plants``).
+    ``config``, number of plants and stepper, reused (a fresh context carries
+    ``plants``). ``stepper``: ``"numpy"`` (default for RK3) or ``"simulator"``
+    (see the module notes; bitwise the same results).
     """
-    return run_ensemble(config, plants, build_ensemble_system, _kwan_yeung_signals,
-                        fixed_step=fixed_step, integrator=integrator, system=system)
+    stepper = default_stepper(integrator, stepper)
+    return run_ensemble(config, plants, lambda c, p: build_ensemble_system(c, p, stepper),
+                        _kwan_yeung_signals, fixed_step=fixed_step, integrator=integrator,
+                        system=system, stepper=stepper, probes=_kwan_yeung_probes)
 
 
 def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator="runge_kutta3",
-                 system=None, extra=None) -> EnsembleResult:
+                 system=None, extra=None, stepper="simulator", probes=None) -> EnsembleResult:
     """The ensemble run shared by both controllers.
 
-    ``build(config, plants)`` makes the diagram (unless ``system`` is given);
-    ``signals(system, context, N)`` returns the logged (t, e1, sigma, u, V), each
-    signal (N, len(t)), NaN where a controller has no such signal.
+    ``build(config, plants)`` makes the diagram (unless ``system`` is given).
+    Simulator stepper: ``signals(system, context, N)`` returns the logged (t,
+    e1, sigma, u, V), each signal (N, len(t)), NaN where a controller has no
+    such signal. Numpy stepper: ``probes(system)`` lists, for (e1, sigma, u,
+    V), the (subsystem, output port name, block) whose entries
+    ``block * N .. (block + 1) * N`` of that port are the signal (None: NaN);
+    they are read at the log times.
     """
     plants = list(plants)
     if not plants or not all(isinstance(p, PlantParameters) for p in plants):
@@ -118,22 +183,34 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
     opts = config.simulation
     h = fixed_step or opts.fixed_step or ENSEMBLE_FIXED_STEP
     sim_opts = opts.replace(fixed_step=h, integrator=integrator)
+    stepper = default_stepper(integrator, stepper)
+    if stepper == "numpy" and probes is None:
+        raise ValueError("the numpy stepper needs probes (which ports carry e1, sigma, u, V)")
     if system is None:
         system = build(config, plants)
     elif system.batch_size != N:
         raise ValueError(f"system was built for {system.batch_size} samples, got {N} plants")
+    if stepper == "simulator" and not system.logs:
+        raise ValueError("system has no log sinks (built for the numpy stepper); build it "
+                         "with stepper='simulator'")
     context = system.diagram.CreateDefaultContext()
     system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
     system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
-    div_t, reasons, steps, wall = _advance_ensemble(
-        system, context, config, sim_opts, getattr(config.gains, "switching", "sat"))
-    t, e1, sigma, u, V = signals(system, context, N)
+    switching = getattr(config.gains, "switching", "sat")
+    if stepper == "numpy":
+        div_t, reasons, steps, wall, t, (e1, sigma, u, V) = _advance_numpy(
+            system, context, config, sim_opts, probes(system))
+    else:
+        div_t, reasons, steps, wall = _advance_ensemble(system, context, config, sim_opts,
+                                                        switching)
+        t, e1, sigma, u, V = signals(system, context, N)
     metrics = _metrics(t, e1, sigma, u, V, div_t, config)
     e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
     return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
                           divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
                           steps=steps, wall_time=wall,
-                          extra={"fixed_step": h, "integrator": integrator, **(extra or {})})
+                          extra={"fixed_step": h, "integrator": integrator, "stepper": stepper,
+                                 **(extra or {})})
 
 
 def _advance_ensemble(system, context, config, sim_opts, switching="sat"):
@@ -163,15 +240,141 @@ def _advance_ensemble(system, context, config, sim_opts, switching="sat"):
         if len(guard.ignore) == N:  # every sample diverged: nothing left to integrate
             break
     wall = time.perf_counter() - start
-    div_t = np.full(N, np.nan)
-    reasons = [None] * N
-    for i, (t_i, why) in guard.samples.items():
-        div_t[i], reasons[i] = t_i, why
-    if failure is not None:
-        for i in range(N):
-            if np.isnan(div_t[i]):
-                div_t[i], reasons[i] = context.get_time(), failure
+    div_t, reasons = _divergence_report(guard, N, failure, context.get_time())
     return div_t, reasons, simulator.get_num_steps_taken(), wall
+
+
+def _advance_numpy(system, context, config, sim_opts, probes):
+    """:func:`_advance_ensemble` with Drake's fixed-step RK3 redone in numpy (module notes).
+
+    Returns (divergence times, reasons, steps, wall time, log times, the four
+    probed signals, each (N, len(t))).
+    """
+    N, opts = system.batch_size, config.simulation
+    diagram = system.diagram
+    if context.num_discrete_state_groups() or context.num_abstract_states() \
+            or diagram.GetWitnessFunctions(context):
+        raise ValueError("the numpy stepper needs a diagram with continuous state only "
+                         "(no discrete or abstract state, no witness functions)")
+    if context.get_time() != 0.0:
+        raise ValueError("the numpy stepper starts at t = 0")
+    # The diagram's state is the concatenation of its leaves' states (in GetSystems order);
+    # each leaf's is contiguous, so set and read it leaf by leaf.
+    leaves = [s for s in diagram.GetSystems() if s.num_continuous_states()]
+    contexts = [s.GetMyMutableContextFromRoot(context) for s in leaves]
+    ends = np.cumsum([s.num_continuous_states() for s in leaves])
+    parts = [slice(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends)]
+    x = context.get_continuous_state_vector().CopyToVector()
+    xdot = [np.empty_like(x) for _ in range(3)]
+
+    def set_state(t, x):
+        context.SetTime(t)
+        for c, part in zip(contexts, parts):
+            c.SetContinuousState(x[part])
+
+    def derivatives(t, x, out):
+        set_state(t, x)
+        for s, c, part in zip(leaves, contexts, parts):
+            out[part] = s.EvalTimeDerivatives(c).get_vector().value()
+        return out
+
+    def read_state():
+        return np.concatenate([c.get_continuous_state_vector().CopyToVector() for c in contexts])
+
+    # Probes: one evaluation per port per log time; the rows of each signal copied out.
+    ports = {}
+    for probe in probes:
+        if probe is not None:
+            sub, name, _ = probe
+            ports.setdefault((id(sub), name),
+                             (sub.GetOutputPort(name), sub.GetMyContextFromRoot(context)))
+    T, period, h_max = opts.t_final, opts.log_period, sim_opts.fixed_step
+    # (signal, sample, log time): each sample's signal is one contiguous row, read in place
+    rec = np.full((len(probes), N, int(math.floor(T / period)) + 2), np.nan)
+    n_log = 0
+
+    rows = {key: [(j, probe[2]) for j, probe in enumerate(probes)
+                  if probe is not None and (id(probe[0]), probe[1]) == key] for key in ports}
+
+    def log(t):
+        nonlocal n_log
+        for key, (port, ctx) in ports.items():
+            value = port.EvalBasicVector(ctx).get_value()  # a view: copied out right away
+            for j, block in rows[key]:
+                rec[j, :, n_log] = value[block * N:(block + 1) * N]
+        times[n_log] = t
+        n_log += 1
+
+    times = np.empty(rec.shape[2])
+    guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
+    # The guard is called where the Simulator calls it; between its torque checks (every
+    # log period, scheduled as the guard schedules them) a state entry within its bound
+    # (|x| <= bound, false for NaN) cannot trip it, so one comparison over the state
+    # replaces the call while every entry is. Frozen samples' bounds are inf.
+    b = opts.divergence
+    bound = np.full(len(x), np.inf)
+    for s, part in zip(leaves, parts):
+        if s is system.plant:
+            bound[part] = np.repeat([b.angle, b.velocity, b.angle, b.velocity], N)
+        elif s is system.estimator:
+            bound[part] = b.theta_hat
+    next_torque = -math.inf
+
+    def monitor(t):
+        nonlocal next_torque
+        if t < next_torque and np.all(np.abs(x) <= bound):
+            return False
+        if t >= next_torque:
+            next_torque = t + guard.torque_period
+        found = guard.check_samples(context)
+        for i, why in found.items():
+            guard.samples.setdefault(i, (t, why))
+        return bool(found)
+
+    start = time.perf_counter()
+    t, steps, failure = 0.0, 0, None
+    log(t)        # the Simulator publishes the periodic logs at the start time ...
+    monitor(t)    # ... then calls its monitor (a sample found is frozen after the first step)
+    while t < T:
+        # The next log time as Drake's periodic events compute it (offset 0).
+        k = math.ceil(t / period)
+        next_log = k * period
+        if next_log <= t:
+            next_log = (k + 1) * period
+        # IntegratorBase::IntegrateNoFurtherThanTime in fixed-step mode.
+        target, at_log = (next_log, True) if next_log <= T else (T, False)
+        if (t + h_max < target) if not at_log else (t + h_max * _STRETCH < target):
+            target, at_log = t + h_max, False
+        h = target - t
+        try:  # RungeKutta3Integrator::DoStep, sums in PlusEqScaled's order
+            k1 = derivatives(t, x, xdot[0])
+            k2 = derivatives(t + h / 2, x + (0.0 + k1 * (h / 2)), xdot[1])
+            k3 = derivatives(t + h, x + ((0.0 + k1 * -h) + k2 * (2 * h)), xdot[2])
+            h6 = h / 6.0
+            x = x + (((0.0 + k1 * h6) + k2 * (4 * h6)) + k3 * h6)
+        except RuntimeError as exc:  # as the Simulator path: recorded, not raised
+            failure = f"integrator failure: {str(exc).splitlines()[0]}"
+            break
+        t = target
+        set_state(t, x)
+        steps += 1
+        if at_log:
+            log(t)
+        if monitor(t):  # where the Simulator's run would stop: freeze, go on
+            new = sorted(set(guard.samples) - guard.ignore)
+            if N == 1 or t >= T:
+                break
+            _freeze(system, context, new, config)
+            guard.ignore.update(new)
+            if len(guard.ignore) == N:
+                break
+            x = read_state()
+            for s, part in zip(leaves, parts):
+                if s is system.plant or s is system.estimator:
+                    bound[part].reshape(-1, N)[:, new] = np.inf
+    wall = time.perf_counter() - start
+    div_t, reasons = _divergence_report(guard, N, failure, context.get_time())
+    return div_t, reasons, steps, wall, times[:n_log].copy(), list(rec[:, :, :n_log])
 
 
 def _freeze(system, context, samples, config):
@@ -192,6 +395,12 @@ def logged_signal(system, context, name):
     log = system.logs[name].FindLog(context)
     t, keep = np.unique(np.array(log.sample_times(), copy=True), return_index=True)
     return t, np.array(log.data(), copy=True)[:, keep]
+
+
+def _kwan_yeung_probes(system):
+    """(e1, sigma, u, V) for the numpy stepper: the ports the simulator stepper logs."""
+    return [(system.estimator, "tracking_error", 0), (system.controller, "sliding", 0),
+            (system.controller, "sliding", 5), (system.monitor, "lyapunov", 0)]
 
 
 def _kwan_yeung_signals(system, context, N):

@@ -15,12 +15,13 @@ which batches finish, nor the distributions of the other parameters.
 Batches. Work goes out as contiguous index ranges; each range is simulated
 by :func:`run_batch` in whatever process runs it: all its samples in one
 diagram (:func:`~flexjoint_drake.ensemble.simulate_ensemble`, fixed-step RK3,
-whose samples evolve bitwise as they would alone). Workers receive only the
+whose samples evolve bitwise as they would alone; stepped by the ensemble's
+numpy RK3 loop, which gives bitwise what Drake's Simulator gives, see
+:mod:`~flexjoint_drake.ensemble`). Workers receive only the
 spec and the range (plain data) and build their own diagrams; no Drake object
 crosses a process boundary. A worker builds one diagram per batch size and
 reuses it (a fresh context per batch carries the plants): pydrake never frees
-a Diagram of Python LeafSystems, so a new one per batch would leak (~0.15 MB
-per sample, the log sinks' preallocated logs). Spong's controller runs the
+a Diagram of Python LeafSystems, so a new one per batch would leak. Spong's controller runs the
 same way (:func:`~flexjoint_drake.spong.simulate_spong_ensemble`: one diagram
 per batch, the same fixed step, per-sample freeze and metrics; no sliding
 surface: its reaching time and V rise after reaching are NaN).
@@ -91,7 +92,7 @@ import numpy as np
 
 from .config import NAMES, ConfigError, KwanYeungConfig, PlantParameters, _finite, _positive
 from .ensemble import (ENSEMBLE_FIXED_STEP, METRIC_NAMES, build_ensemble_system,
-                       simulate_ensemble)
+                       default_stepper, simulate_ensemble)
 from .spong import SpongGains
 
 __all__ = ["Uniform", "TruncatedNormal", "Fixed", "parse_distribution", "StudySpec",
@@ -103,9 +104,11 @@ BACKENDS = ("serial", "processes", "dask")
 STATUSES = ("ok", "diverged", "error")
 COLUMNS = (("index", "controller", "seed", "status", "reason") + NAMES
            + ("divergence_time",) + METRIC_NAMES)
-#: Largest batch chosen automatically: throughput saturates near N = 1000
-#: (benchmarks/montecarlo.py) while the logs of one batch grow as N.
-MAX_AUTO_BATCH = 1000
+#: Largest batch chosen automatically. With the numpy stepper one process's throughput
+#: still grows past N = 1000 (measured on one core: ~1.25x from N = 1000 to 2000, ~1.05x
+#: more to 4000; benchmarks/montecarlo.py), while a batch's memory grows as N (~40 KB per
+#: sample: a serial study peaked at 154 MB with batches of 250, 297 MB with 4000).
+MAX_AUTO_BATCH = 4000
 _REASON_MAX = 300
 
 
@@ -481,10 +484,11 @@ def _cached_system(key, build):
 def _kwan_yeung_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
     """Simulate ``plants`` in one ensemble; if it raises, each sample alone."""
     try:
-        system = _cached_system(("kwan_yeung", spec.base, len(plants)),
-                                lambda: build_ensemble_system(spec.base, plants))
+        stepper = default_stepper(spec.integrator)
+        system = _cached_system(("kwan_yeung", spec.base, len(plants), stepper),
+                                lambda: build_ensemble_system(spec.base, plants, stepper))
         res = simulate_ensemble(spec.base, plants, fixed_step=spec.fixed_step,
-                                integrator=spec.integrator, system=system)
+                                integrator=spec.integrator, system=system, stepper=stepper)
     except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
         if len(plants) == 1:
             return [_error_outcome(spec, _reason(exc))]
@@ -925,7 +929,11 @@ def load_samples(path) -> dict:
 # ---------------------------------------------------------------------------
 
 def _auto_batch(remaining: int, workers: int) -> int:
-    return max(1, min(MAX_AUTO_BATCH, math.ceil(remaining / max(1, workers))))
+    """The fewest equal batches, a multiple of ``workers`` of them, of at most MAX_AUTO_BATCH
+    (so that no worker is left with a short last batch while the others idle)."""
+    workers = max(1, workers)
+    count = workers * math.ceil(remaining / (workers * MAX_AUTO_BATCH))
+    return max(1, math.ceil(remaining / max(1, count)))
 
 
 def _progress(total: int, initial: int, enabled: bool):
@@ -957,7 +965,8 @@ def run_study(spec: StudySpec, out, *, backend: str = "serial", workers: int | N
         Parallel workers (default: all cores; serial: 1).
     batch_size : int, optional
         Samples per batch (one diagram). Default: the remaining samples spread
-        over the workers, at most :data:`MAX_AUTO_BATCH`. Results do not depend on it.
+        evenly over a multiple of ``workers`` batches of at most
+        :data:`MAX_AUTO_BATCH`. Results do not depend on it.
     resume : bool
         Continue the study already in ``out`` (same spec), skipping finished samples.
     overwrite : bool

@@ -119,8 +119,9 @@ assert all(spec.sample_parameters(i)[n] == fixed_k.sample_parameters(i)[n]
 # plants (`build_ensemble_system`). Each port then carries $N$ copies of its
 # signal, stacked signal by signal, and every calculation is one numpy
 # operation over the batch. Python's per-step overhead is paid once per batch,
-# not once per sample. The picture is the same loop as notebook 1. Only three
-# loggers are kept ($e_1$, $\sigma$ and $u$, $V$), and the reaching-time
+# not once per sample. The picture is the same loop as notebook 1, without
+# log sinks: the default stepper (`stepper="numpy"`) reads $e_1$, $\sigma$,
+# $u$ and $V$ from the ports at the log times itself. The reaching-time
 # witness is left out: its event isolation would put extra step boundaries
 # into every sample's integration.
 #
@@ -130,7 +131,10 @@ assert all(spec.sample_parameters(i)[n] == fixed_k.sample_parameters(i)[n]
 # ($h = 2$ ms) instead of error control. With error control, one stiff sample
 # would set the steps for all of them. With the fixed step, each sample's
 # arithmetic is the same whatever batch it is in, so a sample gives bitwise the
-# same result alone or in a batch of 1000.
+# same result alone or in a batch of 1000. The step is a small numpy loop that
+# repeats Drake's `RungeKutta3Integrator` operation for operation (bitwise the
+# same results as Drake's `Simulator`, `stepper="simulator"`, which a test
+# checks) at about half the cost for large batches.
 
 # %%
 three = [PlantParameters(**spec.sample_parameters(i)) for i in range(3)]

@@ -267,3 +267,76 @@ def test_reused_ensemble_diagram_is_bitwise_fresh():
         assert np.array_equal(reused.metrics[m], fresh.metrics[m], equal_nan=True)
     with pytest.raises(ValueError, match="built for 3 samples"):
         simulate_ensemble(cfg, second[:2], system=system)
+
+
+def _ensemble_arrays(res):
+    return dict(t=res.t, e1=res.e1, divergence_time=res.divergence_time,
+                **{m: res.metrics[m] for m in METRIC_NAMES})
+
+
+@pytest.mark.parametrize("case", ["divergences", "one_sample", "odd_grid"])
+def test_numpy_stepper_equals_simulator_bitwise(case):
+    """The numpy RK3 loop against Drake's Simulator (fixed-step RK3), the reference.
+
+    Tolerance: none, bitwise. The loop repeats the Simulator's floating-point
+    operations in the same order (RK3 tableau summed as PlusEqScaled sums, the
+    same step sizes and log times, the guard called at the same times), so any
+    difference at all means it has drifted from Drake. Cases: samples that
+    diverge and are frozen mid-run (the reference study's spec, valid I only);
+    a single sample (no freeze: the run stops); a log period that is not a
+    multiple of the step and a t_final that is not a multiple of the log period
+    (shortened and stretched steps, no log at t_final).
+    """
+    if case == "odd_grid":
+        spec = StudySpec(samples=5, seed=3, base=KwanYeungConfig(
+            simulation=SimulationOptions(t_final=0.537, log_period=0.007)))
+        h, plants = 3e-3, [PlantParameters(**spec.sample_parameters(i)) for i in range(5)]
+    else:
+        spec = SPEC.replace(distributions={"I": Uniform(0.05, 1.1)})
+        plants = [PlantParameters(**spec.sample_parameters(i)) for i in range(12)]
+        h, plants = None, plants[:1] if case == "one_sample" else plants
+    runs = {s: simulate_ensemble(spec.base, plants, fixed_step=h, stepper=s)
+            for s in ("simulator", "numpy")}
+    ref, fast = (_ensemble_arrays(runs[s]) for s in ("simulator", "numpy"))
+    for name in ref:
+        assert np.array_equal(ref[name], fast[name], equal_nan=True), name
+    assert runs["numpy"].divergence_reason == runs["simulator"].divergence_reason
+    assert runs["numpy"].steps == runs["simulator"].steps
+    assert runs["numpy"].extra["stepper"] == "numpy"
+    if case == "divergences":  # the case exercises freezing: some, not all, samples diverge
+        assert 0 < runs["numpy"].diverged.sum() < len(plants)
+
+
+def test_study_csv_same_with_simulator_stepper(reference, tmp_path, monkeypatch):
+    """samples.csv does not depend on the stepper: the Simulator path writes the same bytes."""
+    from flexjoint_drake import ensemble
+    monkeypatch.setattr(mc, "default_stepper",
+                        lambda integrator, stepper=None: ensemble.default_stepper(integrator,
+                                                                                  "simulator"))
+    _study(tmp_path, batch_size=5)
+    _same_files(reference[0], tmp_path)
+
+
+def test_stepper_choice_is_checked():
+    from flexjoint_drake.ensemble import build_ensemble_system, default_stepper
+    assert default_stepper("runge_kutta3") == "numpy"
+    assert default_stepper("runge_kutta2") == "simulator"
+    with pytest.raises(ValueError, match="RK3 only"):
+        default_stepper("runge_kutta5", "numpy")
+    with pytest.raises(ValueError, match="stepper must be"):
+        default_stepper("runge_kutta3", "scipy")
+    cfg = KwanYeungConfig(simulation=SimulationOptions(t_final=0.1))
+    plants = [PlantParameters(), PlantParameters(k=6.0)]
+    sinkless = build_ensemble_system(cfg, plants)  # numpy stepper: no log sinks
+    assert not sinkless.logs
+    with pytest.raises(ValueError, match="no log sinks"):
+        simulate_ensemble(cfg, plants, system=sinkless, stepper="simulator")
+
+
+def test_auto_batch_is_balanced_over_workers(monkeypatch):
+    monkeypatch.setattr(mc, "MAX_AUTO_BATCH", 100)
+    assert mc._auto_batch(1000, 2) == 100
+    assert mc._auto_batch(450, 2) == 75       # 6 batches: 3 per worker, none short
+    assert mc._auto_batch(150, 2) == 75
+    assert mc._auto_batch(7, 4) == 2
+    assert mc._auto_batch(1, 2) == 1
