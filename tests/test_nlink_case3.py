@@ -357,3 +357,24 @@ def test_fused_case3_reference_equals_the_step_by_step_route(arms):
         np.testing.assert_allclose(fast[5], j0, rtol=1e-12, atol=1e-12 * np.max(np.abs(j0)))
         np.testing.assert_allclose(fast[6], T, rtol=0, atol=1e-13)
         np.testing.assert_allclose(fast[7], Yb, rtol=0, atol=1e-12 * np.max(np.abs(Yb)))
+
+
+def test_case3_regressor_bundle_casadi_equals_numpy(arms):
+    """craig_regressors on CasADi's SX virtual machine equals the numpy route (same sums,
+    recorded once; 1e-13 of each quantity's scale: measured 5e-16 on the 2-link arm and 3e-15
+    on chain7)."""
+    pytest.importorskip("casadi")
+    from flexjoint_drake.rigid import fast
+    reg = arms[0].rigid.regressor_model
+    rng = np.random.default_rng(9)
+    try:
+        for _ in range(3):
+            args = rng.uniform(-1, 1, (6, reg.n))
+            fast.set_backend("numpy")
+            a = case3.craig_regressors(reg, *args)
+            fast.set_backend("casadi")
+            b = case3.craig_regressors(reg, *args)
+            for key in a:
+                assert np.max(np.abs(a[key] - b[key])) <= 1e-13 * max(1.0, np.max(np.abs(a[key]))), key
+    finally:
+        fast.set_backend(None)

@@ -59,6 +59,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem
 from ..config import ConfigError
 from ..estimator import tracking_errors
 from ..rigid.base import ModelError
+from ..rigid import fast
 from ..rigid.regressor import sample_points
 from . import model
 from .model import MAX_CORNERS, NLinkBox
@@ -402,6 +403,9 @@ def craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0):
     q1'' -> j in the q' and v slots, and a_c'' = a_c''(0) - Kv j). All points
     share the configuration jet [q, q', q''] (kinematics once).
     """
+    f = fast.for_regressor(reg)
+    if f is not None:                     # CasADi SX virtual machine (rigid/fast.py)
+        return f.craig_regressors(q, qdot, qddot, ac, acd, acdd0)
     n = reg.n
     B = 3 * n + 3
     eye = np.eye(n)

@@ -216,6 +216,40 @@ class CasadiRegressor:
         out = _cse(ca, ca.vertcat(*[self._tau(ca.vertcat(q, w, vv, aa, th)) for w, vv, aa in pts]))
         return _Compiled(ca.Function("plant", [s], [out]), out.shape[0])
 
+    def _craig_bundle(self, ca):
+        # Inputs [q, q', q'', a_c, a_c', a_c''(j = 0)]; outputs, n p each, in the order
+        # jet of G (3 rows), jets of Y(q, 0, 0, e_k) (k = 1..n, 3 rows each), jet of the
+        # Y1m point (3), jet of the Yc point (3), Y(q, e_k, q', 0) and Y(q, q', e_k, 0)
+        # (k = 1..n) (see nlink.case3.craig_regressors).
+        n = self.n
+        s = ca.SX.sym("s", 6 * n)
+        q, qd, qdd, ac, acd, acdd0 = (s[i * n:(i + 1) * n] for i in range(6))
+        zero, eye = ca.SX.zeros(n), ca.SX.eye(n)
+        qj = ca.vertcat(q, qd, qdd)
+        still = ca.vertcat(zero, zero, zero, zero, zero, zero)
+        outs = [self._J(ca.vertcat(qj, still, zero, zero, zero))]
+        outs += [self._J(ca.vertcat(qj, still, eye[:, k], zero, zero)) for k in range(n)]
+        outs.append(self._J(ca.vertcat(qj, qd, qdd, zero, qd, qdd, zero, qdd, zero, zero)))
+        outs.append(self._J(ca.vertcat(qj, qd, qdd, zero, qd, qdd, zero, ac, acd, acdd0)))
+        outs += [self._Y(ca.vertcat(q, eye[:, k], qd, zero)) for k in range(n)]
+        outs += [self._Y(ca.vertcat(q, qd, eye[:, k], zero)) for k in range(n)]
+        out = _cse(ca, ca.vertcat(*outs))
+        return _Compiled(ca.Function("craig", [s], [out]), out.shape[0])
+
+    def craig_regressors(self, q, qdot, qddot, ac, acd, acdd0):
+        """The dict of :func:`flexjoint_drake.nlink.case3.craig_regressors`."""
+        n, p = self.n, self.p
+        out = self._get("craig")(np.concatenate([q, qdot, qddot, ac, acd, acdd0]))
+        k = 3 * (n + 3) * n * p
+        jets = out[:k].reshape(n + 3, 3, n, p)
+        plain = out[k:].reshape(2 * n, n, p)
+        G = jets[0]
+        Tj = jets[1:n + 1] - G
+        return dict(T=np.swapaxes(Tj[:, 0], 0, 1), Td=np.swapaxes(Tj[:, 1], 0, 1),
+                    Y1m=jets[n + 1, 0], Y1m_d0=jets[n + 1, 1], Yb=jets[n + 1, 1],
+                    Yc=jets[n + 2, 0], Yc_d=jets[n + 2, 1], Yc_dd0=jets[n + 2, 2],
+                    Yqv=plain[:n] - G[0], Yvq=plain[n:] - G[0])
+
     # ---- the products (numpy in, numpy out) ---------------------------------------------
     def reference_regressors(self, q, qdot, qddot, v, a, adot, addot0):
         n, p = self.n, self.p
