@@ -438,20 +438,23 @@ def simulate_spong(config: SpongConfig = SpongConfig(), *, name: str = "spong",
                                 outcome=outcome)
 
 
-def build_spong_ensemble_system(config: SpongConfig, plants) -> SpongDiagram:
+def build_spong_ensemble_system(config: SpongConfig, plants, stepper: str = "numpy") -> SpongDiagram:
     """The diagram :func:`simulate_spong_ensemble` builds for ``len(plants)`` samples.
 
     Pass it back as ``system=`` to simulate other plants (same count, same
-    ``config``) without building again (pydrake never frees a Diagram of
-    Python LeafSystems; see :func:`~flexjoint_drake.ensemble.build_ensemble_system`).
+    ``config``, same ``stepper``) without building again (pydrake never frees a
+    Diagram of Python LeafSystems; see
+    :func:`~flexjoint_drake.ensemble.build_ensemble_system`). The numpy stepper
+    reads its signals from the ports and needs no log sinks.
     """
+    logged = stepper == "simulator"
     return build_spong_diagram(config.replace(allow_outside_box=True),
-                               log_period=config.simulation.log_period, plants=list(plants),
-                               logged=("tracking_error", "spong"))
+                               log_period=config.simulation.log_period if logged else None,
+                               plants=list(plants), logged=("tracking_error", "spong"))
 
 
 def simulate_spong_ensemble(config: SpongConfig, plants, *, fixed_step: float | None = None,
-                            integrator: str = "runge_kutta3", system=None):
+                            integrator: str = "runge_kutta3", system=None, stepper: str | None = None):
     """Spong's closed loop on every entry of ``plants`` in one diagram: the Spong counterpart
     of :func:`~flexjoint_drake.ensemble.simulate_ensemble`.
 
@@ -461,12 +464,20 @@ def simulate_spong_ensemble(config: SpongConfig, plants, *, fixed_step: float | 
     no sliding surface, ``reaching_time`` and ``V_rise_after_reaching`` are NaN.
     Each sample evolves bitwise as it would alone (N = 1). ``config`` supplies
     everything but the true plant; ``system``: a diagram from
-    :func:`build_spong_ensemble_system` for the same ``config`` and count, reused.
+    :func:`build_spong_ensemble_system` for the same ``config``, count and
+    ``stepper``, reused. ``stepper``: ``"numpy"`` (default for RK3) or
+    ``"simulator"``, bitwise the same results (as for Kwan-Yeung ensembles).
     """
-    from .ensemble import run_ensemble
-    return run_ensemble(config, plants, build_spong_ensemble_system, _spong_signals,
-                        fixed_step=fixed_step, integrator=integrator, system=system,
-                        extra={"controller": "spong"})
+    from .ensemble import default_stepper, run_ensemble
+    stepper = default_stepper(integrator, stepper)
+    return run_ensemble(config, plants, lambda c, p: build_spong_ensemble_system(c, p, stepper),
+                        _spong_signals, fixed_step=fixed_step, integrator=integrator, system=system,
+                        extra={"controller": "spong"}, stepper=stepper, probes=_spong_probes)
+
+
+def _spong_probes(system):
+    """(e1, sigma, u, V) for the numpy stepper: no sliding variable, V not used (NaN)."""
+    return [(system.estimator, "tracking_error", 0), None, (system.controller, "spong", 2), None]
 
 
 def _spong_signals(system, context, N):

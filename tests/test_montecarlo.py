@@ -340,3 +340,20 @@ def test_auto_batch_is_balanced_over_workers(monkeypatch):
     assert mc._auto_batch(150, 2) == 75
     assert mc._auto_batch(7, 4) == 2
     assert mc._auto_batch(1, 2) == 1
+
+
+def test_spong_numpy_stepper_equals_simulator_bitwise():
+    """Spong ensembles on the numpy RK3 loop against Drake's Simulator: bitwise (as for
+    Kwan-Yeung above; any difference means the loop drifted from Drake). At the paper's
+    k = 7.5 Spong diverges, so the samples exercise the per-sample freeze too."""
+    from flexjoint_drake.spong import SpongConfig, simulate_spong_ensemble
+    cfg = SpongConfig(simulation=SimulationOptions(t_final=4.0))
+    spec = SPEC.replace(distributions={"k": Uniform(2.5, 12.0)})
+    plants = [PlantParameters(**spec.sample_parameters(i)) for i in range(8)]
+    runs = {s: simulate_spong_ensemble(cfg, plants, stepper=s) for s in ("simulator", "numpy")}
+    ref, fast = (_ensemble_arrays(runs[s]) for s in ("simulator", "numpy"))
+    for name in ref:
+        assert np.array_equal(ref[name], fast[name], equal_nan=True), name
+    assert runs["numpy"].divergence_reason == runs["simulator"].divergence_reason
+    assert runs["numpy"].steps == runs["simulator"].steps
+    assert runs["numpy"].diverged.any()
