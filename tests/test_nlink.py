@@ -15,6 +15,7 @@ from flexjoint_drake.config import SimulationOptions, TrajectoryConfig
 from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, simulate_nlink
 from flexjoint_drake.rigid import (FlexibleArm, ModelError, MultibodyArm, PlanarTwoLinkParameters,
                                    planar_two_link_urdf)
+from flexjoint_drake.nlink.verification import port_reader, rate_along_loop
 
 NOM = PlanarTwoLinkParameters()
 TRUE = NOM.replace(m1=1.02, m2=1.02, I1=0.085)   # inside the +/-3 % box below
@@ -31,20 +32,6 @@ def arms():
     return nominal, true, box
 
 
-def _derivative_of(system, context, read, h=1e-6):
-    """d/dt read(context) along the closed loop's own derivatives, by central differences."""
-    x = context.get_continuous_state_vector().CopyToVector()
-    xdot = system.diagram.EvalTimeDerivatives(context).CopyToVector()
-    t = context.get_time()
-    vals = []
-    for s in (h, -h):
-        c = context.Clone()
-        c.SetTime(t + s)
-        c.SetContinuousState(x + s * xdot)
-        vals.append(read(c))
-    return (vals[0] - vals[1]) / (2 * h)
-
-
 def _random_context(system, rng, scale=0.3):
     n = system.n
     q1, q1dot = rng.uniform(-1, 1, (2, n))
@@ -57,11 +44,6 @@ def _random_context(system, rng, scale=0.3):
     return ctx
 
 
-def _port(system, name, port):
-    sys_ = getattr(system, name)
-    return lambda c: sys_.GetOutputPort(port).Eval(sys_.GetMyContextFromRoot(c)).copy()
-
-
 def test_sigma_dot_equals_nominal_model_with_nominal_plant(arms):
     """With plant = nominal model, q1''' = j0 exactly, so sigma' = f0 + J0^-1 (u - k0 z + d)."""
     nominal, _, box = arms
@@ -70,12 +52,12 @@ def test_sigma_dot_equals_nominal_model_with_nominal_plant(arms):
     n = system.n
     for _ in range(5):
         ctx = _random_context(system, rng)
-        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
-        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
-        d = _port(system, "disturbance", "d")(ctx)
+        sl = port_reader(system, "controller", "sliding")(ctx).reshape(6, n)
+        meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
+        d = port_reader(system, "disturbance", "d")(ctx)
         z = meas[3] - meas[0]
         model = sl[4] + (sl[5] - K0 * z + d) / nominal.J
-        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        fd = rate_along_loop(system, ctx, lambda c: port_reader(system, "controller", "sliding")(c)[:n])
         # central difference error h^2/6 |sigma'''| + rounding eps |sigma| / h: with
         # h = 1e-6, |sigma| <~ 1e2 and |sigma'''| <~ 1e6 both are <~ 1e-5; relative 1e-5 of
         # the terms (|u|/J0 up to ~1e3) leaves margin while any missing term (>= 1e-2) fails.
@@ -90,8 +72,8 @@ def test_V_dot_identity_off_nominal_plant(arms):
     rng = np.random.default_rng(4)
     for _ in range(5):
         ctx = _random_context(system, rng)
-        lyap = _port(system, "monitor", "lyapunov")
-        fd = _derivative_of(system, ctx, lambda c: lyap(c)[0])
+        lyap = port_reader(system, "monitor", "lyapunov")
+        fd = rate_along_loop(system, ctx, lambda c: lyap(c)[0])
         V_dot = lyap(ctx)[1]
         # same error budget as above (V ~ 1..1e2, |V'| ~ 1e1..1e3)
         assert abs(fd - V_dot) <= 1e-5 * max(1.0, abs(V_dot))
@@ -265,10 +247,10 @@ def test_case1_zd_is_K_inverse_of_rigid_regressor_law(arms1):
     rng = np.random.default_rng(11)
     for _ in range(3):
         ctx = _random_context(system, rng)
-        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
-        tr = _port(system, "estimator", "tracking_error")(ctx).reshape(8, n)
-        th = _port(system, "estimator", "theta_hat")(ctx)[:p]
-        zd = _port(system, "reference", "zd")(ctx)[:n]
+        meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
+        tr = port_reader(system, "estimator", "tracking_error")(ctx).reshape(8, n)
+        th = port_reader(system, "estimator", "theta_hat")(ctx)[:p]
+        zd = port_reader(system, "reference", "zd")(ctx)[:n]
         rhs = reg(meas[0], meas[1], tr[5], tr[6]) @ th - np.array([10.0, 7.0]) * tr[3]
         assert np.allclose(K1 * zd, rhs, rtol=1e-12, atol=1e-12)
 
@@ -281,11 +263,11 @@ def test_case1_sigma_dot_equals_nominal_model_with_nominal_plant(arms1):
     n = system.n
     for _ in range(4):
         ctx = _random_context(system, rng)
-        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
-        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
-        d = _port(system, "disturbance", "d")(ctx)
+        sl = port_reader(system, "controller", "sliding")(ctx).reshape(6, n)
+        meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
+        d = port_reader(system, "disturbance", "d")(ctx)
         model = sl[4] + (sl[5] - K1 * (meas[3] - meas[0]) + d) / nominal.J
-        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        fd = rate_along_loop(system, ctx, lambda c: port_reader(system, "controller", "sliding")(c)[:n])
         # error budget as in the Case 2 test above
         assert np.max(np.abs(fd - model)) <= 1e-5 * max(1.0, np.max(np.abs(sl[5])))
 
@@ -299,13 +281,13 @@ def test_case1_V_dot_identity_off_nominal_plant(arms1):
     n = system.n
     for _ in range(4):
         ctx = _random_context(system, rng)
-        lyap = _port(system, "monitor", "lyapunov")
+        lyap = port_reader(system, "monitor", "lyapunov")
         out = lyap(ctx)
-        eta = _port(system, "controller", "sliding")(ctx).reshape(6, n)[1]
-        r = _port(system, "estimator", "tracking_error")(ctx).reshape(8, n)[3]
+        eta = port_reader(system, "controller", "sliding")(ctx).reshape(6, n)[1]
+        r = port_reader(system, "estimator", "tracking_error")(ctx).reshape(8, n)[3]
         assert np.isclose(out[2], r @ (K1 * eta), rtol=1e-12, atol=1e-12)
         assert abs(out[2]) > 1e-3                       # the K eta term is exercised
-        fd = _derivative_of(system, ctx, lambda c: lyap(c)[0])
+        fd = rate_along_loop(system, ctx, lambda c: lyap(c)[0])
         assert abs(fd - out[1]) <= 1e-5 * max(1.0, abs(out[1]))
 
 
@@ -323,7 +305,7 @@ def test_case1_bound_covers_true_jerk_deviation_at_random_states(arms1):
         ctx = _random_context(system, rng)
         theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
         s = ref.signals(ref.GetMyContextFromRoot(ctx))
-        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
+        meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
         j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
         dev = np.abs(s["Psi"] @ (j - s["j0"]))
         assert np.all(dev <= s["F"] + 1e-9) and np.all(dev > 0.0)
@@ -355,9 +337,9 @@ def test_case1_equals_case2_rescaled_when_k_is_known():
         c1.SetContinuousState(c2.get_continuous_state_vector().CopyToVector())
         est = s1.estimator.GetMyMutableContextFromRoot(c1)
         est.SetContinuousState(k * est.get_continuous_state_vector().CopyToVector())
-        sl1, sl2 = _port(s1, "controller", "sliding")(c1), _port(s2, "controller", "sliding")(c2)
+        sl1, sl2 = port_reader(s1, "controller", "sliding")(c1), port_reader(s2, "controller", "sliding")(c2)
         assert np.allclose(sl1, sl2, rtol=1e-9, atol=1e-9)
-        th1, th2 = _port(s1, "estimator", "theta_hat")(c1), _port(s2, "estimator", "theta_hat")(c2)
+        th1, th2 = port_reader(s1, "estimator", "theta_hat")(c1), port_reader(s2, "estimator", "theta_hat")(c2)
         assert np.allclose(th1[p:], k * th2[p:], rtol=1e-9, atol=1e-12)
 
 

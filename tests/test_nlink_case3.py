@@ -16,6 +16,7 @@ from flexjoint_drake.nlink import NLinkGains, build_nlink_diagram, case3, simula
 from flexjoint_drake.nlink import model as nmodel
 from flexjoint_drake.rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
 from flexjoint_drake.rigid.regressor import sample_points
+from flexjoint_drake.nlink.verification import port_reader, rate_along_loop
 
 NOM = PlanarTwoLinkParameters()
 TRUE = NOM.replace(m1=1.015, m2=1.015, I1=0.0845)  # inside the +/-2 % base-parameter box
@@ -33,23 +34,6 @@ def arms():
     box = case3.Case3Box.around(nominal.rigid.theta(), nominal.J, K_NOM, theta_rel=0.02, J_rel=0.05,
                                 k_rel=0.06)
     return nominal, true, box
-
-
-def _derivative_of(system, context, read, h=1e-6):
-    x = context.get_continuous_state_vector().CopyToVector()
-    xdot = system.diagram.EvalTimeDerivatives(context).CopyToVector()
-    vals = []
-    for s in (h, -h):
-        c = context.Clone()
-        c.SetTime(context.get_time() + s)
-        c.SetContinuousState(x + s * xdot)
-        vals.append(read(c))
-    return (vals[0] - vals[1]) / (2 * h)
-
-
-def _port(system, name, port):
-    sys_ = getattr(system, name)
-    return lambda c: sys_.GetOutputPort(port).Eval(sys_.GetMyContextFromRoot(c)).copy()
 
 
 def _random_context(system, rng, box):
@@ -98,11 +82,11 @@ def test_case3_sigma_dot_equals_nominal_model_with_nominal_plant(arms):
     n = system.n
     for _ in range(4):
         ctx = _random_context(system, rng, box)
-        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
-        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
-        d = _port(system, "disturbance", "d")(ctx)
+        sl = port_reader(system, "controller", "sliding")(ctx).reshape(6, n)
+        meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
+        d = port_reader(system, "disturbance", "d")(ctx)
         model = sl[4] + (sl[5] - np.asarray(K_NOM) * (meas[3] - meas[0]) + d) / nominal.J
-        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        fd = rate_along_loop(system, ctx, lambda c: port_reader(system, "controller", "sliding")(c)[:n])
         # central differences with h = 1e-6: truncation h^2/6 |sigma'''| and rounding
         # eps |sigma| / h are both <~ 1e-5 for |sigma| <~ 1e2, |sigma'''| <~ 1e6; 1e-5 relative to
         # the torque scale leaves margin, while a missing term of zd'' (>= 1e-2) fails.
@@ -115,10 +99,10 @@ def test_case3_V_dot_identity_off_nominal_plant(arms):
     nominal, true, box = arms
     system = build_nlink_diagram(true, nominal, box=box, gains=GAINS)
     rng = np.random.default_rng(4)
-    lyap = _port(system, "monitor", "lyapunov")
+    lyap = port_reader(system, "monitor", "lyapunov")
     for _ in range(4):
         ctx = _random_context(system, rng, box)
-        fd = _derivative_of(system, ctx, lambda c: lyap(c)[0])
+        fd = rate_along_loop(system, ctx, lambda c: lyap(c)[0])
         # same error budget as above, V' ~ 0.1..10
         assert abs(fd - lyap(ctx)[1]) <= 1e-5 * max(1.0, abs(lyap(ctx)[1]))
 
@@ -224,7 +208,7 @@ def test_projection_keeps_estimate_in_box_and_D1_hat_invertible_from_a_bad_start
                                  log_period=0.005)
     ctx = system.create_context(q1=[0.3, -0.3], on_surface=True)
     m = system.estimator.m
-    th0 = _port(system, "estimator", "theta_hat")(ctx)
+    th0 = port_reader(system, "estimator", "theta_hat")(ctx)
     raw0 = th0[2 * m:3 * m]
     # not vacuous: the unprojected law (2.23) points out of the widened box at t = 0
     assert np.any(((bad >= hi_w) & (raw0 > 0)) | ((bad <= lo_w) & (raw0 < 0)))
@@ -292,11 +276,11 @@ def test_case3_sigma_dot_along_the_run_matches_f0_Psi_and_the_true_jerk(sliding_
         system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(r.data["theta_hat"][i][:m])
         ctx.SetTime(r.t[i])
         s = ref.signals(ref.GetMyContextFromRoot(ctx))
-        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
-        d = _port(system, "disturbance", "d")(ctx)
+        sl = port_reader(system, "controller", "sliding")(ctx).reshape(6, n)
+        d = port_reader(system, "disturbance", "d")(ctx)
         j = nmodel.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
         model = sl[4] - s["Psi"] @ (j - s["j0"]) + (sl[5] - K * (meas[3] - meas[0]) + d) / J
-        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        fd = rate_along_loop(system, ctx, lambda c: port_reader(system, "controller", "sliding")(c)[:n])
         # the FD budget of test_case3_sigma_dot_equals_nominal_model_with_nominal_plant
         scale = max(1.0, np.max(np.abs(sl[5])))
         assert np.max(np.abs(fd - model)) <= 1e-5 * scale, r.t[i]
@@ -338,9 +322,9 @@ def test_fused_case3_reference_equals_the_step_by_step_route(arms):
         rc = ref.GetMyContextFromRoot(ctx)
         kp, kv, gi, theta0, K0, P = case3._split(rc, ref._p, ref._sizes)
         P = P.reshape(2 * n, 2 * n)
-        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
-        qd = _port(system, "trajectory", "q1d")(ctx).reshape(5, n)
-        th = _port(system, "estimator", "theta_hat")(ctx)
+        meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
+        qd = port_reader(system, "trajectory", "q1d")(ctx).reshape(5, n)
+        th = port_reader(system, "estimator", "theta_hat")(ctx)
         theta, rate, raw, c, dc = (th[i * m:(i + 1) * m] for i in range(5))
         w = th[5 * m:]
         T, _, _ = nmodel.mass_and_bias_regressors(est.reg, meas[0], meas[1])

@@ -21,6 +21,7 @@ from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, cas
 from flexjoint_drake.nlink import model as nmodel
 from flexjoint_drake.nlink.cli import add_cli_arguments, run_nlink
 from flexjoint_drake.rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
+from flexjoint_drake.nlink.verification import port_reader, rate_along_loop
 
 NOM = PlanarTwoLinkParameters()
 TRUE = NOM.replace(m1=1.02, m2=1.02, I1=0.085)    # inside the +/-3 % box (Cases 1, 2)
@@ -53,33 +54,16 @@ def _gains(case, **kw):
     return dataclasses.replace(GAINS3, **kw) if case == 3 else NLinkGains(case=case, **kw)
 
 
-def _derivative_of(system, context, read, h=1e-6):
-    x = context.get_continuous_state_vector().CopyToVector()
-    xdot = system.diagram.EvalTimeDerivatives(context).CopyToVector()
-    vals = []
-    for s in (h, -h):
-        c = context.Clone()
-        c.SetTime(context.get_time() + s)
-        c.SetContinuousState(x + s * xdot)
-        vals.append(read(c))
-    return (vals[0] - vals[1]) / (2 * h)
-
-
-def _port(system, name, port):
-    sys_ = getattr(system, name)
-    return lambda c: sys_.GetOutputPort(port).Eval(sys_.GetMyContextFromRoot(c)).copy()
-
-
 def _context_at_error(system, e1, e1dot, eta=None, t=0.0):
     """Context with q1 = q1d + e1, q1' = q1d' + e1' at time t; q2 so that eta = z - zd (default 0)."""
     n = system.n
     ctx = system.create_context()
     ctx.SetTime(t)
-    qd = _port(system, "trajectory", "q1d")(ctx).reshape(5, n)
+    qd = port_reader(system, "trajectory", "q1d")(ctx).reshape(5, n)
     q1, q1dot = qd[0] + e1, qd[1] + e1dot
     ctx = system.create_context(q1=q1, q1dot=q1dot, q2=q1, q2dot=q1dot)
     ctx.SetTime(t)
-    zd = _port(system, "reference", "zd")(ctx)[:n]          # zd does not depend on q2, q2'
+    zd = port_reader(system, "reference", "zd")(ctx)[:n]          # zd does not depend on q2, q2'
     eta = np.zeros(n) if eta is None else eta
     ctx = system.create_context(q1=q1, q1dot=q1dot, q2=q1 + zd + eta, q2dot=q1dot)
     ctx.SetTime(t)
@@ -171,11 +155,11 @@ def test_case12_auto_radius_and_monitor_V_dot_at_worst_eta(arms, case):
         rr = y[n:] + r["lam"] * y[:n]
         eta = e * W * rr / np.linalg.norm(W * rr)                    # maximises r^T W eta
         ctx = _context_at_error(system, y[:n], y[n:], eta)
-        assert _port(system, "estimator", "adaptation")(ctx)[0] == 1.0        # outside the zone
+        assert port_reader(system, "estimator", "adaptation")(ctx)[0] == 1.0        # outside the zone
         # eta = (q1 + zd + eta - q1) - zd: rounding of |zd| ~ 1 only
-        np.testing.assert_allclose(_port(system, "controller", "sliding")(ctx).reshape(6, n)[1], eta,
+        np.testing.assert_allclose(port_reader(system, "controller", "sliding")(ctx).reshape(6, n)[1], eta,
                                    rtol=1e-9, atol=1e-12)
-        V_dot = _port(system, "monitor", "lyapunov")(ctx)[1]
+        V_dot = port_reader(system, "monitor", "lyapunov")(ctx)[1]
         # the monitor's exact V' is the bound at this eta; 1e-6 relative: the 1e-12 error of eta
         # times |W r| ~ 1e-2 against |V'| ~ 1e-7..1e-5
         assert V_dot == pytest.approx(bound(y[None])[0], rel=1e-6)
@@ -250,7 +234,7 @@ def test_case3_refuses_a_box_where_D1_hat_gets_singular(arms):
 def _rates(system, ctx):
     """(theta_hat', theta_hat'' of the reference) at ``ctx``."""
     est = system.estimator
-    th = _port(system, "estimator", "theta_hat")(ctx)
+    th = port_reader(system, "estimator", "theta_hat")(ctx)
     m = getattr(est, "m", getattr(est, "p", None))
     ref = system.reference
     return th[m:2 * m], ref.signals(ref.GetMyContextFromRoot(ctx))["theta_hat_ddot"]
@@ -278,16 +262,16 @@ def test_no_adaptation_inside_the_zone_and_plain_law_outside(arms, case):
             assert np.all(rate == 0.0) and np.all(thdd == 0.0)              # exactly
             if case == 3:                                                   # folded into c, dc
                 m = on.estimator.m
-                th = _port(on, "estimator", "theta_hat")(c_on)
+                th = port_reader(on, "estimator", "theta_hat")(c_on)
                 assert np.all(th[3 * m:5 * m] == 0.0)
             else:
-                assert _port(on, "estimator", "adaptation")(c_on)[0] == 0.0
+                assert port_reader(on, "estimator", "adaptation")(c_on)[0] == 0.0
         else:
             # the same floating-point operations (the factor 1.0 is exact): bitwise equal
             np.testing.assert_array_equal(rate, rate0)
             np.testing.assert_array_equal(thdd, thdd0)
         # theta_hat'' of the reference is the time derivative of the estimator's theta_hat'
-        fd = _derivative_of(on, c_on, lambda c: _rates(on, c)[0])
+        fd = rate_along_loop(on, c_on, lambda c: _rates(on, c)[0])
         # central differences, h = 1e-6: truncation h^2/6 |theta_hat'''| and rounding
         # eps |theta_hat'| / h; measured <= 2e-9 (|theta_hat''| up to ~6e2), while a theta_hat''
         # that ignored the dead zone (or missed a term) is off by O(|theta_hat''|)
@@ -309,11 +293,11 @@ def test_sigma_dot_identity_with_dead_zone(arms, case, radius):
         # away from the edge: the FD steps (~1e-6) must not cross it
         assert abs(np.linalg.norm(y) - radius) > 1e-2 and (np.linalg.norm(y) > radius) == (radius < 1.0)
         ctx = _context_at_error(system, y[:n], y[n:], 0.05 * rng.standard_normal(n), t=rng.uniform(0, 2))
-        sl = _port(system, "controller", "sliding")(ctx).reshape(6, n)
-        meas = _port(system, "plant", "measurement")(ctx).reshape(5, n)
-        d = _port(system, "disturbance", "d")(ctx)
+        sl = port_reader(system, "controller", "sliding")(ctx).reshape(6, n)
+        meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
+        d = port_reader(system, "disturbance", "d")(ctx)
         expected = sl[4] + (sl[5] - K * (meas[3] - meas[0]) + d) / nominal.J
-        fd = _derivative_of(system, ctx, lambda c: _port(system, "controller", "sliding")(c)[:n])
+        fd = rate_along_loop(system, ctx, lambda c: port_reader(system, "controller", "sliding")(c)[:n])
         # the error budget of tests/test_nlink.py: h = 1e-6 central differences, <~ 1e-5 of |u|
         assert np.max(np.abs(fd - expected)) <= 1e-5 * max(1.0, np.max(np.abs(sl[5])))
 
@@ -330,12 +314,12 @@ def test_monitor_V_dot_is_the_time_derivative_of_V_with_dead_zone(arms, case, ra
     system = build_nlink_diagram(true, nominal, box=box, gains=_gains(case, dead_zone=radius))
     n = system.n
     rng = np.random.default_rng(40 + case)
-    lyap = _port(system, "monitor", "lyapunov")
+    lyap = port_reader(system, "monitor", "lyapunov")
     for _ in range(2):
         y = rng.uniform(-1.0, 1.0, 2 * n)
         assert abs(np.linalg.norm(y) - radius) > 1e-2     # the FD steps must not cross the edge
         ctx = _context_at_error(system, y[:n], y[n:], 0.05 * rng.standard_normal(n), t=rng.uniform(0, 2))
-        fd = _derivative_of(system, ctx, lambda c: lyap(c)[0])
+        fd = rate_along_loop(system, ctx, lambda c: lyap(c)[0])
         # h = 1e-6 central differences of V ~ 1e-3..10: truncation and rounding <~ 1e-7, and
         # 1e-5 relative to |V'| (~1..10) leaves margin while the missing term (~2e-1) fails
         assert abs(fd - lyap(ctx)[1]) <= 1e-5 * max(1.0, abs(lyap(ctx)[1]))

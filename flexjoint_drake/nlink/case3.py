@@ -57,13 +57,12 @@ from pydrake.math import RealContinuousLyapunovEquation
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from ..config import ConfigError
-from ..estimator import tracking_errors
 from ..rigid.base import ModelError
 from ..rigid import fast
 from ..rigid.regressor import sample_points
 from . import model
 from .model import MAX_CORNERS, NLinkBox
-from .systems import _blocks, _param, _split
+from .systems import _blocks, _param, _split, tracking_vector
 
 #: Width of the projection band outside the parameter box, relative to the box width.
 PROJECTION_BAND = 0.1
@@ -543,10 +542,8 @@ class Case3Estimator(LeafSystem):
 
     def _calc_tracking(self, context, output):
         lam = _split(context, self._p, self._sizes)[0]
-        q1, q1dot, q1ddot, _, _ = _blocks(self._meas.Eval(context), self.n)
-        qd = _blocks(self._qd.Eval(context), self.n)
-        e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
-        output.SetFromVector(np.concatenate([e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot]))
+        output.SetFromVector(tracking_vector(_blocks(self._meas.Eval(context), self.n),
+                                             _blocks(self._qd.Eval(context), self.n), lam))
 
     def _calc_theta(self, context, output):
         t = self.terms(context)

@@ -34,6 +34,16 @@ def _blocks(x, n):
     return np.asarray(x).reshape(-1, n)
 
 
+def tracking_vector(meas, qd, lam) -> np.ndarray:
+    """The ``tracking_error`` port of every n-link estimator: [e1, e1', e1'', r, r', v, a, a'] (8n).
+
+    ``meas`` the (5, n) measurement blocks, ``qd`` the (5, n) q1d blocks.
+    """
+    q1, q1dot, q1ddot = meas[0], meas[1], meas[2]
+    e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
+    return np.concatenate([e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot])
+
+
 def _split(context, index, sizes):
     # Plain slices: np.split costs ~10-20 us per call (it is called ~6 times per evaluation).
     v = context.get_numeric_parameter(index).get_value()
@@ -233,10 +243,8 @@ class NLinkEstimator(LeafSystem):
 
     def _calc_tracking(self, context, output):
         lam, _, _ = _split(context, self._p, (self.n, self.p, 1))
-        q1, q1dot, q1ddot, _, _ = _blocks(self._meas.Eval(context), self.n)
-        qd = _blocks(self._qd.Eval(context), self.n)
-        e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
-        output.SetFromVector(np.concatenate([e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot]))
+        output.SetFromVector(tracking_vector(_blocks(self._meas.Eval(context), self.n),
+                                             _blocks(self._qd.Eval(context), self.n), lam))
 
     def _calc_adaptation(self, context, output):
         dz = _split(context, self._p, (self.n, self.p, 1))[2][0]
