@@ -16,7 +16,8 @@ paper                                       here
 e1, v, r, a; adaptation (2.3b) / (2.14b)    systems.NLinkEstimator
 zd (2.3a) / (2.14a), zd', zd''_0, jerk      model.reference_signals, model.nominal_jerk,
 elimination                                 model.case_stiffness, systems.NLinkReference
-bound F >= |f - f0| (box vertices)          model.jerk_deviation_bound
+bound F >= |f - f0| (box vertices, or       model.jerk_deviation_bound,
+first order over the box x margin)          model.jerk_deviation_linear
 sigma, u (2.7), k_s (inequality after 2.7)  systems.NLinkSlidingController (sliding.py math)
 V, V' (2.9) (Case 2: divided by k)         systems.NLinkLyapunovMonitor
 Case 3: (2.16) zd, (2.23) + projection,     case3.Case3Reference, case3.Case3Estimator,

@@ -86,6 +86,12 @@ def add_cli_arguments(p: argparse.ArgumentParser) -> None:
                    help="Remark 2 dead zone: no adaptation while ||[e1; e1']|| <= RADIUS [rad]; "
                         "'auto' for the boundary-layer radius of the case (Case 3: with the sampled "
                         "max ||D1_hat^-1|| over the projection box); 0 = off (default 0)")
+    p.add_argument("--f-bound", choices=("auto", "vertices", "linear"), default="auto",
+                   help="Cases 1, 2: how F >= |f - f0| is bounded over the box: the box's vertices, "
+                        "first order over the whole box times --f-margin (fast for many "
+                        "parameters), or auto (vertices when all are used; the default)")
+    p.add_argument("--f-margin", type=float, default=1.5,
+                   help="margin of --f-bound linear on its second-order rest (default 1.5)")
     p.add_argument("--phi", type=float, default=25.0, help="sliding slope phi [1/s] (default 25)")
     p.add_argument("--boundary-layer", type=float, default=0.1, metavar="DELTA",
                    help="boundary-layer width delta [rad/s] (default 0.1)")
@@ -175,7 +181,9 @@ def run_nlink(args) -> dict:
     gi = args.gamma_inv if args.gamma_inv is not None else default_gi
     gains = NLinkGains(case=args.case, lam=args.lam, k_D=kd, gamma_inv=gi, phi=args.phi,
                        delta=args.boundary_layer, kp=args.kp, kv=args.kv,
-                       projection=not args.no_projection, dead_zone=_dead_zone_arg(getattr(args, "dead_zone", "0")))
+                       projection=not args.no_projection, dead_zone=_dead_zone_arg(getattr(args, "dead_zone", "0")),
+                       f_bound=args.f_bound,
+                       f_margin=args.f_margin)
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(s * args.step)))
             for s in sign]
@@ -208,6 +216,7 @@ def run_nlink(args) -> dict:
                    V_initial=float(res.V[0]), V_final=float(res.V[-1]),
                    V_max_rise=float(np.max(res.V - np.minimum.accumulate(res.V))),
                    vertex_bound_exhaustive=bool(system.reference.exhaustive),
+                   f_bound=getattr(system.reference, "f_bound", "vertices"),
                    dead_zone=float(system.estimator.dead_zone))
     if not finite:
         summary = {k: v for k, v in summary.items() if not k.startswith(("max", "final", "V_"))}

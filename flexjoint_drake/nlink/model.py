@@ -49,6 +49,18 @@ and bound each joint's two parts by their largest magnitude over the
 
     F = |Psi| (max_c |(k_c D_c^-1 - k0 D0^-1) z'| + max_c |D_c^-1 b_c - D0^-1 b0|)
 
+``f_bound="linear"`` (NLinkGains; the default when the vertices are too many to
+use them all, e.g. chain7's 2^44) replaces the vertex maxima by the exact
+maximum of their first-order change over the *whole* box
+(:func:`jerk_deviation_linear`: D0^-1 times the theta-derivatives of D x and
+of b, O(n^2 p)), times ``f_margin`` for the second-order rest. Measured on
++/-3 % theta boxes (random states; the sup over the box estimated from 4000
+vertex and interior samples each): the sup exceeded the first-order bound by
+up to 22 % (planar 2-link) and 27 % (chain7), and chain7's 256 sampled
+vertices fell below the sup by up to ~20 % too; hence the default margin 1.5.
+The second-order rest grows with the square of the box's width: widen the
+margin with the box.
+
 For n = 1 this is exactly the one-link bound |lambda th1 + k_D| (A_z |z'| +
 A_g |cos q1 q1'|) of reference.py (the ratios k/I, MgL/I are monotone, so
 vertices give their extremes). For n > 1 D^-1 is not monotone in theta_r,
@@ -95,6 +107,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -105,11 +118,15 @@ from ..rigid.base import ModelError
 
 __all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias", "jerk_bias_regressor",
            "reference_regressors", "fast_reference_signals",
-           "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound", "reference_signals",
+           "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound",
+           "jerk_deviation_linear", "F_BOUNDS", "reference_signals",
            "lyapunov_function", "dead_zone_radius", "check_dead_zone", "MAX_CORNERS"]
 
 #: Above this many box vertices, a fixed random subset of vertices is used (chain7: 2^43).
 MAX_CORNERS = 256
+
+#: Choices of NLinkGains.f_bound.
+F_BOUNDS = ("auto", "vertices", "linear")
 
 
 def _per_joint(name, value, n, positive=True) -> np.ndarray:
@@ -137,6 +154,11 @@ class NLinkGains:
     critical damping of e1'' + Kv e1' + Kp e1 = 0), ``Q`` (> 0: a scalar,
     2n diagonal entries or a 2n x 2n SPD matrix; default 1, P then solves
     A^T P + P A = -Q), ``projection`` (keep theta_hat in the box, default True).
+    ``f_bound`` (Cases 1, 2): how F >= |f - f0| is bounded over the box (module
+    doc, "Bound F"): "vertices" (the largest deviation over the box's vertices),
+    "linear" (first order over the whole box, times ``f_margin`` >= 1, default
+    1.5; O(n^2 p) a call, for arms with many parameters) or "auto" (the default:
+    "vertices" when all vertices are used, else "linear").
     ``dead_zone`` (Remark 2, every case): 0 (off, the default), a radius > 0,
     or "auto": adaptation stops while ||[e1; e1']|| <= radius; "auto" is
     :func:`dead_zone_radius` (Cases 1, 2) or :func:`.case3.dead_zone_radius`
@@ -157,6 +179,8 @@ class NLinkGains:
     Q: object = 1.0
     projection: bool = True
     dead_zone: object = 0.0
+    f_bound: str = "auto"
+    f_margin: float = 1.5
 
     def resolved(self, n: int, p: int) -> dict:
         """Validated per-joint arrays; ``p``: number of adapted parameters (Case 3: active blocks)."""
@@ -186,6 +210,15 @@ class NLinkGains:
                               f"(one per base parameter), got {self.gamma_inv!r}")
         out["gamma_inv"] = g
         out["dead_zone"] = check_dead_zone(self.dead_zone)
+        if self.f_bound not in F_BOUNDS:
+            raise ConfigError(f"f_bound must be one of {F_BOUNDS}, got {self.f_bound!r}")
+        if self.case == 3 and self.f_bound == "linear":
+            raise ConfigError("f_bound='linear' is implemented for Cases 1 and 2; Case 3 bounds "
+                              "F over the box's vertices (use 'auto' or 'vertices')")
+        margin = float(self.f_margin) if np.ndim(self.f_margin) == 0 else math.nan
+        if not margin >= 1.0 or not math.isfinite(margin):
+            raise ConfigError(f"f_margin must be a finite number >= 1, got {self.f_margin!r}")
+        out["f_bound"], out["f_margin"] = self.f_bound, margin
         return out
 
 
@@ -424,6 +457,27 @@ def jerk_deviation_bound(T, Yb, zdot, theta0, k0, corners):
     sol = np.linalg.solve(D, rhs)                # (m+1, n, 2): D^-1 k z', D^-1 b
     dev = np.abs(sol[1:] - sol[0])
     return dev[..., 0].max(axis=0) + dev[..., 1].max(axis=0)
+
+
+def jerk_deviation_linear(T, Yb, zdot, theta0, dtheta, dk, margin=1.0):
+    """The linearized bound: ``margin`` (sum_m |dx1/dtheta_m| dtheta_m + dk |x1|) + the same for x2.
+
+    x1 = D0^-1 z' and x2 = D0^-1 b0 (b0 = Yb theta0) are the two parts of the
+    nominal jerk (j0 = x1 - x2). Over the whole box |theta - theta0| <= dtheta,
+    |k/k0 - 1| <= dk, their first-order change is exactly bounded by
+
+        |d(k D^-1 z')| <= sum_m |D0^-1 T_m x1| dtheta_m + dk |x1|,
+        |d(D^-1 b)|    <= sum_m |D0^-1 (Yb_m - T_m x2)| dtheta_m,
+
+    (T_m x = d(D x)/d theta_m, Yb_m = column m of Yb). The second-order rest
+    is left to ``margin`` (module doc, "Bound F"). Cost O(n^2 p), against
+    O(2^p n^2 p) for the vertices: the bound for arms with many parameters.
+    """
+    D0 = T @ theta0
+    x = np.linalg.solve(D0, np.stack([zdot, Yb @ theta0], -1))          # (n, 2)
+    Tx = np.einsum("ijm,jc->cim", T, x)                                  # (2, n, p)
+    L = np.linalg.solve(D0, np.concatenate([-Tx[0], Yb - Tx[1]], 1))     # (n, 2p)
+    return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + dk * np.abs(x[:, 0]))
 
 
 def reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, j0):

@@ -13,6 +13,7 @@ from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterI
 
 from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
 from ..estimator import tracking_errors
+from ..rigid import fast
 from ..rigid.base import ModelError
 from ..sliding import sliding_control
 from ..trajectories import trajectory_derivatives
@@ -255,9 +256,9 @@ class NLinkEstimator(LeafSystem):
         output.SetFromVector([0.0 if inside else 1.0])
 
     def _calc_theta(self, context, output):
-        _, gamma_inv, _ = _split(context, self._p, (self.n, self.p, 1))
+        _, gamma_inv, dz = _split(context, self._p, (self.n, self.p, 1))
         theta = context.get_continuous_state_vector().CopyToVector()
-        if self._adaptation.Eval(context)[0] == 0.0:          # Remark 2 dead zone: no adaptation
+        if dz[0] > 0.0 and self._adaptation.Eval(context)[0] == 0.0:   # Remark 2 dead zone
             output.SetFromVector(np.concatenate([theta, np.zeros(self.p)]))
             return
         q1, q1dot = _blocks(self._meas.Eval(context), self.n)[:2]
@@ -322,6 +323,14 @@ class NLinkReference(LeafSystem):
                                                box.theta0, K0, zscale]))
         theta_c, k_c, self.exhaustive = box.corners()
         self.corners = (theta_c, k_c / box.k0)
+        bound = gains.get("f_bound", "auto")
+        self.f_bound = ("vertices" if self.exhaustive else "linear") if bound == "auto" else bound
+        self.f_margin = float(gains.get("f_margin", 1.5))
+        # The linear bound's box: half-widths about theta0 and of k / k0 (Case 1: 0).
+        self._dtheta = np.maximum(box.theta_upper - box.theta0, box.theta0 - box.theta_lower)
+        self._dk = float(np.max(np.abs(self.corners[1] - 1.0)))
+        self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]])
+        self._one = np.ones(1)
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 2 * p)
@@ -344,14 +353,29 @@ class NLinkReference(LeafSystem):
         zd, zd_dot, zd_ddot0, Psi, th_ddot, j0, T, Yb = model.fast_reference_signals(
             self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], theta0, Kzdot)
         zd, zd_dot, zd_ddot0, Psi = zscale * zd, zscale * zd_dot, zscale * zd_ddot0, zscale[:, None] * Psi
-        dev = model.jerk_deviation_bound(T, Yb, Kzdot, theta0, 1.0, self.corners)
+        if self.f_bound == "linear":
+            dev = model.jerk_deviation_linear(T, Yb, Kzdot, theta0, self._dtheta, self._dk,
+                                              self.f_margin)
+        else:
+            dev = model.jerk_deviation_bound(T, Yb, Kzdot, theta0, 1.0, self.corners)
         F = np.abs(Psi) @ dev
         return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0,
                     theta_hat_ddot=th_ddot, T=T, Yb=Yb)
 
     def _calc(self, context, output):
+        if self.f_bound == "linear":
+            law = fast.for_regressor(self.reg)
+            if law is not None:     # the whole output in one recorded (compiled) call
+                output.SetFromVector(self._fused(law, context))
+                return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
+
+    def _fused(self, law, context):
+        adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
+        return law.reference_law(np.concatenate([
+            self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context), adapt,
+            context.get_numeric_parameter(self._p).get_value(), self._law_constants]))
 
 
 class NLinkSlidingController(LeafSystem):

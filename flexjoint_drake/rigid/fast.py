@@ -19,6 +19,23 @@ unpacked), against ~0.4 ms and ~1.5 ms in numpy; Y^T r costs ~3 / ~9 us.
 Recording takes ~0.6 s (2-link) and ~3.5 s (chain7) on the first
 single-sample call, once per regressor (it is dropped when pickling).
 
+Compilation. When the machine has a C compiler (``$CC``, ``cc`` or ``gcc``), each
+recorded function is also generated as C, compiled once (``-O1``) and loaded
+with ``casadi.external``; the library is cached under
+``$FLEXJOINT_DRAKE_CACHE`` (default ~/.cache/flexjoint_drake), keyed by the
+hash of its source, so later processes load it at once. Measured on chain7:
+the 58k-instruction reference bundle runs in 21 us instead of 168 us and
+compiles in ~6 s. ``FLEXJOINT_DRAKE_COMPILE=never`` (or :func:`set_compile`)
+keeps the virtual machine; a failed compilation warns and falls back to it.
+
+The fused reference law (:meth:`CasadiRegressor.reference_law`) records all of
+NLinkReference's output for ``f_bound="linear"`` (nlink/model.py) as one
+function: the products Y theta through the Newton-Euler recursion instead of
+the n x p regressors, and the linearized bound with the solves by D0. On
+chain7 it costs ~15 us compiled (one call), against ~0.5 ms for the regressor
+bundle plus numpy and the 256-vertex bound it replaces; its first compilation
+takes ~12 s (once per machine: cached).
+
 Selection. ``FLEXJOINT_DRAKE_REGRESSOR`` = ``numpy`` (never), ``casadi``
 (always; error if CasADi is missing) or ``auto`` (default: CasADi when it is
 importable), read at import. :func:`set_backend` overrides it in-process. numpy stays
@@ -30,9 +47,15 @@ CasADi is optional (``pip install casadi``, ~280 MB installed, 93 MB wheel).
 
 from __future__ import annotations
 
+import hashlib
 import os
+import shutil
+import subprocess
+import tempfile
 import threading
 import time
+import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -100,14 +123,90 @@ def _column(ca, arr):
     return ca.vertcat(*[ca.SX(x) if not isinstance(x, ca.SX) else x for x in np.ravel(arr)])
 
 
+_COMPILE_CHOICES = ("auto", "never")
+#: ``auto`` (default): compile the recorded functions to C with the machine's C compiler
+#: (``$CC``, else ``cc``/``gcc``) when there is one, cached on disk; ``never``: CasADi's
+#: SX virtual machine only. Read at import; :func:`set_compile` overrides it in-process.
+_COMPILE_ENV = os.environ.get("FLEXJOINT_DRAKE_COMPILE", "auto")
+_compile_override: str | None = None
+#: -O1: chain7's 58k-instruction bundle compiles in ~6 s and runs 8x faster than the
+#: virtual machine (21 vs 168 us); -O2 compiles much slower for little gain (measured).
+_CFLAGS = ("-O1", "-fPIC", "-shared")
+
+
+def set_compile(choice: str | None) -> None:
+    """``auto``, ``never``, or None (back to ``FLEXJOINT_DRAKE_COMPILE``)."""
+    global _compile_override
+    if choice is not None and choice not in _COMPILE_CHOICES:
+        raise ValueError(f"compile must be one of {_COMPILE_CHOICES}, got {choice!r}")
+    _compile_override = choice
+
+
+def _compiler() -> str | None:
+    choice = _compile_override or _COMPILE_ENV
+    if choice not in _COMPILE_CHOICES:
+        raise ValueError(f"FLEXJOINT_DRAKE_COMPILE must be one of {_COMPILE_CHOICES}, got {choice!r}")
+    if choice == "never":
+        return None
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def cache_dir() -> Path:
+    """Where compiled functions are kept: ``$FLEXJOINT_DRAKE_CACHE``, else ~/.cache/flexjoint_drake."""
+    root = os.environ.get("FLEXJOINT_DRAKE_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "flexjoint_drake"
+
+
+#: name -> seconds spent compiling in this process (0 for a cache hit), for benchmarks/notes.
+COMPILE_TIMES: dict = {}
+
+
+def compiled(function):
+    """``function`` as C compiled by the machine's compiler (cached by its source's hash),
+    or ``function`` itself when compilation is off or fails (the virtual machine: the same
+    numbers, tests/test_nlink_fast.py). A failed compilation warns once and falls back."""
+    import casadi as ca
+    cc = _compiler()
+    if cc is None:
+        return function
+    name = function.name()
+    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+    gen.add(function)
+    code = gen.dump().encode()
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / f"{name}.c"
+        src.write_bytes(code)
+        key = hashlib.sha256(code + " ".join((cc, *_CFLAGS, ca.__version__)).encode()).hexdigest()[:16]
+        lib = cache_dir() / f"{name}-{key}.so"
+        start = time.perf_counter()
+        if not lib.exists():
+            try:
+                lib.parent.mkdir(parents=True, exist_ok=True)
+                part = lib.with_suffix(f".{os.getpid()}.part")
+                subprocess.run([cc, *_CFLAGS, str(src), "-o", str(part)], check=True,
+                               capture_output=True, timeout=600)
+                os.replace(part, lib)   # atomic: concurrent processes see all or nothing
+            except (OSError, subprocess.SubprocessError) as exc:
+                warnings.warn(f"flexjoint_drake: compiling {name} with {cc} failed ({exc}); "
+                              "using CasADi's virtual machine", RuntimeWarning, stacklevel=2)
+                return function
+        COMPILE_TIMES[name] = COMPILE_TIMES.get(name, 0.0) + time.perf_counter() - start
+    return ca.external(name, str(lib))
+
+
 class _Compiled:
     """A CasADi Function evaluated through a preallocated buffer (zero-copy in and out).
 
     ``Function.buffer`` skips the Python <-> DM conversions of ``f(x)`` (~5-20 us a
     call). The buffers are shared, so a lock makes concurrent calls (threads) safe.
+    The function is compiled to C first when :func:`compiled` can.
     """
 
     def __init__(self, function, n_out):
+        function = compiled(function)
         self.function = function
         self._in = np.zeros(function.size1_in(0))
         self._out = np.zeros(n_out)
@@ -149,6 +248,7 @@ class CasadiRegressor:
         yt = _Terms(chain, *x, PLAIN).transpose_times(r)[..., idx]
         self._yt = ca.Function("YTr", [ca.vertcat(xs, rs)], [_column(ca, yt)])
         self._ca = ca
+        self._chain, self._idx, self._lumped = chain, idx, reg.lumped_from_theta
         self._compiled = {}
         self.record_time = time.perf_counter() - start
 
@@ -235,6 +335,113 @@ class CasadiRegressor:
         outs += [self._Y(ca.vertcat(q, qd, eye[:, k], zero)) for k in range(n)]
         out = _cse(ca, ca.vertcat(*outs))
         return _Compiled(ca.Function("craig", [s], [out]), out.shape[0])
+
+    # Sizes of the inputs of the fused reference law, in order (see reference_law).
+    # In the order of NLinkReference's ports and numeric parameter, so that its calc
+    # passes them with one concatenate.
+    def _law_sizes(self):
+        n, p = self.n, self.p
+        return (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", p), ("theta_hat_dot", p),
+                ("adaptation", 1), ("lam", n), ("k_D", n), ("gamma_inv", p), ("theta0", p),
+                ("K0", n), ("zscale", n), ("dtheta", p), ("dk", 1), ("margin", 1))
+
+    def _reference_law_bundle(self, ca):
+        # The NLinkReference output [zd, zd', zd''_0, F] (4n) with the linearized bound F
+        # (nlink.model.fast_reference_signals + jerk_deviation_linear), recorded as one
+        # function: products Y theta through the Newton-Euler recursion (never the n x p
+        # regressors but for the three the bound needs), the solves with D0 symbolic.
+        n, p = self.n, self.p
+        sizes = self._law_sizes()
+        s = ca.SX.sym("s", sum(k for _, k in sizes))
+        parts, at = {}, 0
+        for name, k in sizes:
+            arr = np.empty(k, dtype=object)
+            for i in range(k):
+                arr[i] = s[at + i]
+            parts[name], at = arr, at + k
+        meas, qd = parts["meas"].reshape(5, n), parts["qd"].reshape(5, n)
+        lam, k_D = parts["lam"], parts["k_D"]
+        gi = np.array([g * parts["adaptation"][0] for g in parts["gamma_inv"]], dtype=object)  # 0: dead zone
+        th, thd, th0 = parts["theta_hat"], parts["theta_hat_dot"], parts["theta0"]
+        K0, zscale, dth = parts["K0"], parts["zscale"], parts["dtheta"]
+        dk, margin = parts["dk"][0], parts["margin"][0]
+        chain, idx, lumped = self._chain, self._idx, self._lumped
+        q, qdot, qddot = meas[0], meas[1], meas[2]
+        e1, e1d, e1dd = q - qd[0], qdot - qd[1], qddot - qd[2]
+        v, a, ad = qd[1] - lam * e1, qd[2] - lam * e1d, qd[3] - lam * e1dd
+        r, rd = e1d + lam * e1, e1dd + lam * e1d
+        add0 = qd[4] + lam * qd[3]
+        Kzdot = K0 * (meas[4] - meas[1])
+        zero = np.zeros(n)
+        eye = np.eye(n)
+        t2, t1 = JetOps(2), JetOps(1)
+
+        def jet(ops, *stacks):     # _Terms on derivative stacks (Taylor coefficients inside)
+            return _Terms(chain, *(to_taylor(np.stack(x)) for x in stacks), ops)
+
+        def plain(w, vv, aa):
+            return _Terms(chain, q, w, vv, aa, PLAIN)
+
+        step1 = jet(t2, (q, qdot, qddot), (qdot, qddot, zero), (v, a, ad), (a, ad, add0))
+        Yth = from_taylor(step1.times(lumped(th)))              # Y th, Y' th, Y''(j=0) th
+        step1_1 = jet(t1, (q, qdot), (qdot, qddot), (v, a), (a, ad))
+        Ythd = from_taylor(step1_1.times(lumped(thd)))          # Y thd, Y' thd
+        YTr = from_taylor(step1_1.transpose_times(to_taylor(np.stack([r, rd])))[..., idx])
+        thdd = -gi * YTr[1]                                     # -Gamma^-1 (Y'^T r + Y^T r')
+        step1_0 = plain(qdot, v, a)
+        Ythdd = step1_0.times(lumped(thdd))
+        G_th = plain(zero, zero, zero).times(lumped(th))
+        G_0 = plain(zero, zero, zero).times(lumped(th0))
+        Dh = np.stack([plain(zero, zero, eye[k]).times(lumped(th)) - G_th for k in range(n)], 1)
+        D0 = np.stack([plain(zero, zero, eye[k]).times(lumped(th0)) - G_0 for k in range(n)], 1)
+        Cq = np.stack([plain(eye[i], v, zero).times(lumped(th)) - G_th for i in range(n)], 1)
+        bias = jet(t1, (q, qdot), (qdot, qddot), (qdot, qddot), (qddot, zero))
+        b0 = from_taylor(bias.times(lumped(th0)))[1]
+        D0m = ca.SX(n, n)
+        for i in range(n):
+            for k in range(n):
+                D0m[i, k] = D0[i, k]
+        x12 = ca.solve(D0m, ca.horzcat(_column(ca, Kzdot), _column(ca, b0)))
+        x1 = np.array([x12[i, 0] for i in range(n)], dtype=object)
+        x2 = np.array([x12[i, 1] for i in range(n)], dtype=object)
+        j0 = x1 - x2                                            # D0^-1 (K0 z' - b0)
+        PsiY = Cq - Dh * lam[None, :]
+        rdd = (j0 - qd[3]) + lam * e1dd
+        zd = Yth[0] - k_D * r
+        zd_dot = Yth[1] + Ythd[0] - k_D * rd
+        zd_ddot0 = Yth[2] + PsiY @ j0 + 2.0 * Ythd[1] + Ythdd - k_D * rdd
+        Psi = zscale[:, None] * (PsiY - np.diag(k_D))
+        # The linearized bound (nlink.model.jerk_deviation_linear): the T x products as
+        # regressors of the accelerations x, Yb as the bias point's jet.
+        Yg = plain(zero, zero, zero).regressor()[..., idx]
+        TX1 = plain(zero, zero, x1).regressor()[..., idx] - Yg
+        TX2 = plain(zero, zero, x2).regressor()[..., idx] - Yg
+        Yb = from_taylor(bias.regressor()[..., idx])[1]
+        rhs = ca.SX(n, 2 * p)
+        for i in range(n):
+            for k in range(p):
+                rhs[i, k] = -TX1[i, k]
+                rhs[i, p + k] = Yb[i, k] - TX2[i, k]
+        L = ca.solve(D0m, rhs)
+        dev = []
+        for i in range(n):
+            t = dk * ca.fabs(x1[i])
+            for k in range(p):
+                t = t + (ca.fabs(L[i, k]) + ca.fabs(L[i, p + k])) * dth[k]
+            dev.append(margin * t)
+        F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
+        out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
+                                  _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
+        return _Compiled(ca.Function("reference_law", [s], [out]), 4 * n)
+
+    def reference_law(self, x):
+        """[zd, zd', zd''_0, F] (4n) of NLinkReference with the linearized bound, one call.
+
+        ``x`` concatenates, in this order: meas (5n), qd (5n), theta_hat, theta_hat_dot
+        (p each), adaptation (1: 1 adapting, 0 in the dead zone), lam, k_D (n), gamma_inv,
+        theta0 (p), K0, zscale (n), dtheta (p), dk, margin (see ``_law_sizes``).
+        """
+        return self._get("reference_law")(x)
 
     def craig_regressors(self, q, qdot, qddot, ac, acd, acdd0):
         """The dict of :func:`flexjoint_drake.nlink.case3.craig_regressors`."""

@@ -1,0 +1,244 @@
+"""The linearized bound F (NLinkGains(f_bound="linear")), the fused reference law and C compilation.
+
+- jerk_deviation_linear is the first-order change of the jerk deviation over
+  the box: for a tiny box it must equal the exact vertex maximum
+  (jerk_deviation_bound over all vertices) to second order;
+- with the default margin it covers the deviation sampled densely over a
+  +/-3 % box (vertices and interior), the claim of model.py's "Bound F";
+- the recorded (and compiled) NLinkReference law equals the numpy route;
+- compilation: cached by hash, falls back to the virtual machine with a
+  warning when the compiler fails, and can be switched off.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flexjoint_drake.config import ConfigError
+from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, model
+from flexjoint_drake.rigid import (FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, fast,
+                                   planar_two_link_urdf)
+
+NOM = PlanarTwoLinkParameters()
+TRUE = NOM.replace(m1=1.02, m2=1.02, I1=0.085)
+K0 = 20.0
+
+
+@pytest.fixture(scope="module")
+def arms():
+    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(NOM)), J=[1.0, 1.0], K=K0)
+    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(TRUE)), J=[1.03, 1.03], K=21.0)
+    return nominal, true
+
+
+def _box(arm, rel):
+    return NLinkBox.around(arm.rigid.theta(), arm.J, K0, theta_rel=rel, J_rel=0.05, k_rel=rel)
+
+
+def _state(reg, rng):
+    n = reg.n
+    q, qd, qdd, zdot = rng.uniform(-np.pi, np.pi, n), *rng.standard_normal((3, n))
+    T, _, _ = model.mass_and_bias_regressors(reg, q, qd)
+    Yb = model.jerk_bias_regressor(reg, q, qd, qdd)
+    return T, Yb, zdot
+
+
+def _half_widths(box):
+    dth = np.maximum(box.theta_upper - box.theta0, box.theta0 - box.theta_lower)
+    return dth, max(box.k_upper - box.k0, box.k0 - box.k_lower) / box.k0
+
+
+def test_linear_bound_is_the_vertex_maximum_of_a_tiny_box(arms):
+    """Box +/-1e-5: the exact vertex maximum equals the first-order bound to second order.
+
+    The rest is ~rho = |D0^-1| |T| dtheta relative (<= 0.47 on a +/-3 % box, linear in the
+    width: <= 1.6e-4 at 1e-5); rounding is ~1e-16 / 1e-5. A wrong first-order term (a
+    dropped T x or dk part, a sign) changes the bound by O(1): 1e-3 separates the two.
+    """
+    nominal, _ = arms
+    box = _box(nominal, 1e-5)
+    theta_c, k_c, exhaustive = box.corners()
+    assert exhaustive
+    dth, dk = _half_widths(box)
+    reg = nominal.rigid.regressor_model
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        T, Yb, zdot = _state(reg, rng)
+        exact = model.jerk_deviation_bound(T, Yb, zdot, box.theta0, 1.0, (theta_c, k_c / box.k0))
+        linear = model.jerk_deviation_linear(T, Yb, zdot, box.theta0, dth, dk)
+        assert np.all(np.abs(linear - exact) <= 1e-3 * exact), (linear, exact)
+    # margin multiplies
+    assert np.allclose(model.jerk_deviation_linear(T, Yb, zdot, box.theta0, dth, dk, 1.5), 1.5 * linear,
+                       rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("which", ["two-link", "chain7"])
+def test_default_margin_covers_the_deviation_sampled_over_the_box(arms, which):
+    """The claim of model.py: on +/-3 % boxes the sup over the box (2000 vertices + 2000
+    interior points per state) stays below 1.5 x the first-order bound (measured ratio
+    <= 1.22 / 1.27). Also reported: the ratio exceeds 1 somewhere, i.e. the margin is needed."""
+    nominal, _ = arms
+    arm = nominal if which == "two-link" else FlexibleArm(MultibodyArm.chain7(), J=np.ones(7), K=K0)
+    box = _box(arm, 0.03)
+    dth, dk = _half_widths(box)
+    reg = arm.rigid.regressor_model
+    rng = np.random.default_rng(1)
+    p, worst = box.p, 0.0
+    for _ in range(8):
+        T, Yb, zdot = _state(reg, rng)
+        lin = model.jerk_deviation_linear(T, Yb, zdot, box.theta0, dth, dk)
+        u = rng.integers(0, 2, (4000, p)) * 2.0 - 1.0
+        u[:2000] = rng.uniform(-1, 1, (2000, p))
+        ths = box.theta0 + u * dth
+        ks = 1.0 + dk * (rng.integers(0, 2, 4000) * 2.0 - 1.0)
+        D0 = T @ box.theta0
+        x1, x2 = np.linalg.solve(D0, zdot), np.linalg.solve(D0, Yb @ box.theta0)
+        Ds = np.einsum("ijk,mk->mij", T, ths)
+        s1 = np.linalg.solve(Ds, (ks[:, None] * zdot)[..., None])[..., 0]
+        s2 = np.linalg.solve(Ds, (ths @ Yb.T)[..., None])[..., 0]
+        sup = np.abs(s1 - x1).max(0) + np.abs(s2 - x2).max(0)
+        assert np.all(sup <= 1.5 * lin), (sup / lin)
+        worst = max(worst, float(np.max(sup / lin)))
+    assert worst > 1.0      # first order alone would not do: the margin is needed
+
+
+def _random_context(system, rng):
+    n = system.n
+    q1, q1dot = rng.uniform(-1, 1, (2, n))
+    ctx = system.create_context(q1=q1, q1dot=q1dot, q2=q1 + 0.3 * rng.standard_normal(n),
+                                q2dot=q1dot + 0.3 * rng.standard_normal(n))
+    ctx.SetTime(rng.uniform(0, 2))
+    est = system.estimator.GetMyMutableContextFromRoot(ctx)
+    th = est.get_continuous_state_vector().CopyToVector()
+    est.SetContinuousState(th * (1 + 0.2 * rng.standard_normal(len(th))))
+    return ctx
+
+
+@pytest.mark.parametrize("case, dead_zone", [(2, 0.0), (1, 0.0), (2, 1e3)])
+def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone):
+    """NLinkReference's zd port with f_bound="linear" (one recorded, compiled call) equals
+    signals() on the numpy back end (model.fast_reference_signals + jerk_deviation_linear).
+
+    Tolerance 1e-11 of each block's scale: the same sums in another order, but CasADi
+    solves with D0 by QR and numpy by LU; cond(D0) <~ 1e2 on the planar arm, so ~1e-14.
+    dead_zone = 1e3: always inside, adaptation 0 (theta_hat'' = 0 in both).
+    """
+    pytest.importorskip("casadi")
+    nominal, true = arms
+    if case == 1:   # K known (and unequal): the same K in both arms
+        nominal, true = (FlexibleArm(a.rigid, J=a.J, K=[20.0, 30.0]) for a in (nominal, true))
+    box = _box(nominal, 0.03)
+    gains = NLinkGains(case=case, f_bound="linear", dead_zone=dead_zone)
+    system = build_nlink_diagram(true, nominal, box=box, gains=gains)
+    ref = system.reference
+    assert ref.f_bound == "linear"
+    rng = np.random.default_rng(2)
+    for _ in range(4):
+        ctx = _random_context(system, rng)
+        rc = ref.GetMyContextFromRoot(ctx)
+        fast.set_backend("casadi")
+        try:
+            fused = ref.get_output_port(0).Eval(rc)
+        finally:
+            fast.set_backend(None)
+        fast.set_backend("numpy")
+        try:
+            s = ref.signals(rc)
+        finally:
+            fast.set_backend(None)
+        for k, name in enumerate(("zd", "zd_dot", "zd_ddot0", "F")):
+            got = fused[2 * k:2 * k + 2]
+            scale = max(1.0, np.abs(s[name]).max())
+            assert np.abs(got - s[name]).max() <= 1e-11 * scale, (name, got, s[name])
+        assert np.all(s["F"] > 0)
+
+
+def test_auto_bound_uses_vertices_when_all_are_used_and_errors(arms):
+    nominal, true = arms
+    box = _box(nominal, 0.03)
+    assert build_nlink_diagram(true, nominal, box=box).reference.f_bound == "vertices"
+    with pytest.raises(ConfigError, match="f_bound"):
+        NLinkGains(f_bound="interval").resolved(2, 6)
+    with pytest.raises(ConfigError, match="f_margin"):
+        NLinkGains(f_margin=0.5).resolved(2, 6)
+    with pytest.raises(ConfigError, match="f_margin"):
+        NLinkGains(f_margin=float("nan")).resolved(2, 6)
+    with pytest.raises(ConfigError, match="Case 3"):
+        NLinkGains(case=3, f_bound="linear").resolved(2, 6)
+
+
+def _tiny_function():
+    ca = pytest.importorskip("casadi")
+    x = ca.SX.sym("x", 3)
+    return ca.Function("fj_test_tiny", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[2] ** 2)])
+
+
+def test_compiled_function_is_cached_and_equals_the_virtual_machine(tmp_path, monkeypatch):
+    if fast._compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
+    f = _tiny_function()
+    g = fast.compiled(f)
+    assert g.is_a("External") if hasattr(g, "is_a") else g is not f
+    assert len(list(tmp_path.glob("fj_test_tiny-*.so"))) == 1
+    x = np.array([0.3, -1.2, 2.5])
+    # same operations in C as in the virtual machine: bitwise here (sin, *, ^2)
+    assert np.array_equal(np.array(g(x)).ravel(), np.array(f(x)).ravel())
+    before = fast.COMPILE_TIMES["fj_test_tiny"]
+    fast.compiled(f)                                     # second time: the cached library
+    assert fast.COMPILE_TIMES["fj_test_tiny"] - before < 0.5
+    assert len(list(tmp_path.glob("fj_test_tiny-*.so"))) == 1
+
+
+def test_compile_falls_back_with_a_warning_and_can_be_switched_off(tmp_path, monkeypatch):
+    f = _tiny_function()
+    monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "false")                    # a "compiler" that always fails
+    with pytest.warns(RuntimeWarning, match="virtual machine"):
+        assert fast.compiled(f) is f
+    fast.set_compile("never")
+    try:
+        assert fast.compiled(f) is f
+    finally:
+        fast.set_compile(None)
+    with pytest.raises(ValueError, match="compile"):
+        fast.set_compile("sometimes")
+
+
+def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
+    """A 2-link run with f_bound="linear": sigma stays in the layer and |f - f0| <= F along it.
+
+    f - f0 = -Psi (j - j0) with the true jerk j = D^-1 (k z' - b) (as in test_nlink.py's
+    vertex version); 1e-9 absolute is the rounding of the D^-1 solves.
+    """
+    from flexjoint_drake.config import TrajectoryConfig
+    from flexjoint_drake.nlink import simulate_nlink
+    nominal, true = arms
+    box = _box(nominal, 0.03)
+    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 1.0), waypoints=(0.0, 0.3)),
+            TrajectoryConfig(kind="waypoints", times=(0.0, 1.0), waypoints=(0.0, -0.2))]
+    system = build_nlink_diagram(true, nominal, box=box, trajectories=traj, log_period=0.01,
+                                 gains=NLinkGains(delta=0.1, lam=2.0, f_bound="linear"))
+    r = simulate_nlink(system, 1.0, system.create_context(on_surface=True))
+    assert not r.diverged
+    # started on sigma = 0: the reaching condition keeps |sigma| <= delta; 1.05 allows the
+    # integrator's local error at the layer's edge (as test_nlink.py)
+    assert np.max(np.abs(r.sigma)) <= 1.05 * 0.1
+    theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(
+        system.diagram.CreateDefaultContext()))
+    ref, n = system.reference, system.n
+    ctx = system.diagram.CreateDefaultContext()
+    fast.set_backend("numpy")       # signals(): the numpy route, checked equal to the port above
+    try:
+        for i in range(0, len(r.t), 10):
+            meas = r.data["measurement"][i].reshape(5, n)
+            system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
+            system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(
+                r.data["theta_hat"][i][:system.estimator.p])
+            ctx.SetTime(r.t[i])
+            s = ref.signals(ref.GetMyContextFromRoot(ctx))
+            j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
+            assert np.all(np.abs(s["Psi"] @ (j - s["j0"])) <= s["F"] + 1e-9), r.t[i]
+    finally:
+        fast.set_backend(None)
