@@ -7,9 +7,11 @@ What it measures, in one process (the machine is noisy, +-30 % run to run: the
 one-link reference run is made in the same process and ratios are against it):
 
 1. Per derivative evaluation, for the planar 2-link arm and the 7-joint chain7
-   (Case 2, started on the sliding surface, the states of a short run), for each
-   regressor back end (``numpy``; ``casadi`` when importable, see
-   flexjoint_drake/rigid/fast.py):
+   (Case 2, started on the sliding surface, the states of a short run; chain7 with
+   both F bounds, ``f_bound`` = vertices and linear, see nlink/model.py), for each
+   regressor back end (``numpy``; ``casadi-vm``, CasADi's virtual machine, and
+   ``casadi``, compiled to C when the machine has a compiler, when CasADi is
+   importable; see flexjoint_drake/rigid/fast.py):
 
    - ``controller``: the estimator, reference and sliding calcs (the controller's
      ``u`` with the plant's measurement and the sources' outputs already cached),
@@ -54,7 +56,7 @@ from flexjoint_drake.rigid import (
 )
 
 
-def two_link_system(log_period=0.01):
+def two_link_system(log_period=0.01, f_bound="auto"):
     """The CLI's / tests' 2-link Case 2 setup: true plant inside a +/-3 % box, on the surface."""
     nom = PlanarTwoLinkParameters()
     nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(nom)), J=[1.0, 1.0], K=20.0)
@@ -63,24 +65,24 @@ def two_link_system(log_period=0.01):
                        J=[1.03, 1.03], K=21.0)
     box = NLinkBox.around(nominal.rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05,
                           k_rel=0.1)
-    return _system(nominal, true, box, log_period)
+    return _system(nominal, true, box, log_period, f_bound)
 
 
-def chain7_system(log_period=0.01):
+def chain7_system(log_period=0.01, f_bound="auto"):
     rigid = MultibodyArm.chain7()
     n = rigid.n
     nominal = FlexibleArm(rigid, J=np.ones(n), K=20.0)
     true = FlexibleArm(rigid, J=np.full(n, 1.03), K=21.0)
     box = NLinkBox.around(rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
-    return _system(nominal, true, box, log_period)
+    return _system(nominal, true, box, log_period, f_bound)
 
 
-def _system(nominal, true, box, log_period):
+def _system(nominal, true, box, log_period, f_bound="auto"):
     n = nominal.n
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(0.5 * s)))
             for s in sign]
-    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(lam=2.0),
+    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(lam=2.0, f_bound=f_bound),
                                  trajectories=traj, log_period=log_period)
     return system, system.create_context(q1=0.05 * sign, on_surface=True)
 
@@ -170,21 +172,34 @@ def main(argv=None) -> dict:
     parser.add_argument("--backends", nargs="+", default=None,
                         help="regressor back ends to time (default: numpy, and casadi if importable)")
     args = parser.parse_args(argv)
-    backends = args.backends or (["numpy"] + (["casadi"] if fast.casadi_available() else []))
-    out = {"backends": backends,
-           "default_backend": "casadi" if fast.casadi_available() else "numpy", "per_eval_us": {}}
+    have = fast.casadi_available()
+    backends = args.backends or (["numpy"] + (["casadi-vm", "casadi"] if have else []))
+    out = {"backends": backends, "default_backend": "casadi" if have else "numpy",
+           "compiler": fast._compiler(), "per_eval_us": {}}
     for backend in backends:
-        fast.set_backend(backend)
-        for name, make in (("two-link", two_link_system), ("chain7", chain7_system)):
+        # casadi-vm: CasADi's virtual machine; casadi: compiled to C (cached; the first
+        # use on a machine compiles, see setup_s and compile_s)
+        fast.set_backend(backend.split("-")[0])
+        fast.set_compile("never" if backend == "casadi-vm" else None)
+        for name, make, bound in (("two-link", two_link_system, "auto"),
+                                  ("chain7", chain7_system, "vertices"),
+                                  ("chain7", chain7_system, "linear")):
+            compile_before = sum(fast.COMPILE_TIMES.values())
             start = time.perf_counter()
-            system, context = make()
+            system, context = make(f_bound=bound)
             system.diagram.CalcTimeDerivatives(context, system.diagram.AllocateTimeDerivatives())
-            setup = time.perf_counter() - start      # build + (casadi) recording
+            setup = time.perf_counter() - start      # build + (casadi) recording / compiling
             cost = per_evaluation(system, context, args.evals)
             cost["setup_s"] = setup
-            out["per_eval_us"][f"{name}/{backend}"] = cost
-            print(f"[{name}, {backend}] setup {setup:.2f} s; per evaluation [us]: "
-                  + ", ".join(f"{k} {v:.0f}" for k, v in cost.items() if k != "setup_s"), flush=True)
+            cost["compile_s"] = sum(fast.COMPILE_TIMES.values()) - compile_before
+            cost["f_bound"] = system.reference.f_bound
+            key = f"{name}/{backend}/{cost['f_bound']}"
+            out["per_eval_us"][key] = cost
+            print(f"[{key}] setup {setup:.2f} s (compiling {cost['compile_s']:.2f} s); per "
+                  "evaluation [us]: " + ", ".join(f"{k} {v:.0f}" for k, v in cost.items()
+                                                 if k not in ("setup_s", "compile_s", "f_bound")),
+                  flush=True)
+    fast.set_compile(None)
     fast.set_backend(None)
     system, context = two_link_system()
     print(f"\nprofile of 2-link evaluations ({out['default_backend']} back end):")

@@ -115,10 +115,11 @@ def _random_context(system, rng):
     return ctx
 
 
+@pytest.mark.parametrize("bound", ["linear", "vertices"])
 @pytest.mark.parametrize("case, dead_zone", [(2, 0.0), (1, 0.0), (2, 1e3)])
-def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone):
-    """NLinkReference's zd port with f_bound="linear" (one recorded, compiled call) equals
-    signals() on the numpy back end (model.fast_reference_signals + jerk_deviation_linear).
+def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound):
+    """NLinkReference's zd port (one recorded, compiled call) equals signals() on the numpy
+    back end (model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound).
 
     Tolerance 1e-11 of each block's scale: the same sums in another order, but CasADi
     solves with D0 by QR and numpy by LU; cond(D0) <~ 1e2 on the planar arm, so ~1e-14.
@@ -129,10 +130,12 @@ def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone):
     if case == 1:   # K known (and unequal): the same K in both arms
         nominal, true = (FlexibleArm(a.rigid, J=a.J, K=[20.0, 30.0]) for a in (nominal, true))
     box = _box(nominal, 0.03)
-    gains = NLinkGains(case=case, f_bound="linear", dead_zone=dead_zone)
+    gains = NLinkGains(case=case, f_bound=bound, dead_zone=dead_zone)
     system = build_nlink_diagram(true, nominal, box=box, gains=gains)
     ref = system.reference
-    assert ref.f_bound == "linear"
+    assert ref.f_bound == bound
+    if bound == "vertices":     # all vertices, few enough to be recorded in the law
+        assert ref.exhaustive and fast.for_regressor(ref.reg).records_vertex_law(ref._m)
     rng = np.random.default_rng(2)
     for _ in range(4):
         ctx = _random_context(system, rng)

@@ -329,7 +329,11 @@ class NLinkReference(LeafSystem):
         # The linear bound's box: half-widths about theta0 and of k / k0 (Case 1: 0).
         self._dtheta = np.maximum(box.theta_upper - box.theta0, box.theta0 - box.theta_lower)
         self._dk = float(np.max(np.abs(self.corners[1] - 1.0)))
-        self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]])
+        # The fused law's constant inputs (rigid/fast.py): the linear bound's box, and for
+        # the vertex bound its m vertices.
+        self._m = 0 if self.f_bound == "linear" else len(self.corners[1])
+        self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]] + (
+            [self.corners[0].ravel(), self.corners[1]] if self._m else []))
         self._one = np.ones(1)
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
@@ -363,11 +367,10 @@ class NLinkReference(LeafSystem):
                     theta_hat_ddot=th_ddot, T=T, Yb=Yb)
 
     def _calc(self, context, output):
-        if self.f_bound == "linear":
-            law = fast.for_regressor(self.reg)
-            if law is not None:     # the whole output in one recorded (compiled) call
-                output.SetFromVector(self._fused(law, context))
-                return
+        law = fast.for_regressor(self.reg)
+        if law is not None and (self.f_bound == "linear" or law.records_vertex_law(self._m)):
+            output.SetFromVector(self._fused(law, context))   # one recorded (compiled) call
+            return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
 
@@ -375,7 +378,8 @@ class NLinkReference(LeafSystem):
         adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
         return law.reference_law(np.concatenate([
             self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context), adapt,
-            context.get_numeric_parameter(self._p).get_value(), self._law_constants]))
+            context.get_numeric_parameter(self._p).get_value(), self._law_constants]),
+            self._m)
 
 
 class NLinkSlidingController(LeafSystem):

@@ -163,37 +163,54 @@ def cache_dir() -> Path:
 #: name -> seconds spent compiling in this process (0 for a cache hit), for benchmarks/notes.
 COMPILE_TIMES: dict = {}
 
+#: The recording code: a change to any of these files changes every cache key.
+_SOURCES = hashlib.sha256(b"".join(
+    (Path(__file__).parent / f).read_bytes() for f in ("fast.py", "chain.py", "jet.py"))).hexdigest()
 
-def compiled(function):
-    """``function`` as C compiled by the machine's compiler (cached by its source's hash),
-    or ``function`` itself when compilation is off or fails (the virtual machine: the same
-    numbers, tests/test_nlink_fast.py). A failed compilation warns once and falls back."""
+
+def _library(name: str, key: str) -> Path | None:
+    """The cache path of ``name``'s compiled library for ``key`` (None: compilation off)."""
     import casadi as ca
     cc = _compiler()
     if cc is None:
-        return function
+        return None
+    full = hashlib.sha256(" ".join((key, cc, *_CFLAGS, ca.__version__)).encode()).hexdigest()[:20]
+    return cache_dir() / f"{name}-{full}.so"
+
+
+def compiled(function, lib: Path | None = None):
+    """``function`` compiled to C by the machine's compiler, loaded from ``lib``.
+
+    ``lib`` None: cached under the hash of the generated source. Returns ``function``
+    itself when compilation is off or fails (a warning; the virtual machine gives the
+    same numbers, tests/test_nlink_fbound.py).
+    """
+    import casadi as ca
     name = function.name()
     gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
     gen.add(function)
     code = gen.dump().encode()
-    with tempfile.TemporaryDirectory() as tmp:
-        src = Path(tmp) / f"{name}.c"
-        src.write_bytes(code)
-        key = hashlib.sha256(code + " ".join((cc, *_CFLAGS, ca.__version__)).encode()).hexdigest()[:16]
-        lib = cache_dir() / f"{name}-{key}.so"
-        start = time.perf_counter()
-        if not lib.exists():
+    if lib is None:
+        lib = _library(name, hashlib.sha256(code).hexdigest())
+        if lib is None:
+            return function
+    cc = _compiler()
+    start = time.perf_counter()
+    if not lib.exists():
+        with tempfile.TemporaryDirectory() as tmp:
+            src = Path(tmp) / f"{name}.c"
+            src.write_bytes(code)
             try:
                 lib.parent.mkdir(parents=True, exist_ok=True)
                 part = lib.with_suffix(f".{os.getpid()}.part")
                 subprocess.run([cc, *_CFLAGS, str(src), "-o", str(part)], check=True,
-                               capture_output=True, timeout=600)
+                               capture_output=True, timeout=900)
                 os.replace(part, lib)   # atomic: concurrent processes see all or nothing
             except (OSError, subprocess.SubprocessError) as exc:
                 warnings.warn(f"flexjoint_drake: compiling {name} with {cc} failed ({exc}); "
                               "using CasADi's virtual machine", RuntimeWarning, stacklevel=2)
                 return function
-        COMPILE_TIMES[name] = COMPILE_TIMES.get(name, 0.0) + time.perf_counter() - start
+    COMPILE_TIMES[name] = COMPILE_TIMES.get(name, 0.0) + time.perf_counter() - start
     return ca.external(name, str(lib))
 
 
@@ -202,14 +219,12 @@ class _Compiled:
 
     ``Function.buffer`` skips the Python <-> DM conversions of ``f(x)`` (~5-20 us a
     call). The buffers are shared, so a lock makes concurrent calls (threads) safe.
-    The function is compiled to C first when :func:`compiled` can.
     """
 
-    def __init__(self, function, n_out):
-        function = compiled(function)
+    def __init__(self, function):
         self.function = function
-        self._in = np.zeros(function.size1_in(0))
-        self._out = np.zeros(n_out)
+        self._in = np.zeros(function.nnz_in(0))
+        self._out = np.zeros(function.nnz_out(0))
         self._buf, self._trigger = function.buffer()
         self._buf.set_arg(0, memoryview(self._in))
         self._buf.set_res(0, memoryview(self._out))
@@ -222,40 +237,131 @@ class _Compiled:
             return self._out.copy()
 
 
+def _matrix(ca, arr):
+    """An object array (r, c) of SX entries as an SX matrix."""
+    out = ca.SX(*arr.shape)
+    for i in range(arr.shape[0]):
+        for k in range(arr.shape[1]):
+            out[i, k] = arr[i, k]
+    return out
+
+
+def _elements(sx) -> np.ndarray:
+    """The entries of an SX column as an object array (for numpy-style formulas)."""
+    return np.array([sx[i] for i in range(sx.numel())], dtype=object)
+
+
+def _fingerprint(reg) -> str:
+    """What the recorded functions depend on: the chain's geometry and the base-parameter
+    columns (not its inertial parameters, which enter as symbols)."""
+    c = reg.chain
+    h = hashlib.sha256()
+    for x in (c.parent_R, c.parent_p, c.axes, c.body_joint, c.body_R, c.body_p, c.gravity,
+              reg.independent):
+        h.update(np.ascontiguousarray(x).tobytes())
+        h.update(str(np.shape(x)).encode())
+    return h.hexdigest()
+
+
 class CasadiRegressor:
     """The per-sample products of a :class:`~.regressor.Regressor`, recorded as SX functions.
 
-    Built lazily by :func:`for_regressor`; ``record_time`` [s] is the recording time.
+    Built lazily by :func:`for_regressor`. Each bundle is recorded on first use, unless
+    its compiled library is in the cache (its key: the chain's geometry, the recording
+    code, CasADi's version and the compiler; see :func:`_library`), which then loads at
+    once. ``record_time`` [s]: the recording done in this process.
     """
 
     def __init__(self, reg):
         import casadi as ca
-        start = time.perf_counter()
-        self.n, self.p = n, p = reg.n, reg.n_theta
-        chain, idx = reg.chain, reg.independent
-        # One plain point and one order-2 jet, recorded once; the bundles call them.
-        xs, x = _symbols(ca, "x", (4, n))
-        Y = _Terms(chain, *x, PLAIN).regressor()[..., idx]
-        self._Y = ca.Function("Y", [xs], [_column(ca, Y)])
-        js, jx = _symbols(ca, "j", (4, 3, n))
-        Yj = from_taylor(_Terms(chain, *(to_taylor(s) for s in jx), JetOps(2)).regressor()[..., idx])
-        self._J = ca.Function("Yjet", [js], [_column(ca, Yj)])
-        ths, th = _symbols(ca, "th", (p,))
-        pi = reg.lumped_from_theta(th)
-        tau = _Terms(chain, *x, PLAIN).times(pi)
-        self._tau = ca.Function("Ytheta", [ca.vertcat(xs, ths)], [_column(ca, tau)])
-        rs, r = _symbols(ca, "r", (n,))
-        yt = _Terms(chain, *x, PLAIN).transpose_times(r)[..., idx]
-        self._yt = ca.Function("YTr", [ca.vertcat(xs, rs)], [_column(ca, yt)])
         self._ca = ca
-        self._chain, self._idx, self._lumped = chain, idx, reg.lumped_from_theta
+        self.n, self.p = reg.n, reg.n_theta
+        self._chain, self._idx, self._lumped = reg.chain, reg.independent, reg.lumped_from_theta
+        self._key = _fingerprint(reg) + _SOURCES
+        self._blocks = {}
         self._compiled = {}
-        self.record_time = time.perf_counter() - start
+        self.record_time = 0.0
+
+    # ---- the SX building blocks, recorded once on first use; the bundles call them ----
+    def _block(self, name):
+        f = self._blocks.get(name)
+        if f is None:
+            f = getattr(self, f"_record_{name}")(self._ca)
+            self._blocks[name] = f
+        return f
+
+    def _record_Y(self, ca):         # [q, q', v, a] -> Y (n p)
+        xs, x = _symbols(ca, "x", (4, self.n))
+        Y = _Terms(self._chain, *x, PLAIN).regressor()[..., self._idx]
+        return ca.Function("Y", [xs], [_column(ca, Y)])
+
+    def _record_J(self, ca):         # order-2 derivative stacks (4, 3, n) -> Y, Y', Y'' (3 n p)
+        js, jx = _symbols(ca, "j", (4, 3, self.n))
+        t = _Terms(self._chain, *(to_taylor(s) for s in jx), JetOps(2))
+        return ca.Function("Yjet", [js], [_column(ca, from_taylor(t.regressor()[..., self._idx]))])
+
+    def _record_tau(self, ca):       # [q, q', v, a, theta] -> Y theta (n)
+        xs, x = _symbols(ca, "x", (4, self.n))
+        ths, th = _symbols(ca, "th", (self.p,))
+        tau = _Terms(self._chain, *x, PLAIN).times(self._lumped(th))
+        return ca.Function("Ytheta", [ca.vertcat(xs, ths)], [_column(ca, tau)])
+
+    def _record_tauJ(self, ca):      # [stacks (4, 3, n), theta] -> (Y theta)^(0..2) (3 n)
+        js, jx = _symbols(ca, "j", (4, 3, self.n))
+        ths, th = _symbols(ca, "th", (self.p,))
+        t = _Terms(self._chain, *(to_taylor(s) for s in jx), JetOps(2))
+        return ca.Function("Ythetajet", [ca.vertcat(js, ths)],
+                           [_column(ca, from_taylor(t.times(self._lumped(th))))])
+
+    def _record_yt(self, ca):        # [q, q', v, a, r] -> Y^T r (p)
+        xs, x = _symbols(ca, "x", (4, self.n))
+        rs, r = _symbols(ca, "r", (self.n,))
+        yt = _Terms(self._chain, *x, PLAIN).transpose_times(r)[..., self._idx]
+        return ca.Function("YTr", [ca.vertcat(xs, rs)], [_column(ca, yt)])
+
+    def _record_ytJ(self, ca):       # [stacks (4, 2, n), r, r'] -> Y^T r, (Y^T r)' (2 p)
+        js, jx = _symbols(ca, "j", (4, 2, self.n))
+        rs, r = _symbols(ca, "r", (2, self.n))
+        t = _Terms(self._chain, *(to_taylor(s) for s in jx), JetOps(1))
+        yt = from_taylor(t.transpose_times(to_taylor(r))[..., self._idx])
+        return ca.Function("YTrjet", [ca.vertcat(js, rs)], [_column(ca, yt)])
+
+    @property
+    def _Y(self):
+        return self._block("Y")
+
+    @property
+    def _J(self):
+        return self._block("J")
+
+    @property
+    def _tau(self):
+        return self._block("tau")
+
+    @property
+    def _yt(self):
+        return self._block("yt")
 
     def _get(self, name):
         c = self._compiled.get(name)
         if c is None:
-            c = getattr(self, f"_{name}_bundle")(self._ca)
+            ca = self._ca
+            lib = _library(name, self._key)
+            if lib is not None and lib.exists():
+                function = ca.external(name, str(lib))
+            else:
+                start = time.perf_counter()
+                if name.startswith("reference_law_v"):       # the vertex bound, m vertices
+                    function = self._reference_law_bundle(ca, int(name[len("reference_law_v"):]))
+                else:
+                    function = getattr(self, f"_{name}_bundle")(ca)
+                if function.name() != name:         # the library's symbol is the bundle's name
+                    xs = function.sx_in()
+                    function = ca.Function(name, xs, function.call(xs))
+                self.record_time += time.perf_counter() - start
+                if lib is not None:
+                    function = compiled(function, lib)
+            c = _Compiled(function)
             self._compiled[name] = c
         return c
 
@@ -268,13 +374,13 @@ class CasadiRegressor:
         return self._get("plant")
 
     def _transpose_bundle(self, ca):
-        return _Compiled(self._yt, self.p)
+        return self._yt
 
     def _plain_bundle(self, ca):
-        return _Compiled(self._Y, self.n * self.p)
+        return self._Y
 
     def _jet2_bundle(self, ca):
-        return _Compiled(self._J, 3 * self.n * self.p)
+        return self._J
 
     def _mass_bias_bundle(self, ca):
         # Inputs [q, q']; outputs Y at (q, 0, 0, 0), (q, 0, 0, e_k), (q, q', q', 0).
@@ -285,7 +391,7 @@ class CasadiRegressor:
         pts = ([(zero, zero, zero)] + [(zero, zero, eye[:, k]) for k in range(n)]
                + [(qd, qd, zero)])
         out = _cse(ca, ca.vertcat(*[self._Y(ca.vertcat(q, w, vv, aa)) for w, vv, aa in pts]))
-        return _Compiled(ca.Function("mass_bias", [s], [out]), out.shape[0])
+        return ca.Function("mass_bias", [s], [out])
 
     def _reference_bundle(self, ca):
         # Inputs [q, q', q'', v, a, a', a''(j = 0)]; outputs, n p each, in the order
@@ -302,8 +408,7 @@ class CasadiRegressor:
         outs.append(self._J(ca.vertcat(qj, qd, qdd, zero, qd, qdd, zero, qdd, zero, zero)))
         outs.append(self._J(ca.vertcat(qj, qd, qdd, zero, v, a, ad, a, ad, add0)))
         out = _cse(ca, ca.vertcat(*outs))
-        f = ca.Function("reference", [s], [out])
-        return _Compiled(f, out.shape[0])
+        return ca.Function("reference", [s], [out])
 
     def _plant_bundle(self, ca):
         # Inputs [q, q', theta]; outputs Y theta at (q, 0, 0, 0), (q, 0, 0, e_k), (q, q', q', 0).
@@ -314,7 +419,7 @@ class CasadiRegressor:
         pts = ([(zero, zero, zero)] + [(zero, zero, eye[:, k]) for k in range(n)]
                + [(qd, qd, zero)])
         out = _cse(ca, ca.vertcat(*[self._tau(ca.vertcat(q, w, vv, aa, th)) for w, vv, aa in pts]))
-        return _Compiled(ca.Function("plant", [s], [out]), out.shape[0])
+        return ca.Function("plant", [s], [out])
 
     def _craig_bundle(self, ca):
         # Inputs [q, q', q'', a_c, a_c', a_c''(j = 0)]; outputs, n p each, in the order
@@ -334,73 +439,66 @@ class CasadiRegressor:
         outs += [self._Y(ca.vertcat(q, eye[:, k], qd, zero)) for k in range(n)]
         outs += [self._Y(ca.vertcat(q, qd, eye[:, k], zero)) for k in range(n)]
         out = _cse(ca, ca.vertcat(*outs))
-        return _Compiled(ca.Function("craig", [s], [out]), out.shape[0])
+        return ca.Function("craig", [s], [out])
 
-    # Sizes of the inputs of the fused reference law, in order (see reference_law).
     # In the order of NLinkReference's ports and numeric parameter, so that its calc
     # passes them with one concatenate.
-    def _law_sizes(self):
+    def _law_sizes(self, m=0):
         n, p = self.n, self.p
-        return (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", p), ("theta_hat_dot", p),
+        base = (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", p), ("theta_hat_dot", p),
                 ("adaptation", 1), ("lam", n), ("k_D", n), ("gamma_inv", p), ("theta0", p),
                 ("K0", n), ("zscale", n), ("dtheta", p), ("dk", 1), ("margin", 1))
+        return base + ((("theta_c", m * p), ("k_c", m)) if m else ())
 
-    def _reference_law_bundle(self, ca):
-        # The NLinkReference output [zd, zd', zd''_0, F] (4n) with the linearized bound F
-        # (nlink.model.fast_reference_signals + jerk_deviation_linear), recorded as one
-        # function: products Y theta through the Newton-Euler recursion (never the n x p
-        # regressors but for the three the bound needs), the solves with D0 symbolic.
+    #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
+    #: this (planar 2-link: 128 x 4 x 6); above, NLinkReference uses the numpy route.
+    MAX_VERTEX_WORK = 50_000
+
+    def _reference_law_bundle(self, ca, m=0):
+        # The NLinkReference output [zd, zd', zd''_0, F] (4n) as one function
+        # (nlink.model.fast_reference_signals and, m = 0, the linearized bound
+        # jerk_deviation_linear, or, m > 0, the bound over m vertices
+        # jerk_deviation_bound): the products Y theta by the Newton-Euler recursion
+        # (building blocks tau, tauJ, ytJ) instead of the n x p regressors, but for the
+        # few the bound needs (Y), and the solves with D0 symbolic (QR).
         n, p = self.n, self.p
-        sizes = self._law_sizes()
+        sizes = self._law_sizes(m)
         s = ca.SX.sym("s", sum(k for _, k in sizes))
         parts, at = {}, 0
         for name, k in sizes:
-            arr = np.empty(k, dtype=object)
-            for i in range(k):
-                arr[i] = s[at + i]
-            parts[name], at = arr, at + k
-        meas, qd = parts["meas"].reshape(5, n), parts["qd"].reshape(5, n)
-        lam, k_D = parts["lam"], parts["k_D"]
-        gi = np.array([g * parts["adaptation"][0] for g in parts["gamma_inv"]], dtype=object)  # 0: dead zone
+            parts[name], at = s[at:at + k], at + k
+        E = {name: _elements(x) for name, x in parts.items()}
+        meas, qd = E["meas"].reshape(5, n), E["qd"].reshape(5, n)
+        lam, k_D, zscale, dth = E["lam"], E["k_D"], E["zscale"], E["dtheta"]
+        dk, margin = E["dk"][0], E["margin"][0]
+        gi = np.array([g * E["adaptation"][0] for g in E["gamma_inv"]], dtype=object)  # 0: dead zone
         th, thd, th0 = parts["theta_hat"], parts["theta_hat_dot"], parts["theta0"]
-        K0, zscale, dth = parts["K0"], parts["zscale"], parts["dtheta"]
-        dk, margin = parts["dk"][0], parts["margin"][0]
-        chain, idx, lumped = self._chain, self._idx, self._lumped
         q, qdot, qddot = meas[0], meas[1], meas[2]
         e1, e1d, e1dd = q - qd[0], qdot - qd[1], qddot - qd[2]
         v, a, ad = qd[1] - lam * e1, qd[2] - lam * e1d, qd[3] - lam * e1dd
         r, rd = e1d + lam * e1, e1dd + lam * e1d
         add0 = qd[4] + lam * qd[3]
-        Kzdot = K0 * (meas[4] - meas[1])
+        Kzdot = E["K0"] * (meas[4] - meas[1])
         zero = np.zeros(n)
         eye = np.eye(n)
-        t2, t1 = JetOps(2), JetOps(1)
-
-        def jet(ops, *stacks):     # _Terms on derivative stacks (Taylor coefficients inside)
-            return _Terms(chain, *(to_taylor(np.stack(x)) for x in stacks), ops)
-
-        def plain(w, vv, aa):
-            return _Terms(chain, q, w, vv, aa, PLAIN)
-
-        step1 = jet(t2, (q, qdot, qddot), (qdot, qddot, zero), (v, a, ad), (a, ad, add0))
-        Yth = from_taylor(step1.times(lumped(th)))              # Y th, Y' th, Y''(j=0) th
-        step1_1 = jet(t1, (q, qdot), (qdot, qddot), (v, a), (a, ad))
-        Ythd = from_taylor(step1_1.times(lumped(thd)))          # Y thd, Y' thd
-        YTr = from_taylor(step1_1.transpose_times(to_taylor(np.stack([r, rd])))[..., idx])
+        col = lambda *xs: ca.vertcat(*[_column(ca, x) for x in xs])   # noqa: E731
+        tau, tauJ, Y, J = self._tau, self._block("tauJ"), self._Y, self._J
+        ytJ = self._block("ytJ")
+        step1 = col(q, qdot, qddot, qdot, qddot, zero, v, a, ad, a, ad, add0)   # (4, 3, n)
+        Yth = _elements(tauJ(ca.vertcat(step1, th))).reshape(3, n)   # Y th, Y' th, Y''(j=0) th
+        Ythd = _elements(tauJ(ca.vertcat(step1, thd))).reshape(3, n)
+        step1_1 = col(q, qdot, qdot, qddot, v, a, a, ad)                       # (4, 2, n)
+        YTr = _elements(ytJ(ca.vertcat(step1_1, col(r, rd)))).reshape(2, p)
         thdd = -gi * YTr[1]                                     # -Gamma^-1 (Y'^T r + Y^T r')
-        step1_0 = plain(qdot, v, a)
-        Ythdd = step1_0.times(lumped(thdd))
-        G_th = plain(zero, zero, zero).times(lumped(th))
-        G_0 = plain(zero, zero, zero).times(lumped(th0))
-        Dh = np.stack([plain(zero, zero, eye[k]).times(lumped(th)) - G_th for k in range(n)], 1)
-        D0 = np.stack([plain(zero, zero, eye[k]).times(lumped(th0)) - G_0 for k in range(n)], 1)
-        Cq = np.stack([plain(eye[i], v, zero).times(lumped(th)) - G_th for i in range(n)], 1)
-        bias = jet(t1, (q, qdot), (qdot, qddot), (qdot, qddot), (qddot, zero))
-        b0 = from_taylor(bias.times(lumped(th0)))[1]
-        D0m = ca.SX(n, n)
-        for i in range(n):
-            for k in range(n):
-                D0m[i, k] = D0[i, k]
+        prod = lambda w, vv, aa, x: _elements(tau(ca.vertcat(col(q, w, vv, aa), x)))  # noqa: E731
+        Ythdd = prod(qdot, v, a, col(thdd))
+        G_th, G_0 = prod(zero, zero, zero, th), prod(zero, zero, zero, th0)
+        Dh = np.stack([prod(zero, zero, eye[k], th) - G_th for k in range(n)], 1)
+        D0 = np.stack([prod(zero, zero, eye[k], th0) - G_0 for k in range(n)], 1)
+        Cq = np.stack([prod(eye[i], v, zero, th) - G_th for i in range(n)], 1)
+        bias = col(q, qdot, zero, qdot, qddot, zero, qdot, qddot, zero, qddot, zero, zero)
+        b0 = _elements(tauJ(ca.vertcat(bias, th0))).reshape(3, n)[1]
+        D0m = _matrix(ca, D0)
         x12 = ca.solve(D0m, ca.horzcat(_column(ca, Kzdot), _column(ca, b0)))
         x1 = np.array([x12[i, 0] for i in range(n)], dtype=object)
         x2 = np.array([x12[i, 1] for i in range(n)], dtype=object)
@@ -411,12 +509,41 @@ class CasadiRegressor:
         zd_dot = Yth[1] + Ythd[0] - k_D * rd
         zd_ddot0 = Yth[2] + PsiY @ j0 + 2.0 * Ythd[1] + Ythdd - k_D * rdd
         Psi = zscale[:, None] * (PsiY - np.diag(k_D))
-        # The linearized bound (nlink.model.jerk_deviation_linear): the T x products as
-        # regressors of the accelerations x, Yb as the bias point's jet.
-        Yg = plain(zero, zero, zero).regressor()[..., idx]
-        TX1 = plain(zero, zero, x1).regressor()[..., idx] - Yg
-        TX2 = plain(zero, zero, x2).regressor()[..., idx] - Yg
-        Yb = from_taylor(bias.regressor()[..., idx])[1]
+        reg = lambda aa: _elements(Y(col(q, zero, zero, aa))).reshape(n, p)   # noqa: E731
+        Yg = reg(zero)
+        Yb = _elements(J(bias)).reshape(3, n, p)[1]
+        if m:
+            dev = self._vertex_deviation(ca, m, E, reg, Yg, Yb, Kzdot, x1, x2)
+        else:
+            dev = self._linear_deviation(ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin)
+        F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
+        out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
+                                  _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
+        return ca.Function(f"reference_law_v{m}" if m else "reference_law", [s], [ca.densify(out)])
+
+    def _vertex_deviation(self, ca, m, E, reg, Yg, Yb, Kzdot, x1, x2):
+        # nlink.model.jerk_deviation_bound: per joint max_c |k_c D_c^-1 K0 z' - x1| +
+        # max_c |D_c^-1 Yb theta_c - x2|, D_c = T theta_c (T from the n columns of D).
+        n, p = self.n, self.p
+        T = np.stack([reg(np.eye(n)[k]) - Yg for k in range(n)], 1)            # (n, n, p)
+        theta_c, k_c = E["theta_c"].reshape(m, p), E["k_c"]
+        best1, best2 = [None] * n, [None] * n
+        for c in range(m):
+            Dc = np.tensordot(T, theta_c[c], axes=1)
+            kz = np.array([k_c[c] * z for z in Kzdot], dtype=object)   # not SX * array
+            sol = ca.solve(_matrix(ca, Dc), ca.horzcat(_column(ca, kz),
+                                                         _column(ca, Yb @ theta_c[c])))
+            for i in range(n):
+                d1, d2 = ca.fabs(sol[i, 0] - x1[i]), ca.fabs(sol[i, 1] - x2[i])
+                best1[i] = d1 if c == 0 else ca.fmax(best1[i], d1)
+                best2[i] = d2 if c == 0 else ca.fmax(best2[i], d2)
+        return [best1[i] + best2[i] for i in range(n)]
+
+    def _linear_deviation(self, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
+        # nlink.model.jerk_deviation_linear: T x as the regressor of the accelerations x
+        # (minus gravity's), Yb as the bias point's jet row 1.
+        n, p = self.n, self.p
+        TX1, TX2 = reg(x1) - Yg, reg(x2) - Yg
         rhs = ca.SX(n, 2 * p)
         for i in range(n):
             for k in range(p):
@@ -429,19 +556,22 @@ class CasadiRegressor:
             for k in range(p):
                 t = t + (ca.fabs(L[i, k]) + ca.fabs(L[i, p + k])) * dth[k]
             dev.append(margin * t)
-        F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
-        out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
-                                  _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
-        return _Compiled(ca.Function("reference_law", [s], [out]), 4 * n)
+        return dev
 
-    def reference_law(self, x):
-        """[zd, zd', zd''_0, F] (4n) of NLinkReference with the linearized bound, one call.
+    def reference_law(self, x, vertices: int = 0):
+        """[zd, zd', zd''_0, F] (4n) of NLinkReference in one call.
 
         ``x`` concatenates, in this order: meas (5n), qd (5n), theta_hat, theta_hat_dot
         (p each), adaptation (1: 1 adapting, 0 in the dead zone), lam, k_D (n), gamma_inv,
-        theta0 (p), K0, zscale (n), dtheta (p), dk, margin (see ``_law_sizes``).
+        theta0 (p), K0, zscale (n), dtheta (p), dk, margin (see ``_law_sizes``); with
+        ``vertices`` = m > 0 (the vertex bound) then the m vertices theta_c (m p) and their
+        k / k0 (m).
         """
-        return self._get("reference_law")(x)
+        return self._get(f"reference_law_v{vertices}" if vertices else "reference_law")(x)
+
+    def records_vertex_law(self, m: int) -> bool:
+        """Whether the vertex bound over ``m`` vertices is small enough to record."""
+        return m * self.n * self.n * self.p <= self.MAX_VERTEX_WORK
 
     def craig_regressors(self, q, qdot, qddot, ac, acd, acdd0):
         """The dict of :func:`flexjoint_drake.nlink.case3.craig_regressors`."""
