@@ -256,14 +256,16 @@ class NLinkEstimator(LeafSystem):
         output.SetFromVector([0.0 if inside else 1.0])
 
     def _calc_theta(self, context, output):
-        _, gamma_inv, dz = _split(context, self._p, (self.n, self.p, 1))
+        lam, gamma_inv, dz = _split(context, self._p, (self.n, self.p, 1))
         theta = context.get_continuous_state_vector().CopyToVector()
         if dz[0] > 0.0 and self._adaptation.Eval(context)[0] == 0.0:   # Remark 2 dead zone
             output.SetFromVector(np.concatenate([theta, np.zeros(self.p)]))
             return
-        q1, q1dot = _blocks(self._meas.Eval(context), self.n)[:2]
-        tr = _blocks(self._tracking.Eval(context), self.n)
-        rate = -gamma_inv * self.reg.transpose_times(q1, q1dot, tr[5], tr[6], tr[3])
+        # e1, r, a from tracking_errors directly, not through the tracking_error port: no
+        # derivative evaluation needs that port, so integration never computes it.
+        meas, qd = _blocks(self._meas.Eval(context), self.n), _blocks(self._qd.Eval(context), self.n)
+        e1, _, _, r, _, a, _ = tracking_errors(meas[0], meas[1], meas[2], qd, lam)
+        rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], qd[1] - lam * e1, a, r)
         output.SetFromVector(np.concatenate([theta, rate]))
 
     def DoCalcTimeDerivatives(self, context, derivatives):
