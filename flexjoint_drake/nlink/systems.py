@@ -17,7 +17,7 @@ from ..rigid import fast
 from ..rigid.base import ModelError
 from ..sliding import sliding_control
 from ..trajectories import trajectory_derivatives
-from . import model
+from . import fused, model
 
 __all__ = ["NLinkPlant", "NLinkTrajectory", "NLinkDisturbance", "NLinkEstimator",
            "NLinkReference", "NLinkSlidingController", "NLinkLyapunovMonitor"]
@@ -263,6 +263,13 @@ class NLinkEstimator(LeafSystem):
             return
         # e1, r, a from tracking_errors directly, not through the tracking_error port: no
         # derivative evaluation needs that port, so integration never computes it.
+        law = fast.for_regressor(self.reg)
+        if law is not None:         # the same, recorded as one (compiled) call (fused.py)
+            rate = fused.adaptation_rate(law, np.concatenate([
+                self._meas.Eval(context), self._qd.Eval(context),
+                context.get_numeric_parameter(self._p).get_value()]))
+            output.SetFromVector(np.concatenate([theta, rate]))
+            return
         meas, qd = _blocks(self._meas.Eval(context), self.n), _blocks(self._qd.Eval(context), self.n)
         e1, _, _, r, _, a, _ = tracking_errors(meas[0], meas[1], meas[2], qd, lam)
         rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], qd[1] - lam * e1, a, r)
@@ -370,7 +377,7 @@ class NLinkReference(LeafSystem):
 
     def _calc(self, context, output):
         law = fast.for_regressor(self.reg)
-        if law is not None and (self.f_bound == "linear" or law.records_vertex_law(self._m)):
+        if law is not None and (self.f_bound == "linear" or fused.records_vertex_law(law, self._m)):
             output.SetFromVector(self._fused(law, context))   # one recorded (compiled) call
             return
         s = self.signals(context)
@@ -378,7 +385,7 @@ class NLinkReference(LeafSystem):
 
     def _fused(self, law, context):
         adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
-        return law.reference_law(np.concatenate([
+        return fused.reference_law(law, np.concatenate([
             self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context), adapt,
             context.get_numeric_parameter(self._p).get_value(), self._law_constants]),
             self._m)

@@ -28,13 +28,8 @@ the 58k-instruction reference bundle runs in 21 us instead of 168 us and
 compiles in ~6 s. ``FLEXJOINT_DRAKE_COMPILE=never`` (or :func:`set_compile`)
 keeps the virtual machine; a failed compilation warns and falls back to it.
 
-The fused reference law (:meth:`CasadiRegressor.reference_law`) records all of
-NLinkReference's output for ``f_bound="linear"`` (nlink/model.py) as one
-function: the products Y theta through the Newton-Euler recursion instead of
-the n x p regressors, and the linearized bound with the solves by D0. On
-chain7 it costs ~15 us compiled (one call), against ~0.5 ms for the regressor
-bundle plus numpy and the 256-vertex bound it replaces; its first compilation
-takes ~12 s (once per machine: cached).
+The n-link control laws recorded on these building blocks live in
+:mod:`flexjoint_drake.nlink.fused`.
 
 Selection. ``FLEXJOINT_DRAKE_REGRESSOR`` = ``numpy`` (never), ``casadi``
 (always; error if CasADi is missing) or ``auto`` (default: CasADi when it is
@@ -183,7 +178,7 @@ def compiled(function, lib: Path | None = None):
 
     ``lib`` None: cached under the hash of the generated source. Returns ``function``
     itself when compilation is off or fails (a warning; the virtual machine gives the
-    same numbers, tests/test_nlink_fbound.py).
+    same numbers, tests/test_nlink_fused.py).
     """
     import casadi as ca
     name = function.name()
@@ -342,17 +337,28 @@ class CasadiRegressor:
     def _yt(self):
         return self._block("yt")
 
-    def _get(self, name):
+    def block(self, name):
+        """A recorded SX building block for other modules' functions (:meth:`function`):
+        ``Y``, ``J``, ``tau``, ``tauJ``, ``yt``, ``ytJ`` (see the ``_record_*`` methods)."""
+        return self._block(name)
+
+    def function(self, name: str, build, source: str = "") -> "_Compiled":
+        """The function ``name`` recorded by ``build(self, casadi)`` (a ``casadi.Function``),
+        compiled and cached as the bundles here are; ``source``: a hash of the code that
+        records it (part of the cache key, with this regressor's)."""
+        return self._get(name, build, source)
+
+    def _get(self, name, build=None, source=""):
         c = self._compiled.get(name)
         if c is None:
             ca = self._ca
-            lib = _library(name, self._key)
+            lib = _library(name, self._key + source)
             if lib is not None and lib.exists():
                 function = ca.external(name, str(lib))
             else:
                 start = time.perf_counter()
-                if name.startswith("reference_law_v"):       # the vertex bound, m vertices
-                    function = self._reference_law_bundle(ca, int(name[len("reference_law_v"):]))
+                if build is not None:
+                    function = build(self, ca)
                 else:
                     function = getattr(self, f"_{name}_bundle")(ca)
                 if function.name() != name:         # the library's symbol is the bundle's name
@@ -440,138 +446,6 @@ class CasadiRegressor:
         outs += [self._Y(ca.vertcat(q, qd, eye[:, k], zero)) for k in range(n)]
         out = _cse(ca, ca.vertcat(*outs))
         return ca.Function("craig", [s], [out])
-
-    # In the order of NLinkReference's ports and numeric parameter, so that its calc
-    # passes them with one concatenate.
-    def _law_sizes(self, m=0):
-        n, p = self.n, self.p
-        base = (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", p), ("theta_hat_dot", p),
-                ("adaptation", 1), ("lam", n), ("k_D", n), ("gamma_inv", p), ("theta0", p),
-                ("K0", n), ("zscale", n), ("dtheta", p), ("dk", 1), ("margin", 1))
-        return base + ((("theta_c", m * p), ("k_c", m)) if m else ())
-
-    #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
-    #: this (planar 2-link: 128 x 4 x 6); above, NLinkReference uses the numpy route.
-    MAX_VERTEX_WORK = 50_000
-
-    def _reference_law_bundle(self, ca, m=0):
-        # The NLinkReference output [zd, zd', zd''_0, F] (4n) as one function
-        # (nlink.model.fast_reference_signals and, m = 0, the linearized bound
-        # jerk_deviation_linear, or, m > 0, the bound over m vertices
-        # jerk_deviation_bound): the products Y theta by the Newton-Euler recursion
-        # (building blocks tau, tauJ, ytJ) instead of the n x p regressors, but for the
-        # few the bound needs (Y), and the solves with D0 symbolic (QR).
-        n, p = self.n, self.p
-        sizes = self._law_sizes(m)
-        s = ca.SX.sym("s", sum(k for _, k in sizes))
-        parts, at = {}, 0
-        for name, k in sizes:
-            parts[name], at = s[at:at + k], at + k
-        E = {name: _elements(x) for name, x in parts.items()}
-        meas, qd = E["meas"].reshape(5, n), E["qd"].reshape(5, n)
-        lam, k_D, zscale, dth = E["lam"], E["k_D"], E["zscale"], E["dtheta"]
-        dk, margin = E["dk"][0], E["margin"][0]
-        gi = np.array([g * E["adaptation"][0] for g in E["gamma_inv"]], dtype=object)  # 0: dead zone
-        th, thd, th0 = parts["theta_hat"], parts["theta_hat_dot"], parts["theta0"]
-        q, qdot, qddot = meas[0], meas[1], meas[2]
-        e1, e1d, e1dd = q - qd[0], qdot - qd[1], qddot - qd[2]
-        v, a, ad = qd[1] - lam * e1, qd[2] - lam * e1d, qd[3] - lam * e1dd
-        r, rd = e1d + lam * e1, e1dd + lam * e1d
-        add0 = qd[4] + lam * qd[3]
-        Kzdot = E["K0"] * (meas[4] - meas[1])
-        zero = np.zeros(n)
-        eye = np.eye(n)
-        col = lambda *xs: ca.vertcat(*[_column(ca, x) for x in xs])   # noqa: E731
-        tau, tauJ, Y, J = self._tau, self._block("tauJ"), self._Y, self._J
-        ytJ = self._block("ytJ")
-        step1 = col(q, qdot, qddot, qdot, qddot, zero, v, a, ad, a, ad, add0)   # (4, 3, n)
-        Yth = _elements(tauJ(ca.vertcat(step1, th))).reshape(3, n)   # Y th, Y' th, Y''(j=0) th
-        Ythd = _elements(tauJ(ca.vertcat(step1, thd))).reshape(3, n)
-        step1_1 = col(q, qdot, qdot, qddot, v, a, a, ad)                       # (4, 2, n)
-        YTr = _elements(ytJ(ca.vertcat(step1_1, col(r, rd)))).reshape(2, p)
-        thdd = -gi * YTr[1]                                     # -Gamma^-1 (Y'^T r + Y^T r')
-        prod = lambda w, vv, aa, x: _elements(tau(ca.vertcat(col(q, w, vv, aa), x)))  # noqa: E731
-        Ythdd = prod(qdot, v, a, col(thdd))
-        G_th, G_0 = prod(zero, zero, zero, th), prod(zero, zero, zero, th0)
-        Dh = np.stack([prod(zero, zero, eye[k], th) - G_th for k in range(n)], 1)
-        D0 = np.stack([prod(zero, zero, eye[k], th0) - G_0 for k in range(n)], 1)
-        Cq = np.stack([prod(eye[i], v, zero, th) - G_th for i in range(n)], 1)
-        bias = col(q, qdot, zero, qdot, qddot, zero, qdot, qddot, zero, qddot, zero, zero)
-        b0 = _elements(tauJ(ca.vertcat(bias, th0))).reshape(3, n)[1]
-        D0m = _matrix(ca, D0)
-        x12 = ca.solve(D0m, ca.horzcat(_column(ca, Kzdot), _column(ca, b0)))
-        x1 = np.array([x12[i, 0] for i in range(n)], dtype=object)
-        x2 = np.array([x12[i, 1] for i in range(n)], dtype=object)
-        j0 = x1 - x2                                            # D0^-1 (K0 z' - b0)
-        PsiY = Cq - Dh * lam[None, :]
-        rdd = (j0 - qd[3]) + lam * e1dd
-        zd = Yth[0] - k_D * r
-        zd_dot = Yth[1] + Ythd[0] - k_D * rd
-        zd_ddot0 = Yth[2] + PsiY @ j0 + 2.0 * Ythd[1] + Ythdd - k_D * rdd
-        Psi = zscale[:, None] * (PsiY - np.diag(k_D))
-        reg = lambda aa: _elements(Y(col(q, zero, zero, aa))).reshape(n, p)   # noqa: E731
-        Yg = reg(zero)
-        Yb = _elements(J(bias)).reshape(3, n, p)[1]
-        if m:
-            dev = self._vertex_deviation(ca, m, E, reg, Yg, Yb, Kzdot, x1, x2)
-        else:
-            dev = self._linear_deviation(ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin)
-        F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
-        out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
-                                  _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
-        return ca.Function(f"reference_law_v{m}" if m else "reference_law", [s], [ca.densify(out)])
-
-    def _vertex_deviation(self, ca, m, E, reg, Yg, Yb, Kzdot, x1, x2):
-        # nlink.model.jerk_deviation_bound: per joint max_c |k_c D_c^-1 K0 z' - x1| +
-        # max_c |D_c^-1 Yb theta_c - x2|, D_c = T theta_c (T from the n columns of D).
-        n, p = self.n, self.p
-        T = np.stack([reg(np.eye(n)[k]) - Yg for k in range(n)], 1)            # (n, n, p)
-        theta_c, k_c = E["theta_c"].reshape(m, p), E["k_c"]
-        best1, best2 = [None] * n, [None] * n
-        for c in range(m):
-            Dc = np.tensordot(T, theta_c[c], axes=1)
-            kz = np.array([k_c[c] * z for z in Kzdot], dtype=object)   # not SX * array
-            sol = ca.solve(_matrix(ca, Dc), ca.horzcat(_column(ca, kz),
-                                                         _column(ca, Yb @ theta_c[c])))
-            for i in range(n):
-                d1, d2 = ca.fabs(sol[i, 0] - x1[i]), ca.fabs(sol[i, 1] - x2[i])
-                best1[i] = d1 if c == 0 else ca.fmax(best1[i], d1)
-                best2[i] = d2 if c == 0 else ca.fmax(best2[i], d2)
-        return [best1[i] + best2[i] for i in range(n)]
-
-    def _linear_deviation(self, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
-        # nlink.model.jerk_deviation_linear: T x as the regressor of the accelerations x
-        # (minus gravity's), Yb as the bias point's jet row 1.
-        n, p = self.n, self.p
-        TX1, TX2 = reg(x1) - Yg, reg(x2) - Yg
-        rhs = ca.SX(n, 2 * p)
-        for i in range(n):
-            for k in range(p):
-                rhs[i, k] = -TX1[i, k]
-                rhs[i, p + k] = Yb[i, k] - TX2[i, k]
-        L = ca.solve(D0m, rhs)
-        dev = []
-        for i in range(n):
-            t = dk * ca.fabs(x1[i])
-            for k in range(p):
-                t = t + (ca.fabs(L[i, k]) + ca.fabs(L[i, p + k])) * dth[k]
-            dev.append(margin * t)
-        return dev
-
-    def reference_law(self, x, vertices: int = 0):
-        """[zd, zd', zd''_0, F] (4n) of NLinkReference in one call.
-
-        ``x`` concatenates, in this order: meas (5n), qd (5n), theta_hat, theta_hat_dot
-        (p each), adaptation (1: 1 adapting, 0 in the dead zone), lam, k_D (n), gamma_inv,
-        theta0 (p), K0, zscale (n), dtheta (p), dk, margin (see ``_law_sizes``); with
-        ``vertices`` = m > 0 (the vertex bound) then the m vertices theta_c (m p) and their
-        k / k0 (m).
-        """
-        return self._get(f"reference_law_v{vertices}" if vertices else "reference_law")(x)
-
-    def records_vertex_law(self, m: int) -> bool:
-        """Whether the vertex bound over ``m`` vertices is small enough to record."""
-        return m * self.n * self.n * self.p <= self.MAX_VERTEX_WORK
 
     def craig_regressors(self, q, qdot, qddot, ac, acd, acdd0):
         """The dict of :func:`flexjoint_drake.nlink.case3.craig_regressors`."""

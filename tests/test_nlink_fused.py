@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from flexjoint_drake.config import ConfigError
-from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, model
+from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, fused, model
 from flexjoint_drake.rigid import (FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, fast,
                                    planar_two_link_urdf)
 
@@ -135,14 +135,14 @@ def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound
     ref = system.reference
     assert ref.f_bound == bound
     if bound == "vertices":     # all vertices, few enough to be recorded in the law
-        assert ref.exhaustive and fast.for_regressor(ref.reg).records_vertex_law(ref._m)
+        assert ref.exhaustive and fused.records_vertex_law(fast.for_regressor(ref.reg), ref._m)
     rng = np.random.default_rng(2)
     for _ in range(4):
         ctx = _random_context(system, rng)
         rc = ref.GetMyContextFromRoot(ctx)
         fast.set_backend("casadi")
         try:
-            fused = ref.get_output_port(0).Eval(rc)
+            port = ref.get_output_port(0).Eval(rc)
         finally:
             fast.set_backend(None)
         fast.set_backend("numpy")
@@ -151,7 +151,7 @@ def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound
         finally:
             fast.set_backend(None)
         for k, name in enumerate(("zd", "zd_dot", "zd_ddot0", "F")):
-            got = fused[2 * k:2 * k + 2]
+            got = port[2 * k:2 * k + 2]
             scale = max(1.0, np.abs(s[name]).max())
             assert np.abs(got - s[name]).max() <= 1e-11 * scale, (name, got, s[name])
         assert np.all(s["F"] > 0)
@@ -245,3 +245,35 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
             assert np.all(np.abs(s["Psi"] @ (j - s["j0"])) <= s["F"] + 1e-9), r.t[i]
     finally:
         fast.set_backend(None)
+
+
+@pytest.mark.parametrize("dead_zone", [0.0, 1e3])
+def test_fused_adaptation_rate_equals_the_numpy_route(arms, dead_zone):
+    """NLinkEstimator's theta_hat port: [theta_hat, -Gamma^-1 Y^T r] by the recorded call
+    (fused.adaptation_rate) and by numpy (tracking_errors + Regressor.transpose_times).
+
+    1e-12 of the rate's scale: the same products summed in another order. dead_zone = 1e3
+    (always inside): the rate is 0 on both routes.
+    """
+    pytest.importorskip("casadi")
+    nominal, true = arms
+    system = build_nlink_diagram(true, nominal, box=_box(nominal, 0.03),
+                                 gains=NLinkGains(dead_zone=dead_zone))
+    est = system.estimator
+    rng = np.random.default_rng(5)
+    for _ in range(4):
+        ctx = _random_context(system, rng)
+        ec = est.GetMyContextFromRoot(ctx)
+        values = {}
+        for backend in ("casadi", "numpy"):
+            fast.set_backend(backend)
+            try:
+                values[backend] = est.get_output_port(1).Eval(est.GetMyContextFromRoot(ctx.Clone()))
+            finally:
+                fast.set_backend(None)
+        scale = max(1.0, np.abs(values["numpy"]).max())
+        assert np.abs(values["casadi"] - values["numpy"]).max() <= 1e-12 * scale
+        rate = values["numpy"][est.p:]
+        assert (np.all(rate == 0.0) if dead_zone else np.any(rate != 0.0))
+        assert np.array_equal(values["numpy"][:est.p],
+                              ec.get_continuous_state_vector().CopyToVector())

@@ -1,0 +1,205 @@
+"""The n-link calcs recorded as single CasADi functions (compiled to C when possible).
+
+Each n-link LeafSystem calc that dominates an evaluation is recorded here, once
+per arm, on top of the regressor's SX building blocks (:mod:`..rigid.fast`:
+the products Y theta, Y^T r and their Taylor jets through the Newton-Euler
+terms), and then runs as one call: the system passes its ports and numeric
+parameter concatenated, and gets its output back. The numpy route of
+:mod:`.model` stays the reference; tests/test_nlink_fused.py checks both give
+the same numbers (to the rounding of QR against LU solves).
+
+- :func:`reference_law`: NLinkReference's [zd, zd', zd''_0, F] (4n) with the
+  linearized bound F (``f_bound="linear"``) or with the bound over the box's m
+  vertices (``"vertices"``, only while m n^2 p <= :data:`MAX_VERTEX_WORK`):
+  model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound.
+- :func:`adaptation_rate`: NLinkEstimator's theta_hat' = -Gamma^-1 Y^T r
+  (2.14b) with the tracking errors of estimator.tracking_errors (the same
+  function, run on SX).
+
+Measured on chain7 (``python benchmarks/nlink.py``): the reference law is
+~57k SX instructions, ~17 us compiled (~180 us on CasADi's virtual machine),
+against ~0.5 ms for the regressor bundle, numpy and the 256-vertex bound it
+replaces.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+
+from ..estimator import tracking_errors
+from ..rigid import fast
+from ..rigid.fast import _column, _cse, _elements, _matrix
+
+__all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
+           "reference_law_sizes"]
+
+#: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
+#: this (planar 2-link: 32 x 4 x 6); above, NLinkReference uses the numpy route.
+MAX_VERTEX_WORK = 50_000
+
+# The recording code (this file and the shared formulas it runs on SX): part of the cache key.
+_SOURCE = hashlib.sha256(b"".join(
+    (Path(__file__).resolve().parents[1] / f).read_bytes()
+    for f in ("nlink/fused.py", "estimator.py"))).hexdigest()
+
+
+def records_vertex_law(cr, m: int) -> bool:
+    """Whether the vertex bound over ``m`` vertices is small enough to record for ``cr``."""
+    return m * cr.n * cr.n * cr.p <= MAX_VERTEX_WORK
+
+
+def reference_law_sizes(n, p, m=0):
+    """(name, size) of the reference law's inputs, in the order of NLinkReference's
+    ports and numeric parameter (so that its calc passes them with one concatenate)."""
+    base = (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", p), ("theta_hat_dot", p),
+            ("adaptation", 1), ("lam", n), ("k_D", n), ("gamma_inv", p), ("theta0", p),
+            ("K0", n), ("zscale", n), ("dtheta", p), ("dk", 1), ("margin", 1))
+    return base + ((("theta_c", m * p), ("k_c", m)) if m else ())
+
+
+def reference_law(cr, x, vertices: int = 0):
+    """[zd, zd', zd''_0, F] (4n) of NLinkReference in one call.
+
+    ``cr``: the arm's :class:`~..rigid.fast.CasadiRegressor`. ``x`` concatenates the
+    inputs of :func:`reference_law_sizes`: meas (5n), qd (5n), theta_hat, theta_hat_dot
+    (p each), adaptation (1: adapting, 0: in the dead zone), lam, k_D (n), gamma_inv,
+    theta0 (p), K0, zscale (n), dtheta (p), dk, margin; with ``vertices`` = m > 0 (the
+    vertex bound) then the m vertices theta_c (m p) and their k / k0 (m).
+    """
+    name = f"reference_law_v{vertices}" if vertices else "reference_law"
+    return cr.function(name, lambda cr, ca: _record_reference_law(cr, ca, vertices), _SOURCE)(x)
+
+
+def adaptation_rate(cr, x):
+    """theta_hat' = -Gamma^-1 Y(q1, q1', v, a)^T r (p) of NLinkEstimator in one call.
+
+    ``x`` = [meas (5n), qd (5n), lam (n), gamma_inv (p), dead_zone (1, unused here)]:
+    the estimator's ports and numeric parameter.
+    """
+    return cr.function("adaptation_rate", _record_adaptation_rate, _SOURCE)(x)
+
+
+def _inputs(ca, sizes):
+    s = ca.SX.sym("s", sum(k for _, k in sizes))
+    parts, at = {}, 0
+    for name, k in sizes:
+        parts[name], at = s[at:at + k], at + k
+    return s, parts, {name: _elements(v) for name, v in parts.items()}
+
+
+def _record_adaptation_rate(cr, ca):
+    n, p = cr.n, cr.p
+    s, _, E = _inputs(ca, (("meas", 5 * n), ("qd", 5 * n), ("lam", n), ("gamma_inv", p),
+                           ("dead_zone", 1)))
+    meas, qd, lam = E["meas"].reshape(5, n), E["qd"].reshape(5, n), E["lam"]
+    e1, _, _, r, _, a, _ = tracking_errors(meas[0], meas[1], meas[2], qd, lam)
+    yt = _elements(cr.block("yt")(_column(ca, np.concatenate([meas[0], meas[1], qd[1] - lam * e1,
+                                                              a, r]))))
+    rate = -E["gamma_inv"] * yt
+    return ca.Function("adaptation_rate", [s], [ca.densify(_column(ca, rate))])
+
+
+def _record_reference_law(cr, ca, m=0):
+    # The products Y theta by the Newton-Euler terms (building blocks tau, tauJ, ytJ)
+    # instead of the n x p regressors, but for the few the bound needs (Y, J), and the
+    # solves with D0 symbolic (QR). Formulas: model.fast_reference_signals.
+    n, p = cr.n, cr.p
+    s, parts, E = _inputs(ca, reference_law_sizes(n, p, m))
+    meas, qd = E["meas"].reshape(5, n), E["qd"].reshape(5, n)
+    lam, k_D, zscale, dth = E["lam"], E["k_D"], E["zscale"], E["dtheta"]
+    dk, margin = E["dk"][0], E["margin"][0]
+    gi = np.array([g * E["adaptation"][0] for g in E["gamma_inv"]], dtype=object)  # 0: dead zone
+    th, thd, th0 = parts["theta_hat"], parts["theta_hat_dot"], parts["theta0"]
+    q, qdot, qddot = meas[0], meas[1], meas[2]
+    e1, e1d, e1dd = q - qd[0], qdot - qd[1], qddot - qd[2]
+    v, a, ad = qd[1] - lam * e1, qd[2] - lam * e1d, qd[3] - lam * e1dd
+    r, rd = e1d + lam * e1, e1dd + lam * e1d
+    add0 = qd[4] + lam * qd[3]
+    Kzdot = E["K0"] * (meas[4] - meas[1])
+    zero = np.zeros(n)
+    eye = np.eye(n)
+    col = lambda *xs: ca.vertcat(*[_column(ca, x) for x in xs])   # noqa: E731
+    tau, tauJ, Y, J, ytJ = (cr.block(k) for k in ("tau", "tauJ", "Y", "J", "ytJ"))
+    step1 = col(q, qdot, qddot, qdot, qddot, zero, v, a, ad, a, ad, add0)   # (4, 3, n)
+    Yth = _elements(tauJ(ca.vertcat(step1, th))).reshape(3, n)   # Y th, Y' th, Y''(j=0) th
+    Ythd = _elements(tauJ(ca.vertcat(step1, thd))).reshape(3, n)
+    step1_1 = col(q, qdot, qdot, qddot, v, a, a, ad)                       # (4, 2, n)
+    YTr = _elements(ytJ(ca.vertcat(step1_1, col(r, rd)))).reshape(2, p)
+    thdd = -gi * YTr[1]                                     # -Gamma^-1 (Y'^T r + Y^T r')
+    prod = lambda w, vv, aa, x: _elements(tau(ca.vertcat(col(q, w, vv, aa), x)))  # noqa: E731
+    Ythdd = prod(qdot, v, a, col(thdd))
+    G_th, G_0 = prod(zero, zero, zero, th), prod(zero, zero, zero, th0)
+    Dh = np.stack([prod(zero, zero, eye[k], th) - G_th for k in range(n)], 1)
+    D0 = np.stack([prod(zero, zero, eye[k], th0) - G_0 for k in range(n)], 1)
+    Cq = np.stack([prod(eye[i], v, zero, th) - G_th for i in range(n)], 1)
+    bias = col(q, qdot, zero, qdot, qddot, zero, qdot, qddot, zero, qddot, zero, zero)
+    b0 = _elements(tauJ(ca.vertcat(bias, th0))).reshape(3, n)[1]
+    D0m = _matrix(ca, D0)
+    x12 = ca.solve(D0m, ca.horzcat(_column(ca, Kzdot), _column(ca, b0)))
+    x1 = np.array([x12[i, 0] for i in range(n)], dtype=object)
+    x2 = np.array([x12[i, 1] for i in range(n)], dtype=object)
+    j0 = x1 - x2                                            # D0^-1 (K0 z' - b0)
+    PsiY = Cq - Dh * lam[None, :]
+    rdd = (j0 - qd[3]) + lam * e1dd
+    zd = Yth[0] - k_D * r
+    zd_dot = Yth[1] + Ythd[0] - k_D * rd
+    zd_ddot0 = Yth[2] + PsiY @ j0 + 2.0 * Ythd[1] + Ythdd - k_D * rdd
+    Psi = zscale[:, None] * (PsiY - np.diag(k_D))
+    reg = lambda aa: _elements(Y(col(q, zero, zero, aa))).reshape(n, p)   # noqa: E731
+    Yg = reg(zero)
+    Yb = _elements(J(bias)).reshape(3, n, p)[1]
+    if m:
+        dev = _vertex_deviation(cr, ca, m, E, reg, Yg, Yb, Kzdot, x1, x2)
+    else:
+        dev = _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin)
+    F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
+    out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
+                              _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
+    return ca.Function(f"reference_law_v{m}" if m else "reference_law", [s], [ca.densify(out)])
+
+
+def _vertex_deviation(cr, ca, m, E, reg, Yg, Yb, Kzdot, x1, x2):
+    # model.jerk_deviation_bound: per joint max_c |k_c D_c^-1 K0 z' - x1| +
+    # max_c |D_c^-1 Yb theta_c - x2|, D_c = T theta_c (T from the n columns of D).
+    n, p = cr.n, cr.p
+    T = np.stack([reg(np.eye(n)[k]) - Yg for k in range(n)], 1)            # (n, n, p)
+    theta_c, k_c = E["theta_c"].reshape(m, p), E["k_c"]
+    best1, best2 = [None] * n, [None] * n
+    for c in range(m):
+        Dc = np.tensordot(T, theta_c[c], axes=1)
+        kz = np.array([k_c[c] * z for z in Kzdot], dtype=object)   # not SX * array
+        sol = ca.solve(_matrix(ca, Dc), ca.horzcat(_column(ca, kz),
+                                                     _column(ca, Yb @ theta_c[c])))
+        for i in range(n):
+            d1, d2 = ca.fabs(sol[i, 0] - x1[i]), ca.fabs(sol[i, 1] - x2[i])
+            best1[i] = d1 if c == 0 else ca.fmax(best1[i], d1)
+            best2[i] = d2 if c == 0 else ca.fmax(best2[i], d2)
+    return [best1[i] + best2[i] for i in range(n)]
+
+
+def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
+    # model.jerk_deviation_linear: T x as the regressor of the accelerations x (minus
+    # gravity's), Yb as the bias point's jet row 1.
+    n, p = cr.n, cr.p
+    TX1, TX2 = reg(x1) - Yg, reg(x2) - Yg
+    rhs = ca.SX(n, 2 * p)
+    for i in range(n):
+        for k in range(p):
+            rhs[i, k] = -TX1[i, k]
+            rhs[i, p + k] = Yb[i, k] - TX2[i, k]
+    L = ca.solve(D0m, rhs)
+    dev = []
+    for i in range(n):
+        t = dk * ca.fabs(x1[i])
+        for k in range(p):
+            t = t + (ca.fabs(L[i, k]) + ca.fabs(L[i, p + k])) * dth[k]
+        dev.append(margin * t)
+    return dev
+
+
+def available(reg):
+    """The arm's CasadiRegressor when the CasADi back end is in use, else None (numpy route)."""
+    return fast.for_regressor(reg)
