@@ -12,7 +12,7 @@ import numpy as np
 from pydrake.systems.framework import LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
-from .config import TrajectoryConfig
+from .config import ConfigError, TrajectoryConfig
 
 __all__ = ["DesiredTrajectory", "DesiredTrajectory_", "trajectory_derivatives"]
 
@@ -79,7 +79,7 @@ def trajectory_derivatives(cfg: TrajectoryConfig, t) -> list:
 def DesiredTrajectory_(T):
 
     class Impl(LeafSystem_[T]):
-        """Source of the desired link trajectory and its derivatives.
+        """Source of the desired link trajectory and its derivatives, for one joint or n.
 
         .. pydrake_system::
 
@@ -87,20 +87,33 @@ def DesiredTrajectory_(T):
             output_ports:
             - q1d
 
-        ``q1d`` = [q1d, q1d', q1d'', q1d''', q1d''''] [rad, rad/s, ..., rad/s^4].
+        ``config``: one :class:`~flexjoint_drake.config.TrajectoryConfig` (one
+        joint) or a sequence of n (one per joint of an n-link arm).
+        ``q1d`` = [q1d, q1d', q1d'', q1d''', q1d''''] [rad, rad/s, ..., rad/s^4],
+        each a block of n entries (joint i at index i of every block).
         """
 
-        def _construct(self, config: TrajectoryConfig = TrajectoryConfig(), converter=None):
+        def _construct(self, config=TrajectoryConfig(), converter=None):
             LeafSystem_[T].__init__(self, converter)
-            self.config = config
-            self.DeclareVectorOutputPort("q1d", N_DERIVATIVES, self._calc,
+            configs = (config,) if isinstance(config, TrajectoryConfig) else tuple(config)
+            if not configs or not all(isinstance(c, TrajectoryConfig) for c in configs):
+                raise ConfigError("trajectories must be a TrajectoryConfig or a non-empty "
+                                  "sequence of them, one per joint")
+            self.config, self.configs, self.n = config, configs, len(configs)
+            self.DeclareVectorOutputPort("q1d", N_DERIVATIVES * self.n, self._calc,
                                          prerequisites_of_calc={self.time_ticket()})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.config, converter=converter)
 
         def _calc(self, context, output):
-            output.SetFromVector(trajectory_derivatives(self.config, context.get_time()))
+            t = context.get_time()
+            if self.n == 1:
+                output.SetFromVector(trajectory_derivatives(self.configs[0], t))
+                return
+            rows = [trajectory_derivatives(c, t) for c in self.configs]   # (n, 5)
+            kind = float if isinstance(t, float) else object
+            output.SetFromVector(np.array(rows, dtype=kind).T.ravel())
 
     return Impl
 

@@ -164,3 +164,30 @@ def test_fd_of_logged_theta_hat_is_the_adaptation_law(fine_reaching_run):
     # integrated state vs its logged rate: central-difference error h^2/6 |th'''|;
     # relative 1e-4 of the rate's range is far above that for a 1 ms log
     assert np.max(np.abs(fd - r["theta_hat_2_dot"][1:-1])) < 1e-4 * np.ptp(r["theta_hat_2_dot"])
+
+
+def test_desired_trajectory_serves_one_joint_or_n_and_converts_to_autodiff():
+    """One source for n = 1 and n > 1: with n configs the q1d port stacks 5 blocks of n
+    entries, each joint's equal to the one-joint source's (the same function, exactly);
+    the n-joint source converts to AutoDiffXd (derivative of q1d = q1d')."""
+    from pydrake.autodiffutils import AutoDiffXd
+    from flexjoint_drake.config import ConfigError
+    from flexjoint_drake.trajectories import DesiredTrajectory
+    configs = [TrajectoryConfig(), TrajectoryConfig(kind="sinusoid"), TrajectoryConfig(kind="waypoints")]
+    many = DesiredTrajectory(configs)
+    ctx = many.CreateDefaultContext()
+    ctx.SetTime(1.3)
+    blocks = many.get_output_port(0).Eval(ctx).reshape(5, 3)
+    for i, cfg in enumerate(configs):
+        one = DesiredTrajectory(cfg)
+        c1 = one.CreateDefaultContext()
+        c1.SetTime(1.3)
+        assert np.array_equal(blocks[:, i], one.get_output_port(0).Eval(c1))
+    ad = many.ToAutoDiffXd()
+    actx = ad.CreateDefaultContext()
+    actx.SetTime(AutoDiffXd(1.3, np.array([1.0])))
+    out = ad.get_output_port(0).Eval(actx).reshape(5, 3)
+    for i in range(3):   # AD is exact: rounding relative to the derivative's size
+        assert out[0, i].derivatives()[0] == pytest.approx(out[1, i].value(), rel=1e-9, abs=1e-9)
+    with pytest.raises(ConfigError, match="one per joint"):
+        DesiredTrajectory([])

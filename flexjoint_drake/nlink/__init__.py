@@ -37,10 +37,10 @@ from .diagram import (NLinkDiagram, NLinkResult, build_nlink_diagram, case1_stif
 from .case3 import Case3Box
 from .model import NLinkBox, NLinkGains
 from .systems import (NLinkDisturbance, NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
-                      NLinkReference, NLinkSlidingController, NLinkTrajectory)
+                      NLinkReference, NLinkSlidingController)
 
 __all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkDisturbance", "NLinkEstimator", "NLinkGains",
            "NLinkLyapunovMonitor", "NLinkPlant", "NLinkReference", "NLinkResult",
-           "NLinkSlidingController", "NLinkTrajectory", "build_nlink_diagram", "case1_stiffness",
+           "NLinkSlidingController", "build_nlink_diagram", "case1_stiffness",
            "case2_stiffness",
            "simulate_nlink"]

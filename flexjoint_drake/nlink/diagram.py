@@ -1,6 +1,6 @@
 """Wiring the n-link Case 1 / Case 2 closed loop, and running it.
 
-    NLinkTrajectory --q1d--> NLinkEstimator --theta_hat--> NLinkReference --zd--> NLinkSlidingController
+    DesiredTrajectory --q1d--> NLinkEstimator --theta_hat--> NLinkReference --zd--> NLinkSlidingController
     NLinkEstimator --adaptation (0 in the Remark 2 dead zone)--> NLinkReference   (Cases 1, 2)
     NLinkPlant --measurement--> (estimator, reference, controller, monitor)
     NLinkSlidingController --u--> NLinkPlant <--d-- NLinkDisturbance --d_bound--> controller
@@ -20,11 +20,12 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from ..config import ConfigError, DisturbanceConfig, DivergenceBounds, TrajectoryConfig
 from ..rigid import FlexibleArm
+from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
 from . import model
 from .model import NLinkBox, NLinkGains
 from .systems import (NLinkDisturbance, NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
-                      NLinkReference, NLinkSlidingController, NLinkTrajectory)
+                      NLinkReference, NLinkSlidingController)
 
 __all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness",
            "case1_stiffness"]
@@ -63,7 +64,7 @@ class NLinkDiagram:
 
     diagram: object
     plant: NLinkPlant
-    trajectory: NLinkTrajectory
+    trajectory: DesiredTrajectory
     disturbance: NLinkDisturbance
     estimator: NLinkEstimator
     reference: NLinkReference
@@ -230,7 +231,7 @@ def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram
     trajectories, disturbances = _defaults(systems["plant"].n, trajectories, disturbances)
     b = DiagramBuilder()
     add = b.AddNamedSystem
-    systems = dict(systems, trajectory=NLinkTrajectory(trajectories),
+    systems = dict(systems, trajectory=DesiredTrajectory(trajectories),
                    disturbance=NLinkDisturbance(disturbances))
     h = {name: add(name, system) for name, system in systems.items()}
     wires = [("trajectory", "q1d", "estimator", "q1d"), ("plant", "measurement", "estimator", "measurement"),

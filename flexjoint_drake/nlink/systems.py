@@ -11,15 +11,14 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
-from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
+from ..config import ConfigError, DisturbanceConfig
 from ..estimator import tracking_errors
 from ..rigid import fast
 from ..rigid.base import ModelError
 from ..sliding import sliding_control
-from ..trajectories import trajectory_derivatives
 from . import fused, model
 
-__all__ = ["NLinkPlant", "NLinkTrajectory", "NLinkDisturbance", "NLinkEstimator",
+__all__ = ["NLinkPlant", "NLinkDisturbance", "NLinkEstimator",
            "NLinkReference", "NLinkSlidingController", "NLinkLyapunovMonitor"]
 
 
@@ -142,27 +141,6 @@ class NLinkPlant(LeafSystem):
         u, d = self._u.Eval(context), self._d.Eval(context)
         q2ddot = (u + d - k * (q2 - q1)) / J
         derivatives.get_mutable_vector().SetFromVector(np.concatenate([q1dot, q1ddot, q2dot, q2ddot]))
-
-
-class NLinkTrajectory(LeafSystem):
-    """q1d per joint and its four derivatives: ``q1d`` = [q1d, q1d', ..., q1d''''] (5n).
-
-    ``configs``: one :class:`~flexjoint_drake.config.TrajectoryConfig` per joint.
-    """
-
-    def __init__(self, configs):
-        super().__init__()
-        self.configs = list(configs)
-        if not all(isinstance(c, TrajectoryConfig) for c in self.configs):
-            raise ModelError("trajectories must be TrajectoryConfig objects, one per joint")
-        self.n = len(self.configs)
-        self.DeclareVectorOutputPort("q1d", 5 * self.n, self._calc,
-                                     prerequisites_of_calc={self.time_ticket()})
-
-    def _calc(self, context, output):
-        t = context.get_time()
-        rows = np.array([trajectory_derivatives(c, t) for c in self.configs], dtype=float)
-        output.SetFromVector(rows.T.ravel())
 
 
 class NLinkDisturbance(LeafSystem):
