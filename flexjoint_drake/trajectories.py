@@ -22,16 +22,29 @@ N_DERIVATIVES = 5  # q1d and its derivatives up to the 4th order
 _SMOOTHSTEP = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
 
 
-def _poly_derivatives(coeffs, tau, order):
-    """Values of a polynomial and its first ``order`` derivatives at tau."""
-    out = []
-    c = list(coeffs)
+def _derivative_tables(coeffs, order):
+    """Coefficients (highest power first) of a polynomial and its first ``order`` derivatives."""
+    tables, c = [], [float(x) for x in coeffs]
     for _ in range(order + 1):
+        tables.append(tuple(reversed(c)))
+        c = [i * ck for i, ck in enumerate(c)][1:] or [0.0]
+    return tuple(tables)
+
+
+_SMOOTHSTEP_TABLES = _derivative_tables(_SMOOTHSTEP, 4)
+
+
+def _poly_derivatives(coeffs, tau, order):
+    """Values of a polynomial and its first ``order`` derivatives at tau (Horner's rule;
+    tau a float or AutoDiffXd). The smoothstep's derivative tables are computed once."""
+    tables = (_SMOOTHSTEP_TABLES if coeffs is _SMOOTHSTEP and order <= 4
+              else _derivative_tables(coeffs, order))
+    out = []
+    for table in tables[:order + 1]:
         val = 0.0 * tau
-        for ck in reversed(c):
+        for ck in table:
             val = val * tau + ck
         out.append(val)
-        c = [i * ck for i, ck in enumerate(c)][1:] or [0.0]
     return out
 
 
@@ -47,8 +60,12 @@ def _cos(t):
     return math.cos(t) if isinstance(t, float) else np.cos(np.array([t], dtype=object))[0]
 
 
-def trajectory_derivatives(cfg: TrajectoryConfig, t) -> list:
-    """[q1d, q1d', q1d'', q1d''', q1d''''] at time t (float or AutoDiffXd)."""
+def trajectory_derivatives(cfg: TrajectoryConfig, t, memo: dict | None = None) -> list:
+    """[q1d, q1d', q1d'', q1d''', q1d''''] at time t (float or AutoDiffXd).
+
+    ``memo``: a dict shared by calls at the same t (the joints of one evaluation): the
+    smoothstep segment of each waypoint time grid is then found and evaluated once.
+    """
     if cfg.kind == "exponential":
         # q1d = F (1 - e^{-rho t}); d^k/dt^k = -F (-rho)^k e^{-rho t}, k >= 1
         e = _exp(-cfg.rate * t)
@@ -62,17 +79,29 @@ def trajectory_derivatives(cfg: TrajectoryConfig, t) -> list:
         return [cfg.offset + A * s, A * w * c, -A * w**2 * s, -A * w**3 * c, A * w**4 * s]
     # waypoints: rest-to-rest smoothstep segments
     times, pts = cfg.times, cfg.waypoints
-    tv = float(t) if isinstance(t, float) else t.value()
-    if tv <= times[0]:
-        return [pts[0] + 0.0 * t] + [0.0 * t] * (N_DERIVATIVES - 1)
-    if tv >= times[-1]:
-        return [pts[-1] + 0.0 * t] + [0.0 * t] * (N_DERIVATIVES - 1)
-    i = int(np.searchsorted(times, tv, side="right")) - 1
-    T = times[i + 1] - times[i]
-    tau = (t - times[i]) / T
-    s = _poly_derivatives(_SMOOTHSTEP, tau, N_DERIVATIVES - 1)
+    segment = memo.get(times) if memo is not None else None
+    if segment is None:
+        segment = _segment(times, t)
+        if memo is not None:
+            memo[times] = segment
+    i, T, s = segment
+    if s is None:                                  # before the first / after the last time
+        return [pts[i] + 0.0 * t] + [0.0 * t] * (N_DERIVATIVES - 1)
     dq = pts[i + 1] - pts[i]
     return [pts[i] + dq * s[0]] + [dq * s[k] / T**k for k in range(1, N_DERIVATIVES)]
+
+
+def _segment(times, t):
+    """(i, T, smoothstep derivatives at t) of the segment [times[i], times[i+1]] holding t;
+    (0 or -1, None, None) before the first or after the last time."""
+    tv = float(t) if isinstance(t, float) else t.value()
+    if tv <= times[0]:
+        return 0, None, None
+    if tv >= times[-1]:
+        return -1, None, None
+    i = int(np.searchsorted(times, tv, side="right")) - 1
+    T = times[i + 1] - times[i]
+    return i, T, _poly_derivatives(_SMOOTHSTEP, (t - times[i]) / T, N_DERIVATIVES - 1)
 
 
 @TemplateSystem.define("DesiredTrajectory_")
@@ -111,7 +140,8 @@ def DesiredTrajectory_(T):
             if self.n == 1:
                 output.SetFromVector(trajectory_derivatives(self.configs[0], t))
                 return
-            rows = [trajectory_derivatives(c, t) for c in self.configs]   # (n, 5)
+            memo = {}                                   # one segment search per time grid
+            rows = [trajectory_derivatives(c, t, memo) for c in self.configs]   # (n, 5)
             kind = float if isinstance(t, float) else object
             output.SetFromVector(np.array(rows, dtype=kind).T.ravel())
 
