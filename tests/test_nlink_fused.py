@@ -277,3 +277,28 @@ def test_fused_adaptation_rate_equals_the_numpy_route(arms, dead_zone):
         assert (np.all(rate == 0.0) if dead_zone else np.any(rate != 0.0))
         assert np.array_equal(values["numpy"][:est.p],
                               ec.get_continuous_state_vector().CopyToVector())
+
+
+def test_fused_plant_measurement_equals_the_numpy_route(arms):
+    """NLinkPlant's measurement (q1'' = D^-1 (K z - C q1' - G)) by the recorded call and by
+    numpy (model.mass_and_bias + LU). 1e-12 of the scale: QR against LU on D with
+    cond(D) <~ 1e2 (~1e-14); the state blocks are copied, bitwise."""
+    pytest.importorskip("casadi")
+    nominal, true = arms
+    system = build_nlink_diagram(true, nominal, box=_box(nominal, 0.03))
+    plant = system.plant
+    rng = np.random.default_rng(6)
+    for _ in range(4):
+        ctx = _random_context(system, rng)
+        values = {}
+        for backend in ("casadi", "numpy"):
+            fast.set_backend(backend)
+            try:
+                values[backend] = plant.get_output_port(0).Eval(
+                    plant.GetMyContextFromRoot(ctx.Clone())).reshape(5, 2)
+            finally:
+                fast.set_backend(None)
+        scale = max(1.0, np.abs(values["numpy"][2]).max())
+        assert np.abs(values["casadi"][2] - values["numpy"][2]).max() <= 1e-12 * scale
+        assert np.abs(values["numpy"][2]).max() > 0.0
+        assert np.array_equal(values["casadi"][[0, 1, 3, 4]], values["numpy"][[0, 1, 3, 4]])

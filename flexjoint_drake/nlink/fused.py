@@ -12,6 +12,7 @@ the same numbers (to the rounding of QR against LU solves).
   linearized bound F (``f_bound="linear"``) or with the bound over the box's m
   vertices (``"vertices"``, only while m n^2 p <= :data:`MAX_VERTEX_WORK`):
   model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound.
+- :func:`plant_measurement`: NLinkPlant's measurement, q1'' by the solve with D.
 - :func:`adaptation_rate`: NLinkEstimator's theta_hat' = -Gamma^-1 Y^T r
   (2.14b) with the tracking errors of estimator.tracking_errors (the same
   function, run on SX).
@@ -34,7 +35,7 @@ from ..rigid import fast
 from ..rigid.fast import _column, _cse, _elements, _matrix
 
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
-           "reference_law_sizes"]
+           "plant_measurement", "reference_law_sizes"]
 
 #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
 #: this (planar 2-link: 32 x 4 x 6); above, NLinkReference uses the numpy route.
@@ -80,6 +81,34 @@ def adaptation_rate(cr, x):
     the estimator's ports and numeric parameter.
     """
     return cr.function("adaptation_rate", _record_adaptation_rate, _SOURCE)(x)
+
+
+def plant_measurement(cr, x):
+    """NLinkPlant's [q1, q1', q1'', q2, q2'] (5n), q1'' = D^-1 (K (q2 - q1) - C q1' - G)
+    (model.link_acceleration with model.mass_and_bias), in one call.
+
+    ``x`` = [state (4n), theta_r (p), J (n), K (n)]: the plant's state and numeric parameter.
+    """
+    return cr.function("plant_measurement", _record_plant_measurement, _SOURCE)(x)
+
+
+def _record_plant_measurement(cr, ca):
+    n, p = cr.n, cr.p
+    s, parts, E = _inputs(ca, (("x", 4 * n), ("theta_r", p), ("J", n), ("K", n)))
+    q1, q1dot, q2, q2dot = E["x"].reshape(4, n)
+    th, zero, eye = parts["theta_r"], np.zeros(n), np.eye(n)
+    tau = cr.block("tau")
+
+    def prod(w, vv, aa):
+        return _elements(tau(ca.vertcat(_column(ca, np.concatenate([q1, w, vv, aa])), th)))
+
+    G = prod(zero, zero, zero)
+    D = np.stack([prod(zero, zero, eye[k]) - G for k in range(n)], 1)
+    h = prod(q1dot, q1dot, zero)                               # C(q1, q1') q1' + G
+    q1ddot = ca.solve(_matrix(ca, D), _column(ca, E["K"] * (q2 - q1) - h))
+    out = ca.vertcat(_column(ca, q1), _column(ca, q1dot), q1ddot, _column(ca, q2),
+                     _column(ca, q2dot))
+    return ca.Function("plant_measurement", [s], [ca.densify(_cse(ca, out))])
 
 
 def _inputs(ca, sizes):

@@ -120,8 +120,13 @@ class NLinkPlant(LeafSystem):
     def _calc_measurement(self, context, output):
         # q1'' = D^-1 (K z - C q1' - G) (model.link_acceleration), with D and C q1' + G
         # formed as products with theta_r (model.mass_and_bias: one regressor call).
-        theta_r, _, K = _split(context, self._p, (self.p, self.n, self.n))
         x = context.get_continuous_state_vector().CopyToVector()
+        law = fast.for_regressor(self.reg)
+        if law is not None:         # the same, recorded as one (compiled) call (fused.py)
+            output.SetFromVector(fused.plant_measurement(law, np.concatenate([
+                x, context.get_numeric_parameter(self._p).get_value()])))
+            return
+        theta_r, _, K = _split(context, self._p, (self.p, self.n, self.n))
         q1, q1dot, q2, q2dot = _blocks(x, self.n)
         D, h = model.mass_and_bias(self.reg, q1, q1dot, theta_r)
         q1ddot = np.linalg.solve(D, K * (q2 - q1) - h)
