@@ -3,8 +3,8 @@
 `flexjoint-drake simulate --model-file chain7.urdf --case C` for 1 s of the
 CLI's move (each joint 0 -> +/-0.5 rad over 2 s, C^4 smoothstep: 0.25 rad
 covered by t = 1 s), K = 500 I, started at rest (springs pre-tensioned).
-Cases 1 and 2 use the linearized F bound (f_bound auto: 2^44 vertices), the
-fused reference law.
+Every case uses the linearized F bound (f_bound auto: 2^44 or 2^50 vertices);
+Cases 1 and 2 also the fused reference law.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def test_chain7_simulates_and_tracks_with_each_case(tmp_path, case, extra, e1_bo
     assert max(run["max_abs_e1"]) <= e1_bound
     # started on the surface at rest: the reaching condition keeps |sigma| <= delta = 0.1
     assert max(run["max_abs_sigma"]) <= 0.1
-    assert run["f_bound"] == ("vertices" if case == 3 else "linear")
+    assert run["f_bound"] == "linear"         # 2^44 (Cases 1, 2) or 2^50 (Case 3) vertices
     csv = load_trajectory_csv(tmp_path / "c7" / "trajectory.csv")
     assert {"q1_7", "e1_7", "u_7", "sigma_7", "V", "V_dot"} <= set(csv)
     assert np.all(np.isfinite(csv["V"]))

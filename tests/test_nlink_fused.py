@@ -167,8 +167,6 @@ def test_auto_bound_uses_vertices_when_all_are_used_and_errors(arms):
         NLinkGains(f_margin=0.5).resolved(2, 6)
     with pytest.raises(ConfigError, match="f_margin"):
         NLinkGains(f_margin=float("nan")).resolved(2, 6)
-    with pytest.raises(ConfigError, match="Case 3"):
-        NLinkGains(case=3, f_bound="linear").resolved(2, 6)
 
 
 def _tiny_function():
@@ -302,3 +300,63 @@ def test_fused_plant_measurement_equals_the_numpy_route(arms):
         assert np.abs(values["casadi"][2] - values["numpy"][2]).max() <= 1e-12 * scale
         assert np.abs(values["numpy"][2]).max() > 0.0
         assert np.array_equal(values["casadi"][[0, 1, 3, 4]], values["numpy"][[0, 1, 3, 4]])
+
+
+def _case3_box(arm, rel):
+    from flexjoint_drake.nlink.case3 import Case3Box
+    return Case3Box.around(arm.rigid.theta(), arm.J, np.full(arm.n, K0), theta_rel=rel, J_rel=0.05,
+                           k_rel=rel)
+
+
+def test_case3_linear_bound_is_the_vertex_maximum_of_a_tiny_box(arms):
+    """Case 3 (K diagonal): as the Case 2 test above, box +/-1e-5, all 2^(6+2) vertices; the
+    same error budget (second-order rest <= 1.6e-4 relative, rounding ~1e-11)."""
+    from flexjoint_drake.nlink.case3 import jerk_deviation_bound_diag, jerk_deviation_linear_diag
+    nominal, _ = arms
+    box = _case3_box(nominal, 1e-5)
+    theta_c, K_c, exhaustive = box.corners()
+    assert exhaustive
+    r = box.rigid
+    dth = np.maximum(r.theta_upper - r.theta0, r.theta0 - r.theta_lower)
+    dK = np.maximum(box.K_upper - box.K0, box.K0 - box.K_lower)
+    reg = nominal.rigid.regressor_model
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        T, Yb, zdot = _state(reg, rng)
+        exact = jerk_deviation_bound_diag(T, Yb, zdot, r.theta0, box.K0, (theta_c, K_c))
+        linear = jerk_deviation_linear_diag(T, Yb, zdot, r.theta0, box.K0, dth, dK)
+        assert np.all(np.abs(linear - exact) <= 1e-3 * exact), (linear, exact)
+
+
+def test_case3_default_margin_covers_the_deviation_sampled_over_the_box(arms):
+    """Case 3's box of the CLI and example (+/-2 % theta_r, +/-6 % K) on chain7: the sup over
+    2000 vertices + 2000 interior points per state stays below 1.5 x the first-order bound
+    (measured ratio <= 1.08)."""
+    from flexjoint_drake.nlink.case3 import jerk_deviation_linear_diag
+    arm = FlexibleArm(MultibodyArm.chain7(), J=np.ones(7), K=K0)
+    from flexjoint_drake.nlink.case3 import Case3Box
+    box = Case3Box.around(arm.rigid.theta(), arm.J, np.full(7, 500.0), theta_rel=0.02, J_rel=0.05,
+                          k_rel=0.06)
+    r = box.rigid
+    dth = np.maximum(r.theta_upper - r.theta0, r.theta0 - r.theta_lower)
+    dK = np.maximum(box.K_upper - box.K0, box.K0 - box.K_lower)
+    reg = arm.rigid.regressor_model
+    rng = np.random.default_rng(4)
+    p, worst = box.p, 0.0
+    for _ in range(8):
+        T, Yb, zdot = _state(reg, rng)
+        lin = jerk_deviation_linear_diag(T, Yb, zdot, r.theta0, box.K0, dth, dK)
+        u = rng.integers(0, 2, (4000, p)) * 2.0 - 1.0
+        u[:2000] = rng.uniform(-1, 1, (2000, p))
+        uk = rng.integers(0, 2, (4000, 7)) * 2.0 - 1.0
+        uk[:2000] = rng.uniform(-1, 1, (2000, 7))
+        ths, Ks = r.theta0 + u * dth, box.K0 + uk * dK
+        D0 = np.einsum("ikp,p->ik", T, r.theta0)
+        x1, x2 = np.linalg.solve(D0, box.K0 * zdot), np.linalg.solve(D0, Yb @ r.theta0)
+        Ds = np.einsum("ikp,mp->mik", T, ths)
+        s1 = np.linalg.solve(Ds, (Ks * zdot)[..., None])[..., 0]
+        s2 = np.linalg.solve(Ds, (ths @ Yb.T)[..., None])[..., 0]
+        sup = np.abs(s1 - x1).max(0) + np.abs(s2 - x2).max(0)
+        assert np.all(sup <= 1.5 * lin), (sup / lin)
+        worst = max(worst, float(np.max(sup / lin)))
+    assert worst > 1.0     # measured 1.08: first order alone would not do here either

@@ -39,7 +39,10 @@ enters zd'' affinely (through a_c'', Y1'' and theta^''), so, as in Cases 1
 and 2, zd'' is evaluated exactly at the nominal jerk j0 = D0^-1 (K0 z' - b0)
 and at j0 + e_i, giving zd''_0 and Psi = d zd''/dj, and
 F = |Psi| (max_c |(D_c^-1 K_c - D0^-1 K0) z'| + max_c |D_c^-1 b_c - D0^-1 b0|)
-over the vertices c of the theta_r x K box (:meth:`Case3Box.corners`).
+over the vertices c of the theta_r x K box (:meth:`Case3Box.corners`), or
+(``f_bound="linear"``, the default when the vertices are too many to use
+all) the first-order change over the whole box times ``f_margin``
+(:func:`jerk_deviation_linear_diag`; as model.py's "Bound F").
 
 Time derivatives (all exact, from the regressor's Taylor jets):
 D1^' = T'(q1, q1') theta^ + T theta^' (T: Y's mass columns),
@@ -70,7 +73,7 @@ PROJECTION_BAND = 0.1
 __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
            "check_invertible_over_box", "max_d1_hat_inverse_norm", "dead_zone_radius",
            "craig_reference_signals", "craig_regressors", "fast_craig_reference_signals",
-           "jerk_deviation_bound_diag",
+           "jerk_deviation_bound_diag", "jerk_deviation_linear_diag",
            "Case3Estimator", "Case3Reference", "Case3LyapunovMonitor", "case3_theta"]
 
 
@@ -472,6 +475,25 @@ def jerk_deviation_bound_diag(T, Yb, zdot, theta0, K0, corners):
     return dev[..., 0].max(axis=0) + dev[..., 1].max(axis=0)
 
 
+def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0):
+    """The linearized bound of :func:`jerk_deviation_bound_diag` (see model.jerk_deviation_linear).
+
+    With x1 = D0^-1 K0 z', x2 = D0^-1 b0, over the whole box |theta - theta0| <= dtheta,
+    |K_i - K0_i| <= dK_i, the first-order change is bounded by
+
+        sum_m |D0^-1 T_m x1| dtheta_m + sum_i |D0^-1 e_i| |z'_i| dK_i      (the K z' part)
+      + sum_m |D0^-1 (Yb_m - T_m x2)| dtheta_m                             (the b part),
+
+    times ``margin`` for the second-order rest. O(n^2 p) against the vertices' O(2^(p+n)).
+    """
+    D0 = np.einsum("ikp,p->ik", T, theta0)
+    D0inv = np.linalg.inv(D0)
+    x = D0inv @ np.stack([K0 * zdot, Yb @ theta0], -1)               # (n, 2)
+    Tx = np.einsum("ijm,jc->cim", T, x)                              # (2, n, p)
+    L = D0inv @ np.concatenate([-Tx[0], Yb - Tx[1]], 1)              # (n, 2p)
+    return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + np.abs(D0inv) @ (np.abs(zdot) * dK))
+
+
 class Case3Estimator(LeafSystem):
     """theta^ (Case 3, Craig's law (2.23) with projection) as continuous state.
 
@@ -584,6 +606,12 @@ class Case3Reference(LeafSystem):
         self._sizes = (n, n, self.m, p, n, 4 * n * n)
         theta_c, K_c, self.exhaustive = box.corners()
         self.corners = (theta_c, K_c)
+        bound = gains.get("f_bound", "auto")
+        self.f_bound = ("vertices" if self.exhaustive else "linear") if bound == "auto" else bound
+        self.f_margin = float(gains.get("f_margin", 1.5))
+        r = box.rigid                    # the linear bound's box: half-widths about theta0, K0
+        self._dtheta = np.maximum(r.theta_upper - r.theta0, r.theta0 - r.theta_lower)
+        self._dK = np.maximum(box.K_upper - box.K0, box.K0 - box.K_lower)
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
@@ -604,7 +632,11 @@ class Case3Reference(LeafSystem):
         zd, zd_dot, zd_ddot0, Psi, thdd, j0, T, Yb = fast_craig_reference_signals(
             self.reg, self.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc, w, gi, theta0,
             K0 * (q2dot - q1dot))
-        dev = jerk_deviation_bound_diag(T, Yb, q2dot - q1dot, theta0, K0, self.corners)
+        if self.f_bound == "linear":
+            dev = jerk_deviation_linear_diag(T, Yb, q2dot - q1dot, theta0, K0, self._dtheta,
+                                             self._dK, self.f_margin)
+        else:
+            dev = jerk_deviation_bound_diag(T, Yb, q2dot - q1dot, theta0, K0, self.corners)
         F = np.abs(Psi) @ dev
         return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0, theta_hat_ddot=thdd,
                     T=T, Yb=Yb)

@@ -87,7 +87,7 @@ def add_cli_arguments(p: argparse.ArgumentParser) -> None:
                         "'auto' for the boundary-layer radius of the case (Case 3: with the sampled "
                         "max ||D1_hat^-1|| over the projection box); 0 = off (default 0)")
     p.add_argument("--f-bound", choices=("auto", "vertices", "linear"), default="auto",
-                   help="Cases 1, 2: how F >= |f - f0| is bounded over the box: the box's vertices, "
+                   help="how F >= |f - f0| is bounded over the box: the box's vertices, "
                         "first order over the whole box times --f-margin (fast for many "
                         "parameters), or auto (vertices when all are used; the default)")
     p.add_argument("--f-margin", type=float, default=1.5,

@@ -56,8 +56,12 @@ maximum of their first-order change over the *whole* box
 of b, O(n^2 p)), times ``f_margin`` for the second-order rest. Measured on
 +/-3 % theta boxes (random states; the sup over the box estimated from 4000
 vertex and interior samples each): the sup exceeded the first-order bound by
-up to 22 % (planar 2-link) and 27 % (chain7), and chain7's 256 sampled
-vertices fell below the sup by up to ~20 % too; hence the default margin 1.5.
+up to 22 % (planar 2-link) and 27 % (chain7); Case 3's +/-2 % theta_r,
++/-6 % K box on chain7: 8 % (case3.jerk_deviation_linear_diag). Hence the
+default margin 1.5 (tests/test_nlink_fused.py checks it on these boxes).
+The vertex bound is no proof either when its vertices are sampled: on
+chain7 the sup exceeded the bound of the 256 sampled vertices by up to 27 %
+(median 15 %); with all vertices (2-link) it misses only interior maxima.
 The second-order rest grows with the square of the box's width: widen the
 margin with the box.
 
@@ -154,7 +158,7 @@ class NLinkGains:
     critical damping of e1'' + Kv e1' + Kp e1 = 0), ``Q`` (> 0: a scalar,
     2n diagonal entries or a 2n x 2n SPD matrix; default 1, P then solves
     A^T P + P A = -Q), ``projection`` (keep theta_hat in the box, default True).
-    ``f_bound`` (Cases 1, 2): how F >= |f - f0| is bounded over the box (module
+    ``f_bound``: how F >= |f - f0| is bounded over the box (module
     doc, "Bound F"): "vertices" (the largest deviation over the box's vertices),
     "linear" (first order over the whole box, times ``f_margin`` >= 1, default
     1.5; O(n^2 p) a call, for arms with many parameters) or "auto" (the default:
@@ -212,9 +216,6 @@ class NLinkGains:
         out["dead_zone"] = check_dead_zone(self.dead_zone)
         if self.f_bound not in F_BOUNDS:
             raise ConfigError(f"f_bound must be one of {F_BOUNDS}, got {self.f_bound!r}")
-        if self.case == 3 and self.f_bound == "linear":
-            raise ConfigError("f_bound='linear' is implemented for Cases 1 and 2; Case 3 bounds "
-                              "F over the box's vertices (use 'auto' or 'vertices')")
         margin = float(self.f_margin) if np.ndim(self.f_margin) == 0 else math.nan
         if not margin >= 1.0 or not math.isfinite(margin):
             raise ConfigError(f"f_margin must be a finite number >= 1, got {self.f_margin!r}")
