@@ -360,3 +360,24 @@ def test_case3_default_margin_covers_the_deviation_sampled_over_the_box(arms):
         assert np.all(sup <= 1.5 * lin), (sup / lin)
         worst = max(worst, float(np.max(sup / lin)))
     assert worst > 1.0     # measured 1.08: first order alone would not do here either
+
+
+def test_a_damaged_cached_library_is_replaced(tmp_path, monkeypatch):
+    """A file in the cache that does not load (here: not a library at all) is removed with a
+    warning; that call falls back to the virtual machine (same numbers) and the next use
+    compiles anew."""
+    f = _tiny_function()
+    if fast._compiler() is None:
+        pytest.skip("no C compiler on this machine")
+    monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
+    first = fast.compiled(f)
+    (lib,) = tmp_path.glob("fj_test_tiny-*.so")
+    del first                                         # unload before damaging the file
+    lib.write_bytes(b"not a shared library")
+    with pytest.warns(RuntimeWarning, match="could not load"):
+        again = fast.compiled(f)
+    x = np.array([0.3, -1.2, 2.5])
+    assert np.array_equal(np.array(again(x)).ravel(), np.array(f(x)).ravel())
+    assert not lib.exists()
+    fast.compiled(f)
+    assert lib.exists()

@@ -206,7 +206,20 @@ def compiled(function, lib: Path | None = None):
                               "using CasADi's virtual machine", RuntimeWarning, stacklevel=2)
                 return function
     COMPILE_TIMES[name] = COMPILE_TIMES.get(name, 0.0) + time.perf_counter() - start
-    return ca.external(name, str(lib))
+    loaded = _load(ca, name, lib)
+    return function if loaded is None else loaded
+
+
+def _load(ca, name, lib):
+    """The compiled ``name`` from ``lib``, or None (with a warning) when it does not load
+    (a damaged or foreign file): the file is removed so that the next use compiles anew."""
+    try:
+        return ca.external(name, str(lib))
+    except RuntimeError as exc:
+        warnings.warn(f"flexjoint_drake: could not load {lib} ({str(exc).splitlines()[0]}); "
+                      "removed it, recording again", RuntimeWarning, stacklevel=3)
+        lib.unlink(missing_ok=True)
+        return None
 
 
 class _Compiled:
@@ -353,9 +366,8 @@ class CasadiRegressor:
         if c is None:
             ca = self._ca
             lib = _library(name, self._key + source)
-            if lib is not None and lib.exists():
-                function = ca.external(name, str(lib))
-            else:
+            function = _load(ca, name, lib) if lib is not None and lib.exists() else None
+            if function is None:
                 start = time.perf_counter()
                 if build is not None:
                     function = build(self, ca)
