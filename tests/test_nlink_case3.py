@@ -362,3 +362,37 @@ def test_case3_regressor_bundle_casadi_equals_numpy(arms):
                 assert np.max(np.abs(a[key] - b[key])) <= 1e-13 * max(1.0, np.max(np.abs(a[key]))), key
     finally:
         fast.set_backend(None)
+
+
+@pytest.mark.parametrize("bound", ["vertices", "linear"])
+def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
+    """Case3Reference's zd port (fast_craig_reference_signals recorded on SX and compiled,
+    nlink/fused.py) equals signals() on the numpy back end, for both F bounds.
+
+    1e-11 of each block's scale: the same code; CasADi solves by QR and numpy by LU with
+    D1_hat / D0 of cond <~ 1e3 on this box (~1e-13).
+    """
+    import dataclasses
+    from flexjoint_drake.rigid import fast
+    pytest.importorskip("casadi")
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box, gains=dataclasses.replace(GAINS, f_bound=bound))
+    ref = system.reference
+    assert ref.f_bound == bound
+    rng = np.random.default_rng(11)
+    for _ in range(4):
+        ctx = _random_context(system, rng, box)
+        fast.set_backend("casadi")
+        try:
+            port = ref.get_output_port(0).Eval(ref.GetMyContextFromRoot(ctx))
+        finally:
+            fast.set_backend(None)
+        fast.set_backend("numpy")
+        try:
+            s = ref.signals(ref.GetMyContextFromRoot(ctx.Clone()))
+        finally:
+            fast.set_backend(None)
+        for k, name in enumerate(("zd", "zd_dot", "zd_ddot0", "F")):
+            scale = max(1.0, np.abs(s[name]).max())
+            assert np.abs(port[2 * k:2 * k + 2] - s[name]).max() <= 1e-11 * scale, name
+        assert np.all(s["F"] > 0.0)

@@ -63,7 +63,8 @@ from ..config import ConfigError
 from ..rigid.base import ModelError
 from ..rigid import fast
 from ..rigid.regressor import sample_points
-from . import model
+from . import _linalg as _la
+from . import fused, model
 from .model import MAX_CORNERS, NLinkBox
 from .systems import _blocks, _param, _split, tracking_vector
 
@@ -159,7 +160,9 @@ def lyapunov_matrix(kp, kv, Q):
 
 
 def _scatter(mask, values):
-    out = np.zeros(mask.shape + np.shape(values)[1:]) if np.ndim(values) > 1 else np.zeros(mask.shape)
+    values = np.asarray(values)
+    kind = object if values.dtype == object else float     # object: SX symbols (fused.py)
+    out = np.zeros(mask.shape + values.shape[1:], dtype=kind)
     out[mask] = values
     return out
 
@@ -429,27 +432,29 @@ def craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0):
 
 
 def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, raw, c, dc, w,
-                                 gamma_inv, theta0, K0zdot):
+                                 gamma_inv, theta0, K0zdot, craig=None):
     """:func:`craig_reference_signals` with j0 = the nominal jerk, fused (one regressor call).
 
     Returns (zd, zd', zd''_0, Psi, theta^'', j0, T, Yb); the same values to
-    rounding (tests/test_nlink_case3.py). Psi = d zd''/dj in closed form:
+    rounding (tests/test_nlink_case3.py). ``craig``: the regressors' source
+    (default :func:`craig_regressors`; nlink/fused.py passes symbolic ones,
+    and the whole function then records itself on CasADi SX). Psi = d zd''/dj in closed form:
     Psi[i, k] = (Yqv[k] + Yvq[k] - Kv_k T[:, k])_i . theta_i
                 + Yc_i . (c_i (-Gamma_i^-1) T[i, k] w_i)     (the theta^'' part).
     """
-    n = reg.n
+    n = len(meas[0])
     q, qdot, qddot = meas[0], meas[1], meas[2]
     e, ed, edd = q - qd[0], qdot - qd[1], qddot - qd[2]
     ac, acd = qd[2] - kv * ed - kp * e, qd[3] - kv * edd - kp * ed
     acdd0 = qd[4] + kv * qd[3] - kp * edd                  # a_c'' at j = 0
-    R = craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0)
+    R = (craig or (lambda *x: craig_regressors(reg, *x)))(q, qdot, qddot, ac, acd, acdd0)
     T, Yb = R["T"], R["Yb"]
     j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0zdot)
     sd = P[n:, :n] @ ed + P[n:, n:] @ edd
     th, thd = _scatter(mask, theta), _scatter(mask, theta_dot)
     M = d1_hat(T, th)
     Md = d1_hat(R["Td"], th) + d1_hat(T, thd)
-    wd = np.linalg.solve(M.T, sd - Md.T @ w)
+    wd = _la.solve(M.T, sd - Md.T @ w)
     gi, cf = _scatter(mask, gamma_inv), _scatter(mask, c)
     Y1m_d = R["Y1m_d0"] + np.einsum("ikp,k->ip", T, j0)
     thdd = cf * (-gi * (Y1m_d * w[:, None] + R["Y1m"] * wd[:, None])) + _scatter(mask, dc * theta_dot * raw)
@@ -470,9 +475,9 @@ def jerk_deviation_bound_diag(T, Yb, zdot, theta0, K0, corners):
     K = np.vstack([K0, K_c])
     D = np.einsum("ikp,mp->mik", T, th)
     rhs = np.stack([K * zdot, np.einsum("ip,mp->mi", Yb, th)], -1)
-    sol = np.linalg.solve(D, rhs)
+    sol = _la.solve(D, rhs)
     dev = np.abs(sol[1:] - sol[0])
-    return dev[..., 0].max(axis=0) + dev[..., 1].max(axis=0)
+    return _la.amax(dev[..., 0], 0) + _la.amax(dev[..., 1], 0)
 
 
 def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0):
@@ -487,7 +492,7 @@ def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0):
     times ``margin`` for the second-order rest. O(n^2 p) against the vertices' O(2^(p+n)).
     """
     D0 = np.einsum("ikp,p->ik", T, theta0)
-    D0inv = np.linalg.inv(D0)
+    D0inv = _la.inv(D0)
     x = D0inv @ np.stack([K0 * zdot, Yb @ theta0], -1)               # (n, 2)
     Tx = np.einsum("ijm,jc->cim", T, x)                              # (2, n, p)
     L = D0inv @ np.concatenate([-Tx[0], Yb - Tx[1]], 1)              # (n, 2p)
@@ -612,6 +617,10 @@ class Case3Reference(LeafSystem):
         r = box.rigid                    # the linear bound's box: half-widths about theta0, K0
         self._dtheta = np.maximum(r.theta_upper - r.theta0, r.theta0 - r.theta_lower)
         self._dK = np.maximum(box.K_upper - box.K0, box.K0 - box.K_lower)
+        # the fused law's constants (nlink/fused.py): the linear bound's box, or the vertices
+        self._m = 0 if self.f_bound == "linear" else len(K_c)
+        self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (
+            [theta_c.ravel(), K_c.ravel()] if self._m else []))
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
@@ -642,6 +651,14 @@ class Case3Reference(LeafSystem):
                     T=T, Yb=Yb)
 
     def _calc(self, context, output):
+        law = fast.for_regressor(self.reg)
+        if law is not None and (self.f_bound == "linear" or self._m * self.n ** 2 * self.p
+                                <= fused.MAX_VERTEX_WORK):
+            output.SetFromVector(fused.case3_reference_law(law, self.mask, np.concatenate([
+                self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
+                context.get_numeric_parameter(self._p).get_value(), self._law_constants]),
+                self._m))                                # one recorded (compiled) call
+            return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
 

@@ -12,6 +12,8 @@ the same numbers (to the rounding of QR against LU solves).
   linearized bound F (``f_bound="linear"``) or with the bound over the box's m
   vertices (``"vertices"``, only while m n^2 p <= :data:`MAX_VERTEX_WORK`):
   model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound.
+- :func:`case3_reference_law`: Case3Reference's output, by recording
+  case3.fast_craig_reference_signals itself on SX (the same code as the numpy route).
 - :func:`plant_measurement`: NLinkPlant's measurement, q1'' by the solve with D.
 - :func:`adaptation_rate`: NLinkEstimator's theta_hat' = -Gamma^-1 Y^T r
   (2.14b) with the tracking errors of estimator.tracking_errors (the same
@@ -35,7 +37,7 @@ from ..rigid import fast
 from ..rigid.fast import _column, _cse, _elements, _matrix
 
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
-           "plant_measurement", "reference_law_sizes"]
+           "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes"]
 
 #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
 #: this (planar 2-link: 32 x 4 x 6); above, NLinkReference uses the numpy route.
@@ -44,7 +46,8 @@ MAX_VERTEX_WORK = 50_000
 # The recording code (this file and the shared formulas it runs on SX): part of the cache key.
 _SOURCE = hashlib.sha256(b"".join(
     (Path(__file__).resolve().parents[1] / f).read_bytes()
-    for f in ("nlink/fused.py", "estimator.py"))).hexdigest()
+    for f in ("nlink/fused.py", "estimator.py", "nlink/case3.py", "nlink/model.py",
+              "nlink/_linalg.py"))).hexdigest()
 
 
 def records_vertex_law(cr, m: int) -> bool:
@@ -109,6 +112,60 @@ def _record_plant_measurement(cr, ca):
     out = ca.vertcat(_column(ca, q1), _column(ca, q1dot), q1ddot, _column(ca, q2),
                      _column(ca, q2dot))
     return ca.Function("plant_measurement", [s], [ca.densify(_cse(ca, out))])
+
+
+def case3_reference_law(cr, mask, x, vertices: int = 0):
+    """Case3Reference's [zd, zd', zd''_0, F] (4n) in one call: case3.fast_craig_reference_signals
+    itself, run once on SX symbols (its regressors from the Case 3 bundle, recorded inline),
+    with the linear bound (``vertices`` 0, case3.jerk_deviation_linear_diag) or the bound
+    over ``vertices`` vertices (case3.jerk_deviation_bound_diag).
+
+    ``x`` = [meas (5n), qd (5n), theta_hat port (5m + n), kp, kv (n), gamma_inv (m),
+    theta0 (p), K0 (n), P (4n^2), dtheta (p), dK (n), margin] (+ the vertices: theta_c
+    (V p), K_c (V n)): the reference's ports, numeric parameter and bound constants.
+    """
+    tag = hashlib.sha256(np.asarray(mask, bool).tobytes()).hexdigest()[:12]
+    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
+    return cr.function(name, lambda cr, ca: _record_case3_reference(cr, ca, mask, vertices),
+                       _SOURCE + tag)(x)
+
+
+def case3_sizes(n, p, m, vertices=0):
+    """(name, size) of :func:`case3_reference_law`'s inputs."""
+    base = (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", 5 * m + n), ("kp", n), ("kv", n),
+            ("gamma_inv", m), ("theta0", p), ("K0", n), ("P", 4 * n * n), ("dtheta", p),
+            ("dK", n), ("margin", 1))
+    return base + ((("theta_c", vertices * p), ("K_c", vertices * n)) if vertices else ())
+
+
+def _record_case3_reference(cr, ca, mask, vertices):
+    from . import case3                      # case3 imports this module's users: import late
+    n, p = cr.n, cr.p
+    m = int(np.sum(mask))
+    s, _, E = _inputs(ca, case3_sizes(n, p, m, vertices))
+    meas, qd = E["meas"].reshape(5, n), E["qd"].reshape(5, n)
+    th = E["theta_hat"]
+    theta, rate, raw, c, dc = (th[i * m:(i + 1) * m] for i in range(5))
+    w = th[5 * m:]
+    bundle = cr.craig_function()
+
+    def craig(*args):
+        return fast.unpack_craig(_elements(bundle(_column(ca, np.concatenate(args)))), n, p)
+
+    zdot = meas[4] - meas[1]
+    zd, zd_dot, zd_ddot0, Psi, _, _, T, Yb = case3.fast_craig_reference_signals(
+        None, mask, meas, qd, E["kp"], E["kv"], E["P"].reshape(2 * n, 2 * n), theta, rate, raw,
+        c, dc, w, E["gamma_inv"], E["theta0"], E["K0"] * zdot, craig=craig)
+    if vertices:
+        dev = case3.jerk_deviation_bound_diag(T, Yb, zdot, E["theta0"], E["K0"], (
+            E["theta_c"].reshape(vertices, p), E["K_c"].reshape(vertices, n)))
+    else:
+        dev = case3.jerk_deviation_linear_diag(T, Yb, zdot, E["theta0"], E["K0"], E["dtheta"],
+                                               E["dK"], E["margin"])   # (1,): not SX * array
+    F = np.abs(Psi) @ dev
+    out = _cse(ca, _column(ca, np.concatenate([zd, zd_dot, zd_ddot0, F])))
+    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
+    return ca.Function(name, [s], [ca.densify(out)])
 
 
 def _inputs(ca, sizes):

@@ -118,6 +118,7 @@ import numpy as np
 
 from ..config import ConfigError
 from ..rigid import fast
+from . import _linalg as _la
 from ..rigid.base import ModelError
 
 __all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias", "jerk_bias_regressor",
@@ -445,7 +446,7 @@ def nominal_jerk(T, Yb, theta_r, k, zdot):
     n = T.shape[0]
     D = _rows_times(theta_r, T.reshape(n * n, -1)).reshape(theta_r.shape[:-1] + (n, n))
     rhs = np.asarray(k)[..., None] * zdot - _rows_times(theta_r, Yb)
-    return np.linalg.solve(D, rhs[..., None])[..., 0]
+    return _la.solve(D, rhs[..., None])[..., 0]
 
 
 def jerk_deviation_bound(T, Yb, zdot, theta0, k0, corners):

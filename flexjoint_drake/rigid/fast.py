@@ -461,17 +461,13 @@ class CasadiRegressor:
 
     def craig_regressors(self, q, qdot, qddot, ac, acd, acdd0):
         """The dict of :func:`flexjoint_drake.nlink.case3.craig_regressors`."""
-        n, p = self.n, self.p
         out = self._get("craig")(np.concatenate([q, qdot, qddot, ac, acd, acdd0]))
-        k = 3 * (n + 3) * n * p
-        jets = out[:k].reshape(n + 3, 3, n, p)
-        plain = out[k:].reshape(2 * n, n, p)
-        G = jets[0]
-        Tj = jets[1:n + 1] - G
-        return dict(T=np.swapaxes(Tj[:, 0], 0, 1), Td=np.swapaxes(Tj[:, 1], 0, 1),
-                    Y1m=jets[n + 1, 0], Y1m_d0=jets[n + 1, 1], Yb=jets[n + 1, 1],
-                    Yc=jets[n + 2, 0], Yc_d=jets[n + 2, 1], Yc_dd0=jets[n + 2, 2],
-                    Yqv=plain[:n] - G[0], Yvq=plain[n:] - G[0])
+        return unpack_craig(out, self.n, self.p)
+
+    def craig_function(self):
+        """The SX Function of the Case 3 bundle (inputs [q, q', q'', a_c, a_c', a_c''(0)]),
+        for recording it inside other functions (nlink/fused.py); see :func:`unpack_craig`."""
+        return self._craig_bundle(self._ca)
 
     # ---- the products (numpy in, numpy out) ---------------------------------------------
     def reference_regressors(self, q, qdot, qddot, v, a, adot, addot0):
@@ -504,6 +500,20 @@ class CasadiRegressor:
         n, p = self.n, self.p
         Y = self._get("mass_bias")(np.concatenate([q, qdot])).reshape(n + 2, n, p)
         return np.swapaxes(Y[1:n + 1] - Y[0], 0, 1), Y[0], Y[n + 1]
+
+
+def unpack_craig(out, n, p):
+    """The dict of nlink.case3.craig_regressors from the Case 3 bundle's output vector
+    (floats, or an object array of SX entries)."""
+    k = 3 * (n + 3) * n * p
+    jets = out[:k].reshape(n + 3, 3, n, p)
+    plain = out[k:].reshape(2 * n, n, p)
+    G = jets[0]
+    Tj = jets[1:n + 1] - G
+    return dict(T=np.swapaxes(Tj[:, 0], 0, 1), Td=np.swapaxes(Tj[:, 1], 0, 1),
+                Y1m=jets[n + 1, 0], Y1m_d0=jets[n + 1, 1], Yb=jets[n + 1, 1],
+                Yc=jets[n + 2, 0], Yc_d=jets[n + 2, 1], Yc_dd0=jets[n + 2, 2],
+                Yqv=plain[:n] - G[0], Yvq=plain[n:] - G[0])
 
 
 def _cse(ca, expr):
