@@ -23,15 +23,21 @@ paper's box (StudySpec(seed=0)). What it measures, on this machine's cores:
 3. Throughput of the study (``run_study``, files written, no figures):
    in-process at several batch sizes (growth with the batch size); then,
    interleaved twice so that both sides see the same load of this shared
-   machine, the process backend (2 workers, batch 1000) against (a) a
-   per-sample loop of ``simulate`` and (b) per-sample ``solve_ivp`` loops,
-   both over the same 2 cores (a 2-process pool), best of each compared;
-   then the Dask backend (LocalCluster, 2 workers). Wall times include
-   starting the pools/cluster.
+   machine, the process backend (2 workers, the spec's 10,000 samples in
+   batches of 2,500) against (a) a per-sample loop of ``simulate`` and (b)
+   per-sample ``solve_ivp`` loops, both over the same 2 cores (a 2-process
+   pool); the headline ratios compare the best of each side's interleaved
+   runs (each repeat's own ratio is reported too). Then, not in the ratios,
+   a 4,000-sample study on the process backend and on Dask (LocalCluster, 2
+   workers). Wall times include starting the pools/cluster.
 4. Memory: peak RSS of the study's own process and of its largest worker,
    for studies of 4,000 and 10,000 samples (flat: the parent keeps only the
    batches in flight; a worker's peak grows with the batch size, not with
    the number of samples).
+
+Compiled kernels: with numba installed (the ``montecarlo`` extra) the
+ensemble's calcs run compiled per-sample loops; ``FLEXJOINT_DRAKE_JIT=0``
+measures the pure numpy path (same results, bitwise).
 
 The last line of stdout is one JSON object. The machine is shared and noisy
 (+-30 % run to run, other jobs may be running): figures are from one run.
@@ -162,6 +168,11 @@ def in_fresh_process(fn, *args):
         return pool.submit(fn, *args).result()
 
 
+def _kernels() -> str:
+    from flexjoint_drake import _batch
+    return "numba" if _batch.enabled() else "numpy"
+
+
 def matched_tolerance(errors: dict, target: float):
     """Loosest tolerance whose error and every tighter one's is <= target (tolerances descending)."""
     chosen = None
@@ -256,12 +267,13 @@ def main(argv=None) -> int:
           "per-sample loops at matched accuracy, each over a "
           f"{WORKERS}-process pool", flush=True)
     loops: dict = {m: [] for m in scipy_choice}
-    d_loops = []
+    d_loops, head = [], []
     for _ in range(2):
         for m in scipy_choice:
             loops[m].append(scipy_loop(m))
-        rows.append(in_fresh_process(study, n(4000), "processes", min(2000, n(4000) // WORKERS),
-                                     WORKERS))
+        head.append(in_fresh_process(study, n(10000), "processes",
+                                     min(2500, n(10000) // WORKERS), WORKERS))
+        rows.append(head[-1])
         d_loops.append(pool_loop(diagram_sample, [(i, diag_acc) for i in range(n(10))]))
         print(f"    simulate() per-sample loop (accuracy {diag_acc:.0e}): {d_loops[-1]['wall_s']} s "
               f"for {d_loops[-1]['samples']} samples = {d_loops[-1]['samples_per_s']} samples/s",
@@ -271,20 +283,26 @@ def main(argv=None) -> int:
     s_loop = max(scipy_loops.values(), key=lambda r: r["samples_per_s"])
     s_method, s_tol = s_loop["method"], s_loop["tol"]
 
-    print("\n[workers, backends, memory]", flush=True)
-    rows.append(in_fresh_process(study, n(4000), "dask", min(2000, n(4000) // WORKERS), WORKERS))
-    rows.append(in_fresh_process(study, n(10000), "processes", min(2500, n(10000) // WORKERS),
+    pairs = [round(h["samples_per_s"] / max(loops[m][k]["samples_per_s"] for m in loops), 2)
+             for k, h in enumerate(head)]
+
+    print("\n[workers, backends, memory] (not in the ratios)", flush=True)
+    rows.append(in_fresh_process(study, n(4000), "processes", min(2000, n(4000) // WORKERS),
                                  WORKERS))
+    rows.append(in_fresh_process(study, n(4000), "dask", min(2000, n(4000) // WORKERS), WORKERS))
 
     best = max(rows, key=lambda r: r["samples_per_s"])
-    best_2 = max((r for r in rows if r["workers"] == WORKERS), key=lambda r: r["samples_per_s"])
+    best_2 = max(head, key=lambda r: r["samples_per_s"])  # interleaved with the loops
     print(f"\n[result] best study throughput {best['samples_per_s']:.1f} samples/s "
           f"({best['backend']}, {best['workers']} workers, batch {best['batch_size']}); "
+          f"interleaved study {best_2['samples_per_s']:.1f} samples/s "
+          f"({best_2['samples']} samples, batch {best_2['batch_size']}) "
           f"vs simulate() loop x{best_2['samples_per_s'] / d_loop['samples_per_s']:.0f}, "
           f"vs scipy loop x{best_2['samples_per_s'] / s_loop['samples_per_s']:.1f} ({s_method}; "
           + ", ".join(f"{m} x{best_2['samples_per_s'] / r['samples_per_s']:.1f}"
                       for m, r in scipy_loops.items()) +
-          f"; same {WORKERS} cores). Targets: >= 100 samples/s "
+          f"; same {WORKERS} cores, interleaved; per repeat vs the faster scipy loop: "
+          f"{', '.join(f'x{r}' for r in pairs)}). Targets: >= 100 samples/s "
           f"({'met' if best['samples_per_s'] >= 100 else 'NOT met'}), >= 10x scipy "
           f"({'met' if best_2['samples_per_s'] >= 10 * s_loop['samples_per_s'] else 'NOT met'}).")
     total = time.perf_counter() - bench_start
@@ -316,6 +334,8 @@ def main(argv=None) -> int:
         "best_samples_per_s": best["samples_per_s"],
         "speedup_vs_simulate_loop": round(best_2["samples_per_s"] / d_loop["samples_per_s"], 1),
         "speedup_vs_scipy_loop": round(best_2["samples_per_s"] / s_loop["samples_per_s"], 2),
+        "speedup_vs_scipy_loop_per_repeat": pairs,
+        "kernels": _kernels(),
         "targets": {"samples_per_s_ge_100": best["samples_per_s"] >= 100,
                     "ge_10x_scipy_loop_same_cores":
                         best_2["samples_per_s"] >= 10 * s_loop["samples_per_s"]},

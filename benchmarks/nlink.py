@@ -8,7 +8,8 @@ one-link reference run is made in the same process and ratios are against it):
 
 1. Per derivative evaluation, for the planar 2-link arm and the 7-joint chain7
    (Case 2, started on the sliding surface, the states of a short run; chain7 with
-   both F bounds, ``f_bound`` = vertices and linear, see nlink/model.py), for each
+   both F bounds, ``f_bound`` = vertices and linear, see nlink/model.py; and chain7
+   in Case 3 with the CLI's gains, from rest), for each
    regressor back end (``numpy``; ``casadi-vm``, CasADi's virtual machine, and
    ``casadi``, compiled to C when the machine has a compiler, when CasADi is
    importable; see flexjoint_drake/rigid/fast.py):
@@ -75,6 +76,24 @@ def chain7_system(log_period=0.01, f_bound="auto"):
     true = FlexibleArm(rigid, J=np.full(n, 1.03), K=21.0)
     box = NLinkBox.around(rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
     return _system(nominal, true, box, log_period, f_bound)
+
+
+def chain7_case3_system(log_period=0.01, f_bound="auto"):
+    """chain7, Case 3, as the CLI's `--case 3 --stiffness 500 --kp 100 --kv 20 --gamma-inv 1e-6`."""
+    from flexjoint_drake.nlink.case3 import Case3Box
+    rigid = MultibodyArm.chain7()
+    n = rigid.n
+    nominal = FlexibleArm(rigid, J=np.ones(n), K=500.0)
+    true = FlexibleArm(rigid, J=np.full(n, 1.03), K=525.0)
+    box = Case3Box.around(rigid.theta(), nominal.J, np.full(n, 500.0), theta_rel=0.02, J_rel=0.05,
+                          k_rel=0.06)
+    sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
+    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(0.5 * s)))
+            for s in sign]
+    gains = NLinkGains(case=3, lam=2.0, kp=100.0, kv=20.0, gamma_inv=1e-6, f_bound=f_bound)
+    system = build_nlink_diagram(true, nominal, box=box, gains=gains, trajectories=traj,
+                                 log_period=log_period)
+    return system, system.create_context(pretension=True)
 
 
 def _system(nominal, true, box, log_period, f_bound="auto"):
@@ -183,7 +202,8 @@ def main(argv=None) -> dict:
         fast.set_compile("never" if backend == "casadi-vm" else None)
         for name, make, bound in (("two-link", two_link_system, "auto"),
                                   ("chain7", chain7_system, "vertices"),
-                                  ("chain7", chain7_system, "linear")):
+                                  ("chain7", chain7_system, "linear"),
+                                  ("chain7-case3", chain7_case3_system, "linear")):
             compile_before = sum(fast.COMPILE_TIMES.values())
             start = time.perf_counter()
             system, context = make(f_bound=bound)

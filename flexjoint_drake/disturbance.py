@@ -8,7 +8,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _math as m
 from ._drake import declare_parameter, parameters
-from .config import DisturbanceConfig
+from .config import ConfigError, DisturbanceConfig
 
 __all__ = ["DisturbanceSource", "DisturbanceSource_"]
 
@@ -17,7 +17,7 @@ __all__ = ["DisturbanceSource", "DisturbanceSource_"]
 def DisturbanceSource_(T):
 
     class Impl(LeafSystem_[T]):
-        """d(t) = offset + amplitude sin(frequency t + phase), and its bound.
+        """d(t) = offset + amplitude sin(frequency t + phase), and its bound, per joint.
 
         .. pydrake_system::
 
@@ -26,43 +26,73 @@ def DisturbanceSource_(T):
             - d
             - d_bound
 
+        ``config``: one :class:`~flexjoint_drake.config.DisturbanceConfig` (one
+        joint) or a sequence of n (one per joint of an n-link arm).
         ``d`` [N m]; ``d_bound`` = |offset| + |amplitude| [N m], the bound the
         switching gain k_s uses. Numeric parameter: [amplitude, frequency
-        (rad/s), phase (rad), offset (N m)]. With ``batch_size`` N both ports
-        repeat the same value N times (one per sample of an ensemble).
+        (rad/s), phase (rad), offset (N m)], each a block of n. With
+        ``batch_size`` N both ports repeat the n values N times (one per sample
+        of an ensemble; entry s n + j is joint j of sample s).
         """
 
-        def _construct(self, config: DisturbanceConfig = DisturbanceConfig(), batch_size: int = 1,
-                       converter=None):
+        def _construct(self, config=DisturbanceConfig(), batch_size: int = 1, converter=None):
             LeafSystem_[T].__init__(self, converter)
+            configs = (config,) if isinstance(config, DisturbanceConfig) else tuple(config)
+            if not configs or not all(isinstance(c, DisturbanceConfig) for c in configs):
+                raise ConfigError("disturbances must be a DisturbanceConfig or a non-empty "
+                                  "sequence of them, one per joint")
             self.config, self.batch_size = config, int(batch_size)
+            self.n = len(configs)
             N = self.batch_size
-            self._p = declare_parameter(
-                self, T, [config.amplitude, config.frequency, config.phase, config.offset])
+            self._p = declare_parameter(self, T, _values(configs))
             self.DeclareVectorOutputPort(
-                "d", N, self._calc_d,
+                "d", N * self.n, self._calc_d,
                 prerequisites_of_calc={self.time_ticket(), self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
             self.DeclareVectorOutputPort(
-                "d_bound", N, self._calc_bound,
+                "d_bound", N * self.n, self._calc_bound,
                 prerequisites_of_calc={self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.config, other.batch_size, converter=converter)
 
+        def _params(self, context):
+            # one joint: Python scalars (the single run's fast path); n joints: blocks of n
+            return parameters(context, self._p) if self.n == 1 else parameters(context, self._p, 4)
+
         def _calc_d(self, context, output):
-            A, w, ph, off = parameters(context, self._p)
-            output.SetFromVector(np.array([off + A * m.sin(w * context.get_time() + ph)] * self.batch_size))
+            A, w, ph, off = self._params(context)
+            _fill(output, off + A * m.sin(w * context.get_time() + ph), self.batch_size)
 
         def _calc_bound(self, context, output):
-            A, _, _, off = parameters(context, self._p)
-            output.SetFromVector(np.array([abs(off) + abs(A)] * self.batch_size))
+            A, _, _, off = self._params(context)
+            _fill(output, abs(off) + abs(A), self.batch_size)
 
-        def set_disturbance(self, context, config: DisturbanceConfig) -> None:
-            """Write a new disturbance into ``context`` (this system's context)."""
-            context.get_mutable_numeric_parameter(self._p).SetFromVector(
-                [config.amplitude, config.frequency, config.phase, config.offset])
+        def set_disturbance(self, context, config) -> None:
+            """Write a new disturbance (one config, or one per joint) into ``context`` (this
+            system's context)."""
+            configs = (config,) if isinstance(config, DisturbanceConfig) else tuple(config)
+            if len(configs) != self.n:
+                raise ConfigError(f"need {self.n} disturbance configs (one per joint), got {len(configs)}")
+            context.get_mutable_numeric_parameter(self._p).SetFromVector(_values(configs))
 
     return Impl
 
 
 DisturbanceSource = DisturbanceSource_[None]
+
+
+def _values(configs) -> list:
+    return [getattr(c, f) for f in ("amplitude", "frequency", "phase", "offset") for c in configs]
+
+
+def _fill(output, value, N: int) -> None:
+    """The output, N copies of ``value`` (a scalar, or n joints' values): written in place
+    for floats, else set (AutoDiffXd...)."""
+    if type(value) is float:
+        output.get_mutable_value()[:] = value
+    elif isinstance(value, np.ndarray) and value.dtype == np.float64:
+        output.get_mutable_value()[:] = np.tile(value, N)
+    elif isinstance(value, np.ndarray):
+        output.SetFromVector(np.tile(value, N))
+    else:
+        output.SetFromVector(np.array([value] * N))

@@ -26,12 +26,16 @@ Simulator's monitor (at initialization and after every step; a sample found
 is frozen where the Simulator's run would stop and be frozen). So it gives
 bitwise the Simulator's trajectories, logs and metrics (tests check it),
 while skipping the integrator's element-by-element updates of the Supervector
-state (at N = 4000 they cost as much as the model's calcs: the numpy loop
-was 2.0x faster, 1.5x at N = 1000, benchmarks/montecarlo.py); and it needs
+state (with the calcs compiled, the numpy loop was 3.8-4.0x faster at N = 4000,
+2.9-3.5x at N = 1000, benchmarks/montecarlo.py); and it needs
 no log sinks (their preallocated logs cost ~0.12 MB per sample and context):
-it reads e1, sigma, u and V from the ports at the log times. ``"simulator"``,
-the reference, runs Drake's Simulator with log sinks; it is the only choice
-for the other integrators.
+it reads e1, sigma, u and V from the ports at the log times. Like Drake's
+integrator, a step's first stage reuses the port values the logs and the guard
+evaluated at its start state. With numba installed, the RK3 sums and the
+guard's bound check are compiled loops (the same operations in the same order;
+the calcs' kernels are described in :mod:`._batch`). ``"simulator"``, the
+reference, runs Drake's Simulator with log sinks; it is the only choice for
+the other integrators.
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _batch as batch
 from .config import KwanYeungConfig, PlantParameters
 from .diagram import build_kwan_yeung_diagram
 from .simulation import DivergenceGuard, make_simulator
@@ -273,15 +278,17 @@ def _advance_numpy(system, context, config, sim_opts, probes):
             c.SetContinuousState(x[part])
 
     def derivatives(t, x, out):
-        set_state(t, x)
+        if x is not None:  # None: the context holds the state already (its caches are kept)
+            set_state(t, x)
         for s, c, part in zip(leaves, contexts, parts):
-            out[part] = s.EvalTimeDerivatives(c).get_vector().value()
+            out[part] = s.EvalTimeDerivatives(c).get_vector().get_value()  # a view: copied
         return out
 
     def read_state():
         return np.concatenate([c.get_continuous_state_vector().CopyToVector() for c in contexts])
 
-    # Probes: one evaluation per port per log time; the rows of each signal copied out.
+    # Probes: one evaluation per port per log time; the rows of each signal copied out
+    # (recorded time-major, so each log writes contiguous rows; transposed at the end).
     ports = {}
     for probe in probes:
         if probe is not None:
@@ -289,8 +296,8 @@ def _advance_numpy(system, context, config, sim_opts, probes):
             ports.setdefault((id(sub), name),
                              (sub.GetOutputPort(name), sub.GetMyContextFromRoot(context)))
     T, period, h_max = opts.t_final, opts.log_period, sim_opts.fixed_step
-    # (signal, sample, log time): each sample's signal is one contiguous row, read in place
-    rec = np.full((len(probes), N, int(math.floor(T / period)) + 2), np.nan)
+    n_max = int(math.floor(T / period)) + 2
+    rec = [np.full((n_max, N), np.nan) for _ in probes]
     n_log = 0
 
     rows = {key: [(j, probe[2]) for j, probe in enumerate(probes)
@@ -301,11 +308,11 @@ def _advance_numpy(system, context, config, sim_opts, probes):
         for key, (port, ctx) in ports.items():
             value = port.EvalBasicVector(ctx).get_value()  # a view: copied out right away
             for j, block in rows[key]:
-                rec[j, :, n_log] = value[block * N:(block + 1) * N]
+                rec[j][n_log] = value[block * N:(block + 1) * N]
         times[n_log] = t
         n_log += 1
 
-    times = np.empty(rec.shape[2])
+    times = np.empty(n_max)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
     # The guard is called where the Simulator calls it; between its torque checks (every
     # log period, scheduled as the guard schedules them) a state entry within its bound
@@ -322,7 +329,7 @@ def _advance_numpy(system, context, config, sim_opts, probes):
 
     def monitor(t):
         nonlocal next_torque
-        if t < next_torque and np.all(np.abs(x) <= bound):
+        if t < next_torque and _within(x, bound):
             return False
         if t >= next_torque:
             next_torque = t + guard.torque_period
@@ -331,6 +338,7 @@ def _advance_numpy(system, context, config, sim_opts, probes):
             guard.samples.setdefault(i, (t, why))
         return bool(found)
 
+    stage = [np.empty_like(x) for _ in range(2)]  # the stages' states, and the next state
     start = time.perf_counter()
     t, steps, failure = 0.0, 0, None
     log(t)        # the Simulator publishes the periodic logs at the start time ...
@@ -346,12 +354,14 @@ def _advance_numpy(system, context, config, sim_opts, probes):
         if (t + h_max < target) if not at_log else (t + h_max * _STRETCH < target):
             target, at_log = t + h_max, False
         h = target - t
-        try:  # RungeKutta3Integrator::DoStep, sums in PlusEqScaled's order
-            k1 = derivatives(t, x, xdot[0])
-            k2 = derivatives(t + h / 2, x + (0.0 + k1 * (h / 2)), xdot[1])
-            k3 = derivatives(t + h, x + ((0.0 + k1 * -h) + k2 * (2 * h)), xdot[2])
+        try:  # RungeKutta3Integrator::DoStep, sums in PlusEqScaled's order (see _rk3_*)
+            # The context holds (t, x) (set after the last step, or the initial / refrozen
+            # state), so, as in Drake, k1 reuses what the logs and the guard just evaluated.
+            k1 = derivatives(t, None, xdot[0])
+            k2 = derivatives(t + h / 2, _rk3_stage2(x, k1, h / 2, stage[0]), xdot[1])
+            k3 = derivatives(t + h, _rk3_stage3(x, k1, k2, -h, 2 * h, stage[0]), xdot[2])
             h6 = h / 6.0
-            x = x + (((0.0 + k1 * h6) + k2 * (4 * h6)) + k3 * h6)
+            x, stage[1] = _rk3_step(x, k1, k2, k3, h6, 4 * h6, stage[1]), x
         except RuntimeError as exc:  # as the Simulator path: recorded, not raised
             failure = f"integrator failure: {str(exc).splitlines()[0]}"
             break
@@ -374,7 +384,68 @@ def _advance_numpy(system, context, config, sim_opts, probes):
                     bound[part].reshape(-1, N)[:, new] = np.inf
     wall = time.perf_counter() - start
     div_t, reasons = _divergence_report(guard, N, failure, context.get_time())
-    return div_t, reasons, steps, wall, times[:n_log].copy(), list(rec[:, :, :n_log])
+    signals = []
+    while rec:  # one signal at a time: its time-major record is freed once transposed
+        signals.append(np.ascontiguousarray(rec.pop(0)[:n_log].T))
+    return div_t, reasons, steps, wall, times[:n_log].copy(), signals
+
+
+# The RK3 sums, x + sum_j (c_j k_j) as PlusEqScaled forms them ((0.0 + c1 k1) + c2 k2 ...),
+# into ``out``: compiled loops for float states (kernels on), else the same numpy expressions.
+
+@batch.kernel
+def _stage2_kernel(x, k1, c1, out):
+    for i in range(x.size):
+        out[i] = x[i] + (0.0 + k1[i] * c1)
+
+
+@batch.kernel
+def _stage3_kernel(x, k1, k2, c1, c2, out):
+    for i in range(x.size):
+        out[i] = x[i] + ((0.0 + k1[i] * c1) + k2[i] * c2)
+
+
+@batch.kernel
+def _step_kernel(x, k1, k2, k3, c1, c2, out):
+    for i in range(x.size):
+        out[i] = x[i] + (((0.0 + k1[i] * c1) + k2[i] * c2) + k3[i] * c1)
+
+
+@batch.kernel
+def _within_kernel(x, bound):
+    for i in range(x.size):
+        if not abs(x[i]) <= bound[i]:
+            return False
+    return True
+
+
+def _rk3_stage2(x, k1, c1, out):
+    if batch.enabled():
+        _stage2_kernel(x, k1, c1, out)
+        return out
+    return x + (0.0 + k1 * c1)
+
+
+def _rk3_stage3(x, k1, k2, c1, c2, out):
+    if batch.enabled():
+        _stage3_kernel(x, k1, k2, c1, c2, out)
+        return out
+    return x + ((0.0 + k1 * c1) + k2 * c2)
+
+
+def _rk3_step(x, k1, k2, k3, c1, c2, out):
+    """The step's new state: x + (h/6) k1 + (4h/6) k2 + (h/6) k3 with c1 = h/6, c2 = 4h/6."""
+    if batch.enabled():
+        _step_kernel(x, k1, k2, k3, c1, c2, out)
+        return out
+    return x + (((0.0 + k1 * c1) + k2 * c2) + k3 * c1)
+
+
+def _within(x, bound) -> bool:
+    """Whether |x| <= bound entrywise (False for NaN)."""
+    if batch.enabled():
+        return _within_kernel(x, bound)
+    return bool(np.all(np.abs(x) <= bound))
 
 
 def _freeze(system, context, samples, config):

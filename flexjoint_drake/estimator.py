@@ -18,6 +18,7 @@ import numpy as np
 from pydrake.systems.framework import NumericParameterIndex, BasicVector_, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from . import _batch as batch
 from . import _math as m
 from ._drake import apply_mask, declare_parameter, freeze_samples, pack, parameters, unpack
 from .config import Gains
@@ -50,7 +51,8 @@ def adaptation_law(q1, q1dot, tracking, g1, g2, dead_zone):
            -g1 * (adot * r + a * rdot), -g2 * (c * q1dot * r + s * rdot))
     if dead_zone > 0.0:
         inside = m.value(e1 * e1 + e1dot * e1dot) <= dead_zone * dead_zone
-        out = tuple(m.where(inside, x * 0.0, x) for x in out)
+        out = (m.where(inside, out[0] * 0.0, out[0]), m.where(inside, out[1] * 0.0, out[1]),
+               m.where(inside, out[2] * 0.0, out[2]), m.where(inside, out[3] * 0.0, out[3]))
     return out
 
 
@@ -98,6 +100,7 @@ def AdaptiveEstimator_(T):
             self.DeclareContinuousState(BasicVector_[T](np.repeat(np.asarray(self.theta_hat0, float), N)))
             self._meas = self.DeclareVectorInputPort("measurement", 5 * N)
             self._qd = self.DeclareVectorInputPort("q1d", 5)
+            self._read, self._param = batch.vector_reader(T), batch.parameter_reader(T)
             params = self.numeric_parameter_ticket(NumericParameterIndex(self._p))
             self._tracking = self.DeclareVectorOutputPort(
                 "tracking_error", 7 * N, self._calc_tracking,
@@ -111,21 +114,35 @@ def AdaptiveEstimator_(T):
 
         def _calc_tracking(self, context, output):
             lam = context.get_numeric_parameter(self._p).GetAtIndex(0)
-            q1, q1dot, q1ddot, _, _ = unpack(self._meas.Eval(context), 5)
-            qd = unpack(self._qd.Eval(context), 5)
-            output.SetFromVector(pack(tracking_errors(q1, q1dot, q1ddot, qd, lam)))
+            meas, qd = self._read(self._meas, context), self._read(self._qd, context)
+            if batch.use_kernel(meas, 5):
+                _tracking_kernel(batch.blocks(meas, 5), qd, lam,
+                                 batch.blocks(output.get_mutable_value(), 7))
+                return
+            q1, q1dot, q1ddot, _, _ = unpack(meas, 5)
+            output.SetFromVector(pack(tracking_errors(q1, q1dot, q1ddot, unpack(qd, 5), lam)))
 
         def _calc_theta(self, context, output):
             _, g1, g2, dz = parameters(context, self._p)
-            q1, q1dot, _, _, _ = unpack(self._meas.Eval(context), 5)
-            tracking = unpack(self._tracking.Eval(context), 7)
-            theta = unpack(context.get_continuous_state_vector().CopyToVector(), 2)
-            rates = adaptation_law(q1, q1dot, tracking, g1, g2, m.value(dz))
-            output.SetFromVector(pack((*theta, *rates)))
+            meas = self._read(self._meas, context)
+            tracking = self._read(self._tracking, context)
+            x = context.get_continuous_state_vector()
+            theta = x.get_value() if T is float else x.CopyToVector()
+            if batch.use_kernel(meas, 5):
+                _theta_kernel(batch.blocks(meas, 5), batch.blocks(tracking, 7), batch.blocks(theta, 2),
+                              g1, g2, dz, batch.blocks(output.get_mutable_value(), 6))
+                return
+            q1, q1dot, _, _, _ = unpack(meas, 5)
+            rates = adaptation_law(q1, q1dot, unpack(tracking, 7), g1, g2, m.value(dz))
+            output.SetFromVector(pack((*unpack(theta, 2), *rates)))
 
         def DoCalcTimeDerivatives(self, context, derivatives):
             N = self.batch_size
-            rates = self._theta.Eval(context)[2 * N:4 * N]
+            rates = self._read(self._theta, context)[2 * N:4 * N]
+            if batch.use_kernel(rates, 2):  # the rates times the 0/1 sample mask, in place
+                out = batch.blocks(derivatives.get_mutable_vector().get_mutable_value(), 2)
+                np.multiply(batch.blocks(rates, 2), self._param(context, self._active), out=out)
+                return
             derivatives.get_mutable_vector().SetFromVector(apply_mask(context, self._active, rates, 2))
 
         def freeze(self, context, samples) -> None:
@@ -136,3 +153,25 @@ def AdaptiveEstimator_(T):
 
 
 AdaptiveEstimator = AdaptiveEstimator_[None]
+
+batch.jitable(tracking_errors)
+batch.jitable(adaptation_law)
+
+
+@batch.kernel
+def _tracking_kernel(meas, qd, lam, out):
+    """Ensemble tracking errors: :func:`tracking_errors` per sample (column)."""
+    for i in range(meas.shape[1]):
+        (out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i],
+         out[6, i]) = tracking_errors(meas[0, i], meas[1, i], meas[2, i], qd, lam)
+
+
+@batch.kernel
+def _theta_kernel(meas, tracking, theta, g1, g2, dead_zone, out):
+    """Ensemble theta_hat port: the state and :func:`adaptation_law` per sample."""
+    for i in range(meas.shape[1]):
+        out[0, i], out[1, i] = theta[0, i], theta[1, i]
+        out[2, i], out[3, i], out[4, i], out[5, i] = adaptation_law(
+            meas[0, i], meas[1, i], (tracking[0, i], tracking[1, i], tracking[2, i], tracking[3, i],
+                                     tracking[4, i], tracking[5, i], tracking[6, i]),
+            g1, g2, dead_zone)

@@ -600,6 +600,15 @@ def run_batch(spec: StudySpec, start: int, stop: int) -> BatchResult:
 
 
 def _peak_rss_mb() -> float:
+    # Linux: this process's own high-water mark (VmHWM; getrusage's ru_maxrss would carry
+    # over the peak of the process that spawned it, across exec)
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0  # kB
+    except OSError:
+        pass
     try:
         import resource
     except ImportError:  # pragma: no cover - not on Windows

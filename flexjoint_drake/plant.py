@@ -11,9 +11,10 @@ import numpy as np
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from . import _batch as batch
 from . import _math as m
 from . import model
-from ._drake import apply_mask, declare_parameter, freeze_samples, pack, parameters, unpack
+from ._drake import apply_mask, declare_parameter, freeze_samples, pack, unpack
 from .config import PlantParameters
 
 __all__ = ["FlexibleJointPlant", "FlexibleJointPlant_", "MEASUREMENT_NAMES", "STATE_NAMES"]
@@ -66,9 +67,10 @@ def FlexibleJointPlant_(T):
             self.DeclareContinuousState(4 * n)
             self._u = self.DeclareVectorInputPort("u", n)
             self._d = self.DeclareVectorInputPort("d", n)
+            self._read, self._param = batch.vector_reader(T), batch.parameter_reader(T)
             state_and_params = {self.all_state_ticket(), self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
-            self.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
-                                         prerequisites_of_calc=state_and_params)
+            self._meas = self.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
+                                                      prerequisites_of_calc=state_and_params)
             self.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
                                          prerequisites_of_calc={self.all_state_ticket()})
             self.DeclareVectorOutputPort("true_parameters", 4 * N, self._calc_parameters,
@@ -96,10 +98,20 @@ def FlexibleJointPlant_(T):
             return out[0] if self.batch_size == 1 else out
 
         def _calc_measurement(self, context, output):
-            I, J, MgL, k = parameters(context, self._p, 4)
-            q1, q1dot, q2, q2dot = unpack(context.get_continuous_state_vector().CopyToVector(), 4)
+            p = self._param(context, self._p)
+            x = self._continuous_state(context)
+            if batch.use_kernel(x, 4):
+                _measurement_kernel(batch.blocks(p, 4), batch.blocks(x, 4),
+                                    batch.blocks(output.get_mutable_value(), 5))
+                return
+            I, _, MgL, k = unpack(p, 4)
+            q1, q1dot, q2, q2dot = unpack(x, 4)
             q1ddot = model.link_acceleration(I, MgL, k, q1, q2 - q1)
             output.SetFromVector(pack((q1, q1dot, q1ddot, q2, q2dot)))
+
+        def _continuous_state(self, context):
+            x = context.get_continuous_state_vector()
+            return x.get_value() if T is float else x.CopyToVector()
 
         def _calc_state(self, context, output):
             output.SetFromVector(context.get_continuous_state_vector().CopyToVector())
@@ -108,13 +120,21 @@ def FlexibleJointPlant_(T):
             output.SetFromVector(context.get_numeric_parameter(self._p).CopyToVector())
 
         def DoCalcTimeDerivatives(self, context, derivatives):
-            I, J, MgL, k = parameters(context, self._p, 4)
-            q1, q1dot, q2, q2dot = unpack(context.get_continuous_state_vector().CopyToVector(), 4)
-            u = unpack(self._u.Eval(context), 1)[0]
-            d = unpack(self._d.Eval(context), 1)[0]
-            z = q2 - q1
-            xdot = pack((q1dot, model.link_acceleration(I, MgL, k, q1, z),
-                         q2dot, model.motor_acceleration(J, k, z, u, d)))
+            # q1'' is the measurement's (computed once per state; the controller has read it)
+            p = self._param(context, self._p)
+            x = self._continuous_state(context)
+            meas = self._read(self._meas, context)
+            u, d = self._read(self._u, context), self._read(self._d, context)
+            if batch.use_kernel(x, 4):
+                _derivative_kernel(batch.blocks(p, 4), batch.blocks(x, 4), meas[2 * len(u):3 * len(u)],
+                                   u, d, self._param(context, self._active),
+                                   batch.blocks(derivatives.get_mutable_vector().get_mutable_value(), 4))
+                return
+            _, J, _, k = unpack(p, 4)
+            q1, q1dot, q2, q2dot = unpack(x, 4)
+            q1ddot = unpack(meas, 5)[2]
+            xdot = pack((q1dot, q1ddot, q2dot,
+                         model.motor_acceleration(J, k, q2 - q1, unpack(u, 1)[0], unpack(d, 1)[0])))
             derivatives.get_mutable_vector().SetFromVector(apply_mask(context, self._active, xdot, 4))
 
         def freeze(self, context, samples) -> None:
@@ -125,6 +145,26 @@ def FlexibleJointPlant_(T):
 
 
 FlexibleJointPlant = FlexibleJointPlant_[None]
+
+batch.jitable(model.link_acceleration)
+batch.jitable(model.motor_acceleration)
+
+
+@batch.kernel
+def _measurement_kernel(p, x, out):
+    """Ensemble measurement: per sample (column), as the calc's scalar path."""
+    for i in range(x.shape[1]):
+        out[0, i], out[1, i], out[3, i], out[4, i] = x[0, i], x[1, i], x[2, i], x[3, i]
+        out[2, i] = model.link_acceleration(p[0, i], p[2, i], p[3, i], x[0, i], x[2, i] - x[0, i])
+
+
+@batch.kernel
+def _derivative_kernel(p, x, q1ddot, u, d, active, out):
+    """Ensemble time derivatives times the 0/1 sample mask ``active``, per sample."""
+    for i in range(x.shape[1]):
+        a = active[i]
+        out[0, i], out[1, i], out[2, i] = x[1, i] * a, q1ddot[i] * a, x[3, i] * a
+        out[3, i] = model.motor_acceleration(p[1, i], p[3, i], x[2, i] - x[0, i], u[i], d[i]) * a
 
 
 def _as_list(parameters) -> list:

@@ -22,6 +22,7 @@ from __future__ import annotations
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from . import _batch as batch
 from . import _math as m
 from . import model
 from ._drake import declare_parameter, pack, parameters, unpack
@@ -91,6 +92,7 @@ def ReferenceGenerator_(T):
             self._p = declare_parameter(self, T, _parameter_values(gains, box))
             self._inputs = [self.DeclareVectorInputPort(name, size) for name, size in (
                 ("measurement", 5 * N), ("q1d", 5), ("tracking_error", 7 * N), ("theta_hat", 6 * N))]
+            self._read = batch.vector_reader(T)
             self.DeclareVectorOutputPort(
                 "zd", 4 * N, self._calc,
                 prerequisites_of_calc={self.all_input_ports_ticket(),
@@ -105,8 +107,14 @@ def ReferenceGenerator_(T):
 
         def _calc(self, context, output):
             lam, k_D, I0, MgL0, k0, a_z, a_g = parameters(context, self._p)
-            meas, qd, tracking, theta = (unpack(port.Eval(context), size) for port, size
-                                         in zip(self._inputs, (5, 5, 7, 6)))
+            meas, qd, tracking, theta = (self._read(port, context) for port in self._inputs)
+            if batch.use_kernel(meas, 5):
+                _reference_kernel(batch.blocks(meas, 5), qd, batch.blocks(tracking, 7),
+                                  batch.blocks(theta, 6), lam, k_D, I0, MgL0, k0, a_z, a_g,
+                                  batch.blocks(output.get_mutable_value(), 4))
+                return
+            meas, qd, tracking, theta = (unpack(x, size) for x, size
+                                         in zip((meas, qd, tracking, theta), (5, 5, 7, 6)))
             out = reference_signal(meas, qd, tracking, theta, lam, k_D, (I0, MgL0, k0), a_z, a_g)
             output.SetFromVector(pack(out))
 
@@ -114,3 +122,18 @@ def ReferenceGenerator_(T):
 
 
 ReferenceGenerator = ReferenceGenerator_[None]
+
+batch.jitable(model.link_jerk)
+batch.jitable(reference_signal)
+
+
+@batch.kernel
+def _reference_kernel(meas, qd, tracking, theta, lam, k_D, I0, MgL0, k0, a_z, a_g, out):
+    """Ensemble zd port: :func:`reference_signal` per sample (column)."""
+    for i in range(meas.shape[1]):
+        out[0, i], out[1, i], out[2, i], out[3, i] = reference_signal(
+            (meas[0, i], meas[1, i], meas[2, i], meas[3, i], meas[4, i]), qd,
+            (tracking[0, i], tracking[1, i], tracking[2, i], tracking[3, i], tracking[4, i],
+             tracking[5, i], tracking[6, i]),
+            (theta[0, i], theta[1, i], theta[2, i], theta[3, i], theta[4, i], theta[5, i]),
+            lam, k_D, (I0, MgL0, k0), a_z, a_g)

@@ -29,9 +29,10 @@ from pydrake.systems.framework import (
     EventStatus, LeafSystem_, UnrestrictedUpdateEvent_, WitnessFunctionDirection)
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from . import _batch as batch
 from . import _math as m
 from ._drake import declare_parameter, pack, parameters, unpack
-from .config import Gains, ParameterBox
+from .config import ConfigError, Gains, ParameterBox
 
 __all__ = ["SlidingController", "SlidingController_", "switching_gain", "sliding_control",
            "SLIDING_NAMES"]
@@ -45,7 +46,14 @@ def switching_gain(F, f0, z, d_bound, J0, dJ, Jmax, dk, eps):
 
 
 def sliding_control(meas, zd_port, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk, switching):
-    """(u, sigma, eta, eta', k_s, f0) of the Kwan-Yeung sliding law."""
+    """(u, sigma, eta, eta', k_s, f0) of the Kwan-Yeung sliding law (``switching``: "sat" or "sign")."""
+    return _sliding_law(meas, zd_port, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk,
+                        switching == "sat")
+
+
+def _sliding_law(meas, zd_port, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk, saturate):
+    """:func:`sliding_control` with the switching as a flag (compiled kernels test a bool
+    per sample far faster than a string)."""
     q1, q1dot, q1ddot, q2, q2dot = meas
     zd, zd_dot, zd_ddot0, F = zd_port
     z, zdot = q2 - q1, q2dot - q1dot
@@ -53,9 +61,33 @@ def sliding_control(meas, zd_port, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, d
     sigma = eta_dot + phi * eta
     f0 = phi * eta_dot - q1ddot - zd_ddot0
     k_s = switching_gain(F, f0, z, d_bound, J0, dJ, Jmax, dk, eps)
-    sw = m.sat(sigma / delta) if switching == "sat" else m.sign(sigma)
+    sw = m.sat(sigma / delta) if saturate else m.sign(sigma)
     u = k0 * z + J0 * (-f0 - k_s * sw)
     return u, sigma, eta, eta_dot, k_s, f0
+
+
+#: The sliding controller's numeric parameter, in order (one value per joint).
+PARAMETER_NAMES = ("phi", "delta", "eps", "J0", "dJ", "Jmax", "k0", "dk")
+
+
+def _joint_values(joints: dict) -> dict:
+    """Per-joint values by name, checked: every name of PARAMETER_NAMES, equal lengths,
+    finite; phi, delta, J0, Jmax > 0; eps, dJ, dk >= 0."""
+    unknown = set(joints) - set(PARAMETER_NAMES)
+    missing = set(PARAMETER_NAMES) - set(joints)
+    if unknown or missing:
+        raise ConfigError(f"sliding controller joint values: unknown {sorted(unknown)}, "
+                          f"missing {sorted(missing)} (need {', '.join(PARAMETER_NAMES)})")
+    out = {k: np.atleast_1d(np.asarray(joints[k], dtype=float)) for k in PARAMETER_NAMES}
+    n = len(out["phi"])
+    for k, v in out.items():
+        if v.shape != (n,) or not np.all(np.isfinite(v)):
+            raise ConfigError(f"sliding controller {k} must be {n} finite values, got {joints[k]!r}")
+        low = 0.0 if k in ("eps", "dJ", "dk") else None
+        if (np.any(v < 0.0) if low is not None else np.any(v <= 0.0)):
+            raise ConfigError(f"sliding controller {k} must be {'>= 0' if low is not None else '> 0'}"
+                              f", got {v}")
+    return out
 
 
 def _parameter_values(gains: Gains, box: ParameterBox):
@@ -98,19 +130,29 @@ def SlidingController_(T):
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
-                       batch_size: int = 1, detect_reaching: bool = True, converter=None):
+                       batch_size: int = 1, detect_reaching: bool = True, converter=None,
+                       joints: dict | None = None):
             LeafSystem_[T].__init__(self, converter)
             self.gains, self.box, self.switching = gains, box, gains.switching
             self.batch_size = N = int(batch_size)
             self.detect_reaching = bool(detect_reaching)
-            self._p = declare_parameter(self, T, _parameter_values(gains, box))
-            self._meas = self.DeclareVectorInputPort("measurement", 5 * N)
-            self._zd = self.DeclareVectorInputPort("zd", 4 * N)
-            self._d_bound = self.DeclareVectorInputPort("d_bound", N)
+            self.joints = None if joints is None else _joint_values(joints)
+            self.n = 1 if joints is None else len(self.joints["phi"])
+            if self.n > 1 and self.detect_reaching:
+                raise ConfigError("the reaching-time witness is for one joint: pass "
+                                  "detect_reaching=False with per-joint values")
+            values = (_parameter_values(gains, box) if joints is None else
+                      np.concatenate([self.joints[k] for k in PARAMETER_NAMES]))
+            self._p = declare_parameter(self, T, values)
+            W = N * self.n                    # entries per signal: joint j of sample s at s n + j
+            self._meas = self.DeclareVectorInputPort("measurement", 5 * W)
+            self._zd = self.DeclareVectorInputPort("zd", 4 * W)
+            self._d_bound = self.DeclareVectorInputPort("d_bound", W)
+            self._read = batch.vector_reader(T)
             ticket = {self.all_input_ports_ticket(),
                       self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
-            self.DeclareVectorOutputPort("u", N, self._calc_u, prerequisites_of_calc=ticket)
-            self._sliding = self.DeclareVectorOutputPort("sliding", 6 * N, self._calc_sliding,
+            self.DeclareVectorOutputPort("u", W, self._calc_u, prerequisites_of_calc=ticket)
+            self._sliding = self.DeclareVectorOutputPort("sliding", 6 * W, self._calc_sliding,
                                                          prerequisites_of_calc=ticket)
             if self.detect_reaching:
                 self._reach = self.DeclareDiscreteState(np.full(N, np.nan))
@@ -121,24 +163,58 @@ def SlidingController_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.box, other.batch_size, other.detect_reaching,
-                            converter=converter)
+                            converter=converter, joints=other.joints)
 
         def set_design(self, context, gains: Gains, box: ParameterBox) -> None:
-            """Write new gains / parameter box into this system's ``context``."""
+            """Write new gains / parameter box into this system's ``context`` (one joint)."""
+            if self.n > 1:
+                raise ConfigError("set_design is for one joint; write per-joint values with "
+                                  "set_joint_values")
             context.get_mutable_numeric_parameter(self._p).SetFromVector(_parameter_values(gains, box))
 
+        def set_joint_values(self, context, joints: dict) -> None:
+            """Write per-joint values (see :data:`PARAMETER_NAMES`) into this system's ``context``."""
+            values = _joint_values(joints)
+            if len(values["phi"]) != self.n:
+                raise ConfigError(f"need values for {self.n} joints, got {len(values['phi'])}")
+            context.get_mutable_numeric_parameter(self._p).SetFromVector(
+                np.concatenate([values[k] for k in PARAMETER_NAMES]))
+
+        def parameters(self, context) -> dict:
+            """The numeric parameter by name (:data:`PARAMETER_NAMES`): arrays of n per joint."""
+            v = np.array(m.value(context.get_numeric_parameter(self._p).CopyToVector()), float)
+            return dict(zip(PARAMETER_NAMES, v.reshape(len(PARAMETER_NAMES), self.n)))
+
         def _calc_sliding(self, context, output):
+            if self.n > 1:
+                self._calc_joints(context, output)
+                return
             phi, delta, eps, J0, dJ, Jmax, k0, dk = parameters(context, self._p)
-            meas = unpack(self._meas.Eval(context), 5)
-            zd = unpack(self._zd.Eval(context), 4)
-            d_bound = unpack(self._d_bound.Eval(context), 1)[0]
-            u, *rest = sliding_control(meas, zd, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk,
-                                       self.switching)
+            meas, zd = self._read(self._meas, context), self._read(self._zd, context)
+            d_bound = self._read(self._d_bound, context)
+            if batch.use_kernel(meas, 5):
+                _sliding_kernel(batch.blocks(meas, 5), batch.blocks(zd, 4), d_bound,
+                                phi, delta, eps, J0, dJ, Jmax, k0, dk, self.switching == "sat",
+                                batch.blocks(output.get_mutable_value(), 6))
+                return
+            u, *rest = sliding_control(unpack(meas, 5), unpack(zd, 4), unpack(d_bound, 1)[0],
+                                       phi, delta, eps, J0, dJ, Jmax, k0, dk, self.switching)
+            output.SetFromVector(pack((*rest, u)))
+
+        def _calc_joints(self, context, output):
+            # n joints: the same sliding_control on arrays, each parameter a block of n
+            # (repeated over the samples of an ensemble)
+            p = unpack(context.get_numeric_parameter(self._p).CopyToVector(), len(PARAMETER_NAMES))
+            if self.batch_size > 1:
+                p = [np.tile(x, self.batch_size) for x in p]
+            meas, zd = self._read(self._meas, context), self._read(self._zd, context)
+            u, *rest = sliding_control(unpack(meas, 5), unpack(zd, 4),
+                                       self._read(self._d_bound, context), *p, self.switching)
             output.SetFromVector(pack((*rest, u)))
 
         def _calc_u(self, context, output):
-            N = self.batch_size
-            output.SetFromVector(self._sliding.Eval(context)[5 * N:6 * N])
+            W = self.batch_size * self.n
+            output.SetFromVector(self._read(self._sliding, context)[5 * W:6 * W])
 
         # -- reaching time (witness) -------------------------------------------
         def reaching_times(self, context) -> np.ndarray:
@@ -176,3 +252,17 @@ def SlidingController_(T):
 
 
 SlidingController = SlidingController_[None]
+
+batch.jitable(switching_gain)
+batch.jitable(_sliding_law)
+
+
+@batch.kernel
+def _sliding_kernel(meas, zd, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk, saturate, out):
+    """Ensemble sliding port [sigma, eta, eta', k_s, f0, u]: :func:`sliding_control` per sample."""
+    for i in range(meas.shape[1]):
+        u, out[0, i], out[1, i], out[2, i], out[3, i], out[4, i] = _sliding_law(
+            (meas[0, i], meas[1, i], meas[2, i], meas[3, i], meas[4, i]),
+            (zd[0, i], zd[1, i], zd[2, i], zd[3, i]), d_bound[i],
+            phi, delta, eps, J0, dJ, Jmax, k0, dk, saturate)
+        out[5, i] = u

@@ -127,13 +127,19 @@ def test_raising_batch_is_retried_per_sample(reference, tmp_path, monkeypatch):
 
 
 def test_resume_after_interrupt(reference, tmp_path, monkeypatch):
-    """Ctrl-C while the third batch runs: whole rows on disk; --resume completes the study."""
+    """Ctrl-C while the third batch runs: whole rows on disk; --resume completes the study.
+
+    The Ctrl-C is the KeyboardInterrupt Python's SIGINT handler raises in the main thread,
+    raised here where the third batch ends. (A real os.kill(SIGINT) made this test flaky in
+    the full suite, ~3 runs in 8 on a loaded machine, never alone: the delivery of the
+    signal is the interpreter's, tested below for the one handler of ours.)
+    """
     real = mc.run_batch
 
     def interrupted(spec, a, b):
         res = real(spec, a, b)
         if a >= 6:
-            os.kill(os.getpid(), signal.SIGINT)
+            raise KeyboardInterrupt
         return res
 
     monkeypatch.setattr(mc, "run_batch", interrupted)
@@ -152,6 +158,19 @@ def test_resume_after_interrupt(reference, tmp_path, monkeypatch):
     assert summary["timing"]["resumed_from"] == 6 and summary["timing"]["samples_this_run"] == 6
     with pytest.raises(ConfigError, match="different specification"):
         run_study(SPEC.replace(seed=6), tmp_path, resume=True, progress=False, plot=False)
+
+
+def test_sigint_while_writing_is_held_until_the_rows_are_written():
+    """_deferred_sigint: a real SIGINT inside the block sets a flag (no exception there) and
+    the KeyboardInterrupt comes right after it; the previous handler is restored."""
+    before = signal.getsignal(signal.SIGINT)
+    wrote = []
+    with pytest.raises(KeyboardInterrupt):
+        with mc._deferred_sigint():
+            signal.raise_signal(signal.SIGINT)      # delivered synchronously to this thread
+            wrote.append("row")                     # still runs: the signal is held
+    assert wrote == ["row"]
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_ensemble_matches_tight_single_runs():

@@ -191,3 +191,36 @@ def test_desired_trajectory_serves_one_joint_or_n_and_converts_to_autodiff():
         assert out[0, i].derivatives()[0] == pytest.approx(out[1, i].value(), rel=1e-9, abs=1e-9)
     with pytest.raises(ConfigError, match="one per joint"):
         DesiredTrajectory([])
+
+
+def test_disturbance_source_serves_one_joint_or_n():
+    """One disturbance source for n = 1 and n > 1: with n configs the d / d_bound ports hold
+    n entries (N copies with batch_size N, entry s n + j), each joint's equal to the one-joint
+    source's; it converts to AutoDiffXd; a wrong number of configs is refused."""
+    from pydrake.autodiffutils import AutoDiffXd
+    from flexjoint_drake.config import ConfigError, DisturbanceConfig
+    from flexjoint_drake.disturbance import DisturbanceSource
+    configs = [DisturbanceConfig(amplitude=0.5), DisturbanceConfig(amplitude=0.2, frequency=3.0,
+                                                                   phase=1.0, offset=-0.1)]
+    many = DisturbanceSource(configs, batch_size=3)
+    ctx = many.CreateDefaultContext()
+    ctx.SetTime(0.7)
+    d, bound = (many.get_output_port(i).Eval(ctx) for i in (0, 1))
+    for j, cfg in enumerate(configs):
+        one = DisturbanceSource(cfg)
+        c1 = one.CreateDefaultContext()
+        c1.SetTime(0.7)
+        assert np.array_equal(d[j::2], np.full(3, one.get_output_port(0).Eval(c1)[0]))
+        assert np.array_equal(bound[j::2], np.full(3, one.get_output_port(1).Eval(c1)[0]))
+    ad = DisturbanceSource(configs).ToAutoDiffXd()
+    actx = ad.CreateDefaultContext()
+    actx.SetTime(AutoDiffXd(0.7, np.array([1.0])))
+    out = ad.get_output_port(0).Eval(actx)
+    # d' = A w cos(w t + phase): AD is exact, rounding relative to the value's size
+    for j, cfg in enumerate(configs):
+        expected = cfg.amplitude * cfg.frequency * np.cos(cfg.frequency * 0.7 + cfg.phase)
+        assert out[j].derivatives()[0] == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    with pytest.raises(ConfigError, match="one per joint"):
+        many.set_disturbance(many.CreateDefaultContext(), configs[0])
+    with pytest.raises(ConfigError, match="one per joint"):
+        DisturbanceSource([])

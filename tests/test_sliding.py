@@ -126,3 +126,57 @@ def test_reaching_condition_along_runs_at_box_corners(corner_runs, paper_run):
         assert outside.sum() > 100
         margin = (np.sign(s[1:-1]) * fd + eps)[outside]
         assert np.all(margin <= tol[outside]), f"{r.name}: reaching condition fails"
+
+
+def _joint_controller(values, switching="sat"):
+    from flexjoint_drake.config import Gains
+    from flexjoint_drake.sliding import SlidingController
+    return SlidingController(Gains(switching=switching), joints=values, detect_reaching=False)
+
+
+@pytest.mark.parametrize("switching", ["sat", "sign"])
+def test_one_sliding_controller_for_one_joint_or_n(switching):
+    """The n-link arms use the one-link SlidingController with per-joint values: a 2-joint
+    controller's ports equal two 1-joint controllers' entry by entry, bitwise (the same
+    sliding_control on arrays instead of floats: the same IEEE operations per entry), and it
+    converts to AutoDiffXd."""
+    rng = np.random.default_rng(8)
+    values = dict(phi=[25.0, 20.0], delta=[0.1, 0.05], eps=[10.0, 5.0], J0=[1.0, 0.5],
+                  dJ=[0.1, 0.05], Jmax=[1.1, 0.55], k0=[20.0, 30.0], dk=[2.0, 0.0])
+    both = _joint_controller(values, switching)
+    ctx = both.CreateDefaultContext()
+    meas, zd, dbound = rng.standard_normal(10), rng.standard_normal(8), np.abs(rng.standard_normal(2))
+    zd[6:] = np.abs(zd[6:])                                    # F >= 0
+    for i, x in enumerate((meas, zd, dbound)):
+        both.get_input_port(i).FixValue(ctx, x)
+    out = both.get_output_port(1).Eval(ctx).reshape(6, 2)
+    for j in range(2):
+        one = _joint_controller({k: [v[j]] for k, v in values.items()}, switching)
+        c1 = one.CreateDefaultContext()
+        for i, x in enumerate((meas.reshape(5, 2)[:, j], zd.reshape(4, 2)[:, j], dbound[j:j + 1])):
+            one.get_input_port(i).FixValue(c1, x)
+        assert np.array_equal(out[:, j], one.get_output_port(1).Eval(c1))
+    assert set(both.parameters(ctx)) == {"phi", "delta", "eps", "J0", "dJ", "Jmax", "k0", "dk"}
+    assert np.array_equal(both.parameters(ctx)["k0"], [20.0, 30.0])
+    ad = both.ToAutoDiffXd()
+    assert ad.get_output_port(1).size() == 12
+
+
+@pytest.mark.parametrize("change, words", [
+    (dict(delta=[0.1]), "delta must be 2 finite"),
+    (dict(delta=[0.1, -0.1]), "delta must be > 0"),
+    (dict(dk=[0.0, float("nan")]), "dk must be 2 finite"),
+    (dict(extra=[1.0, 1.0]), "unknown"),
+])
+def test_sliding_joint_values_are_checked(change, words):
+    from flexjoint_drake.config import ConfigError
+    values = dict(phi=[25.0, 20.0], delta=[0.1, 0.05], eps=[10.0, 5.0], J0=[1.0, 0.5],
+                  dJ=[0.1, 0.05], Jmax=[1.1, 0.55], k0=[20.0, 30.0], dk=[2.0, 0.0])
+    with pytest.raises(ConfigError, match=words):
+        _joint_controller({**values, **change})
+    with pytest.raises(ConfigError, match="missing"):
+        _joint_controller({k: v for k, v in values.items() if k != "eps"})
+    from flexjoint_drake.config import Gains
+    from flexjoint_drake.sliding import SlidingController
+    with pytest.raises(ConfigError, match="detect_reaching=False"):
+        SlidingController(Gains(), joints=values)

@@ -18,7 +18,7 @@ zd (2.3a) / (2.14a), zd', zd''_0, jerk      model.reference_signals, model.nomin
 elimination                                 model.case_stiffness, systems.NLinkReference
 bound F >= |f - f0| (box vertices, or       model.jerk_deviation_bound,
 first order over the box x margin)          model.jerk_deviation_linear
-sigma, u (2.7), k_s (inequality after 2.7)  systems.NLinkSlidingController (sliding.py math)
+sigma, u (2.7), k_s (inequality after 2.7)  sliding.SlidingController (per joint)
 V, V' (2.9) (Case 2: divided by k)         systems.NLinkLyapunovMonitor
 Case 3: (2.16) zd, (2.23) + projection,     case3.Case3Reference, case3.Case3Estimator,
 (2.21) V, (2.24) V', P from Q               case3.Case3LyapunovMonitor, case3.lyapunov_matrix
@@ -36,11 +36,11 @@ from .diagram import (NLinkDiagram, NLinkResult, build_nlink_diagram, case1_stif
                       case2_stiffness, simulate_nlink)
 from .case3 import Case3Box
 from .model import NLinkBox, NLinkGains
-from .systems import (NLinkDisturbance, NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
-                      NLinkReference, NLinkSlidingController)
+from .systems import (NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
+                      NLinkReference, sliding_controller)
 
-__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkDisturbance", "NLinkEstimator", "NLinkGains",
+__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkEstimator", "NLinkGains",
            "NLinkLyapunovMonitor", "NLinkPlant", "NLinkReference", "NLinkResult",
-           "NLinkSlidingController", "build_nlink_diagram", "case1_stiffness",
+           "sliding_controller", "build_nlink_diagram", "case1_stiffness",
            "case2_stiffness",
            "simulate_nlink"]

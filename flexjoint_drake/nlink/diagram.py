@@ -1,9 +1,9 @@
 """Wiring the n-link Case 1 / Case 2 closed loop, and running it.
 
-    DesiredTrajectory --q1d--> NLinkEstimator --theta_hat--> NLinkReference --zd--> NLinkSlidingController
+    DesiredTrajectory --q1d--> NLinkEstimator --theta_hat--> NLinkReference --zd--> SlidingController
     NLinkEstimator --adaptation (0 in the Remark 2 dead zone)--> NLinkReference   (Cases 1, 2)
     NLinkPlant --measurement--> (estimator, reference, controller, monitor)
-    NLinkSlidingController --u--> NLinkPlant <--d-- NLinkDisturbance --d_bound--> controller
+    SlidingController --u--> NLinkPlant <--d-- DisturbanceSource --d_bound--> controller
     NLinkLyapunovMonitor <-- measurement, tracking_error, theta_hat, sliding, true_parameters
 """
 
@@ -20,12 +20,14 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from ..config import ConfigError, DisturbanceConfig, DivergenceBounds, TrajectoryConfig
 from ..rigid import FlexibleArm
+from ..disturbance import DisturbanceSource
+from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
 from . import model
 from .model import NLinkBox, NLinkGains
-from .systems import (NLinkDisturbance, NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
-                      NLinkReference, NLinkSlidingController)
+from .systems import (NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
+                      NLinkReference, sliding_controller)
 
 __all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness",
            "case1_stiffness"]
@@ -65,10 +67,10 @@ class NLinkDiagram:
     diagram: object
     plant: NLinkPlant
     trajectory: DesiredTrajectory
-    disturbance: NLinkDisturbance
+    disturbance: DisturbanceSource
     estimator: NLinkEstimator
     reference: NLinkReference
-    controller: NLinkSlidingController
+    controller: SlidingController
     monitor: NLinkLyapunovMonitor
     logs: dict = field(default_factory=dict)
 
@@ -166,7 +168,7 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         plant=NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J,
                          K if case == 1 else case2_stiffness(true_arm)),
         estimator=NLinkEstimator(reg, g, theta_hat0), reference=NLinkReference(reg, g, box, K),
-        controller=NLinkSlidingController(g, box, K), monitor=NLinkLyapunovMonitor(reg, g))
+        controller=sliding_controller(g, box, K), monitor=NLinkLyapunovMonitor(reg, g))
     return _wire(systems, trajectories, disturbances, log_period, case)
 
 
@@ -223,7 +225,7 @@ def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, d
         plant=NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J, true_arm.K),
         estimator=case3.Case3Estimator(reg, mask, g, theta_hat0, lower, upper, g["projection"]),
         reference=case3.Case3Reference(reg, mask, g, box),
-        controller=NLinkSlidingController(g, box), monitor=case3.Case3LyapunovMonitor(reg, mask, g))
+        controller=sliding_controller(g, box), monitor=case3.Case3LyapunovMonitor(reg, mask, g))
     return _wire(systems, trajectories, disturbances, log_period, 3)
 
 
@@ -232,7 +234,7 @@ def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram
     b = DiagramBuilder()
     add = b.AddNamedSystem
     systems = dict(systems, trajectory=DesiredTrajectory(trajectories),
-                   disturbance=NLinkDisturbance(disturbances))
+                   disturbance=DisturbanceSource(disturbances))
     h = {name: add(name, system) for name, system in systems.items()}
     wires = [("trajectory", "q1d", "estimator", "q1d"), ("plant", "measurement", "estimator", "measurement"),
              ("plant", "measurement", "reference", "measurement"), ("trajectory", "q1d", "reference", "q1d"),

@@ -11,15 +11,15 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
-from ..config import ConfigError, DisturbanceConfig
+from ..config import ConfigError, Gains
 from ..estimator import tracking_errors
 from ..rigid import fast
 from ..rigid.base import ModelError
-from ..sliding import sliding_control
+from ..sliding import SlidingController
 from . import fused, model
 
-__all__ = ["NLinkPlant", "NLinkDisturbance", "NLinkEstimator",
-           "NLinkReference", "NLinkSlidingController", "NLinkLyapunovMonitor"]
+__all__ = ["NLinkPlant", "NLinkEstimator",
+           "NLinkReference", "sliding_controller", "sliding_joint_values", "NLinkLyapunovMonitor"]
 
 
 def _param(system, values):
@@ -146,34 +146,6 @@ class NLinkPlant(LeafSystem):
         u, d = self._u.Eval(context), self._d.Eval(context)
         q2ddot = (u + d - k * (q2 - q1)) / J
         derivatives.get_mutable_vector().SetFromVector(np.concatenate([q1dot, q1ddot, q2dot, q2ddot]))
-
-
-class NLinkDisturbance(LeafSystem):
-    """d_i(t) = offset + amplitude sin(frequency t + phase) per joint; ``d_bound`` its bound.
-
-    Numeric parameter: [amplitude (n), frequency (n), phase (n), offset (n)].
-    """
-
-    def __init__(self, configs):
-        super().__init__()
-        configs = list(configs)
-        if not all(isinstance(c, DisturbanceConfig) for c in configs):
-            raise ModelError("disturbances must be DisturbanceConfig objects, one per joint")
-        self.n = n = len(configs)
-        self._p = _param(self, [getattr(c, f) for f in ("amplitude", "frequency", "phase", "offset")
-                                for c in configs])
-        self.DeclareVectorOutputPort("d", n, self._calc_d,
-                                     prerequisites_of_calc={self.time_ticket(), _ticket(self, self._p)})
-        self.DeclareVectorOutputPort("d_bound", n, self._calc_bound,
-                                     prerequisites_of_calc={_ticket(self, self._p)})
-
-    def _calc_d(self, context, output):
-        A, w, ph, off = _blocks(context.get_numeric_parameter(self._p).get_value(), self.n)
-        output.SetFromVector(off + A * np.sin(w * context.get_time() + ph))
-
-    def _calc_bound(self, context, output):
-        A, _, _, off = _blocks(context.get_numeric_parameter(self._p).get_value(), self.n)
-        output.SetFromVector(np.abs(off) + np.abs(A))
 
 
 class NLinkEstimator(LeafSystem):
@@ -374,65 +346,34 @@ class NLinkReference(LeafSystem):
             self._m)
 
 
-class NLinkSlidingController(LeafSystem):
-    """The sliding law u = K0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint (sliding.py's math).
+def sliding_joint_values(gains: dict, box, K=None) -> dict:
+    """Per-joint values of the sliding controller (sliding.PARAMETER_NAMES) for each case.
 
-    .. pydrake_system::
-
-        name: NLinkSlidingController
-        input_ports:
-        - measurement
-        - zd
-        - d_bound
-        output_ports:
-        - u
-        - sliding
-
-    ``sliding`` = [sigma, eta, eta', k_s, f0, u] (6n). Numeric parameter:
-    [phi, delta, eps, J0, dJ, Jmax, K0, dK (n each)]: Case 2 K0 = k0,
-    dK = max |k - k0| over the box; Case 1 K0 = K (known), dK = 0 (u = ... + K z,
-    no stiffness-mismatch term in k_s); Case 3 (``box`` a :class:`~.case3.Case3Box`)
-    K0 and dK per joint. No reaching-time witness (unlike the
-    one-link controller): read it from the log.
+    [phi, delta, eps, J0, dJ, Jmax, k0, dk] (n each): Case 2 k0 = the nominal k,
+    dk = max |k - k0| over the box; Case 1 k0 = K (known), dk = 0 (u = ... + K z, no
+    stiffness-mismatch term in k_s); Case 3 (``box`` a :class:`~.case3.Case3Box`) K0 and
+    dK per joint.
     """
+    n = box.n
+    case = gains.get("case", 2)
+    if case == 3:                        # Case3Box: per-joint K0 and K bounds
+        K0, dk = box.K0, np.maximum(box.K0 - box.K_lower, box.K_upper - box.K0)
+    else:
+        K0, _, _ = model.case_stiffness(case, box, K, n)
+        dk = np.full(n, max(box.k0 - box.k_lower, box.k_upper - box.k0) if case == 2 else 0.0)
+    dJ = np.maximum(box.J0 - box.J_lower, box.J_upper - box.J0)
+    return dict(phi=gains["phi"], delta=gains["delta"], eps=gains["eps"], J0=box.J0, dJ=dJ,
+                Jmax=box.J_upper, k0=K0, dk=dk)
 
-    def __init__(self, gains: dict, box: model.NLinkBox, K=None):
-        super().__init__()
-        self.n = n = box.n
-        self.switching = gains.get("switching", "sat")
-        self.case = gains.get("case", 2)
-        if self.case == 3:                   # Case3Box: per-joint K0 and K bounds
-            K0, dk = box.K0, np.maximum(box.K0 - box.K_lower, box.K_upper - box.K0)
-        else:
-            K0, _, _ = model.case_stiffness(self.case, box, K, n)
-            dk = np.full(n, max(box.k0 - box.k_lower, box.k_upper - box.k0) if self.case == 2 else 0.0)
-        dJ = np.maximum(box.J0 - box.J_lower, box.J_upper - box.J0)
-        self._p = _param(self, np.concatenate([gains["phi"], gains["delta"], gains["eps"],
-                                               box.J0, dJ, box.J_upper, K0, dk]))
-        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
-        self._zd = self.DeclareVectorInputPort("zd", 4 * n)
-        self._d_bound = self.DeclareVectorInputPort("d_bound", n)
-        deps = {self.all_input_ports_ticket(), _ticket(self, self._p)}
-        self.DeclareVectorOutputPort("u", n, self._calc_u, prerequisites_of_calc=deps)
-        self._sliding = self.DeclareVectorOutputPort("sliding", 6 * n, self._calc_sliding,
-                                                     prerequisites_of_calc=deps)
 
-    def parameters(self, context) -> dict:
-        """phi, delta, eps, J0, dJ, Jmax, K0, dK (n each) from ``context``."""
-        names = ("phi", "delta", "eps", "J0", "dJ", "Jmax", "K0", "dK")
-        return dict(zip(names, (v.copy() for v in _split(context, self._p, (self.n,) * 8))))
-
-    def _calc_sliding(self, context, output):
-        n = self.n
-        phi, delta, eps, J0, dJ, Jmax, K0, dK = _split(context, self._p, (n,) * 8)
-        u, *rest = sliding_control(list(_blocks(self._meas.Eval(context), n)),
-                                   list(_blocks(self._zd.Eval(context), n)),
-                                   self._d_bound.Eval(context), phi, delta, eps, J0, dJ, Jmax,
-                                   K0, dK, self.switching)
-        output.SetFromVector(np.concatenate([*rest, u]))
-
-    def _calc_u(self, context, output):
-        output.SetFromVector(self._sliding.Eval(context)[5 * self.n:])
+def sliding_controller(gains: dict, box, K=None):
+    """The n-link sliding law u = K0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint: the
+    one-link :class:`~flexjoint_drake.sliding.SlidingController` itself with per-joint
+    values (:func:`sliding_joint_values`), ports of n entries per signal. No reaching-time
+    witness (the one-link controller's is for one joint): read it from the log.
+    """
+    return SlidingController(Gains(switching=gains.get("switching", "sat")),
+                             joints=sliding_joint_values(gains, box, K), detect_reaching=False)
 
 
 class NLinkLyapunovMonitor(LeafSystem):
