@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..rigid.fast import _matrix
+
 __all__ = ["solve", "inv", "amax"]
 
 
@@ -30,7 +32,7 @@ def solve(A, B):
     A, B = np.broadcast_to(A, shape + A.shape[-2:]), np.broadcast_to(B, shape + B.shape[-2:])
     out = np.empty(shape + B.shape[-2:], dtype=object)
     for idx in np.ndindex(*shape):
-        X = ca.solve(_sx(ca, A[idx]), _sx(ca, B[idx]))
+        X = ca.solve(_matrix(ca, A[idx]), _matrix(ca, B[idx]))
         out[idx] = np.array([[X[i, j] for j in range(X.shape[1])] for i in range(X.shape[0])],
                             dtype=object)
     return out
@@ -41,14 +43,6 @@ def inv(A):
     if not _symbolic(A):
         return np.linalg.inv(A)
     return solve(A, np.eye(np.shape(A)[-1]))
-
-
-def _sx(ca, M):
-    out = ca.SX(*M.shape)
-    for i in range(M.shape[0]):
-        for j in range(M.shape[1]):
-            out[i, j] = M[i, j]
-    return out
 
 
 def amax(x, axis=0):

@@ -652,8 +652,7 @@ class Case3Reference(LeafSystem):
 
     def _calc(self, context, output):
         law = fast.for_regressor(self.reg)
-        if law is not None and (self.f_bound == "linear" or self._m * self.n ** 2 * self.p
-                                <= fused.MAX_VERTEX_WORK):
+        if law is not None and (self.f_bound == "linear" or fused.records_vertex_law(law, self._m)):
             output.SetFromVector(fused.case3_reference_law(law, self.mask, np.concatenate([
                 self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
                 context.get_numeric_parameter(self._p).get_value(), self._law_constants]),

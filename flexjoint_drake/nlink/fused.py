@@ -35,6 +35,7 @@ import numpy as np
 from ..estimator import tracking_errors
 from ..rigid import fast
 from ..rigid.fast import _column, _cse, _elements, _matrix
+from . import model
 
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
            "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes"]
@@ -238,32 +239,16 @@ def _record_reference_law(cr, ca, m=0):
     Yg = reg(zero)
     Yb = _elements(J(bias)).reshape(3, n, p)[1]
     if m:
-        dev = _vertex_deviation(cr, ca, m, E, reg, Yg, Yb, Kzdot, x1, x2)
+        # model.jerk_deviation_bound itself on SX (T from the n columns of D)
+        T = np.stack([reg(eye[k]) - Yg for k in range(n)], 1)              # (n, n, p)
+        dev = model.jerk_deviation_bound(T, Yb, Kzdot, E["theta0"], 1.0,
+                                         (E["theta_c"].reshape(m, p), E["k_c"]))
     else:
         dev = _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin)
     F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
     out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
                               _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
     return ca.Function(f"reference_law_v{m}" if m else "reference_law", [s], [ca.densify(out)])
-
-
-def _vertex_deviation(cr, ca, m, E, reg, Yg, Yb, Kzdot, x1, x2):
-    # model.jerk_deviation_bound: per joint max_c |k_c D_c^-1 K0 z' - x1| +
-    # max_c |D_c^-1 Yb theta_c - x2|, D_c = T theta_c (T from the n columns of D).
-    n, p = cr.n, cr.p
-    T = np.stack([reg(np.eye(n)[k]) - Yg for k in range(n)], 1)            # (n, n, p)
-    theta_c, k_c = E["theta_c"].reshape(m, p), E["k_c"]
-    best1, best2 = [None] * n, [None] * n
-    for c in range(m):
-        Dc = np.tensordot(T, theta_c[c], axes=1)
-        kz = np.array([k_c[c] * z for z in Kzdot], dtype=object)   # not SX * array
-        sol = ca.solve(_matrix(ca, Dc), ca.horzcat(_column(ca, kz),
-                                                     _column(ca, Yb @ theta_c[c])))
-        for i in range(n):
-            d1, d2 = ca.fabs(sol[i, 0] - x1[i]), ca.fabs(sol[i, 1] - x2[i])
-            best1[i] = d1 if c == 0 else ca.fmax(best1[i], d1)
-            best2[i] = d2 if c == 0 else ca.fmax(best2[i], d2)
-    return [best1[i] + best2[i] for i in range(n)]
 
 
 def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
@@ -285,7 +270,3 @@ def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
         dev.append(margin * t)
     return dev
 
-
-def available(reg):
-    """The arm's CasadiRegressor when the CasADi back end is in use, else None (numpy route)."""
-    return fast.for_regressor(reg)

@@ -456,9 +456,9 @@ def jerk_deviation_bound(T, Yb, zdot, theta0, k0, corners):
     n = T.shape[0]
     D = _rows_times(th, T.reshape(n * n, -1)).reshape(-1, n, n)
     rhs = np.stack([np.outer(np.append(k0, k_c), zdot), _rows_times(th, Yb)], -1)
-    sol = np.linalg.solve(D, rhs)                # (m+1, n, 2): D^-1 k z', D^-1 b
+    sol = _la.solve(D, rhs)                      # (m+1, n, 2): D^-1 k z', D^-1 b
     dev = np.abs(sol[1:] - sol[0])
-    return dev[..., 0].max(axis=0) + dev[..., 1].max(axis=0)
+    return _la.amax(dev[..., 0], 0) + _la.amax(dev[..., 1], 0)
 
 
 def jerk_deviation_linear(T, Yb, zdot, theta0, dtheta, dk, margin=1.0):
