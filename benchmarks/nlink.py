@@ -19,7 +19,10 @@ one-link reference run is made in the same process and ratios are against it):
    - ``diagram``: one whole ``CalcTimeDerivatives`` after a change of state,
    - the same split by system (plant measurement, estimator, reference).
 
-   Best of 3 passes over ``--evals`` evaluations [us].
+   Best of 7 passes over ``--evals`` evaluations [us].
+   ``floor``: the same controller ports with no math (:func:`floor_system`), measured
+   in the same run: what Drake and pybind cost any Python LeafSystems wired like this
+   (``controller_over_floor`` is the ratio).
 2. Wall time of the one-link paper example (``simulate(KwanYeungConfig())``, default
    options, 10 s) and of a 2-link Case 2 run over ``--t-final`` s with
    ``simulate_nlink``'s default integrator settings, the default back end.
@@ -120,7 +123,7 @@ def _states(system, context, count):
 
 
 def per_evaluation(system, context, evals):
-    """Best-of-3 mean cost [us] of the controller calcs, the whole diagram and each system."""
+    """Best-of-7 mean cost [us] of the controller calcs, the whole diagram and each system."""
     d = system.diagram
     c = context.Clone()
     deriv = d.AllocateTimeDerivatives()
@@ -136,7 +139,7 @@ def per_evaluation(system, context, evals):
         c.SetContinuousState(x)
 
     best = {}
-    for _ in range(3):
+    for _ in range(7):
         acc = {"diagram": 0.0, "controller": 0.0, "plant": 0.0, "estimator": 0.0, "reference": 0.0}
         for t, x in states:
             set_state(t, x)
@@ -163,6 +166,79 @@ def per_evaluation(system, context, evals):
             acc["reference"] += time.perf_counter() - s
         for k, v in acc.items():
             best[k] = min(best.get(k, np.inf), v / len(states) * 1e6)
+    return best
+
+
+def floor_system(n, p):
+    """The controller's LeafSystems with its ports and no math: each calc Evals its inputs
+    and writes a constant. Drake's and pybind's share of a controller evaluation (the floor
+    any Python LeafSystems with these ports pay), measured in the same run as a baseline."""
+    from pydrake.systems.framework import BasicVector, DiagramBuilder, LeafSystem
+
+    class Stub(LeafSystem):
+        def __init__(self, inputs, outputs, state=0):
+            super().__init__()
+            ins = [self.DeclareVectorInputPort(k, size) for k, size in inputs]
+            if state:
+                self.DeclareContinuousState(state)
+            for name, size in outputs:
+                const = np.zeros(size)
+
+                def calc(context, output, const=const):
+                    for port in ins:
+                        port.Eval(context)
+                    output.get_mutable_value()[:] = const
+                self.DeclareVectorOutputPort(name, size, calc, prerequisites_of_calc={
+                    self.all_input_ports_ticket(), self.all_state_ticket(),
+                    self.all_parameters_ticket()})
+            self.DeclareNumericParameter(BasicVector(np.zeros(3)))
+
+        def DoCalcTimeDerivatives(self, context, derivatives):
+            pass
+
+    b = DiagramBuilder()
+    plant = b.AddSystem(Stub([], [("measurement", 5 * n)], state=4 * n))
+    traj = b.AddSystem(Stub([], [("q1d", 5 * n), ("d_bound", n)]))
+    est = b.AddSystem(Stub([("measurement", 5 * n), ("q1d", 5 * n)],
+                           [("theta_hat", 2 * p), ("adaptation", 1)], state=p))
+    ref = b.AddSystem(Stub([("measurement", 5 * n), ("q1d", 5 * n), ("theta_hat", 2 * p),
+                            ("adaptation", 1)], [("zd", 4 * n)]))
+    sl = b.AddSystem(Stub([("measurement", 5 * n), ("zd", 4 * n), ("d_bound", n)],
+                          [("sliding", 6 * n), ("u", n)]))
+    for dst in (est, ref, sl):
+        b.Connect(plant.GetOutputPort("measurement"), dst.GetInputPort("measurement"))
+    for dst in (est, ref):
+        b.Connect(traj.GetOutputPort("q1d"), dst.GetInputPort("q1d"))
+    b.Connect(est.GetOutputPort("theta_hat"), ref.GetInputPort("theta_hat"))
+    b.Connect(est.GetOutputPort("adaptation"), ref.GetInputPort("adaptation"))
+    b.Connect(ref.GetOutputPort("zd"), sl.GetInputPort("zd"))
+    b.Connect(traj.GetOutputPort("d_bound"), sl.GetInputPort("d_bound"))
+    # u reads the sliding port, as the controller's does
+    diagram = b.Build()
+    return diagram, (plant, traj, sl)
+
+
+def floor_cost(n, p, evals):
+    """Best-of-7 mean cost [us] of the floor's ``u`` (:func:`floor_system`), evaluated as
+    :func:`per_evaluation` evaluates the controller's."""
+    diagram, (plant, traj, sl) = floor_system(n, p)
+    c = diagram.CreateDefaultContext()
+    pc, tc, sc = (s.GetMyContextFromRoot(c) for s in (plant, traj, sl))
+    x = c.get_continuous_state_vector().CopyToVector()
+    best = np.inf
+    for _ in range(7):
+        acc = 0.0
+        for i in range(evals):
+            c.SetTime(1e-3 * i)
+            c.SetContinuousState(x + 1e-9 * i)
+            plant.GetOutputPort("measurement").Eval(pc)
+            traj.GetOutputPort("q1d").Eval(tc)
+            traj.GetOutputPort("d_bound").Eval(tc)
+            s = time.perf_counter()
+            sl.GetOutputPort("sliding").Eval(sc)
+            sl.GetOutputPort("u").Eval(sc)
+            acc += time.perf_counter() - s
+        best = min(best, acc / evals * 1e6)
     return best
 
 
@@ -210,6 +286,9 @@ def main(argv=None) -> dict:
             system.diagram.CalcTimeDerivatives(context, system.diagram.AllocateTimeDerivatives())
             setup = time.perf_counter() - start      # build + (casadi) recording / compiling
             cost = per_evaluation(system, context, args.evals)
+            cost["floor"] = floor_cost(system.n, system.estimator.GetOutputPort(
+                "theta_hat").size() // 2, args.evals)
+            cost["controller_over_floor"] = cost["controller"] / cost["floor"]
             cost["setup_s"] = setup
             cost["compile_s"] = sum(fast.COMPILE_TIMES.values()) - compile_before
             cost["f_bound"] = system.reference.f_bound
@@ -217,7 +296,9 @@ def main(argv=None) -> dict:
             out["per_eval_us"][key] = cost
             print(f"[{key}] setup {setup:.2f} s (compiling {cost['compile_s']:.2f} s); per "
                   "evaluation [us]: " + ", ".join(f"{k} {v:.0f}" for k, v in cost.items()
-                                                 if k not in ("setup_s", "compile_s", "f_bound")),
+                                                 if k not in ("setup_s", "compile_s", "f_bound",
+                                                              "controller_over_floor"))
+                  + f" (controller / floor {cost['controller_over_floor']:.2f})",
                   flush=True)
     fast.set_compile(None)
     fast.set_backend(None)

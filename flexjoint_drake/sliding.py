@@ -204,10 +204,15 @@ def SlidingController_(T):
         def _calc_joints(self, context, output):
             # n joints: the same sliding_control on arrays, each parameter a block of n
             # (repeated over the samples of an ensemble)
+            meas, zd = self._meas.Eval(context), self._zd.Eval(context)
+            if batch.use_kernel(meas, 5):      # float: the same law per entry, compiled
+                _joints_kernel(meas, zd, self._d_bound.Eval(context),
+                               context.get_numeric_parameter(self._p).get_value(), self.n,
+                               self.switching == "sat", output.get_mutable_value())
+                return
             p = unpack(context.get_numeric_parameter(self._p).CopyToVector(), len(PARAMETER_NAMES))
             if self.batch_size > 1:
                 p = [np.tile(x, self.batch_size) for x in p]
-            meas, zd = self._read(self._meas, context), self._read(self._zd, context)
             u, *rest = sliding_control(unpack(meas, 5), unpack(zd, 4),
                                        self._read(self._d_bound, context), *p, self.switching)
             output.SetFromVector(pack((*rest, u)))
@@ -266,3 +271,19 @@ def _sliding_kernel(meas, zd, d_bound, phi, delta, eps, J0, dJ, Jmax, k0, dk, sa
             (zd[0, i], zd[1, i], zd[2, i], zd[3, i]), d_bound[i],
             phi, delta, eps, J0, dJ, Jmax, k0, dk, saturate)
         out[5, i] = u
+
+
+@batch.kernel
+def _joints_kernel(meas, zd, d_bound, par, n, saturate, out):
+    """n-joint sliding port [sigma, eta, eta', k_s, f0, u] (``out``, flat as the port):
+    :func:`sliding_control` per entry i (joint i mod n of sample i // n) with joint i mod n's
+    values (``par``: the numeric parameter, PARAMETER_NAMES blocks of n)."""
+    W = d_bound.shape[0]
+    for i in range(W):
+        j = i % n
+        u, out[i], out[W + i], out[2 * W + i], out[3 * W + i], out[4 * W + i] = _sliding_law(
+            (meas[i], meas[W + i], meas[2 * W + i], meas[3 * W + i], meas[4 * W + i]),
+            (zd[i], zd[W + i], zd[2 * W + i], zd[3 * W + i]), d_bound[i],
+            par[j], par[n + j], par[2 * n + j], par[3 * n + j], par[4 * n + j], par[5 * n + j],
+            par[6 * n + j], par[7 * n + j], saturate)
+        out[5 * W + i] = u

@@ -128,18 +128,30 @@ def test_reaching_condition_along_runs_at_box_corners(corner_runs, paper_run):
         assert np.all(margin <= tol[outside]), f"{r.name}: reaching condition fails"
 
 
-def _joint_controller(values, switching="sat"):
+def _joint_controller(values, switching="sat", batch_size=1):
     from flexjoint_drake.config import Gains
     from flexjoint_drake.sliding import SlidingController
-    return SlidingController(Gains(switching=switching), joints=values, detect_reaching=False)
+    return SlidingController(Gains(switching=switching), joints=values, detect_reaching=False,
+                             batch_size=batch_size)
+
+
+@pytest.fixture(params=["numpy", "kernel"])
+def kernels(request):
+    """The float calcs with and without the compiled per-entry kernels (flexjoint_drake._batch)."""
+    from flexjoint_drake import _batch
+    if request.param == "kernel":
+        pytest.importorskip("numba")
+    old = _batch.set_enabled(request.param == "kernel")
+    yield request.param
+    _batch.set_enabled(old)
 
 
 @pytest.mark.parametrize("switching", ["sat", "sign"])
-def test_one_sliding_controller_for_one_joint_or_n(switching):
+def test_one_sliding_controller_for_one_joint_or_n(switching, kernels):
     """The n-link arms use the one-link SlidingController with per-joint values: a 2-joint
     controller's ports equal two 1-joint controllers' entry by entry, bitwise (the same
-    sliding_control on arrays instead of floats: the same IEEE operations per entry), and it
-    converts to AutoDiffXd."""
+    sliding_control on arrays, or per entry in the compiled kernel, instead of floats: the
+    same IEEE operations per entry), and it converts to AutoDiffXd."""
     rng = np.random.default_rng(8)
     values = dict(phi=[25.0, 20.0], delta=[0.1, 0.05], eps=[10.0, 5.0], J0=[1.0, 0.5],
                   dJ=[0.1, 0.05], Jmax=[1.1, 0.55], k0=[20.0, 30.0], dk=[2.0, 0.0])
@@ -160,6 +172,29 @@ def test_one_sliding_controller_for_one_joint_or_n(switching):
     assert np.array_equal(both.parameters(ctx)["k0"], [20.0, 30.0])
     ad = both.ToAutoDiffXd()
     assert ad.get_output_port(1).size() == 12
+
+
+def test_ensemble_of_n_joint_controllers_equals_each_sample(kernels):
+    """batch_size 3 with 2 joints (entry s n + j: joint j of sample s) gives each sample's
+    2-joint result bitwise: the kernel's joint index (i mod n) and the numpy path's tiling."""
+    rng = np.random.default_rng(9)
+    values = dict(phi=[25.0, 20.0], delta=[0.1, 0.05], eps=[10.0, 5.0], J0=[1.0, 0.5],
+                  dJ=[0.1, 0.05], Jmax=[1.1, 0.55], k0=[20.0, 30.0], dk=[2.0, 0.0])
+    N, n = 3, 2
+    many = _joint_controller(values, batch_size=N)
+    ctx = many.CreateDefaultContext()
+    meas, zd, dbound = (rng.standard_normal(5 * N * n), rng.standard_normal(4 * N * n),
+                        np.abs(rng.standard_normal(N * n)))
+    zd[3 * N * n:] = np.abs(zd[3 * N * n:])                    # F >= 0
+    for i, x in enumerate((meas, zd, dbound)):
+        many.get_input_port(i).FixValue(ctx, x)
+    out = many.get_output_port(1).Eval(ctx).reshape(6, N, n)
+    one = _joint_controller(values)
+    c1 = one.CreateDefaultContext()
+    for s in range(N):
+        for i, (x, k) in enumerate(((meas, 5), (zd, 4), (dbound, 1))):
+            one.get_input_port(i).FixValue(c1, x.reshape(k, N, n)[:, s].ravel())
+        assert np.array_equal(out[:, s].ravel(), one.get_output_port(1).Eval(c1))
 
 
 @pytest.mark.parametrize("change, words", [

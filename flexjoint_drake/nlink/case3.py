@@ -653,10 +653,10 @@ class Case3Reference(LeafSystem):
     def _calc(self, context, output):
         law = fast.for_regressor(self.reg)
         if law is not None and (self.f_bound == "linear" or fused.records_vertex_law(law, self._m)):
-            output.SetFromVector(fused.case3_reference_law(law, self.mask, np.concatenate([
+            fused.case3_reference_function(law, self.mask, self._m).into((
                 self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
-                context.get_numeric_parameter(self._p).get_value(), self._law_constants]),
-                self._m))                                # one recorded (compiled) call
+                context.get_numeric_parameter(self._p).get_value(), self._law_constants),
+                output.get_mutable_value())              # one recorded (compiled) call
             return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))

@@ -20,9 +20,14 @@ the same numbers (to the rounding of QR against LU solves).
   function, run on SX).
 
 Measured on chain7 (``python benchmarks/nlink.py``): the reference law is
-~57k SX instructions, ~17 us compiled (~180 us on CasADi's virtual machine),
-against ~0.5 ms for the regressor bundle, numpy and the 256-vertex bound it
-replaces.
+~53k SX instructions (57k before Y theta_hat, its two derivatives and Psi's
+columns were one product each), ~16 us compiled (~180 us on CasADi's virtual
+machine), against ~0.5 ms for the regressor bundle, numpy and the 256-vertex
+bound it replaces.
+
+The cache key of each function (rigid/fast.py) hashes the recording functions
+here and the formula modules they run, so a change to them records and
+compiles again (about 11 s for chain7's reference law, 60 s for its Case 3 law).
 """
 
 from __future__ import annotations
@@ -38,17 +43,28 @@ from ..rigid.fast import _column, _cse, _elements, _matrix
 from . import model
 
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
-           "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes"]
+           "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes",
+           "reference_function", "adaptation_function", "plant_function",
+           "case3_reference_function"]
 
 #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
 #: this (planar 2-link: 32 x 4 x 6); above, NLinkReference uses the numpy route.
 MAX_VERTEX_WORK = 50_000
 
-# The recording code (this file and the shared formulas it runs on SX): part of the cache key.
-_SOURCE = hashlib.sha256(b"".join(
-    (Path(__file__).resolve().parents[1] / f).read_bytes()
-    for f in ("nlink/fused.py", "estimator.py", "nlink/case3.py", "nlink/model.py",
-              "nlink/_linalg.py"))).hexdigest()
+
+
+def _source() -> str:
+    # The recording code (this file's recorders and input layouts, and the shared formulas
+    # they run on SX): part of the cache key.
+    key = _source.__dict__.get("key")
+    if key is None:
+        root = Path(__file__).resolve().parents[1]
+        key = _source.key = fast.source_hash(
+            [reference_law_sizes, case3_sizes, _inputs, _linear_deviation, _record_reference_law,
+             _record_adaptation_rate, _record_plant_measurement, _record_case3_reference],
+            [root / f for f in ("estimator.py", "nlink/case3.py", "nlink/model.py",
+                                "nlink/_linalg.py")])
+    return key
 
 
 def records_vertex_law(cr, m: int) -> bool:
@@ -65,6 +81,12 @@ def reference_law_sizes(n, p, m=0):
     return base + ((("theta_c", m * p), ("k_c", m)) if m else ())
 
 
+def reference_function(cr, vertices: int = 0):
+    """:func:`reference_law` as its compiled callable (``f(x)``, or ``f.into(parts, out)``)."""
+    name = f"reference_law_v{vertices}" if vertices else "reference_law"
+    return cr.function(name, lambda cr, ca: _record_reference_law(cr, ca, vertices), _source())
+
+
 def reference_law(cr, x, vertices: int = 0):
     """[zd, zd', zd''_0, F] (4n) of NLinkReference in one call.
 
@@ -74,8 +96,12 @@ def reference_law(cr, x, vertices: int = 0):
     theta0 (p), K0, zscale (n), dtheta (p), dk, margin; with ``vertices`` = m > 0 (the
     vertex bound) then the m vertices theta_c (m p) and their k / k0 (m).
     """
-    name = f"reference_law_v{vertices}" if vertices else "reference_law"
-    return cr.function(name, lambda cr, ca: _record_reference_law(cr, ca, vertices), _SOURCE)(x)
+    return reference_function(cr, vertices)(x)
+
+
+def adaptation_function(cr):
+    """:func:`adaptation_rate` as its compiled callable."""
+    return cr.function("adaptation_rate", _record_adaptation_rate, _source())
 
 
 def adaptation_rate(cr, x):
@@ -84,7 +110,12 @@ def adaptation_rate(cr, x):
     ``x`` = [meas (5n), qd (5n), lam (n), gamma_inv (p), dead_zone (1, unused here)]:
     the estimator's ports and numeric parameter.
     """
-    return cr.function("adaptation_rate", _record_adaptation_rate, _SOURCE)(x)
+    return adaptation_function(cr)(x)
+
+
+def plant_function(cr):
+    """:func:`plant_measurement` as its compiled callable."""
+    return cr.function("plant_measurement", _record_plant_measurement, _source())
 
 
 def plant_measurement(cr, x):
@@ -93,7 +124,7 @@ def plant_measurement(cr, x):
 
     ``x`` = [state (4n), theta_r (p), J (n), K (n)]: the plant's state and numeric parameter.
     """
-    return cr.function("plant_measurement", _record_plant_measurement, _SOURCE)(x)
+    return plant_function(cr)(x)
 
 
 def _record_plant_measurement(cr, ca):
@@ -115,6 +146,14 @@ def _record_plant_measurement(cr, ca):
     return ca.Function("plant_measurement", [s], [ca.densify(_cse(ca, out))])
 
 
+def case3_reference_function(cr, mask, vertices: int = 0):
+    """:func:`case3_reference_law` as its compiled callable."""
+    tag = hashlib.sha256(np.asarray(mask, bool).tobytes()).hexdigest()[:12]
+    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
+    return cr.function(name, lambda cr, ca: _record_case3_reference(cr, ca, mask, vertices),
+                       _source() + tag)
+
+
 def case3_reference_law(cr, mask, x, vertices: int = 0):
     """Case3Reference's [zd, zd', zd''_0, F] (4n) in one call: case3.fast_craig_reference_signals
     itself, run once on SX symbols (its regressors from the Case 3 bundle, recorded inline),
@@ -125,10 +164,7 @@ def case3_reference_law(cr, mask, x, vertices: int = 0):
     theta0 (p), K0 (n), P (4n^2), dtheta (p), dK (n), margin] (+ the vertices: theta_c
     (V p), K_c (V n)): the reference's ports, numeric parameter and bound constants.
     """
-    tag = hashlib.sha256(np.asarray(mask, bool).tobytes()).hexdigest()[:12]
-    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
-    return cr.function(name, lambda cr, ca: _record_case3_reference(cr, ca, mask, vertices),
-                       _SOURCE + tag)(x)
+    return case3_reference_function(cr, mask, vertices)(x)
 
 
 def case3_sizes(n, p, m, vertices=0):
@@ -190,7 +226,7 @@ def _record_adaptation_rate(cr, ca):
 
 
 def _record_reference_law(cr, ca, m=0):
-    # The products Y theta by the Newton-Euler terms (building blocks tau, tauJ, ytJ)
+    # The products Y theta by the Newton-Euler terms (building blocks tau, tauJt, ytJ)
     # instead of the n x p regressors, but for the few the bound needs (Y, J), and the
     # solves with D0 symbolic (QR). Formulas: model.fast_reference_signals.
     n, p = cr.n, cr.p
@@ -209,19 +245,21 @@ def _record_reference_law(cr, ca, m=0):
     zero = np.zeros(n)
     eye = np.eye(n)
     col = lambda *xs: ca.vertcat(*[_column(ca, x) for x in xs])   # noqa: E731
-    tau, tauJ, Y, J, ytJ = (cr.block(k) for k in ("tau", "tauJ", "Y", "J", "ytJ"))
+    tau, tauJ, tauJt, Y, J, ytJ = (cr.block(k) for k in ("tau", "tauJ", "tauJt", "Y", "J", "ytJ"))
     step1 = col(q, qdot, qddot, qdot, qddot, zero, v, a, ad, a, ad, add0)   # (4, 3, n)
-    Yth = _elements(tauJ(ca.vertcat(step1, th))).reshape(3, n)   # Y th, Y' th, Y''(j=0) th
-    Ythd = _elements(tauJ(ca.vertcat(step1, thd))).reshape(3, n)
     step1_1 = col(q, qdot, qdot, qddot, v, a, a, ad)                       # (4, 2, n)
     YTr = _elements(ytJ(ca.vertcat(step1_1, col(r, rd)))).reshape(2, p)
     thdd = -gi * YTr[1]                                     # -Gamma^-1 (Y'^T r + Y^T r')
+    # The jet of Y(t) theta_hat(t) in one pass: rows Y th, Y' th + Y th', and
+    # Y''(j=0) th + 2 Y' th' + Y th'' (model.fast_reference_signals' three products)
+    Yjet = _elements(tauJt(ca.vertcat(step1, th, thd, col(thdd)))).reshape(3, n)
     prod = lambda w, vv, aa, x: _elements(tau(ca.vertcat(col(q, w, vv, aa), x)))  # noqa: E731
-    Ythdd = prod(qdot, v, a, col(thdd))
     G_th, G_0 = prod(zero, zero, zero, th), prod(zero, zero, zero, th0)
-    Dh = np.stack([prod(zero, zero, eye[k], th) - G_th for k in range(n)], 1)
     D0 = np.stack([prod(zero, zero, eye[k], th0) - G_0 for k in range(n)], 1)
-    Cq = np.stack([prod(eye[i], v, zero, th) - G_th for i in range(n)], 1)
+    # PsiY = C(q, v) - D Lambda column by column in one product each (linear in w and a):
+    # Y(q, e_i, v, -lambda_i e_i) th - G = C(q, e_i) v - lambda_i D e_i
+    ramp = lambda i: np.array([-lam[i] * e for e in eye[i]], dtype=object)   # noqa: E731
+    PsiY = np.stack([prod(eye[i], v, ramp(i), th) - G_th for i in range(n)], 1)
     bias = col(q, qdot, zero, qdot, qddot, zero, qdot, qddot, zero, qddot, zero, zero)
     b0 = _elements(tauJ(ca.vertcat(bias, th0))).reshape(3, n)[1]
     D0m = _matrix(ca, D0)
@@ -229,11 +267,10 @@ def _record_reference_law(cr, ca, m=0):
     x1 = np.array([x12[i, 0] for i in range(n)], dtype=object)
     x2 = np.array([x12[i, 1] for i in range(n)], dtype=object)
     j0 = x1 - x2                                            # D0^-1 (K0 z' - b0)
-    PsiY = Cq - Dh * lam[None, :]
     rdd = (j0 - qd[3]) + lam * e1dd
-    zd = Yth[0] - k_D * r
-    zd_dot = Yth[1] + Ythd[0] - k_D * rd
-    zd_ddot0 = Yth[2] + PsiY @ j0 + 2.0 * Ythd[1] + Ythdd - k_D * rdd
+    zd = Yjet[0] - k_D * r
+    zd_dot = Yjet[1] - k_D * rd
+    zd_ddot0 = Yjet[2] + PsiY @ j0 - k_D * rdd
     Psi = zscale[:, None] * (PsiY - np.diag(k_D))
     reg = lambda aa: _elements(Y(col(q, zero, zero, aa))).reshape(n, p)   # noqa: E731
     Yg = reg(zero)

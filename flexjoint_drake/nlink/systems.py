@@ -79,6 +79,7 @@ class NLinkPlant(LeafSystem):
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         self._p = _param(self, self._values(theta_r, J, K))
+        self._law = fast.LawCache(fused.plant_function)
         self.DeclareContinuousState(4 * n)
         self._u = self.DeclareVectorInputPort("u", n)
         self._d = self.DeclareVectorInputPort("d", n)
@@ -121,10 +122,10 @@ class NLinkPlant(LeafSystem):
         # q1'' = D^-1 (K z - C q1' - G) (model.link_acceleration), with D and C q1' + G
         # formed as products with theta_r (model.mass_and_bias: one regressor call).
         x = context.get_continuous_state_vector().CopyToVector()
-        law = fast.for_regressor(self.reg)
+        law = self._law.get(fast.for_regressor(self.reg))
         if law is not None:         # the same, recorded as one (compiled) call (fused.py)
-            output.SetFromVector(fused.plant_measurement(law, np.concatenate([
-                x, context.get_numeric_parameter(self._p).get_value()])))
+            law.into((x, context.get_numeric_parameter(self._p).get_value()),
+                     output.get_mutable_value())
             return
         theta_r, _, K = _split(context, self._p, (self.p, self.n, self.n))
         q1, q1dot, q2, q2dot = _blocks(x, self.n)
@@ -185,6 +186,7 @@ class NLinkEstimator(LeafSystem):
             raise ModelError(f"theta_hat0 must have {p} entries, got shape {theta_hat0.shape}")
         self.dead_zone = _dead_zone_radius_value(gains)
         self._p = _param(self, np.concatenate([gains["lam"], gains["gamma_inv"], [self.dead_zone]]))
+        self._law = fast.LawCache(fused.adaptation_function)
         self.DeclareContinuousState(BasicVector(theta_hat0))
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
@@ -203,7 +205,7 @@ class NLinkEstimator(LeafSystem):
                                              _blocks(self._qd.Eval(context), self.n), lam))
 
     def _calc_adaptation(self, context, output):
-        dz = _split(context, self._p, (self.n, self.p, 1))[2][0]
+        dz = context.get_numeric_parameter(self._p).get_value()[-1]
         inside = False
         if dz > 0.0:
             e1, e1dot = _blocks(self._tracking.Eval(context), self.n)[:2]
@@ -211,20 +213,20 @@ class NLinkEstimator(LeafSystem):
         output.SetFromVector([0.0 if inside else 1.0])
 
     def _calc_theta(self, context, output):
-        lam, gamma_inv, dz = _split(context, self._p, (self.n, self.p, 1))
+        values = context.get_numeric_parameter(self._p).get_value()  # [lambda, gamma_inv, dz]
         theta = context.get_continuous_state_vector().CopyToVector()
-        if dz[0] > 0.0 and self._adaptation.Eval(context)[0] == 0.0:   # Remark 2 dead zone
+        if values[-1] > 0.0 and self._adaptation.Eval(context)[0] == 0.0:   # Remark 2 dead zone
             output.SetFromVector(np.concatenate([theta, np.zeros(self.p)]))
             return
         # e1, r, a from tracking_errors directly, not through the tracking_error port: no
         # derivative evaluation needs that port, so integration never computes it.
-        law = fast.for_regressor(self.reg)
+        law = self._law.get(fast.for_regressor(self.reg))
         if law is not None:         # the same, recorded as one (compiled) call (fused.py)
-            rate = fused.adaptation_rate(law, np.concatenate([
-                self._meas.Eval(context), self._qd.Eval(context),
-                context.get_numeric_parameter(self._p).get_value()]))
-            output.SetFromVector(np.concatenate([theta, rate]))
+            out = output.get_mutable_value()
+            out[:self.p] = theta
+            law.into((self._meas.Eval(context), self._qd.Eval(context), values), out[self.p:])
             return
+        lam, gamma_inv, _ = _split(context, self._p, (self.n, self.p, 1))
         meas, qd = _blocks(self._meas.Eval(context), self.n), _blocks(self._qd.Eval(context), self.n)
         e1, _, _, r, _, a, _ = tracking_errors(meas[0], meas[1], meas[2], qd, lam)
         rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], qd[1] - lam * e1, a, r)
@@ -299,6 +301,7 @@ class NLinkReference(LeafSystem):
         self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]] + (
             [self.corners[0].ravel(), self.corners[1]] if self._m else []))
         self._one = np.ones(1)
+        self._law = fast.LawCache(self._fused_law)
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 2 * p)
@@ -331,19 +334,22 @@ class NLinkReference(LeafSystem):
                     theta_hat_ddot=th_ddot, T=T, Yb=Yb)
 
     def _calc(self, context, output):
-        law = fast.for_regressor(self.reg)
-        if law is not None and (self.f_bound == "linear" or fused.records_vertex_law(law, self._m)):
-            output.SetFromVector(self._fused(law, context))   # one recorded (compiled) call
+        law = self._law.get(fast.for_regressor(self.reg))
+        if law is not None:         # one recorded (compiled) call
+            adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
+            law.into((self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
+                      adapt, context.get_numeric_parameter(self._p).get_value(),
+                      self._law_constants), output.get_mutable_value())
             return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
 
-    def _fused(self, law, context):
-        adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
-        return fused.reference_law(law, np.concatenate([
-            self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context), adapt,
-            context.get_numeric_parameter(self._p).get_value(), self._law_constants]),
-            self._m)
+    def _fused_law(self, cr):
+        # fused.reference_law's callable for the regressor's CasADi functions ``cr`` (None:
+        # the numpy route: no CasADi, or a vertex bound too large to record)
+        if cr is None or not (self.f_bound == "linear" or fused.records_vertex_law(cr, self._m)):
+            return None
+        return fused.reference_function(cr, self._m)
 
 
 def sliding_joint_values(gains: dict, box, K=None) -> dict:

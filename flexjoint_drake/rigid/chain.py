@@ -316,6 +316,12 @@ class _Terms:
         wrench = self.TX @ pi.reshape(pi.shape[:-1] + (-1, N_LUMPED, 1))   # (..., nb, 6, 1)
         return self.ops.matmul(self.JB, wrench)[..., 0].sum(axis=-2)
 
+    def times_jet(self, pi):
+        # pi: a jet of lumped vectors (its leading axis the coefficients, as the points'):
+        # the jet of W(t) pi(t), e.g. (W pi)'' = W'' pi + 2 W' pi' + W pi''.
+        wrench = self.ops.matmul(self.TX, pi.reshape(pi.shape[:-1] + (-1, N_LUMPED, 1)))
+        return self.ops.matmul(self.JB, wrench)[..., 0].sum(axis=-2)
+
     def transpose_times(self, r):
         Jr = self.ops.matmul(np.swapaxes(self.JB, -1, -2), r[..., None, :, None])
         out = self.ops.matmul(np.swapaxes(self.TX, -1, -2), Jr)[..., 0]   # (..., nb, 10)

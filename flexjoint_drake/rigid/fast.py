@@ -43,6 +43,7 @@ CasADi is optional (``pip install casadi``, ~280 MB installed, 93 MB wheel).
 from __future__ import annotations
 
 import hashlib
+import inspect
 import os
 import shutil
 import subprocess
@@ -158,9 +159,29 @@ def cache_dir() -> Path:
 #: name -> seconds spent compiling in this process (0 for a cache hit), for benchmarks/notes.
 COMPILE_TIMES: dict = {}
 
-#: The recording code: a change to any of these files changes every cache key.
-_SOURCES = hashlib.sha256(b"".join(
-    (Path(__file__).parent / f).read_bytes() for f in ("fast.py", "chain.py", "jet.py"))).hexdigest()
+def source_hash(functions=(), files=()) -> str:
+    """sha256 of the source text of ``functions`` and the bytes of ``files``: the part of a
+    cache key that changes when the recording code changes (and not when, say, a calc's
+    glue in the same module does)."""
+    h = hashlib.sha256()
+    for fn in functions:
+        h.update(inspect.getsource(fn).encode())
+    for f in files:
+        h.update(Path(f).read_bytes())
+    return h.hexdigest()
+
+
+def _sources() -> str:
+    # The recording code of this module (the SX helpers, the blocks and bundles) and the
+    # math it runs (chain.py, jet.py): a change to any changes every cache key.
+    key = _sources.__dict__.get("key")
+    if key is None:
+        methods = [f for name, f in vars(CasadiRegressor).items()
+                   if name.startswith("_record_") or name.endswith("_bundle")]
+        key = _sources.key = source_hash(
+            [_symbols, _column, _cse, _matrix, _elements, unpack_craig, *methods],
+            [Path(__file__).parent / f for f in ("chain.py", "jet.py")])
+    return key
 
 
 def _library(name: str, key: str) -> Path | None:
@@ -244,6 +265,38 @@ class _Compiled:
             self._trigger()
             return self._out.copy()
 
+    def into(self, parts, out) -> None:
+        """Evaluate on the concatenation of ``parts`` (vectors, in input order) and write the
+        result into ``out`` (e.g. a Drake output's ``get_mutable_value()``): no intermediate
+        arrays, for the calcs that run every derivative evaluation."""
+        with self._lock:
+            x, at = self._in, 0
+            for part in parts:
+                k = len(part)
+                x[at:at + k] = part
+                at += k
+            if at != len(x):
+                raise ValueError(f"{self.function.name()}: got {at} inputs, needs {len(x)}")
+            self._trigger()
+            out[:] = self._out
+
+
+class LawCache:
+    """A system's compiled law, looked up once per :func:`for_regressor` result.
+
+    ``get(cr)`` returns ``make(cr)`` (a :class:`_Compiled`, or None for the numpy route),
+    made again only when ``cr`` changes (:func:`set_backend` switches it): a calc that runs
+    every derivative evaluation then pays one identity test.
+    """
+
+    def __init__(self, make):
+        self._make, self._cr, self._law, self._made = make, None, None, False
+
+    def get(self, cr):
+        if cr is not self._cr or not self._made:
+            self._cr, self._law, self._made = cr, (None if cr is None else self._make(cr)), True
+        return self._law
+
 
 def _matrix(ca, arr):
     """An object array (r, c) of SX entries as an SX matrix."""
@@ -285,7 +338,7 @@ class CasadiRegressor:
         self._ca = ca
         self.n, self.p = reg.n, reg.n_theta
         self._chain, self._idx, self._lumped = reg.chain, reg.independent, reg.lumped_from_theta
-        self._key = _fingerprint(reg) + _SOURCES
+        self._key = _fingerprint(reg) + _sources()
         self._blocks = {}
         self._compiled = {}
         self.record_time = 0.0
@@ -321,6 +374,13 @@ class CasadiRegressor:
         return ca.Function("Ythetajet", [ca.vertcat(js, ths)],
                            [_column(ca, from_taylor(t.times(self._lumped(th))))])
 
+    def _record_tauJt(self, ca):     # [stacks (4, 3, n), theta stack (3, p)] -> (Y theta)^(0..2) (3 n)
+        js, jx = _symbols(ca, "j", (4, 3, self.n))
+        ths, th = _symbols(ca, "th", (3, self.p))
+        t = _Terms(self._chain, *(to_taylor(s) for s in jx), JetOps(2))
+        return ca.Function("Ythetajetjet", [ca.vertcat(js, ths)],
+                           [_column(ca, from_taylor(t.times_jet(self._lumped(to_taylor(th)))))])
+
     def _record_yt(self, ca):        # [q, q', v, a, r] -> Y^T r (p)
         xs, x = _symbols(ca, "x", (4, self.n))
         rs, r = _symbols(ca, "r", (self.n,))
@@ -352,7 +412,8 @@ class CasadiRegressor:
 
     def block(self, name):
         """A recorded SX building block for other modules' functions (:meth:`function`):
-        ``Y``, ``J``, ``tau``, ``tauJ``, ``yt``, ``ytJ`` (see the ``_record_*`` methods)."""
+        ``Y``, ``J``, ``tau``, ``tauJ``, ``tauJt`` (theta a jet too), ``yt``, ``ytJ`` (see the
+        ``_record_*`` methods)."""
         return self._block(name)
 
     def function(self, name: str, build, source: str = "") -> "_Compiled":
