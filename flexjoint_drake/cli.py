@@ -262,6 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_montecarlo_parser(sub)
     _add_nlink_parser(sub)
     _add_example_parser(sub)
+    _add_cache_parser(sub)
     return p
 
 
@@ -301,6 +302,35 @@ def _nlink_simulate_argv(argv):
     if known.model == "two-link":
         return ["nlink", "--model", "two-link"] + rest
     return None
+
+
+def _add_cache_parser(sub) -> None:
+    c = sub.add_parser("cache", allow_abbrev=False,
+                       help="the compiled n-link laws' cache: where, how large; prune or clear it",
+                       description="The n-link control laws are compiled to C once per machine "
+                                   "and arm and kept in $FLEXJOINT_DRAKE_CACHE (default "
+                                   "~/.cache/flexjoint_drake). Without options: print its size. "
+                                   "Libraries not loaded for 30 days are removed whenever another "
+                                   "is compiled.")
+    g = c.add_mutually_exclusive_group()
+    g.add_argument("--prune", type=float, metavar="DAYS",
+                   help="remove the libraries not loaded for DAYS days")
+    g.add_argument("--clear", action="store_true", help="remove every library")
+
+
+def cache_command(args) -> dict:
+    """Run ``flexjoint-drake cache`` with parsed ``args``; returns the cache's info after it."""
+    from .rigid import fast
+    if args.prune is not None and not args.prune >= 0.0:
+        raise ConfigError(f"--prune must be >= 0 days, got {args.prune}")
+    if args.clear or args.prune is not None:
+        removed = fast.prune_cache(0.0 if args.clear else args.prune)
+        print(f"removed {removed} compiled librar{'y' if removed == 1 else 'ies'}")
+    info = fast.cache_info()
+    print(f"{info['dir']}: {info['files']} compiled librar{'y' if info['files'] == 1 else 'ies'}, "
+          f"{info['bytes'] / 1e6:.1f} MB" + (f", least recently used {info['oldest_days']:.1f} "
+                                              "days ago" if info["files"] else ""))
+    return info
 
 
 def _add_montecarlo_parser(sub) -> None:
@@ -357,6 +387,8 @@ def main(argv=None) -> int:
         elif args.command == "montecarlo":
             from .montecarlo import cli_main
             return cli_main(args)
+        elif args.command == "cache":
+            cache_command(args)
         elif args.command == "two-link-example":
             from .nlink.example import run_example
             if not args.t_final > 0.0:

@@ -396,3 +396,62 @@ def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
             scale = max(1.0, np.abs(s[name]).max())
             assert np.abs(port[2 * k:2 * k + 2] - s[name]).max() <= 1e-11 * scale, name
         assert np.all(s["F"] > 0.0)
+
+
+@pytest.mark.parametrize("projection", [True, False])
+@pytest.mark.parametrize("dead_zone", [0.0, 0.5])
+def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zone):
+    """Case3Estimator's theta_hat port (case3.adaptation_terms recorded on SX and compiled,
+    nlink/fused.py, projection and dead zone as symbolic if_else) equals terms() on the
+    numpy back end, with theta_hat inside the box, in the projection band (both rate signs)
+    and beyond it, and (dead_zone 0.5) both inside and outside the zone.
+
+    1e-11 of each block's scale: the same code; w = D1_hat^-T s by QR (CasADi) against LU
+    (numpy), D1_hat of cond <~ 1e3 on this box (~1e-13). The factors c, dc are compared
+    exactly where the band's edges are not within 1e-9 of theta_hat (branch choice).
+    """
+    from flexjoint_drake.rigid import fast
+    pytest.importorskip("casadi")
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box,
+                                 gains=dataclasses.replace(GAINS, dead_zone=dead_zone,
+                                                           projection=projection))
+    est = system.estimator
+    m = est.m
+    lo, hi = case3.parameter_bounds(est.mask, box)
+    rng = np.random.default_rng(12)
+    seen = {"band": False, "inside": False, "outside": False}
+    for k in range(9):
+        ctx = _random_context(system, rng, box)
+        if k == 8:                  # on the trajectory: e1 = e1' = 0, inside any dead zone
+            qd = system.trajectory.GetOutputPort("q1d").Eval(
+                system.trajectory.GetMyContextFromRoot(ctx)).reshape(5, system.n)
+            pc = system.plant.GetMyMutableContextFromRoot(ctx)
+            x = pc.get_continuous_state_vector().CopyToVector().reshape(4, system.n)
+            x[0], x[1] = qd[0], qd[1]
+            pc.SetContinuousState(x.ravel())
+        elif k % 2:                 # theta_hat across the band [hi, hi + 0.1 w] and beyond
+            width = hi - lo
+            u = rng.uniform(-0.15, 1.15, m)
+            est.GetMyMutableContextFromRoot(ctx).SetContinuousState(
+                np.where(rng.uniform(size=m) < 0.5, hi + u * 0.1 * width, lo - u * 0.1 * width))
+        ec = est.GetMyContextFromRoot(ctx)
+        fast.set_backend("casadi")
+        try:
+            port = est.GetOutputPort("theta_hat").Eval(ec)
+        finally:
+            fast.set_backend(None)
+        fast.set_backend("numpy")
+        try:
+            t = est.terms(est.GetMyContextFromRoot(ctx.Clone()))
+        finally:
+            fast.set_backend(None)
+        seen["inside" if not t["adapting"] else "outside"] = True
+        seen["band"] |= bool(np.any((t["c"] > 0.0) & (t["c"] < 1.0)))
+        for j, name in enumerate(("rate", "raw_rate", "c", "dc", "w")):
+            size = m if name != "w" else system.n
+            got = port[m + j * m:m + j * m + size]
+            scale = max(1.0, np.abs(t[name]).max())
+            assert np.abs(got - t[name]).max() <= 1e-11 * scale, (name, k)
+    assert seen["band"] == projection          # the band was exercised (not without projection)
+    assert seen["outside"] and seen["inside"] == (dead_zone > 0.0)

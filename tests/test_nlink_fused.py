@@ -381,3 +381,30 @@ def test_a_damaged_cached_library_is_replaced(tmp_path, monkeypatch):
     assert not lib.exists()
     fast.compiled(f)
     assert lib.exists()
+
+
+def test_cache_prune_and_clear(tmp_path, monkeypatch, capsys):
+    """prune_cache removes the libraries not loaded for the given days and keeps the rest
+    (loading marks a library as used); `flexjoint-drake cache --clear` empties the cache;
+    a negative age is refused."""
+    import os
+    import time
+
+    from flexjoint_drake.cli import main
+    from flexjoint_drake.rigid import fast
+    monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
+    old, new = tmp_path / "a-1.so", tmp_path / "b-2.so"
+    for f in (old, new):
+        f.write_bytes(b"x" * 10)
+    week = time.time() - 7 * 86400.0
+    os.utime(old, (week, week))
+    info = fast.cache_info()
+    assert info["files"] == 2 and info["bytes"] == 20 and 6.9 < info["oldest_days"] < 7.1
+    assert fast.prune_cache(30.0) == 0                 # both used within 30 days
+    assert fast.prune_cache(3.0) == 1 and not old.exists() and new.exists()
+    assert main(["cache"]) == 0 and "1 compiled library" in capsys.readouterr().out
+    assert main(["cache", "--clear"]) == 0 and not new.exists()
+    assert "removed 1 compiled library" in capsys.readouterr().out
+    assert main(["cache", "--prune", "-1"]) == 2
+    with pytest.raises(ValueError, match="older_than_days"):
+        fast.prune_cache(-1.0)

@@ -1,10 +1,12 @@
-"""solve / inv for float arrays (numpy, unchanged) and for object arrays of CasADi SX.
+"""solve / inv / max / where / clip for float arrays (numpy, unchanged) and for object
+arrays of CasADi SX.
 
 The n-link math of model.py and case3.py is numpy code; run on object arrays of
 SX symbols it records itself as a CasADi expression (nlink/fused.py). numpy's
 linalg has no object path, so those calls go through here: float arrays get
 exactly np.linalg.solve / inv; SX arrays get CasADi's symbolic solve (QR),
-matrix by matrix over leading batch axes.
+matrix by matrix over leading batch axes; comparisons of SX give SX, so where /
+clip / maximum / logic_and / greater / less go through CasADi's if_else / fmin / fmax / logic_and.
 """
 
 from __future__ import annotations
@@ -13,11 +15,83 @@ import numpy as np
 
 from ..rigid.fast import _matrix
 
-__all__ = ["solve", "inv", "amax"]
+__all__ = ["solve", "inv", "amax", "where", "clip", "maximum", "logic_and", "greater", "less", "symbolic"]
+
+
+def _is_sx(a) -> bool:
+    return type(a).__module__.startswith("casadi")
 
 
 def _symbolic(*arrays) -> bool:
-    return any(np.asarray(a).dtype == object for a in arrays)
+    return any(_is_sx(a) or np.asarray(a).dtype == object for a in arrays)
+
+
+def _object(a):
+    # an array of objects; an SX scalar as a 0-d one (np.asarray would ask it for numbers)
+    if _is_sx(a):
+        out = np.empty((), dtype=object)
+        out[()] = a
+        return out
+    return np.asarray(a, dtype=object)
+
+
+def symbolic(*arrays) -> bool:
+    """Whether any of ``arrays`` holds SX entries (object arrays): the code is being recorded."""
+    return _symbolic(*arrays)
+
+
+def _elementwise(fn, *arrays):
+    arrays = np.broadcast_arrays(*(_object(a) for a in arrays))
+    out = np.empty(arrays[0].shape, dtype=object)
+    for idx in np.ndindex(*out.shape):
+        out[idx] = fn(*(a[idx] for a in arrays))
+    return out
+
+
+def where(cond, a, b):
+    """np.where(cond, a, b); a symbolic ``cond`` (SX comparisons) through CasADi's if_else."""
+    if not _symbolic(cond):
+        return np.where(cond, a, b)
+    import casadi as ca
+    return _elementwise(ca.if_else, cond, a, b)
+
+
+def clip(x, lo, hi):
+    """np.clip(x, lo, hi) = min(max(x, lo), hi) (SX: fmin / fmax)."""
+    if not _symbolic(x, lo, hi):
+        return np.clip(x, lo, hi)
+    import casadi as ca
+    return _elementwise(lambda v, a, b: ca.fmin(ca.fmax(v, a), b), x, lo, hi)
+
+
+def maximum(a, b):
+    """np.maximum(a, b) (SX: fmax)."""
+    if not _symbolic(a, b):
+        return np.maximum(a, b)
+    import casadi as ca
+    return _elementwise(ca.fmax, a, b)
+
+
+def greater(a, b):
+    """a > b elementwise (numpy's object comparison would ask SX for a truth value)."""
+    if not _symbolic(a, b):
+        return np.greater(a, b)
+    return _elementwise(lambda x, y: x > y, a, b)
+
+
+def less(a, b):
+    """a < b elementwise (see :func:`greater`)."""
+    if not _symbolic(a, b):
+        return np.less(a, b)
+    return _elementwise(lambda x, y: x < y, a, b)
+
+
+def logic_and(a, b):
+    """np.logical_and(a, b) (SX: logic_and, 1.0 / 0.0)."""
+    if not _symbolic(a, b):
+        return np.logical_and(a, b)
+    import casadi as ca
+    return _elementwise(ca.logic_and, a, b)
 
 
 def solve(A, B):

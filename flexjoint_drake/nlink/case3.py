@@ -279,8 +279,8 @@ def dead_zone_radius(P, Q, delta, phi, d1_inv_norm) -> float:
 def projection_band(lower, upper, band=PROJECTION_BAND):
     """(adapt, width): which parameters adapt (box width > 0) and each one's band width."""
     width = upper - lower
-    adapt = width > 1e-12 * np.maximum(1.0, np.abs(upper))
-    return adapt, np.where(adapt, band * width, 1.0)
+    adapt = _la.greater(width, 1e-12 * _la.maximum(1.0, np.abs(upper)))
+    return adapt, _la.where(adapt, band * width, 1.0)
 
 
 def project_rate(theta, raw, lower, upper, adapt, band):
@@ -295,14 +295,14 @@ def project_rate(theta, raw, lower, upper, adapt, band):
     width (``adapt`` False, e.g. centre-of-mass offsets known to be 0) do not
     adapt: c = 0.
     """
-    out = raw > 0.0
+    out = _la.greater(raw, 0.0)
     hi, lo = upper + band, lower - band
-    cu = np.clip((hi - theta) / band, 0.0, 1.0)
-    cl = np.clip((theta - lo) / band, 0.0, 1.0)
-    dcu = np.where((theta > upper) & (theta < hi), -1.0 / band, 0.0)
-    dcl = np.where((theta < lower) & (theta > lo), 1.0 / band, 0.0)
-    c = np.where(adapt, np.where(out, cu, cl), 0.0)
-    dc = np.where(adapt, np.where(out, dcu, dcl), 0.0)
+    cu = _la.clip((hi - theta) / band, 0.0, 1.0)
+    cl = _la.clip((theta - lo) / band, 0.0, 1.0)
+    dcu = _la.where(_la.logic_and(_la.greater(theta, upper), _la.less(theta, hi)), -1.0 / band, 0.0)
+    dcl = _la.where(_la.logic_and(_la.less(theta, lower), _la.greater(theta, lo)), 1.0 / band, 0.0)
+    c = _la.where(adapt, _la.where(out, cu, cl), 0.0)
+    dc = _la.where(adapt, _la.where(out, dcu, dcl), 0.0)
     return c * raw, c, dc
 
 
@@ -320,33 +320,44 @@ def _mass_jets(reg, q, qdot):
 
 
 def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, upper, band, projection=True,
-                     dead_zone=0.0):
+                     dead_zone=0.0, regressors=None):
     """Step 1 of Case 3 at one state: dict of x, s, w, D1^, Y1 (measured), rates (see module doc).
 
     ``dead_zone`` (a radius, 0: off; Remark 2 / 3): while ||x|| <= dead_zone the
     factor c and dc are 0, so theta^' = c raw = 0 and theta^'' = c raw' + dc theta^' raw
     = 0 (:func:`craig_reference_signals` needs no change); ``adapting`` is False
     there. theta^' jumps at the zone's edge (as in the one-link estimator).
+    ``regressors(q, q', q'')`` -> (T, Y1) replaces the calls of ``reg`` (nlink/fused.py
+    passes symbolic ones and records this function on SX; ``adapting`` is then the
+    symbolic 0/1 factor).
     """
-    n = reg.n
+    n = len(meas[0])
     q, qdot, qddot = meas[0], meas[1], meas[2]
     e, ed = q - qd[0], qdot - qd[1]
     x = np.concatenate([e, ed])
     s = P[n:] @ x
-    T, _, _ = model.mass_and_bias_regressors(reg, q, qdot)
+    if regressors is None:
+        T = model.mass_and_bias_regressors(reg, q, qdot)[0]
+        Y1 = reg(q, qdot, qdot, qddot)                              # rows Y_i(q, q', q', q'')
+    else:
+        T, Y1 = regressors(q, qdot, qddot)
     blocks = _scatter(mask, theta)
     M = d1_hat(T, blocks)
-    w = np.linalg.solve(M.T, s)
-    Y1 = reg(q, qdot, qdot, qddot)                                  # rows Y_i(q, q', q', q'')
+    w = _la.solve(M.T, s)
     raw = -gamma_inv * (Y1 * w[:, None])[mask]
     if projection:
         adapt, width = projection_band(lower, upper, band)
         rate, c, dc = project_rate(theta, raw, lower, upper, adapt, width)
     else:
         rate, c, dc = raw, np.ones_like(raw), np.zeros_like(raw)
-    adapting = not (dead_zone > 0.0 and x @ x <= dead_zone * dead_zone)
-    if not adapting:                         # Remark 2 dead zone folded into the factor c
-        rate, c, dc = np.zeros_like(raw), np.zeros_like(raw), np.zeros_like(raw)
+    if _la.symbolic(x, dead_zone):           # recorded: the zone as a symbolic factor
+        inside = _la.logic_and(dead_zone > 0.0, x @ x <= dead_zone * dead_zone)
+        rate, c, dc = (_la.where(inside, 0.0, v) for v in (rate, c, dc))
+        adapting = _la.where(inside, 0.0, 1.0)
+    else:
+        adapting = not (dead_zone > 0.0 and x @ x <= dead_zone * dead_zone)
+        if not adapting:                     # Remark 2 dead zone folded into the factor c
+            rate, c, dc = np.zeros_like(raw), np.zeros_like(raw), np.zeros_like(raw)
     return dict(x=x, s=s, w=w, M=M, Y1=Y1, T=T, raw_rate=raw, rate=rate, c=c, dc=dc, adapting=adapting)
 
 
@@ -530,6 +541,8 @@ class Case3Estimator(LeafSystem):
         self.reg, self.n, self.mask = regressor, regressor.n, mask
         self.m = m = int(mask.sum())
         self.projection, self.band = bool(projection), float(band)
+        self._band = np.array([self.band])
+        self._law = fast.LawCache(lambda cr: fused.case3_adaptation_function(cr, mask, self.projection))
         n = self.n
         dz = model.check_dead_zone(gains.get("dead_zone", 0.0))
         if dz == "auto":
@@ -573,8 +586,16 @@ class Case3Estimator(LeafSystem):
                                              _blocks(self._qd.Eval(context), self.n), lam))
 
     def _calc_theta(self, context, output):
-        t = self.terms(context)
         theta = context.get_continuous_state_vector().CopyToVector()
+        law = self._law.get(fast.for_regressor(self.reg))
+        if law is not None:         # the same, recorded as one (compiled) call (fused.py)
+            out = output.get_mutable_value()
+            out[:self.m] = theta
+            law.into((self._meas.Eval(context), self._qd.Eval(context),
+                      context.get_numeric_parameter(self._p).get_value(), theta, self._band),
+                     out[self.m:])
+            return
+        t = self.terms(context)
         output.SetFromVector(np.concatenate([theta, t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]]))
 
     def DoCalcTimeDerivatives(self, context, derivatives):

@@ -15,6 +15,8 @@ the same numbers (to the rounding of QR against LU solves).
 - :func:`case3_reference_law`: Case3Reference's output, by recording
   case3.fast_craig_reference_signals itself on SX (the same code as the numpy route).
 - :func:`plant_measurement`: NLinkPlant's measurement, q1'' by the solve with D.
+- :func:`case3_adaptation_function`: Case3Estimator's rates, projection and w
+  (case3.adaptation_terms itself on SX).
 - :func:`adaptation_rate`: NLinkEstimator's theta_hat' = -Gamma^-1 Y^T r
   (2.14b) with the tracking errors of estimator.tracking_errors (the same
   function, run on SX).
@@ -45,26 +47,18 @@ from . import model
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
            "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes",
            "reference_function", "adaptation_function", "plant_function",
-           "case3_reference_function"]
+           "case3_reference_function", "case3_adaptation_function", "case3_adaptation_sizes"]
 
 #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
 #: this (planar 2-link: 32 x 4 x 6); above, NLinkReference uses the numpy route.
 MAX_VERTEX_WORK = 50_000
 
 
-
 def _source() -> str:
     # The recording code (this file's recorders and input layouts, and the shared formulas
-    # they run on SX): part of the cache key.
-    key = _source.__dict__.get("key")
-    if key is None:
-        root = Path(__file__).resolve().parents[1]
-        key = _source.key = fast.source_hash(
-            [reference_law_sizes, case3_sizes, _inputs, _linear_deviation, _record_reference_law,
-             _record_adaptation_rate, _record_plant_measurement, _record_case3_reference],
-            [root / f for f in ("estimator.py", "nlink/case3.py", "nlink/model.py",
-                                "nlink/_linalg.py")])
-    return key
+    # they run on SX): part of the cache key. Read when this module is imported (end of
+    # file), so that it describes the code in memory, not a file edited since.
+    return _SOURCE_KEY
 
 
 def records_vertex_law(cr, m: int) -> bool:
@@ -167,6 +161,48 @@ def case3_reference_law(cr, mask, x, vertices: int = 0):
     return case3_reference_function(cr, mask, vertices)(x)
 
 
+def case3_adaptation_function(cr, mask, projection: bool = True):
+    """Case3Estimator's [theta^' (projected), raw rate, c, dc, w] (4m + n) in one call:
+    case3.adaptation_terms itself, run once on SX symbols (projection and dead zone as
+    symbolic if_else). ``f(x)``, x = [meas (5n), qd (5n), the estimator's numeric parameter
+    (lam, kp, kv (n), gamma_inv, lower, upper (m), P (4n^2), dead_zone (1)), theta^ (m),
+    band (1)] (:func:`case3_adaptation_sizes`)."""
+    tag = hashlib.sha256(np.asarray(mask, bool).tobytes() + bytes([bool(projection)])).hexdigest()[:12]
+    name = "case3_adaptation" if projection else "case3_adaptation_free"
+    return cr.function(name, lambda cr, ca: _record_case3_adaptation(cr, ca, mask, projection, name),
+                       _source() + tag)
+
+
+def case3_adaptation_sizes(n, m):
+    """(name, size) of :func:`case3_adaptation_function`'s inputs."""
+    return (("meas", 5 * n), ("qd", 5 * n), ("lam", n), ("kp", n), ("kv", n), ("gamma_inv", m),
+            ("lower", m), ("upper", m), ("P", 4 * n * n), ("dead_zone", 1), ("theta", m),
+            ("band", 1))
+
+
+def _record_case3_adaptation(cr, ca, mask, projection, name):
+    from . import case3                      # case3 imports this module's users: import late
+    n, p = cr.n, cr.p
+    m = int(np.sum(mask))
+    s, _, E = _inputs(ca, case3_adaptation_sizes(n, m))
+    meas, qd = E["meas"].reshape(5, n), E["qd"].reshape(5, n)
+    Y = cr.block("Y")
+    zero, eye = np.zeros(n), np.eye(n)
+
+    def regressors(q, qdot, qddot):            # (T, Y1) as model.mass_and_bias_regressors, reg()
+        reg = lambda w, v, a: _elements(Y(_column(ca, np.concatenate([q, w, v, a])))).reshape(n, p)  # noqa: E731
+        Yg = reg(zero, zero, zero)
+        T = np.stack([reg(zero, zero, eye[k]) - Yg for k in range(n)], 1)
+        return T, reg(qdot, qdot, qddot)
+
+    # band as a (1,) array: SX * ndarray would make one SX matrix, not an array of entries
+    t = case3.adaptation_terms(None, mask, meas, qd, E["kp"], E["kv"], E["P"].reshape(2 * n, 2 * n),
+                               E["theta"], E["gamma_inv"], E["lower"], E["upper"], E["band"],
+                               projection, E["dead_zone"][0], regressors=regressors)
+    out = _cse(ca, _column(ca, np.concatenate([t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]])))
+    return ca.Function(name, [s], [ca.densify(out)])
+
+
 def case3_sizes(n, p, m, vertices=0):
     """(name, size) of :func:`case3_reference_law`'s inputs."""
     base = (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", 5 * m + n), ("kp", n), ("kv", n),
@@ -245,7 +281,7 @@ def _record_reference_law(cr, ca, m=0):
     zero = np.zeros(n)
     eye = np.eye(n)
     col = lambda *xs: ca.vertcat(*[_column(ca, x) for x in xs])   # noqa: E731
-    tau, tauJ, tauJt, Y, J, ytJ = (cr.block(k) for k in ("tau", "tauJ", "tauJt", "Y", "J", "ytJ"))
+    tau, tauJt, Y, J, ytJ = (cr.block(k) for k in ("tau", "tauJt", "Y", "J", "ytJ"))
     step1 = col(q, qdot, qddot, qdot, qddot, zero, v, a, ad, a, ad, add0)   # (4, 3, n)
     step1_1 = col(q, qdot, qdot, qddot, v, a, a, ad)                       # (4, 2, n)
     YTr = _elements(ytJ(ca.vertcat(step1_1, col(r, rd)))).reshape(2, p)
@@ -254,14 +290,17 @@ def _record_reference_law(cr, ca, m=0):
     # Y''(j=0) th + 2 Y' th' + Y th'' (model.fast_reference_signals' three products)
     Yjet = _elements(tauJt(ca.vertcat(step1, th, thd, col(thdd)))).reshape(3, n)
     prod = lambda w, vv, aa, x: _elements(tau(ca.vertcat(col(q, w, vv, aa), x)))  # noqa: E731
-    G_th, G_0 = prod(zero, zero, zero, th), prod(zero, zero, zero, th0)
+    reg = lambda aa: _elements(Y(col(q, zero, zero, aa))).reshape(n, p)   # noqa: E731
+    bias = col(q, qdot, zero, qdot, qddot, zero, qdot, qddot, zero, qddot, zero, zero)
+    Yg = reg(zero)                                          # G = Yg theta
+    Yb = _elements(J(bias)).reshape(3, n, p)[1]             # b0 = Yb theta0 (model.nominal_jerk)
+    G_th, G_0 = Yg @ E["theta_hat"], Yg @ E["theta0"]
     D0 = np.stack([prod(zero, zero, eye[k], th0) - G_0 for k in range(n)], 1)
     # PsiY = C(q, v) - D Lambda column by column in one product each (linear in w and a):
     # Y(q, e_i, v, -lambda_i e_i) th - G = C(q, e_i) v - lambda_i D e_i
     ramp = lambda i: np.array([-lam[i] * e for e in eye[i]], dtype=object)   # noqa: E731
     PsiY = np.stack([prod(eye[i], v, ramp(i), th) - G_th for i in range(n)], 1)
-    bias = col(q, qdot, zero, qdot, qddot, zero, qdot, qddot, zero, qddot, zero, zero)
-    b0 = _elements(tauJ(ca.vertcat(bias, th0))).reshape(3, n)[1]
+    b0 = Yb @ E["theta0"]
     D0m = _matrix(ca, D0)
     x12 = ca.solve(D0m, ca.horzcat(_column(ca, Kzdot), _column(ca, b0)))
     x1 = np.array([x12[i, 0] for i in range(n)], dtype=object)
@@ -272,9 +311,6 @@ def _record_reference_law(cr, ca, m=0):
     zd_dot = Yjet[1] - k_D * rd
     zd_ddot0 = Yjet[2] + PsiY @ j0 - k_D * rdd
     Psi = zscale[:, None] * (PsiY - np.diag(k_D))
-    reg = lambda aa: _elements(Y(col(q, zero, zero, aa))).reshape(n, p)   # noqa: E731
-    Yg = reg(zero)
-    Yb = _elements(J(bias)).reshape(3, n, p)[1]
     if m:
         # model.jerk_deviation_bound itself on SX (T from the n columns of D)
         T = np.stack([reg(eye[k]) - Yg for k in range(n)], 1)              # (n, n, p)
@@ -307,3 +343,14 @@ def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
         dev.append(margin * t)
     return dev
 
+
+def _source_key() -> str:
+    root = Path(__file__).resolve().parents[1]
+    return fast.source_hash(
+        [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
+         _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
+         _record_case3_reference, _record_case3_adaptation],
+        [root / f for f in ("estimator.py", "nlink/case3.py", "nlink/model.py", "nlink/_linalg.py")])
+
+
+_SOURCE_KEY = _source_key()

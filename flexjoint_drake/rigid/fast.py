@@ -159,6 +159,42 @@ def cache_dir() -> Path:
 #: name -> seconds spent compiling in this process (0 for a cache hit), for benchmarks/notes.
 COMPILE_TIMES: dict = {}
 
+#: A compiled library not loaded for this many days is removed when another is compiled
+#: (every load marks its file as used): editing the recording code or using many arms
+#: leaves libraries no key names any more.
+PRUNE_AFTER_DAYS = 30.0
+
+
+def cache_info() -> dict:
+    """The compile cache: ``dir``, ``files`` (count of libraries), ``bytes``, ``oldest_days``
+    (since the least recently used library was last loaded)."""
+    d = cache_dir()
+    libs = sorted(d.glob("*.so")) if d.is_dir() else []
+    stats = [f.stat() for f in libs]
+    now = time.time()
+    return {"dir": str(d), "files": len(libs), "bytes": sum(st.st_size for st in stats),
+            "oldest_days": max(((now - st.st_mtime) / 86400.0 for st in stats), default=0.0)}
+
+
+def prune_cache(older_than_days: float = PRUNE_AFTER_DAYS) -> int:
+    """Remove the cached libraries not loaded for ``older_than_days`` (0: all of them);
+    returns how many were removed. Libraries that are in use stay valid (they are mapped)."""
+    if not older_than_days >= 0.0:
+        raise ValueError(f"older_than_days must be >= 0, got {older_than_days}")
+    d = cache_dir()
+    if not d.is_dir():
+        return 0
+    limit = time.time() - older_than_days * 86400.0
+    removed = 0
+    for f in d.glob("*.so"):
+        try:
+            if older_than_days == 0.0 or f.stat().st_mtime < limit:
+                f.unlink()
+                removed += 1
+        except OSError:             # removed by another process meanwhile
+            pass
+    return removed
+
 def source_hash(functions=(), files=()) -> str:
     """sha256 of the source text of ``functions`` and the bytes of ``files``: the part of a
     cache key that changes when the recording code changes (and not when, say, a calc's
@@ -173,15 +209,9 @@ def source_hash(functions=(), files=()) -> str:
 
 def _sources() -> str:
     # The recording code of this module (the SX helpers, the blocks and bundles) and the
-    # math it runs (chain.py, jet.py): a change to any changes every cache key.
-    key = _sources.__dict__.get("key")
-    if key is None:
-        methods = [f for name, f in vars(CasadiRegressor).items()
-                   if name.startswith("_record_") or name.endswith("_bundle")]
-        key = _sources.key = source_hash(
-            [_symbols, _column, _cse, _matrix, _elements, unpack_craig, *methods],
-            [Path(__file__).parent / f for f in ("chain.py", "jet.py")])
-    return key
+    # math it runs (chain.py, jet.py): a change to any changes every cache key. Read when
+    # this module is imported (end of file), so that it describes the code in memory.
+    return _SOURCE_KEY
 
 
 def _library(name: str, key: str) -> Path | None:
@@ -222,6 +252,7 @@ def compiled(function, lib: Path | None = None):
                 subprocess.run([cc, *_CFLAGS, str(src), "-o", str(part)], check=True,
                                capture_output=True, timeout=900)
                 os.replace(part, lib)   # atomic: concurrent processes see all or nothing
+                prune_cache()
             except (OSError, subprocess.SubprocessError) as exc:
                 warnings.warn(f"flexjoint_drake: compiling {name} with {cc} failed ({exc}); "
                               "using CasADi's virtual machine", RuntimeWarning, stacklevel=2)
@@ -235,7 +266,12 @@ def _load(ca, name, lib):
     """The compiled ``name`` from ``lib``, or None (with a warning) when it does not load
     (a damaged or foreign file): the file is removed so that the next use compiles anew."""
     try:
-        return ca.external(name, str(lib))
+        function = ca.external(name, str(lib))
+        try:
+            os.utime(lib)           # marks it as used (prune_cache removes the unused)
+        except OSError:             # a read-only cache: it is simply never pruned
+            pass
+        return function
     except RuntimeError as exc:
         warnings.warn(f"flexjoint_drake: could not load {lib} ({str(exc).splitlines()[0]}); "
                       "removed it, recording again", RuntimeWarning, stacklevel=3)
@@ -592,3 +628,13 @@ def for_regressor(reg) -> CasadiRegressor | None:
         fast = CasadiRegressor(reg)
         reg.__dict__["_casadi"] = fast
     return fast
+
+
+def _source_key() -> str:
+    methods = [f for name, f in vars(CasadiRegressor).items()
+               if name.startswith("_record_") or name.endswith("_bundle")]
+    return source_hash([_symbols, _column, _cse, _matrix, _elements, unpack_craig, *methods],
+                       [Path(__file__).parent / f for f in ("chain.py", "jet.py")])
+
+
+_SOURCE_KEY = _source_key()
