@@ -206,9 +206,7 @@ def SlidingController_(T):
             # (repeated over the samples of an ensemble)
             meas, zd = self._meas.Eval(context), self._zd.Eval(context)
             if batch.use_kernel(meas, 5):      # float: the same law per entry, compiled
-                _joints_kernel(meas, zd, self._d_bound.Eval(context),
-                               context.get_numeric_parameter(self._p).get_value(), self.n,
-                               self.switching == "sat", output.get_mutable_value())
+                self._joints_kernel(context, meas, zd, output.get_mutable_value())
                 return
             p = unpack(context.get_numeric_parameter(self._p).CopyToVector(), len(PARAMETER_NAMES))
             if self.batch_size > 1:
@@ -217,8 +215,23 @@ def SlidingController_(T):
                                        self._read(self._d_bound, context), *p, self.switching)
             output.SetFromVector(pack((*rest, u)))
 
+        def _joints_kernel(self, context, meas, zd, out):
+            _joints_kernel(meas, zd, self._d_bound.Eval(context),
+                           context.get_numeric_parameter(self._p).get_value(), self.n,
+                           self.switching == "sat", out)
+
         def _calc_u(self, context, output):
             W = self.batch_size * self.n
+            if self.n > 1:
+                # n joints (no witness): the kernel's law evaluated here, so that a derivative
+                # evaluation needs no sliding port (one calc less; that port, the same law,
+                # is evaluated only where it is logged or monitored)
+                meas = self._meas.Eval(context)
+                if batch.use_kernel(meas, 5):
+                    out = np.empty(6 * W)
+                    self._joints_kernel(context, meas, self._zd.Eval(context), out)
+                    output.get_mutable_value()[:] = out[5 * W:]
+                    return
             output.SetFromVector(self._read(self._sliding, context)[5 * W:6 * W])
 
         # -- reaching time (witness) -------------------------------------------

@@ -408,3 +408,26 @@ def test_cache_prune_and_clear(tmp_path, monkeypatch, capsys):
     assert main(["cache", "--prune", "-1"]) == 2
     with pytest.raises(ValueError, match="older_than_days"):
         fast.prune_cache(-1.0)
+
+
+def test_cache_key_follows_the_recorded_code_only():
+    """fast.source_hash (the compiled laws' cache key): a change to a formula function or a
+    constant changes it; a change to a LeafSystem's calc, to a docstring-free layout (blank
+    lines moving the code) does not."""
+    import types
+
+    from flexjoint_drake.rigid import fast
+
+    def module(src):
+        m = types.ModuleType("fake_formulas")
+        exec(compile(src, "fake_formulas.py", "exec"), m.__dict__)
+        return m
+
+    base = ("from pydrake.systems.framework import LeafSystem\nSCALE = 2.0\n"
+            "def law(x):\n    return SCALE * x + 1.0\n"
+            "class Calc(LeafSystem):\n    def calc(self, x):\n        return law(x)\n")
+    key = fast.source_hash([], [module(base)])
+    assert fast.source_hash([], [module("\n\n\n" + base)]) == key            # moved
+    assert fast.source_hash([], [module(base.replace("return law(x)", "return law(x) + 0"))]) == key
+    assert fast.source_hash([], [module(base.replace("+ 1.0", "+ 1.5"))]) != key
+    assert fast.source_hash([], [module(base.replace("SCALE = 2.0", "SCALE = 3.0"))]) != key

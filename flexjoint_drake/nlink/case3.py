@@ -542,7 +542,7 @@ class Case3Estimator(LeafSystem):
         self.m = m = int(mask.sum())
         self.projection, self.band = bool(projection), float(band)
         self._band = np.array([self.band])
-        self._law = fast.LawCache(lambda cr: fused.case3_adaptation_function(cr, mask, self.projection))
+        self._law = fast.LawCache(regressor, lambda cr: fused.case3_adaptation_function(cr, mask, self.projection))
         n = self.n
         dz = model.check_dead_zone(gains.get("dead_zone", 0.0))
         if dz == "auto":
@@ -587,7 +587,7 @@ class Case3Estimator(LeafSystem):
 
     def _calc_theta(self, context, output):
         theta = context.get_continuous_state_vector().CopyToVector()
-        law = self._law.get(fast.for_regressor(self.reg))
+        law = self._law.get()
         if law is not None:         # the same, recorded as one (compiled) call (fused.py)
             out = output.get_mutable_value()
             out[:self.m] = theta
@@ -642,11 +642,19 @@ class Case3Reference(LeafSystem):
         self._m = 0 if self.f_bound == "linear" else len(K_c)
         self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (
             [theta_c.ravel(), K_c.ravel()] if self._m else []))
+        self._law = fast.LawCache(regressor, self._fused_law)
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
         self.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
             self.all_input_ports_ticket(), self.all_parameters_ticket()})
+
+    def _fused_law(self, cr):
+        # fused.case3_reference_law's callable (None: the numpy route, a vertex bound too
+        # large to record)
+        if not (self.f_bound == "linear" or fused.records_vertex_law(cr, self._m)):
+            return None
+        return fused.case3_reference_function(cr, self.mask, self._m)
 
     def signals(self, context) -> dict:
         """Everything the reference computes: zd, zd_dot, zd_ddot0, F, Psi, j0, theta_hat_ddot, T, Yb."""
@@ -672,12 +680,11 @@ class Case3Reference(LeafSystem):
                     T=T, Yb=Yb)
 
     def _calc(self, context, output):
-        law = fast.for_regressor(self.reg)
-        if law is not None and (self.f_bound == "linear" or fused.records_vertex_law(law, self._m)):
-            fused.case3_reference_function(law, self.mask, self._m).into((
-                self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
-                context.get_numeric_parameter(self._p).get_value(), self._law_constants),
-                output.get_mutable_value())              # one recorded (compiled) call
+        law = self._law.get()
+        if law is not None:                               # one recorded (compiled) call
+            law.into((self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
+                      context.get_numeric_parameter(self._p).get_value(), self._law_constants),
+                     output.get_mutable_value())
             return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))

@@ -56,9 +56,17 @@ MAX_VERTEX_WORK = 50_000
 
 def _source() -> str:
     # The recording code (this file's recorders and input layouts, and the shared formulas
-    # they run on SX): part of the cache key. Read when this module is imported (end of
-    # file), so that it describes the code in memory, not a file edited since.
-    return _SOURCE_KEY
+    # they run on SX, rigid/fast.py's source_hash): part of the cache key.
+    key = _source.__dict__.get("key")
+    if key is None:
+        from .. import estimator
+        from . import _linalg, case3
+        key = _source.key = fast.source_hash(
+            [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
+             _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
+             _record_case3_reference, _record_case3_adaptation],
+            [estimator, case3, model, _linalg])
+    return key
 
 
 def records_vertex_law(cr, m: int) -> bool:
@@ -342,15 +350,3 @@ def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
             t = t + (ca.fabs(L[i, k]) + ca.fabs(L[i, p + k])) * dth[k]
         dev.append(margin * t)
     return dev
-
-
-def _source_key() -> str:
-    root = Path(__file__).resolve().parents[1]
-    return fast.source_hash(
-        [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
-         _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
-         _record_case3_reference, _record_case3_adaptation],
-        [root / f for f in ("estimator.py", "nlink/case3.py", "nlink/model.py", "nlink/_linalg.py")])
-
-
-_SOURCE_KEY = _source_key()

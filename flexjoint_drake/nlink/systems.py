@@ -79,7 +79,7 @@ class NLinkPlant(LeafSystem):
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         self._p = _param(self, self._values(theta_r, J, K))
-        self._law = fast.LawCache(fused.plant_function)
+        self._law = fast.LawCache(regressor, fused.plant_function)
         self.DeclareContinuousState(4 * n)
         self._u = self.DeclareVectorInputPort("u", n)
         self._d = self.DeclareVectorInputPort("d", n)
@@ -122,7 +122,7 @@ class NLinkPlant(LeafSystem):
         # q1'' = D^-1 (K z - C q1' - G) (model.link_acceleration), with D and C q1' + G
         # formed as products with theta_r (model.mass_and_bias: one regressor call).
         x = context.get_continuous_state_vector().CopyToVector()
-        law = self._law.get(fast.for_regressor(self.reg))
+        law = self._law.get()
         if law is not None:         # the same, recorded as one (compiled) call (fused.py)
             law.into((x, context.get_numeric_parameter(self._p).get_value()),
                      output.get_mutable_value())
@@ -186,7 +186,7 @@ class NLinkEstimator(LeafSystem):
             raise ModelError(f"theta_hat0 must have {p} entries, got shape {theta_hat0.shape}")
         self.dead_zone = _dead_zone_radius_value(gains)
         self._p = _param(self, np.concatenate([gains["lam"], gains["gamma_inv"], [self.dead_zone]]))
-        self._law = fast.LawCache(fused.adaptation_function)
+        self._law = fast.LawCache(regressor, fused.adaptation_function)
         self.DeclareContinuousState(BasicVector(theta_hat0))
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
@@ -220,7 +220,7 @@ class NLinkEstimator(LeafSystem):
             return
         # e1, r, a from tracking_errors directly, not through the tracking_error port: no
         # derivative evaluation needs that port, so integration never computes it.
-        law = self._law.get(fast.for_regressor(self.reg))
+        law = self._law.get()
         if law is not None:         # the same, recorded as one (compiled) call (fused.py)
             out = output.get_mutable_value()
             out[:self.p] = theta
@@ -301,7 +301,7 @@ class NLinkReference(LeafSystem):
         self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]] + (
             [self.corners[0].ravel(), self.corners[1]] if self._m else []))
         self._one = np.ones(1)
-        self._law = fast.LawCache(self._fused_law)
+        self._law = fast.LawCache(regressor, self._fused_law)
         self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = self.DeclareVectorInputPort("theta_hat", 2 * p)
@@ -334,7 +334,7 @@ class NLinkReference(LeafSystem):
                     theta_hat_ddot=th_ddot, T=T, Yb=Yb)
 
     def _calc(self, context, output):
-        law = self._law.get(fast.for_regressor(self.reg))
+        law = self._law.get()
         if law is not None:         # one recorded (compiled) call
             adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
             law.into((self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
@@ -347,7 +347,7 @@ class NLinkReference(LeafSystem):
     def _fused_law(self, cr):
         # fused.reference_law's callable for the regressor's CasADi functions ``cr`` (None:
         # the numpy route: no CasADi, or a vertex bound too large to record)
-        if cr is None or not (self.f_bound == "linear" or fused.records_vertex_law(cr, self._m)):
+        if not (self.f_bound == "linear" or fused.records_vertex_law(cr, self._m)):
             return None
         return fused.reference_function(cr, self._m)
 

@@ -60,6 +60,7 @@ from .jet import PLAIN, JetOps, from_taylor, to_taylor
 
 _BACKENDS = ("auto", "numpy", "casadi")
 _override: str | None = None
+_GENERATION = [0]   # counts back-end changes (LawCache looks its law up again)
 #: Read once, at import (the check runs several times per evaluation).
 _ENV = os.environ.get("FLEXJOINT_DRAKE_REGRESSOR", "auto")
 
@@ -70,6 +71,7 @@ def set_backend(name: str | None) -> None:
     if name is not None and name not in _BACKENDS:
         raise ValueError(f"backend must be one of {_BACKENDS}, got {name!r}")
     _override = name
+    _GENERATION[0] += 1
 
 
 def backend() -> str:
@@ -136,6 +138,7 @@ def set_compile(choice: str | None) -> None:
     if choice is not None and choice not in _COMPILE_CHOICES:
         raise ValueError(f"compile must be one of {_COMPILE_CHOICES}, got {choice!r}")
     _compile_override = choice
+    _GENERATION[0] += 1
 
 
 def _compiler() -> str | None:
@@ -195,23 +198,63 @@ def prune_cache(older_than_days: float = PRUNE_AFTER_DAYS) -> int:
             pass
     return removed
 
-def source_hash(functions=(), files=()) -> str:
-    """sha256 of the source text of ``functions`` and the bytes of ``files``: the part of a
-    cache key that changes when the recording code changes (and not when, say, a calc's
-    glue in the same module does)."""
+def _hash_code(h, code) -> None:
+    # The compiled code itself (bytecode, names, constants, nested code), not its file or
+    # line numbers: editing other parts of a module, or moving a function, keeps the key.
+    h.update(code.co_code)
+    h.update(repr((code.co_names, code.co_varnames, code.co_freevars)).encode())
+    for c in code.co_consts:
+        if hasattr(c, "co_code"):
+            _hash_code(h, c)
+        else:
+            h.update(repr(c).encode())
+
+
+def _hash_function(h, fn) -> None:
+    fn = inspect.unwrap(getattr(fn, "__func__", fn))
+    h.update(fn.__qualname__.encode())
+    _hash_code(h, fn.__code__)
+    h.update(repr(fn.__defaults__).encode())
+    h.update(repr(fn.__kwdefaults__).encode())
+
+
+def source_hash(functions=(), modules=()) -> str:
+    """sha256 of the code in memory of ``functions``, and of ``modules``' functions, their
+    classes' methods (LeafSystems excepted: calcs are glue, not recorded math) and their
+    numeric / string constants: the part of a cache key that changes when the recording
+    code or the formulas it runs change, and not when a system's calc, a docstring or the
+    layout of the file does."""
+    from pydrake.systems.framework import LeafSystem
     h = hashlib.sha256()
     for fn in functions:
-        h.update(inspect.getsource(fn).encode())
-    for f in files:
-        h.update(Path(f).read_bytes())
+        _hash_function(h, fn)
+    for module in modules:
+        for name, obj in sorted(vars(module).items()):
+            if getattr(obj, "__module__", None) != module.__name__:
+                if isinstance(obj, (int, float, str, tuple)) and not name.startswith("__"):
+                    h.update(f"{name}={obj!r}".encode())
+                continue
+            if inspect.isfunction(obj):
+                _hash_function(h, obj)
+            elif inspect.isclass(obj) and not issubclass(obj, LeafSystem):
+                for attr, member in sorted(vars(obj).items()):
+                    member = getattr(member, "__func__", getattr(member, "fget", member))
+                    if inspect.isfunction(member):
+                        _hash_function(h, member)
     return h.hexdigest()
 
 
 def _sources() -> str:
     # The recording code of this module (the SX helpers, the blocks and bundles) and the
-    # math it runs (chain.py, jet.py): a change to any changes every cache key. Read when
-    # this module is imported (end of file), so that it describes the code in memory.
-    return _SOURCE_KEY
+    # math it runs (chain.py, jet.py): a change to any changes every cache key.
+    key = _sources.__dict__.get("key")
+    if key is None:
+        from . import chain, jet
+        methods = [f for name, f in vars(CasadiRegressor).items()
+                   if name.startswith("_record_") or name.endswith("_bundle")]
+        key = _sources.key = source_hash(
+            [_symbols, _column, _cse, _matrix, _elements, unpack_craig, *methods], [chain, jet])
+    return key
 
 
 def _library(name: str, key: str) -> Path | None:
@@ -318,19 +361,22 @@ class _Compiled:
 
 
 class LawCache:
-    """A system's compiled law, looked up once per :func:`for_regressor` result.
+    """A system's compiled law for the regressor ``reg``, looked up again only when the back
+    end changes (:func:`set_backend`, :func:`set_compile`).
 
-    ``get(cr)`` returns ``make(cr)`` (a :class:`_Compiled`, or None for the numpy route),
-    made again only when ``cr`` changes (:func:`set_backend` switches it): a calc that runs
-    every derivative evaluation then pays one identity test.
+    ``get()`` returns ``make(for_regressor(reg))`` (a :class:`_Compiled`), or None for the
+    numpy route (no CasADi, or ``make`` returns None): a calc that runs every derivative
+    evaluation then pays one integer comparison.
     """
 
-    def __init__(self, make):
-        self._make, self._cr, self._law, self._made = make, None, None, False
+    def __init__(self, reg, make):
+        self._reg, self._make, self._generation, self._law = reg, make, -1, None
 
-    def get(self, cr):
-        if cr is not self._cr or not self._made:
-            self._cr, self._law, self._made = cr, (None if cr is None else self._make(cr)), True
+    def get(self):
+        if self._generation != _GENERATION[0]:
+            cr = for_regressor(self._reg)
+            self._law = None if cr is None else self._make(cr)
+            self._generation = _GENERATION[0]
         return self._law
 
 
@@ -628,13 +674,3 @@ def for_regressor(reg) -> CasadiRegressor | None:
         fast = CasadiRegressor(reg)
         reg.__dict__["_casadi"] = fast
     return fast
-
-
-def _source_key() -> str:
-    methods = [f for name, f in vars(CasadiRegressor).items()
-               if name.startswith("_record_") or name.endswith("_bundle")]
-    return source_hash([_symbols, _column, _cse, _matrix, _elements, unpack_craig, *methods],
-                       [Path(__file__).parent / f for f in ("chain.py", "jet.py")])
-
-
-_SOURCE_KEY = _source_key()
