@@ -207,6 +207,29 @@ def test_compile_falls_back_with_a_warning_and_can_be_switched_off(tmp_path, mon
         fast.set_compile("sometimes")
 
 
+def test_compiler_without_native_flags_builds_portable(tmp_path, monkeypatch):
+    """A compiler that refuses -march=native (fast._CFLAGS) still compiles, with the portable
+    flags, and no warning: the library loads and gives the virtual machine's numbers."""
+    import shutil
+    import warnings
+    cc = fast._compiler()
+    if cc is None or shutil.which("sh") is None:
+        pytest.skip("no C compiler or sh on this machine")
+    fake = tmp_path / "cc-no-native"
+    fake.write_text('#!/bin/sh\nfor a in "$@"; do [ "$a" = "-march=native" ] && exit 1; done\n'
+                    f'exec {cc} "$@"\n')
+    fake.chmod(0o755)
+    monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", str(fake))
+    f = _tiny_function()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        g = fast.compiled(f)
+    assert g is not f and len(list((tmp_path / "cache").glob("fj_test_tiny-*.so"))) == 1
+    x = np.array([0.3, -1.2, 2.5])
+    assert np.array_equal(np.array(g(x)).ravel(), np.array(f(x)).ravel())
+
+
 def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
     """A 2-link run with f_bound="linear": sigma stays in the layer and |f - f0| <= F along it.
 

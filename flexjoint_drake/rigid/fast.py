@@ -20,13 +20,17 @@ Recording takes ~0.6 s (2-link) and ~3.5 s (chain7) on the first
 single-sample call, once per regressor (it is dropped when pickling).
 
 Compilation. When the machine has a C compiler (``$CC``, ``cc`` or ``gcc``), each
-recorded function is also generated as C, compiled once (``-O1``) and loaded
-with ``casadi.external``; the library is cached under
+recorded function is also generated as C, compiled once (``-O2 -march=native``,
+see ``_CFLAGS``) and loaded with ``casadi.external``; the library is cached under
 ``$FLEXJOINT_DRAKE_CACHE`` (default ~/.cache/flexjoint_drake), keyed by the
-hash of its source, so later processes load it at once. Measured on chain7:
-the 58k-instruction reference bundle runs in 21 us instead of 168 us and
-compiles in ~6 s. ``FLEXJOINT_DRAKE_COMPILE=never`` (or :func:`set_compile`)
-keeps the virtual machine; a failed compilation warns and falls back to it.
+chain's geometry, the recording code in memory (:func:`source_hash`), CasADi's
+version, the compiler and the CPU, so later processes load it at once with no
+recording. Measured on chain7 (at -O1): the 58k-instruction reference bundle
+runs in 21 us instead of 168 us and compiles in ~6 s. ``FLEXJOINT_DRAKE_COMPILE=never``
+(or :func:`set_compile`) keeps the virtual machine; a failed compilation warns
+and falls back to it. Libraries not loaded for :data:`PRUNE_AFTER_DAYS` are
+removed when another is compiled (``flexjoint-drake cache`` shows, prunes or
+clears the cache).
 
 The n-link control laws recorded on these building blocks live in
 :mod:`flexjoint_drake.nlink.fused`.
@@ -127,9 +131,34 @@ _COMPILE_CHOICES = ("auto", "never")
 #: SX virtual machine only. Read at import; :func:`set_compile` overrides it in-process.
 _COMPILE_ENV = os.environ.get("FLEXJOINT_DRAKE_COMPILE", "auto")
 _compile_override: str | None = None
-#: -O1: chain7's 58k-instruction bundle compiles in ~6 s and runs 8x faster than the
-#: virtual machine (21 vs 168 us); -O2 compiles much slower for little gain (measured).
-_CFLAGS = ("-O1", "-fPIC", "-shared")
+#: -O2 -march=native (the library is built for, and cached per, this machine's CPU):
+#: chain7's controller 43 us against 53 us at -O1, Case 3's 86 against 143 us, for ~25 %
+#: more compile time (96 vs 77 s for all of chain7's laws; measured, benchmarks/nlink.py).
+#: -O1 alone or -march=native with -O1 gain little. A compiler that refuses -march=native
+#: builds with _PORTABLE_CFLAGS.
+_CFLAGS = ("-O2", "-march=native", "-fPIC", "-shared")
+_PORTABLE_CFLAGS = ("-O1", "-fPIC", "-shared")
+
+
+def _cpu() -> str:
+    """This machine's processor (model and instruction-set flags): part of every cache key,
+    since -march=native code may not run on another CPU sharing the cache."""
+    key = _cpu.__dict__.get("key")
+    if key is None:
+        import platform
+        text = platform.machine() + platform.processor()
+        try:
+            with open("/proc/cpuinfo") as f:
+                seen = set()
+                for line in f:
+                    name = line.split(":", 1)[0].strip()
+                    if name in ("model name", "flags", "Features", "CPU part") and name not in seen:
+                        seen.add(name)
+                        text += line
+        except OSError:
+            pass
+        key = _cpu.key = hashlib.sha256(text.encode()).hexdigest()
+    return key
 
 
 def set_compile(choice: str | None) -> None:
@@ -263,7 +292,7 @@ def _library(name: str, key: str) -> Path | None:
     cc = _compiler()
     if cc is None:
         return None
-    full = hashlib.sha256(" ".join((key, cc, *_CFLAGS, ca.__version__)).encode()).hexdigest()[:20]
+    full = hashlib.sha256(" ".join((key, cc, *_CFLAGS, ca.__version__, _cpu())).encode()).hexdigest()[:20]
     return cache_dir() / f"{name}-{full}.so"
 
 
@@ -292,8 +321,12 @@ def compiled(function, lib: Path | None = None):
             try:
                 lib.parent.mkdir(parents=True, exist_ok=True)
                 part = lib.with_suffix(f".{os.getpid()}.part")
-                subprocess.run([cc, *_CFLAGS, str(src), "-o", str(part)], check=True,
-                               capture_output=True, timeout=900)
+                try:
+                    subprocess.run([cc, *_CFLAGS, str(src), "-o", str(part)], check=True,
+                                   capture_output=True, timeout=900)
+                except subprocess.CalledProcessError:      # e.g. no -march=native here
+                    subprocess.run([cc, *_PORTABLE_CFLAGS, str(src), "-o", str(part)],
+                                   check=True, capture_output=True, timeout=900)
                 os.replace(part, lib)   # atomic: concurrent processes see all or nothing
                 prune_cache()
             except (OSError, subprocess.SubprocessError) as exc:
