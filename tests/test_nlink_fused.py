@@ -454,3 +454,18 @@ def test_cache_key_follows_the_recorded_code_only():
     assert fast.source_hash([], [module(base.replace("return law(x)", "return law(x) + 0"))]) == key
     assert fast.source_hash([], [module(base.replace("+ 1.0", "+ 1.5"))]) != key
     assert fast.source_hash([], [module(base.replace("SCALE = 2.0", "SCALE = 3.0"))]) != key
+    # an object default (its repr holds an address): the same key for two instances
+    odd = base.replace("def law(x):", "OPS = object()\ndef law(x, ops=OPS):")
+    assert fast.source_hash([], [module(odd)]) == fast.source_hash([], [module(odd)])
+
+
+def test_cache_key_is_the_same_in_every_process():
+    """The keys of the real recording code, computed in two fresh processes, agree (a key
+    that differed would recompile every law in every process)."""
+    import subprocess
+    import sys
+    code = ("from flexjoint_drake.nlink import fused; from flexjoint_drake.rigid import fast; "
+            "print(fused._source(), fast._sources())")
+    keys = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           check=True).stdout for _ in range(2)}
+    assert len(keys) == 1

@@ -227,6 +227,19 @@ def prune_cache(older_than_days: float = PRUNE_AFTER_DAYS) -> int:
             pass
     return removed
 
+def _stable(x) -> str:
+    # repr of plain values; other objects by their type alone (their repr may hold a
+    # memory address, which would make the key differ from process to process)
+    if x is None or isinstance(x, (bool, int, float, complex, str, bytes)):
+        return repr(x)
+    if isinstance(x, (tuple, list, frozenset, set)):
+        items = sorted(map(_stable, x)) if isinstance(x, (frozenset, set)) else map(_stable, x)
+        return f"{type(x).__name__}({', '.join(items)})"
+    if isinstance(x, dict):
+        return "dict(" + ", ".join(f"{_stable(k)}: {_stable(v)}" for k, v in x.items()) + ")"
+    return f"<{type(x).__module__}.{type(x).__qualname__}>"
+
+
 def _hash_code(h, code) -> None:
     # The compiled code itself (bytecode, names, constants, nested code), not its file or
     # line numbers: editing other parts of a module, or moving a function, keeps the key.
@@ -236,15 +249,15 @@ def _hash_code(h, code) -> None:
         if hasattr(c, "co_code"):
             _hash_code(h, c)
         else:
-            h.update(repr(c).encode())
+            h.update(_stable(c).encode())
 
 
 def _hash_function(h, fn) -> None:
     fn = inspect.unwrap(getattr(fn, "__func__", fn))
     h.update(fn.__qualname__.encode())
     _hash_code(h, fn.__code__)
-    h.update(repr(fn.__defaults__).encode())
-    h.update(repr(fn.__kwdefaults__).encode())
+    h.update(_stable(fn.__defaults__).encode())
+    h.update(_stable(fn.__kwdefaults__).encode())
 
 
 def source_hash(functions=(), modules=()) -> str:
@@ -261,7 +274,7 @@ def source_hash(functions=(), modules=()) -> str:
         for name, obj in sorted(vars(module).items()):
             if getattr(obj, "__module__", None) != module.__name__:
                 if isinstance(obj, (int, float, str, tuple)) and not name.startswith("__"):
-                    h.update(f"{name}={obj!r}".encode())
+                    h.update(f"{name}={_stable(obj)}".encode())
                 continue
             if inspect.isfunction(obj):
                 _hash_function(h, obj)
