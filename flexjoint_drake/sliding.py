@@ -116,7 +116,9 @@ def SlidingController_(T):
 
         ``u`` motor torque [N m]; ``sliding`` = [sigma, eta, eta', k_s, f0, u]
         (everything is computed once per context, in ``sliding``; ``u`` is its
-        last entry).
+        last entry; with n > 1 joints and numba, ``u`` runs the same compiled
+        kernel itself, so that a derivative evaluation needs no ``sliding``
+        calc: that port is then evaluated only where it is logged).
         Numeric parameter: [phi, delta, eps, J0, dJ, Jmax, k0, dk].
         Discrete state: the reaching time of each sample (NaN until
         |sigma| <= delta first holds), set by one witness function: the
