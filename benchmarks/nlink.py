@@ -169,7 +169,7 @@ def per_evaluation(system, context, evals):
     return best
 
 
-def floor_system(n, p):
+def floor_system(n, theta_size, adaptation=True):
     """The controller's LeafSystems with its ports and no math: each calc Evals its inputs
     and writes a constant. Drake's and pybind's share of a controller evaluation (the floor
     any Python LeafSystems with these ports pay), measured in the same run as a baseline."""
@@ -199,10 +199,11 @@ def floor_system(n, p):
     b = DiagramBuilder()
     plant = b.AddSystem(Stub([], [("measurement", 5 * n)], state=4 * n))
     traj = b.AddSystem(Stub([], [("q1d", 5 * n), ("d_bound", n)]))
+    flag = [("adaptation", 1)] if adaptation else []      # Case 3 has no adaptation port
     est = b.AddSystem(Stub([("measurement", 5 * n), ("q1d", 5 * n)],
-                           [("theta_hat", 2 * p), ("adaptation", 1)], state=p))
-    ref = b.AddSystem(Stub([("measurement", 5 * n), ("q1d", 5 * n), ("theta_hat", 2 * p),
-                            ("adaptation", 1)], [("zd", 4 * n)]))
+                           [("theta_hat", theta_size)] + flag, state=theta_size))
+    ref = b.AddSystem(Stub([("measurement", 5 * n), ("q1d", 5 * n), ("theta_hat", theta_size)]
+                           + flag, [("zd", 4 * n)]))
     sl = b.AddSystem(Stub([("measurement", 5 * n), ("zd", 4 * n), ("d_bound", n)],
                           [("sliding", 6 * n), ("u", n)]))
     for dst in (est, ref, sl):
@@ -210,18 +211,22 @@ def floor_system(n, p):
     for dst in (est, ref):
         b.Connect(traj.GetOutputPort("q1d"), dst.GetInputPort("q1d"))
     b.Connect(est.GetOutputPort("theta_hat"), ref.GetInputPort("theta_hat"))
-    b.Connect(est.GetOutputPort("adaptation"), ref.GetInputPort("adaptation"))
+    if adaptation:
+        b.Connect(est.GetOutputPort("adaptation"), ref.GetInputPort("adaptation"))
     b.Connect(ref.GetOutputPort("zd"), sl.GetInputPort("zd"))
     b.Connect(traj.GetOutputPort("d_bound"), sl.GetInputPort("d_bound"))
-    # u reads the sliding port, as the controller's does
     diagram = b.Build()
     return diagram, (plant, traj, sl)
 
 
-def floor_cost(n, p, evals):
-    """Best-of-7 mean cost [us] of the floor's ``u`` (:func:`floor_system`), evaluated as
-    :func:`per_evaluation` evaluates the controller's."""
-    diagram, (plant, traj, sl) = floor_system(n, p)
+def floor_cost(system, evals):
+    """Best-of-7 mean cost [us] of the floor's ``u`` (:func:`floor_system` with ``system``'s
+    port sizes), evaluated as :func:`per_evaluation` evaluates the controller's."""
+    est = system.estimator
+    adaptation = any(est.get_output_port(i).get_name() == "adaptation"
+                     for i in range(est.num_output_ports()))
+    diagram, (plant, traj, sl) = floor_system(system.n, est.GetOutputPort("theta_hat").size(),
+                                              adaptation)
     c = diagram.CreateDefaultContext()
     pc, tc, sc = (s.GetMyContextFromRoot(c) for s in (plant, traj, sl))
     x = c.get_continuous_state_vector().CopyToVector()
@@ -235,8 +240,7 @@ def floor_cost(n, p, evals):
             traj.GetOutputPort("q1d").Eval(tc)
             traj.GetOutputPort("d_bound").Eval(tc)
             s = time.perf_counter()
-            sl.GetOutputPort("sliding").Eval(sc)
-            sl.GetOutputPort("u").Eval(sc)
+            sl.GetOutputPort("u").Eval(sc)        # n > 1: u needs no sliding calc (sliding.py)
             acc += time.perf_counter() - s
         best = min(best, acc / evals * 1e6)
     return best
@@ -286,8 +290,7 @@ def main(argv=None) -> dict:
             system.diagram.CalcTimeDerivatives(context, system.diagram.AllocateTimeDerivatives())
             setup = time.perf_counter() - start      # build + (casadi) recording / compiling
             cost = per_evaluation(system, context, args.evals)
-            cost["floor"] = floor_cost(system.n, system.estimator.GetOutputPort(
-                "theta_hat").size() // 2, args.evals)
+            cost["floor"] = floor_cost(system, args.evals)
             cost["controller_over_floor"] = cost["controller"] / cost["floor"]
             cost["setup_s"] = setup
             cost["compile_s"] = sum(fast.COMPILE_TIMES.values()) - compile_before
