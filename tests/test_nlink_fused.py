@@ -422,6 +422,7 @@ def test_cache_prune_and_clear(tmp_path, monkeypatch, capsys):
     week = time.time() - 7 * 86400.0
     os.utime(old, (week, week))
     info = fast.cache_info()
+    # +/-0.1 day: the file was dated exactly 7 days back a few milliseconds ago
     assert info["files"] == 2 and info["bytes"] == 20 and 6.9 < info["oldest_days"] < 7.1
     assert fast.prune_cache(30.0) == 0                 # both used within 30 days
     assert fast.prune_cache(3.0) == 1 and not old.exists() and new.exists()
