@@ -373,7 +373,6 @@ def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
     D1_hat / D0 of cond <~ 1e3 on this box (~1e-13).
     """
     import dataclasses
-    from flexjoint_drake.rigid import fast
     pytest.importorskip("casadi")
     nominal, true, box = arms
     system = build_nlink_diagram(true, nominal, box=box, gains=dataclasses.replace(GAINS, f_bound=bound))
@@ -382,20 +381,22 @@ def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
     rng = np.random.default_rng(11)
     for _ in range(4):
         ctx = _random_context(system, rng, box)
-        fast.set_backend("casadi")
-        try:
-            port = ref.get_output_port(0).Eval(ref.GetMyContextFromRoot(ctx))
-        finally:
-            fast.set_backend(None)
-        fast.set_backend("numpy")
-        try:
-            s = ref.signals(ref.GetMyContextFromRoot(ctx.Clone()))
-        finally:
-            fast.set_backend(None)
+        port = _on_backend("casadi", lambda: ref.get_output_port(0).Eval(ref.GetMyContextFromRoot(ctx)))
+        s = _on_backend("numpy", lambda: ref.signals(ref.GetMyContextFromRoot(ctx.Clone())))
         for k, name in enumerate(("zd", "zd_dot", "zd_ddot0", "F")):
             scale = max(1.0, np.abs(s[name]).max())
             assert np.abs(port[2 * k:2 * k + 2] - s[name]).max() <= 1e-11 * scale, name
         assert np.all(s["F"] > 0.0)
+
+
+def _on_backend(name, evaluate):
+    """``evaluate()`` with the regressor back end ``name`` (rigid/fast.py), then the default."""
+    from flexjoint_drake.rigid import fast
+    fast.set_backend(name)
+    try:
+        return evaluate()
+    finally:
+        fast.set_backend(None)
 
 
 @pytest.mark.parametrize("projection", [True, False])
@@ -407,10 +408,10 @@ def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zo
     and beyond it, and (dead_zone 0.5) both inside and outside the zone.
 
     1e-11 of each block's scale: the same code; w = D1_hat^-T s by QR (CasADi) against LU
-    (numpy), D1_hat of cond <~ 1e3 on this box (~1e-13). The factors c, dc are compared
-    exactly where the band's edges are not within 1e-9 of theta_hat (branch choice).
+    (numpy), D1_hat of cond <~ 1e3 on this box (~1e-13). c and dc take the same bound: they
+    are piecewise linear in theta_hat, and no sampled theta_hat lies within rounding of a
+    band edge, where the two routes could pick different branches.
     """
-    from flexjoint_drake.rigid import fast
     pytest.importorskip("casadi")
     nominal, true, box = arms
     system = build_nlink_diagram(true, nominal, box=box,
@@ -436,16 +437,8 @@ def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zo
             est.GetMyMutableContextFromRoot(ctx).SetContinuousState(
                 np.where(rng.uniform(size=m) < 0.5, hi + u * 0.1 * width, lo - u * 0.1 * width))
         ec = est.GetMyContextFromRoot(ctx)
-        fast.set_backend("casadi")
-        try:
-            port = est.GetOutputPort("theta_hat").Eval(ec)
-        finally:
-            fast.set_backend(None)
-        fast.set_backend("numpy")
-        try:
-            t = est.terms(est.GetMyContextFromRoot(ctx.Clone()))
-        finally:
-            fast.set_backend(None)
+        port = _on_backend("casadi", lambda: est.GetOutputPort("theta_hat").Eval(ec))
+        t = _on_backend("numpy", lambda: est.terms(est.GetMyContextFromRoot(ctx.Clone())))
         seen["inside" if not t["adapting"] else "outside"] = True
         seen["band"] |= bool(np.any((t["c"] > 0.0) & (t["c"] < 1.0)))
         for j, name in enumerate(("rate", "raw_rate", "c", "dc", "w")):

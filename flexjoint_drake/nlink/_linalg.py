@@ -22,7 +22,8 @@ def _is_sx(a) -> bool:
     return type(a).__module__.startswith("casadi")
 
 
-def _symbolic(*arrays) -> bool:
+def symbolic(*arrays) -> bool:
+    """Whether any of ``arrays`` holds SX entries (object arrays): the code is being recorded."""
     return any(_is_sx(a) or np.asarray(a).dtype == object for a in arrays)
 
 
@@ -35,11 +36,6 @@ def _object(a):
     return np.asarray(a, dtype=object)
 
 
-def symbolic(*arrays) -> bool:
-    """Whether any of ``arrays`` holds SX entries (object arrays): the code is being recorded."""
-    return _symbolic(*arrays)
-
-
 def _elementwise(fn, *arrays):
     arrays = np.broadcast_arrays(*(_object(a) for a in arrays))
     out = np.empty(arrays[0].shape, dtype=object)
@@ -50,53 +46,36 @@ def _elementwise(fn, *arrays):
 
 def where(cond, a, b):
     """np.where(cond, a, b); a symbolic ``cond`` (SX comparisons) through CasADi's if_else."""
-    if not _symbolic(cond):
+    if not symbolic(cond):
         return np.where(cond, a, b)
     import casadi as ca
     return _elementwise(ca.if_else, cond, a, b)
 
 
-def clip(x, lo, hi):
-    """np.clip(x, lo, hi) = min(max(x, lo), hi) (SX: fmin / fmax)."""
-    if not _symbolic(x, lo, hi):
-        return np.clip(x, lo, hi)
-    import casadi as ca
-    return _elementwise(lambda v, a, b: ca.fmin(ca.fmax(v, a), b), x, lo, hi)
+def _pointwise(numpy_fn, sx_fn, doc):
+    """``numpy_fn`` on float arrays; on SX entries, ``sx_fn(casadi)`` element by element."""
+    def fn(*args):
+        if not symbolic(*args):
+            return numpy_fn(*args)
+        import casadi as ca
+        return _elementwise(sx_fn(ca), *args)
+    fn.__doc__ = doc
+    return fn
 
 
-def maximum(a, b):
-    """np.maximum(a, b) (SX: fmax)."""
-    if not _symbolic(a, b):
-        return np.maximum(a, b)
-    import casadi as ca
-    return _elementwise(ca.fmax, a, b)
-
-
-def greater(a, b):
-    """a > b elementwise (numpy's object comparison would ask SX for a truth value)."""
-    if not _symbolic(a, b):
-        return np.greater(a, b)
-    return _elementwise(lambda x, y: x > y, a, b)
-
-
-def less(a, b):
-    """a < b elementwise (see :func:`greater`)."""
-    if not _symbolic(a, b):
-        return np.less(a, b)
-    return _elementwise(lambda x, y: x < y, a, b)
-
-
-def logic_and(a, b):
-    """np.logical_and(a, b) (SX: logic_and, 1.0 / 0.0)."""
-    if not _symbolic(a, b):
-        return np.logical_and(a, b)
-    import casadi as ca
-    return _elementwise(ca.logic_and, a, b)
+clip = _pointwise(np.clip, lambda ca: lambda v, a, b: ca.fmin(ca.fmax(v, a), b),
+                  "np.clip(x, lo, hi) = min(max(x, lo), hi) (SX: fmin / fmax).")
+maximum = _pointwise(np.maximum, lambda ca: ca.fmax, "np.maximum(a, b) (SX: fmax).")
+# numpy's object comparisons would ask SX for a truth value: these compare entry by entry
+greater = _pointwise(np.greater, lambda ca: lambda x, y: x > y, "a > b elementwise.")
+less = _pointwise(np.less, lambda ca: lambda x, y: x < y, "a < b elementwise.")
+logic_and = _pointwise(np.logical_and, lambda ca: ca.logic_and,
+                       "np.logical_and(a, b) (SX: logic_and, 1.0 / 0.0).")
 
 
 def solve(A, B):
     """np.linalg.solve(A, B): A (..., n, n), B (..., n, k) or (n,) (numpy >= 2 semantics)."""
-    if not _symbolic(A, B):
+    if not symbolic(A, B):
         return np.linalg.solve(A, B)
     import casadi as ca
     A, B = np.asarray(A, dtype=object), np.asarray(B, dtype=object)
@@ -114,14 +93,14 @@ def solve(A, B):
 
 def inv(A):
     """np.linalg.inv(A) for one matrix A (n, n)."""
-    if not _symbolic(A):
+    if not symbolic(A):
         return np.linalg.inv(A)
     return solve(A, np.eye(np.shape(A)[-1]))
 
 
 def amax(x, axis=0):
     """np.max(x, axis) (SX: CasADi's fmax folded over the axis)."""
-    if not _symbolic(x):
+    if not symbolic(x):
         return np.max(x, axis=axis)
     import casadi as ca
     x = np.moveaxis(np.asarray(x, dtype=object), axis, 0)

@@ -23,13 +23,13 @@ the same numbers (to the rounding of QR against LU solves).
 
 Measured on chain7 (``python benchmarks/nlink.py``): the reference law is
 ~53k SX instructions (57k before Y theta_hat, its two derivatives and Psi's
-columns were one product each), ~16 us compiled (~180 us on CasADi's virtual
-machine), against ~0.5 ms for the regressor bundle, numpy and the 256-vertex
-bound it replaces.
+columns were one product each), ~16 us compiled at -O1 and ~11 us at
+-O2 -march=native (~180 us on CasADi's virtual machine), against ~0.5 ms for
+the regressor bundle, numpy and the 256-vertex bound it replaces.
 
 The cache key of each function (rigid/fast.py) hashes the recording functions
 here and the formula modules they run, so a change to them records and
-compiles again (about 11 s for chain7's reference law, 60 s for its Case 3 law).
+compiles again (about 13 s for chain7's reference law, 70 s for its Case 3 law).
 """
 
 from __future__ import annotations

@@ -264,8 +264,8 @@ def source_hash(functions=(), modules=()) -> str:
     """sha256 of the code in memory of ``functions``, and of ``modules``' functions, their
     classes' methods (LeafSystems excepted: calcs are glue, not recorded math) and their
     numeric / string constants: the part of a cache key that changes when the recording
-    code or the formulas it runs change, and not when a system's calc, a docstring or the
-    layout of the file does."""
+    code or the formulas it runs change (their docstrings are constants of their code, so
+    those count too), and not when a system's calc or the layout of the file does."""
     from pydrake.systems.framework import LeafSystem
     h = hashlib.sha256()
     for fn in functions:
@@ -279,7 +279,7 @@ def source_hash(functions=(), modules=()) -> str:
             if inspect.isfunction(obj):
                 _hash_function(h, obj)
             elif inspect.isclass(obj) and not issubclass(obj, LeafSystem):
-                for attr, member in sorted(vars(obj).items()):
+                for _, member in sorted(vars(obj).items()):
                     member = getattr(member, "__func__", getattr(member, "fget", member))
                     if inspect.isfunction(member):
                         _hash_function(h, member)
