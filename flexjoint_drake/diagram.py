@@ -2,11 +2,12 @@
 
 Data flow (each value computed once, passed along ports):
 
-    DesiredTrajectory --q1d--> AdaptiveEstimator --tracking_error, theta_hat--> ReferenceGenerator
-    FlexibleJointPlant --measurement--> (estimator, reference generator, sliding controller)
+    DesiredTrajectory --q1d--> (AdaptiveEstimator, ReferenceGenerator)
+    AdaptiveEstimator --theta_hat, adaptation (0 in the Remark 2 dead zone)--> ReferenceGenerator
+    FlexibleJointPlant --measurement--> (estimator, reference generator, sliding controller, monitor)
     ReferenceGenerator --zd--> SlidingController --u--> FlexibleJointPlant <--d-- DisturbanceSource
     DisturbanceSource --d_bound--> SlidingController
-    LyapunovMonitor <-- tracking_error, theta_hat, sliding, true_parameters   (side branch)
+    LyapunovMonitor <-- measurement, tracking_error, theta_hat, sliding, true_parameters   (side branch)
 """
 
 from __future__ import annotations
@@ -153,13 +154,14 @@ def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig, plants=None
         (plant, "measurement", estimator, "measurement"),
         (plant, "measurement", reference, "measurement"),
         (trajectory, "q1d", reference, "q1d"),
-        (estimator, "tracking_error", reference, "tracking_error"),
         (estimator, "theta_hat", reference, "theta_hat"),
+        (estimator, "adaptation", reference, "adaptation"),
         (plant, "measurement", controller, "measurement"),
         (reference, "zd", controller, "zd"),
         (disturbance, "d_bound", controller, "d_bound"),
         (controller, "u", plant, "u"),
         (disturbance, "d", plant, "d"),
+        (plant, "measurement", monitor, "measurement"),
         (estimator, "tracking_error", monitor, "tracking_error"),
         (estimator, "theta_hat", monitor, "theta_hat"),
         (controller, "sliding", monitor, "sliding"),

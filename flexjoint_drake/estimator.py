@@ -4,10 +4,11 @@
     theta_hat' = -Gamma^-1 Y^T r,   Y = [a, sin q1]   (Section 3: th1' = -g1 a r,
                                                        th2' = -g2 sin(q1) r)
 
-The estimator owns the regressor: it computes the tracking errors once and
-passes them on (port ``tracking_error``) to the reference generator and the
-Lyapunov monitor, together with theta_hat and its first two time derivatives
-(port ``theta_hat``), which zd' and zd'' need.
+The estimator owns the adaptation law: it passes theta_hat and theta_hat'
+(port ``theta_hat``) and the dead-zone flag (port ``adaptation``) to the
+reference generator, which forms theta_hat'' with the flag, and the tracking
+errors (port ``tracking_error``) to the Lyapunov monitor. The port layouts are
+the n-link estimator's (flexjoint_drake.nlink) at n = 1.
 """
 
 from __future__ import annotations
@@ -26,9 +27,9 @@ from .config import Gains
 __all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adaptation_law",
            "dead_zone_radius", "TRACKING_NAMES", "THETA_NAMES"]
 
-TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "a", "a_dot")
-THETA_NAMES = ("theta_hat_1", "theta_hat_2", "theta_hat_1_dot", "theta_hat_2_dot",
-               "theta_hat_1_ddot", "theta_hat_2_ddot")
+TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "v", "a", "a_dot")
+THETA_NAMES = ("theta_hat_1", "theta_hat_2", "theta_hat_1_dot", "theta_hat_2_dot")
+ADAPTATION_NAMES = ("adaptation",)
 
 
 def tracking_errors(q1, q1dot, q1ddot, qd, lam):
@@ -39,21 +40,37 @@ def tracking_errors(q1, q1dot, q1ddot, qd, lam):
             qd[2] - lam * e1dot, qd[3] - lam * e1ddot)   # a = v', a'
 
 
-def adaptation_law(q1, q1dot, tracking, g1, g2, dead_zone):
-    """(th1', th2', th1'', th2'') of (2.14b) and its time derivative.
+def tracking_signals(q1, q1dot, q1ddot, qd, lam):
+    """The ``tracking_error`` port's signals [e1, e1', e1'', r, r', v, a, a'] (v = q1d' - lambda e1)."""
+    e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
+    return e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot
 
-    With ``dead_zone`` > 0 (Remark 2) adaptation stops while
-    ||[e1, e1']|| <= dead_zone.
+
+def adaptation_law(q1, q1dot, tracking, g1, g2):
+    """(th1', th2', th1'', th2''): (2.14b) while adapting, and its time derivative.
+
+    ``tracking`` = [e1, e1', e1'', r, r', v, a, a'] (:func:`tracking_signals`).
     """
-    e1, e1dot, _, r, rdot, a, adot = tracking
+    r, rdot, a, adot = tracking[3], tracking[4], tracking[6], tracking[7]
     s, c = m.sin(q1), m.cos(q1)
-    out = (-g1 * a * r, -g2 * s * r,
-           -g1 * (adot * r + a * rdot), -g2 * (c * q1dot * r + s * rdot))
-    if dead_zone > 0.0:
-        inside = m.value(e1 * e1 + e1dot * e1dot) <= dead_zone * dead_zone
-        out = (m.where(inside, out[0] * 0.0, out[0]), m.where(inside, out[1] * 0.0, out[1]),
-               m.where(inside, out[2] * 0.0, out[2]), m.where(inside, out[3] * 0.0, out[3]))
-    return out
+    return (-g1 * a * r, -g2 * s * r,
+            -g1 * (adot * r + a * rdot), -g2 * (c * q1dot * r + s * rdot))
+
+
+def adapting(e1, e1dot, dead_zone):
+    """The ``adaptation`` port: 1 while adapting, 0 inside the Remark 2 dead zone.
+
+    The dead zone is ||[e1, e1']|| <= ``dead_zone`` (a radius; 0: off). The test is
+    made on the values (AutoDiffXd: the derivative of the flag is 0), once per
+    evaluation, here; the reference generator multiplies theta_hat'' by it.
+    """
+    if dead_zone <= 0.0:
+        return e1 * 0.0 + 1.0
+    v_e1, v_e1dot = m.value(e1), m.value(e1dot)
+    outside = v_e1 * v_e1 + v_e1dot * v_e1dot > dead_zone * dead_zone
+    if isinstance(outside, np.ndarray):
+        return e1 * 0.0 + outside.astype(float)
+    return e1 * 0.0 + (1.0 if outside else 0.0)
 
 
 def dead_zone_radius(gains: Gains) -> float:
@@ -83,9 +100,14 @@ def AdaptiveEstimator_(T):
             output_ports:
             - tracking_error
             - theta_hat
+            - adaptation
 
-        ``tracking_error`` = [e1, e1', e1'', r, r', a, a'];
-        ``theta_hat`` = [th1, th2, th1', th2', th1'', th2''].
+        ``tracking_error`` = [e1, e1', e1'', r, r', v, a, a'];
+        ``theta_hat`` = [th1, th2, th1', th2'] (th'' needs the link jerk's model,
+        which the reference generator has, so it is computed there);
+        ``adaptation`` = 1 while adapting, 0 inside the Remark 2 dead zone
+        ||[e1, e1']|| <= dead_zone, where th' = 0 (the reference generator reads it
+        for th''). These are the n-link estimator's layouts at n = 1.
         Numeric parameter: [lambda, g1, g2, dead_zone]. With ``batch_size`` N
         (an ensemble) every signal has N entries; ``q1d`` is shared.
         """
@@ -102,12 +124,14 @@ def AdaptiveEstimator_(T):
             self._qd = self.DeclareVectorInputPort("q1d", 5)
             self._read, self._param = batch.vector_reader(T), batch.parameter_reader(T)
             params = self.numeric_parameter_ticket(NumericParameterIndex(self._p))
+            inputs = {self.all_input_ports_ticket(), params}
             self._tracking = self.DeclareVectorOutputPort(
-                "tracking_error", 7 * N, self._calc_tracking,
-                prerequisites_of_calc={self.all_input_ports_ticket(), params})
+                "tracking_error", 8 * N, self._calc_tracking, prerequisites_of_calc=inputs)
+            self._adaptation = self.DeclareVectorOutputPort(
+                "adaptation", N, self._calc_adaptation, prerequisites_of_calc=inputs)
             self._theta = self.DeclareVectorOutputPort(
-                "theta_hat", 6 * N, self._calc_theta,
-                prerequisites_of_calc={self.all_input_ports_ticket(), self.all_state_ticket(), params})
+                "theta_hat", 4 * N, self._calc_theta,
+                prerequisites_of_calc=inputs | {self.all_state_ticket()})
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.theta_hat0, other.batch_size, converter=converter)
@@ -117,24 +141,33 @@ def AdaptiveEstimator_(T):
             meas, qd = self._read(self._meas, context), self._read(self._qd, context)
             if batch.use_kernel(meas, 5):
                 _tracking_kernel(batch.blocks(meas, 5), qd, lam,
-                                 batch.blocks(output.get_mutable_value(), 7))
+                                 batch.blocks(output.get_mutable_value(), 8))
                 return
             q1, q1dot, q1ddot, _, _ = unpack(meas, 5)
-            output.SetFromVector(pack(tracking_errors(q1, q1dot, q1ddot, unpack(qd, 5), lam)))
+            output.SetFromVector(pack(tracking_signals(q1, q1dot, q1ddot, unpack(qd, 5), lam)))
+
+        def _calc_adaptation(self, context, output):
+            dz = m.value(context.get_numeric_parameter(self._p).GetAtIndex(3))
+            tracking = self._read(self._tracking, context)
+            N = self.batch_size
+            flag = adapting(tracking[:N], tracking[N:2 * N], dz)
+            output.SetFromVector(np.asarray(flag).reshape(N))
 
         def _calc_theta(self, context, output):
-            _, g1, g2, dz = parameters(context, self._p)
+            _, g1, g2, _ = parameters(context, self._p)
             meas = self._read(self._meas, context)
             tracking = self._read(self._tracking, context)
+            flag = self._read(self._adaptation, context)
             x = context.get_continuous_state_vector()
             theta = x.get_value() if T is float else x.CopyToVector()
             if batch.use_kernel(meas, 5):
-                _theta_kernel(batch.blocks(meas, 5), batch.blocks(tracking, 7), batch.blocks(theta, 2),
-                              g1, g2, dz, batch.blocks(output.get_mutable_value(), 6))
+                _theta_kernel(batch.blocks(meas, 5), batch.blocks(tracking, 8), batch.blocks(theta, 2),
+                              flag, g1, g2, batch.blocks(output.get_mutable_value(), 4))
                 return
             q1, q1dot, _, _, _ = unpack(meas, 5)
-            rates = adaptation_law(q1, q1dot, unpack(tracking, 7), g1, g2, m.value(dz))
-            output.SetFromVector(pack((*unpack(theta, 2), *rates)))
+            rate1, rate2, _, _ = adaptation_law(q1, q1dot, unpack(tracking, 8), g1, g2)
+            flag = unpack(flag, 1)[0]
+            output.SetFromVector(pack((*unpack(theta, 2), flag * rate1, flag * rate2)))
 
         def DoCalcTimeDerivatives(self, context, derivatives):
             N = self.batch_size
@@ -155,23 +188,25 @@ def AdaptiveEstimator_(T):
 AdaptiveEstimator = AdaptiveEstimator_[None]
 
 batch.jitable(tracking_errors)
+batch.jitable(tracking_signals)
 batch.jitable(adaptation_law)
 
 
 @batch.kernel
 def _tracking_kernel(meas, qd, lam, out):
-    """Ensemble tracking errors: :func:`tracking_errors` per sample (column)."""
+    """Ensemble tracking errors: :func:`tracking_signals` per sample (column)."""
     for i in range(meas.shape[1]):
-        (out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i],
-         out[6, i]) = tracking_errors(meas[0, i], meas[1, i], meas[2, i], qd, lam)
+        (out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i], out[6, i],
+         out[7, i]) = tracking_signals(meas[0, i], meas[1, i], meas[2, i], qd, lam)
 
 
 @batch.kernel
-def _theta_kernel(meas, tracking, theta, g1, g2, dead_zone, out):
-    """Ensemble theta_hat port: the state and :func:`adaptation_law` per sample."""
+def _theta_kernel(meas, tracking, theta, flag, g1, g2, out):
+    """Ensemble theta_hat port: the state and flag times :func:`adaptation_law` per sample."""
     for i in range(meas.shape[1]):
         out[0, i], out[1, i] = theta[0, i], theta[1, i]
-        out[2, i], out[3, i], out[4, i], out[5, i] = adaptation_law(
+        rate1, rate2, _, _ = adaptation_law(
             meas[0, i], meas[1, i], (tracking[0, i], tracking[1, i], tracking[2, i], tracking[3, i],
-                                     tracking[4, i], tracking[5, i], tracking[6, i]),
-            g1, g2, dead_zone)
+                                     tracking[4, i], tracking[5, i], tracking[6, i], tracking[7, i]),
+            g1, g2)
+        out[2, i], out[3, i] = flag[i] * rate1, flag[i] * rate2

@@ -2,12 +2,15 @@
 
     V  = 1/2 (I/k) r^2 + lambda k_D e1^2 + 1/2 (th~1^2/g1 + th~2^2/g2),  th~ = theta_hat - theta
     V' = -k_D e1'^2 - k_D lambda^2 e1^2 + r eta          (exact, along the plant)
+         + th~^T (Gamma th' + Y^T r)                      (0 except in the dead zone)
 
 Derivation: (I/k) r' = (I/k)(q1'' - a) = z - (MgL/k) sin q1 - (I/k) a
 = zd + eta - Y theta = Y th~ - k_D r + eta; the adaptation law cancels r Y th~;
 P = 2 lambda k_D gives d/dt(lambda k_D e1^2) = 2 lambda k_D e1 e1'. In ideal
 sliding eta = 0 and V' <= 0 ((2.9b)); with the boundary layer |eta| <= delta/phi
-and r eta is the term that can make V rise.
+and r eta is the term that can make V rise. Inside the Remark 2 dead zone th' = 0 and
+the last term (which the adaptation law makes 0) is kept. The same V and V' are the
+n-link monitor's (flexjoint_drake.nlink) at n = 1, and its port layouts.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
+from . import _math as m
 from ._drake import declare_parameter, pack, parameters, unpack
 from .config import Gains
 
@@ -25,16 +29,25 @@ LYAPUNOV_NAMES = ("V", "V_dot", "r_eta")
 
 
 def lyapunov_function(e1, r, theta_hat, true_params, lam, k_D, g1, g2):
-    """V of the one-link example; ``true_params`` = (I, J, MgL, k)."""
-    I, _, MgL, k = true_params
+    """V of the one-link example; ``true_params`` = (I, MgL, J, k) (the plant's port)."""
+    I, MgL, _, k = true_params
     t1, t2 = theta_hat[0] - I / k, theta_hat[1] - MgL / k
     return 0.5 * (I / k) * r * r + lam * k_D * e1 * e1 + 0.5 * (t1 * t1 / g1 + t2 * t2 / g2)
 
 
-def lyapunov_derivative(e1, e1dot, r, eta, lam, k_D):
-    """(V', r eta): the exact V' along the plant, and its boundary-layer term."""
+def lyapunov_derivative(q1, tracking, theta_hat, true_params, eta, lam, k_D, g1, g2):
+    """(V', r eta): the exact V' along the plant, and its boundary-layer term.
+
+    ``tracking`` = [e1, e1', e1'', r, r', v, a, a']; ``theta_hat`` = [th1, th2, th1', th2'].
+    The last term th~^T (Gamma th' + Y^T r), Y = [a, sin q1], is 0 while the law
+    (2.14b) runs and -th~^T Gamma th'_law inside the dead zone (th' = 0).
+    """
+    e1, e1dot, r, a = tracking[0], tracking[1], tracking[3], tracking[6]
+    I, MgL, _, k = true_params
+    t1, t2 = theta_hat[0] - I / k, theta_hat[1] - MgL / k
+    frozen = t1 * (theta_hat[2] / g1 + a * r) + t2 * (theta_hat[3] / g2 + m.sin(q1) * r)
     r_eta = r * eta
-    return -k_D * e1dot * e1dot - k_D * lam * lam * e1 * e1 + r_eta, r_eta
+    return -k_D * e1dot * e1dot - k_D * lam * lam * e1 * e1 + r_eta + frozen, r_eta
 
 
 @TemplateSystem.define("LyapunovMonitor_")
@@ -47,6 +60,7 @@ def LyapunovMonitor_(T):
 
             name: LyapunovMonitor
             input_ports:
+            - measurement
             - tracking_error
             - theta_hat
             - sliding
@@ -54,9 +68,11 @@ def LyapunovMonitor_(T):
             output_ports:
             - lyapunov
 
-        ``lyapunov`` = [V, V', r eta]. Numeric parameter: [lambda, k_D, g1, g2]
-        (the same gains as the controller's; the diagram builder keeps them equal).
-        With ``batch_size`` N every signal has N entries (one V per sample).
+        ``lyapunov`` = [V, V', r eta]. ``true_parameters`` = [I, MgL, J, k]
+        (theta_r = [I, MgL], J, K: the n-link plant's layout at n = 1).
+        Numeric parameter: [lambda, k_D, g1, g2] (the same gains as the
+        controller's; the diagram builder keeps them equal). With
+        ``batch_size`` N every signal has N entries (one V per sample).
         """
 
         def _construct(self, gains: Gains = Gains(), batch_size: int = 1, converter=None):
@@ -64,10 +80,9 @@ def LyapunovMonitor_(T):
             self.gains, self.batch_size = gains, int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, gains.k_D, *gains.gamma_inv])
-            self.DeclareVectorInputPort("tracking_error", 7 * N)
-            self.DeclareVectorInputPort("theta_hat", 6 * N)
-            self.DeclareVectorInputPort("sliding", 6 * N)
-            self.DeclareVectorInputPort("true_parameters", 4 * N)
+            self._ports = [self.DeclareVectorInputPort(name, size * N) for name, size in (
+                ("measurement", 5), ("tracking_error", 8), ("theta_hat", 4), ("sliding", 6),
+                ("true_parameters", 4))]
             self.DeclareVectorOutputPort(
                 "lyapunov", 3 * N, self._calc,
                 prerequisites_of_calc={self.all_input_ports_ticket(),
@@ -82,12 +97,11 @@ def LyapunovMonitor_(T):
 
         def _calc(self, context, output):
             lam, k_D, g1, g2 = parameters(context, self._p)
-            e1, e1dot, _, r, _, _, _ = unpack(self.get_input_port(0).Eval(context), 7)
-            theta = unpack(self.get_input_port(1).Eval(context), 6)[:2]
-            eta = unpack(self.get_input_port(2).Eval(context), 6)[1]
-            params = unpack(self.get_input_port(3).Eval(context), 4)
-            V = lyapunov_function(e1, r, theta, params, lam, k_D, g1, g2)
-            V_dot, r_eta = lyapunov_derivative(e1, e1dot, r, eta, lam, k_D)
+            meas, tracking, theta, sliding, params = (
+                unpack(port.Eval(context), size) for port, size in zip(self._ports, (5, 8, 4, 6, 4)))
+            V = lyapunov_function(tracking[0], tracking[3], theta, params, lam, k_D, g1, g2)
+            V_dot, r_eta = lyapunov_derivative(meas[0], tracking, theta, params, sliding[1],
+                                               lam, k_D, g1, g2)
             output.SetFromVector(pack((V, V_dot, r_eta)))
 
     return Impl

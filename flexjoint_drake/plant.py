@@ -44,7 +44,8 @@ def FlexibleJointPlant_(T):
         ``measurement`` = [q1, q1', q1'', q2, q2'] (Assumption 3: the link
         acceleration is measured); q1'' depends on the state only, so the
         port has no direct feedthrough from ``u``. ``state`` = [q1, q1', q2, q2'].
-        ``true_parameters`` = [I, J, MgL, k], read by the Lyapunov monitor
+        ``true_parameters`` = [I, MgL, J, k] (theta_r = [I, MgL], then J and K:
+        the n-link plant's layout at n = 1), read by the Lyapunov monitor
         (V needs the true parameters). The true parameters are a numeric
         parameter of the Context: set them with :meth:`set_parameters`.
 
@@ -94,7 +95,8 @@ def FlexibleJointPlant_(T):
         def get_parameters(self, context):
             """The true parameters in ``context`` (a list when batch_size > 1)."""
             vals = np.asarray(m.value(context.get_numeric_parameter(self._p).CopyToVector()))
-            out = [PlantParameters(*map(float, col)) for col in vals.reshape(4, -1).T]
+            out = [PlantParameters(I=float(I), J=float(J), MgL=float(MgL), k=float(k))
+                   for I, MgL, J, k in vals.reshape(4, -1).T]
             return out[0] if self.batch_size == 1 else out
 
         def _calc_measurement(self, context, output):
@@ -104,7 +106,7 @@ def FlexibleJointPlant_(T):
                 _measurement_kernel(batch.blocks(p, 4), batch.blocks(x, 4),
                                     batch.blocks(output.get_mutable_value(), 5))
                 return
-            I, _, MgL, k = unpack(p, 4)
+            I, MgL, _, k = unpack(p, 4)
             q1, q1dot, q2, q2dot = unpack(x, 4)
             q1ddot = model.link_acceleration(I, MgL, k, q1, q2 - q1)
             output.SetFromVector(pack((q1, q1dot, q1ddot, q2, q2dot)))
@@ -130,7 +132,7 @@ def FlexibleJointPlant_(T):
                                    u, d, self._param(context, self._active),
                                    batch.blocks(derivatives.get_mutable_vector().get_mutable_value(), 4))
                 return
-            _, J, _, k = unpack(p, 4)
+            _, _, J, k = unpack(p, 4)
             q1, q1dot, q2, q2dot = unpack(x, 4)
             q1ddot = unpack(meas, 5)[2]
             xdot = pack((q1dot, q1ddot, q2dot,
@@ -155,7 +157,7 @@ def _measurement_kernel(p, x, out):
     """Ensemble measurement: per sample (column), as the calc's scalar path."""
     for i in range(x.shape[1]):
         out[0, i], out[1, i], out[3, i], out[4, i] = x[0, i], x[1, i], x[2, i], x[3, i]
-        out[2, i] = model.link_acceleration(p[0, i], p[2, i], p[3, i], x[0, i], x[2, i] - x[0, i])
+        out[2, i] = model.link_acceleration(p[0, i], p[1, i], p[3, i], x[0, i], x[2, i] - x[0, i])
 
 
 @batch.kernel
@@ -164,7 +166,7 @@ def _derivative_kernel(p, x, q1ddot, u, d, active, out):
     for i in range(x.shape[1]):
         a = active[i]
         out[0, i], out[1, i], out[2, i] = x[1, i] * a, q1ddot[i] * a, x[3, i] * a
-        out[3, i] = model.motor_acceleration(p[1, i], p[3, i], x[2, i] - x[0, i], u[i], d[i]) * a
+        out[3, i] = model.motor_acceleration(p[2, i], p[3, i], x[2, i] - x[0, i], u[i], d[i]) * a
 
 
 def _as_list(parameters) -> list:
@@ -177,5 +179,5 @@ def _as_list(parameters) -> list:
 
 
 def _stack(samples) -> list:
-    """[I of every sample, J of every sample, MgL ..., k ...]."""
-    return [getattr(p, name) for name in ("I", "J", "MgL", "k") for p in samples]
+    """[I of every sample, MgL of every sample, J ..., k ...] (the true_parameters layout)."""
+    return [getattr(p, name) for name in ("I", "MgL", "J", "k") for p in samples]

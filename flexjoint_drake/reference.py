@@ -1,6 +1,7 @@
 """The adaptive reference signal zd of Case 2 (2.14a), (3.3), and its derivatives.
 
     zd   = th1 a + th2 sin q1 - k_D r                                   (3.3)
+    th'' = d/dt of (2.14b) (estimator.adaptation_law), times the dead-zone flag
     zd'  = th1' a + th1 a' + th2' sin q1 + th2 cos(q1) q1' - k_D r'
     zd'' = th1'' a + 2 th1' a' + th1 a'' + th2'' sin q1 + 2 th2' cos(q1) q1'
            + th2 (cos(q1) q1'' - sin(q1) q1'^2) - k_D r''
@@ -27,20 +28,27 @@ from . import _math as m
 from . import model
 from ._drake import declare_parameter, pack, parameters, unpack
 from .config import Gains, ParameterBox
+from .estimator import adaptation_law, tracking_signals
 
 __all__ = ["ReferenceGenerator", "ReferenceGenerator_", "reference_signal", "ZD_NAMES"]
 
 ZD_NAMES = ("zd", "zd_dot", "zd_ddot_0", "F")
 
 
-def reference_signal(meas, qd, tracking, theta, lam, k_D, nominal, a_z, a_g):
-    """(zd, zd', zd''_0, F) from the measurement, q1d, tracking errors and theta_hat.
+def reference_signal(meas, qd, theta, adapt, lam, k_D, g1, g2, nominal, a_z, a_g):
+    """(zd, zd', zd''_0, F) from the measurement, q1d, theta_hat and the adaptation flag.
 
-    ``nominal`` = (I0, MgL0, k0); ``theta`` = (th1, th2, th1', th2', th1'', th2'').
+    ``nominal`` = (I0, MgL0, k0); ``theta`` = (th1, th2, th1', th2'); ``adapt`` the
+    estimator's ``adaptation`` flag (0 in the dead zone, where th' = 0 and so th'' = 0).
+    The tracking errors are formed here from ``meas`` and ``qd`` (3 subtractions and
+    products each), as in the n-link reference, rather than read from a port.
     """
     q1, q1dot, q1ddot, q2, q2dot = meas
-    _, _, e1ddot, r, rdot, a, adot = tracking
-    th1, th2, th1d, th2d, th1dd, th2dd = theta
+    tracking = tracking_signals(q1, q1dot, q1ddot, qd, lam)
+    e1ddot, r, rdot, a, adot = tracking[2], tracking[3], tracking[4], tracking[6], tracking[7]
+    th1, th2, th1d, th2d = theta
+    _, _, th1dd, th2dd = adaptation_law(q1, q1dot, tracking, g1, g2)
+    th1dd, th2dd = adapt * th1dd, adapt * th2dd
     s, c = m.sin(q1), m.cos(q1)
     zdot = q2dot - q1dot
     e1dddot = model.link_jerk(*nominal, q1, q1dot, zdot) - qd[3]
@@ -57,7 +65,7 @@ def reference_signal(meas, qd, tracking, theta, lam, k_D, nominal, a_z, a_g):
 def _parameter_values(gains: Gains, box: ParameterBox):
     a_z, a_g = model.jerk_deviation_coefficients(box)
     nom = box.nominal
-    return [gains.lam, gains.k_D, nom.I, nom.MgL, nom.k, a_z, a_g]
+    return [gains.lam, gains.k_D, *gains.gamma_inv, nom.I, nom.MgL, nom.k, a_z, a_g]
 
 
 @TemplateSystem.define("ReferenceGenerator_")
@@ -72,16 +80,17 @@ def ReferenceGenerator_(T):
             input_ports:
             - measurement
             - q1d
-            - tracking_error
             - theta_hat
+            - adaptation
             output_ports:
             - zd
 
         ``zd`` = [zd, zd', zd''_0, F]: the reference, its first derivative, its
         second derivative with the nominal-model link jerk, and the bound F on
-        |zd'' - zd''_0| over the parameter box. Numeric parameter:
-        [lambda, k_D, I0, MgL0, k0, A_z, A_g]. With ``batch_size`` N every signal
-        has N entries (``q1d`` is shared).
+        |zd'' - zd''_0| over the parameter box. ``theta_hat`` = [th, th'] and
+        ``adaptation`` (0 in the Remark 2 dead zone) are the estimator's; th'' is
+        formed here. Numeric parameter: [lambda, k_D, g1, g2, I0, MgL0, k0, A_z, A_g].
+        With ``batch_size`` N every signal has N entries (``q1d`` is shared).
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
@@ -91,7 +100,7 @@ def ReferenceGenerator_(T):
             N = self.batch_size
             self._p = declare_parameter(self, T, _parameter_values(gains, box))
             self._inputs = [self.DeclareVectorInputPort(name, size) for name, size in (
-                ("measurement", 5 * N), ("q1d", 5), ("tracking_error", 7 * N), ("theta_hat", 6 * N))]
+                ("measurement", 5 * N), ("q1d", 5), ("theta_hat", 4 * N), ("adaptation", N))]
             self._read = batch.vector_reader(T)
             self.DeclareVectorOutputPort(
                 "zd", 4 * N, self._calc,
@@ -106,16 +115,17 @@ def ReferenceGenerator_(T):
             context.get_mutable_numeric_parameter(self._p).SetFromVector(_parameter_values(gains, box))
 
         def _calc(self, context, output):
-            lam, k_D, I0, MgL0, k0, a_z, a_g = parameters(context, self._p)
-            meas, qd, tracking, theta = (self._read(port, context) for port in self._inputs)
+            lam, k_D, g1, g2, I0, MgL0, k0, a_z, a_g = parameters(context, self._p)
+            meas, qd, theta, adapt = (self._read(port, context) for port in self._inputs)
             if batch.use_kernel(meas, 5):
-                _reference_kernel(batch.blocks(meas, 5), qd, batch.blocks(tracking, 7),
-                                  batch.blocks(theta, 6), lam, k_D, I0, MgL0, k0, a_z, a_g,
+                _reference_kernel(batch.blocks(meas, 5), qd, batch.blocks(theta, 4), adapt,
+                                  lam, k_D, g1, g2, I0, MgL0, k0, a_z, a_g,
                                   batch.blocks(output.get_mutable_value(), 4))
                 return
-            meas, qd, tracking, theta = (unpack(x, size) for x, size
-                                         in zip((meas, qd, tracking, theta), (5, 5, 7, 6)))
-            out = reference_signal(meas, qd, tracking, theta, lam, k_D, (I0, MgL0, k0), a_z, a_g)
+            meas, qd, theta, adapt = (unpack(x, size) for x, size
+                                      in zip((meas, qd, theta, adapt), (5, 5, 4, 1)))
+            out = reference_signal(meas, qd, theta, adapt[0], lam, k_D, g1, g2, (I0, MgL0, k0),
+                                   a_z, a_g)
             output.SetFromVector(pack(out))
 
     return Impl
@@ -128,12 +138,10 @@ batch.jitable(reference_signal)
 
 
 @batch.kernel
-def _reference_kernel(meas, qd, tracking, theta, lam, k_D, I0, MgL0, k0, a_z, a_g, out):
+def _reference_kernel(meas, qd, theta, adapt, lam, k_D, g1, g2, I0, MgL0, k0, a_z, a_g, out):
     """Ensemble zd port: :func:`reference_signal` per sample (column)."""
     for i in range(meas.shape[1]):
         out[0, i], out[1, i], out[2, i], out[3, i] = reference_signal(
             (meas[0, i], meas[1, i], meas[2, i], meas[3, i], meas[4, i]), qd,
-            (tracking[0, i], tracking[1, i], tracking[2, i], tracking[3, i], tracking[4, i],
-             tracking[5, i], tracking[6, i]),
-            (theta[0, i], theta[1, i], theta[2, i], theta[3, i], theta[4, i], theta[5, i]),
-            lam, k_D, (I0, MgL0, k0), a_z, a_g)
+            (theta[0, i], theta[1, i], theta[2, i], theta[3, i]), adapt[i],
+            lam, k_D, g1, g2, (I0, MgL0, k0), a_z, a_g)

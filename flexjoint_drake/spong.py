@@ -192,7 +192,7 @@ class SpongConfig(ClosedLoopConfig):
 def spong_control(meas, tracking, theta, K_D, Kv):
     """(u, u_s, u_f) of Spong's law: u_s = th1 a + th2 sin q1 - K_D r, u_f = Kv (q1' - q2')."""
     _, q1dot, _, _, q2dot = meas
-    r, a = tracking[3], tracking[5]
+    r, a = tracking[3], tracking[6]
     q1 = meas[0]
     u_s = theta[0] * a + theta[1] * m.sin(q1) - K_D * r
     u_f = Kv * (q1dot - q2dot)
@@ -217,8 +217,8 @@ def SpongController_(T):
             - spong
 
         ``measurement`` = [q1, q1', q1'', q2, q2'] (only q1, q1', q2' are used);
-        ``tracking_error`` = [e1, e1', e1'', r, r', a, a'] and ``theta_hat`` =
-        [th1, th2, th1', th2', th1'', th2''] from :class:`AdaptiveEstimator`
+        ``tracking_error`` = [e1, e1', e1'', r, r', v, a, a'] and ``theta_hat`` =
+        [th1, th2, th1', th2'] from :class:`AdaptiveEstimator`
         (th = [(I+J)^, MgL^]). ``u`` motor torque [N m]; ``spong`` = [u_s, u_f, u]
         (computed once; ``u`` is its last entry). Numeric parameter: [K_D, Kv].
         With ``batch_size`` N (an ensemble) every signal has N entries, signal
@@ -238,7 +238,7 @@ def SpongController_(T):
                 raise ValueError(f"batch_size must be >= 1, got {batch_size}")
             self._p = declare_parameter(self, T, [gains.K_D, gains.Kv])
             self._inputs = [self.DeclareVectorInputPort(name, size * N) for name, size in (
-                ("measurement", 5), ("tracking_error", 7), ("theta_hat", 6))]
+                ("measurement", 5), ("tracking_error", 8), ("theta_hat", 4))]
             ticket = {self.all_input_ports_ticket(),
                       self.numeric_parameter_ticket(NumericParameterIndex(self._p))}
             self.DeclareVectorOutputPort("u", N, self._calc_u, prerequisites_of_calc=ticket)
@@ -255,7 +255,7 @@ def SpongController_(T):
         def _calc_spong(self, context, output):
             K_D, Kv = parameters(context, self._p)
             meas, tracking, theta = (unpack(port.Eval(context), size)
-                                     for port, size in zip(self._inputs, (5, 7, 6)))
+                                     for port, size in zip(self._inputs, (5, 8, 4)))
             u, u_s, u_f = spong_control(meas, tracking, theta, K_D, Kv)
             output.SetFromVector(pack((u_s, u_f, u)))
 

@@ -103,8 +103,8 @@ wire(plant, "measurement", estimator, "measurement")
 # ... and the reference zd (with its derivatives) built from them.
 wire(plant, "measurement", reference, "measurement")
 wire(trajectory, "q1d", reference, "q1d")
-wire(estimator, "tracking_error", reference, "tracking_error")
 wire(estimator, "theta_hat", reference, "theta_hat")
+wire(estimator, "adaptation", reference, "adaptation")
 # Step 2: the sliding controller closes the loop through the motor torque u.
 wire(plant, "measurement", controller, "measurement")
 wire(reference, "zd", controller, "zd")
@@ -113,6 +113,7 @@ wire(controller, "u", plant, "u")
 wire(disturbance, "d", plant, "d")
 # Step 3: the Lyapunov monitor reads the loop (it needs the true parameters, which
 # only the plant knows; the controller never sees them).
+wire(plant, "measurement", monitor, "measurement")
 wire(estimator, "tracking_error", monitor, "tracking_error")
 wire(estimator, "theta_hat", monitor, "theta_hat")
 wire(controller, "sliding", monitor, "sliding")

@@ -30,6 +30,7 @@ CASES = {
     "sign_dead_zone": KwanYeungConfig(gains=Gains(switching="sign", dead_zone=0.27)),
 }
 PORTS = [("plant", "measurement"), ("estimator", "tracking_error"), ("estimator", "theta_hat"),
+         ("estimator", "adaptation"),
          ("reference", "zd"), ("controller", "sliding"), ("controller", "u"),
          ("disturbance", "d"), ("monitor", "lyapunov")]
 
@@ -80,7 +81,7 @@ def test_kernels_equal_numpy_and_single_runs(case):
     for name in fast:
         assert np.array_equal(fast[name], slow[name]), name
     if case == "sign_dead_zone":  # the dead zone holds some samples and not others
-        rates = fast["theta_hat"].reshape(6, N)[2]
+        rates = fast["theta_hat"].reshape(4, N)[2]
         assert 0 < np.count_nonzero(rates == 0.0) < N
     for i in (0, N - 1):
         one = _evaluate(cfg, [PLANTS[i]], x[:, i:i + 1], theta[:, i:i + 1])

@@ -51,6 +51,24 @@ def test_exact_V_dot_identity_off_the_surface():
     assert np.max(np.abs(c.V_dot_monitor - c.V_dot_theory)) > 1e-2
 
 
+def test_exact_V_dot_identity_inside_the_dead_zone():
+    """Inside the Remark 2 dead zone theta_hat' = 0, so the adaptation law no longer cancels
+    r Y th~: the monitor keeps the term th~^T (Gamma theta_hat' + Y^T r) and stays exact."""
+    from flexjoint_drake import Gains, KwanYeungConfig
+    # a radius no sampled state reaches: every sample is inside the zone
+    cfg = KwanYeungConfig(gains=Gains(dead_zone=1e3))
+    inside = lyapunov_rate_on_surface(cfg, parameter_samples=4, state_samples=25, seed=2,
+                                      off_surface=0.5)
+    adapting = lyapunov_rate_on_surface(parameter_samples=4, state_samples=25, seed=2,
+                                        off_surface=0.5)
+    assert np.array_equal(inside.states, adapting.states)     # the same states, same seed
+    scale = np.maximum(1.0, np.abs(inside.V_dot_monitor))
+    # both sides exact; rounding relative to the terms' size (as off the surface)
+    assert np.max(np.abs(inside.V_dot_autodiff - inside.V_dot_monitor) / scale) < 1e-10
+    # the frozen-adaptation term is really there: V' differs from the adapting loop's
+    assert np.max(np.abs(inside.V_dot_monitor - adapting.V_dot_monitor)) > 1e-2
+
+
 def test_monitor_V_dot_equals_finite_difference_of_V(fine_reaching_run):
     """Along a simulated run (1 ms log), V_dot from the monitor = dV/dt by central differences."""
     r = fine_reaching_run

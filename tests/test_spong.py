@@ -109,17 +109,17 @@ def test_spong_torque_law_jacobian_by_hand():
     ctl = SpongController(gains)
     ctx = ctl.CreateDefaultContext()
     meas = np.array([0.3, -0.4, 0.5, 0.7, 1.1])     # q1, q1', q1'', q2, q2'
-    track = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7])  # e1, e1', e1'', r, r', a, a'
-    theta = np.array([2.5, 12.0, 0.1, 0.2, 0.3, 0.4])
+    track = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.55, 0.6, 0.7])  # e1, e1', e1'', r, r', v, a, a'
+    theta = np.array([2.5, 12.0, 0.1, 0.2])                       # th1, th2, th1', th2'
     for port, value in zip(range(3), (meas, track, theta)):
         ctl.get_input_port(port).FixValue(ctx, value)
     u = ctl.GetOutputPort("u").Eval(ctx)[0]
-    q1, r, a = meas[0], track[3], track[5]
+    q1, r, a = meas[0], track[3], track[6]
     assert u == pytest.approx(theta[0] * a + theta[1] * math.sin(q1) - 7.0 * r + 3.0 * (meas[1] - meas[4]))
     expected = {
         0: [theta[1] * math.cos(q1), 3.0, 0.0, 0.0, -3.0],
-        1: [0.0, 0.0, 0.0, -7.0, 0.0, theta[0], 0.0],
-        2: [a, math.sin(q1), 0.0, 0.0, 0.0, 0.0],
+        1: [0.0, 0.0, 0.0, -7.0, 0.0, 0.0, theta[0], 0.0],
+        2: [a, math.sin(q1), 0.0, 0.0],
     }
     u_port = OutputPortIndex(ctl.GetOutputPort("u").get_index())
     for port, row in expected.items():
@@ -211,9 +211,9 @@ def test_batched_spong_controller_is_the_one_sample_law_per_entry():
     gains = SpongGains(K_D=7.0, Kv=3.0)
     N = 3
     rng = np.random.default_rng(0)
-    meas, track, theta = rng.normal(size=(5, N)), rng.normal(size=(7, N)), rng.normal(size=(6, N))
+    meas, track, theta = rng.normal(size=(5, N)), rng.normal(size=(8, N)), rng.normal(size=(4, N))
     batch = SpongController(gains, N)
-    assert [batch.get_input_port(i).size() for i in range(3)] == [5 * N, 7 * N, 6 * N]
+    assert [batch.get_input_port(i).size() for i in range(3)] == [5 * N, 8 * N, 4 * N]
     assert [batch.GetOutputPort(n).size() for n in ("u", "spong")] == [N, 3 * N]
     ctx = batch.CreateDefaultContext()
     for port, value in enumerate((meas, track, theta)):

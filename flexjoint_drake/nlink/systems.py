@@ -12,7 +12,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
 
 from ..config import ConfigError, Gains
-from ..estimator import tracking_errors
+from ..estimator import tracking_errors, tracking_signals
 from ..rigid import fast
 from ..rigid.base import ModelError
 from ..sliding import SlidingController
@@ -39,9 +39,7 @@ def tracking_vector(meas, qd, lam) -> np.ndarray:
 
     ``meas`` the (5, n) measurement blocks, ``qd`` the (5, n) q1d blocks.
     """
-    q1, q1dot, q1ddot = meas[0], meas[1], meas[2]
-    e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
-    return np.concatenate([e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot])
+    return np.concatenate(tracking_signals(meas[0], meas[1], meas[2], qd, lam))
 
 
 def _split(context, index, sizes):
@@ -163,8 +161,7 @@ class NLinkEstimator(LeafSystem):
         - theta_hat
         - adaptation
 
-    ``tracking_error`` = [e1, e1', e1'', r, r', v, a, a'] (8n; the one-link
-    port has no v); ``theta_hat`` = [theta_hat, theta_hat'] (2p; theta_hat''
+    ``tracking_error`` = [e1, e1', e1'', r, r', v, a, a'] (8n); ``theta_hat`` = [theta_hat, theta_hat'] (2p; theta_hat''
     needs Y', which the reference generator computes anyway, so it lives
     there); ``adaptation`` = [1] while adapting, [0] inside the Remark 2 dead
     zone ||[e1; e1']|| <= ``gains["dead_zone"]`` (a radius; 0: off), where
