@@ -52,3 +52,14 @@ def parameters(context, index: int, count: int | None = None) -> list:
     """A numeric parameter's values: a list of scalars, or ``count`` blocks (see unpack)."""
     values = context.get_numeric_parameter(index).CopyToVector()
     return values.tolist() if count is None else unpack(values, count)
+
+
+def law_attribute(system, name: str):
+    """``__getattr__`` of a system whose math is a regressor model's law (``system._impl``):
+    the law's attributes and methods (``n``, ``p``, ``reg``, ``signals``, ...)."""
+    if name.startswith("__"):
+        raise AttributeError(name)
+    impl = system.__dict__.get("_impl")
+    if impl is None:
+        raise AttributeError(f"{type(system).__name__} has no attribute {name!r}")
+    return getattr(impl, name)

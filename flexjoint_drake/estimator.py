@@ -21,7 +21,8 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
 from . import _math as m
-from ._drake import apply_mask, declare_parameter, freeze_samples, pack, parameters, unpack
+from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribute, pack, parameters,
+                     unpack)
 from .config import Gains
 
 __all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adaptation_law",
@@ -110,11 +111,29 @@ def AdaptiveEstimator_(T):
         for th''). These are the n-link estimator's layouts at n = 1.
         Numeric parameter: [lambda, g1, g2, dead_zone]. With ``batch_size`` N
         (an ensemble) every signal has N entries; ``q1d`` is shared.
+
+        n joints: ``AdaptiveEstimator(gains, theta_hat0, regressor=reg)`` with the
+        resolved n-link gains (a dict, :meth:`~flexjoint_drake.nlink.NLinkGains.resolved`)
+        runs (2.14b) / (2.3b) for that arm, the same ports with n entries per signal
+        and theta_hat of p entries (:class:`~flexjoint_drake.nlink.systems.NLinkEstimatorLaw`);
+        ``gains["case"] == 3`` runs Craig's law (options ``mask``, ``lower``,
+        ``upper``, ``projection``; :class:`~flexjoint_drake.nlink.case3.Case3EstimatorLaw`).
+        Float only.
         """
 
         def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), batch_size: int = 1,
-                       converter=None):
+                       converter=None, *, regressor=None, **options):
             LeafSystem_[T].__init__(self, converter)
+            self._impl, self._model = None, dict(regressor=regressor, **options)
+            if regressor is not None:
+                from .nlink.systems import estimator_law
+                self.gains, self.theta_hat0, self.batch_size = gains, theta_hat0, 1
+                self._impl = estimator_law(self, T, regressor, gains, theta_hat0, **options)
+                self._active = None
+                return
+            if options:
+                raise TypeError(f"AdaptiveEstimator: unknown option(s) {sorted(options)} "
+                                "(they are for a regressor model)")
             self.gains, self.theta_hat0, self.batch_size = gains, tuple(theta_hat0), int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, *gains.gamma_inv, gains.dead_zone])
@@ -127,14 +146,17 @@ def AdaptiveEstimator_(T):
             inputs = {self.all_input_ports_ticket(), params}
             self._tracking = self.DeclareVectorOutputPort(
                 "tracking_error", 8 * N, self._calc_tracking, prerequisites_of_calc=inputs)
-            self._adaptation = self.DeclareVectorOutputPort(
-                "adaptation", N, self._calc_adaptation, prerequisites_of_calc=inputs)
             self._theta = self.DeclareVectorOutputPort(
                 "theta_hat", 4 * N, self._calc_theta,
                 prerequisites_of_calc=inputs | {self.all_state_ticket()})
+            self._adaptation = self.DeclareVectorOutputPort(
+                "adaptation", N, self._calc_adaptation, prerequisites_of_calc=inputs)
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, other.theta_hat0, other.batch_size, converter=converter)
+            Impl._construct(self, other.gains, other.theta_hat0, other.batch_size, converter=converter,
+                            **other._model)
+
+        __getattr__ = law_attribute
 
         def _calc_tracking(self, context, output):
             lam = context.get_numeric_parameter(self._p).GetAtIndex(0)
@@ -170,6 +192,9 @@ def AdaptiveEstimator_(T):
             output.SetFromVector(pack((*unpack(theta, 2), flag * rate1, flag * rate2)))
 
         def DoCalcTimeDerivatives(self, context, derivatives):
+            if self._impl is not None:
+                self._impl.calc_time_derivatives(context, derivatives)
+                return
             N = self.batch_size
             rates = self._read(self._theta, context)[2 * N:4 * N]
             if batch.use_kernel(rates, 2):  # the rates times the 0/1 sample mask, in place

@@ -19,7 +19,7 @@ from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _math as m
-from ._drake import declare_parameter, pack, parameters, unpack
+from ._drake import declare_parameter, law_attribute, pack, parameters, unpack
 from .config import Gains
 
 __all__ = ["LyapunovMonitor", "LyapunovMonitor_", "lyapunov_function", "lyapunov_derivative",
@@ -73,10 +73,25 @@ def LyapunovMonitor_(T):
         Numeric parameter: [lambda, k_D, g1, g2] (the same gains as the
         controller's; the diagram builder keeps them equal). With
         ``batch_size`` N every signal has N entries (one V per sample).
+
+        n joints: ``LyapunovMonitor(gains, regressor=reg)`` gives V and V' of Case 1
+        or 2 for that arm (:class:`~flexjoint_drake.nlink.systems.NLinkMonitorLaw`),
+        ``gains["case"] == 3`` those of Craig's law (option ``mask``;
+        :class:`~flexjoint_drake.nlink.case3.Case3MonitorLaw`). Float only.
         """
 
-        def _construct(self, gains: Gains = Gains(), batch_size: int = 1, converter=None):
+        def _construct(self, gains: Gains = Gains(), batch_size: int = 1, converter=None, *,
+                       regressor=None, **options):
             LeafSystem_[T].__init__(self, converter)
+            self._impl, self._model = None, dict(regressor=regressor, **options)
+            if regressor is not None:
+                from .nlink.systems import monitor_law
+                self.gains, self.batch_size = gains, 1
+                self._impl = monitor_law(self, T, regressor, gains, **options)
+                return
+            if options:
+                raise TypeError(f"LyapunovMonitor: unknown option(s) {sorted(options)} "
+                                "(they are for a regressor model)")
             self.gains, self.batch_size = gains, int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, gains.k_D, *gains.gamma_inv])
@@ -89,7 +104,9 @@ def LyapunovMonitor_(T):
                                        self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, other.batch_size, converter=converter)
+            Impl._construct(self, other.gains, other.batch_size, converter=converter, **other._model)
+
+        __getattr__ = law_attribute
 
         def set_gains(self, context, gains: Gains) -> None:
             context.get_mutable_numeric_parameter(self._p).SetFromVector(

@@ -14,7 +14,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from . import _batch as batch
 from . import _math as m
 from . import model
-from ._drake import apply_mask, declare_parameter, freeze_samples, pack, unpack
+from ._drake import apply_mask, declare_parameter, freeze_samples, law_attribute, pack, unpack
 from .config import PlantParameters
 
 __all__ = ["FlexibleJointPlant", "FlexibleJointPlant_", "MEASUREMENT_NAMES", "STATE_NAMES"]
@@ -53,11 +53,23 @@ def FlexibleJointPlant_(T):
         independent copies (one per sample); every port and the state then
         hold N entries per signal, signal by signal ([q1 of all samples, q1'
         of all samples, ...]).
+
+        n joints: ``FlexibleJointPlant(regressor=reg, theta_r=..., J=..., K=...)``
+        with a derived rigid model ``reg`` (:mod:`flexjoint_drake.rigid`) simulates
+        (2.1)-(2.2) for that arm (float only): the same ports with n entries per
+        signal (``true_parameters`` = [theta_r (p), J (n), K (n)]; ``K`` a scalar
+        means K = k I). See :class:`flexjoint_drake.nlink.systems.NLinkPlantLaw`.
         """
 
         def _construct(self, parameters: PlantParameters | Sequence[PlantParameters] = PlantParameters(),
-                       converter=None):
+                       converter=None, *, regressor=None, theta_r=None, J=None, K=None):
             LeafSystem_[T].__init__(self, converter)
+            self._impl, self._model = None, dict(regressor=regressor, theta_r=theta_r, J=J, K=K)
+            if regressor is not None:
+                from .nlink.systems import plant_law
+                self._impl = plant_law(self, T, regressor, theta_r, J, K)
+                self.parameters, self.samples, self._active = None, [None], None
+                return
             self.parameters = parameters
             self.samples = _as_list(parameters)
             N = len(self.samples)
@@ -78,14 +90,21 @@ def FlexibleJointPlant_(T):
                                          prerequisites_of_calc={self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.parameters, converter=converter)
+            Impl._construct(self, other.parameters, converter=converter, **other._model)
+
+        __getattr__ = law_attribute
 
         @property
         def batch_size(self) -> int:
             return len(self.samples)
 
-        def set_parameters(self, context, parameters) -> None:
-            """Write true parameters (one set, or one per sample) into this system's ``context``."""
+        def set_parameters(self, context, parameters, *args) -> None:
+            """Write true parameters (one set, or one per sample) into this system's ``context``.
+
+            Regressor model: ``set_parameters(context, theta_r, J, K)``.
+            """
+            if self._impl is not None:
+                return self._impl.set_parameters(context, parameters, *args)
             samples = _as_list(parameters)
             if len(samples) != self.batch_size:
                 raise ValueError(f"plant simulates {self.batch_size} samples, got {len(samples)} "
@@ -93,7 +112,12 @@ def FlexibleJointPlant_(T):
             context.get_mutable_numeric_parameter(self._p).SetFromVector(_stack(samples))
 
         def get_parameters(self, context):
-            """The true parameters in ``context`` (a list when batch_size > 1)."""
+            """The true parameters in ``context`` (a list when batch_size > 1).
+
+            Regressor model: (theta_r, J, K), K the (n,) diagonal.
+            """
+            if self._impl is not None:
+                return self._impl.get_parameters(context)
             vals = np.asarray(m.value(context.get_numeric_parameter(self._p).CopyToVector()))
             out = [PlantParameters(I=float(I), J=float(J), MgL=float(MgL), k=float(k))
                    for I, MgL, J, k in vals.reshape(4, -1).T]
@@ -122,6 +146,9 @@ def FlexibleJointPlant_(T):
             output.SetFromVector(context.get_numeric_parameter(self._p).CopyToVector())
 
         def DoCalcTimeDerivatives(self, context, derivatives):
+            if self._impl is not None:
+                self._impl.calc_time_derivatives(context, derivatives)
+                return
             # q1'' is the measurement's (computed once per state; the controller has read it)
             p = self._param(context, self._p)
             x = self._continuous_state(context)

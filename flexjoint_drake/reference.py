@@ -26,7 +26,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from . import _batch as batch
 from . import _math as m
 from . import model
-from ._drake import declare_parameter, pack, parameters, unpack
+from ._drake import declare_parameter, law_attribute, pack, parameters, unpack
 from .config import Gains, ParameterBox
 from .estimator import adaptation_law, tracking_signals
 
@@ -91,11 +91,27 @@ def ReferenceGenerator_(T):
         ``adaptation`` (0 in the Remark 2 dead zone) are the estimator's; th'' is
         formed here. Numeric parameter: [lambda, k_D, g1, g2, I0, MgL0, k0, A_z, A_g].
         With ``batch_size`` N every signal has N entries (``q1d`` is shared).
+
+        n joints: ``ReferenceGenerator(gains, box, regressor=reg)`` with resolved n-link
+        gains and an :class:`~flexjoint_drake.nlink.NLinkBox` forms (2.14a) or, Case 1
+        (option ``K``, the known stiffness), (2.3a) for that arm, with F from the box's
+        vertices or its linear bound (:class:`~flexjoint_drake.nlink.systems.NLinkReferenceLaw`);
+        ``gains["case"] == 3`` forms (2.16) (option ``mask``, a ``Case3Box``;
+        :class:`~flexjoint_drake.nlink.case3.Case3ReferenceLaw`). Float only.
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
-                       batch_size: int = 1, converter=None):
+                       batch_size: int = 1, converter=None, *, regressor=None, **options):
             LeafSystem_[T].__init__(self, converter)
+            self._impl, self._model = None, dict(regressor=regressor, **options)
+            if regressor is not None:
+                from .nlink.systems import reference_law
+                self.gains, self.box, self.batch_size = gains, box, 1
+                self._impl = reference_law(self, T, regressor, gains, box, **options)
+                return
+            if options:
+                raise TypeError(f"ReferenceGenerator: unknown option(s) {sorted(options)} "
+                                "(they are for a regressor model)")
             self.gains, self.box, self.batch_size = gains, box, int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, _parameter_values(gains, box))
@@ -108,7 +124,10 @@ def ReferenceGenerator_(T):
                                        self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, other.box, other.batch_size, converter=converter)
+            Impl._construct(self, other.gains, other.box, other.batch_size, converter=converter,
+                            **other._model)
+
+        __getattr__ = law_attribute
 
         def set_design(self, context, gains: Gains, box: ParameterBox) -> None:
             """Write new gains / parameter box into this system's ``context``."""

@@ -82,11 +82,12 @@ print("max |Y theta - (D a + C v + G)| =", np.abs(tau_regressor - tau_drake).max
 # %% [markdown]
 # ## The closed loop as a Drake diagram
 #
-# The same systems for every case and every arm: `NLinkPlant` (2.1)-(2.2), the
-# trajectory and ripple sources, the case's estimator (Step 1's adaptation law
-# and tracking errors), its reference generator ($z_d$, $\dot z_d$, $\ddot z_{d,0}$
-# and the bound $F \ge |f - f_0|$), the sliding controller (2.7), and the
-# case's Lyapunov monitor. Here is Case 3.
+# The same systems as the one-link example's, for every case and every arm: the
+# `FlexibleJointPlant` (2.1)-(2.2), the trajectory and ripple sources, the
+# `AdaptiveEstimator` (the case's adaptation law and the tracking errors), the
+# `ReferenceGenerator` ($z_d$, $\dot z_d$, $\ddot z_{d,0}$ and the bound
+# $F \ge |f - f_0|$), the `SlidingController` (2.7), and the `LyapunovMonitor`
+# of the case. Given the arm's `regressor=`, each runs that arm's law. Here is Case 3.
 
 # %%
 system3, _ = build_example(3)

@@ -202,6 +202,74 @@ def test_one_link_through_general_code_matches_one_link_example():
     assert np.max(np.abs(res.q1[:, 0] - q_ref)) < 1e-4
 
 
+def _port_layout(system):
+    """{role: ({input name: size}, {output name: size})} of a built closed loop."""
+    layout = {}
+    for role in ("plant", "trajectory", "disturbance", "estimator", "reference", "controller",
+                 "monitor"):
+        s = getattr(system, role)
+        layout[role] = ({s.get_input_port(i).get_name(): s.get_input_port(i).size()
+                         for i in range(s.num_input_ports())},
+                        {s.get_output_port(i).get_name(): s.get_output_port(i).size()
+                         for i in range(s.num_output_ports())})
+    return layout
+
+
+def _expected_layout(n, p):
+    """The port sizes every closed loop (Cases 1, 2) has, for n joints and p parameters."""
+    meas, qd, sl = 5 * n, 5 * n, 6 * n
+    return {
+        "plant": ({"u": n, "d": n}, {"measurement": meas, "state": 4 * n, "true_parameters": p + 2 * n}),
+        "trajectory": ({}, {"q1d": qd}),
+        "disturbance": ({}, {"d": n, "d_bound": n}),
+        "estimator": ({"measurement": meas, "q1d": qd},
+                      {"tracking_error": 8 * n, "adaptation": 1, "theta_hat": 2 * p}),
+        "reference": ({"measurement": meas, "q1d": qd, "theta_hat": 2 * p, "adaptation": 1},
+                      {"zd": 4 * n}),
+        "controller": ({"measurement": meas, "zd": 4 * n, "d_bound": n}, {"u": n, "sliding": sl}),
+        "monitor": ({"measurement": meas, "tracking_error": 8 * n, "theta_hat": 2 * p,
+                     "sliding": sl, "true_parameters": p + 2 * n}, {"lyapunov": 3}),
+    }
+
+
+def test_one_set_of_systems_for_one_link_and_n_links(arms):
+    """The one-link example and an n-link arm are built from the same classes, with the same
+    ports, sized by n and p alone (the one-link closed form: n = 1, p = 2, theta_r = [I, MgL])."""
+    from flexjoint_drake import build_kwan_yeung_diagram
+    nominal, true, box = arms
+    one = build_kwan_yeung_diagram(KwanYeungConfig())
+    cases = {"one-link closed form": (one, 1, 2),
+             "2-link, regressor": (build_nlink_diagram(true, nominal, box=box), 2,
+                                   nominal.rigid.regressor_model.n_theta),
+             "1-link URDF, regressor": (build_nlink_diagram(*(_one_link_arm(1.1, 15.0, 1.1, 7.5),
+                                                              _one_link_arm(1.0, 10.0, 1.0, 5.0))),
+                                        1, None)}
+    for name, (system, n, p) in cases.items():
+        for role in ("plant", "trajectory", "disturbance", "estimator", "reference", "controller",
+                     "monitor"):
+            assert type(getattr(system, role)) is type(getattr(one, role)), (name, role)
+        p = p if p is not None else system.reference.p
+        got, want = _port_layout(system), _expected_layout(n, p)
+        for role in want:
+            assert got[role] == want[role], (name, role)
+
+
+def test_regressor_model_systems_are_float_only_and_reject_unknown_options(arms):
+    """A regressor-model system says why it cannot convert; an option meant for one model
+    given to the other is named."""
+    from flexjoint_drake import AdaptiveEstimator, Gains, ReferenceGenerator
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box)
+    with pytest.raises(TypeError, match="float only"):
+        system.plant.ToAutoDiffXd()
+    from flexjoint_drake import build_kwan_yeung_diagram
+    build_kwan_yeung_diagram(KwanYeungConfig()).plant.ToAutoDiffXd()   # the closed form converts
+    with pytest.raises(TypeError, match=r"unknown option\(s\) \['mask'\]"):
+        AdaptiveEstimator(Gains(), mask=[True])
+    with pytest.raises(TypeError, match=r"unknown option\(s\) \['mask'\]"):
+        ReferenceGenerator(dict(case=2), box, regressor=nominal.rigid.regressor_model, mask=[True])
+
+
 @pytest.mark.parametrize("kwargs, words", [
     (dict(trajectories=[TrajectoryConfig()]), "one entry per joint (2)"),
     (dict(theta_hat0=[1.0, 2.0]), "theta_hat0 must have 6 entries"),

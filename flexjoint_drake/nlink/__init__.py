@@ -4,29 +4,35 @@ Select the case with ``NLinkGains(case=1|2|3)`` (default 2): 1, K known;
 2, K = k I with k unknown; 3, K diagonal and unknown (Craig's law with
 projection, :mod:`.case3`). Case 1 reuses the Case 2 code paths (jerk
 elimination, F bound, k_s); see model.py, "Case 1". Case 3 has its own
-estimator, reference generator and monitor and shares the plant, the
-sources and the sliding controller.
+estimator, reference and monitor laws and shares the plant, the sources and
+the sliding controller.
+
+The systems are the library's own (:class:`~flexjoint_drake.FlexibleJointPlant`,
+:class:`~flexjoint_drake.AdaptiveEstimator`, :class:`~flexjoint_drake.ReferenceGenerator`,
+:class:`~flexjoint_drake.SlidingController`, :class:`~flexjoint_drake.LyapunovMonitor`,
+...), one class each for n = 1 and n > 1: given ``regressor=`` they run the laws of
+:mod:`.systems` and :mod:`.case3` below, with the one-link port layouts at n joints.
 
 Equation map (details and the derivations in :mod:`.model`):
 
 ==========================================  ==============================================
 paper                                       here
 ==========================================  ==============================================
-(2.1)-(2.2) plant, K diagonal              systems.NLinkPlant
-e1, v, r, a; adaptation (2.3b) / (2.14b)    systems.NLinkEstimator
+(2.1)-(2.2) plant, K diagonal              systems.NLinkPlantLaw
+e1, v, r, a; adaptation (2.3b) / (2.14b)    systems.NLinkEstimatorLaw
 zd (2.3a) / (2.14a), zd', zd''_0, jerk      model.reference_signals, model.nominal_jerk,
-elimination                                 model.case_stiffness, systems.NLinkReference
+elimination                                 model.case_stiffness, systems.NLinkReferenceLaw
 bound F >= |f - f0| (box vertices, or       model.jerk_deviation_bound,
 first order over the box x margin)          model.jerk_deviation_linear
 sigma, u (2.7), k_s (inequality after 2.7)  sliding.SlidingController (per joint)
-V, V' (2.9) (Case 2: divided by k)         systems.NLinkLyapunovMonitor
-Case 3: (2.16) zd, (2.23) + projection,     case3.Case3Reference, case3.Case3Estimator,
-(2.21) V, (2.24) V', P from Q               case3.Case3LyapunovMonitor, case3.lyapunov_matrix
+V, V' (2.9) (Case 2: divided by k)         systems.NLinkMonitorLaw
+Case 3: (2.16) zd, (2.23) + projection,     case3.Case3ReferenceLaw, case3.Case3EstimatorLaw,
+(2.21) V, (2.24) V', P from Q               case3.Case3MonitorLaw, case3.lyapunov_matrix
 closed loop                                 diagram.build_nlink_diagram, simulate_nlink
 the 2-link example, Cases 1-3               example.run_example
 ==========================================  ==============================================
 
-Scalar type: float only. The regressor's Taylor jets (Y', Y'') take float
+Scalar type: float only (the closed-form one-link model converts). The regressor's Taylor jets (Y', Y'') take float
 arrays only (``Regressor.jet`` casts to float), so the reference generator,
 and hence the diagram, cannot be converted to AutoDiffXd; derivative checks
 in tests use finite differences along runs instead.
@@ -36,11 +42,9 @@ from .diagram import (NLinkDiagram, NLinkResult, build_nlink_diagram, case1_stif
                       case2_stiffness, simulate_nlink)
 from .case3 import Case3Box
 from .model import NLinkBox, NLinkGains
-from .systems import (NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
-                      NLinkReference, sliding_controller)
+from .systems import sliding_controller
 
-__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkEstimator", "NLinkGains",
-           "NLinkLyapunovMonitor", "NLinkPlant", "NLinkReference", "NLinkResult",
+__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkGains", "NLinkResult",
            "sliding_controller", "build_nlink_diagram", "case1_stiffness",
            "case2_stiffness",
            "simulate_nlink"]

@@ -75,7 +75,7 @@ __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
            "check_invertible_over_box", "max_d1_hat_inverse_norm", "dead_zone_radius",
            "craig_reference_signals", "craig_regressors", "fast_craig_reference_signals",
            "jerk_deviation_bound_diag", "jerk_deviation_linear_diag",
-           "Case3Estimator", "Case3Reference", "Case3LyapunovMonitor", "case3_theta"]
+           "Case3EstimatorLaw", "Case3ReferenceLaw", "Case3MonitorLaw", "case3_theta"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -510,7 +510,7 @@ def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0):
     return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + np.abs(D0inv) @ (np.abs(zdot) * dK))
 
 
-class Case3Estimator(LeafSystem):
+class Case3EstimatorLaw:
     """theta^ (Case 3, Craig's law (2.23) with projection) as continuous state.
 
     .. pydrake_system::
@@ -535,9 +535,9 @@ class Case3Estimator(LeafSystem):
     Numeric parameter: [lambda, Kp, Kv (n), gamma_inv, lower, upper (m), P (4 n^2), dead_zone (1)].
     """
 
-    def __init__(self, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
+    def __init__(self, system, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
                  band=PROJECTION_BAND):
-        super().__init__()
+        self.system = system
         self.reg, self.n, self.mask = regressor, regressor.n, mask
         self.m = m = int(mask.sum())
         self.projection, self.band = bool(projection), float(band)
@@ -549,21 +549,21 @@ class Case3Estimator(LeafSystem):
             raise ConfigError("dead_zone 'auto' must be resolved to a radius before building the "
                               "estimator (build_nlink_diagram does it)")
         self.dead_zone = dz
-        self._p = _param(self, np.concatenate([gains["lam"], gains["kp"], gains["kv"], gains["gamma_inv"],
+        self._p = _param(system, np.concatenate([gains["lam"], gains["kp"], gains["kv"], gains["gamma_inv"],
                                                lower, upper, np.ravel(gains["P"]), [dz]]))
         self._sizes = (n, n, n, m, m, m, 4 * n * n, 1)
         theta_hat0 = np.array(theta_hat0, dtype=float)
         if theta_hat0.shape != (m,):
             raise ModelError(f"Case 3 theta_hat0 must have {m} entries (active blocks of "
                              f"theta_r / K_i), got shape {theta_hat0.shape}")
-        self.DeclareContinuousState(BasicVector(theta_hat0))
-        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
-        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
-        pdeps = {self.all_input_ports_ticket(), self.all_parameters_ticket()}
-        self._tracking = self.DeclareVectorOutputPort(
+        system.DeclareContinuousState(BasicVector(theta_hat0))
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
+        pdeps = {system.all_input_ports_ticket(), system.all_parameters_ticket()}
+        self._tracking = system.DeclareVectorOutputPort(
             "tracking_error", 8 * n, self._calc_tracking, prerequisites_of_calc=pdeps)
-        deps = pdeps | {self.all_state_ticket()}
-        self._theta = self.DeclareVectorOutputPort("theta_hat", 5 * m + n, self._calc_theta,
+        deps = pdeps | {system.all_state_ticket()}
+        self._theta = system.DeclareVectorOutputPort("theta_hat", 5 * m + n, self._calc_theta,
                                                    prerequisites_of_calc=deps)
 
     def parameters(self, context) -> dict:
@@ -598,11 +598,11 @@ class Case3Estimator(LeafSystem):
         t = self.terms(context)
         output.SetFromVector(np.concatenate([theta, t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]]))
 
-    def DoCalcTimeDerivatives(self, context, derivatives):
+    def calc_time_derivatives(self, context, derivatives):
         derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[self.m:2 * self.m])
 
 
-class Case3Reference(LeafSystem):
+class Case3ReferenceLaw:
     """zd (2.16), zd', zd''_0 (nominal link jerk) and the bound F on |f - f0| for Case 3.
 
     .. pydrake_system::
@@ -621,13 +621,13 @@ class Case3Reference(LeafSystem):
     NLinkReference).
     """
 
-    def __init__(self, regressor, mask, gains: dict, box: Case3Box):
-        super().__init__()
+    def __init__(self, system, regressor, mask, gains: dict, box: Case3Box):
+        self.system = system
         self.reg, self.n, self.p, self.mask = regressor, regressor.n, regressor.n_theta, mask
         n, p, self.m = self.n, self.p, int(mask.sum())
         if box.n != n or box.p != p:
             raise ModelError(f"parameter box is for n = {box.n}, p = {box.p}; arm has n = {n}, p = {p}")
-        self._p = _param(self, np.concatenate([gains["kp"], gains["kv"], gains["gamma_inv"], box.theta0,
+        self._p = _param(system, np.concatenate([gains["kp"], gains["kv"], gains["gamma_inv"], box.theta0,
                                                box.K0, np.ravel(gains["P"])]))
         self._sizes = (n, n, self.m, p, n, 4 * n * n)
         theta_c, K_c, self.exhaustive = box.corners()
@@ -643,11 +643,11 @@ class Case3Reference(LeafSystem):
         self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (
             [theta_c.ravel(), K_c.ravel()] if self._m else []))
         self._law = fast.LawCache(regressor, self._fused_law)
-        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
-        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
-        self._theta = self.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
-        self.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
-            self.all_input_ports_ticket(), self.all_parameters_ticket()})
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
+        self._theta = system.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
+        system.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
+            system.all_input_ports_ticket(), system.all_parameters_ticket()})
 
     def _fused_law(self, cr):
         # fused.case3_reference_law's callable (None: the numpy route, a vertex bound too
@@ -690,7 +690,7 @@ class Case3Reference(LeafSystem):
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
 
 
-class Case3LyapunovMonitor(LeafSystem):
+class Case3MonitorLaw:
     """V (2.21), V' (2.24) with the boundary-layer and projection terms, for Case 3.
 
     .. pydrake_system::
@@ -712,17 +712,17 @@ class Case3LyapunovMonitor(LeafSystem):
     third entry is the boundary-layer term). Numeric parameter: [gamma_inv (m), P, Q (4 n^2 each)].
     """
 
-    def __init__(self, regressor, mask, gains: dict):
-        super().__init__()
+    def __init__(self, system, regressor, mask, gains: dict):
+        self.system = system
         self.reg, self.n, self.p, self.mask = regressor, regressor.n, regressor.n_theta, mask
         n, p, self.m = self.n, self.p, int(mask.sum())
-        self._p = _param(self, np.concatenate([gains["gamma_inv"], np.ravel(gains["P"]), np.ravel(gains["Q"])]))
+        self._p = _param(system, np.concatenate([gains["gamma_inv"], np.ravel(gains["P"]), np.ravel(gains["Q"])]))
         self._sizes = (self.m, 4 * n * n, 4 * n * n)
-        self._ports = [self.DeclareVectorInputPort(name, size) for name, size in (
+        self._ports = [system.DeclareVectorInputPort(name, size) for name, size in (
             ("measurement", 5 * n), ("tracking_error", 8 * n), ("theta_hat", 5 * self.m + n),
             ("sliding", 6 * n), ("true_parameters", p + 2 * n))]
-        self.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
-            self.all_input_ports_ticket(), self.all_parameters_ticket()})
+        system.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
+            system.all_input_ports_ticket(), system.all_parameters_ticket()})
 
     def _calc(self, context, output):
         n, p, m = self.n, self.p, self.m

@@ -1,10 +1,13 @@
 """Wiring the n-link Case 1 / Case 2 closed loop, and running it.
 
-    DesiredTrajectory --q1d--> NLinkEstimator --theta_hat--> NLinkReference --zd--> SlidingController
-    NLinkEstimator --adaptation (0 in the Remark 2 dead zone)--> NLinkReference   (Cases 1, 2)
-    NLinkPlant --measurement--> (estimator, reference, controller, monitor)
-    SlidingController --u--> NLinkPlant <--d-- DisturbanceSource --d_bound--> controller
-    NLinkLyapunovMonitor <-- measurement, tracking_error, theta_hat, sliding, true_parameters
+    DesiredTrajectory --q1d--> AdaptiveEstimator --theta_hat--> ReferenceGenerator --zd--> SlidingController
+    AdaptiveEstimator --adaptation (0 in the Remark 2 dead zone)--> ReferenceGenerator   (Cases 1, 2)
+    FlexibleJointPlant --measurement--> (estimator, reference, controller, monitor)
+    SlidingController --u--> FlexibleJointPlant <--d-- DisturbanceSource --d_bound--> controller
+    LyapunovMonitor <-- measurement, tracking_error, theta_hat, sliding, true_parameters
+
+The same systems as the one-link loop (flexjoint_drake.diagram), given the arm's
+regressor model (``regressor=``); the same wires.
 """
 
 from __future__ import annotations
@@ -21,13 +24,16 @@ from pydrake.systems.primitives import LogVectorOutput
 from ..config import ConfigError, DisturbanceConfig, DivergenceBounds, TrajectoryConfig
 from ..rigid import FlexibleArm
 from ..disturbance import DisturbanceSource
+from ..estimator import AdaptiveEstimator
+from ..lyapunov import LyapunovMonitor
+from ..plant import FlexibleJointPlant
+from ..reference import ReferenceGenerator
 from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
 from . import model
 from .model import NLinkBox, NLinkGains
-from .systems import (NLinkEstimator, NLinkLyapunovMonitor, NLinkPlant,
-                      NLinkReference, sliding_controller)
+from .systems import sliding_controller
 
 __all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness",
            "case1_stiffness"]
@@ -65,13 +71,13 @@ class NLinkDiagram:
     """The built diagram and handles to its systems."""
 
     diagram: object
-    plant: NLinkPlant
+    plant: FlexibleJointPlant
     trajectory: DesiredTrajectory
     disturbance: DisturbanceSource
-    estimator: NLinkEstimator
-    reference: NLinkReference
+    estimator: AdaptiveEstimator
+    reference: ReferenceGenerator
     controller: SlidingController
-    monitor: NLinkLyapunovMonitor
+    monitor: LyapunovMonitor
     logs: dict = field(default_factory=dict)
 
     @property
@@ -165,10 +171,11 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     if theta_hat0 is None:
         theta_hat0 = theta0 if case == 1 else theta0 / k0
     systems = dict(
-        plant=NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J,
-                         K if case == 1 else case2_stiffness(true_arm)),
-        estimator=NLinkEstimator(reg, g, theta_hat0), reference=NLinkReference(reg, g, box, K),
-        controller=sliding_controller(g, box, K), monitor=NLinkLyapunovMonitor(reg, g))
+        plant=FlexibleJointPlant(regressor=reg, theta_r=true_theta(reg, true_arm.rigid), J=true_arm.J,
+                                 K=K if case == 1 else case2_stiffness(true_arm)),
+        estimator=AdaptiveEstimator(g, theta_hat0, regressor=reg),
+        reference=ReferenceGenerator(g, box, regressor=reg, K=K),
+        controller=sliding_controller(g, box, K), monitor=LyapunovMonitor(g, regressor=reg))
     return _wire(systems, trajectories, disturbances, log_period, case)
 
 
@@ -222,10 +229,12 @@ def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, d
                           f"(theta_r bounds / K bounds, widened by the projection band): start the "
                           f"estimate inside it")
     systems = dict(
-        plant=NLinkPlant(reg, true_theta(reg, true_arm.rigid), true_arm.J, true_arm.K),
-        estimator=case3.Case3Estimator(reg, mask, g, theta_hat0, lower, upper, g["projection"]),
-        reference=case3.Case3Reference(reg, mask, g, box),
-        controller=sliding_controller(g, box), monitor=case3.Case3LyapunovMonitor(reg, mask, g))
+        plant=FlexibleJointPlant(regressor=reg, theta_r=true_theta(reg, true_arm.rigid), J=true_arm.J,
+                                 K=true_arm.K),
+        estimator=AdaptiveEstimator(g, theta_hat0, regressor=reg, mask=mask, lower=lower, upper=upper,
+                                    projection=g["projection"]),
+        reference=ReferenceGenerator(g, box, regressor=reg, mask=mask),
+        controller=sliding_controller(g, box), monitor=LyapunovMonitor(g, regressor=reg, mask=mask))
     return _wire(systems, trajectories, disturbances, log_period, 3)
 
 

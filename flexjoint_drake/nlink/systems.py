@@ -1,4 +1,11 @@
-"""The n-link Case 1 / Case 2 closed loop as LeafSystems (float only; see __init__ for why).
+"""The regressor model's Case 1 / Case 2 laws of the library's systems (float only).
+
+:class:`~flexjoint_drake.FlexibleJointPlant`, :class:`~flexjoint_drake.AdaptiveEstimator`,
+:class:`~flexjoint_drake.ReferenceGenerator` and :class:`~flexjoint_drake.LyapunovMonitor`
+are one class each for every arm: given ``regressor=`` (a derived rigid model, any n),
+they hand their ports, parameters, state and calcs to the laws here (Case 3: to those of
+:mod:`.case3`); without it they run the paper's closed-form one-link model (batched,
+scalar-convertible). The port layouts are the same: the one-link ones are these at n = 1.
 
 Every port vector is stacked signal by signal, each signal a block of n
 joint entries (e.g. ``measurement`` = [q1 (n), q1' (n), q1'' (n), q2 (n), q2' (n)]),
@@ -18,8 +25,9 @@ from ..rigid.base import ModelError
 from ..sliding import SlidingController
 from . import fused, model
 
-__all__ = ["NLinkPlant", "NLinkEstimator",
-           "NLinkReference", "sliding_controller", "sliding_joint_values", "NLinkLyapunovMonitor"]
+__all__ = ["NLinkPlantLaw", "NLinkEstimatorLaw", "NLinkReferenceLaw", "NLinkMonitorLaw",
+           "sliding_controller", "sliding_joint_values", "plant_law", "estimator_law",
+           "reference_law", "monitor_law"]
 
 
 def _param(system, values):
@@ -52,7 +60,7 @@ def _split(context, index, sizes):
     return out
 
 
-class NLinkPlant(LeafSystem):
+class NLinkPlantLaw:
     """Spong's flexible-joint arm (2.1)-(2.2), K diagonal, true parameters in the Context.
 
     .. pydrake_system::
@@ -72,22 +80,22 @@ class NLinkPlant(LeafSystem):
     motor inertias, joint stiffnesses (``K`` a scalar means K = k I).
     """
 
-    def __init__(self, regressor, theta_r, J, K):
-        super().__init__()
+    def __init__(self, system, regressor, theta_r, J, K):
+        self.system = system
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
-        self._p = _param(self, self._values(theta_r, J, K))
+        self._p = _param(system, self._values(theta_r, J, K))
         self._law = fast.LawCache(regressor, fused.plant_function)
-        self.DeclareContinuousState(4 * n)
-        self._u = self.DeclareVectorInputPort("u", n)
-        self._d = self.DeclareVectorInputPort("d", n)
-        deps = {self.all_state_ticket(), _ticket(self, self._p)}
-        self._meas = self.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
+        system.DeclareContinuousState(4 * n)
+        self._u = system.DeclareVectorInputPort("u", n)
+        self._d = system.DeclareVectorInputPort("d", n)
+        deps = {system.all_state_ticket(), _ticket(system, self._p)}
+        self._meas = system.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
                                                   prerequisites_of_calc=deps)
-        self.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
-                                     prerequisites_of_calc={self.all_state_ticket()})
-        self.DeclareVectorOutputPort("true_parameters", p + 2 * n, self._calc_parameters,
-                                     prerequisites_of_calc={_ticket(self, self._p)})
+        system.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
+                                     prerequisites_of_calc={system.all_state_ticket()})
+        system.DeclareVectorOutputPort("true_parameters", p + 2 * n, self._calc_parameters,
+                                     prerequisites_of_calc={_ticket(system, self._p)})
 
     def _values(self, theta_r, J, K):
         theta_r = np.array(theta_r, dtype=float)
@@ -137,7 +145,7 @@ class NLinkPlant(LeafSystem):
     def _calc_parameters(self, context, output):
         output.SetFromVector(context.get_numeric_parameter(self._p).get_value())
 
-    def DoCalcTimeDerivatives(self, context, derivatives):
+    def calc_time_derivatives(self, context, derivatives):
         # The cached measurement port: q1'' is computed once per evaluation (the
         # controller evaluated it already through its inputs).
         q1, q1dot, q1ddot, q2, q2dot = _blocks(self._meas.Eval(context), self.n)
@@ -147,7 +155,7 @@ class NLinkPlant(LeafSystem):
         derivatives.get_mutable_vector().SetFromVector(np.concatenate([q1dot, q1ddot, q2dot, q2ddot]))
 
 
-class NLinkEstimator(LeafSystem):
+class NLinkEstimatorLaw:
     """theta_hat (p) as continuous state, driven by the adaptation law (2.14b).
 
     .. pydrake_system::
@@ -174,26 +182,26 @@ class NLinkEstimator(LeafSystem):
     step over these instants.
     """
 
-    def __init__(self, regressor, gains: dict, theta_hat0):
-        super().__init__()
+    def __init__(self, system, regressor, gains: dict, theta_hat0):
+        self.system = system
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         theta_hat0 = np.array(theta_hat0, dtype=float)
         if theta_hat0.shape != (p,):
             raise ModelError(f"theta_hat0 must have {p} entries, got shape {theta_hat0.shape}")
         self.dead_zone = _dead_zone_radius_value(gains)
-        self._p = _param(self, np.concatenate([gains["lam"], gains["gamma_inv"], [self.dead_zone]]))
+        self._p = _param(system, np.concatenate([gains["lam"], gains["gamma_inv"], [self.dead_zone]]))
         self._law = fast.LawCache(regressor, fused.adaptation_function)
-        self.DeclareContinuousState(BasicVector(theta_hat0))
-        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
-        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
-        deps = {self.all_input_ports_ticket(), _ticket(self, self._p)}
-        self._tracking = self.DeclareVectorOutputPort("tracking_error", 8 * n, self._calc_tracking,
+        system.DeclareContinuousState(BasicVector(theta_hat0))
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
+        deps = {system.all_input_ports_ticket(), _ticket(system, self._p)}
+        self._tracking = system.DeclareVectorOutputPort("tracking_error", 8 * n, self._calc_tracking,
                                                       prerequisites_of_calc=deps)
-        self._theta = self.DeclareVectorOutputPort(
+        self._theta = system.DeclareVectorOutputPort(
             "theta_hat", 2 * p, self._calc_theta,
-            prerequisites_of_calc=deps | {self.all_state_ticket()})
-        self._adaptation = self.DeclareVectorOutputPort("adaptation", 1, self._calc_adaptation,
+            prerequisites_of_calc=deps | {system.all_state_ticket()})
+        self._adaptation = system.DeclareVectorOutputPort("adaptation", 1, self._calc_adaptation,
                                                         prerequisites_of_calc=deps)
 
     def _calc_tracking(self, context, output):
@@ -229,7 +237,7 @@ class NLinkEstimator(LeafSystem):
         rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], qd[1] - lam * e1, a, r)
         output.SetFromVector(np.concatenate([theta, rate]))
 
-    def DoCalcTimeDerivatives(self, context, derivatives):
+    def calc_time_derivatives(self, context, derivatives):
         derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[self.p:])
 
 
@@ -242,7 +250,7 @@ def _dead_zone_radius_value(gains: dict) -> float:
     return dz
 
 
-class NLinkReference(LeafSystem):
+class NLinkReferenceLaw:
     """zd ((2.3a) or (2.14a)), zd', zd''_0 (nominal link jerk) and the bound F on |f - f0|.
 
     .. pydrake_system::
@@ -274,15 +282,15 @@ class NLinkReference(LeafSystem):
     multiplied by ``zscale``.
     """
 
-    def __init__(self, regressor, gains: dict, box: model.NLinkBox, K=None):
-        super().__init__()
+    def __init__(self, system, regressor, gains: dict, box: model.NLinkBox, K=None):
+        self.system = system
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         if box.n != n or box.p != p:
             raise ModelError(f"parameter box is for n = {box.n}, p = {box.p}; arm has n = {n}, p = {p}")
         self.case = gains.get("case", 2)
         K0, zscale, box = model.case_stiffness(self.case, box, K, n)
-        self._p = _param(self, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"],
+        self._p = _param(system, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"],
                                                box.theta0, K0, zscale]))
         theta_c, k_c, self.exhaustive = box.corners()
         self.corners = (theta_c, k_c / box.k0)
@@ -299,12 +307,12 @@ class NLinkReference(LeafSystem):
             [self.corners[0].ravel(), self.corners[1]] if self._m else []))
         self._one = np.ones(1)
         self._law = fast.LawCache(regressor, self._fused_law)
-        self._meas = self.DeclareVectorInputPort("measurement", 5 * n)
-        self._qd = self.DeclareVectorInputPort("q1d", 5 * n)
-        self._theta = self.DeclareVectorInputPort("theta_hat", 2 * p)
-        self._adaptation = self.DeclareVectorInputPort("adaptation", 1)
-        self.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
-            self.all_input_ports_ticket(), _ticket(self, self._p)})
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
+        self._theta = system.DeclareVectorInputPort("theta_hat", 2 * p)
+        self._adaptation = system.DeclareVectorInputPort("adaptation", 1)
+        system.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
+            system.all_input_ports_ticket(), _ticket(system, self._p)})
 
     def signals(self, context):
         """Everything the reference computes: dict of zd, zd_dot, zd_ddot0, Psi, j0, F, ..."""
@@ -379,7 +387,7 @@ def sliding_controller(gains: dict, box, K=None):
                              joints=sliding_joint_values(gains, box, K), detect_reaching=False)
 
 
-class NLinkLyapunovMonitor(LeafSystem):
+class NLinkMonitorLaw:
     """V, the exact V' and the boundary-layer term (Case 2: r^T eta; Case 1: r^T K eta).
 
     .. pydrake_system::
@@ -410,17 +418,17 @@ class NLinkLyapunovMonitor(LeafSystem):
     ``lyapunov`` = [V, V', boundary-layer term]. Numeric parameter: [lambda, k_D (n), gamma_inv (p)].
     """
 
-    def __init__(self, regressor, gains: dict):
-        super().__init__()
+    def __init__(self, system, regressor, gains: dict):
+        self.system = system
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         self.case = gains.get("case", 2)
-        self._p = _param(self, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"]]))
-        self._ports = [self.DeclareVectorInputPort(name, size) for name, size in (
+        self._p = _param(system, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"]]))
+        self._ports = [system.DeclareVectorInputPort(name, size) for name, size in (
             ("measurement", 5 * n), ("tracking_error", 8 * n), ("theta_hat", 2 * p),
             ("sliding", 6 * n), ("true_parameters", p + 2 * n))]
-        self.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
-            self.all_input_ports_ticket(), _ticket(self, self._p)})
+        system.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
+            system.all_input_ports_ticket(), _ticket(system, self._p)})
 
     def _calc(self, context, output):
         n, p = self.n, self.p
@@ -442,3 +450,59 @@ class NLinkLyapunovMonitor(LeafSystem):
         frozen = float(tt @ (th[p:2 * p] / gamma_inv + self.reg.transpose_times(q1, q1dot, v, a, r)))
         V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta + frozen
         output.SetFromVector([V, V_dot, r_eta])
+
+
+# --- The regressor model's laws inside the library's systems -----------------------------
+# FlexibleJointPlant, AdaptiveEstimator, ReferenceGenerator and LyapunovMonitor (one class
+# each for n = 1 and n > 1) take ``regressor=``; these functions attach the law that
+# declares the ports, parameters and state on that system and computes its calcs.
+
+def _float_only(T, name: str) -> None:
+    if T is not float:
+        raise TypeError(f"{name} with a regressor model runs on float only (its laws are "
+                        "compiled numpy/CasADi code); scalar conversion to AutoDiffXd or "
+                        "Expression needs the closed-form one-link model (no regressor)")
+
+
+def _no_options(name: str, options: dict) -> None:
+    if options:
+        raise TypeError(f"{name}: unknown option(s) {sorted(options)} for this case")
+
+
+def plant_law(system, T, regressor, theta_r, J, K):
+    """The plant of a regressor model: :class:`NLinkPlantLaw` (true theta_r, J, K)."""
+    _float_only(T, "FlexibleJointPlant")
+    return NLinkPlantLaw(system, regressor, theta_r, J, K)
+
+
+def estimator_law(system, T, regressor, gains: dict, theta_hat0, **options):
+    """Case 1/2: :class:`NLinkEstimatorLaw`; Case 3 (``gains["case"]``): Craig's law with
+    ``options`` mask, lower, upper, projection (:class:`~.case3.Case3EstimatorLaw`)."""
+    _float_only(T, "AdaptiveEstimator")
+    if gains.get("case", 2) == 3:
+        from .case3 import Case3EstimatorLaw
+        return Case3EstimatorLaw(system, regressor, options.pop("mask"), gains, theta_hat0, **options)
+    _no_options("AdaptiveEstimator", options)
+    return NLinkEstimatorLaw(system, regressor, gains, theta_hat0)
+
+
+def reference_law(system, T, regressor, gains: dict, box, **options):
+    """Case 1/2: :class:`NLinkReferenceLaw` (option K, the known stiffness of Case 1);
+    Case 3: :class:`~.case3.Case3ReferenceLaw` (option mask)."""
+    _float_only(T, "ReferenceGenerator")
+    if gains.get("case", 2) == 3:
+        from .case3 import Case3ReferenceLaw
+        return Case3ReferenceLaw(system, regressor, options.pop("mask"), gains, box, **options)
+    K = options.pop("K", None)
+    _no_options("ReferenceGenerator", options)
+    return NLinkReferenceLaw(system, regressor, gains, box, K)
+
+
+def monitor_law(system, T, regressor, gains: dict, **options):
+    """Case 1/2: :class:`NLinkMonitorLaw`; Case 3: :class:`~.case3.Case3MonitorLaw` (option mask)."""
+    _float_only(T, "LyapunovMonitor")
+    if gains.get("case", 2) == 3:
+        from .case3 import Case3MonitorLaw
+        return Case3MonitorLaw(system, regressor, options.pop("mask"), gains, **options)
+    _no_options("LyapunovMonitor", options)
+    return NLinkMonitorLaw(system, regressor, gains)
