@@ -454,6 +454,13 @@ def test_cache_key_follows_the_recorded_code_only():
     assert fast.source_hash([], [module("\n\n\n" + base)]) == key            # moved
     assert fast.source_hash([], [module(base.replace("return law(x)", "return law(x) + 0"))]) == key
     assert fast.source_hash([], [module(base.replace("+ 1.0", "+ 1.5"))]) != key
+    # a system's law object (marked system_glue) is glue too; an unmarked class is not
+    glue = base + "class CalcLaw:\n    system_glue = True\n    def calc(self, x):\n        return law(x)\n"
+    assert fast.source_hash([], [module(glue.replace("return law(x)\n", "return law(x) + 0\n")
+                                        )]) == fast.source_hash([], [module(glue)])
+    plain = glue.replace("    system_glue = True\n", "")
+    assert fast.source_hash([], [module(plain.replace("return law(x)\n", "return law(x) + 0\n")
+                                        )]) != fast.source_hash([], [module(plain)])
     assert fast.source_hash([], [module(base.replace("SCALE = 2.0", "SCALE = 3.0"))]) != key
     # an object default (its repr holds an address): the same key for two instances
     odd = base.replace("def law(x):", "OPS = object()\ndef law(x, ops=OPS):")

@@ -515,7 +515,7 @@ class Case3EstimatorLaw:
 
     .. pydrake_system::
 
-        name: Case3Estimator
+        name: AdaptiveEstimator (Case 3)
         input_ports:
         - measurement
         - q1d
@@ -534,6 +534,8 @@ class Case3EstimatorLaw:
     there and the reference's theta^'' = 0 (:func:`adaptation_terms`).
     Numeric parameter: [lambda, Kp, Kv (n), gamma_inv, lower, upper (m), P (4 n^2), dead_zone (1)].
     """
+
+    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
 
     def __init__(self, system, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
                  band=PROJECTION_BAND):
@@ -607,7 +609,7 @@ class Case3ReferenceLaw:
 
     .. pydrake_system::
 
-        name: Case3Reference
+        name: ReferenceGenerator (Case 3)
         input_ports:
         - measurement
         - q1d
@@ -618,8 +620,10 @@ class Case3ReferenceLaw:
     ``zd`` = [zd, zd', zd''_0, F] (4n), the layout of the other cases.
     Numeric parameter: [Kp, Kv (n), gamma_inv (m), theta0 (p), K0 (n), P (4 n^2)].
     The box vertices of F are fixed at construction (``exhaustive`` as in
-    NLinkReference).
+    NLinkReferenceLaw).
     """
+
+    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
 
     def __init__(self, system, regressor, mask, gains: dict, box: Case3Box):
         self.system = system
@@ -695,7 +699,7 @@ class Case3MonitorLaw:
 
     .. pydrake_system::
 
-        name: Case3LyapunovMonitor
+        name: LyapunovMonitor (Case 3)
         input_ports:
         - measurement
         - tracking_error
@@ -711,6 +715,8 @@ class Case3MonitorLaw:
     ``lyapunov`` = [V, V', w^T eta] (the layout of the other cases: the
     third entry is the boundary-layer term). Numeric parameter: [gamma_inv (m), P, Q (4 n^2 each)].
     """
+
+    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
 
     def __init__(self, system, regressor, mask, gains: dict):
         self.system = system

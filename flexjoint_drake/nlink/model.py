@@ -95,7 +95,7 @@ K0 z' (K0 = k0 1 in Case 2, K in Case 1) with unit stiffness in
 enters as the ratio k_c / k0 (k_c D^-1 z' = (k_c / k0) D^-1 (k0 z')), a
 Case 1 vertex has ratio 1 (only theta_r varies). k_s has dk = 0 (no K
 mismatch). V (2.9a) is :func:`lyapunov_function` with k = 1 and
-V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T K eta (systems.NLinkLyapunovMonitor).
+V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T K eta (systems.NLinkMonitorLaw).
 See :func:`case_stiffness`.
 
 Remark 2 dead zone (optional, ``NLinkGains.dead_zone``)
@@ -251,7 +251,7 @@ def dead_zone_radius(lam, k_D, delta, phi, W=None) -> float:
     (after the reaching phase), so eta_i' + phi_i eta_i = sigma_i gives
     |eta_i| <= e^(-phi_i t) |eta_i(0)| + delta_i/phi_i, i.e. (transient gone, or
     eta(0) = 0 as the paper sets) ||eta|| <= sqrt(n) delta/phi (2.11b). Along the
-    plant (systems.NLinkLyapunovMonitor, Case 2 with V divided by k),
+    plant (systems.NLinkMonitorLaw, Case 2 with V divided by k),
 
         V' = -y^T H y + r^T W eta,   r = e1' + Lambda e1 = [Lambda I] y,   W = K (Case 1), I (Case 2)
 

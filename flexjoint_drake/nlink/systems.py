@@ -65,7 +65,7 @@ class NLinkPlantLaw:
 
     .. pydrake_system::
 
-        name: NLinkPlant
+        name: FlexibleJointPlant (regressor model)
         input_ports:
         - u
         - d
@@ -79,6 +79,8 @@ class NLinkPlantLaw:
     [theta_r (p), J (n), K (n)]: rigid base parameters in the regressor's basis,
     motor inertias, joint stiffnesses (``K`` a scalar means K = k I).
     """
+
+    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
 
     def __init__(self, system, regressor, theta_r, J, K):
         self.system = system
@@ -160,7 +162,7 @@ class NLinkEstimatorLaw:
 
     .. pydrake_system::
 
-        name: NLinkEstimator
+        name: AdaptiveEstimator (regressor model)
         input_ports:
         - measurement
         - q1d
@@ -173,7 +175,7 @@ class NLinkEstimatorLaw:
     needs Y', which the reference generator computes anyway, so it lives
     there); ``adaptation`` = [1] while adapting, [0] inside the Remark 2 dead
     zone ||[e1; e1']|| <= ``gains["dead_zone"]`` (a radius; 0: off), where
-    theta_hat' = 0. NLinkReference reads it for theta_hat''.
+    theta_hat' = 0. The reference generator reads it for theta_hat''.
     Numeric parameter: [lambda (n), gamma_inv (p), dead_zone (1)].
 
     With the dead zone on, theta_hat' jumps between 0 and -Gamma^-1 Y^T r
@@ -181,6 +183,8 @@ class NLinkEstimatorLaw:
     zd' and sigma jump there too; the integrator's error control has to
     step over these instants.
     """
+
+    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
 
     def __init__(self, system, regressor, gains: dict, theta_hat0):
         self.system = system
@@ -255,7 +259,7 @@ class NLinkReferenceLaw:
 
     .. pydrake_system::
 
-        name: NLinkReference
+        name: ReferenceGenerator (regressor model)
         input_ports:
         - measurement
         - q1d
@@ -281,6 +285,8 @@ class NLinkReferenceLaw:
     Y theta_hat - K_D r, the jerk on K0 z', and zd, zd', zd''_0 and Psi are
     multiplied by ``zscale``.
     """
+
+    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
 
     def __init__(self, system, regressor, gains: dict, box: model.NLinkBox, K=None):
         self.system = system
@@ -392,7 +398,7 @@ class NLinkMonitorLaw:
 
     .. pydrake_system::
 
-        name: NLinkLyapunovMonitor
+        name: LyapunovMonitor (regressor model)
         input_ports:
         - measurement
         - tracking_error
@@ -417,6 +423,8 @@ class NLinkMonitorLaw:
     from D r' + C r = K z - (D a + C v + G) = Y th~ - K_D r + K eta (zd of (2.3a)).
     ``lyapunov`` = [V, V', boundary-layer term]. Numeric parameter: [lambda, k_D (n), gamma_inv (p)].
     """
+
+    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
 
     def __init__(self, system, regressor, gains: dict):
         self.system = system

@@ -262,7 +262,8 @@ def _hash_function(h, fn) -> None:
 
 def source_hash(functions=(), modules=()) -> str:
     """sha256 of the code in memory of ``functions``, and of ``modules``' functions, their
-    classes' methods (LeafSystems excepted: calcs are glue, not recorded math) and their
+    classes' methods (LeafSystems and classes marked ``system_glue = True``, a system's law
+    object, excepted: calcs are glue, not recorded math) and their
     numeric / string constants: the part of a cache key that changes when the recording
     code or the formulas it runs change (their docstrings are constants of their code, so
     those count too), and not when a system's calc or the layout of the file does."""
@@ -278,7 +279,8 @@ def source_hash(functions=(), modules=()) -> str:
                 continue
             if inspect.isfunction(obj):
                 _hash_function(h, obj)
-            elif inspect.isclass(obj) and not issubclass(obj, LeafSystem):
+            elif (inspect.isclass(obj) and not issubclass(obj, LeafSystem)
+                  and not vars(obj).get("system_glue", False)):
                 for _, member in sorted(vars(obj).items()):
                     member = getattr(member, "__func__", getattr(member, "fget", member))
                     if inspect.isfunction(member):
