@@ -138,6 +138,7 @@ def AdaptiveEstimator_(T):
             N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, *gains.gamma_inv, gains.dead_zone])
             self._active = declare_parameter(self, T, np.ones(N)) if N > 1 else None
+            self._ones = np.ones(N)
             self.DeclareContinuousState(BasicVector_[T](np.repeat(np.asarray(self.theta_hat0, float), N)))
             self._meas = self.DeclareVectorInputPort("measurement", 5 * N)
             self._qd = self.DeclareVectorInputPort("q1d", 5)
@@ -170,16 +171,20 @@ def AdaptiveEstimator_(T):
 
         def _calc_adaptation(self, context, output):
             dz = m.value(context.get_numeric_parameter(self._p).GetAtIndex(3))
-            tracking = self._read(self._tracking, context)
             N = self.batch_size
+            if dz <= 0.0 and T is float:        # no dead zone: always adapting
+                output.SetFromVector(self._ones)
+                return
+            tracking = self._read(self._tracking, context)
             flag = adapting(tracking[:N], tracking[N:2 * N], dz)
             output.SetFromVector(np.asarray(flag).reshape(N))
 
         def _calc_theta(self, context, output):
-            _, g1, g2, _ = parameters(context, self._p)
+            _, g1, g2, dz = parameters(context, self._p)
             meas = self._read(self._meas, context)
             tracking = self._read(self._tracking, context)
-            flag = self._read(self._adaptation, context)
+            # without a dead zone the flag is 1: no need to evaluate the adaptation port
+            flag = self._read(self._adaptation, context) if m.value(dz) > 0.0 else self._ones
             x = context.get_continuous_state_vector()
             theta = x.get_value() if T is float else x.CopyToVector()
             if batch.use_kernel(meas, 5):
