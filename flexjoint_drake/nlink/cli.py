@@ -33,11 +33,14 @@ Case 3 takes any diagonal K (one --stiffness value per joint); the true K is
 K (1 + --k-error), inside the per-joint +/-6 % box, with a +/-2 % base-parameter
 box (wider boxes make the sampled D1_hat = K^-1 D singular on the planar arm).
 
-Cost: about 0.3 ms per derivative evaluation for the 2-link arm with CasADi
-installed (``pip install -e ".[fast]"``; 1.4 ms with numpy only): a 10 s
-2-link run takes about 20 s (85 s with numpy), see benchmarks/nlink.py. The
+Cost: install ``pip install -e ".[fast]"`` (CasADi, compiled laws); the
+README's n-link section has the measured cost per evaluation and per run
+(``python benchmarks/nlink.py`` reproduces them). The
 ``--start surface --q1-offset 0.05`` start makes the first millisecond
-stiff: the motors must start at |z'| ~ 1e3 rad/s, k_s(0) ~ 1e6.
+stiff: the motors must start at |z'| ~ 1e3 rad/s, k_s(0) ~ 1e6. Case 3's
+default gamma_inv (0.005, set for the planar arm) is stiff on arms with light
+distal links: chain7 (K = 500) takes about 1e5 steps for 2 s with it, 507 with
+``--gamma-inv 1e-6 --kp 100 --kv 20``.
 """
 
 from __future__ import annotations
