@@ -28,7 +28,8 @@ from .reference import ReferenceGenerator
 from .sliding import SlidingController
 from .trajectories import DesiredTrajectory
 
-__all__ = ["ClosedLoopHandles", "KwanYeungDiagram", "build_kwan_yeung_diagram", "add_kwan_yeung", "LOGGED_PORTS"]
+__all__ = ["ClosedLoopHandles", "KwanYeungDiagram", "build_kwan_yeung_diagram", "add_kwan_yeung", "LOGGED_PORTS",
+           "WIRES", "connect_closed_loop"]
 
 
 class ClosedLoopHandles:
@@ -119,6 +120,39 @@ class KwanYeungDiagram(ClosedLoopHandles):
             plant_ctx.SetContinuousState(x.ravel())
 
 
+#: The closed loop's wires (source role, output port, destination role, input port): the
+#: same for the one-link example and every n-link arm (flexjoint_drake.nlink.diagram).
+#: The adaptation wire (the Remark 2 dead-zone flag) is made where both ports exist
+#: (Case 3's estimator has no such port).
+WIRES = (
+    ("trajectory", "q1d", "estimator", "q1d"),
+    ("plant", "measurement", "estimator", "measurement"),
+    ("plant", "measurement", "reference", "measurement"),
+    ("trajectory", "q1d", "reference", "q1d"),
+    ("estimator", "theta_hat", "reference", "theta_hat"),
+    ("estimator", "adaptation", "reference", "adaptation"),
+    ("plant", "measurement", "controller", "measurement"),
+    ("reference", "zd", "controller", "zd"),
+    ("disturbance", "d_bound", "controller", "d_bound"),
+    ("controller", "u", "plant", "u"),
+    ("disturbance", "d", "plant", "d"),
+    ("plant", "measurement", "monitor", "measurement"),
+    ("estimator", "tracking_error", "monitor", "tracking_error"),
+    ("estimator", "theta_hat", "monitor", "theta_hat"),
+    ("controller", "sliding", "monitor", "sliding"),
+    ("plant", "true_parameters", "monitor", "true_parameters"),
+)
+
+
+def connect_closed_loop(builder: DiagramBuilder, systems: dict) -> None:
+    """Make the :data:`WIRES` between ``systems`` (role -> system, already in ``builder``)."""
+    for src, out, dst, inp in WIRES:
+        if src == "estimator" and out == "adaptation" and not (
+                systems[src].HasOutputPort(out) and systems[dst].HasInputPort(inp)):
+            continue
+        builder.Connect(systems[src].GetOutputPort(out), systems[dst].GetInputPort(inp))
+
+
 LOGGED_PORTS = {
     "measurement": ("plant", "measurement"),
     "q1d": ("trajectory", "q1d"),
@@ -149,29 +183,11 @@ def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig, plants=None
     reference = builder.AddNamedSystem("reference", ReferenceGenerator(g, box, N))
     controller = builder.AddNamedSystem("controller", SlidingController(g, box, N, detect_reaching))
     monitor = builder.AddNamedSystem("monitor", LyapunovMonitor(g, N))
-    wires = [
-        (trajectory, "q1d", estimator, "q1d"),
-        (plant, "measurement", estimator, "measurement"),
-        (plant, "measurement", reference, "measurement"),
-        (trajectory, "q1d", reference, "q1d"),
-        (estimator, "theta_hat", reference, "theta_hat"),
-        (estimator, "adaptation", reference, "adaptation"),
-        (plant, "measurement", controller, "measurement"),
-        (reference, "zd", controller, "zd"),
-        (disturbance, "d_bound", controller, "d_bound"),
-        (controller, "u", plant, "u"),
-        (disturbance, "d", plant, "d"),
-        (plant, "measurement", monitor, "measurement"),
-        (estimator, "tracking_error", monitor, "tracking_error"),
-        (estimator, "theta_hat", monitor, "theta_hat"),
-        (controller, "sliding", monitor, "sliding"),
-        (plant, "true_parameters", monitor, "true_parameters"),
-    ]
-    for src, out, dst, inp in wires:
-        builder.Connect(src.GetOutputPort(out), dst.GetInputPort(inp))
-    return dict(plant=plant, trajectory=trajectory, disturbance=disturbance,
-                estimator=estimator, reference=reference, controller=controller,
-                monitor=monitor)
+    systems = dict(plant=plant, trajectory=trajectory, disturbance=disturbance,
+                   estimator=estimator, reference=reference, controller=controller,
+                   monitor=monitor)
+    connect_closed_loop(builder, systems)
+    return systems
 
 
 def build_kwan_yeung_diagram(config: KwanYeungConfig = KwanYeungConfig(),

@@ -23,6 +23,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from ..config import ConfigError, DisturbanceConfig, DivergenceBounds, TrajectoryConfig
 from ..rigid import FlexibleArm
+from ..diagram import LOGGED_PORTS, connect_closed_loop
 from ..disturbance import DisturbanceSource
 from ..estimator import AdaptiveEstimator
 from ..lyapunov import LyapunovMonitor
@@ -38,10 +39,7 @@ from .systems import sliding_controller
 __all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness",
            "case1_stiffness"]
 
-LOGGED = {"measurement": ("plant", "measurement"), "q1d": ("trajectory", "q1d"),
-          "tracking_error": ("estimator", "tracking_error"), "theta_hat": ("estimator", "theta_hat"),
-          "zd": ("reference", "zd"), "sliding": ("controller", "sliding"),
-          "lyapunov": ("monitor", "lyapunov"), "d": ("disturbance", "d")}
+LOGGED = LOGGED_PORTS    # the one-link loop's logged ports, the same for every n
 
 
 def case2_stiffness(arm: FlexibleArm) -> float:
@@ -245,19 +243,7 @@ def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram
     systems = dict(systems, trajectory=DesiredTrajectory(trajectories),
                    disturbance=DisturbanceSource(disturbances))
     h = {name: add(name, system) for name, system in systems.items()}
-    wires = [("trajectory", "q1d", "estimator", "q1d"), ("plant", "measurement", "estimator", "measurement"),
-             ("plant", "measurement", "reference", "measurement"), ("trajectory", "q1d", "reference", "q1d"),
-             ("estimator", "theta_hat", "reference", "theta_hat"),
-             ("plant", "measurement", "controller", "measurement"), ("reference", "zd", "controller", "zd"),
-             ("disturbance", "d_bound", "controller", "d_bound"), ("controller", "u", "plant", "u"),
-             ("disturbance", "d", "plant", "d"), ("plant", "measurement", "monitor", "measurement"),
-             ("estimator", "tracking_error", "monitor", "tracking_error"),
-             ("estimator", "theta_hat", "monitor", "theta_hat"), ("controller", "sliding", "monitor", "sliding"),
-             ("plant", "true_parameters", "monitor", "true_parameters")]
-    if h["estimator"].HasOutputPort("adaptation") and h["reference"].HasInputPort("adaptation"):
-        wires.append(("estimator", "adaptation", "reference", "adaptation"))   # Remark 2 dead zone
-    for src, out, dst, inp in wires:
-        b.Connect(h[src].GetOutputPort(out), h[dst].GetInputPort(inp))
+    connect_closed_loop(b, h)
     logs = {}
     if log_period is not None:
         for name, (sys, port) in LOGGED.items():
