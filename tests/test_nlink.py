@@ -422,6 +422,23 @@ def test_case1_needs_known_K_and_valid_case(arms1):
         build_nlink_diagram(true, nominal, gains=NLinkGains(case=2))
 
 
+def test_simulate_nlink_reports_progress(arms):
+    """Long runs print where they are: with progress_period 0 a line at every monitor call,
+    each with the simulated time, the step count and the wall time."""
+    nominal, true, box = arms
+    system = build_nlink_diagram(true, nominal, box=box, log_period=0.01)
+    lines = []
+    res = simulate_nlink(system, 0.02, progress=lines.append, progress_period=0.0)
+    # one at Initialize (t = 0, the monitor's first call) and one after every step
+    assert len(lines) == res.steps + 1 and lines[0].startswith("[nlink] t = 0 / 0.02 s, 0 steps")
+    assert lines[-1].startswith("[nlink] t = 0.02 / 0.02 s, ")
+    assert f"{res.steps:,} steps" in lines[-1] and lines[-1].endswith(" s wall")
+    quiet = []
+    simulate_nlink(build_nlink_diagram(true, nominal, box=box, log_period=0.01), 0.02,
+                   progress=quiet.append)    # 5 s period: a 0.02 s run prints nothing
+    assert quiet == []
+
+
 @pytest.mark.parametrize("argv", [["nlink", "--model", "two-link", "--case", "1"],
                                   ["simulate", "--model", "two-link", "--case", "3",
                                    "--stiffness", "20", "15", "--motor-inertia", "1", "1.2"]])

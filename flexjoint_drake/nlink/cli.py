@@ -198,7 +198,8 @@ def run_nlink(args) -> dict:
                                 pretension=args.start == "rest")
     print(f"[nlink] {args.model}, n = {n}, case {args.case}: simulating {args.t_final:g} s ...",
           flush=True)
-    res = simulate_nlink(system, args.t_final, ctx, accuracy=args.accuracy)
+    res = simulate_nlink(system, args.t_final, ctx, accuracy=args.accuracy,
+                         progress=lambda line: print(line, flush=True))
     e1 = res.block("tracking_error", 0)
     sigma = res.sigma
     delta = np.broadcast_to(args.boundary_layer, (n,))

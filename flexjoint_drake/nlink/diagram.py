@@ -300,8 +300,12 @@ class NLinkResult:
 
 def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy: float = 1e-4,
                    max_step: float = 0.01, integrator: str = "runge_kutta3",
-                   bounds: DivergenceBounds | None = None) -> NLinkResult:
+                   bounds: DivergenceBounds | None = None, progress=None,
+                   progress_period: float = 5.0) -> NLinkResult:
     """Integrate ``system`` (built with a ``log_period``) to ``t_final`` [s].
+
+    ``progress`` (e.g. ``print``): called with a line (simulated time, steps, wall
+    time) every ``progress_period`` seconds of wall time while the run lasts.
 
     A run that diverges ends cleanly: a state that is not finite or leaves
     ``bounds`` (:class:`~flexjoint_drake.config.DivergenceBounds`, checked after
@@ -328,6 +332,8 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
     ApplySimulatorConfig(SimulatorConfig(integration_scheme=integrator, max_step_size=max_step,
                                          accuracy=accuracy, publish_every_time_step=False), sim)
     guard = _NLinkGuard(system, DivergenceBounds() if bounds is None else bounds)
+    if progress is not None:
+        guard.report = _Progress(progress, progress_period, sim, t_final)
     sim.set_monitor(guard)
     start = time.perf_counter()
     failure = None
@@ -357,12 +363,29 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
                        name=system.diagram.get_name(), reaching_time=reaching)
 
 
+class _Progress:
+    """A progress line every ``period`` s of wall time (called after each step)."""
+
+    def __init__(self, write, period, sim, t_final):
+        self.write, self.period, self.sim, self.t_final = write, float(period), sim, t_final
+        self.start = time.perf_counter()
+        self.next = self.start + self.period
+
+    def __call__(self, t):
+        now = time.perf_counter()
+        if now >= self.next:
+            self.next = now + self.period
+            self.write(f"[nlink] t = {t:.4g} / {self.t_final:g} s, "
+                       f"{self.sim.get_num_steps_taken():,} steps, {now - self.start:.0f} s wall")
+
+
 class _NLinkGuard:
     """Simulator monitor: ends the run cleanly when a state is not finite or leaves its bound."""
 
     def __init__(self, system, bounds):
         self.system, self.bounds = system, bounds
         self.time, self.reason = None, None
+        self.report = None
 
     def check(self, context) -> str | None:
         n, b = self.system.n, self.bounds
@@ -380,6 +403,8 @@ class _NLinkGuard:
     def __call__(self, context):
         reason = self.check(context)
         if reason is None:
+            if self.report is not None:
+                self.report(context.get_time())
             return EventStatus.Succeeded()
         self.time, self.reason = context.get_time(), reason
         return EventStatus.ReachedTermination(self.system.diagram, reason)

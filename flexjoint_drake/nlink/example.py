@@ -100,7 +100,7 @@ def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float =
         start = time.perf_counter()
         if progress:
             progress(f"[two-link] Case {case}: simulating {t_final:g} s ...")
-        res = simulate_nlink(system, t_final, ctx)
+        res = simulate_nlink(system, t_final, ctx, progress=progress or None)
         if progress:
             progress(f"[two-link] Case {case}: {res.steps} steps, {time.perf_counter() - start:.1f} s wall"
                      + (f"; DIVERGED at t = {res.divergence_time:.4g} s: {res.divergence_reason}"
