@@ -329,20 +329,21 @@ def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, up
     there. theta^' jumps at the zone's edge (as in the one-link estimator).
     ``regressors(q, q', q'')`` -> (T, Y1) replaces the calls of ``reg`` (nlink/fused.py
     passes symbolic ones and records this function on SX; ``adapting`` is then the
-    symbolic 0/1 factor).
+    symbolic 0/1 factor); or (T, Y1, d1) with ``d1(blocks)`` = D1^ (then T may be None).
     """
     n = len(meas[0])
     q, qdot, qddot = meas[0], meas[1], meas[2]
     e, ed = q - qd[0], qdot - qd[1]
     x = np.concatenate([e, ed])
     s = P[n:] @ x
+    d1 = None
     if regressors is None:
         T = model.mass_and_bias_regressors(reg, q, qdot)[0]
         Y1 = reg(q, qdot, qdot, qddot)                              # rows Y_i(q, q', q', q'')
     else:
-        T, Y1 = regressors(q, qdot, qddot)
+        T, Y1, *d1 = regressors(q, qdot, qddot)
     blocks = _scatter(mask, theta)
-    M = d1_hat(T, blocks)
+    M = d1[0](blocks) if d1 else d1_hat(T, blocks)
     w = _la.solve(M.T, s)
     raw = -gamma_inv * (Y1 * w[:, None])[mask]
     if projection:
@@ -442,6 +443,30 @@ def craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0):
                 Yqv=Yj[0, n + 3:2 * n + 3] - G, Yvq=Yj[0, 2 * n + 3:] - G)
 
 
+def _t_times(R, x):
+    """sum_k T[:, k] x_k (n, p), the regressor of D x; ``R["T_times"]`` when the regressors'
+    source gives it (nlink/fused.py: Y(q, 0, 0, x) - Y(q, 0, 0, 0), fewer operations)."""
+    f = R.get("T_times")
+    return np.einsum("ikp,k->ip", R["T"], x) if f is None else f(x)
+
+
+def _d1_hat_jet(R, th):
+    """(D1^, T' theta) at fixed theta (row i: T[i] theta_i and T'[i] theta_i); ``R["D1_jet"]``
+    when the regressors' source gives it (nlink/fused.py: one product per row, by D = D^T)."""
+    f = R.get("D1_jet")
+    return (d1_hat(R["T"], th), d1_hat(R["Td"], th)) if f is None else f(th)
+
+
+def _c_rows(R, th, Dd):
+    """(i, k) -> (Yqv[k] + Yvq[k])_i . theta_i = 2 C(theta_i)(q, q')[i, k] (Christoffel C);
+    ``R["C_rows"]`` when the regressors' source gives it (nlink/fused.py, by D' = C + C^T
+    with D' (theta_i)[i, k] = ``Dd[i, k]`` = T'[i, k] . theta_i)."""
+    f = R.get("C_rows")
+    if f is not None:
+        return f(th, Dd)
+    return np.einsum("kip,ip->ik", R["Yqv"], th) + np.einsum("kip,ip->ik", R["Yvq"], th)
+
+
 def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, raw, c, dc, w,
                                  gamma_inv, theta0, K0zdot, craig=None):
     """:func:`craig_reference_signals` with j0 = the nominal jerk, fused (one regressor call).
@@ -449,7 +474,10 @@ def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_do
     Returns (zd, zd', zd''_0, Psi, theta^'', j0, T, Yb); the same values to
     rounding (tests/test_nlink_case3.py). ``craig``: the regressors' source
     (default :func:`craig_regressors`; nlink/fused.py passes symbolic ones,
-    and the whole function then records itself on CasADi SX). Psi = d zd''/dj in closed form:
+    and the whole function then records itself on CasADi SX; its dict may also
+    give the products ``T_times``, ``D1_jet`` and ``C_rows`` that replace
+    contractions of T, T', Yqv and Yvq, see :func:`_t_times`, :func:`_d1_hat_jet`,
+    :func:`_c_rows`, and then need not hold those). Psi = d zd''/dj in closed form:
     Psi[i, k] = (Yqv[k] + Yvq[k] - Kv_k T[:, k])_i . theta_i
                 + Yc_i . (c_i (-Gamma_i^-1) T[i, k] w_i)     (the theta^'' part).
     """
@@ -463,18 +491,20 @@ def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_do
     j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0zdot)
     sd = P[n:, :n] @ ed + P[n:, n:] @ edd
     th, thd = _scatter(mask, theta), _scatter(mask, theta_dot)
-    M = d1_hat(T, th)
-    Md = d1_hat(R["Td"], th) + d1_hat(T, thd)
+    M, Dd = _d1_hat_jet(R, th)
+    Md = Dd + d1_hat(T, thd)
     wd = _la.solve(M.T, sd - Md.T @ w)
     gi, cf = _scatter(mask, gamma_inv), _scatter(mask, c)
-    Y1m_d = R["Y1m_d0"] + np.einsum("ikp,k->ip", T, j0)
+    Y1m_d = R["Y1m_d0"] + _t_times(R, j0)
     thdd = cf * (-gi * (Y1m_d * w[:, None] + R["Y1m"] * wd[:, None])) + _scatter(mask, dc * theta_dot * raw)
-    A = R["Yqv"] + R["Yvq"] - kv[:, None, None] * np.moveaxis(T, 1, 0)   # (k, i, p)
+    # (A[k] . theta)_i with A[k] = Yqv[k] + Yvq[k] - Kv_k T[:, k]: T[:, k] . theta = M[:, k]
+    PA = _c_rows(R, th, Dd) - kv[None, :] * M
     Yc, Yc_d = R["Yc"], R["Yc_d"]
-    Psi = np.einsum("kip,ip->ik", A, th) + np.einsum("ip,ikp->ik", Yc * cf * (-gi), T) * w[:, None]
+    Psi = PA + np.einsum("ip,ikp->ik", Yc * cf * (-gi), T) * w[:, None]
     zd = np.einsum("ip,ip->i", Yc, th)
     zd_dot = np.einsum("ip,ip->i", Yc_d, th) + np.einsum("ip,ip->i", Yc, thd)
-    zd_ddot0 = (np.einsum("ip,ip->i", R["Yc_dd0"] + np.einsum("kip,k->ip", A, j0), th)
+    # (Yc_dd0 + sum_k j0_k A[k]) . theta row by row = Yc_dd0 . theta + PA j0
+    zd_ddot0 = (np.einsum("ip,ip->i", R["Yc_dd0"], th) + PA @ j0
                 + 2.0 * np.einsum("ip,ip->i", Yc_d, thd) + np.einsum("ip,ip->i", Yc, thdd))
     return zd, zd_dot, zd_ddot0, Psi, thdd[mask], j0, T, Yb
 
@@ -491,7 +521,7 @@ def jerk_deviation_bound_diag(T, Yb, zdot, theta0, K0, corners):
     return _la.amax(dev[..., 0], 0) + _la.amax(dev[..., 1], 0)
 
 
-def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0):
+def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0, T_times=None):
     """The linearized bound of :func:`jerk_deviation_bound_diag` (see model.jerk_deviation_linear).
 
     With x1 = D0^-1 K0 z', x2 = D0^-1 b0, over the whole box |theta - theta0| <= dtheta,
@@ -501,11 +531,17 @@ def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0):
       + sum_m |D0^-1 (Yb_m - T_m x2)| dtheta_m                             (the b part),
 
     times ``margin`` for the second-order rest. O(n^2 p) against the vertices' O(2^(p+n)).
+    ``T_times(x)`` = sum_k T[:, k] x_k (n, p), if given, replaces the products with T
+    (nlink/fused.py: one regressor point each).
     """
-    D0 = np.einsum("ikp,p->ik", T, theta0)
+    n = T.shape[0]
+    D0 = model._rows_times(theta0, T.reshape(n * n, -1)).reshape(n, n)   # as model.nominal_jerk
     D0inv = _la.inv(D0)
     x = D0inv @ np.stack([K0 * zdot, Yb @ theta0], -1)               # (n, 2)
-    Tx = np.einsum("ijm,jc->cim", T, x)                              # (2, n, p)
+    if T_times is None:
+        Tx = np.einsum("ijm,jc->cim", T, x)                          # (2, n, p)
+    else:
+        Tx = np.stack([T_times(x[:, 0]), T_times(x[:, 1])])
     L = D0inv @ np.concatenate([-Tx[0], Yb - Tx[1]], 1)              # (n, 2p)
     return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + np.abs(D0inv) @ (np.abs(zdot) * dK))
 

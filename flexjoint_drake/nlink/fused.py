@@ -26,10 +26,15 @@ Measured on chain7 (``python benchmarks/nlink.py``): the reference law is
 columns were one product each), ~16 us compiled at -O1 and ~11 us at
 -O2 -march=native (~180 us on CasADi's virtual machine), against ~0.5 ms for
 the regressor bundle, numpy and the 256-vertex bound it replaces.
+chain7's Case 3 laws: the reference ~68k instructions (104k when it ran the
+craig bundle of rigid/fast.py; :func:`_craig_regressors` says what changed), the
+adaptation ~18k (22k with the n x n x p T); compiled, ~21 -> ~15 us and ~8 -> ~7 us
+(hot loop; inside a diagram evaluation, with cold caches, about twice that).
 
 The cache key of each function (rigid/fast.py) hashes the recording functions
 here and the formula modules they run, so a change to them records and
-compiles again (about 13 s for chain7's reference law, 70 s for its Case 3 law).
+compiles again (about 13 s for chain7's reference law, ~35 s for its Case 3
+reference law (~75 s before) and ~15 s for its Case 3 adaptation law).
 """
 
 from __future__ import annotations
@@ -64,7 +69,7 @@ def _source() -> str:
         key = _source.key = fast.source_hash(
             [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
              _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
-             _record_case3_reference, _record_case3_adaptation],
+             _record_case3_reference, _record_case3_adaptation, _craig_regressors],
             [estimator, case3, model, _linalg])
     return key
 
@@ -197,11 +202,18 @@ def _record_case3_adaptation(cr, ca, mask, projection, name):
     Y = cr.block("Y")
     zero, eye = np.zeros(n), np.eye(n)
 
-    def regressors(q, qdot, qddot):            # (T, Y1) as model.mass_and_bias_regressors, reg()
-        reg = lambda w, v, a: _elements(Y(_column(ca, np.concatenate([q, w, v, a])))).reshape(n, p)  # noqa: E731
-        Yg = reg(zero, zero, zero)
-        T = np.stack([reg(zero, zero, eye[k]) - Yg for k in range(n)], 1)
-        return T, reg(qdot, qdot, qddot)
+    tau0 = cr.block("tau_free")
+
+    def regressors(q, qdot, qddot):
+        # (T, Y1, d1) (case3.adaptation_terms): no T, D1^ row by row instead: row i of
+        # D(theta_i) is its column i (D = D^T), the product Y(q, 0, 0, e_i) theta_i without
+        # gravity (as T[i] theta_i with T = Y(q, 0, 0, e_k) - Y(q, 0, 0, 0), to rounding)
+        def d1(blocks):
+            return np.stack([_elements(tau0(_column(ca, np.concatenate([q, zero, zero, eye[i],
+                                                                         blocks[i]]))))
+                             for i in range(n)])
+        Y1 = _elements(Y(_column(ca, np.concatenate([q, qdot, qdot, qddot])))).reshape(n, p)
+        return None, Y1, d1
 
     # band as a (1,) array: SX * ndarray would make one SX matrix, not an array of entries
     t = case3.adaptation_terms(None, mask, meas, qd, E["kp"], E["kv"], E["P"].reshape(2 * n, 2 * n),
@@ -228,10 +240,11 @@ def _record_case3_reference(cr, ca, mask, vertices):
     th = E["theta_hat"]
     theta, rate, raw, c, dc = (th[i * m:(i + 1) * m] for i in range(5))
     w = th[5 * m:]
-    bundle = cr.craig_function()
+    regs = {}
 
     def craig(*args):
-        return fast.unpack_craig(_elements(bundle(_column(ca, np.concatenate(args)))), n, p)
+        regs.update(_craig_regressors(cr, ca, *args))
+        return regs
 
     zdot = meas[4] - meas[1]
     zd, zd_dot, zd_ddot0, Psi, _, _, T, Yb = case3.fast_craig_reference_signals(
@@ -242,11 +255,71 @@ def _record_case3_reference(cr, ca, mask, vertices):
             E["theta_c"].reshape(vertices, p), E["K_c"].reshape(vertices, n)))
     else:
         dev = case3.jerk_deviation_linear_diag(T, Yb, zdot, E["theta0"], E["K0"], E["dtheta"],
-                                               E["dK"], E["margin"])   # (1,): not SX * array
+                                               E["dK"], E["margin"],   # (1,): not SX * array
+                                               T_times=regs["T_times"])
     F = np.abs(Psi) @ dev
     out = _cse(ca, _column(ca, np.concatenate([zd, zd_dot, zd_ddot0, F])))
     name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
     return ca.Function(name, [s], [ca.densify(out)])
+
+
+def _craig_regressors(cr, ca, q, qdot, qddot, ac, acd, acdd0):
+    # case3.craig_regressors' dict on SX from the Y and Y-jet blocks, with less work than
+    # the craig bundle (rigid/fast.py) and the same values to rounding:
+    # - the mass columns T[:, k] = Y(q, 0, 0, e_k) - Y(q, 0, 0, 0) from the block without
+    #   gravity (Y_free; the difference is its value), so G is never computed, and only
+    #   bodies k on enter (in a serial chain bodies before k do not move);
+    # - T is symmetric in (i, k) (D = D^T for every theta, so the regressor rows of D_ik and
+    #   D_ki are equal): T[i, k] for i > k is taken from column i's point (row k), so column
+    #   k's point needs its rows i <= k only (CasADi drops the rest);
+    # - no T' (n n p): D1_jet gives D1^ and T' theta (case3._d1_hat_jet) by products;
+    # - T_times(x) = sum_k T[:, k] x_k (Y linear in a) as one point Y_free(q, 0, 0, x);
+    # - C_rows(theta) = (Yqv[k] + Yvq[k])_i . theta_i (case3._c_rows) by products instead of
+    #   the 2n regressor points Yqv, Yvq: see below.
+    n, p = cr.n, cr.p
+    J, Y0, tau0, tauJ0 = (cr.block(k) for k in ("J", "Y_free", "tau_free", "tauJ_free"))
+    zero, eye = np.zeros(n), np.eye(n)
+
+    def jet(w, v, a):                    # derivative stacks (3, n) each -> (3, n, p)
+        x = np.concatenate([q, qdot, qddot, np.ravel(w), np.ravel(v), np.ravel(a)])
+        return _elements(J(_column(ca, x))).reshape(3, n, p)
+
+    def T_times(x):
+        return _elements(Y0(_column(ca, np.concatenate([q, zero, zero, x])))).reshape(n, p)
+
+    cols = [T_times(eye[k]) for k in range(n)]
+    T = np.empty((n, n, p), dtype=object)
+    for i in range(n):
+        for k in range(n):
+            T[i, k] = cols[k][i] if i <= k else cols[i][k]
+    vel = np.stack([qdot, qddot, zero])
+    m1 = jet(vel, vel, np.stack([qddot, zero, zero]))
+    yc = jet(vel, vel, np.stack([ac, acd, acdd0]))
+
+    def D1_jet(th):
+        # D1^ and T' theta row by row: row i of D(theta_i) is its column i (D = D^T), the
+        # product Y_free(q, 0, 0, e_i) theta_i, and T'[i] theta_i that product's derivative
+        # (theta_i fixed): n products instead of contracting T' (n n p), which is then not needed
+        M, Dd = np.empty((n, n), dtype=object), np.empty((n, n), dtype=object)
+        for i in range(n):
+            x = np.concatenate([q, qdot, qddot, np.zeros(6 * n), eye[i], zero, zero, th[i]])
+            M[i], Dd[i] = _elements(tauJ0(_column(ca, x))).reshape(3, n)[:2]
+        return M, Dd
+
+    def C_rows(th, Dd):
+        # Yqv[k] = Yvq[k] (Spong's polarised C(q, w) v is symmetric in (w, v): Christoffel
+        # symbols c_ijk = c_ikj), so the entry is 2 C(theta_i)[i, k] with C = C(q, q'); by
+        # D' = C + C^T, C(theta_i)[i, k] = D'(theta_i)[i, k] - C(theta_i)[k, i], where
+        # D'(theta_i)[i, k] = T'[i, k] . theta_i and column i of C(theta_i) is one product
+        # without gravity, Y_free(q, q', e_i, 0) theta_i: n products, no regressor points.
+        out = np.empty((n, n), dtype=object)
+        for i in range(n):
+            col = _elements(tau0(_column(ca, np.concatenate([q, qdot, eye[i], zero, th[i]]))))
+            out[i] = 2.0 * (Dd[i] - col)
+        return out
+
+    return dict(T=T, Y1m=m1[0], Y1m_d0=m1[1], Yb=m1[1], Yc=yc[0], Yc_d=yc[1],
+                Yc_dd0=yc[2], T_times=T_times, C_rows=C_rows, D1_jet=D1_jet)
 
 
 def _inputs(ca, sizes):

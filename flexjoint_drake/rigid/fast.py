@@ -297,7 +297,8 @@ def _sources() -> str:
         methods = [f for name, f in vars(CasadiRegressor).items()
                    if name.startswith("_record_") or name.endswith("_bundle")]
         key = _sources.key = source_hash(
-            [_symbols, _column, _cse, _matrix, _elements, unpack_craig, *methods], [chain, jet])
+            [_symbols, _column, _cse, _matrix, _elements, unpack_craig, _weightless, *methods],
+            [chain, jet])
     return key
 
 
@@ -481,9 +482,9 @@ class CasadiRegressor:
             self._blocks[name] = f
         return f
 
-    def _record_Y(self, ca):         # [q, q', v, a] -> Y (n p)
+    def _record_Y(self, ca, chain=None):      # [q, q', v, a] -> Y (n p)
         xs, x = _symbols(ca, "x", (4, self.n))
-        Y = _Terms(self._chain, *x, PLAIN).regressor()[..., self._idx]
+        Y = _Terms(self._chain if chain is None else chain, *x, PLAIN).regressor()[..., self._idx]
         return ca.Function("Y", [xs], [_column(ca, Y)])
 
     def _record_J(self, ca):         # order-2 derivative stacks (4, 3, n) -> Y, Y', Y'' (3 n p)
@@ -491,16 +492,28 @@ class CasadiRegressor:
         t = _Terms(self._chain, *(to_taylor(s) for s in jx), JetOps(2))
         return ca.Function("Yjet", [js], [_column(ca, from_taylor(t.regressor()[..., self._idx]))])
 
-    def _record_tau(self, ca):       # [q, q', v, a, theta] -> Y theta (n)
+    def _record_tau(self, ca, chain=None):    # [q, q', v, a, theta] -> Y theta (n)
         xs, x = _symbols(ca, "x", (4, self.n))
         ths, th = _symbols(ca, "th", (self.p,))
-        tau = _Terms(self._chain, *x, PLAIN).times(self._lumped(th))
+        tau = _Terms(self._chain if chain is None else chain, *x, PLAIN).times(self._lumped(th))
         return ca.Function("Ytheta", [ca.vertcat(xs, ths)], [_column(ca, tau)])
 
-    def _record_tauJ(self, ca):      # [stacks (4, 3, n), theta] -> (Y theta)^(0..2) (3 n)
+    # The *_free blocks: the chain without gravity, so Y(q, w, v, a) - Y(q, 0, 0, 0) (D a +
+    # C(q, w) v) in one evaluation, e.g. the mass columns Y(q, 0, 0, e_k) - Y(q, 0, 0, 0)
+    # with no G to compute and subtract (nlink/fused.py's Case 3 laws).
+    def _record_Y_free(self, ca):    # [q, q', v, a] -> Y without gravity (n p)
+        return self._record_Y(ca, _weightless(self._chain))
+
+    def _record_tau_free(self, ca):  # [q, q', v, a, theta] -> Y theta without gravity (n)
+        return self._record_tau(ca, _weightless(self._chain))
+
+    def _record_tauJ_free(self, ca):  # [stacks (4, 3, n), theta] -> the jet of Y theta without gravity
+        return self._record_tauJ(ca, _weightless(self._chain))
+
+    def _record_tauJ(self, ca, chain=None):   # [stacks (4, 3, n), theta] -> (Y theta)^(0..2) (3 n)
         js, jx = _symbols(ca, "j", (4, 3, self.n))
         ths, th = _symbols(ca, "th", (self.p,))
-        t = _Terms(self._chain, *(to_taylor(s) for s in jx), JetOps(2))
+        t = _Terms(self._chain if chain is None else chain, *(to_taylor(s) for s in jx), JetOps(2))
         return ca.Function("Ythetajet", [ca.vertcat(js, ths)],
                            [_column(ca, from_taylor(t.times(self._lumped(th))))])
 
@@ -543,7 +556,8 @@ class CasadiRegressor:
     def block(self, name):
         """A recorded SX building block for other modules' functions (:meth:`function`):
         ``Y``, ``J``, ``tau``, ``tauJ``, ``tauJt`` (theta a jet too), ``yt``, ``ytJ`` (see the
-        ``_record_*`` methods)."""
+        ``_record_*`` methods), and ``Y_free``, ``tau_free``, ``tauJ_free``: ``Y``, ``tau``,
+        ``tauJ`` with gravity 0 (Y(q, w, v, a) - Y(q, 0, 0, 0) in one evaluation)."""
         return self._block(name)
 
     def function(self, name: str, build, source: str = "") -> "_Compiled":
@@ -705,6 +719,12 @@ def unpack_craig(out, n, p):
                 Y1m=jets[n + 1, 0], Y1m_d0=jets[n + 1, 1], Yb=jets[n + 1, 1],
                 Yc=jets[n + 2, 0], Yc_d=jets[n + 2, 1], Yc_dd0=jets[n + 2, 2],
                 Yqv=plain[:n] - G[0], Yvq=plain[n:] - G[0])
+
+
+def _weightless(chain):
+    """``chain`` with gravity 0 (the *_free blocks of :class:`CasadiRegressor`)."""
+    import dataclasses
+    return dataclasses.replace(chain, gravity=np.zeros(3))
 
 
 def _cse(ca, expr):
