@@ -399,13 +399,17 @@ def _on_backend(name, evaluate):
         fast.set_backend(None)
 
 
+@pytest.mark.parametrize("kernel", [True, False])
 @pytest.mark.parametrize("projection", [True, False])
 @pytest.mark.parametrize("dead_zone", [0.0, 0.5])
-def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zone):
+def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zone, kernel):
     """Case3Estimator's theta_hat port (case3.adaptation_terms recorded on SX and compiled,
     nlink/fused.py, projection and dead zone as symbolic if_else) equals terms() on the
     numpy back end, with theta_hat inside the box, in the projection band (both rate signs)
     and beyond it, and (dead_zone 0.5) both inside and outside the zone.
+
+    ``kernel``: with numba the projection runs in case3._projection_kernel on the free law's
+    output; without, inside the compiled law. Both are compared with the numpy route.
 
     1e-11 of each block's scale: the same code; w = D1_hat^-T s by QR (CasADi) against LU
     (numpy), D1_hat of cond <~ 1e3 on this box (~1e-13). c and dc take the same bound: they
@@ -413,6 +417,17 @@ def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zo
     band edge, where the two routes could pick different branches.
     """
     pytest.importorskip("casadi")
+    from flexjoint_drake import _batch
+    if kernel and not _batch.enabled():
+        pytest.skip("numba is not installed")
+    old = _batch.set_enabled(kernel)
+    try:
+        _check_fused_case3_adaptation(arms, projection, dead_zone)
+    finally:
+        _batch.set_enabled(old)
+
+
+def _check_fused_case3_adaptation(arms, projection, dead_zone):
     nominal, true, box = arms
     system = build_nlink_diagram(true, nominal, box=box,
                                  gains=dataclasses.replace(GAINS, dead_zone=dead_zone,

@@ -59,6 +59,7 @@ import numpy as np
 from pydrake.math import RealContinuousLyapunovEquation
 from pydrake.systems.framework import BasicVector, LeafSystem
 
+from .. import _batch as batch
 from ..config import ConfigError
 from ..rigid.base import ModelError
 from ..rigid import fast
@@ -304,6 +305,39 @@ def project_rate(theta, raw, lower, upper, adapt, band):
     c = _la.where(adapt, _la.where(out, cu, cl), 0.0)
     dc = _la.where(adapt, _la.where(out, dcu, dcl), 0.0)
     return c * raw, c, dc
+
+
+@batch.jitable
+def projected_entry(theta, raw, lower, upper, band):
+    """(rate, c, dc) of :func:`projection_band` + :func:`project_rate` for one parameter
+    (scalars), with the same IEEE operations in the same order (compiled by numba for
+    :func:`_projection_kernel`; tests/test_nlink_case3.py compares the two routes)."""
+    width = upper - lower
+    adapt = width > 1e-12 * max(1.0, abs(upper))
+    bw = band * width if adapt else 1.0
+    hi, lo = upper + bw, lower - bw
+    if not adapt:
+        return 0.0 * raw, 0.0, 0.0
+    if raw > 0.0:
+        c = min(max((hi - theta) / bw, 0.0), 1.0)
+        dc = -1.0 / bw if (theta > upper and theta < hi) else 0.0
+    else:
+        c = min(max((theta - lo) / bw, 0.0), 1.0)
+        dc = 1.0 / bw if (theta < lower and theta > lo) else 0.0
+    return c * raw, c, dc
+
+
+@batch.kernel
+def _projection_kernel(theta, lower, upper, band, out):
+    """Project the free law's output in place: ``out`` = [rate, raw, c, dc, w] (4m + n) of
+    ``case3_adaptation_free`` (rate = raw; c = 1, or 0 in the dead zone; dc = 0) becomes the
+    projected law's (:func:`projected_entry` per parameter; 0 in the dead zone, as there)."""
+    m = theta.shape[0]
+    for j in range(m):
+        if out[2 * m + j] == 0.0:          # the dead zone: rate, c, dc stay 0
+            continue
+        out[j], out[2 * m + j], out[3 * m + j] = projected_entry(
+            theta[j], out[m + j], lower[j], upper[j], band)
 
 
 def _mass_jets(reg, q, qdot):
@@ -580,7 +614,11 @@ class Case3EstimatorLaw:
         self.m = m = int(mask.sum())
         self.projection, self.band = bool(projection), float(band)
         self._band = np.array([self.band])
+        # With numba the projection runs in a kernel on the free law's output (half the
+        # compiled code: the projection's if_else are ~47 operations per parameter);
+        # without it, the projected law records the projection too. The same values.
         self._law = fast.LawCache(regressor, lambda cr: fused.case3_adaptation_function(cr, mask, self.projection))
+        self._free_law = fast.LawCache(regressor, lambda cr: fused.case3_adaptation_function(cr, mask, False))
         n = self.n
         dz = model.check_dead_zone(gains.get("dead_zone", 0.0))
         if dz == "auto":
@@ -625,13 +663,18 @@ class Case3EstimatorLaw:
 
     def _calc_theta(self, context, output):
         theta = context.get_continuous_state_vector().CopyToVector()
-        law = self._law.get()
+        kernel = self.projection and batch.enabled()
+        law = (self._free_law if kernel else self._law).get()
         if law is not None:         # the same, recorded as one (compiled) call (fused.py)
             out = output.get_mutable_value()
             out[:self.m] = theta
-            law.into((self._meas.Eval(context), self._qd.Eval(context),
-                      context.get_numeric_parameter(self._p).get_value(), theta, self._band),
+            values = context.get_numeric_parameter(self._p).get_value()
+            law.into((self._meas.Eval(context), self._qd.Eval(context), values, theta, self._band),
                      out[self.m:])
+            if kernel:              # the projection, in place (_projection_kernel)
+                lower = values[3 * self.n + self.m:3 * self.n + 2 * self.m]
+                upper = values[3 * self.n + 2 * self.m:3 * self.n + 3 * self.m]
+                _projection_kernel(theta, lower, upper, self.band, out[self.m:])
             return
         t = self.terms(context)
         output.SetFromVector(np.concatenate([theta, t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]]))
