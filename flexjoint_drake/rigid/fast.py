@@ -669,11 +669,6 @@ class CasadiRegressor:
         out = self._get("craig")(np.concatenate([q, qdot, qddot, ac, acd, acdd0]))
         return unpack_craig(out, self.n, self.p)
 
-    def craig_function(self):
-        """The SX Function of the Case 3 bundle (inputs [q, q', q'', a_c, a_c', a_c''(0)]),
-        for recording it inside other functions (nlink/fused.py); see :func:`unpack_craig`."""
-        return self._craig_bundle(self._ca)
-
     # ---- the products (numpy in, numpy out) ---------------------------------------------
     def reference_regressors(self, q, qdot, qddot, v, a, adot, addot0):
         n, p = self.n, self.p
