@@ -470,7 +470,7 @@ def test_cli_nlink_bad_input_exits_2(tmp_path, capsys):
 
 @pytest.mark.parametrize("backend", ["numpy", "casadi"])
 def test_fused_reference_equals_the_step_by_step_route(arms, backend):
-    """NLinkReference.signals (one regressor call, Psi in closed form) and the plant's
+    """NLinkReferenceLaw.signals (one regressor call, Psi in closed form) and the plant's
     q1'' (products with theta_r) equal the step-by-step route: mass_and_bias_regressors,
     jerk_bias_regressor, nominal_jerk, reference_signals and link_acceleration.
 

@@ -366,7 +366,7 @@ def test_case3_regressor_bundle_casadi_equals_numpy(arms):
 
 @pytest.mark.parametrize("bound", ["vertices", "linear"])
 def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
-    """Case3Reference's zd port (fast_craig_reference_signals recorded on SX and compiled,
+    """Case3ReferenceLaw's zd port (fast_craig_reference_signals recorded on SX and compiled,
     nlink/fused.py) equals signals() on the numpy back end, for both F bounds.
 
     1e-11 of each block's scale: the same code; CasADi solves by QR and numpy by LU with
@@ -403,7 +403,7 @@ def _on_backend(name, evaluate):
 @pytest.mark.parametrize("projection", [True, False])
 @pytest.mark.parametrize("dead_zone", [0.0, 0.5])
 def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zone, kernel):
-    """Case3Estimator's theta_hat port (case3.adaptation_terms recorded on SX and compiled,
+    """Case3EstimatorLaw's theta_hat port (case3.adaptation_terms recorded on SX and compiled,
     nlink/fused.py, projection and dead zone as symbolic if_else) equals terms() on the
     numpy back end, with theta_hat inside the box, in the projection band (both rate signs)
     and beyond it, and (dead_zone 0.5) both inside and outside the zone.

@@ -5,7 +5,7 @@
   (jerk_deviation_bound over all vertices) to second order;
 - with the default margin it covers the deviation sampled densely over a
   +/-3 % box (vertices and interior), the claim of model.py's "Bound F";
-- the recorded (and compiled) NLinkReference law equals the numpy route;
+- the recorded (and compiled) NLinkReferenceLaw law equals the numpy route;
 - compilation: cached by hash, falls back to the virtual machine with a
   warning when the compiler fails, and can be switched off.
 """
@@ -118,7 +118,7 @@ def _random_context(system, rng):
 @pytest.mark.parametrize("bound", ["linear", "vertices"])
 @pytest.mark.parametrize("case, dead_zone", [(2, 0.0), (1, 0.0), (2, 1e3)])
 def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound):
-    """NLinkReference's zd port (one recorded, compiled call) equals signals() on the numpy
+    """NLinkReferenceLaw's zd port (one recorded, compiled call) equals signals() on the numpy
     back end (model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound).
 
     Tolerance 1e-11 of each block's scale: the same sums in another order, but CasADi
@@ -270,7 +270,7 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
 
 @pytest.mark.parametrize("dead_zone", [0.0, 1e3])
 def test_fused_adaptation_rate_equals_the_numpy_route(arms, dead_zone):
-    """NLinkEstimator's theta_hat port: [theta_hat, -Gamma^-1 Y^T r] by the recorded call
+    """NLinkEstimatorLaw's theta_hat port: [theta_hat, -Gamma^-1 Y^T r] by the recorded call
     (fused.adaptation_rate) and by numpy (tracking_errors + Regressor.transpose_times).
 
     1e-12 of the rate's scale: the same products summed in another order. dead_zone = 1e3
@@ -301,7 +301,7 @@ def test_fused_adaptation_rate_equals_the_numpy_route(arms, dead_zone):
 
 
 def test_fused_plant_measurement_equals_the_numpy_route(arms):
-    """NLinkPlant's measurement (q1'' = D^-1 (K z - C q1' - G)) by the recorded call and by
+    """NLinkPlantLaw's measurement (q1'' = D^-1 (K z - C q1' - G)) by the recorded call and by
     numpy (model.mass_and_bias + LU). 1e-12 of the scale: QR against LU on D with
     cond(D) <~ 1e2 (~1e-14); the state blocks are copied, bitwise."""
     pytest.importorskip("casadi")

@@ -8,16 +8,16 @@ parameter concatenated, and gets its output back. The numpy route of
 :mod:`.model` stays the reference; tests/test_nlink_fused.py checks both give
 the same numbers (to the rounding of QR against LU solves).
 
-- :func:`reference_law`: NLinkReference's [zd, zd', zd''_0, F] (4n) with the
+- :func:`reference_law`: NLinkReferenceLaw's [zd, zd', zd''_0, F] (4n) with the
   linearized bound F (``f_bound="linear"``) or with the bound over the box's m
   vertices (``"vertices"``, only while m n^2 p <= :data:`MAX_VERTEX_WORK`):
   model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound.
-- :func:`case3_reference_law`: Case3Reference's output, by recording
+- :func:`case3_reference_law`: Case3ReferenceLaw's output, by recording
   case3.fast_craig_reference_signals itself on SX (the same code as the numpy route).
-- :func:`plant_measurement`: NLinkPlant's measurement, q1'' by the solve with D.
-- :func:`case3_adaptation_function`: Case3Estimator's rates, projection and w
+- :func:`plant_measurement`: NLinkPlantLaw's measurement, q1'' by the solve with D.
+- :func:`case3_adaptation_function`: Case3EstimatorLaw's rates, projection and w
   (case3.adaptation_terms itself on SX).
-- :func:`adaptation_rate`: NLinkEstimator's theta_hat' = -Gamma^-1 Y^T r
+- :func:`adaptation_rate`: NLinkEstimatorLaw's theta_hat' = -Gamma^-1 Y^T r
   (2.14b) with the tracking errors of estimator.tracking_errors (the same
   function, run on SX).
 
@@ -55,7 +55,7 @@ __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation
            "case3_reference_function", "case3_adaptation_function", "case3_adaptation_sizes"]
 
 #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
-#: this (planar 2-link: 32 x 4 x 6); above, NLinkReference uses the numpy route.
+#: this (planar 2-link: 32 x 4 x 6); above, NLinkReferenceLaw uses the numpy route.
 MAX_VERTEX_WORK = 50_000
 
 
@@ -80,7 +80,7 @@ def records_vertex_law(cr, m: int) -> bool:
 
 
 def reference_law_sizes(n, p, m=0):
-    """(name, size) of the reference law's inputs, in the order of NLinkReference's
+    """(name, size) of the reference law's inputs, in the order of NLinkReferenceLaw's
     ports and numeric parameter (so that its calc passes them with one concatenate)."""
     base = (("meas", 5 * n), ("qd", 5 * n), ("theta_hat", p), ("theta_hat_dot", p),
             ("adaptation", 1), ("lam", n), ("k_D", n), ("gamma_inv", p), ("theta0", p),
@@ -95,7 +95,7 @@ def reference_function(cr, vertices: int = 0):
 
 
 def reference_law(cr, x, vertices: int = 0):
-    """[zd, zd', zd''_0, F] (4n) of NLinkReference in one call.
+    """[zd, zd', zd''_0, F] (4n) of NLinkReferenceLaw in one call.
 
     ``cr``: the arm's :class:`~..rigid.fast.CasadiRegressor`. ``x`` concatenates the
     inputs of :func:`reference_law_sizes`: meas (5n), qd (5n), theta_hat, theta_hat_dot
@@ -112,7 +112,7 @@ def adaptation_function(cr):
 
 
 def adaptation_rate(cr, x):
-    """theta_hat' = -Gamma^-1 Y(q1, q1', v, a)^T r (p) of NLinkEstimator in one call.
+    """theta_hat' = -Gamma^-1 Y(q1, q1', v, a)^T r (p) of NLinkEstimatorLaw in one call.
 
     ``x`` = [meas (5n), qd (5n), lam (n), gamma_inv (p), dead_zone (1, unused here)]:
     the estimator's ports and numeric parameter.
@@ -126,7 +126,7 @@ def plant_function(cr):
 
 
 def plant_measurement(cr, x):
-    """NLinkPlant's [q1, q1', q1'', q2, q2'] (5n), q1'' = D^-1 (K (q2 - q1) - C q1' - G)
+    """NLinkPlantLaw's [q1, q1', q1'', q2, q2'] (5n), q1'' = D^-1 (K (q2 - q1) - C q1' - G)
     (model.link_acceleration with model.mass_and_bias), in one call.
 
     ``x`` = [state (4n), theta_r (p), J (n), K (n)]: the plant's state and numeric parameter.
@@ -162,7 +162,7 @@ def case3_reference_function(cr, mask, vertices: int = 0):
 
 
 def case3_reference_law(cr, mask, x, vertices: int = 0):
-    """Case3Reference's [zd, zd', zd''_0, F] (4n) in one call: case3.fast_craig_reference_signals
+    """Case3ReferenceLaw's [zd, zd', zd''_0, F] (4n) in one call: case3.fast_craig_reference_signals
     itself, run once on SX symbols (its regressors from the Case 3 bundle, recorded inline),
     with the linear bound (``vertices`` 0, case3.jerk_deviation_linear_diag) or the bound
     over ``vertices`` vertices (case3.jerk_deviation_bound_diag).
@@ -175,7 +175,7 @@ def case3_reference_law(cr, mask, x, vertices: int = 0):
 
 
 def case3_adaptation_function(cr, mask, projection: bool = True):
-    """Case3Estimator's [theta^' (projected), raw rate, c, dc, w] (4m + n) in one call:
+    """Case3EstimatorLaw's [theta^' (projected), raw rate, c, dc, w] (4m + n) in one call:
     case3.adaptation_terms itself, run once on SX symbols (projection and dead zone as
     symbolic if_else). ``f(x)``, x = [meas (5n), qd (5n), the estimator's numeric parameter
     (lam, kp, kv (n), gamma_inv, lower, upper (m), P (4n^2), dead_zone (1)), theta^ (m),
