@@ -57,7 +57,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from pydrake.math import RealContinuousLyapunovEquation
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector
 
 from .. import _batch as batch
 from ..config import ConfigError

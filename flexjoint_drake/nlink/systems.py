@@ -16,7 +16,7 @@ The math is in :mod:`.model`.
 from __future__ import annotations
 
 import numpy as np
-from pydrake.systems.framework import BasicVector, LeafSystem, NumericParameterIndex
+from pydrake.systems.framework import BasicVector, NumericParameterIndex
 
 from ..config import ConfigError, Gains
 from ..estimator import tracking_errors, tracking_signals
