@@ -122,8 +122,8 @@ class KwanYeungDiagram(ClosedLoopHandles):
 
 #: The closed loop's wires (source role, output port, destination role, input port): the
 #: same for the one-link example and every n-link arm (flexjoint_drake.nlink.diagram).
-#: The adaptation wire (the Remark 2 dead-zone flag) is made where both ports exist
-#: (Case 3's estimator has no such port).
+#: Wires in :data:`OPTIONAL_WIRES` are made where both ports exist: the adaptation wire
+#: (the Remark 2 dead-zone flag; Case 3's estimator has no such port).
 WIRES = (
     ("trajectory", "q1d", "estimator", "q1d"),
     ("plant", "measurement", "estimator", "measurement"),
@@ -144,11 +144,15 @@ WIRES = (
 )
 
 
+OPTIONAL_WIRES = frozenset({("estimator", "adaptation", "reference", "adaptation")})
+
+
 def connect_closed_loop(builder: DiagramBuilder, systems: dict) -> None:
     """Make the :data:`WIRES` between ``systems`` (role -> system, already in ``builder``)."""
-    for src, out, dst, inp in WIRES:
-        if src == "estimator" and out == "adaptation" and not (
-                systems[src].HasOutputPort(out) and systems[dst].HasInputPort(inp)):
+    for wire in WIRES:
+        src, out, dst, inp = wire
+        if wire in OPTIONAL_WIRES and not (systems[src].HasOutputPort(out)
+                                           and systems[dst].HasInputPort(inp)):
             continue
         builder.Connect(systems[src].GetOutputPort(out), systems[dst].GetInputPort(inp))
 

@@ -30,7 +30,6 @@ __all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adapta
 
 TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "v", "a", "a_dot")
 THETA_NAMES = ("theta_hat_1", "theta_hat_2", "theta_hat_1_dot", "theta_hat_2_dot")
-ADAPTATION_NAMES = ("adaptation",)
 
 
 def tracking_errors(q1, q1dot, q1ddot, qd, lam):

@@ -672,8 +672,7 @@ class Case3EstimatorLaw:
             law.into((self._meas.Eval(context), self._qd.Eval(context), values, theta, self._band),
                      out[self.m:])
             if kernel:              # the projection, in place (_projection_kernel)
-                lower = values[3 * self.n + self.m:3 * self.n + 2 * self.m]
-                upper = values[3 * self.n + 2 * self.m:3 * self.n + 3 * self.m]
+                lower, upper = _split(context, self._p, self._sizes)[4:6]
                 _projection_kernel(theta, lower, upper, self.band, out[self.m:])
             return
         t = self.terms(context)
