@@ -33,7 +33,7 @@ Case 3 takes any diagonal K (one --stiffness value per joint); the true K is
 K (1 + --k-error), inside the per-joint +/-6 % box, with a +/-2 % base-parameter
 box (wider boxes make the sampled D1_hat = K^-1 D singular on the planar arm).
 
-Cost: install ``pip install -e ".[fast]"`` (CasADi, compiled laws); the
+Cost: the plain install has CasADi (compiled laws); the
 README's n-link section has the measured cost per evaluation and per run
 (``python benchmarks/nlink.py`` reproduces them). The
 ``--start surface --q1-offset 0.05`` start makes the first millisecond
