@@ -39,7 +39,7 @@ from .estimator import AdaptiveEstimator, dead_zone_radius
 from .lyapunov import LyapunovMonitor
 from .plant import FlexibleJointPlant
 from .reference import ReferenceGenerator
-from .results import SimulationResult, load_trajectory_csv, write_summary
+from .results import Result, load_trajectory_csv, write_summary
 from .simulation import DivergenceGuard, make_simulator, simulate
 from .spong import SpongConfig, SpongController, SpongGains, build_spong_diagram
 from .analysis import linearize_closed_loop, stability_map
@@ -56,7 +56,7 @@ __all__ = [
     "SimulationOptions", "TRAJECTORY_KINDS", "TRUE_PLANT", "TrajectoryConfig",
     "KwanYeungDiagram", "add_kwan_yeung", "build_kwan_yeung_diagram",
     "DisturbanceSource", "AdaptiveEstimator", "dead_zone_radius", "LyapunovMonitor",
-    "FlexibleJointPlant", "ReferenceGenerator", "SimulationResult", "load_trajectory_csv",
+    "FlexibleJointPlant", "ReferenceGenerator", "Result", "load_trajectory_csv",
     "write_summary", "DivergenceGuard", "make_simulator", "simulate", "SlidingController",
     "LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "DesiredTrajectory",
     "save_diagram", "show_diagram",

@@ -1,7 +1,7 @@
 """Animations of n-link arm runs: Drake's Meshcat (3-D, self-contained HTML) and matplotlib.
 
-:func:`animate_arm` plays link angles q1(t) (e.g. ``NLinkResult.t`` and
-``NLinkResult.q1`` from :func:`flexjoint_drake.nlink.diagram.simulate_nlink`) on
+:func:`animate_arm` plays link angles q1(t) (e.g. ``Result.t`` and
+``Result.q1`` from :func:`flexjoint_drake.nlink.diagram.simulate_nlink`) on
 the arm in Drake's Meshcat, optionally with a translucent "ghost" arm following
 another trajectory (the desired one), and can save the animation as one HTML
 file that needs no server and no network (``Meshcat.StaticHtml()`` inlines the
@@ -353,7 +353,7 @@ def animate_arm(model, t, q1, *, meshcat: Meshcat | None = None, q_ghost=None,
         Sample times [s], finite and strictly increasing.
     q1 : array (N, n)
         Link angles [rad] at ``t``, joints in the model's order
-        (``MultibodyArm.joint_names``), e.g. ``NLinkResult.q1``.
+        (``MultibodyArm.joint_names``), e.g. ``Result.q1``.
     meshcat : Meshcat, optional
         Viewer to draw in (its "/drake/arm", "/drake/ghost" paths and its
         recording are replaced). None: a new one listening on localhost.

@@ -1,4 +1,4 @@
-"""Figures: the paper's Fig. 1 panels with V(t) and theta_hat(t)."""
+"""Figures of one run: the paper's Fig. 1 panels with V(t) and theta_hat(t); n-joint runs."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-__all__ = ["plot_run", "plot_runs"]
+__all__ = ["plot_run", "plot_runs", "plot_arm_run"]
 
 
 def _mark_reaching(ax, res, color):
@@ -20,7 +20,7 @@ def _mark_reaching(ax, res, color):
 def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link flexible joint"):
     """Fig. 1 panels (q1 with q1d, q2, e1, u, sigma) plus V, V' and theta_hat.
 
-    ``results`` is a list of :class:`SimulationResult`, drawn over each other
+    ``results`` is a list of :class:`Result`, drawn over each other
     (labelled by name). Dotted vertical lines mark the reaching time.
     Saves a PNG to ``path`` when given; returns the figure.
     """
@@ -76,3 +76,38 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
 def plot_run(result, path=None, **kwargs):
     """:func:`plot_runs` for a single result."""
     return plot_runs([result], path=path, **kwargs)
+
+
+def plot_arm_run(res, path=None, title: str = "", axes=None):
+    """An n-joint run: q1 against q1d, e1, u and sigma per joint, and V. Returns the figure.
+
+    ``res`` is a :class:`~flexjoint_drake.results.Result`; saves a PNG to ``path`` when given.
+    """
+    n = res.n
+    if axes is None:
+        fig, axes = plt.subplots(5, 1, figsize=(8, 10), sharex=True)
+    else:
+        fig = axes[0].figure
+    as_joints = lambda x: np.reshape(x, (len(res.t), n))  # noqa: E731  (one joint: (T,) -> (T, 1))
+    q1, q1d, e1 = as_joints(res["q1"]), as_joints(res["q1d"]), as_joints(res["e1"])
+    u, sigma = as_joints(res["u"]), as_joints(res["sigma"])
+    for i in range(n):
+        line, = axes[0].plot(res.t, q1[:, i], label=f"q1,{i + 1}")
+        axes[0].plot(res.t, q1d[:, i], "--", color=line.get_color(), lw=1, label=f"q1d,{i + 1}")
+        axes[1].plot(res.t, e1[:, i], label=f"joint {i + 1}")
+        axes[2].plot(res.t, u[:, i], label=f"joint {i + 1}")
+        axes[3].plot(res.t, sigma[:, i], label=f"joint {i + 1}")
+    axes[4].semilogy(res.t, np.maximum(res["V"], 1e-300))
+    for ax, lab in zip(axes, ("q1, q1d [rad]", "e1 [rad]", "u [N m]", "sigma", "V")):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=7, ncol=2)
+    axes[1].legend(loc="best", fontsize=7)
+    axes[-1].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    if path is not None:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=100)
+    return fig

@@ -18,7 +18,7 @@ from pydrake.systems.framework import EventStatus
 
 from .config import DivergenceBounds, KwanYeungConfig, SimulationOptions
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
-from .results import SimulationResult, collect_result
+from .results import Result, collect_result
 
 __all__ = ["simulate", "advance", "RunOutcome", "make_simulator", "DivergenceGuard",
            "SIGN_FIXED_STEP"]
@@ -52,7 +52,8 @@ class DivergenceGuard:
 
     Ensembles (plant.batch_size = N > 1): each sample is checked on its own;
     ``samples`` maps a diverged sample's index to (time, reason), and samples
-    listed in ``ignore`` (already frozen) are skipped.
+    listed in ``ignore`` (already frozen) are skipped. Arms of n > 1 joints
+    (``plant.n``) name the joint: ``|q1[2]| = ...`` (joints from 0).
     """
 
     system: object
@@ -68,16 +69,17 @@ class DivergenceGuard:
         self._u_port = self.system.controller.GetOutputPort("u")
         self._controller = self.system.controller
         self._N = getattr(self._plant, "batch_size", 1)
+        self._n = getattr(self._plant, "n", 1)
         self._next_torque = -math.inf
         self.samples: dict[int, tuple[float, str]] = {}
         self.ignore: set[int] = set()
 
     def check_samples(self, context) -> dict[int, str]:
         """{sample index: reason} for every sample not finite or out of bounds at ``context``."""
-        N, b = self._N, self.bounds
+        N, n, b = self._N, self._n, self.bounds
         x = self._plant.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
         rows = [("q1", b.angle), ("q1_dot", b.velocity), ("q2", b.angle), ("q2_dot", b.velocity)]
-        values = list(x.reshape(4, N))
+        values = list(x.reshape(4, N * n))
         if self._estimator is not None:
             th = self._estimator.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
             values += list(th.reshape(-1, N))
@@ -90,12 +92,16 @@ class DivergenceGuard:
         found: dict[int, str] = {}
         for (name, bound), v in zip(rows, values):
             unit = " N m" if name == "u" else ""
+            per_joint = n > 1 and len(v) == N * n      # theta_hat rows are one entry a sample
             bad = ~np.isfinite(v) | (np.abs(v) > bound)
             for i in np.flatnonzero(bad):
-                if i in found or i in self.ignore:
+                sample = int(i) // n if per_joint else int(i)
+                if sample in found or sample in self.ignore:
                     continue
-                found[int(i)] = (f"{name} is not finite ({v[i]})" if not math.isfinite(v[i]) else
-                                 f"|{name}| = {abs(v[i]):.3g}{unit} exceeds the bound {bound:.3g}{unit}")
+                label = f"{name}[{int(i) % n}]" if per_joint else name
+                found[sample] = (f"{label} is not finite ({v[i]})" if not math.isfinite(v[i]) else
+                                 f"|{label}| = {abs(v[i]):.3g}{unit} exceeds the bound "
+                                 f"{bound:.3g}{unit}")
         return found
 
     def check(self, context) -> str | None:
@@ -147,16 +153,26 @@ class RunOutcome:
     steps: int
 
 
-def advance(system, context, options: SimulationOptions, switching: str = "sat") -> RunOutcome:
+def advance(system, context, options: SimulationOptions, switching: str = "sat",
+            report=None) -> RunOutcome:
     """Advance ``system`` from ``context`` to ``options.t_final`` under a :class:`DivergenceGuard`.
 
-    ``system`` is any diagram handle the guard accepts. The run ends early,
-    cleanly, when the guard fires or the integrator fails; ``context`` (and
-    the logs in it) then holds everything up to that moment.
+    ``system`` is any diagram handle the guard accepts (one link, n links, Spong). The run
+    ends early, cleanly, when the guard fires or the integrator fails; ``context`` (and
+    the logs in it) then holds everything up to that moment. ``report(t, steps)``, if
+    given, is called after every step the guard accepts (e.g. a progress line).
     """
     simulator = make_simulator(system, context, options, switching)
     guard = DivergenceGuard(system, options.divergence, torque_period=options.log_period)
-    simulator.set_monitor(guard)
+    if report is None:
+        simulator.set_monitor(guard)
+    else:
+        def monitor(ctx):
+            status = guard(ctx)
+            if not guard.tripped:
+                report(ctx.get_time(), simulator.get_num_steps_taken())
+            return status
+        simulator.set_monitor(monitor)
     start = time.perf_counter()
     failure = None
     try:
@@ -176,10 +192,10 @@ def advance(system, context, options: SimulationOptions, switching: str = "sat")
 
 
 def simulate(config: KwanYeungConfig = KwanYeungConfig(), *, name: str | None = None,
-             system: KwanYeungDiagram | None = None) -> SimulationResult:
+             system: KwanYeungDiagram | None = None) -> Result:
     """Simulate one closed-loop run described by ``config``.
 
-    Returns a :class:`SimulationResult` with the logged arrays, the reaching
+    Returns a :class:`~flexjoint_drake.results.Result` with the logged arrays, the reaching
     time (from the controller's witness function), and the divergence report.
     A :class:`~flexjoint_drake.spong.SpongConfig` runs Spong's controller
     instead (:func:`~flexjoint_drake.spong.simulate_spong`). ``name``
@@ -194,8 +210,6 @@ def simulate(config: KwanYeungConfig = KwanYeungConfig(), *, name: str | None = 
         system = build_kwan_yeung_diagram(config, log_period=opts.log_period)
     context = system.create_context()
     outcome = advance(system, context, opts, config.gains.switching)
-    return collect_result(
-        name=name, system=system, context=context, config=config, wall_time=outcome.wall_time,
-        steps=outcome.steps, diverged=outcome.diverged,
-        divergence_time=outcome.divergence_time, divergence_reason=outcome.divergence_reason)
+    return collect_result(name=name, system=system, context=context, config=config,
+                          outcome=outcome)
 

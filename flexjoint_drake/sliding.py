@@ -140,9 +140,6 @@ def SlidingController_(T):
             self.detect_reaching = bool(detect_reaching)
             self.joints = None if joints is None else _joint_values(joints)
             self.n = 1 if joints is None else len(self.joints["phi"])
-            if self.n > 1 and self.detect_reaching:
-                raise ConfigError("the reaching-time witness is for one joint: pass "
-                                  "detect_reaching=False with per-joint values")
             values = (_parameter_values(gains, box) if joints is None else
                       np.concatenate([self.joints[k] for k in PARAMETER_NAMES]))
             self._p = declare_parameter(self, T, values)
@@ -157,7 +154,7 @@ def SlidingController_(T):
             self._sliding = self.DeclareVectorOutputPort("sliding", 6 * W, self._calc_sliding,
                                                          prerequisites_of_calc=ticket)
             if self.detect_reaching:
-                self._reach = self.DeclareDiscreteState(np.full(N, np.nan))
+                self._reach = self.DeclareDiscreteState(np.full(W, np.nan))
                 self._witness = self.MakeWitnessFunction(
                     "reaching |sigma| <= delta", WitnessFunctionDirection.kPositiveThenNonPositive,
                     self._reaching_margin, UnrestrictedUpdateEvent_[T](self._on_reached))
@@ -238,18 +235,25 @@ def SlidingController_(T):
 
         # -- reaching time (witness) -------------------------------------------
         def reaching_times(self, context) -> np.ndarray:
-            """First time |sigma_i| <= delta held, per sample (NaN where not yet or not detected)."""
+            """First time |sigma| <= delta held, per entry of sigma (n joints of each sample;
+            NaN where not yet or not detected)."""
             if not self.detect_reaching:
-                return np.full(self.batch_size, np.nan)
+                return np.full(self.batch_size * self.n, np.nan)
             return np.asarray(m.value(context.get_discrete_state(self._reach).CopyToVector()), float)
 
         def reaching_time(self, context) -> float:
-            """First time |sigma| <= delta held (NaN if not yet); the first sample's for ensembles."""
-            return float(self.reaching_times(context)[0])
+            """The reaching time of the (first) sample: the time by which every joint has
+            had |sigma_i| <= delta_i (the last joint's first entry; NaN if one has not yet)."""
+            first = self.reaching_times(context)[:self.n]
+            return float("nan") if np.any(np.isnan(first)) else float(np.max(first))
 
         def _margins(self, context):
-            sigma = self._sliding.Eval(context)[:self.batch_size]
-            return np.abs(sigma) - context.get_numeric_parameter(self._p).GetAtIndex(1)
+            W = self.batch_size * self.n
+            sigma = self._sliding.Eval(context)[:W]
+            p = context.get_numeric_parameter(self._p)
+            if self.n == 1:
+                return np.abs(sigma) - p.GetAtIndex(1)
+            return np.abs(sigma) - np.tile(p.get_value()[self.n:2 * self.n], self.batch_size)
 
         def _reaching_margin(self, context):
             g = self._margins(context)[np.isnan(self.reaching_times(context))]

@@ -88,8 +88,8 @@ from . import _math as m
 from .config import (ClosedLoopConfig, ConfigError, Gains, ParameterBox, PlantParameters, _Replaceable, _nonnegative, _positive)
 from .diagram import ClosedLoopHandles
 from .disturbance import DisturbanceSource
-from .estimator import THETA_NAMES, TRACKING_NAMES, AdaptiveEstimator
-from .plant import MEASUREMENT_NAMES, FlexibleJointPlant
+from .estimator import AdaptiveEstimator
+from .plant import FlexibleJointPlant
 from .trajectories import DesiredTrajectory
 
 __all__ = ["SpongGains", "SpongConfig", "critical_fast_damping", "SpongController",
@@ -278,16 +278,6 @@ SPONG_LOGGED_PORTS = {
     "spong": ("controller", "spong"),
 }
 
-_LOG_NAMES = {
-    "measurement": MEASUREMENT_NAMES,
-    "q1d": ("q1d", "q1d_dot", "q1d_ddot", "q1d_dddot", "q1d_ddddot"),
-    "d": ("d",),
-    "tracking_error": TRACKING_NAMES,
-    "theta_hat": THETA_NAMES,
-    "spong": SPONG_NAMES,
-}
-
-
 @dataclass
 class SpongDiagram(ClosedLoopHandles):
     """The built Spong closed loop and handles to its systems.
@@ -383,23 +373,17 @@ def spong_lyapunov(signals: dict, plant: PlantParameters, gains: SpongGains):
 
 
 def collect_spong_result(*, name, system: SpongDiagram, context, config: SpongConfig, outcome):
-    """Copy the logs out of ``context`` into a :class:`~flexjoint_drake.results.SimulationResult`.
+    """Copy the logs out of ``context`` into a :class:`~flexjoint_drake.results.Result`.
 
     The Kwan-Yeung-only signals of the CSV contract (sigma, eta, zd, r_eta)
     are NaN: they have no meaning for this controller.
     """
-    from .results import SimulationResult
-    signals, t = {}, None
-    for key, sink in system.logs.items():
-        log = sink.FindLog(context)
-        data = np.array(log.data(), copy=True)  # the log's view dies with the simulator
-        times = np.array(log.sample_times(), copy=True)
-        t = times if t is None else t[:min(len(t), len(times))]
-        for i, sig in enumerate(_LOG_NAMES[key]):
-            signals[sig] = data[i]
-    t = np.zeros(0) if t is None else t
-    signals = {k: v[:len(t)] for k, v in signals.items()}
-    if signals:
+    from .results import Result, config_record, logged_ports, signals_of
+    t, ports = logged_ports(system.logs, context)
+    signals = signals_of(ports, 1)
+    if "spong" in ports:
+        signals.update({sig: ports["spong"][:, i] for i, sig in enumerate(SPONG_NAMES)})
+    if len(ports):
         signals["V"], signals["V_dot"], signals["V_dot_flex"] = spong_lyapunov(
             signals, config.plant, config.gains)
         nan = np.full(len(t), np.nan)
@@ -408,11 +392,12 @@ def collect_spong_result(*, name, system: SpongDiagram, context, config: SpongCo
     extra = {"spong_gains": {"K_D": config.gains.K_D, "Kv": config.fast_damping},
              "allow_outside_box": bool(config.allow_outside_box),
              "peak_abs": _peaks(signals)}
-    return SimulationResult(
-        name=name, t=t, signals=signals, config=config, reaching_time=None,
+    return Result(
+        name=name, t=t, signals=signals, t_final=config.simulation.t_final, reaching_time=None,
         diverged=outcome.diverged, divergence_time=outcome.divergence_time,
         divergence_reason=outcome.divergence_reason, wall_time=outcome.wall_time,
-        steps=outcome.steps, controller="spong", extra=extra)
+        steps=outcome.steps, controller="spong", config=config, record=config_record(config),
+        ports=ports, extra=extra)
 
 
 def _peaks(signals: dict) -> dict:
@@ -494,7 +479,7 @@ def _spong_signals(system, context, N):
 def plot_fig2(results, path=None, title="Kwan & Yeung (1993), Fig. 2: Spong's adaptive controller"):
     """Fig. 2 panels: q1, q2, the estimates, u and q1'', signed and as |value| on a log axis.
 
-    ``results`` is a list of :class:`~flexjoint_drake.results.SimulationResult`
+    ``results`` is a list of :class:`~flexjoint_drake.results.Result`
     (Spong runs and, for contrast, Kwan-Yeung runs). The right column shows
     |value| on a log axis, where a blow-up is a straight line whose slope is
     the growth rate; the left column the signed values, clipped to the

@@ -44,7 +44,7 @@ def assert_lyapunov_nonincreasing(result=None, *, t=None, V=None, t_from=None, t
 
     Parameters
     ----------
-    result : SimulationResult, optional
+    result : Result, optional
         A run; its ``t`` and ``V`` are checked. Or pass ``t`` and ``V`` arrays.
     t_from, t_to : float, optional
         The window [s]; defaults to the whole run.
@@ -70,9 +70,9 @@ def assert_lyapunov_nonincreasing(result=None, *, t=None, V=None, t_from=None, t
                     "no window 'after reaching' to check")
             t_from = max(t_from or -np.inf, result.reaching_time)
     elif t is None or V is None:
-        raise TypeError("pass a SimulationResult or both t and V")
+        raise TypeError("pass a Result or both t and V")
     elif after_reaching:
-        raise TypeError("after_reaching needs a SimulationResult")
+        raise TypeError("after_reaching needs a Result")
     t, V = np.asarray(t, float), np.asarray(V, float)
     if t.shape != V.shape:
         raise ValueError(f"t and V must have the same shape, got {t.shape} and {V.shape}")

@@ -17,6 +17,8 @@ from .config import ConfigError, TrajectoryConfig
 __all__ = ["DesiredTrajectory", "DesiredTrajectory_", "trajectory_derivatives"]
 
 N_DERIVATIVES = 5  # q1d and its derivatives up to the 4th order
+#: The entries of the ``q1d`` port (a block of n joints each).
+Q1D_NAMES = ("q1d", "q1d_dot", "q1d_ddot", "q1d_dddot", "q1d_ddddot")
 
 # 9th-order smoothstep s(tau): s(0) = 0, s(1) = 1, derivatives 1..4 zero at both ends.
 _SMOOTHSTEP = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)

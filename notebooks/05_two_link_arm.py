@@ -47,7 +47,7 @@ from flexjoint_drake import show_diagram
 from flexjoint_drake.animation import animate_arm, plot_arm_strobe
 from flexjoint_drake.nlink import simulate_nlink
 from flexjoint_drake.nlink.example import (CASES, TRAJECTORIES, build_example, example_arms,
-                                           plot_cases, summarize)
+                                           plot_cases)
 from flexjoint_drake.rigid import MultibodyArm, planar_two_link_urdf
 
 # The test suite sets FLEXJOINT_NOTEBOOK_SHORT=1: 0.3 s per case instead of 8 s.
@@ -111,10 +111,8 @@ results = {}
 for case in CASES:
     system, ctx = build_example(case)
     results[case] = (simulate_nlink(system, T_FINAL, ctx), system)
-    s = summarize(results[case][0])
-    print(f"Case {case}: {s['steps']} steps, {s['wall_time']:.1f} s wall; "
-          f"max|e1| = {np.round(s['max_abs_e1'], 5)} rad, max|u| = {np.round(s['max_abs_u'], 1)} N m, "
-          f"diverged: {s['diverged']}")
+    print(f"Case {case}:")
+    print(results[case][0].table())
 fig = plot_cases(results)
 plt.show()
 
@@ -143,7 +141,7 @@ plt.show()
 fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
 for ax, case in zip(axes, CASES):
     res = results[case][0]
-    lyap = res.data["lyapunov"]
+    lyap = res.ports["lyapunov"]
     ax.plot(res.t, lyap[:, 1] - lyap[:, 2], label=r"$\dot V$ - boundary-layer term (theorem: $\leq 0$)")
     ax.plot(res.t, lyap[:, 2], label="boundary-layer term")
     ax.set_title(f"Case {case}")

@@ -102,7 +102,7 @@ def test_tracking_converges_on_two_link_arm(sliding_run):
     # after 0.5 s the error decays at rates ~lambda = 2/s (0.05 e^-1 ~ 1.8e-2) and the layer
     # |eta| <= delta/phi = 4e-3 rad adds at most that much: 2.5e-2 is half the start.
     assert e1[-1].max() < 2.5e-2
-    assert np.all(np.isfinite(r.data["measurement"]))
+    assert np.all(np.isfinite(r.ports["measurement"]))
 
 
 def test_sigma_stays_in_the_boundary_layer(sliding_run):
@@ -115,7 +115,7 @@ def test_sigma_stays_in_the_boundary_layer(sliding_run):
 def test_V_nonincreasing_in_sliding_up_to_boundary_layer_term(sliding_run):
     """V' = (<= 0) + r^T eta: V may rise at most by the integral of max(r^T eta, 0)."""
     _, r = sliding_run
-    V, r_eta = r.V, r.data["lyapunov"][:, 2]
+    V, r_eta = r.V, r.ports["lyapunov"][:, 2]
     rise = V - np.minimum.accumulate(V)
     allowance = np.trapezoid(np.maximum(r_eta, 0.0), r.t)
     # + 1e-6 V(0): the integrator's relative accuracy on V
@@ -136,14 +136,14 @@ def test_reaching_condition_and_bound_along_run(sliding_run):
     ctx = system.diagram.CreateDefaultContext()
     worst = 0.0
     for i in range(0, len(r.t), 20):
-        x = np.concatenate([r.data["measurement"][i].reshape(5, n)[[0, 1, 3, 4]].ravel()])
+        x = np.concatenate([r.ports["measurement"][i].reshape(5, n)[[0, 1, 3, 4]].ravel()])
         pc = system.plant.GetMyMutableContextFromRoot(ctx)
         pc.SetContinuousState(x)
         system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(
-            r.data["theta_hat"][i][:system.estimator.p])
+            r.ports["theta_hat"][i][:system.estimator.p])
         ctx.SetTime(r.t[i])
         s = ref.signals(ref.GetMyContextFromRoot(ctx))
-        meas = r.data["measurement"][i].reshape(5, n)
+        meas = r.ports["measurement"][i].reshape(5, n)
         j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
         dev = np.abs(s["Psi"] @ (j - s["j0"]))
         assert np.all(dev <= s["F"] + 1e-9), (r.t[i], dev, s["F"])   # 1e-9: rounding of D^-1
@@ -196,10 +196,14 @@ def test_one_link_through_general_code_matches_one_link_example():
     res = simulate_nlink(system, 2.0, accuracy=1e-7)
     q_ref = np.interp(res.t, ref.t, ref["q1"])
     # Same equations, same integrator, accuracy 1e-7: the runs differ by their step
-    # sequences (the one-link run also stops at its reaching-time witness), i.e. by the
-    # integrator's error ~1e-7 per unit time on O(1) states; 1e-4 rad leaves 1e2-1e3
-    # margin and is far below a modelling difference (a wrong k_s term gives >1e-3).
-    assert np.max(np.abs(res.q1[:, 0] - q_ref)) < 1e-4
+    # sequences, i.e. by the integrator's error ~1e-7 per unit time on O(1) states; 1e-4 rad
+    # leaves 1e2-1e3 margin and is far below a modelling difference (a wrong k_s term gives
+    # >1e-3). One joint's signals are (T,) arrays, as the one-link example's.
+    assert res.q1.shape == res.t.shape
+    assert np.max(np.abs(res.q1 - q_ref)) < 1e-4
+    # The same witness function decides the reaching time in both (over these 2 s the
+    # paper's start has not reached the layer yet: both None).
+    assert res.reaching_time == ref.reaching_time and res.reaching_times == ref.reaching_times
 
 
 def _port_layout(system):
@@ -451,7 +455,12 @@ def test_cli_nlink_writes_summary_csv_and_figure(tmp_path, argv):
                         "--out", str(tmp_path)]) == 0
     run = json.loads((tmp_path / "summary.json").read_text())["runs"]["c"]
     assert run["case"] == int(argv[4]) and run["n"] == 2 and run["finite"] is True
-    assert abs(run["t_final"] - 5e-5) < 1e-12 and len(run["max_abs_e1"]) == 2
+    assert abs(run["t_final"] - 5e-5) < 1e-12
+    # the run contract of every arm: windows as the maximum over joints, per joint beside them
+    assert set(run["max_abs_e1"]) == {"whole", "last_half", "last_second"}
+    assert run["max_abs_e1"]["whole"] == max(run["per_joint"]["max_abs_e1"]["whole"])
+    assert len(run["per_joint"]["max_abs_e1"]["whole"]) == 2 and len(run["per_joint"]["u_range"]) == 2
+    assert set(run["V"]) == {"initial", "max", "final", "max_rise_after_reaching"}
     csv = load_trajectory_csv(tmp_path / "c" / "trajectory.csv")
     assert {"t", "q1_1", "q1_2", "e1_2", "u_1", "sigma_2", "theta_hat_1", "V", "V_dot"} <= set(csv)
     assert len(csv["t"]) == 3 and np.all(np.isfinite(csv["V"]))

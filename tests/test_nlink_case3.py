@@ -136,8 +136,8 @@ def sliding_run(arms):
 def test_case3_V_nonincreasing_in_sliding_up_to_boundary_layer_term(sliding_run):
     """V' <= w^T eta (sliding, projection term <= 0): V rises at most by the integral of max(w^T eta, 0)."""
     _, r = sliding_run
-    V, bl = r.V, r.data["lyapunov"][:, 2]
-    assert np.all(r.data["lyapunov"][:, 1] - bl <= 1e-12)   # the rest of V' is <= 0 (rounding)
+    V, bl = r.V, r.ports["lyapunov"][:, 2]
+    assert np.all(r.ports["lyapunov"][:, 1] - bl <= 1e-12)   # the rest of V' is <= 0 (rounding)
     rise = V - np.minimum.accumulate(V)
     allowance = np.trapezoid(np.maximum(bl, 0.0), r.t)
     # + 1e-6 V(0): the integrator's relative accuracy (1e-6) on V
@@ -164,9 +164,9 @@ def test_case3_reaching_bound_covers_true_jerk_along_run(sliding_run):
     theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
     ref = system.reference
     for i in range(0, len(r.t), 5):
-        meas = r.data["measurement"][i].reshape(5, n)
+        meas = r.ports["measurement"][i].reshape(5, n)
         system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
-        system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(r.data["theta_hat"][i][:m])
+        system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(r.ports["theta_hat"][i][:m])
         ctx.SetTime(r.t[i])
         s = ref.signals(ref.GetMyContextFromRoot(ctx))
         j = nmodel.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
@@ -179,10 +179,10 @@ def _min_rcond_along(system, r):
     reg, mask = system.estimator.reg, system.estimator.mask
     worst = np.inf
     for k in range(len(r.t)):
-        q = r.data["measurement"][k][:n]
+        q = r.ports["measurement"][k][:n]
         T, _, _ = nmodel.mass_and_bias_regressors(reg, q, np.zeros(n))
         blocks = np.zeros(mask.shape)
-        blocks[mask] = r.data["theta_hat"][k][:m]
+        blocks[mask] = r.ports["theta_hat"][k][:m]
         worst = min(worst, 1.0 / np.linalg.cond(case3.d1_hat(T, blocks)))
     return worst
 
@@ -214,7 +214,7 @@ def test_projection_keeps_estimate_in_box_and_D1_hat_invertible_from_a_bad_start
     assert np.any(((bad >= hi_w) & (raw0 > 0)) | ((bad <= lo_w) & (raw0 < 0)))
     r = simulate_nlink(system, 0.1, ctx)
     assert not r.diverged and abs(r.t[-1] - 0.1) < 1e-12
-    th, c = r.data["theta_hat"][:, :m], r.data["theta_hat"][:, 3 * m:4 * m]
+    th, c = r.ports["theta_hat"][:, :m], r.ports["theta_hat"][:, 3 * m:4 * m]
     assert np.any(c[:, adapt] < 1.0)                        # the projection acted along the run
     # the band edge is reached only asymptotically (c -> 0 linearly): 1e-9 of a box width of ~1e-3
     tol = 1e-9 * np.maximum(hi - lo, 1e-12)
@@ -251,7 +251,7 @@ def test_two_link_example_command_writes_figure_summary_and_csv(tmp_path):
     assert set(runs) == {"two_link_case1", "two_link_case2", "two_link_case3"}
     for run in runs.values():
         assert run["diverged"] is False and abs(run["t_final"] - 0.05) < 1e-12
-        assert len(run["max_abs_e1"]) == 2 and run["V_initial"] > 0.0
+        assert len(run["per_joint"]["max_abs_e1"]["whole"]) == 2 and run["V"]["initial"] > 0.0
     csv = load_trajectory_csv(tmp_path / "two_link_case3" / "trajectory.csv")
     assert len(csv["t"]) == 6 and "theta_hat_9" in csv        # 9 active Case 3 parameters
     assert (tmp_path / "two_link_cases.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -271,9 +271,9 @@ def test_case3_sigma_dot_along_the_run_matches_f0_Psi_and_the_true_jerk(sliding_
     ref = system.reference
     worst = 0.0
     for i in range(1, len(r.t), 6):
-        meas = r.data["measurement"][i].reshape(5, n)
+        meas = r.ports["measurement"][i].reshape(5, n)
         system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
-        system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(r.data["theta_hat"][i][:m])
+        system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(r.ports["theta_hat"][i][:m])
         ctx.SetTime(r.t[i])
         s = ref.signals(ref.GetMyContextFromRoot(ctx))
         sl = port_reader(system, "controller", "sliding")(ctx).reshape(6, n)
@@ -289,7 +289,7 @@ def test_case3_sigma_dot_along_the_run_matches_f0_Psi_and_the_true_jerk(sliding_
 
 
 def test_user_assertion_helpers_take_n_link_runs(sliding_run):
-    """flexjoint_drake.testing works on NLinkResult: the assertion a user's pytest would make."""
+    """flexjoint_drake.testing works on n-link results: the assertion a user's pytest would make."""
     from flexjoint_drake.testing import (LyapunovIncreaseError, assert_lyapunov_nonincreasing,
                                          boundary_layer_allowance)
     _, r = sliding_run
@@ -299,8 +299,9 @@ def test_user_assertion_helpers_take_n_link_runs(sliding_run):
                                   atol=boundary_layer_allowance(r) + 1e-6 * r["V"][0])
     with pytest.raises(LyapunovIncreaseError):        # reversed in time V rises: the check can fail
         assert_lyapunov_nonincreasing(t=r.t, V=r["V"][::-1])
+    assert r["sigma"].shape == (len(r.t), 2)           # one column per joint, by name
     with pytest.raises(KeyError, match="unknown signal"):
-        r["sigma"]
+        r["sigma_hat"]
 
 
 def test_fused_case3_reference_equals_the_step_by_step_route(arms):

@@ -38,10 +38,10 @@ def test_chain7_simulates_and_tracks_with_each_case(tmp_path, case, extra, e1_bo
     run = json.loads((tmp_path / "summary.json").read_text())["runs"]["c7"]
     assert run["n"] == 7 and run["finite"] and not run["diverged"]
     assert abs(run["t_final"] - 1.0) < 1e-9
-    assert max(run["max_abs_e1"]) <= e1_bound
+    assert run["max_abs_e1"]["whole"] <= e1_bound
     # started on the surface at rest: the reaching condition keeps |sigma| <= delta = 0.1
-    assert max(run["max_abs_sigma"]) <= 0.1
-    assert run["f_bound"] == "linear"         # 2^44 (Cases 1, 2) or 2^50 (Case 3) vertices
+    assert run["max_abs_sigma"] <= 0.1 and run["reaching_time"] == 0.0
+    assert run["gains"]["f_bound"] == "linear"  # 2^44 (Cases 1, 2) or 2^50 (Case 3) vertices
     csv = load_trajectory_csv(tmp_path / "c7" / "trajectory.csv")
     assert {"q1_7", "e1_7", "u_7", "sigma_7", "V", "V_dot"} <= set(csv)
     assert np.all(np.isfinite(csv["V"]))

@@ -374,8 +374,8 @@ def test_run_crosses_into_the_dead_zone_and_stops_adapting(arms):
     r = simulate_nlink(system, 0.2, ctx)
     assert not r.diverged
     n, p = system.n, system.estimator.p
-    ynorm = np.linalg.norm(r.data["tracking_error"][:, :2 * n], axis=1)
-    theta, rate = r.data["theta_hat"][:, :p], r.data["theta_hat"][:, p:]
+    ynorm = np.linalg.norm(r.ports["tracking_error"][:, :2 * n], axis=1)
+    theta, rate = r.ports["theta_hat"][:, :p], r.ports["theta_hat"][:, p:]
     inside = ynorm <= radius
     assert inside[0] and not inside.all() and inside[-1]         # in, out, back in
     assert np.all(rate[inside] == 0.0)                           # the logged law, exactly

@@ -256,10 +256,10 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
     fast.set_backend("numpy")       # signals(): the numpy route, checked equal to the port above
     try:
         for i in range(0, len(r.t), 10):
-            meas = r.data["measurement"][i].reshape(5, n)
+            meas = r.ports["measurement"][i].reshape(5, n)
             system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
             system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(
-                r.data["theta_hat"][i][:system.estimator.p])
+                r.ports["theta_hat"][i][:system.estimator.p])
             ctx.SetTime(r.t[i])
             s = ref.signals(ref.GetMyContextFromRoot(ctx))
             j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))

@@ -211,7 +211,26 @@ def test_sliding_joint_values_are_checked(change, words):
         _joint_controller({**values, **change})
     with pytest.raises(ConfigError, match="missing"):
         _joint_controller({k: v for k, v in values.items() if k != "eps"})
+
+
+def test_reaching_witness_per_joint():
+    """n joints share the one-link reaching witness: each joint's first |sigma_i| <= delta_i
+    is recorded on its own, and the arm has reached when the last joint has."""
+    from pydrake.systems.analysis import Simulator
     from flexjoint_drake.config import Gains
     from flexjoint_drake.sliding import SlidingController
-    with pytest.raises(ConfigError, match="detect_reaching=False"):
-        SlidingController(Gains(), joints=values)
+    values = dict(phi=[25.0, 20.0], delta=[0.1, 0.05], eps=[10.0, 5.0], J0=[1.0, 0.5],
+                  dJ=[0.1, 0.05], Jmax=[1.1, 0.55], k0=[20.0, 30.0], dk=[2.0, 0.0])
+    ctrl = SlidingController(Gains(), joints=values)
+    ctx = ctrl.CreateDefaultContext()
+    ctrl.get_input_port(0).FixValue(ctx, np.zeros(10))              # at rest: z = 0
+    zd = np.zeros(8)
+    zd[1] = 1.0                                                     # joint 2: eta = -1, |sigma| = 20
+    ctrl.get_input_port(1).FixValue(ctx, zd)
+    ctrl.get_input_port(2).FixValue(ctx, np.zeros(2))
+    assert np.all(np.isnan(ctrl.reaching_times(ctx)))
+    sim = Simulator(ctrl, ctx)
+    sim.Initialize()                                                # the initialization event
+    reach = ctrl.reaching_times(sim.get_context())
+    assert reach[0] == 0.0 and np.isnan(reach[1])
+    assert np.isnan(ctrl.reaching_time(sim.get_context()))          # joint 2 has not reached

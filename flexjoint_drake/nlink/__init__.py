@@ -38,13 +38,13 @@ and hence the diagram, cannot be converted to AutoDiffXd; derivative checks
 in tests use finite differences along runs instead.
 """
 
-from .diagram import (NLinkDiagram, NLinkResult, build_nlink_diagram, case1_stiffness,
+from .diagram import (NLinkDiagram, build_nlink_diagram, case1_stiffness,
                       case2_stiffness, simulate_nlink)
 from .case3 import Case3Box
 from .model import NLinkBox, NLinkGains
 from .systems import sliding_controller
 
-__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkGains", "NLinkResult",
+__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkGains",
            "sliding_controller", "build_nlink_diagram", "case1_stiffness",
            "case2_stiffness",
            "simulate_nlink"]

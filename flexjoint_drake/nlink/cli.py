@@ -46,7 +46,6 @@ distal links: chain7 (K = 500) takes about 1e5 steps for 2 s with it, 507 with
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
@@ -54,8 +53,7 @@ import numpy as np
 from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
 from ..results import write_summary
 
-__all__ = ["add_cli_arguments", "cli_main", "run_nlink", "trajectory_columns", "write_trajectory_csv",
-           "plot_nlink_run"]
+__all__ = ["add_cli_arguments", "cli_main", "run_nlink"]
 
 
 def add_cli_arguments(p: argparse.ArgumentParser) -> None:
@@ -173,7 +171,7 @@ def _kd(args, nominal):
 
 def run_nlink(args) -> dict:
     """Build, run and save one n-link run described by parsed ``args``; returns the summary."""
-    from .diagram import build_nlink_diagram, simulate_nlink
+    from .diagram import build_nlink_diagram, simulate_nlink, true_theta
     from .model import NLinkGains
     if not args.t_final > 0.0 or not args.log_period > 0.0:
         raise ConfigError("--t-final and --log-period must be > 0")
@@ -198,43 +196,34 @@ def run_nlink(args) -> dict:
                                 pretension=args.start == "rest")
     print(f"[nlink] {args.model}, n = {n}, case {args.case}: simulating {args.t_final:g} s ...",
           flush=True)
-    res = simulate_nlink(system, args.t_final, ctx, accuracy=args.accuracy,
-                         progress=lambda line: print(line, flush=True))
-    e1 = res.block("tracking_error", 0)
-    sigma = res.sigma
-    delta = np.broadcast_to(args.boundary_layer, (n,))
-    reach = []
-    for i in range(n):
-        hit = np.flatnonzero(np.abs(sigma[:, i]) <= delta[i])
-        reach.append(float(res.t[hit[0]]) if len(hit) else None)
-    finite = bool(all(np.all(np.isfinite(v)) for v in res.data.values()))
     name = args.name or f"nlink_{Path(args.model).stem}_case{args.case}"
-    summary = dict(model=args.model, case=args.case, n=n, t_final=float(res.t[-1]),
-                   stiffness=K.tolist(), true_stiffness=np.asarray(true.K, float).tolist(),
-                   k_D=np.broadcast_to(np.asarray(kd, float), (n,)).tolist(), gamma_inv=float(gi),
-                   wall_time=res.wall_time, steps=res.steps, finite=finite, diverged=res.diverged,
-                   divergence_time=res.divergence_time, divergence_reason=res.divergence_reason,
-                   max_abs_e1=np.abs(e1).max(axis=0).tolist(), final_abs_e1=np.abs(e1[-1]).tolist(),
-                   max_abs_u=np.abs(res.block("sliding", 5)).max(axis=0).tolist(),
-                   max_abs_sigma=np.abs(sigma).max(axis=0).tolist(), reaching_time=reach,
-                   V_initial=float(res.V[0]), V_final=float(res.V[-1]),
-                   V_max_rise=float(np.max(res.V - np.minimum.accumulate(res.V))),
-                   vertex_bound_exhaustive=bool(system.reference.exhaustive),
-                   f_bound=getattr(system.reference, "f_bound", "vertices"),
-                   dead_zone=float(system.estimator.dead_zone))
-    if not finite:
-        summary = {k: v for k, v in summary.items() if not k.startswith(("max", "final", "V_"))}
+    reg = nominal.rigid.regressor_model
+    arm_record = lambda arm: {"theta_r": true_theta(reg, arm.rigid).tolist(),  # noqa: E731
+                              "J": np.asarray(arm.J, float).tolist(),
+                              "K": np.broadcast_to(np.asarray(arm.K, float), (n,)).tolist()}
+    record = dict(model=args.model, case=args.case, true_parameters=arm_record(true),
+                  nominal_parameters=arm_record(nominal),
+                  gains=dict(lam=args.lam, k_D=np.broadcast_to(np.asarray(kd, float), (n,)).tolist(),
+                             gamma_inv=float(gi), phi=args.phi, delta=args.boundary_layer,
+                             f_bound=getattr(system.reference, "f_bound", "vertices"),
+                             dead_zone=float(system.estimator.dead_zone)),
+                  initial_state=dict(start=args.start, q1_offset=args.q1_offset),
+                  disturbance=dict(ripple=args.ripple, frequency=args.ripple_frequency),
+                  vertex_bound_exhaustive=bool(system.reference.exhaustive))
+    res = simulate_nlink(system, args.t_final, ctx, accuracy=args.accuracy, name=name,
+                         record=record, progress=lambda line: print(line, flush=True))
+    res.extra["finite"] = bool(all(np.all(np.isfinite(v)) for v in res.ports.values()))
+    summary = res.summary()
     out = Path(args.out)
-    csv_path = write_trajectory_csv(res, system, out / name / "trajectory.csv")
+    csv_path = res.to_csv(out / name / "trajectory.csv")
     write_summary(out / "summary.json", {name: summary})
-    print(json.dumps(summary, indent=2))
+    print(res.table(), flush=True)
     print(f"[nlink] wrote {csv_path} and run {name!r} in {out / 'summary.json'}")
     if not args.no_plot:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        fig = plot_nlink_run(res, title=f"Kwan-Yeung Case {args.case}, {args.model} (n = {n})")
-        fig.savefig(out / f"{name}.png", dpi=100)
+        fig = res.plot(out / f"{name}.png", title=f"Kwan-Yeung Case {args.case}, {args.model} (n = {n})")
         plt.close(fig)
         print(f"[nlink] wrote {out / f'{name}.png'}")
     return summary
@@ -249,68 +238,6 @@ def _dead_zone_arg(value):
         return float(value)
     except ValueError:
         raise ConfigError(f"--dead-zone must be a radius [rad] or 'auto', got {value!r}") from None
-
-
-def trajectory_columns(res, system) -> dict:
-    """{column: array} of an n-link run: the one-link columns with a joint suffix, theta_hat_j, V, V_dot."""
-    n = res.n
-    est = system.estimator
-    p = getattr(est, "m", getattr(est, "p", 0))
-    blocks = {"q1": ("measurement", 0), "q1_dot": ("measurement", 1), "q1_ddot": ("measurement", 2),
-              "q2": ("measurement", 3), "q2_dot": ("measurement", 4), "q1d": ("q1d", 0),
-              "e1": ("tracking_error", 0), "u": ("sliding", 5), "d": ("d", 0), "sigma": ("sliding", 0),
-              "eta": ("sliding", 1), "zd": ("zd", 0)}
-    cols = {"t": res.t}
-    for i in range(n):
-        for c, (port, k) in blocks.items():
-            cols[f"{c}_{i + 1}"] = res.block(port, k)[:, i]
-    for j in range(p):
-        cols[f"theta_hat_{j + 1}"] = res.data["theta_hat"][:, j]
-    cols["V"], cols["V_dot"] = res.data["lyapunov"][:, 0], res.data["lyapunov"][:, 1]
-    return cols
-
-
-def write_trajectory_csv(res, system, path) -> Path:
-    """``trajectory.csv`` of an n-link run (columns :func:`trajectory_columns`, header row)."""
-    import csv
-    cols = trajectory_columns(res, system)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(list(cols))
-        for row in np.column_stack(list(cols.values())):
-            w.writerow([repr(float(x)) for x in row])
-    return path
-
-
-def plot_nlink_run(res, title: str = "", axes=None):
-    """Per joint: q1 against q1d, e1, u and sigma; and V. Returns the figure."""
-    import matplotlib.pyplot as plt
-    n = res.n
-    if axes is None:
-        fig, axes = plt.subplots(5, 1, figsize=(8, 10), sharex=True)
-    else:
-        fig = axes[0].figure
-    q1d, e1 = res.block("q1d", 0), res.block("tracking_error", 0)
-    u, sigma = res.block("sliding", 5), res.sigma
-    for i in range(n):
-        line, = axes[0].plot(res.t, res.q1[:, i], label=f"q1,{i + 1}")
-        axes[0].plot(res.t, q1d[:, i], "--", color=line.get_color(), lw=1, label=f"q1d,{i + 1}")
-        axes[1].plot(res.t, e1[:, i], label=f"joint {i + 1}")
-        axes[2].plot(res.t, u[:, i], label=f"joint {i + 1}")
-        axes[3].plot(res.t, sigma[:, i], label=f"joint {i + 1}")
-    axes[4].semilogy(res.t, np.maximum(res.V, 1e-300))
-    for ax, lab in zip(axes, ("q1, q1d [rad]", "e1 [rad]", "u [N m]", "sigma", "V")):
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="best", fontsize=7, ncol=2)
-    axes[1].legend(loc="best", fontsize=7)
-    axes[-1].set_xlabel("t [s]")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return fig
 
 
 def cli_main(args) -> int:

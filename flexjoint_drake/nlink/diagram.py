@@ -16,12 +16,11 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorConfig
-from pydrake.systems.framework import EventStatus
 from pydrake.systems.framework import DiagramBuilder
 from pydrake.systems.primitives import LogVectorOutput
 
-from ..config import ConfigError, DisturbanceConfig, DivergenceBounds, TrajectoryConfig
+from ..config import (ConfigError, DisturbanceConfig, DivergenceBounds, SimulationOptions,
+                      TrajectoryConfig)
 from ..rigid import FlexibleArm
 from ..diagram import LOGGED_PORTS, connect_closed_loop
 from ..disturbance import DisturbanceSource
@@ -29,6 +28,8 @@ from ..estimator import AdaptiveEstimator
 from ..lyapunov import LyapunovMonitor
 from ..plant import FlexibleJointPlant
 from ..reference import ReferenceGenerator
+from ..results import Result, logged_ports, reaching_of, signals_of
+from ..simulation import advance
 from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
@@ -36,7 +37,7 @@ from . import model
 from .model import NLinkBox, NLinkGains
 from .systems import sliding_controller
 
-__all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness",
+__all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "case2_stiffness",
            "case1_stiffness"]
 
 LOGGED = LOGGED_PORTS    # the one-link loop's logged ports, the same for every n
@@ -77,6 +78,8 @@ class NLinkDiagram:
     controller: SlidingController
     monitor: LyapunovMonitor
     logs: dict = field(default_factory=dict)
+    #: The period [s] of the logs (None: not logged).
+    log_period: float | None = None
 
     @property
     def n(self) -> int:
@@ -250,67 +253,32 @@ def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram
             logs[name] = LogVectorOutput(h[sys].GetOutputPort(port), b, log_period)
     diagram = b.Build()
     diagram.set_name(f"kwan_yeung_nlink_case{case}")
-    return NLinkDiagram(diagram=diagram, logs=logs, **h)
-
-
-@dataclass
-class NLinkResult:
-    """Logged signals of a run: ``t`` and per-port arrays (time, entries), sliced by name."""
-
-    t: np.ndarray
-    data: dict
-    n: int
-    wall_time: float
-    steps: int
-    diverged: bool = False
-    divergence_time: float | None = None
-    divergence_reason: str | None = None
-    name: str = "nlink"
-    #: First logged time with |sigma_i| <= delta_i at every joint (None: never).
-    reaching_time: float | None = None
-
-    def __getitem__(self, signal: str) -> np.ndarray:
-        """``V``, ``V_dot`` and ``r_eta`` (the boundary-layer term), as for one-link results.
-
-        So :func:`flexjoint_drake.testing.assert_lyapunov_nonincreasing` and
-        :func:`~flexjoint_drake.testing.boundary_layer_allowance` take n-link runs too.
-        """
-        columns = {"V": 0, "V_dot": 1, "r_eta": 2}
-        if signal not in columns:
-            raise KeyError(f"unknown signal {signal!r}; n-link results have {sorted(columns)} "
-                           f"and the port blocks of .block(port, index)")
-        return self.data["lyapunov"][:, columns[signal]]
-
-    def block(self, port: str, index: int) -> np.ndarray:
-        """Signal ``index`` (block of n joints) of a logged port, shape (time, n)."""
-        return self.data[port][:, index * self.n:(index + 1) * self.n]
-
-    @property
-    def q1(self):
-        return self.block("measurement", 0)
-
-    @property
-    def sigma(self):
-        return self.block("sliding", 0)
-
-    @property
-    def V(self):
-        return self.data["lyapunov"][:, 0]
+    return NLinkDiagram(diagram=diagram, logs=logs, log_period=log_period, **h)
 
 
 def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy: float = 1e-4,
                    max_step: float = 0.01, integrator: str = "runge_kutta3",
                    bounds: DivergenceBounds | None = None, progress=None,
-                   progress_period: float = 5.0) -> NLinkResult:
+                   progress_period: float = 5.0, name: str | None = None,
+                   record: dict | None = None) -> Result:
     """Integrate ``system`` (built with a ``log_period``) to ``t_final`` [s].
+
+    Returns a :class:`~flexjoint_drake.results.Result` (the one result type of every
+    run: signals of shape (T, n), :meth:`~flexjoint_drake.results.Result.summary` with
+    the run contract); ``name`` defaults to the diagram's name, ``record`` (JSON-ready)
+    describes the run in its summary (model, case, parameters, ...).
 
     ``progress`` (e.g. ``print``): called with a line (simulated time, steps, wall
     time) every ``progress_period`` seconds of wall time while the run lasts.
 
-    A run that diverges ends cleanly: a state that is not finite or leaves
-    ``bounds`` (:class:`~flexjoint_drake.config.DivergenceBounds`, checked after
-    every step), or an integrator failure, stops it and sets ``diverged``,
-    ``divergence_time`` and ``divergence_reason``; the logs up to then are kept.
+    A run that diverges ends cleanly: a state or the torque that is not finite or
+    leaves ``bounds`` (:class:`~flexjoint_drake.config.DivergenceBounds`; the states
+    checked after every step, the torque at every logging time, by the one
+    :class:`~flexjoint_drake.simulation.DivergenceGuard` of every run), or an
+    integrator failure, stops it and sets ``diverged``, ``divergence_time`` and
+    ``divergence_reason``; the logs up to then are kept. The reaching time comes from
+    the sliding controller's witness function (each joint's first |sigma_i| <= delta_i;
+    the run's is the last joint's).
 
     Defaults (measured on the 2-link Case 2 run of tests/test_nlink.py, 0.5 s, against
     runge_kutta5 at accuracy 1e-10): runge_kutta3 at accuracy 1e-4 is within 1.1e-9 rad
@@ -328,83 +296,34 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
     if not system.logs:
         raise ConfigError("build the diagram with a log_period to simulate_nlink it")
     context = system.create_context() if context is None else context
-    sim = Simulator(system.diagram, context)
-    ApplySimulatorConfig(SimulatorConfig(integration_scheme=integrator, max_step_size=max_step,
-                                         accuracy=accuracy, publish_every_time_step=False), sim)
-    guard = _NLinkGuard(system, DivergenceBounds() if bounds is None else bounds)
-    if progress is not None:
-        guard.report = _Progress(progress, progress_period, sim, t_final)
-    sim.set_monitor(guard)
-    start = time.perf_counter()
-    failure = None
-    try:
-        sim.Initialize()
-        sim.AdvanceTo(t_final)
-    except RuntimeError as exc:       # integrator gave up: report it, keep the logs
-        failure = f"integrator failure at t = {context.get_time():.6g} s: {str(exc).splitlines()[0]}"
-    wall = time.perf_counter() - start
-    data = {}
-    for name, log in system.logs.items():
-        lg = log.FindLog(context)
-        data[name] = lg.data().T.copy()
-        t = lg.sample_times().copy()
-    diverged = guard.reason is not None or failure is not None
-    if failure is not None and guard.reason is None:
-        guard.time = context.get_time()
-        found = guard.check(context)
-        guard.reason = failure + (f" ({found})" if found else "")
-    delta = np.asarray(system.controller.parameters(
-        system.controller.GetMyContextFromRoot(context))["delta"])
-    inside = np.all(np.abs(data["sliding"][:, :system.n]) <= delta, axis=1)
-    reaching = float(t[np.argmax(inside)]) if np.any(inside) else None
-    return NLinkResult(t=t, data=data, n=system.n, wall_time=wall, steps=sim.get_num_steps_taken(),
-                       diverged=diverged, divergence_time=guard.time if diverged else None,
-                       divergence_reason=guard.reason if diverged else None,
-                       name=system.diagram.get_name(), reaching_time=reaching)
+    log_period = system.log_period
+    options = SimulationOptions(t_final=t_final, integrator=integrator, accuracy=accuracy,
+                                max_step=max_step, log_period=log_period,
+                                divergence=DivergenceBounds() if bounds is None else bounds)
+    report = None if progress is None else _Progress(progress, progress_period, t_final)
+    outcome = advance(system, context, options, report=report)
+    t, ports = logged_ports(system.logs, context)
+    reach, per_joint = reaching_of(system.controller, context)
+    est = system.estimator
+    return Result(name=name or system.diagram.get_name(), t=t, signals=signals_of(ports, system.n),
+                  t_final=float(t_final), reaching_time=reach, reaching_times=per_joint,
+                  diverged=outcome.diverged, divergence_time=outcome.divergence_time,
+                  divergence_reason=outcome.divergence_reason, wall_time=outcome.wall_time,
+                  steps=outcome.steps, n=system.n, ports=ports, record=dict(record or {}),
+                  estimates=getattr(est, "m", getattr(est, "p", 0)))
 
 
 class _Progress:
     """A progress line every ``period`` s of wall time (called after each step)."""
 
-    def __init__(self, write, period, sim, t_final):
-        self.write, self.period, self.sim, self.t_final = write, float(period), sim, t_final
+    def __init__(self, write, period, t_final):
+        self.write, self.period, self.t_final = write, float(period), t_final
         self.start = time.perf_counter()
         self.next = self.start + self.period
 
-    def __call__(self, t):
+    def __call__(self, t, steps):
         now = time.perf_counter()
         if now >= self.next:
             self.next = now + self.period
             self.write(f"[nlink] t = {t:.4g} / {self.t_final:g} s, "
-                       f"{self.sim.get_num_steps_taken():,} steps, {now - self.start:.0f} s wall")
-
-
-class _NLinkGuard:
-    """Simulator monitor: ends the run cleanly when a state is not finite or leaves its bound."""
-
-    def __init__(self, system, bounds):
-        self.system, self.bounds = system, bounds
-        self.time, self.reason = None, None
-        self.report = None
-
-    def check(self, context) -> str | None:
-        n, b = self.system.n, self.bounds
-        x = self.system.plant.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
-        th = self.system.estimator.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
-        rows = [("q1", x[:n], b.angle), ("q1_dot", x[n:2 * n], b.velocity), ("q2", x[2 * n:3 * n], b.angle),
-                ("q2_dot", x[3 * n:], b.velocity), ("theta_hat", th, b.theta_hat)]
-        for name, v, bound in rows:
-            bad = np.flatnonzero(~np.isfinite(v) | (np.abs(v) > bound))
-            if len(bad):
-                i = int(bad[0])
-                return f"{name}[{i}] = {v[i]:.6g} is not finite or exceeds the bound {bound:g}"
-        return None
-
-    def __call__(self, context):
-        reason = self.check(context)
-        if reason is None:
-            if self.report is not None:
-                self.report(context.get_time())
-            return EventStatus.Succeeded()
-        self.time, self.reason = context.get_time(), reason
-        return EventStatus.ReachedTermination(self.system.diagram, reason)
+                       f"{steps:,} steps, {now - self.start:.0f} s wall")

@@ -88,7 +88,7 @@ def build_example(case: int, log_period: float = 0.01, lam: float = 2.0, delta: 
 
 def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float = 0.01,
                 plot: bool = True, progress=print) -> dict:
-    """Simulate each case for ``t_final`` s; returns {case: (NLinkResult, NLinkDiagram)}.
+    """Simulate each case for ``t_final`` s; returns {case: (Result, NLinkDiagram)}.
 
     With ``out``: writes ``summary.json`` (runs ``two_link_case<c>``), each run's
     ``trajectory.csv`` and ``two_link_cases.png``.
@@ -108,13 +108,12 @@ def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float =
         results[case] = (res, system)
     if out is not None:
         from ..results import write_summary
-        from .cli import write_trajectory_csv
         out = Path(out)
         runs = {}
         for case, (res, system) in results.items():
             name = f"two_link_case{case}"
-            write_trajectory_csv(res, system, out / name / "trajectory.csv")
-            runs[name] = summarize(res)
+            res.to_csv(out / name / "trajectory.csv")
+            runs[name] = res.summary()
         write_summary(out / "summary.json", runs)
         if plot:
             import matplotlib.pyplot as plt
@@ -124,24 +123,6 @@ def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float =
             if progress:
                 progress(f"[two-link] wrote {out / 'two_link_cases.png'} and {out / 'summary.json'}")
     return results
-
-
-def summarize(res) -> dict:
-    """Per-joint figures of one run (JSON-ready)."""
-    e1 = res.block("tracking_error", 0)
-    u = res.block("sliding", 5)
-    last = res.t >= res.t[-1] - 1.0
-    V = res.V
-    return dict(t_final=float(res.t[-1]), n=res.n, steps=res.steps, wall_time=res.wall_time,
-                diverged=res.diverged, divergence_time=res.divergence_time,
-                divergence_reason=res.divergence_reason,
-                max_abs_e1=np.abs(e1).max(axis=0).tolist(),
-                max_abs_e1_last_second=np.abs(e1[last]).max(axis=0).tolist(),
-                rms_e1=np.sqrt(np.mean(e1 ** 2, axis=0)).tolist(),
-                max_abs_u=np.abs(u).max(axis=0).tolist(),
-                max_abs_sigma=np.abs(res.sigma).max(axis=0).tolist(),
-                V_initial=float(V[0]), V_final=float(V[-1]),
-                V_max_rise=float(np.max(V - np.minimum.accumulate(V))))
 
 
 def plot_cases(results: dict):

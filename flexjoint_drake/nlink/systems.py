@@ -386,11 +386,12 @@ def sliding_joint_values(gains: dict, box, K=None) -> dict:
 def sliding_controller(gains: dict, box, K=None):
     """The n-link sliding law u = K0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint: the
     one-link :class:`~flexjoint_drake.sliding.SlidingController` itself with per-joint
-    values (:func:`sliding_joint_values`), ports of n entries per signal. No reaching-time
-    witness (the one-link controller's is for one joint): read it from the log.
+    values (:func:`sliding_joint_values`), ports of n entries per signal, and the same
+    reaching-time witness (each joint's first |sigma_i| <= delta_i; the arm's reaching time
+    is the last of them).
     """
     return SlidingController(Gains(switching=gains.get("switching", "sat")),
-                             joints=sliding_joint_values(gains, box, K), detect_reaching=False)
+                             joints=sliding_joint_values(gains, box, K))
 
 
 class NLinkMonitorLaw:
