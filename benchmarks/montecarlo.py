@@ -64,7 +64,7 @@ from single_run import make_peer  # noqa: E402  (the scipy peer right-hand side)
 
 from flexjoint_drake import KwanYeungConfig, PlantParameters, SimulationOptions, simulate  # noqa: E402
 from flexjoint_drake.ensemble import METRIC_NAMES, build_ensemble_system, simulate_ensemble  # noqa: E402
-from flexjoint_drake.montecarlo import StudySpec, run_study  # noqa: E402
+from flexjoint_drake.study import StudySpec, run_study  # noqa: E402
 
 T_FINAL = 10.0
 T_EVAL = np.linspace(0.0, T_FINAL, 1001)  # the diagrams' 0.01 s log grid

@@ -334,7 +334,7 @@ def cache_command(args) -> dict:
 
 
 def _add_montecarlo_parser(sub) -> None:
-    from .montecarlo import add_cli_arguments
+    from .study.cli import add_cli_arguments
     mc = sub.add_parser("montecarlo", allow_abbrev=False,
                         help="Monte Carlo study over the parameter box (samples.csv, summary.json, "
                              "figures)",
@@ -385,7 +385,7 @@ def main(argv=None) -> int:
             res = _run_and_save(cfg, args.name, Path(args.out), plot=not args.no_plot)
             return 1 if res.diverged else 0
         elif args.command == "montecarlo":
-            from .montecarlo import cli_main
+            from .study.cli import cli_main
             return cli_main(args)
         elif args.command == "cache":
             cache_command(args)

@@ -37,7 +37,7 @@
 # 4. what do the worst samples look like (Fig. 1 panels), and does re-running
 #    one sample alone give exactly its row of the study?
 #
-# Everything runs through `flexjoint_drake.montecarlo` (the same code as the
+# Everything runs through `flexjoint_drake.study` (the same code as the
 # command line `flexjoint-drake montecarlo`).
 
 # %%
@@ -53,10 +53,9 @@ from flexjoint_drake import (PAPER_BOX, TRUE_PLANT, KwanYeungConfig, PlantParame
                              SimulationOptions, build_kwan_yeung_diagram, show_diagram, simulate)
 from flexjoint_drake.config import NAMES
 from flexjoint_drake.ensemble import METRIC_NAMES, build_ensemble_system
-from flexjoint_drake.montecarlo import (StudySpec, Uniform, load_samples, run_study, sample_rows,
-                                        sample_seed)
 from flexjoint_drake.plotting import plot_runs
-from flexjoint_drake.study_plots import envelope
+from flexjoint_drake.study import (StudySpec, Uniform, envelope, load_samples, run_study,
+                                   sample_rows, sample_seed)
 
 # The test suite sets FLEXJOINT_NOTEBOOK_SHORT=1: 24 samples of 5 s instead of
 # 200 samples of the paper's 10 s (the reaching phase then is not over for most
@@ -386,7 +385,7 @@ print("\n".join(f"  {c:24s} {row[c]}" for c in ("index", "seed", "status", *NAME
 #
 # Change the spec and re-run the notebook: more samples; a
 # `TruncatedNormal(mean, std)` for $k$ (imported from
-# `flexjoint_drake.montecarlo`); `controllers=("kwan_yeung", "spong")` to run
+# `flexjoint_drake.study`); `controllers=("kwan_yeung", "spong")` to run
 # Spong's controller on the same samples (notebook 3: it diverges on soft
 # joints); or `Uniform(lo, hi)` reaching outside the box with
 # `allow_outside_box=True`, to see where the robustness guarantee runs out.

@@ -17,7 +17,7 @@ from flexjoint_drake import Gains, KwanYeungConfig, PlantParameters, SimulationO
 from flexjoint_drake import _batch
 from flexjoint_drake.diagram import build_kwan_yeung_diagram
 from flexjoint_drake.ensemble import METRIC_NAMES, simulate_ensemble
-from flexjoint_drake.montecarlo import StudySpec
+from flexjoint_drake.study import StudySpec
 
 pytest.importorskip("numba")
 

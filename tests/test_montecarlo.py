@@ -23,11 +23,11 @@ import pytest
 
 from flexjoint_drake import (ConfigError, DivergenceBounds, KwanYeungConfig, PlantParameters,
                              SimulationOptions, simulate)
-from flexjoint_drake import montecarlo as mc
 from flexjoint_drake.cli import main as cli_main
 from flexjoint_drake.ensemble import METRIC_NAMES, simulate_ensemble
-from flexjoint_drake.montecarlo import (COLUMNS, Fixed, StudySpec, TruncatedNormal, Uniform,
-                                        load_samples, run_study, sample_rows)
+from flexjoint_drake.study import (COLUMNS, Fixed, StudySpec, TruncatedNormal, Uniform,
+                                   load_samples, parse_distribution, run_study, sample_rows)
+from flexjoint_drake.study import backends, files, run, worker  # where patched names live
 
 SPEC = StudySpec(
     samples=12, seed=5, distributions={"I": Uniform(-0.2, 1.1)}, allow_outside_box=True,
@@ -107,14 +107,14 @@ def test_one_sample_rerun_alone_equals_its_row(reference):
 
 def test_raising_batch_is_retried_per_sample(reference, tmp_path, monkeypatch):
     """A batch whose simulation raises: only the samples that raise alone become errors."""
-    real = mc.simulate_ensemble
+    real = worker.simulate_ensemble
 
     def flaky(config, plants, **kw):
         if any(p.k > 5.0 for p in plants):
             raise RuntimeError("injected failure\nsecond line")
         return real(config, plants, **kw)
 
-    monkeypatch.setattr(mc, "simulate_ensemble", flaky)
+    monkeypatch.setattr(worker, "simulate_ensemble", flaky)
     _study(tmp_path, batch_size=6)
     ref = list(csv.DictReader(io.StringIO((reference[0] / "samples.csv").read_text())))
     got = list(csv.DictReader(io.StringIO((tmp_path / "samples.csv").read_text())))
@@ -134,7 +134,7 @@ def test_resume_after_interrupt(reference, tmp_path, monkeypatch):
     the full suite, ~3 runs in 8 on a loaded machine, never alone: the delivery of the
     signal is the interpreter's, tested below for the one handler of ours.)
     """
-    real = mc.run_batch
+    real = backends.run_batch
 
     def interrupted(spec, a, b):
         res = real(spec, a, b)
@@ -142,10 +142,10 @@ def test_resume_after_interrupt(reference, tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return res
 
-    monkeypatch.setattr(mc, "run_batch", interrupted)
+    monkeypatch.setattr(backends, "run_batch", interrupted)
     with pytest.raises(KeyboardInterrupt):
         _study(tmp_path, batch_size=3)
-    monkeypatch.setattr(mc, "run_batch", real)
+    monkeypatch.setattr(backends, "run_batch", real)
     text = (tmp_path / "samples.csv").read_text()
     assert text.endswith("\n") and len(text.splitlines()) == 1 + 6
     assert not (tmp_path / "summary.json").exists()
@@ -166,7 +166,7 @@ def test_sigint_while_writing_is_held_until_the_rows_are_written():
     before = signal.getsignal(signal.SIGINT)
     wrote = []
     with pytest.raises(KeyboardInterrupt):
-        with mc._deferred_sigint():
+        with files._deferred_sigint():
             signal.raise_signal(signal.SIGINT)      # delivered synchronously to this thread
             wrote.append("row")                     # still runs: the signal is held
     assert wrote == ["row"]
@@ -242,10 +242,10 @@ def test_spec_round_trips_and_validates():
         StudySpec(samples=3, controllers=("pid",))
     with pytest.raises(ConfigError, match="mass"):
         StudySpec(samples=3, distributions={"k": TruncatedNormal(100.0, 1.0)})
-    assert mc.parse_distribution("normal:5:1") == TruncatedNormal(5.0, 1.0)
-    assert mc.parse_distribution("7.5") == Fixed(7.5)
+    assert parse_distribution("normal:5:1") == TruncatedNormal(5.0, 1.0)
+    assert parse_distribution("7.5") == Fixed(7.5)
     with pytest.raises(ConfigError, match="distribution"):
-        mc.parse_distribution("gamma:1")
+        parse_distribution("gamma:1")
 
 
 def test_cli_both_controllers_with_figures(tmp_path):
@@ -329,7 +329,7 @@ def test_numpy_stepper_equals_simulator_bitwise(case):
 def test_study_csv_same_with_simulator_stepper(reference, tmp_path, monkeypatch):
     """samples.csv does not depend on the stepper: the Simulator path writes the same bytes."""
     from flexjoint_drake import ensemble
-    monkeypatch.setattr(mc, "default_stepper",
+    monkeypatch.setattr(worker, "default_stepper",
                         lambda integrator, stepper=None: ensemble.default_stepper(integrator,
                                                                                   "simulator"))
     _study(tmp_path, batch_size=5)
@@ -353,12 +353,12 @@ def test_stepper_choice_is_checked():
 
 
 def test_auto_batch_is_balanced_over_workers(monkeypatch):
-    monkeypatch.setattr(mc, "MAX_AUTO_BATCH", 100)
-    assert mc._auto_batch(1000, 2) == 100
-    assert mc._auto_batch(450, 2) == 75       # 6 batches: 3 per worker, none short
-    assert mc._auto_batch(150, 2) == 75
-    assert mc._auto_batch(7, 4) == 2
-    assert mc._auto_batch(1, 2) == 1
+    monkeypatch.setattr(run, "MAX_AUTO_BATCH", 100)
+    assert run._auto_batch(1000, 2) == 100
+    assert run._auto_batch(450, 2) == 75       # 6 batches: 3 per worker, none short
+    assert run._auto_batch(150, 2) == 75
+    assert run._auto_batch(7, 4) == 2
+    assert run._auto_batch(1, 2) == 1
 
 
 def test_spong_numpy_stepper_equals_simulator_bitwise():

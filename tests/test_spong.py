@@ -200,7 +200,7 @@ def test_lyapunov_flexibility_term_is_the_rigid_torque_error(spong_paper_run):
 
 def _box_plants(n, seed=1):
     from flexjoint_drake import PlantParameters
-    from flexjoint_drake.montecarlo import StudySpec
+    from flexjoint_drake.study import StudySpec
     spec = StudySpec(samples=n, seed=seed)
     return [PlantParameters(**spec.sample_parameters(i)) for i in range(n)]
 
@@ -293,7 +293,7 @@ def test_spong_reused_ensemble_diagram_is_bitwise_fresh(spong_box_ensemble):
 def test_montecarlo_spong_sample_rerun_alone_equals_its_row(tmp_path):
     """Spong runs in batches now: a sample re-run alone (N = 1) gives its samples.csv row."""
     from flexjoint_drake import KwanYeungConfig
-    from flexjoint_drake.montecarlo import StudySpec, load_samples, run_study, sample_rows
+    from flexjoint_drake.study import StudySpec, load_samples, run_study, sample_rows
     spec = StudySpec(samples=5, seed=1, controllers=("kwan_yeung", "spong"),
                      base=KwanYeungConfig(simulation=SimulationOptions(t_final=3.5)))
     run_study(spec, tmp_path, batch_size=5, progress=False, plot=False)

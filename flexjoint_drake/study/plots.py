@@ -1,4 +1,4 @@
-"""Summary and figures of a Monte Carlo study (:mod:`flexjoint_drake.montecarlo`).
+"""Summary and figures of a Monte Carlo study (:mod:`flexjoint_drake.study`).
 
 Everything here reads the study's files back (``samples.csv``, the time-major
 ``e1_<controller>.npy``), so a finished or resumed study can be summarised
@@ -26,8 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import NAMES
-from .ensemble import METRIC_NAMES
+from ..config import NAMES
+from ..ensemble import METRIC_NAMES
+from .files import load_samples
 
 __all__ = ["summarize_study", "envelope", "spearman", "MAX_LISTED", "ENVELOPE_QUANTILES"]
 
@@ -131,7 +132,6 @@ def _quantiles(v) -> dict:
 
 def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True) -> dict:
     """Write ``summary.json``, ``envelope.csv`` (and the figures) of the study in ``out``."""
-    from .montecarlo import load_samples
     out = Path(out)
     data = load_samples(out)
     n_rows = len(data["index"])
@@ -223,8 +223,10 @@ def _write_envelope_csv(path: Path, envelopes: dict):
 # Figures
 # ---------------------------------------------------------------------------
 
+# pyplot is imported where a figure is drawn: every worker process imports this package
+# (flexjoint_drake.study), and none of them draws.
 def _plot_all(out, spec, per, envelopes, summary) -> list[str]:
-    from .plotting import plt
+    from ..plotting import plt
     written = []
     for name, fn in (("e1_envelope.png", _plot_envelope), ("metric_histograms.png", _plot_histograms),
                      ("metric_vs_parameter.png", _plot_scatter)):
@@ -241,7 +243,7 @@ def _plot_all(out, spec, per, envelopes, summary) -> list[str]:
 
 
 def _colors():
-    from .plotting import plt
+    from ..plotting import plt
     return plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
 
@@ -251,7 +253,7 @@ def _title(spec, done) -> str:
 
 
 def _plot_envelope(out, spec, per, envelopes, summary):
-    from .plotting import plt
+    from ..plotting import plt
     cs = spec.controllers
     fig, axes = plt.subplots(2, len(cs), figsize=(6.5 * len(cs), 7), sharex=True, squeeze=False,
                              gridspec_kw={"height_ratios": [3, 1]})
@@ -295,7 +297,7 @@ def _hist_values(v):
 
 
 def _plot_histograms(out, spec, per, envelopes, summary):
-    from .plotting import plt
+    from ..plotting import plt
     cs, colors = spec.controllers, _colors()
     fig, axes = plt.subplots(2, 4, figsize=(16, 7.5))
     axes = axes.ravel()
@@ -341,7 +343,7 @@ def _plot_histograms(out, spec, per, envelopes, summary):
 
 
 def _plot_scatter(out, spec, per, envelopes, summary):
-    from .plotting import plt
+    from ..plotting import plt
     cs, colors = spec.controllers, _colors()
     params = spec.varied or NAMES
     rows = list(METRIC_NAMES) + ["divergence_time"]
@@ -379,7 +381,7 @@ def _plot_scatter(out, spec, per, envelopes, summary):
 
 
 def _plot_controllers(out, spec, per, envelopes, summary):
-    from .plotting import plt
+    from ..plotting import plt
     cs, colors = spec.controllers, _colors()
     params = spec.varied or NAMES
     fig, axes = plt.subplots(1, len(params) + 1, figsize=(3.6 * (len(params) + 1), 3.8))
