@@ -14,7 +14,6 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Mapping
 
 import numpy as np
@@ -189,11 +188,6 @@ class StudySpec:
         d["spong_gains"] = _dataclass_from_dict(SpongGains(), d["spong_gains"])
         d["controllers"] = tuple(d["controllers"])
         return cls(**d)
-
-    @classmethod
-    def load(cls, out) -> "StudySpec":
-        """The spec of the study in directory ``out`` (its ``study.json``)."""
-        return cls.from_dict(json.loads((Path(out) / "study.json").read_text())["spec"])
 
     def replace(self, **changes) -> "StudySpec":
         return dataclasses.replace(self, **changes)
