@@ -1,5 +1,5 @@
 """Command line: ``flexjoint-drake reproduce``, ``simulate``, ``stability-map``, ``montecarlo``,
-``two-link-example``, ``nlink``.
+``two-link-example``, ``cache`` (``nlink`` is an alias of ``simulate --model two-link``).
 
 Also ``python -m flexjoint_drake ...``. Every option's default is the paper's value.
 """
@@ -10,11 +10,12 @@ import argparse
 import sys
 from pathlib import Path
 
-from .config import (ConfigError, DisturbanceConfig, Gains, INTEGRATORS, InitialState,
-                     KwanYeungConfig, PAPER_BOX, SimulationOptions, TRAJECTORY_KINDS, TRUE_PLANT,
+from .config import (ConfigError, DisturbanceConfig, Gains, InitialState,
+                     KwanYeungConfig, PAPER_BOX, SimulationOptions, TRUE_PLANT,
                      TrajectoryConfig)
 from .estimator import dead_zone_radius
 from .analysis import nominal_stiffness_box
+from .simulate_options import ONE_LINK, add_simulate_arguments, resolve
 from .spong import SpongConfig, SpongGains
 
 __all__ = ["main", "reproduce", "build_parser", "config_from_args", "stability_map_command"]
@@ -85,99 +86,12 @@ def reproduce(out="results", plot: bool = True) -> dict:
     return results
 
 
-def _add_simulation_options(p: argparse.ArgumentParser) -> None:
-    g = Gains()
-    d = DisturbanceConfig()
-    s = SimulationOptions()
-    true = TRUE_PLANT
-    plant = p.add_argument_group("true plant (must lie in the parameter box unless --allow-outside-box)")
-    plant.add_argument("--stiffness", type=float, default=true.k, metavar="K",
-                       help=f"true joint stiffness k [N m/rad] (default {true.k})")
-    plant.add_argument("--link-inertia", type=float, default=true.I, metavar="I",
-                       help=f"true link inertia I [kg m^2] (default {true.I})")
-    plant.add_argument("--motor-inertia", type=float, default=true.J, metavar="J",
-                       help=f"true motor inertia J [kg m^2] (default {true.J})")
-    plant.add_argument("--mgl", type=float, default=true.MgL, metavar="MGL",
-                       help=f"true gravity moment MgL [N m] (default {true.MgL})")
-    plant.add_argument("--allow-outside-box", action="store_true",
-                       help="simulate a true plant outside the parameter box (no reaching guarantee)")
-    plant.add_argument("--box-k0", type=float, default=None, metavar="K0",
-                       help="nominal stiffness k0 of the parameter box, with delta k = k0/2 (the "
-                            "paper's ratio); e.g. 1066.67 for k = 1600 (default the paper's box, "
-                            "k0 = 5)")
-    init = p.add_argument_group("initial state")
-    init.add_argument("--q1-0", type=float, default=0.0, help="link angle q1(0) [rad] (default 0)")
-    init.add_argument("--q1dot-0", type=float, default=0.0, help="link velocity q1'(0) [rad/s] (default 0)")
-    init.add_argument("--q2-0", type=float, default=0.0, help="motor angle q2(0) [rad] (default 0)")
-    init.add_argument("--q2dot-0", type=float, default=0.0, help="motor velocity q2'(0) [rad/s] (default 0)")
-    init.add_argument("--theta-hat-0", type=float, nargs=2, metavar=("TH1", "TH2"), default=None,
-                      help="initial estimates of [I/k, MgL/k] [kg m^2/(N m), rad] "
-                           "(default nominal: I0/k0, MgL0/k0 = 0.2, 2); with --controller spong "
-                           "the estimates of [I + J, MgL] (default I0 + J0, MgL0 = 2, 10)")
-    init.add_argument("--on-surface", action="store_true",
-                      help="override q2(0), q2'(0) so that eta(0) = eta'(0) = 0, i.e. sigma(0) = 0")
-    p.add_argument("--controller", choices=("kwan-yeung", "spong"), default="kwan-yeung",
-                   help="Kwan-Yeung's sliding design or Spong's (1989) adaptive design (default "
-                        "kwan-yeung); the sliding options (--phi, --boundary-layer, --eps, "
-                        "--switching, --on-surface) do not apply to spong and are ignored")
-    ctl = p.add_argument_group("controller gains")
-    ctl.add_argument("--lambda", dest="lam", type=float, default=g.lam, help=f"lambda [1/s] (default {g.lam})")
-    ctl.add_argument("--kd", type=float, default=g.k_D, help=f"k_D (default {g.k_D})")
-    ctl.add_argument("--gamma-inv", type=float, nargs=2, metavar=("G1", "G2"), default=list(g.gamma_inv),
-                     help=f"adaptation gains g1 g2 (default {g.gamma_inv[0]:g} {g.gamma_inv[1]:g})")
-    ctl.add_argument("--phi", type=float, default=g.phi, help=f"sliding slope phi [1/s] (default {g.phi})")
-    ctl.add_argument("--boundary-layer", type=float, default=g.delta, metavar="DELTA",
-                     help=f"boundary-layer width delta [rad/s] (default {g.delta})")
-    ctl.add_argument("--eps", type=float, default=g.eps,
-                     help=f"reaching rate eps in sigma sigma' <= -eps|sigma| [rad/s^2] (default {g.eps})")
-    ctl.add_argument("--switching", choices=("sat", "sign"), default=g.switching,
-                     help="sat(sigma/delta) boundary layer, or the ideal sgn(sigma) simulated with a "
-                          "fixed step (default sat)")
-    ctl.add_argument("--dead-zone", default="0", metavar="RADIUS|auto",
-                     help="Remark 2 dead zone on ||[e1, e1']|| [rad]: a radius, 'auto' for the "
-                          "radius from delta/phi, or 0 for none (default 0)")
-    sg = SpongGains()
-    sp = p.add_argument_group("Spong's controller (--controller spong; also uses --lambda, --gamma-inv, "
-                              "--dead-zone RADIUS)")
-    sp.add_argument("--spong-kd", type=float, default=sg.K_D, metavar="K_D",
-                    help=f"torque gain K_D on r [N m s/rad] (default {sg.K_D:g} = k0 k_D)")
-    sp.add_argument("--kv", type=float, default=None,
-                    help="fast damping Kv in u_f = Kv (q1' - q2') [N m s/rad] (default: critical "
-                         "damping of the nominal fast mode, 2 zeta_f J0 sqrt(k0 (1/I0 + 1/J0)))")
-    sp.add_argument("--zeta-f", type=float, default=sg.zeta_f,
-                    help=f"fast-mode damping ratio used when --kv is not given (default {sg.zeta_f:g})")
-    dist = p.add_argument_group("disturbance d = offset + amplitude sin(frequency t)")
-    dist.add_argument("--disturbance-amplitude", type=float, default=d.amplitude,
-                      help=f"[N m] (default {d.amplitude})")
-    dist.add_argument("--disturbance-frequency", type=float, default=d.frequency,
-                      help=f"[rad/s] (default {d.frequency})")
-    dist.add_argument("--disturbance-offset", type=float, default=d.offset, help=f"[N m] (default {d.offset})")
-    traj = p.add_argument_group("desired trajectory")
-    traj.add_argument("--trajectory", choices=TRAJECTORY_KINDS, default="exponential",
-                      help="exponential: 1 - exp(-t) (the paper's); sinusoid: A sin(w t); "
-                           "waypoints: C^4 rest-to-rest segments (default exponential)")
-    traj.add_argument("--amplitude", type=float, default=0.5, help="sinusoid amplitude A [rad] (default 0.5)")
-    traj.add_argument("--frequency", type=float, default=1.0, help="sinusoid frequency w [rad/s] (default 1)")
-    sim = p.add_argument_group("simulation")
-    sim.add_argument("--t-final", type=float, default=s.t_final, help=f"duration [s] (default {s.t_final})")
-    sim.add_argument("--log-period", type=float, default=s.log_period,
-                     help=f"logging period [s] (default {s.log_period}); the integrator stops at each log time")
-    sim.add_argument("--integrator", choices=INTEGRATORS, default=s.integrator,
-                     help=f"Drake integration scheme (default {s.integrator})")
-    sim.add_argument("--accuracy", type=float, default=s.accuracy,
-                     help=f"error-control accuracy (default {s.accuracy})")
-    sim.add_argument("--fixed-step", type=float, default=None,
-                     help="fixed step [s] without error control (default: error control; "
-                          "sign switching uses 2e-4)")
-    out = p.add_argument_group("output")
-    out.add_argument("--out", default="results", help="output directory (default ./results)")
-    out.add_argument("--name", default="simulate", help="run name in summary.json (default simulate)")
-    out.add_argument("--no-plot", action="store_true", help="do not write the figure")
-
-
 def config_from_args(a: argparse.Namespace) -> KwanYeungConfig | SpongConfig:
     """The :class:`KwanYeungConfig` (or, ``--controller spong``, :class:`SpongConfig`)
-    that ``simulate``'s options describe."""
+    that ``simulate``'s parsed options describe (``--model one-link``)."""
+    kind, a = resolve(a)
+    if kind != ONE_LINK:
+        raise ConfigError(f"--model {a.model} is an n-link arm: run it with run_nlink")
     gains = Gains(lam=a.lam, k_D=a.kd, gamma_inv=tuple(a.gamma_inv), phi=a.phi,
                   delta=a.boundary_layer, eps=a.eps, switching=a.switching)
     spong = getattr(a, "controller", "kwan-yeung") == "spong"
@@ -224,19 +138,14 @@ def build_parser() -> argparse.ArgumentParser:
                                    "fig2_spong.png, summary.json and <run>/trajectory.csv.")
     r.add_argument("--out", default="results", help="output directory (default ./results)")
     r.add_argument("--no-plot", action="store_true", help="do not write figures")
-    s = sub.add_parser("simulate", help="one configurable simulation (one-link, two-link or a URDF arm)",
+    s = sub.add_parser("simulate", help="one closed-loop run of any arm (one-link, two-link, URDF/SDF)",
                        allow_abbrev=False,
-                       description="One closed-loop run; writes <out>/<name>/trajectory.csv, "
-                                   "<out>/<name>.png and the run in <out>/summary.json. The options "
-                                   "below are the one-link example's; with --model two-link or "
-                                   "--model-file ARM.urdf the n-link options apply instead "
-                                   "(--case 1|2|3, per-joint --stiffness and --motor-inertia, ...): "
-                                   "see `flexjoint-drake simulate --model two-link --help`.")
-    s.add_argument("--model", choices=("one-link", "two-link"), default="one-link",
-                   help="one-link: the paper's example (default); two-link: the planar 2-link arm")
-    s.add_argument("--model-file", default=None, metavar="ARM.urdf",
-                   help="a serial revolute arm from URDF or SDFormat (n-link options apply)")
-    _add_simulation_options(s)
+                       description="One closed-loop run of the arm --model; writes "
+                                   "<out>/<name>/trajectory.csv, <out>/<name>.png and the run in "
+                                   "<out>/summary.json, and prints its table. Options of one kind "
+                                   "of arm only are grouped at the end. (Alias: `nlink`, with "
+                                   "--model two-link by default.)")
+    add_simulate_arguments(s)
     m = sub.add_parser("stability-map", allow_abbrev=False,
                        help="sweep the joint stiffness: closed-loop eigenvalues and divergence",
                        description="For each k (log-spaced) and both controllers: linearise the "
@@ -260,18 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="eigenvalues only (no nonlinear runs; a few seconds in all)")
     m.add_argument("--out", default="results", help="output directory (default ./results)")
     _add_montecarlo_parser(sub)
-    _add_nlink_parser(sub)
     _add_example_parser(sub)
     _add_cache_parser(sub)
     return p
-
-
-def _add_nlink_parser(sub) -> None:
-    from .nlink.cli import __doc__ as doc, add_cli_arguments
-    nl = sub.add_parser("nlink", allow_abbrev=False, formatter_class=argparse.RawDescriptionHelpFormatter,
-                        help="alias of `simulate --model two-link|FILE`: one n-link run, Case 1, 2 or 3",
-                        description=doc)
-    add_cli_arguments(nl)
 
 
 def _add_example_parser(sub) -> None:
@@ -287,21 +187,13 @@ def _add_example_parser(sub) -> None:
     ex.add_argument("--no-plot", action="store_true", help="do not write the figure")
 
 
-def _nlink_simulate_argv(argv):
-    """``simulate --model two-link ...`` / ``simulate --model-file F ...`` as ``nlink`` argv, else None."""
-    if not argv or argv[0] != "simulate":
-        return None
-    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    pre.add_argument("--model", default="one-link")
-    pre.add_argument("--model-file", default=None)
-    known, rest = pre.parse_known_args(argv[1:])
-    if known.model_file is not None:
-        if known.model != "one-link":
-            raise SystemExit("flexjoint-drake simulate: error: give --model or --model-file, not both")
-        return ["nlink", "--model", known.model_file] + rest
-    if known.model == "two-link":
-        return ["nlink", "--model", "two-link"] + rest
-    return None
+def _alias(argv: list) -> list:
+    """``nlink ...`` is ``simulate --model two-link ...`` (its --model defaults to two-link)."""
+    if argv and argv[0] == "nlink":
+        model = any(a in ("--model", "--model-file") or a.startswith(("--model=", "--model-file="))
+                    for a in argv[1:])
+        return ["simulate"] + ([] if model else ["--model", "two-link"]) + argv[1:]
+    return argv
 
 
 def _add_cache_parser(sub) -> None:
@@ -370,19 +262,20 @@ def stability_map_command(args) -> dict:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    nlink_argv = _nlink_simulate_argv(argv)
-    args = build_parser().parse_args(nlink_argv if nlink_argv is not None else argv)
-    if nlink_argv is not None:
-        args.command = "nlink"
+    argv = _alias(list(sys.argv[1:] if argv is None else argv))
+    args = build_parser().parse_args(argv)
     try:
         if args.command == "reproduce":
             reproduce(args.out, plot=not args.no_plot)
         elif args.command == "stability-map":
             stability_map_command(args)
         elif args.command == "simulate":
+            kind, resolved = resolve(args)
+            if kind != ONE_LINK:
+                from .nlink.cli import cli_main as nlink_main
+                return nlink_main(resolved)
             cfg = config_from_args(args)
-            res = _run_and_save(cfg, args.name, Path(args.out), plot=not args.no_plot)
+            res = _run_and_save(cfg, resolved.name, Path(resolved.out), plot=not resolved.no_plot)
             return 1 if res.diverged else 0
         elif args.command == "montecarlo":
             from .study.cli import cli_main
@@ -396,9 +289,6 @@ def main(argv=None) -> int:
             results = run_example(args.t_final, cases=tuple(args.cases), out=args.out,
                                   plot=not args.no_plot)
             return 1 if any(res.diverged for res, _ in results.values()) else 0
-        elif args.command == "nlink":
-            from .nlink.cli import cli_main as nlink_main
-            return nlink_main(args)
     except ConfigError as exc:
         print(f"flexjoint-drake: error: {exc}", file=sys.stderr)
         return 2

@@ -30,3 +30,41 @@ def test_simulate_writes_its_run(tmp_path):
     run = json.loads((tmp_path / "summary.json").read_text())["runs"]["k5"]
     assert run["true_parameters"]["k"] == 5.0 and run["t_final"] == 2.0
     assert (tmp_path / "k5" / "trajectory.csv").exists() and (tmp_path / "k5.png").exists()
+
+
+def test_one_command_line_for_every_arm(tmp_path, capsys):
+    """`simulate --model one-link|two-link|PATH.urdf`: an option of the other kind of arm
+    exits 2 naming what to use instead; a model that is neither exits 2; `nlink` is an alias."""
+    out = ["--out", str(tmp_path), "--no-plot"]
+    assert main(["simulate", "--model", "two-link", "--on-surface", "--q1-0", "0.1"] + out) == 2
+    err = capsys.readouterr().err
+    assert "--q1-0 does not apply to --model two-link" in err and "--q1-offset" in err
+    assert main(["simulate", "--case", "3"] + out) == 2             # one-link is the default model
+    assert "--case does not apply to --model one-link" in capsys.readouterr().err
+    assert main(["simulate", "--model", "three-link"] + out) == 2
+    assert "--model must be one-link, two-link or a .urdf/.sdf file" in capsys.readouterr().err
+    assert main(["simulate", "--model", str(tmp_path / "missing.urdf")] + out) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["simulate", "--gamma-inv", "1"] + out) == 2
+    assert "--gamma-inv takes 2 values for --model one-link" in capsys.readouterr().err
+    assert main(["simulate", "--model", "two-link", "--gamma-inv", "1", "2"] + out) == 2
+    assert "--gamma-inv takes one value for an n-link arm" in capsys.readouterr().err
+    assert main(["nlink", "--kd", "auto", "--model", "one-link"] + out) == 2  # alias, then one link
+    assert "'auto' is for n-link arms" in capsys.readouterr().err
+
+
+def test_simulate_urdf_arm_by_path_shares_the_options(tmp_path):
+    """--model PATH.urdf with the shared disturbance, trajectory and integrator options lands
+    in the run's record; the summary has the run contract of every arm."""
+    from pathlib import Path
+    urdf = Path(__file__).resolve().parents[1] / "flexjoint_drake" / "rigid" / "data" / "chain7.urdf"
+    assert main(["simulate", "--model", str(urdf), "--t-final", "2e-4", "--log-period", "1e-4",
+                 "--disturbance-amplitude", "0.2", "--trajectory", "sinusoid", "--amplitude", "0.1",
+                 "--stiffness", "500", "--gamma-inv", "1e-6", "--name", "c7", "--no-plot",
+                 "--out", str(tmp_path)]) == 0
+    run = json.loads((tmp_path / "summary.json").read_text())["runs"]["c7"]
+    assert run["n"] == 7 and run["model"] == str(urdf)
+    assert run["disturbance"]["amplitude"] == 0.2 and run["trajectory"]["kind"] == "sinusoid"
+    assert run["gains"]["gamma_inv"] == 1e-6
+    assert set(run["max_abs_e1"]) == {"whole", "last_half", "last_second"}
+    assert len(run["per_joint"]["u_range"]) == 7 and run["true_parameters"]["K"] == [525.0] * 7

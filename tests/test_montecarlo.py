@@ -15,7 +15,6 @@ import csv
 import io
 import json
 import math
-import os
 import signal
 
 import numpy as np

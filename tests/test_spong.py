@@ -167,8 +167,11 @@ def test_cli_simulate_spong_takes_every_simulate_option(tmp_path):
     simulate_parser = parser._subparsers._group_actions[0].choices["simulate"]
     given = {a for a in argv if a.startswith("--")}
     every = {s for act in simulate_parser._actions for s in act.option_strings if s.startswith("--")}
-    # the argv above really uses every option (--model-file selects the n-link path instead)
-    assert every - given == {"--help", "--model-file"}
+    # the argv above really uses every option of one link (--model-file and the n-link
+    # options select or apply to n-link arms)
+    from flexjoint_drake.simulate_options import N_LINK_ONLY
+    n_link = {"--" + d.replace("_", "-") for d in N_LINK_ONLY}
+    assert every - given == {"--help", "--model-file"} | n_link
     cfg = config_from_args(parser.parse_args(argv))
     assert isinstance(cfg, SpongConfig)
     assert cfg.plant.as_tuple() == (1.05, 1.02, 12.0, 8.0) and cfg.box.nominal.k == 6.0

@@ -1,4 +1,7 @@
-"""``flexjoint-drake simulate --model two-link|FILE`` (alias ``nlink``): one n-link run, Case 1, 2 or 3.
+"""One n-link run of ``flexjoint-drake simulate --model two-link|ARM.urdf|ARM.sdf``, Case 1, 2 or 3.
+
+The options are ``simulate``'s (:mod:`flexjoint_drake.simulate_options`); this module turns
+them into arms, a box, gains and a run.
 
 Outputs follow the one-link contract: ``<out>/summary.json`` (``runs[name]``),
 ``<out>/<name>/trajectory.csv`` (per joint i the one-link columns with the
@@ -9,8 +12,9 @@ the true plant is a perturbed arm inside the +/-3 % base-parameter box, as in
 tests/test_nlink.py) or a ``.urdf`` / ``.sdf`` file (the true plant is the
 file's arm itself: no inertia mismatch; only J differs, by half the J box).
 
-Desired trajectories: joint i moves 0 -> +/-``--step`` rad (alternating sign)
-with a C^4 rest-to-rest segment over 2 s. ``--start``: ``rest`` (default) at
+Desired trajectories: joint i moves 0 -> +/-``--amplitude`` rad (alternating sign)
+with a C^4 rest-to-rest segment over 2 s (``--trajectory waypoints``, the default;
+``sinusoid`` and ``exponential`` move by the same size). ``--start``: ``rest`` (default) at
 rest with q1(0) = q1d(0) + --q1-offset (alternating sign) and the springs
 pre-tensioned, q2 = q1 + zd(0), motors at rest (sigma(0) = -zd'(0), a short
 reaching phase); ``surface``: the same q1 and sigma(0) = 0 exactly (needs a
@@ -45,7 +49,6 @@ distal links: chain7 (K = 500) takes about 1e5 steps for 2 s with it, 507 with
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
@@ -53,68 +56,7 @@ import numpy as np
 from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
 from ..results import write_summary
 
-__all__ = ["add_cli_arguments", "cli_main", "run_nlink"]
-
-
-def add_cli_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", default="two-link", metavar="two-link|FILE",
-                   help="'two-link' (planar 2-link arm) or a .urdf/.sdf file (default two-link)")
-    p.add_argument("--case", type=int, choices=(1, 2, 3), default=2,
-                   help="1: K known (2.3); 2: K = k I, k unknown (2.14); 3: K diagonal, unknown, "
-                        "Craig's law (2.16)-(2.23) (default 2)")
-    p.add_argument("--stiffness", type=float, nargs="+", default=None, metavar="K",
-                   help="joint stiffness [N m/rad]: one value (K = k I) or one per joint "
-                        "(Cases 1 and 3); nominal in Cases 2 and 3, where the true K is "
-                        "K (1 + --k-error) (default 20)")
-    p.add_argument("--k-error", type=float, default=0.05,
-                   help="Cases 2 and 3: relative error of the true K against the nominal, inside "
-                        "the +/-10 %% K box (default 0.05)")
-    p.add_argument("--motor-inertia", type=float, nargs="+", default=[1.0], metavar="J0",
-                   help="nominal motor inertia [kg m^2]: one value (every joint) or one per joint "
-                        "(default 1); the true J is 1.03 J0")
-    p.add_argument("--lambda", dest="lam", type=float, default=2.0, help="lambda [1/s] (default 2)")
-    p.add_argument("--kd", default="auto", metavar="KD|auto",
-                   help="k_D, every joint, or auto: per joint from --bandwidth (default auto)")
-    p.add_argument("--bandwidth", type=float, default=50.0,
-                   help="--kd auto: the r-pole of each joint [rad/s] (default 50)")
-    p.add_argument("--gamma-inv", type=float, default=None,
-                   help="adaptation gain, every base parameter (default Case 2: 1; Case 1: mean K)")
-    p.add_argument("--kp", type=float, default=None, help="Case 3: Kp (default lambda^2)")
-    p.add_argument("--kv", type=float, default=None, help="Case 3: Kv (default 2 lambda)")
-    p.add_argument("--no-projection", action="store_true",
-                   help="Case 3: adapt without parameter projection (D1_hat may become singular)")
-    p.add_argument("--dead-zone", default="0", metavar="RADIUS|auto",
-                   help="Remark 2 dead zone: no adaptation while ||[e1; e1']|| <= RADIUS [rad]; "
-                        "'auto' for the boundary-layer radius of the case (Case 3: with the sampled "
-                        "max ||D1_hat^-1|| over the projection box); 0 = off (default 0)")
-    p.add_argument("--f-bound", choices=("auto", "vertices", "linear"), default="auto",
-                   help="how F >= |f - f0| is bounded over the box: the box's vertices, "
-                        "first order over the whole box times --f-margin (fast for many "
-                        "parameters), or auto (vertices when all are used; the default)")
-    p.add_argument("--f-margin", type=float, default=1.5,
-                   help="margin of --f-bound linear on its second-order rest (default 1.5)")
-    p.add_argument("--phi", type=float, default=25.0, help="sliding slope phi [1/s] (default 25)")
-    p.add_argument("--boundary-layer", type=float, default=0.1, metavar="DELTA",
-                   help="boundary-layer width delta [rad/s] (default 0.1)")
-    p.add_argument("--ripple", type=float, default=0.0, metavar="AMPLITUDE",
-                   help="torque ripple d_i = AMPLITUDE sin(--ripple-frequency t + i) [N m] at every "
-                        "joint (default 0)")
-    p.add_argument("--ripple-frequency", type=float, default=1.0, help="[rad/s] (default 1)")
-    p.add_argument("--step", type=float, default=0.5,
-                   help="size of the desired 2 s rest-to-rest move [rad] (default 0.5)")
-    p.add_argument("--start", choices=("rest", "surface", "unloaded"), default="rest",
-                   help="initial state: rest (pre-tensioned, motors at rest; default), surface "
-                        "(sigma(0) = 0) or unloaded (q2 = q1)")
-    p.add_argument("--q1-offset", type=float, default=0.0,
-                   help="|q1(0) - q1d(0)| [rad], alternating sign per joint (default 0)")
-    p.add_argument("--t-final", type=float, default=0.5, help="duration [s] (default 0.5)")
-    p.add_argument("--log-period", type=float, default=0.01, help="logging period [s] (default 0.01)")
-    p.add_argument("--accuracy", type=float, default=1e-4,
-                   help="integrator accuracy (default 1e-4: within 1e-9 rad of a 1e-10 reference on "
-                        "the 2-link arm, see simulate_nlink)")
-    p.add_argument("--out", default="results", help="output directory (default ./results)")
-    p.add_argument("--name", default=None, help="run name (default nlink_<model>_case<case>)")
-    p.add_argument("--no-plot", action="store_true", help="do not write the figure")
+__all__ = ["cli_main", "run_nlink"]
 
 
 def _arms(args):
@@ -129,7 +71,7 @@ def _arms(args):
     else:
         rigid_nom = rigid_true = MultibodyArm.from_file(args.model)
     n = rigid_nom.n
-    K = np.array(args.stiffness if args.stiffness is not None else [20.0], dtype=float)
+    K = np.array(args.stiffness, dtype=float)
     J0 = np.array(args.motor_inertia, dtype=float)
     for name, x in (("--stiffness", K), ("--motor-inertia", J0)):
         if x.shape not in ((1,), (n,)):
@@ -181,15 +123,15 @@ def run_nlink(args) -> dict:
     default_gi = {1: float(np.mean(K)), 2: 1.0, 3: 0.005}[args.case]
     gi = args.gamma_inv if args.gamma_inv is not None else default_gi
     gains = NLinkGains(case=args.case, lam=args.lam, k_D=kd, gamma_inv=gi, phi=args.phi,
-                       delta=args.boundary_layer, kp=args.kp, kv=args.kv,
-                       projection=not args.no_projection, dead_zone=_dead_zone_arg(getattr(args, "dead_zone", "0")),
-                       f_bound=args.f_bound,
+                       delta=args.boundary_layer, eps=args.eps, switching=args.switching,
+                       kp=args.kp, kv=args.kv, projection=not args.no_projection,
+                       dead_zone=_dead_zone_arg(args.dead_zone), f_bound=args.f_bound,
                        f_margin=args.f_margin)
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
-    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(s * args.step)))
-            for s in sign]
-    dist = [DisturbanceConfig(amplitude=args.ripple, frequency=args.ripple_frequency, phase=float(i))
-            for i in range(n)]
+    traj = [_trajectory(args, float(s)) for s in sign]
+    dist = [DisturbanceConfig(amplitude=args.disturbance_amplitude,
+                              frequency=args.disturbance_frequency,
+                              offset=args.disturbance_offset, phase=float(i)) for i in range(n)]
     system = build_nlink_diagram(true, nominal, box=box, gains=gains, trajectories=traj,
                                  disturbances=dist, log_period=args.log_period)
     ctx = system.create_context(q1=args.q1_offset * sign, on_surface=args.start == "surface",
@@ -208,10 +150,15 @@ def run_nlink(args) -> dict:
                              f_bound=getattr(system.reference, "f_bound", "vertices"),
                              dead_zone=float(system.estimator.dead_zone)),
                   initial_state=dict(start=args.start, q1_offset=args.q1_offset),
-                  disturbance=dict(ripple=args.ripple, frequency=args.ripple_frequency),
+                  disturbance=dict(amplitude=args.disturbance_amplitude,
+                                   frequency=args.disturbance_frequency,
+                                   offset=args.disturbance_offset),
+                  trajectory=dict(kind=args.trajectory, amplitude=args.amplitude,
+                                  frequency=args.frequency),
                   vertex_bound_exhaustive=bool(system.reference.exhaustive))
     res = simulate_nlink(system, args.t_final, ctx, accuracy=args.accuracy, name=name,
-                         record=record, progress=lambda line: print(line, flush=True))
+                         integrator=args.integrator, fixed_step=args.fixed_step, record=record,
+                         progress=lambda line: print(line, flush=True))
     res.extra["finite"] = bool(all(np.all(np.isfinite(v)) for v in res.ports.values()))
     summary = res.summary()
     out = Path(args.out)
@@ -227,6 +174,16 @@ def run_nlink(args) -> dict:
         plt.close(fig)
         print(f"[nlink] wrote {out / f'{name}.png'}")
     return summary
+
+
+def _trajectory(args, sign: float) -> TrajectoryConfig:
+    """Joint i's desired trajectory: the move of size --amplitude, sign alternating by joint."""
+    amp = sign * args.amplitude
+    if args.trajectory == "waypoints":
+        return TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, amp))
+    if args.trajectory == "sinusoid":
+        return TrajectoryConfig(kind="sinusoid", amplitude=amp, frequency=args.frequency)
+    return TrajectoryConfig(kind="exponential", final=amp)
 
 
 def _dead_zone_arg(value):

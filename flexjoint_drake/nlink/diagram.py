@@ -260,7 +260,7 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
                    max_step: float = 0.01, integrator: str = "runge_kutta3",
                    bounds: DivergenceBounds | None = None, progress=None,
                    progress_period: float = 5.0, name: str | None = None,
-                   record: dict | None = None) -> Result:
+                   record: dict | None = None, fixed_step: float | None = None) -> Result:
     """Integrate ``system`` (built with a ``log_period``) to ``t_final`` [s].
 
     Returns a :class:`~flexjoint_drake.results.Result` (the one result type of every
@@ -268,6 +268,7 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
     the run contract); ``name`` defaults to the diagram's name, ``record`` (JSON-ready)
     describes the run in its summary (model, case, parameters, ...).
 
+    ``fixed_step`` [s]: a fixed step without error control instead of ``accuracy``.
     ``progress`` (e.g. ``print``): called with a line (simulated time, steps, wall
     time) every ``progress_period`` seconds of wall time while the run lasts.
 
@@ -298,7 +299,7 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
     context = system.create_context() if context is None else context
     log_period = system.log_period
     options = SimulationOptions(t_final=t_final, integrator=integrator, accuracy=accuracy,
-                                max_step=max_step, log_period=log_period,
+                                max_step=max_step, log_period=log_period, fixed_step=fixed_step,
                                 divergence=DivergenceBounds() if bounds is None else bounds)
     report = None if progress is None else _Progress(progress, progress_period, t_final)
     outcome = advance(system, context, options, report=report)
