@@ -30,6 +30,7 @@ Quick use::
     print(result.table()); result.plot("fig1.png")
 """
 
+from .backend import Backend
 from .config import (ConfigError, DisturbanceConfig, DivergenceBounds, Gains, InitialState,
                      KwanYeungConfig, NOMINAL, PAPER_BOX, ParameterBox, PlantParameters,
                      SimulationOptions, TRAJECTORY_KINDS, TRUE_PLANT, TrajectoryConfig)
@@ -51,7 +52,7 @@ from .visualization import save_diagram, show_diagram
 __version__ = "0.1.0"
 
 __all__ = [
-    "ConfigError", "DisturbanceConfig", "DivergenceBounds", "Gains", "InitialState",
+    "Backend", "ConfigError", "DisturbanceConfig", "DivergenceBounds", "Gains", "InitialState",
     "KwanYeungConfig", "NOMINAL", "PAPER_BOX", "ParameterBox", "PlantParameters",
     "SimulationOptions", "TRAJECTORY_KINDS", "TRUE_PLANT", "TrajectoryConfig",
     "KwanYeungDiagram", "add_kwan_yeung", "build_kwan_yeung_diagram",

@@ -5,9 +5,14 @@ Each calc's math is written once, on scalars of any type (``sliding_control``,
 the type). An ensemble's calc (N > 1 samples, float64) may instead hand its
 port vectors to a *kernel*: a loop over the samples that calls those same
 functions on each sample's floats, compiled by numba (``cache=True``, no
-fastmath, numpy's error model). Without numba, with ``FLEXJOINT_DRAKE_JIT=0``,
-or for AutoDiffXd / Expression, the calcs run the functions on numpy arrays or
-scalars as before.
+fastmath, numpy's error model).
+
+Selection. A system runs its kernels when the
+:class:`~flexjoint_drake.backend.Backend` it was built with says ``kernels=True``
+(the default where numba is importable, unless ``FLEXJOINT_DRAKE_JIT=0``; see
+:meth:`Backend.default`): it stores that flag and passes it to :func:`use_kernel`.
+With ``kernels=False``, or for AutoDiffXd / Expression, the calcs run the functions
+on numpy arrays or scalars as before.
 
 Equal results: a kernel performs the IEEE operations of the numpy path in the
 same order (numba without fastmath does not contract ``a * b + c`` into an
@@ -20,8 +25,8 @@ numba caches a kernel by its own file's time stamp and does not notice edits
 of the functions it calls; :func:`_compile` therefore drops the kernels'
 cache files when the source of any compiled function (or of this module)
 changed since they were written. A numba that cannot compile the kernels
-raises on the first ensemble evaluation; ``FLEXJOINT_DRAKE_JIT=0`` then runs
-the numpy path.
+raises on the first ensemble evaluation; a diagram built with
+``Backend(..., kernels=False)`` then runs the numpy path.
 """
 
 from __future__ import annotations
@@ -36,15 +41,10 @@ import warnings
 
 import numpy as np
 
-__all__ = ["jitable", "kernel", "enabled", "set_enabled", "use_kernel", "vector_reader",
-           "parameter_reader", "blocks"]
-
-#: Set to "0" to run the numpy path even where numba is installed.
-ENV = "FLEXJOINT_DRAKE_JIT"
+__all__ = ["jitable", "kernel", "use_kernel", "vector_reader", "parameter_reader", "blocks"]
 
 _JITABLE: list = []   # scalar functions kernels call (compiled together with them)
 _KERNELS: list = []
-_state = {"enabled": None}  # None: not decided yet (numba is imported on first use)
 
 
 def jitable(fn):
@@ -73,24 +73,11 @@ def kernel(fn) -> _Kernel:
     return k
 
 
-def enabled() -> bool:
-    """Whether calcs use kernels: numba importable and not disabled by ``FLEXJOINT_DRAKE_JIT=0``."""
-    if _state["enabled"] is None:
-        _state["enabled"] = os.environ.get(ENV, "1") != "0" and _numba() is not None
-    return _state["enabled"]
-
-
-def set_enabled(flag: bool) -> bool:
-    """Turn kernels on or off for this process (tests compare both paths); returns the old flag."""
-    old = enabled()
-    _state["enabled"] = bool(flag) and _numba() is not None
-    return old
-
-
-def use_kernel(x, count: int) -> bool:
+def use_kernel(x, count: int, kernels: bool) -> bool:
     """True when a calc given the port vector ``x`` of ``count`` signal blocks runs its kernel:
-    an ensemble (more than one entry per block) of float64 entries, with kernels enabled."""
-    return len(x) > count and x.dtype == np.float64 and enabled()
+    an ensemble (more than one entry per block) of float64 entries, and ``kernels`` (the
+    system's :attr:`Backend.kernels <flexjoint_drake.backend.Backend.kernels>`)."""
+    return kernels and len(x) > count and x.dtype == np.float64
 
 
 def blocks(x, count: int):
@@ -198,7 +185,8 @@ def _register(numba) -> None:
 def _compile() -> None:
     numba = _numba()
     if numba is None:
-        raise RuntimeError("kernels need numba (pip install numba); check enabled() first")
+        raise RuntimeError("kernels need numba (pip install numba); build with "
+                           "Backend(..., kernels=False)")
     if not getattr(_compile, "done", False):
         _register(numba)
         _drop_stale_caches(numba)

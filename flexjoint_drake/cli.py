@@ -320,13 +320,13 @@ def _add_cache_parser(sub) -> None:
 
 def cache_command(args) -> dict:
     """Run ``flexjoint-drake cache`` with parsed ``args``; returns the cache's info after it."""
-    from .rigid import fast
+    from . import compile_cache
     if args.prune is not None and not args.prune >= 0.0:
         raise ConfigError(f"--prune must be >= 0 days, got {args.prune}")
     if args.clear or args.prune is not None:
-        removed = fast.prune_cache(0.0 if args.clear else args.prune)
+        removed = compile_cache.prune_cache(0.0 if args.clear else args.prune)
         print(f"removed {removed} compiled librar{'y' if removed == 1 else 'ies'}")
-    info = fast.cache_info()
+    info = compile_cache.cache_info()
     print(f"{info['dir']}: {info['files']} compiled librar{'y' if info['files'] == 1 else 'ies'}, "
           f"{info['bytes'] / 1e6:.1f} MB" + (f", least recently used {info['oldest_days']:.1f} "
                                               "days ago" if info["files"] else ""))

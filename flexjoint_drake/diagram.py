@@ -19,6 +19,7 @@ from pydrake.systems.primitives import LogVectorOutput
 
 import numpy as np
 
+from .backend import Backend, resolve
 from .config import InitialState, KwanYeungConfig
 from .disturbance import DisturbanceSource
 from .estimator import AdaptiveEstimator
@@ -170,23 +171,29 @@ LOGGED_PORTS = {
 
 
 def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig, plants=None,
-                   detect_reaching: bool = True) -> dict:
+                   detect_reaching: bool = True, backend: Backend | None = None) -> dict:
     """Add the closed loop's systems to ``builder``, connect them, return them by name.
 
     ``plants``: a list of N true-plant parameter sets simulates an ensemble of N
     samples in this one diagram (every port carries N entries per signal);
-    default: the single ``config.plant``.
+    default: the single ``config.plant``. ``backend``: the route of the calcs
+    (:class:`~flexjoint_drake.backend.Backend`; None: :meth:`Backend.default`), handed
+    to every system.
     """
     g, box = config.gains, config.box
+    b = resolve(backend)
     plants = [config.plant] if plants is None else list(plants)
     N = len(plants)
-    plant = builder.AddNamedSystem("plant", FlexibleJointPlant(plants if N > 1 else plants[0]))
+    plant = builder.AddNamedSystem("plant", FlexibleJointPlant(plants if N > 1 else plants[0],
+                                                               backend=b))
     trajectory = builder.AddNamedSystem("trajectory", DesiredTrajectory(config.trajectory))
     disturbance = builder.AddNamedSystem("disturbance", DisturbanceSource(config.disturbance, N))
-    estimator = builder.AddNamedSystem("estimator", AdaptiveEstimator(g, config.theta_hat0, N))
-    reference = builder.AddNamedSystem("reference", ReferenceGenerator(g, box, N))
-    controller = builder.AddNamedSystem("controller", SlidingController(g, box, N, detect_reaching))
-    monitor = builder.AddNamedSystem("monitor", LyapunovMonitor(g, N))
+    estimator = builder.AddNamedSystem("estimator", AdaptiveEstimator(g, config.theta_hat0, N,
+                                                                      backend=b))
+    reference = builder.AddNamedSystem("reference", ReferenceGenerator(g, box, N, backend=b))
+    controller = builder.AddNamedSystem("controller", SlidingController(g, box, N, detect_reaching,
+                                                                        backend=b))
+    monitor = builder.AddNamedSystem("monitor", LyapunovMonitor(g, N, backend=b))
     systems = dict(plant=plant, trajectory=trajectory, disturbance=disturbance,
                    estimator=estimator, reference=reference, controller=controller,
                    monitor=monitor)
@@ -196,16 +203,17 @@ def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig, plants=None
 
 def build_kwan_yeung_diagram(config: KwanYeungConfig = KwanYeungConfig(),
                              log_period: float | None = None, plants=None,
-                             logged=None, detect_reaching: bool = True) -> KwanYeungDiagram:
+                             logged=None, detect_reaching: bool = True,
+                             backend: Backend | None = None) -> KwanYeungDiagram:
     """Build the paper example's closed loop from ``config``.
 
     With ``log_period`` [s], the ports of :data:`LOGGED_PORTS` (or the names in
     ``logged``) are logged at that period (``KwanYeungDiagram.logs``). Note
     that a logging period makes the integrator stop at every publish time.
-    ``plants``: see :func:`add_kwan_yeung` (ensembles).
+    ``plants``, ``backend``: see :func:`add_kwan_yeung` (ensembles, the calcs' route).
     """
     builder = DiagramBuilder()
-    handles = add_kwan_yeung(builder, config, plants, detect_reaching)
+    handles = add_kwan_yeung(builder, config, plants, detect_reaching, backend)
     logs = {}
     if log_period is not None:
         for name, (system, port) in LOGGED_PORTS.items():

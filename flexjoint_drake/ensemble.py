@@ -31,9 +31,9 @@ state (with the calcs compiled, the numpy loop was 3.8-4.0x faster at N = 4000,
 no log sinks (their preallocated logs cost ~0.12 MB per sample and context):
 it reads e1, sigma, u and V from the ports at the log times. Like Drake's
 integrator, a step's first stage reuses the port values the logs and the guard
-evaluated at its start state. With numba installed, the RK3 sums and the
-guard's bound check are compiled loops (the same operations in the same order;
-the calcs' kernels are described in :mod:`._batch`). ``"simulator"``, the
+evaluated at its start state. When the diagram's :class:`~.backend.Backend` has
+kernels (numba), the RK3 sums and the guard's bound check are compiled loops (the same
+operations in the same order; the calcs' kernels are described in :mod:`._batch`). ``"simulator"``, the
 reference, runs Drake's Simulator with log sinks; it is the only choice for
 the other integrators.
 """
@@ -47,6 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import _batch as batch
+from .backend import Backend
 from .config import KwanYeungConfig, PlantParameters
 from .diagram import build_kwan_yeung_diagram
 from .simulation import DivergenceGuard, make_simulator
@@ -133,7 +134,8 @@ def _divergence_report(guard, N, failure, t_now):
     return div_t, reasons
 
 
-def build_ensemble_system(config: KwanYeungConfig, plants, stepper: str = "numpy"):
+def build_ensemble_system(config: KwanYeungConfig, plants, stepper: str = "numpy",
+                          backend: Backend | None = None):
     """The diagram :func:`simulate_ensemble` builds for ``len(plants)`` samples.
 
     Pass it back as ``system=`` to simulate other plants (same count, same
@@ -141,19 +143,21 @@ def build_ensemble_system(config: KwanYeungConfig, plants, stepper: str = "numpy
     in a Diagram are never freed by pydrake, so a loop over batches should
     reuse one. ``stepper="simulator"`` adds the log sinks that stepper reads
     (each context then holds their preallocated logs, ~0.13 MB per sample);
-    the numpy stepper reads the ports and needs none.
+    the numpy stepper reads the ports and needs none. ``backend``: the calcs' route
+    (:class:`~flexjoint_drake.backend.Backend`, e.g. kernels or not; None: the default).
     """
     logged = stepper == "simulator"
     return build_kwan_yeung_diagram(
         config.replace(allow_outside_box=True),
         log_period=config.simulation.log_period if logged else None,
         plants=list(plants), logged=("tracking_error", "sliding", "lyapunov"),
-        detect_reaching=False)
+        detect_reaching=False, backend=backend)
 
 
 def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | None = None,
                       integrator: str = "runge_kutta3", system=None,
-                      stepper: str | None = None) -> EnsembleResult:
+                      stepper: str | None = None,
+                      backend: Backend | None = None) -> EnsembleResult:
     """Simulate one closed loop per entry of ``plants`` (PlantParameters), all in one diagram.
 
     ``config`` supplies everything but the true plant (gains, box, initial state,
@@ -161,10 +165,11 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     ``system``: a diagram from :func:`build_ensemble_system` for the same
     ``config``, number of plants and stepper, reused (a fresh context carries
     ``plants``). ``stepper``: ``"numpy"`` (default for RK3) or ``"simulator"``
-    (see the module notes; bitwise the same results).
+    (see the module notes; bitwise the same results). ``backend``: see
+    :func:`build_ensemble_system` (ignored with ``system``, which has its own).
     """
     stepper = default_stepper(integrator, stepper)
-    return run_ensemble(config, plants, lambda c, p: build_ensemble_system(c, p, stepper),
+    return run_ensemble(config, plants, lambda c, p: build_ensemble_system(c, p, stepper, backend),
                         _kwan_yeung_signals, fixed_step=fixed_step, integrator=integrator,
                         system=system, stepper=stepper, probes=_kwan_yeung_probes)
 
@@ -257,6 +262,7 @@ def _advance_numpy(system, context, config, sim_opts, probes):
     """
     N, opts = system.batch_size, config.simulation
     diagram = system.diagram
+    kernels = system.plant.backend.kernels   # the RK3 sums' route: the diagram's (backend.py)
     if context.num_discrete_state_groups() or context.num_abstract_states() \
             or diagram.GetWitnessFunctions(context):
         raise ValueError("the numpy stepper needs a diagram with continuous state only "
@@ -329,7 +335,7 @@ def _advance_numpy(system, context, config, sim_opts, probes):
 
     def monitor(t):
         nonlocal next_torque
-        if t < next_torque and _within(x, bound):
+        if t < next_torque and _within(x, bound, kernels):
             return False
         if t >= next_torque:
             next_torque = t + guard.torque_period
@@ -358,10 +364,10 @@ def _advance_numpy(system, context, config, sim_opts, probes):
             # The context holds (t, x) (set after the last step, or the initial / refrozen
             # state), so, as in Drake, k1 reuses what the logs and the guard just evaluated.
             k1 = derivatives(t, None, xdot[0])
-            k2 = derivatives(t + h / 2, _rk3_stage2(x, k1, h / 2, stage[0]), xdot[1])
-            k3 = derivatives(t + h, _rk3_stage3(x, k1, k2, -h, 2 * h, stage[0]), xdot[2])
+            k2 = derivatives(t + h / 2, _rk3_stage2(x, k1, h / 2, stage[0], kernels), xdot[1])
+            k3 = derivatives(t + h, _rk3_stage3(x, k1, k2, -h, 2 * h, stage[0], kernels), xdot[2])
             h6 = h / 6.0
-            x, stage[1] = _rk3_step(x, k1, k2, k3, h6, 4 * h6, stage[1]), x
+            x, stage[1] = _rk3_step(x, k1, k2, k3, h6, 4 * h6, stage[1], kernels), x
         except RuntimeError as exc:  # as the Simulator path: recorded, not raised
             failure = f"integrator failure: {str(exc).splitlines()[0]}"
             break
@@ -391,7 +397,8 @@ def _advance_numpy(system, context, config, sim_opts, probes):
 
 
 # The RK3 sums, x + sum_j (c_j k_j) as PlusEqScaled forms them ((0.0 + c1 k1) + c2 k2 ...),
-# into ``out``: compiled loops for float states (kernels on), else the same numpy expressions.
+# into ``out``: compiled loops for float states (the diagram's backend has kernels), else the
+# same numpy expressions.
 
 @batch.kernel
 def _stage2_kernel(x, k1, c1, out):
@@ -419,31 +426,31 @@ def _within_kernel(x, bound):
     return True
 
 
-def _rk3_stage2(x, k1, c1, out):
-    if batch.enabled():
+def _rk3_stage2(x, k1, c1, out, kernels):
+    if kernels:
         _stage2_kernel(x, k1, c1, out)
         return out
     return x + (0.0 + k1 * c1)
 
 
-def _rk3_stage3(x, k1, k2, c1, c2, out):
-    if batch.enabled():
+def _rk3_stage3(x, k1, k2, c1, c2, out, kernels):
+    if kernels:
         _stage3_kernel(x, k1, k2, c1, c2, out)
         return out
     return x + ((0.0 + k1 * c1) + k2 * c2)
 
 
-def _rk3_step(x, k1, k2, k3, c1, c2, out):
+def _rk3_step(x, k1, k2, k3, c1, c2, out, kernels):
     """The step's new state: x + (h/6) k1 + (4h/6) k2 + (h/6) k3 with c1 = h/6, c2 = 4h/6."""
-    if batch.enabled():
+    if kernels:
         _step_kernel(x, k1, k2, k3, c1, c2, out)
         return out
     return x + (((0.0 + k1 * c1) + k2 * c2) + k3 * c1)
 
 
-def _within(x, bound) -> bool:
-    """Whether |x| <= bound entrywise (False for NaN)."""
-    if batch.enabled():
+def _within(x, bound, kernels: bool) -> bool:
+    """Whether |x| <= bound entrywise (False for NaN); ``kernels``: as a compiled loop."""
+    if kernels:
         return _within_kernel(x, bound)
     return bool(np.all(np.abs(x) <= bound))
 

@@ -23,6 +23,7 @@ from . import _batch as batch
 from . import _math as m
 from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribute, pack, parameters,
                      unpack)
+from .backend import resolve
 from .config import Gains
 
 __all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adaptation_law",
@@ -121,13 +122,15 @@ def AdaptiveEstimator_(T):
         """
 
         def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), batch_size: int = 1,
-                       converter=None, *, regressor=None, **options):
+                       converter=None, *, regressor=None, backend=None, **options):
             LeafSystem_[T].__init__(self, converter)
+            self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, **options)
             if regressor is not None:
                 from .nlink.systems import estimator_law
                 self.gains, self.theta_hat0, self.batch_size = gains, theta_hat0, 1
-                self._impl = estimator_law(self, T, regressor, gains, theta_hat0, **options)
+                self._impl = estimator_law(self, T, regressor, gains, theta_hat0, self.backend,
+                                           **options)
                 self._active = None
                 return
             if options:
@@ -154,14 +157,14 @@ def AdaptiveEstimator_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.theta_hat0, other.batch_size, converter=converter,
-                            **other._model)
+                            backend=other.backend, **other._model)
 
         __getattr__ = law_attribute
 
         def _calc_tracking(self, context, output):
             lam = context.get_numeric_parameter(self._p).GetAtIndex(0)
             meas, qd = self._read(self._meas, context), self._read(self._qd, context)
-            if batch.use_kernel(meas, 5):
+            if batch.use_kernel(meas, 5, self.backend.kernels):
                 _tracking_kernel(batch.blocks(meas, 5), qd, lam,
                                  batch.blocks(output.get_mutable_value(), 8))
                 return
@@ -186,7 +189,7 @@ def AdaptiveEstimator_(T):
             flag = self._read(self._adaptation, context) if m.value(dz) > 0.0 else self._ones
             x = context.get_continuous_state_vector()
             theta = x.get_value() if T is float else x.CopyToVector()
-            if batch.use_kernel(meas, 5):
+            if batch.use_kernel(meas, 5, self.backend.kernels):
                 _theta_kernel(batch.blocks(meas, 5), batch.blocks(tracking, 8), batch.blocks(theta, 2),
                               flag, g1, g2, batch.blocks(output.get_mutable_value(), 4))
                 return
@@ -201,7 +204,8 @@ def AdaptiveEstimator_(T):
                 return
             N = self.batch_size
             rates = self._read(self._theta, context)[2 * N:4 * N]
-            if batch.use_kernel(rates, 2):  # the rates times the 0/1 sample mask, in place
+            # the rates times the 0/1 sample mask, in place
+            if batch.use_kernel(rates, 2, self.backend.kernels):
                 out = batch.blocks(derivatives.get_mutable_vector().get_mutable_value(), 2)
                 np.multiply(batch.blocks(rates, 2), self._param(context, self._active), out=out)
                 return

@@ -20,6 +20,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _math as m
 from ._drake import declare_parameter, law_attribute, pack, parameters, unpack
+from .backend import resolve
 from .config import Gains
 
 __all__ = ["LyapunovMonitor", "LyapunovMonitor_", "lyapunov_function", "lyapunov_derivative",
@@ -81,13 +82,14 @@ def LyapunovMonitor_(T):
         """
 
         def _construct(self, gains: Gains = Gains(), batch_size: int = 1, converter=None, *,
-                       regressor=None, **options):
+                       regressor=None, backend=None, **options):
             LeafSystem_[T].__init__(self, converter)
+            self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, **options)
             if regressor is not None:
                 from .nlink.systems import monitor_law
                 self.gains, self.batch_size = gains, 1
-                self._impl = monitor_law(self, T, regressor, gains, **options)
+                self._impl = monitor_law(self, T, regressor, gains, self.backend, **options)
                 return
             if options:
                 raise TypeError(f"LyapunovMonitor: unknown option(s) {sorted(options)} "
@@ -104,7 +106,8 @@ def LyapunovMonitor_(T):
                                        self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.gains, other.batch_size, converter=converter, **other._model)
+            Impl._construct(self, other.gains, other.batch_size, converter=converter,
+                            backend=other.backend, **other._model)
 
         __getattr__ = law_attribute
 

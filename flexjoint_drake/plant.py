@@ -14,6 +14,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from . import _batch as batch
 from . import _math as m
 from . import model
+from .backend import resolve
 from ._drake import apply_mask, declare_parameter, freeze_samples, law_attribute, pack, unpack
 from .config import PlantParameters
 
@@ -62,12 +63,13 @@ def FlexibleJointPlant_(T):
         """
 
         def _construct(self, parameters: PlantParameters | Sequence[PlantParameters] = PlantParameters(),
-                       converter=None, *, regressor=None, theta_r=None, J=None, K=None):
+                       converter=None, *, regressor=None, theta_r=None, J=None, K=None, backend=None):
             LeafSystem_[T].__init__(self, converter)
+            self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, theta_r=theta_r, J=J, K=K)
             if regressor is not None:
                 from .nlink.systems import plant_law
-                self._impl = plant_law(self, T, regressor, theta_r, J, K)
+                self._impl = plant_law(self, T, regressor, theta_r, J, K, self.backend)
                 self.parameters, self.samples, self._active = None, [None], None
                 return
             self.parameters = parameters
@@ -90,7 +92,8 @@ def FlexibleJointPlant_(T):
                                          prerequisites_of_calc={self.numeric_parameter_ticket(NumericParameterIndex(self._p))})
 
         def _construct_copy(self, other, converter=None):
-            Impl._construct(self, other.parameters, converter=converter, **other._model)
+            Impl._construct(self, other.parameters, converter=converter, backend=other.backend,
+                            **other._model)
 
         __getattr__ = law_attribute
 
@@ -126,7 +129,7 @@ def FlexibleJointPlant_(T):
         def _calc_measurement(self, context, output):
             p = self._param(context, self._p)
             x = self._continuous_state(context)
-            if batch.use_kernel(x, 4):
+            if batch.use_kernel(x, 4, self.backend.kernels):
                 _measurement_kernel(batch.blocks(p, 4), batch.blocks(x, 4),
                                     batch.blocks(output.get_mutable_value(), 5))
                 return
@@ -154,7 +157,7 @@ def FlexibleJointPlant_(T):
             x = self._continuous_state(context)
             meas = self._read(self._meas, context)
             u, d = self._read(self._u, context), self._read(self._d, context)
-            if batch.use_kernel(x, 4):
+            if batch.use_kernel(x, 4, self.backend.kernels):
                 _derivative_kernel(batch.blocks(p, 4), batch.blocks(x, 4), meas[2 * len(u):3 * len(u)],
                                    u, d, self._param(context, self._active),
                                    batch.blocks(derivatives.get_mutable_vector().get_mutable_value(), 4))

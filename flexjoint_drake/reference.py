@@ -27,6 +27,7 @@ from . import _batch as batch
 from . import _math as m
 from . import model
 from ._drake import declare_parameter, law_attribute, pack, parameters, unpack
+from .backend import resolve
 from .config import Gains, ParameterBox
 from .estimator import adaptation_law, tracking_signals
 
@@ -101,13 +102,15 @@ def ReferenceGenerator_(T):
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
-                       batch_size: int = 1, converter=None, *, regressor=None, **options):
+                       batch_size: int = 1, converter=None, *, regressor=None, backend=None,
+                       **options):
             LeafSystem_[T].__init__(self, converter)
+            self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, **options)
             if regressor is not None:
                 from .nlink.systems import reference_law
                 self.gains, self.box, self.batch_size = gains, box, 1
-                self._impl = reference_law(self, T, regressor, gains, box, **options)
+                self._impl = reference_law(self, T, regressor, gains, box, self.backend, **options)
                 return
             if options:
                 raise TypeError(f"ReferenceGenerator: unknown option(s) {sorted(options)} "
@@ -125,7 +128,7 @@ def ReferenceGenerator_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.box, other.batch_size, converter=converter,
-                            **other._model)
+                            backend=other.backend, **other._model)
 
         __getattr__ = law_attribute
 
@@ -136,7 +139,7 @@ def ReferenceGenerator_(T):
         def _calc(self, context, output):
             lam, k_D, g1, g2, I0, MgL0, k0, a_z, a_g = parameters(context, self._p)
             meas, qd, theta, adapt = (self._read(port, context) for port in self._inputs)
-            if batch.use_kernel(meas, 5):
+            if batch.use_kernel(meas, 5, self.backend.kernels):
                 _reference_kernel(batch.blocks(meas, 5), qd, batch.blocks(theta, 4), adapt,
                                   lam, k_D, g1, g2, I0, MgL0, k0, a_z, a_g,
                                   batch.blocks(output.get_mutable_value(), 4))

@@ -32,6 +32,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from . import _batch as batch
 from . import _math as m
 from ._drake import declare_parameter, pack, parameters, unpack
+from .backend import resolve
 from .config import ConfigError, Gains, ParameterBox
 
 __all__ = ["SlidingController", "SlidingController_", "switching_gain", "sliding_control",
@@ -133,8 +134,9 @@ def SlidingController_(T):
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
                        batch_size: int = 1, detect_reaching: bool = True, converter=None,
-                       joints: dict | None = None):
+                       joints: dict | None = None, backend=None):
             LeafSystem_[T].__init__(self, converter)
+            self.backend = resolve(backend)   # kernels or not, fixed here (backend.py)
             self.gains, self.box, self.switching = gains, box, gains.switching
             self.batch_size = N = int(batch_size)
             self.detect_reaching = bool(detect_reaching)
@@ -165,7 +167,7 @@ def SlidingController_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.box, other.batch_size, other.detect_reaching,
-                            converter=converter, joints=other.joints)
+                            converter=converter, joints=other.joints, backend=other.backend)
 
         def set_design(self, context, gains: Gains, box: ParameterBox) -> None:
             """Write new gains / parameter box into this system's ``context`` (one joint)."""
@@ -194,7 +196,7 @@ def SlidingController_(T):
             phi, delta, eps, J0, dJ, Jmax, k0, dk = parameters(context, self._p)
             meas, zd = self._read(self._meas, context), self._read(self._zd, context)
             d_bound = self._read(self._d_bound, context)
-            if batch.use_kernel(meas, 5):
+            if batch.use_kernel(meas, 5, self.backend.kernels):
                 _sliding_kernel(batch.blocks(meas, 5), batch.blocks(zd, 4), d_bound,
                                 phi, delta, eps, J0, dJ, Jmax, k0, dk, self.switching == "sat",
                                 batch.blocks(output.get_mutable_value(), 6))
@@ -207,7 +209,8 @@ def SlidingController_(T):
             # n joints: the same sliding_control on arrays, each parameter a block of n
             # (repeated over the samples of an ensemble)
             meas, zd = self._meas.Eval(context), self._zd.Eval(context)
-            if batch.use_kernel(meas, 5):      # float: the same law per entry, compiled
+            # float: the same law per entry, compiled
+            if batch.use_kernel(meas, 5, self.backend.kernels):
                 self._joints_kernel(context, meas, zd, output.get_mutable_value())
                 return
             p = unpack(context.get_numeric_parameter(self._p).CopyToVector(), len(PARAMETER_NAMES))
@@ -229,7 +232,7 @@ def SlidingController_(T):
                 # evaluation needs no sliding port (one calc less; that port, the same law,
                 # is evaluated only where it is logged or monitored)
                 meas = self._meas.Eval(context)
-                if batch.use_kernel(meas, 5):
+                if batch.use_kernel(meas, 5, self.backend.kernels):
                     out = np.empty(6 * W)
                     self._joints_kernel(context, meas, self._zd.Eval(context), out)
                     output.get_mutable_value()[:] = out[5 * W:]

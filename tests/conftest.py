@@ -17,6 +17,30 @@ from flexjoint_drake import (InitialState, KwanYeungConfig, NOMINAL, Gains,  # n
                              SimulationOptions, simulate)
 
 
+def numpy_backend():
+    """The numpy route of the laws (the reference), kernels as the default backend's."""
+    from flexjoint_drake import Backend
+    return Backend("numpy", kernels=Backend.default().kernels)
+
+
+def casadi_backend():
+    """The CasADi route the tests compare with numpy: compiled where a C compiler exists,
+    else the virtual machine (kernels as the default's); skips without casadi."""
+    pytest.importorskip("casadi")
+    from flexjoint_drake.backend import Backend, find_compiler
+    return Backend("compiled" if find_compiler() else "casadi-vm",
+                   kernels=Backend.default().kernels)
+
+
+def mirrored_context(system, context):
+    """A context of ``system`` (a diagram built like the one of ``context``, e.g. on another
+    backend) with ``context``'s time and continuous state (parameters: the defaults)."""
+    ctx = system.diagram.CreateDefaultContext()
+    ctx.SetTime(context.get_time())
+    ctx.SetContinuousState(context.get_continuous_state_vector().CopyToVector())
+    return ctx
+
+
 def central_difference(t, x):
     """Central difference of x(t) at the interior samples (t[1:-1])."""
     return (x[2:] - x[:-2]) / (t[2:] - t[:-2])

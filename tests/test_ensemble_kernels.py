@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from flexjoint_drake import Gains, KwanYeungConfig, PlantParameters, SimulationOptions
-from flexjoint_drake import _batch
+from flexjoint_drake import Backend, _batch
 from flexjoint_drake.diagram import build_kwan_yeung_diagram
 from flexjoint_drake.ensemble import METRIC_NAMES, simulate_ensemble
 from flexjoint_drake.montecarlo import StudySpec
@@ -35,11 +35,7 @@ PORTS = [("plant", "measurement"), ("estimator", "tracking_error"), ("estimator"
          ("disturbance", "d"), ("monitor", "lyapunov")]
 
 
-@pytest.fixture(autouse=True)
-def _kernels_restored():
-    old = _batch.set_enabled(True)
-    yield
-    _batch.set_enabled(old)
+KERNELS, NUMPY = Backend("numpy", kernels=True), Backend("numpy", kernels=False)
 
 
 def _state(seed=0):
@@ -50,12 +46,12 @@ def _state(seed=0):
     return x, theta
 
 
-def _evaluate(cfg, plants, x, theta, t=0.3):
+def _evaluate(cfg, plants, x, theta, t=0.3, backend=KERNELS):
     """Every port of PORTS and the diagram's time derivatives at (t, x, theta)."""
     one = len(plants) == 1
     system = build_kwan_yeung_diagram(
         cfg.replace(plant=plants[0] if one else cfg.plant, allow_outside_box=True),
-        plants=None if one else plants, detect_reaching=False)
+        plants=None if one else plants, detect_reaching=False, backend=backend)
     context = system.diagram.CreateDefaultContext()
     context.SetTime(t)
     if not one:
@@ -75,9 +71,8 @@ def test_kernels_equal_numpy_and_single_runs(case):
     """Kernel path == numpy path == each sample as a single run (Python floats), bitwise."""
     cfg = CASES[case]
     x, theta = _state()
-    fast = _evaluate(cfg, PLANTS, x, theta)
-    _batch.set_enabled(False)
-    slow = _evaluate(cfg, PLANTS, x, theta)
+    fast = _evaluate(cfg, PLANTS, x, theta, backend=KERNELS)
+    slow = _evaluate(cfg, PLANTS, x, theta, backend=NUMPY)
     for name in fast:
         assert np.array_equal(fast[name], slow[name]), name
     if case == "sign_dead_zone":  # the dead zone holds some samples and not others
@@ -98,8 +93,7 @@ def test_ensemble_run_equal_with_and_without_kernels():
     cfg = KwanYeungConfig(simulation=SimulationOptions(t_final=0.5))
     runs = {}
     for flag in (True, False):
-        _batch.set_enabled(flag)
-        runs[flag] = simulate_ensemble(cfg, PLANTS)
+        runs[flag] = simulate_ensemble(cfg, PLANTS, backend=Backend("numpy", kernels=flag))
     a, b = runs[True], runs[False]
     assert np.array_equal(a.e1, b.e1, equal_nan=True)
     for m in METRIC_NAMES:
@@ -111,8 +105,10 @@ def test_ensemble_diagram_converts_to_autodiff():
     derivative values match the float diagram's. Tolerance: 1e-14 relative, a few ulps,
     in case Drake's AutoDiffXd sin/cos round differently from numpy's on some platform
     (the arithmetic is otherwise the same double operations)."""
-    system = build_kwan_yeung_diagram(KwanYeungConfig(), plants=PLANTS[:3], detect_reaching=False)
+    system = build_kwan_yeung_diagram(KwanYeungConfig(), plants=PLANTS[:3], detect_reaching=False,
+                                      backend=KERNELS)
     ad = system.diagram.ToAutoDiffXd()
+    assert ad.GetSubsystemByName("plant").backend == KERNELS      # the copies keep it
     ctx, ad_ctx = system.diagram.CreateDefaultContext(), ad.CreateDefaultContext()
     x = np.linspace(0.1, 0.9, len(ctx.get_continuous_state_vector().CopyToVector()))
     ctx.SetContinuousState(x)
@@ -125,13 +121,33 @@ def test_ensemble_diagram_converts_to_autodiff():
 
 
 def test_kernel_switch(monkeypatch):
-    """FLEXJOINT_DRAKE_JIT=0 selects the numpy path; use_kernel only for float ensembles."""
-    monkeypatch.setitem(_batch._state, "enabled", None)
-    monkeypatch.setenv(_batch.ENV, "0")
-    assert not _batch.enabled()
-    monkeypatch.setitem(_batch._state, "enabled", None)
-    monkeypatch.delenv(_batch.ENV)
-    assert _batch.enabled()
-    assert _batch.use_kernel(np.zeros(10), 5)
-    assert not _batch.use_kernel(np.zeros(5), 5)              # one sample: Python floats
-    assert not _batch.use_kernel(np.zeros(10, dtype=object), 5)  # AutoDiffXd / Expression
+    """FLEXJOINT_DRAKE_JIT=0 makes the default backend's kernels off; use_kernel only for
+    float ensembles of a system built with kernels."""
+    monkeypatch.setenv("FLEXJOINT_DRAKE_JIT", "0")
+    assert not Backend.default().kernels
+    monkeypatch.delenv("FLEXJOINT_DRAKE_JIT")
+    assert Backend.default().kernels
+    assert _batch.use_kernel(np.zeros(10), 5, True)
+    assert not _batch.use_kernel(np.zeros(10), 5, False)          # built without kernels
+    assert not _batch.use_kernel(np.zeros(5), 5, True)              # one sample: Python floats
+    assert not _batch.use_kernel(np.zeros(10, dtype=object), 5, True)  # AutoDiffXd / Expression
+
+
+def test_systems_keep_the_kernels_they_were_built_with():
+    """Two ensembles built with and without kernels in one process each run their own route:
+    the numpy-built one never calls a kernel (and both agree bitwise)."""
+    from flexjoint_drake import plant as plant_module
+    cfg = CASES["paper"]
+    x, theta = _state(1)
+    calls = []
+    real = plant_module._measurement_kernel
+    plant_module._measurement_kernel = lambda *a: calls.append(1) or real(*a)
+    try:
+        slow = _evaluate(cfg, PLANTS, x, theta, backend=NUMPY)
+        assert not calls
+        fast = _evaluate(cfg, PLANTS, x, theta, backend=KERNELS)
+        assert calls
+    finally:
+        plant_module._measurement_kernel = real
+    for name in fast:
+        assert np.array_equal(fast[name], slow[name]), name

@@ -482,39 +482,34 @@ def test_fused_reference_equals_the_step_by_step_route(arms, backend):
     """
     from flexjoint_drake.nlink import model
     from flexjoint_drake.nlink.systems import _blocks, _split
-    from flexjoint_drake.rigid import fast
-    if backend == "casadi":
-        pytest.importorskip("casadi")
+    from conftest import casadi_backend, numpy_backend
     nominal, true, box = arms
-    fast.set_backend(backend)
-    try:
-        system = build_nlink_diagram(true, nominal, box=box)
-        ref, n = system.reference, system.n
-        p = ref.p
-        rng = np.random.default_rng(40)
-        for _ in range(4):
-            ctx = _random_context(system, rng)
-            rc = ref.GetMyContextFromRoot(ctx)
-            s = ref.signals(rc)
-            lam, k_D, gamma_inv, theta0, K0, zscale = _split(rc, ref._p, (n, n, p, p, n, n))
-            meas = _blocks(ref.get_input_port(0).Eval(rc), n)
-            qd = _blocks(ref.get_input_port(1).Eval(rc), n)
-            th = ref.get_input_port(2).Eval(rc)
-            T, _, Yh = model.mass_and_bias_regressors(ref.reg, meas[0], meas[1])
-            Yb = model.jerk_bias_regressor(ref.reg, meas[0], meas[1], meas[2])
-            j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0 * (meas[4] - meas[1]))
-            zd, zd_dot, zd_ddot0, Psi, th_ddot = model.reference_signals(
-                ref.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], j0)
-            zd_ddot_scale = max(1.0, np.abs(zd_ddot0).max())
-            for name, expected, scale in (("zd", zd, None), ("zd_dot", zd_dot, None),
-                                          ("zd_ddot0", zd_ddot0, None), ("theta_hat_ddot", th_ddot, None),
-                                          ("j0", j0, None), ("T", T, None), ("Yb", Yb, None),
-                                          ("Psi", Psi, zd_ddot_scale)):
-                scale = scale or max(1.0, np.abs(expected).max())
-                err = np.abs(s[name] - (zscale * expected if name in ("zd", "zd_dot", "zd_ddot0") else expected)).max()
-                assert err <= 1e-12 * scale, (name, err, scale)
-            theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
-            expected = model.link_acceleration(T, Yh, theta_r, K, meas[3] - meas[0])
-            assert np.abs(meas[2] - expected).max() <= 1e-12 * max(1.0, np.abs(expected).max())
-    finally:
-        fast.set_backend(None)
+    b = casadi_backend() if backend == "casadi" else numpy_backend()
+    system = build_nlink_diagram(true, nominal, box=box, backend=b)
+    ref, n = system.reference, system.n
+    p = ref.p
+    rng = np.random.default_rng(40)
+    for _ in range(4):
+        ctx = _random_context(system, rng)
+        rc = ref.GetMyContextFromRoot(ctx)
+        s = ref.signals(rc)
+        lam, k_D, gamma_inv, theta0, K0, zscale = _split(rc, ref._p, (n, n, p, p, n, n))
+        meas = _blocks(ref.get_input_port(0).Eval(rc), n)
+        qd = _blocks(ref.get_input_port(1).Eval(rc), n)
+        th = ref.get_input_port(2).Eval(rc)
+        T, _, Yh = model.mass_and_bias_regressors(ref.reg, meas[0], meas[1], b)
+        Yb = model.jerk_bias_regressor(ref.reg, meas[0], meas[1], meas[2])
+        j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0 * (meas[4] - meas[1]))
+        zd, zd_dot, zd_ddot0, Psi, th_ddot = model.reference_signals(
+            ref.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], j0)
+        zd_ddot_scale = max(1.0, np.abs(zd_ddot0).max())
+        for name, expected, scale in (("zd", zd, None), ("zd_dot", zd_dot, None),
+                                      ("zd_ddot0", zd_ddot0, None), ("theta_hat_ddot", th_ddot, None),
+                                      ("j0", j0, None), ("T", T, None), ("Yb", Yb, None),
+                                      ("Psi", Psi, zd_ddot_scale)):
+            scale = scale or max(1.0, np.abs(expected).max())
+            err = np.abs(s[name] - (zscale * expected if name in ("zd", "zd_dot", "zd_ddot0") else expected)).max()
+            assert err <= 1e-12 * scale, (name, err, scale)
+        theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
+        expected = model.link_acceleration(T, Yh, theta_r, K, meas[3] - meas[0])
+        assert np.abs(meas[2] - expected).max() <= 1e-12 * max(1.0, np.abs(expected).max())

@@ -347,21 +347,16 @@ def test_case3_regressor_bundle_casadi_equals_numpy(arms):
     """craig_regressors on CasADi's SX virtual machine equals the numpy route (same sums,
     recorded once; 1e-13 of each quantity's scale: measured 5e-16 on the 2-link arm and 3e-15
     on chain7)."""
-    pytest.importorskip("casadi")
-    from flexjoint_drake.rigid import fast
+    from conftest import casadi_backend, numpy_backend
+    casadi, numpy = casadi_backend(), numpy_backend()
     reg = arms[0].rigid.regressor_model
     rng = np.random.default_rng(9)
-    try:
-        for _ in range(3):
-            args = rng.uniform(-1, 1, (6, reg.n))
-            fast.set_backend("numpy")
-            a = case3.craig_regressors(reg, *args)
-            fast.set_backend("casadi")
-            b = case3.craig_regressors(reg, *args)
-            for key in a:
-                assert np.max(np.abs(a[key] - b[key])) <= 1e-13 * max(1.0, np.max(np.abs(a[key]))), key
-    finally:
-        fast.set_backend(None)
+    for _ in range(3):
+        args = rng.uniform(-1, 1, (6, reg.n))
+        a = case3.craig_regressors(reg, *args, backend=numpy)
+        b = case3.craig_regressors(reg, *args, backend=casadi)
+        for key in a:
+            assert np.max(np.abs(a[key] - b[key])) <= 1e-13 * max(1.0, np.max(np.abs(a[key]))), key
 
 
 @pytest.mark.parametrize("bound", ["vertices", "linear"])
@@ -373,30 +368,24 @@ def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
     D1_hat / D0 of cond <~ 1e3 on this box (~1e-13).
     """
     import dataclasses
-    pytest.importorskip("casadi")
+
+    from conftest import casadi_backend, mirrored_context, numpy_backend
     nominal, true, box = arms
-    system = build_nlink_diagram(true, nominal, box=box, gains=dataclasses.replace(GAINS, f_bound=bound))
-    ref = system.reference
+    casadi = casadi_backend()
+    system, numpy_system = (
+        build_nlink_diagram(true, nominal, box=box, gains=dataclasses.replace(GAINS, f_bound=bound),
+                            backend=b) for b in (casadi, numpy_backend()))
+    ref, ref_np = system.reference, numpy_system.reference
     assert ref.f_bound == bound
     rng = np.random.default_rng(11)
     for _ in range(4):
         ctx = _random_context(system, rng, box)
-        port = _on_backend("casadi", lambda: ref.get_output_port(0).Eval(ref.GetMyContextFromRoot(ctx)))
-        s = _on_backend("numpy", lambda: ref.signals(ref.GetMyContextFromRoot(ctx.Clone())))
+        port = ref.get_output_port(0).Eval(ref.GetMyContextFromRoot(ctx))
+        s = ref_np.signals(ref_np.GetMyContextFromRoot(mirrored_context(numpy_system, ctx)))
         for k, name in enumerate(("zd", "zd_dot", "zd_ddot0", "F")):
             scale = max(1.0, np.abs(s[name]).max())
             assert np.abs(port[2 * k:2 * k + 2] - s[name]).max() <= 1e-11 * scale, name
         assert np.all(s["F"] > 0.0)
-
-
-def _on_backend(name, evaluate):
-    """``evaluate()`` with the regressor back end ``name`` (rigid/fast.py), then the default."""
-    from flexjoint_drake.rigid import fast
-    fast.set_backend(name)
-    try:
-        return evaluate()
-    finally:
-        fast.set_backend(None)
 
 
 @pytest.mark.parametrize("kernel", [True, False])
@@ -416,23 +405,22 @@ def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zo
     are piecewise linear in theta_hat, and no sampled theta_hat lies within rounding of a
     band edge, where the two routes could pick different branches.
     """
-    pytest.importorskip("casadi")
-    from flexjoint_drake import _batch
-    if kernel and not _batch.enabled():
-        pytest.skip("numba is not installed")
-    old = _batch.set_enabled(kernel)
-    try:
-        _check_fused_case3_adaptation(arms, projection, dead_zone)
-    finally:
-        _batch.set_enabled(old)
+    from conftest import casadi_backend
+    from flexjoint_drake import Backend
+    if kernel:
+        pytest.importorskip("numba")
+    _check_fused_case3_adaptation(arms, projection, dead_zone,
+                                  Backend(casadi_backend().laws, kernels=kernel))
 
 
-def _check_fused_case3_adaptation(arms, projection, dead_zone):
+def _check_fused_case3_adaptation(arms, projection, dead_zone, casadi):
+    from conftest import mirrored_context, numpy_backend
     nominal, true, box = arms
-    system = build_nlink_diagram(true, nominal, box=box,
-                                 gains=dataclasses.replace(GAINS, dead_zone=dead_zone,
-                                                           projection=projection))
-    est = system.estimator
+    system, numpy_system = (
+        build_nlink_diagram(true, nominal, box=box, backend=b,
+                            gains=dataclasses.replace(GAINS, dead_zone=dead_zone, projection=projection))
+        for b in (casadi, numpy_backend()))
+    est, est_np = system.estimator, numpy_system.estimator
     m = est.m
     lo, hi = case3.parameter_bounds(est.mask, box)
     rng = np.random.default_rng(12)
@@ -452,8 +440,8 @@ def _check_fused_case3_adaptation(arms, projection, dead_zone):
             est.GetMyMutableContextFromRoot(ctx).SetContinuousState(
                 np.where(rng.uniform(size=m) < 0.5, hi + u * 0.1 * width, lo - u * 0.1 * width))
         ec = est.GetMyContextFromRoot(ctx)
-        port = _on_backend("casadi", lambda: est.GetOutputPort("theta_hat").Eval(ec))
-        t = _on_backend("numpy", lambda: est.terms(est.GetMyContextFromRoot(ctx.Clone())))
+        port = est.GetOutputPort("theta_hat").Eval(ec)
+        t = est_np.terms(est_np.GetMyContextFromRoot(mirrored_context(numpy_system, ctx)))
         seen["inside" if not t["adapting"] else "outside"] = True
         seen["band"] |= bool(np.any((t["c"] > 0.0) & (t["c"] < 1.0)))
         for j, name in enumerate(("rate", "raw_rate", "c", "dc", "w")):

@@ -28,35 +28,28 @@ def test_sx_case3_regressors_equal_the_numpy_route(name):
     Y theta_i instead of contracting Y); measured <= 4e-15 (2-link and chain7).
     """
     ca = pytest.importorskip("casadi")
+    from flexjoint_drake import Backend
     from flexjoint_drake.nlink import fused
     from flexjoint_drake.rigid import fast
     reg = _arm(name).regressor_model
     n, p = reg.n, reg.n_theta
     mask = case3.active_columns(reg)
-    fast.set_backend("casadi")
-    try:
-        cr = fast.for_regressor(reg)
-        s = ca.SX.sym("s", 6 * n)
-        th_s = ca.SX.sym("th", int(mask.sum()))
-        x_s = ca.SX.sym("x", n)
-        args = [fused._elements(s[i * n:(i + 1) * n]) for i in range(6)]
-        R = fused._craig_regressors(cr, ca, *args)
-        th = case3._scatter(mask, fused._elements(th_s))
-        M, Dd = R["D1_jet"](th)
-        outs = {key: R[key] for key in ("T", "Y1m", "Y1m_d0", "Yb", "Yc", "Yc_d", "Yc_dd0")}
-        outs.update(T_times=R["T_times"](fused._elements(x_s)), M=M, Dd=Dd, C_rows=R["C_rows"](th, Dd))
-        names = list(outs)
-        f = ca.Function("f", [s, th_s, x_s], [fused._column(ca, np.ravel(outs[k])) for k in names])
-    finally:
-        fast.set_backend(None)
+    cr = fast.for_regressor(reg, Backend("casadi-vm"))
+    s = ca.SX.sym("s", 6 * n)
+    th_s = ca.SX.sym("th", int(mask.sum()))
+    x_s = ca.SX.sym("x", n)
+    args = [fused._elements(s[i * n:(i + 1) * n]) for i in range(6)]
+    R = fused._craig_regressors(cr, ca, *args)
+    th = case3._scatter(mask, fused._elements(th_s))
+    M, Dd = R["D1_jet"](th)
+    outs = {key: R[key] for key in ("T", "Y1m", "Y1m_d0", "Yb", "Yc", "Yc_d", "Yc_dd0")}
+    outs.update(T_times=R["T_times"](fused._elements(x_s)), M=M, Dd=Dd, C_rows=R["C_rows"](th, Dd))
+    names = list(outs)
+    f = ca.Function("f", [s, th_s, x_s], [fused._column(ca, np.ravel(outs[k])) for k in names])
     rng = np.random.default_rng(21)
     for _ in range(3):
         a, theta, x = rng.uniform(-1, 1, (6, n)), rng.uniform(0.5, 1.5, int(mask.sum())), rng.uniform(-1, 1, n)
-        fast.set_backend("numpy")
-        try:
-            ref = case3.craig_regressors(reg, *a)
-        finally:
-            fast.set_backend(None)
+        ref = case3.craig_regressors(reg, *a, backend=Backend("numpy"))
         blocks = case3._scatter(mask, theta)
         want = {key: ref[key] for key in ("T", "Y1m", "Y1m_d0", "Yb", "Yc", "Yc_d", "Yc_dd0")}
         want.update(T_times=case3._t_times(ref, x), C_rows=case3._c_rows(ref, blocks, None))

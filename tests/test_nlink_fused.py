@@ -15,6 +15,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import casadi_backend, mirrored_context, numpy_backend
+from flexjoint_drake import Backend, compile_cache
+from flexjoint_drake.backend import find_compiler
 from flexjoint_drake.config import ConfigError
 from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, fused, model
 from flexjoint_drake.rigid import (FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, fast,
@@ -125,31 +128,23 @@ def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound
     solves with D0 by QR and numpy by LU; cond(D0) <~ 1e2 on the planar arm, so ~1e-14.
     dead_zone = 1e3: always inside, adaptation 0 (theta_hat'' = 0 in both).
     """
-    pytest.importorskip("casadi")
+    casadi = casadi_backend()
     nominal, true = arms
     if case == 1:   # K known (and unequal): the same K in both arms
         nominal, true = (FlexibleArm(a.rigid, J=a.J, K=[20.0, 30.0]) for a in (nominal, true))
     box = _box(nominal, 0.03)
     gains = NLinkGains(case=case, f_bound=bound, dead_zone=dead_zone)
-    system = build_nlink_diagram(true, nominal, box=box, gains=gains)
-    ref = system.reference
+    system, numpy_system = (build_nlink_diagram(true, nominal, box=box, gains=gains, backend=b)
+                            for b in (casadi, numpy_backend()))
+    ref, ref_np = system.reference, numpy_system.reference
     assert ref.f_bound == bound
     if bound == "vertices":     # all vertices, few enough to be recorded in the law
-        assert ref.exhaustive and fused.records_vertex_law(fast.for_regressor(ref.reg), ref._m)
+        assert ref.exhaustive and fused.records_vertex_law(fast.for_regressor(ref.reg, casadi), ref._m)
     rng = np.random.default_rng(2)
     for _ in range(4):
         ctx = _random_context(system, rng)
-        rc = ref.GetMyContextFromRoot(ctx)
-        fast.set_backend("casadi")
-        try:
-            port = ref.get_output_port(0).Eval(rc)
-        finally:
-            fast.set_backend(None)
-        fast.set_backend("numpy")
-        try:
-            s = ref.signals(rc)
-        finally:
-            fast.set_backend(None)
+        port = ref.get_output_port(0).Eval(ref.GetMyContextFromRoot(ctx))
+        s = ref_np.signals(ref_np.GetMyContextFromRoot(mirrored_context(numpy_system, ctx)))
         for k, name in enumerate(("zd", "zd_dot", "zd_ddot0", "F")):
             got = port[2 * k:2 * k + 2]
             scale = max(1.0, np.abs(s[name]).max())
@@ -176,19 +171,19 @@ def _tiny_function():
 
 
 def test_compiled_function_is_cached_and_equals_the_virtual_machine(tmp_path, monkeypatch):
-    if fast._compiler() is None:
+    if find_compiler() is None:
         pytest.skip("no C compiler on this machine")
     monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
     f = _tiny_function()
-    g = fast.compiled(f)
+    g = compile_cache.compiled(f)
     assert g.is_a("External") if hasattr(g, "is_a") else g is not f
     assert len(list(tmp_path.glob("fj_test_tiny-*.so"))) == 1
     x = np.array([0.3, -1.2, 2.5])
     # same operations in C as in the virtual machine: bitwise here (sin, *, ^2)
     assert np.array_equal(np.array(g(x)).ravel(), np.array(f(x)).ravel())
-    before = fast.COMPILE_TIMES["fj_test_tiny"]
-    fast.compiled(f)                                     # second time: the cached library
-    assert fast.COMPILE_TIMES["fj_test_tiny"] - before < 0.5
+    before = compile_cache.COMPILE_TIMES["fj_test_tiny"]
+    compile_cache.compiled(f)                            # second time: the cached library
+    assert compile_cache.COMPILE_TIMES["fj_test_tiny"] - before < 0.5
     assert len(list(tmp_path.glob("fj_test_tiny-*.so"))) == 1
 
 
@@ -197,22 +192,22 @@ def test_compile_falls_back_with_a_warning_and_can_be_switched_off(tmp_path, mon
     monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", "false")                    # a "compiler" that always fails
     with pytest.warns(RuntimeWarning, match="virtual machine"):
-        assert fast.compiled(f) is f
-    fast.set_compile("never")
-    try:
-        assert fast.compiled(f) is f
-    finally:
-        fast.set_compile(None)
-    with pytest.raises(ValueError, match="compile"):
-        fast.set_compile("sometimes")
+        assert compile_cache.compiled(f) is f
+    # switched off: the casadi-vm route records its laws and compiles none of them
+    cr = fast.for_regressor(MultibodyArm.from_string(planar_two_link_urdf(NOM)).regressor_model,
+                            Backend("casadi-vm"))
+    assert cr.compiler is None
+    assert not cr.plant.function.is_a("External") and not list(tmp_path.glob("*.so"))
+    with pytest.raises(ValueError, match="laws"):
+        Backend("sometimes")
 
 
 def test_compiler_without_native_flags_builds_portable(tmp_path, monkeypatch):
-    """A compiler that refuses -march=native (fast._CFLAGS) still compiles, with the portable
+    """A compiler that refuses -march=native (compile_cache._CFLAGS) still compiles, with the portable
     flags, and no warning: the library loads and gives the virtual machine's numbers."""
     import shutil
     import warnings
-    cc = fast._compiler()
+    cc = find_compiler()
     if cc is None or shutil.which("sh") is None:
         pytest.skip("no C compiler or sh on this machine")
     fake = tmp_path / "cc-no-native"
@@ -224,7 +219,7 @@ def test_compiler_without_native_flags_builds_portable(tmp_path, monkeypatch):
     f = _tiny_function()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        g = fast.compiled(f)
+        g = compile_cache.compiled(f)
     assert g is not f and len(list((tmp_path / "cache").glob("fj_test_tiny-*.so"))) == 1
     x = np.array([0.3, -1.2, 2.5])
     assert np.array_equal(np.array(g(x)).ravel(), np.array(f(x)).ravel())
@@ -251,21 +246,21 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
     assert np.max(np.abs(r.sigma)) <= 1.05 * 0.1
     theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(
         system.diagram.CreateDefaultContext()))
-    ref, n = system.reference, system.n
-    ctx = system.diagram.CreateDefaultContext()
-    fast.set_backend("numpy")       # signals(): the numpy route, checked equal to the port above
-    try:
-        for i in range(0, len(r.t), 10):
-            meas = r.data["measurement"][i].reshape(5, n)
-            system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
-            system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(
-                r.data["theta_hat"][i][:system.estimator.p])
-            ctx.SetTime(r.t[i])
-            s = ref.signals(ref.GetMyContextFromRoot(ctx))
-            j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
-            assert np.all(np.abs(s["Psi"] @ (j - s["j0"])) <= s["F"] + 1e-9), r.t[i]
-    finally:
-        fast.set_backend(None)
+    # signals(): the numpy route (a twin diagram), checked equal to the port above
+    numpy_system = build_nlink_diagram(true, nominal, box=box, trajectories=traj,
+                                       gains=NLinkGains(delta=0.1, lam=2.0, f_bound="linear"),
+                                       backend=numpy_backend())
+    ref, n = numpy_system.reference, numpy_system.n
+    ctx = numpy_system.diagram.CreateDefaultContext()
+    for i in range(0, len(r.t), 10):
+        meas = r.data["measurement"][i].reshape(5, n)
+        numpy_system.plant.GetMyMutableContextFromRoot(ctx).SetContinuousState(meas[[0, 1, 3, 4]].ravel())
+        numpy_system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(
+            r.data["theta_hat"][i][:numpy_system.estimator.p])
+        ctx.SetTime(r.t[i])
+        s = ref.signals(ref.GetMyContextFromRoot(ctx))
+        j = model.nominal_jerk(s["T"], s["Yb"], theta_r, 1.0, K * (meas[4] - meas[1]))
+        assert np.all(np.abs(s["Psi"] @ (j - s["j0"])) <= s["F"] + 1e-9), r.t[i]
 
 
 @pytest.mark.parametrize("dead_zone", [0.0, 1e3])
@@ -276,22 +271,20 @@ def test_fused_adaptation_rate_equals_the_numpy_route(arms, dead_zone):
     1e-12 of the rate's scale: the same products summed in another order. dead_zone = 1e3
     (always inside): the rate is 0 on both routes.
     """
-    pytest.importorskip("casadi")
     nominal, true = arms
-    system = build_nlink_diagram(true, nominal, box=_box(nominal, 0.03),
-                                 gains=NLinkGains(dead_zone=dead_zone))
+    systems = {name: build_nlink_diagram(true, nominal, box=_box(nominal, 0.03),
+                                         gains=NLinkGains(dead_zone=dead_zone), backend=b)
+               for name, b in (("casadi", casadi_backend()), ("numpy", numpy_backend()))}
+    system = systems["casadi"]
     est = system.estimator
     rng = np.random.default_rng(5)
     for _ in range(4):
         ctx = _random_context(system, rng)
         ec = est.GetMyContextFromRoot(ctx)
         values = {}
-        for backend in ("casadi", "numpy"):
-            fast.set_backend(backend)
-            try:
-                values[backend] = est.get_output_port(1).Eval(est.GetMyContextFromRoot(ctx.Clone()))
-            finally:
-                fast.set_backend(None)
+        for backend, s in systems.items():
+            values[backend] = s.estimator.get_output_port(1).Eval(
+                s.estimator.GetMyContextFromRoot(mirrored_context(s, ctx)))
         scale = max(1.0, np.abs(values["numpy"]).max())
         assert np.abs(values["casadi"] - values["numpy"]).max() <= 1e-12 * scale
         rate = values["numpy"][est.p:]
@@ -304,21 +297,17 @@ def test_fused_plant_measurement_equals_the_numpy_route(arms):
     """NLinkPlantLaw's measurement (q1'' = D^-1 (K z - C q1' - G)) by the recorded call and by
     numpy (model.mass_and_bias + LU). 1e-12 of the scale: QR against LU on D with
     cond(D) <~ 1e2 (~1e-14); the state blocks are copied, bitwise."""
-    pytest.importorskip("casadi")
     nominal, true = arms
-    system = build_nlink_diagram(true, nominal, box=_box(nominal, 0.03))
-    plant = system.plant
+    systems = {name: build_nlink_diagram(true, nominal, box=_box(nominal, 0.03), backend=b)
+               for name, b in (("casadi", casadi_backend()), ("numpy", numpy_backend()))}
+    system = systems["casadi"]
     rng = np.random.default_rng(6)
     for _ in range(4):
         ctx = _random_context(system, rng)
         values = {}
-        for backend in ("casadi", "numpy"):
-            fast.set_backend(backend)
-            try:
-                values[backend] = plant.get_output_port(0).Eval(
-                    plant.GetMyContextFromRoot(ctx.Clone())).reshape(5, 2)
-            finally:
-                fast.set_backend(None)
+        for backend, s in systems.items():
+            values[backend] = s.plant.get_output_port(0).Eval(
+                s.plant.GetMyContextFromRoot(mirrored_context(s, ctx))).reshape(5, 2)
         scale = max(1.0, np.abs(values["numpy"][2]).max())
         assert np.abs(values["casadi"][2] - values["numpy"][2]).max() <= 1e-12 * scale
         assert np.abs(values["numpy"][2]).max() > 0.0
@@ -390,19 +379,19 @@ def test_a_damaged_cached_library_is_replaced(tmp_path, monkeypatch):
     warning; that call falls back to the virtual machine (same numbers) and the next use
     compiles anew."""
     f = _tiny_function()
-    if fast._compiler() is None:
+    if find_compiler() is None:
         pytest.skip("no C compiler on this machine")
     monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
-    first = fast.compiled(f)
+    first = compile_cache.compiled(f)
     (lib,) = tmp_path.glob("fj_test_tiny-*.so")
     del first                                         # unload before damaging the file
     lib.write_bytes(b"not a shared library")
     with pytest.warns(RuntimeWarning, match="could not load"):
-        again = fast.compiled(f)
+        again = compile_cache.compiled(f)
     x = np.array([0.3, -1.2, 2.5])
     assert np.array_equal(np.array(again(x)).ravel(), np.array(f(x)).ravel())
     assert not lib.exists()
-    fast.compiled(f)
+    compile_cache.compiled(f)
     assert lib.exists()
 
 
@@ -414,33 +403,32 @@ def test_cache_prune_and_clear(tmp_path, monkeypatch, capsys):
     import time
 
     from flexjoint_drake.cli import main
-    from flexjoint_drake.rigid import fast
     monkeypatch.setenv("FLEXJOINT_DRAKE_CACHE", str(tmp_path))
     old, new = tmp_path / "a-1.so", tmp_path / "b-2.so"
     for f in (old, new):
         f.write_bytes(b"x" * 10)
     week = time.time() - 7 * 86400.0
     os.utime(old, (week, week))
-    info = fast.cache_info()
+    info = compile_cache.cache_info()
     # +/-0.1 day: the file was dated exactly 7 days back a few milliseconds ago
     assert info["files"] == 2 and info["bytes"] == 20 and 6.9 < info["oldest_days"] < 7.1
-    assert fast.prune_cache(30.0) == 0                 # both used within 30 days
-    assert fast.prune_cache(3.0) == 1 and not old.exists() and new.exists()
+    assert compile_cache.prune_cache(30.0) == 0        # both used within 30 days
+    assert compile_cache.prune_cache(3.0) == 1 and not old.exists() and new.exists()
     assert main(["cache"]) == 0 and "1 compiled library" in capsys.readouterr().out
     assert main(["cache", "--clear"]) == 0 and not new.exists()
     assert "removed 1 compiled library" in capsys.readouterr().out
     assert main(["cache", "--prune", "-1"]) == 2
     with pytest.raises(ValueError, match="older_than_days"):
-        fast.prune_cache(-1.0)
+        compile_cache.prune_cache(-1.0)
 
 
 def test_cache_key_follows_the_recorded_code_only():
-    """fast.source_hash (the compiled laws' cache key): a change to a formula function or a
+    """compile_cache.source_hash (the compiled laws' cache key): a change to a formula function or a
     constant changes it; a change to a LeafSystem's calc, to a docstring-free layout (blank
     lines moving the code) does not."""
     import types
 
-    from flexjoint_drake.rigid import fast
+    source_hash = compile_cache.source_hash
 
     def module(src):
         m = types.ModuleType("fake_formulas")
@@ -450,21 +438,21 @@ def test_cache_key_follows_the_recorded_code_only():
     base = ("from pydrake.systems.framework import LeafSystem\nSCALE = 2.0\n"
             "def law(x):\n    return SCALE * x + 1.0\n"
             "class Calc(LeafSystem):\n    def calc(self, x):\n        return law(x)\n")
-    key = fast.source_hash([], [module(base)])
-    assert fast.source_hash([], [module("\n\n\n" + base)]) == key            # moved
-    assert fast.source_hash([], [module(base.replace("return law(x)", "return law(x) + 0"))]) == key
-    assert fast.source_hash([], [module(base.replace("+ 1.0", "+ 1.5"))]) != key
+    key = source_hash([], [module(base)])
+    assert source_hash([], [module("\n\n\n" + base)]) == key            # moved
+    assert source_hash([], [module(base.replace("return law(x)", "return law(x) + 0"))]) == key
+    assert source_hash([], [module(base.replace("+ 1.0", "+ 1.5"))]) != key
     # a system's law object (marked system_glue) is glue too; an unmarked class is not
     glue = base + "class CalcLaw:\n    system_glue = True\n    def calc(self, x):\n        return law(x)\n"
-    assert fast.source_hash([], [module(glue.replace("return law(x)\n", "return law(x) + 0\n")
-                                        )]) == fast.source_hash([], [module(glue)])
+    assert source_hash([], [module(glue.replace("return law(x)\n", "return law(x) + 0\n")
+                                        )]) == source_hash([], [module(glue)])
     plain = glue.replace("    system_glue = True\n", "")
-    assert fast.source_hash([], [module(plain.replace("return law(x)\n", "return law(x) + 0\n")
-                                        )]) != fast.source_hash([], [module(plain)])
-    assert fast.source_hash([], [module(base.replace("SCALE = 2.0", "SCALE = 3.0"))]) != key
+    assert source_hash([], [module(plain.replace("return law(x)\n", "return law(x) + 0\n")
+                                        )]) != source_hash([], [module(plain)])
+    assert source_hash([], [module(base.replace("SCALE = 2.0", "SCALE = 3.0"))]) != key
     # an object default (its repr holds an address): the same key for two instances
     odd = base.replace("def law(x):", "OPS = object()\ndef law(x, ops=OPS):")
-    assert fast.source_hash([], [module(odd)]) == fast.source_hash([], [module(odd)])
+    assert source_hash([], [module(odd)]) == source_hash([], [module(odd)])
 
 
 def test_cache_key_is_the_same_in_every_process():

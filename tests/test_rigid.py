@@ -466,35 +466,30 @@ def test_at_configuration_equals_per_point_evaluation(chain7, urdf2):
     The operations are the same, only broadcast, so the values agree to rounding:
     RTOL (module docstring).
     """
-    from flexjoint_drake.rigid import fast
-    fast.set_backend("numpy")
-    try:
-        for arm in (urdf2, chain7):
-            R, n = arm.regressor_model, arm.n
-            rng = np.random.default_rng(30)
-            qj = rng.standard_normal((3, n))
-            rows = rng.standard_normal((3, 3, 5, n))
-            Yj = R.at_configuration(qj, *rows, order=2)
-            Y0 = R.at_configuration(qj[0], *rows[:, 0])
-            th = R.theta()
-            tau = R.times_at_configuration(qj[0], *rows[:, 0], th)
-            for b in range(5):
-                close(Yj[:, b], R.jet(qj, *rows[:, :, b]))
-                close(Y0[b], R(qj[0], *rows[:, 0, b]))
-                close(tau[b], R(qj[0], *rows[:, 0, b]) @ th)
-    finally:
-        fast.set_backend(None)
+    from flexjoint_drake import Backend
+    numpy = Backend("numpy")
+    for arm in (urdf2, chain7):
+        R, n = arm.regressor_model, arm.n
+        rng = np.random.default_rng(30)
+        qj = rng.standard_normal((3, n))
+        rows = rng.standard_normal((3, 3, 5, n))
+        Yj = R.at_configuration(qj, *rows, order=2)
+        Y0 = R.at_configuration(qj[0], *rows[:, 0])
+        th = R.theta()
+        tau = R.times_at_configuration(qj[0], *rows[:, 0], th)
+        for b in range(5):
+            close(Yj[:, b], R.jet(qj, *rows[:, :, b], backend=numpy))
+            close(Y0[b], R(qj[0], *rows[:, 0, b], backend=numpy))
+            close(tau[b], R(qj[0], *rows[:, 0, b], backend=numpy) @ th)
 
 
 def test_backend_selection():
+    from flexjoint_drake import Backend
     from flexjoint_drake.rigid import fast
-    with pytest.raises(ValueError, match="backend"):
-        fast.set_backend("fortran")
-    fast.set_backend("numpy")
-    try:
-        assert fast.for_regressor(MultibodyArm.from_string(planar_two_link_urdf()).regressor_model) is None
-    finally:
-        fast.set_backend(None)
+    with pytest.raises(ValueError, match="laws"):
+        Backend("fortran")
+    assert fast.for_regressor(MultibodyArm.from_string(planar_two_link_urdf()).regressor_model,
+                              Backend("numpy")) is None
 
 
 @pytest.mark.parametrize("which", ["urdf2", "chain7"])
@@ -505,29 +500,27 @@ def test_casadi_back_end_equals_numpy(which, urdf2, chain7):
     1e-12 (RTOL's 1e-11 would do too) leaves over two orders of margin and is far below
     any wrong term (>= 1e-3 relative).
     """
-    pytest.importorskip("casadi")
+    from conftest import casadi_backend
+    from flexjoint_drake import Backend
     from flexjoint_drake.nlink import model
     from flexjoint_drake.rigid import fast
+    casadi = casadi_backend()
     arm = {"urdf2": urdf2, "chain7": chain7}[which]
     R, n = arm.regressor_model, arm.n
     x = np.random.default_rng(31).standard_normal((7, n))
     th = R.theta()
-    calls = {"Y": lambda: R(*x[:4]), "Y^T r": lambda: R.transpose_times(*x[:5]),
-             "jet": lambda: R.jet(x[:3], x[1:4], x[2:5], x[3:6]),
-             "mass_and_bias_regressors": lambda: model.mass_and_bias_regressors(R, x[0], x[1]),
-             "mass_and_bias": lambda: model.mass_and_bias(R, x[0], x[1], th),
-             "reference_regressors": lambda: model.reference_regressors(R, *x)}
-    try:
-        for name, call in calls.items():
-            fast.set_backend("numpy")
-            ref = call()
-            fast.set_backend("casadi")
-            got = call()
-            ref, got = (ref if isinstance(ref, tuple) else (ref,)), (got if isinstance(got, tuple) else (got,))
-            assert len(ref) == len(got), name
-            for a, b in zip(ref, got):
-                assert a.shape == b.shape, name
-                close(b, a, rtol=1e-12)
-        assert fast.for_regressor(R) is not None
-    finally:
-        fast.set_backend(None)
+    calls = {"Y": lambda b: R(*x[:4], backend=b),
+             "Y^T r": lambda b: R.transpose_times(*x[:5], backend=b),
+             "jet": lambda b: R.jet(x[:3], x[1:4], x[2:5], x[3:6], backend=b),
+             "mass_and_bias_regressors": lambda b: model.mass_and_bias_regressors(R, x[0], x[1], b),
+             "mass_and_bias": lambda b: model.mass_and_bias(R, x[0], x[1], th, b),
+             "reference_regressors": lambda b: model.reference_regressors(R, *x, backend=b)}
+    for name, call in calls.items():
+        ref = call(Backend("numpy"))
+        got = call(casadi)
+        ref, got = (ref if isinstance(ref, tuple) else (ref,)), (got if isinstance(got, tuple) else (got,))
+        assert len(ref) == len(got), name
+        for a, b in zip(ref, got):
+            assert a.shape == b.shape, name
+            close(b, a, rtol=1e-12)
+    assert fast.for_regressor(R, casadi) is not None

@@ -128,22 +128,21 @@ def test_reaching_condition_along_runs_at_box_corners(corner_runs, paper_run):
         assert np.all(margin <= tol[outside]), f"{r.name}: reaching condition fails"
 
 
-def _joint_controller(values, switching="sat", batch_size=1):
+def _joint_controller(values, switching="sat", batch_size=1, backend=None):
     from flexjoint_drake.config import Gains
     from flexjoint_drake.sliding import SlidingController
     return SlidingController(Gains(switching=switching), joints=values, detect_reaching=False,
-                             batch_size=batch_size)
+                             batch_size=batch_size, backend=backend)
 
 
 @pytest.fixture(params=["numpy", "kernel"])
 def kernels(request):
-    """The float calcs with and without the compiled per-entry kernels (flexjoint_drake._batch)."""
-    from flexjoint_drake import _batch
+    """The Backend of float calcs with or without the compiled per-entry kernels
+    (flexjoint_drake._batch)."""
+    from flexjoint_drake import Backend
     if request.param == "kernel":
         pytest.importorskip("numba")
-    old = _batch.set_enabled(request.param == "kernel")
-    yield request.param
-    _batch.set_enabled(old)
+    return Backend("numpy", kernels=request.param == "kernel")
 
 
 @pytest.mark.parametrize("switching", ["sat", "sign"])
@@ -155,7 +154,7 @@ def test_one_sliding_controller_for_one_joint_or_n(switching, kernels):
     rng = np.random.default_rng(8)
     values = dict(phi=[25.0, 20.0], delta=[0.1, 0.05], eps=[10.0, 5.0], J0=[1.0, 0.5],
                   dJ=[0.1, 0.05], Jmax=[1.1, 0.55], k0=[20.0, 30.0], dk=[2.0, 0.0])
-    both = _joint_controller(values, switching)
+    both = _joint_controller(values, switching, backend=kernels)
     ctx = both.CreateDefaultContext()
     meas, zd, dbound = rng.standard_normal(10), rng.standard_normal(8), np.abs(rng.standard_normal(2))
     zd[6:] = np.abs(zd[6:])                                    # F >= 0
@@ -163,7 +162,7 @@ def test_one_sliding_controller_for_one_joint_or_n(switching, kernels):
         both.get_input_port(i).FixValue(ctx, x)
     out = both.get_output_port(1).Eval(ctx).reshape(6, 2)
     for j in range(2):
-        one = _joint_controller({k: [v[j]] for k, v in values.items()}, switching)
+        one = _joint_controller({k: [v[j]] for k, v in values.items()}, switching, backend=kernels)
         c1 = one.CreateDefaultContext()
         for i, x in enumerate((meas.reshape(5, 2)[:, j], zd.reshape(4, 2)[:, j], dbound[j:j + 1])):
             one.get_input_port(i).FixValue(c1, x)
@@ -181,7 +180,7 @@ def test_ensemble_of_n_joint_controllers_equals_each_sample(kernels):
     values = dict(phi=[25.0, 20.0], delta=[0.1, 0.05], eps=[10.0, 5.0], J0=[1.0, 0.5],
                   dJ=[0.1, 0.05], Jmax=[1.1, 0.55], k0=[20.0, 30.0], dk=[2.0, 0.0])
     N, n = 3, 2
-    many = _joint_controller(values, batch_size=N)
+    many = _joint_controller(values, batch_size=N, backend=kernels)
     ctx = many.CreateDefaultContext()
     meas, zd, dbound = (rng.standard_normal(5 * N * n), rng.standard_normal(4 * N * n),
                         np.abs(rng.standard_normal(N * n)))
@@ -189,7 +188,7 @@ def test_ensemble_of_n_joint_controllers_equals_each_sample(kernels):
     for i, x in enumerate((meas, zd, dbound)):
         many.get_input_port(i).FixValue(ctx, x)
     out = many.get_output_port(1).Eval(ctx).reshape(6, N, n)
-    one = _joint_controller(values)
+    one = _joint_controller(values, backend=kernels)
     c1 = one.CreateDefaultContext()
     for s in range(N):
         for i, (x, k) in enumerate(((meas, 5), (zd, 4), (dbound, 1))):

@@ -60,6 +60,7 @@ from pydrake.math import RealContinuousLyapunovEquation
 from pydrake.systems.framework import BasicVector
 
 from .. import _batch as batch
+from ..backend import Backend
 from ..config import ConfigError
 from ..rigid.base import ModelError
 from ..rigid import fast
@@ -354,7 +355,7 @@ def _mass_jets(reg, q, qdot):
 
 
 def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, upper, band, projection=True,
-                     dead_zone=0.0, regressors=None):
+                     dead_zone=0.0, regressors=None, backend=None):
     """Step 1 of Case 3 at one state: dict of x, s, w, D1^, Y1 (measured), rates (see module doc).
 
     ``dead_zone`` (a radius, 0: off; Remark 2 / 3): while ||x|| <= dead_zone the
@@ -364,6 +365,7 @@ def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, up
     ``regressors(q, q', q'')`` -> (T, Y1) replaces the calls of ``reg`` (nlink/fused.py
     passes symbolic ones and records this function on SX; ``adapting`` is then the
     symbolic 0/1 factor); or (T, Y1, d1) with ``d1(blocks)`` = D1^ (then T may be None).
+    ``backend``: the route of ``reg``'s calls (None: the default).
     """
     n = len(meas[0])
     q, qdot, qddot = meas[0], meas[1], meas[2]
@@ -372,8 +374,8 @@ def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, up
     s = P[n:] @ x
     d1 = None
     if regressors is None:
-        T = model.mass_and_bias_regressors(reg, q, qdot)[0]
-        Y1 = reg(q, qdot, qdot, qddot)                              # rows Y_i(q, q', q', q'')
+        T = model.mass_and_bias_regressors(reg, q, qdot, backend)[0]
+        Y1 = reg(q, qdot, qdot, qddot, backend=backend)   # rows Y_i(q, q', q', q'')
     else:
         T, Y1, *d1 = regressors(q, qdot, qddot)
     blocks = _scatter(mask, theta)
@@ -439,7 +441,7 @@ def craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, ra
     return zd, zd_dot, zd_ddot[0], Psi, thdd[0][mask]
 
 
-def craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0):
+def craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0, backend=None):
     """Every regressor Case 3's reference needs at one sample, from one batched jet call.
 
     Returns a dict with T, Td (mass columns and their time derivative), Yb (the
@@ -452,9 +454,10 @@ def craig_regressors(reg, q, qdot, qddot, ac, acd, acdd0):
     dY1m/dt (j) = Y1m_d0 + sum_k j_k T[:, k] (through a' = j) and
     d2Yc/dt2 (j) = Yc_dd0 + sum_k j_k (Yqv[k] + Yvq[k] - Kv_k T[:, k]) (through
     q1'' -> j in the q' and v slots, and a_c'' = a_c''(0) - Kv j). All points
-    share the configuration jet [q, q', q''] (kinematics once).
+    share the configuration jet [q, q', q''] (kinematics once). ``backend``: the route
+    (None: the default).
     """
-    f = fast.for_regressor(reg)
+    f = fast.for_regressor(reg, backend)
     if f is not None:                     # CasADi SX virtual machine (rigid/fast.py)
         return f.craig_regressors(q, qdot, qddot, ac, acd, acdd0)
     n = reg.n
@@ -502,7 +505,7 @@ def _c_rows(R, th, Dd):
 
 
 def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_dot, raw, c, dc, w,
-                                 gamma_inv, theta0, K0zdot, craig=None):
+                                 gamma_inv, theta0, K0zdot, craig=None, backend=None):
     """:func:`craig_reference_signals` with j0 = the nominal jerk, fused (one regressor call).
 
     Returns (zd, zd', zd''_0, Psi, theta^'', j0, T, Yb); the same values to
@@ -520,7 +523,7 @@ def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_do
     e, ed, edd = q - qd[0], qdot - qd[1], qddot - qd[2]
     ac, acd = qd[2] - kv * ed - kp * e, qd[3] - kv * edd - kp * ed
     acdd0 = qd[4] + kv * qd[3] - kp * edd                  # a_c'' at j = 0
-    R = (craig or (lambda *x: craig_regressors(reg, *x)))(q, qdot, qddot, ac, acd, acdd0)
+    R = (craig or (lambda *x: craig_regressors(reg, *x, backend)))(q, qdot, qddot, ac, acd, acdd0)
     T, Yb = R["T"], R["Yb"]
     j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0zdot)
     sd = P[n:, :n] @ ed + P[n:, n:] @ edd
@@ -605,11 +608,11 @@ class Case3EstimatorLaw:
     Numeric parameter: [lambda, Kp, Kv (n), gamma_inv, lower, upper (m), P (4 n^2), dead_zone (1)].
     """
 
-    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
     def __init__(self, system, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
-                 band=PROJECTION_BAND):
-        self.system = system
+                 band=PROJECTION_BAND, *, backend: Backend):
+        self.system, self.backend = system, backend
         self.reg, self.n, self.mask = regressor, regressor.n, mask
         self.m = m = int(mask.sum())
         self.projection, self.band = bool(projection), float(band)
@@ -617,8 +620,10 @@ class Case3EstimatorLaw:
         # With numba the projection runs in a kernel on the free law's output (half the
         # compiled code: the projection's if_else are ~47 operations per parameter);
         # without it, the projected law records the projection too. The same values.
-        self._law = fast.LawCache(regressor, lambda cr: fused.case3_adaptation_function(cr, mask, self.projection))
-        self._free_law = fast.LawCache(regressor, lambda cr: fused.case3_adaptation_function(cr, mask, False))
+        self._law = fast.LawCache(
+            regressor, lambda cr: fused.case3_adaptation_function(cr, mask, self.projection), backend)
+        self._free_law = fast.LawCache(
+            regressor, lambda cr: fused.case3_adaptation_function(cr, mask, False), backend)
         n = self.n
         dz = model.check_dead_zone(gains.get("dead_zone", 0.0))
         if dz == "auto":
@@ -654,7 +659,8 @@ class Case3EstimatorLaw:
         return adaptation_terms(self.reg, self.mask, _blocks(self._meas.Eval(context), n),
                                 _blocks(self._qd.Eval(context), n), g["kp"], g["kv"], g["P"],
                                 context.get_continuous_state_vector().CopyToVector(), g["gamma_inv"],
-                                g["lower"], g["upper"], self.band, self.projection, g["dead_zone"])
+                                g["lower"], g["upper"], self.band, self.projection, g["dead_zone"],
+                                backend=self.backend)
 
     def _calc_tracking(self, context, output):
         lam = _split(context, self._p, self._sizes)[0]
@@ -663,7 +669,7 @@ class Case3EstimatorLaw:
 
     def _calc_theta(self, context, output):
         theta = context.get_continuous_state_vector().CopyToVector()
-        kernel = self.projection and batch.enabled()
+        kernel = self.projection and self.backend.kernels
         law = (self._free_law if kernel else self._law).get()
         if law is not None:         # the same, recorded as one (compiled) call (fused.py)
             out = output.get_mutable_value()
@@ -701,10 +707,10 @@ class Case3ReferenceLaw:
     NLinkReferenceLaw).
     """
 
-    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, mask, gains: dict, box: Case3Box):
-        self.system = system
+    def __init__(self, system, regressor, mask, gains: dict, box: Case3Box, backend: Backend):
+        self.system, self.backend = system, backend
         self.reg, self.n, self.p, self.mask = regressor, regressor.n, regressor.n_theta, mask
         n, p, self.m = self.n, self.p, int(mask.sum())
         if box.n != n or box.p != p:
@@ -724,7 +730,7 @@ class Case3ReferenceLaw:
         self._m = 0 if self.f_bound == "linear" else len(K_c)
         self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (
             [theta_c.ravel(), K_c.ravel()] if self._m else []))
-        self._law = fast.LawCache(regressor, self._fused_law)
+        self._law = fast.LawCache(regressor, self._fused_law, backend)
         self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = system.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
@@ -751,7 +757,7 @@ class Case3ReferenceLaw:
         q1, q1dot, q1ddot, q2, q2dot = meas
         zd, zd_dot, zd_ddot0, Psi, thdd, j0, T, Yb = fast_craig_reference_signals(
             self.reg, self.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc, w, gi, theta0,
-            K0 * (q2dot - q1dot))
+            K0 * (q2dot - q1dot), backend=self.backend)
         if self.f_bound == "linear":
             dev = jerk_deviation_linear_diag(T, Yb, q2dot - q1dot, theta0, K0, self._dtheta,
                                              self._dK, self.f_margin)
@@ -794,7 +800,7 @@ class Case3MonitorLaw:
     third entry is the boundary-layer term). Numeric parameter: [gamma_inv (m), P, Q (4 n^2 each)].
     """
 
-    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
     def __init__(self, system, regressor, mask, gains: dict):
         self.system = system

@@ -34,6 +34,7 @@ from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
 from . import model
 from .model import NLinkBox, NLinkGains
+from ..backend import Backend, resolve
 from .systems import sliding_controller
 
 __all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "NLinkResult", "case2_stiffness",
@@ -120,7 +121,8 @@ class NLinkDiagram:
 
 def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NLinkBox | None = None,
                         gains: NLinkGains = NLinkGains(), trajectories=None, disturbances=None,
-                        theta_hat0=None, log_period: float | None = None) -> NLinkDiagram:
+                        theta_hat0=None, log_period: float | None = None,
+                        backend: Backend | None = None) -> NLinkDiagram:
     """Build the Case 1 or Case 2 closed loop (``gains.case``) for an n-link flexible-joint arm.
 
     Parameters
@@ -145,15 +147,19 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         theta = theta_r (Case 1; default theta0), theta0 the nominal arm's.
     log_period : float, optional
         Log every port of :data:`LOGGED` at this period [s].
+    backend : Backend, optional
+        The route of the laws and kernels (:class:`~flexjoint_drake.backend.Backend`),
+        handed to every system; default :meth:`Backend.default` (the fastest available).
     """
     n = nominal_arm.n
     if true_arm.n != n:
         raise ModelError(f"true arm has {true_arm.n} joints, nominal arm {n}")
     reg = nominal_arm.rigid.regressor_model
     theta0 = true_theta(reg, nominal_arm.rigid)
+    backend = resolve(backend)
     if gains.case == 3:
         return _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories,
-                            disturbances, theta_hat0, log_period)
+                            disturbances, theta_hat0, log_period, backend)
     g = gains.resolved(n, reg.n_theta)      # validates gains.case first
     case = gains.case
     if case == 1:
@@ -170,10 +176,11 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
         theta_hat0 = theta0 if case == 1 else theta0 / k0
     systems = dict(
         plant=FlexibleJointPlant(regressor=reg, theta_r=true_theta(reg, true_arm.rigid), J=true_arm.J,
-                                 K=K if case == 1 else case2_stiffness(true_arm)),
-        estimator=AdaptiveEstimator(g, theta_hat0, regressor=reg),
-        reference=ReferenceGenerator(g, box, regressor=reg, K=K),
-        controller=sliding_controller(g, box, K), monitor=LyapunovMonitor(g, regressor=reg))
+                                 K=K if case == 1 else case2_stiffness(true_arm), backend=backend),
+        estimator=AdaptiveEstimator(g, theta_hat0, regressor=reg, backend=backend),
+        reference=ReferenceGenerator(g, box, regressor=reg, K=K, backend=backend),
+        controller=sliding_controller(g, box, K, backend),
+        monitor=LyapunovMonitor(g, regressor=reg, backend=backend))
     return _wire(systems, trajectories, disturbances, log_period, case)
 
 
@@ -189,8 +196,9 @@ def _defaults(n, trajectories, disturbances):
 
 
 def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, disturbances,
-                 theta_hat0, log_period):
-    """Case 3 (K diagonal, unknown; Craig's law with projection): see :mod:`.case3`."""
+                 theta_hat0, log_period, backend: Backend):
+    """Case 3 (K diagonal, unknown; Craig's law with projection): see :mod:`.case3`;
+    ``backend`` handed to every system."""
     from . import case3
     n = nominal_arm.n
     K0 = np.asarray(nominal_arm.K, float)
@@ -228,11 +236,12 @@ def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, d
                           f"estimate inside it")
     systems = dict(
         plant=FlexibleJointPlant(regressor=reg, theta_r=true_theta(reg, true_arm.rigid), J=true_arm.J,
-                                 K=true_arm.K),
+                                 K=true_arm.K, backend=backend),
         estimator=AdaptiveEstimator(g, theta_hat0, regressor=reg, mask=mask, lower=lower, upper=upper,
-                                    projection=g["projection"]),
-        reference=ReferenceGenerator(g, box, regressor=reg, mask=mask),
-        controller=sliding_controller(g, box), monitor=LyapunovMonitor(g, regressor=reg, mask=mask))
+                                    projection=g["projection"], backend=backend),
+        reference=ReferenceGenerator(g, box, regressor=reg, mask=mask, backend=backend),
+        controller=sliding_controller(g, box, backend=backend),
+        monitor=LyapunovMonitor(g, regressor=reg, mask=mask, backend=backend))
     return _wire(systems, trajectories, disturbances, log_period, 3)
 
 

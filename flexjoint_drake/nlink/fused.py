@@ -31,7 +31,7 @@ craig bundle of rigid/fast.py; :func:`_craig_regressors` says what changed), the
 adaptation ~18k (22k with the n x n x p T); compiled, ~21 -> ~15 us and ~8 -> ~7 us
 (hot loop; inside a diagram evaluation, with cold caches, about twice that).
 
-The cache key of each function (rigid/fast.py) hashes the recording functions
+The cache key of each function (compile_cache.py, :func:`_source`) hashes the recording functions
 here and the formula modules they run, so a change to them records and
 compiles again (about 13 s for chain7's reference law, ~35 s for its Case 3
 reference law (~75 s before) and ~15 s for its Case 3 adaptation law).
@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from ..estimator import tracking_errors
-from ..rigid import fast
+from ..compile_cache import source_hash
 from ..rigid.fast import _column, _cse, _elements, _matrix
 from . import model
 
@@ -61,12 +61,12 @@ MAX_VERTEX_WORK = 50_000
 
 def _source() -> str:
     # The recording code (this file's recorders and input layouts, and the shared formulas
-    # they run on SX, rigid/fast.py's source_hash): part of the cache key.
+    # they run on SX, compile_cache.source_hash): part of the cache key.
     key = _source.__dict__.get("key")
     if key is None:
         from .. import estimator
         from . import _linalg, case3
-        key = _source.key = fast.source_hash(
+        key = _source.key = source_hash(
             [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
              _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
              _record_case3_reference, _record_case3_adaptation, _craig_regressors],

@@ -386,13 +386,15 @@ def box_vertices(lo, hi, max_corners: int = MAX_CORNERS, seed: int = 0):
 
 
 # ---- rigid model pieces, linear in theta_r --------------------------------------------
-def mass_and_bias_regressors(reg, q, qdot):
+def mass_and_bias_regressors(reg, q, qdot, backend=None):
     """(T, Yg, Yh): D(theta)[i, k] = T[i, k] . theta, G = Yg theta, C(q, q') q' + G = Yh theta.
 
     One batched regressor call at the one configuration q (kinematics shared):
     Y(q, 0, 0, 0) (gravity), Y(q, 0, 0, e_k) - that (column k of D), Y(q, q', q', 0) (bias).
+    ``backend``: the route (:func:`~flexjoint_drake.rigid.fast.for_regressor`; None: the
+    default), as for every function here that takes it.
     """
-    f = fast.for_regressor(reg)
+    f = fast.for_regressor(reg, backend)
     if f is not None:
         return f.mass_and_bias_regressors(q, qdot)
     n = reg.n
@@ -404,9 +406,9 @@ def mass_and_bias_regressors(reg, q, qdot):
     return T, Y[0], Y[n + 1]
 
 
-def mass_and_bias(reg, q, qdot, theta_r):
+def mass_and_bias(reg, q, qdot, theta_r, backend=None):
     """(D, C(q, q') q' + G) for parameters theta_r: the plant's products, without forming Y."""
-    f = fast.for_regressor(reg)
+    f = fast.for_regressor(reg, backend)
     if f is not None:
         return f.mass_and_bias(q, qdot, theta_r)
     n = reg.n
@@ -509,7 +511,7 @@ def reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_d
     return zd, zd_dot, zd_ddot[0], Psi, theta_hat_ddot
 
 
-def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0):
+def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0, backend=None):
     """Every regressor the reference needs at one sample, from one batched jet call.
 
     Returns (T, Yg, Yb, Y, Yd, Ydd0, Yq): T, Yg as :func:`mass_and_bias_regressors`;
@@ -524,7 +526,7 @@ def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0):
     points share the configuration jet [q, q', q''] (kinematics once); a plain
     point is a jet with constant rows, whose row 0 is the plain Y.
     """
-    f = fast.for_regressor(reg)
+    f = fast.for_regressor(reg, backend)
     if f is not None:                     # CasADi SX virtual machine (rigid/fast.py)
         return f.reference_regressors(q, qdot, qddot, v, a, adot, addot0)
     n = reg.n
@@ -548,7 +550,7 @@ def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0):
 
 
 def fast_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, theta0,
-                           Kzdot):
+                           Kzdot, backend=None):
     """:func:`reference_signals` with j0 = :func:`nominal_jerk` (T, Yb, theta0, 1, Kzdot), fused.
 
     Returns (zd, zd', zd''_0, Psi, theta_hat'', j0, T, Yb) from one regressor
@@ -561,7 +563,7 @@ def fast_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_
     v, a, adot = qd[1] - lam * e1, qd[2] - lam * e1dot, qd[3] - lam * e1ddot
     r, rdot = e1dot + lam * e1, e1ddot + lam * e1dot
     addot0 = qd[4] + lam * qd[3]                   # a'' at j = 0
-    T, _, Yb, Y, Yd, Ydd0, Yq = reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0)
+    T, _, Yb, Y, Yd, Ydd0, Yq = reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0, backend)
     j0 = nominal_jerk(T, Yb, theta0, 1.0, Kzdot)
     theta_hat_ddot = -gamma_inv * (Yd.T @ r + Y.T @ rdot)
     zd = Y @ theta_hat - k_D * r

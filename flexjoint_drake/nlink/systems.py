@@ -20,6 +20,7 @@ from pydrake.systems.framework import BasicVector, NumericParameterIndex
 
 from ..config import ConfigError, Gains
 from ..estimator import tracking_errors, tracking_signals
+from ..backend import Backend
 from ..rigid import fast
 from ..rigid.base import ModelError
 from ..sliding import SlidingController
@@ -80,14 +81,14 @@ class NLinkPlantLaw:
     motor inertias, joint stiffnesses (``K`` a scalar means K = k I).
     """
 
-    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, theta_r, J, K):
-        self.system = system
+    def __init__(self, system, regressor, theta_r, J, K, backend: Backend):
+        self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         self._p = _param(system, self._values(theta_r, J, K))
-        self._law = fast.LawCache(regressor, fused.plant_function)
+        self._law = fast.LawCache(regressor, fused.plant_function, backend)
         system.DeclareContinuousState(4 * n)
         self._u = system.DeclareVectorInputPort("u", n)
         self._d = system.DeclareVectorInputPort("d", n)
@@ -137,7 +138,7 @@ class NLinkPlantLaw:
             return
         theta_r, _, K = _split(context, self._p, (self.p, self.n, self.n))
         q1, q1dot, q2, q2dot = _blocks(x, self.n)
-        D, h = model.mass_and_bias(self.reg, q1, q1dot, theta_r)
+        D, h = model.mass_and_bias(self.reg, q1, q1dot, theta_r, self.backend)
         q1ddot = np.linalg.solve(D, K * (q2 - q1) - h)
         output.SetFromVector(np.concatenate([q1, q1dot, q1ddot, q2, q2dot]))
 
@@ -184,10 +185,10 @@ class NLinkEstimatorLaw:
     step over these instants.
     """
 
-    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, gains: dict, theta_hat0):
-        self.system = system
+    def __init__(self, system, regressor, gains: dict, theta_hat0, backend: Backend):
+        self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         theta_hat0 = np.array(theta_hat0, dtype=float)
@@ -195,7 +196,7 @@ class NLinkEstimatorLaw:
             raise ModelError(f"theta_hat0 must have {p} entries, got shape {theta_hat0.shape}")
         self.dead_zone = _dead_zone_radius_value(gains)
         self._p = _param(system, np.concatenate([gains["lam"], gains["gamma_inv"], [self.dead_zone]]))
-        self._law = fast.LawCache(regressor, fused.adaptation_function)
+        self._law = fast.LawCache(regressor, fused.adaptation_function, backend)
         system.DeclareContinuousState(BasicVector(theta_hat0))
         self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
@@ -238,7 +239,8 @@ class NLinkEstimatorLaw:
         lam, gamma_inv, _ = _split(context, self._p, (self.n, self.p, 1))
         meas, qd = _blocks(self._meas.Eval(context), self.n), _blocks(self._qd.Eval(context), self.n)
         e1, _, _, r, _, a, _ = tracking_errors(meas[0], meas[1], meas[2], qd, lam)
-        rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], qd[1] - lam * e1, a, r)
+        rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], qd[1] - lam * e1, a, r,
+                                                     backend=self.backend)
         output.SetFromVector(np.concatenate([theta, rate]))
 
     def calc_time_derivatives(self, context, derivatives):
@@ -286,10 +288,10 @@ class NLinkReferenceLaw:
     multiplied by ``zscale``.
     """
 
-    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, gains: dict, box: model.NLinkBox, K=None):
-        self.system = system
+    def __init__(self, system, regressor, gains: dict, box: model.NLinkBox, K, backend: Backend):
+        self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         if box.n != n or box.p != p:
@@ -312,7 +314,7 @@ class NLinkReferenceLaw:
         self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]] + (
             [self.corners[0].ravel(), self.corners[1]] if self._m else []))
         self._one = np.ones(1)
-        self._law = fast.LawCache(regressor, self._fused_law)
+        self._law = fast.LawCache(regressor, self._fused_law, backend)
         self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
         self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
         self._theta = system.DeclareVectorInputPort("theta_hat", 2 * p)
@@ -333,7 +335,7 @@ class NLinkReferenceLaw:
         # One regressor call for T, Yb, Y, Y', Y'' and Psi (model.fast_reference_signals; it
         # equals the jerk_bias_regressor + nominal_jerk + reference_signals route).
         zd, zd_dot, zd_ddot0, Psi, th_ddot, j0, T, Yb = model.fast_reference_signals(
-            self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], theta0, Kzdot)
+            self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], theta0, Kzdot, self.backend)
         zd, zd_dot, zd_ddot0, Psi = zscale * zd, zscale * zd_dot, zscale * zd_ddot0, zscale[:, None] * Psi
         if self.f_bound == "linear":
             dev = model.jerk_deviation_linear(T, Yb, Kzdot, theta0, self._dtheta, self._dk,
@@ -383,14 +385,16 @@ def sliding_joint_values(gains: dict, box, K=None) -> dict:
                 Jmax=box.J_upper, k0=K0, dk=dk)
 
 
-def sliding_controller(gains: dict, box, K=None):
+def sliding_controller(gains: dict, box, K=None, backend: Backend | None = None):
     """The n-link sliding law u = K0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint: the
     one-link :class:`~flexjoint_drake.sliding.SlidingController` itself with per-joint
     values (:func:`sliding_joint_values`), ports of n entries per signal. No reaching-time
     witness (the one-link controller's is for one joint): read it from the log.
+    ``backend``: whether its float calcs run the numba kernel (None: the default).
     """
     return SlidingController(Gains(switching=gains.get("switching", "sat")),
-                             joints=sliding_joint_values(gains, box, K), detect_reaching=False)
+                             joints=sliding_joint_values(gains, box, K), detect_reaching=False,
+                             backend=backend)
 
 
 class NLinkMonitorLaw:
@@ -424,10 +428,10 @@ class NLinkMonitorLaw:
     ``lyapunov`` = [V, V', boundary-layer term]. Numeric parameter: [lambda, k_D (n), gamma_inv (p)].
     """
 
-    system_glue = True   # port calcs of a system (rigid/fast.py source_hash skips them)
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, gains: dict):
-        self.system = system
+    def __init__(self, system, regressor, gains: dict, backend: Backend):
+        self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
         self.case = gains.get("case", 2)
@@ -448,14 +452,15 @@ class NLinkMonitorLaw:
         theta_r, K = par[:p], par[p + n:]
         # Case 2: V divided by k, term r^T eta; Case 1: k -> 1, term r^T K eta
         k, w = (K[0], np.ones(n)) if self.case == 2 else (1.0, K)
-        T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot)
+        T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot, self.backend)
         V = model.lyapunov_function(T, theta_r, k, e1, r, th[:p], lam, k_D, gamma_inv)
         r_eta = float(r @ (w * eta))
         # th~^T (Gamma theta_hat' + Y^T r): 0 while the law (2.14b)/(2.3b) runs, not in the
         # dead zone (theta_hat' = 0 there)
         v, a = _blocks(tr, n)[5:7]
         tt = th[:p] - theta_r / k
-        frozen = float(tt @ (th[p:2 * p] / gamma_inv + self.reg.transpose_times(q1, q1dot, v, a, r)))
+        frozen = float(tt @ (th[p:2 * p] / gamma_inv
+                             + self.reg.transpose_times(q1, q1dot, v, a, r, backend=self.backend)))
         V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta + frozen
         output.SetFromVector([V, V_dot, r_eta])
 
@@ -477,40 +482,42 @@ def _no_options(name: str, options: dict) -> None:
         raise TypeError(f"{name}: unknown option(s) {sorted(options)} for this case")
 
 
-def plant_law(system, T, regressor, theta_r, J, K):
+def plant_law(system, T, regressor, theta_r, J, K, backend: Backend):
     """The plant of a regressor model: :class:`NLinkPlantLaw` (true theta_r, J, K)."""
     _float_only(T, "FlexibleJointPlant")
-    return NLinkPlantLaw(system, regressor, theta_r, J, K)
+    return NLinkPlantLaw(system, regressor, theta_r, J, K, backend)
 
 
-def estimator_law(system, T, regressor, gains: dict, theta_hat0, **options):
+def estimator_law(system, T, regressor, gains: dict, theta_hat0, backend: Backend, **options):
     """Case 1/2: :class:`NLinkEstimatorLaw`; Case 3 (``gains["case"]``): Craig's law with
     ``options`` mask, lower, upper, projection (:class:`~.case3.Case3EstimatorLaw`)."""
     _float_only(T, "AdaptiveEstimator")
     if gains.get("case", 2) == 3:
         from .case3 import Case3EstimatorLaw
-        return Case3EstimatorLaw(system, regressor, options.pop("mask"), gains, theta_hat0, **options)
+        return Case3EstimatorLaw(system, regressor, options.pop("mask"), gains, theta_hat0,
+                                 backend=backend, **options)
     _no_options("AdaptiveEstimator", options)
-    return NLinkEstimatorLaw(system, regressor, gains, theta_hat0)
+    return NLinkEstimatorLaw(system, regressor, gains, theta_hat0, backend)
 
 
-def reference_law(system, T, regressor, gains: dict, box, **options):
+def reference_law(system, T, regressor, gains: dict, box, backend: Backend, **options):
     """Case 1/2: :class:`NLinkReferenceLaw` (option K, the known stiffness of Case 1);
     Case 3: :class:`~.case3.Case3ReferenceLaw` (option mask)."""
     _float_only(T, "ReferenceGenerator")
     if gains.get("case", 2) == 3:
         from .case3 import Case3ReferenceLaw
-        return Case3ReferenceLaw(system, regressor, options.pop("mask"), gains, box, **options)
+        return Case3ReferenceLaw(system, regressor, options.pop("mask"), gains, box, backend,
+                                 **options)
     K = options.pop("K", None)
     _no_options("ReferenceGenerator", options)
-    return NLinkReferenceLaw(system, regressor, gains, box, K)
+    return NLinkReferenceLaw(system, regressor, gains, box, K, backend)
 
 
-def monitor_law(system, T, regressor, gains: dict, **options):
+def monitor_law(system, T, regressor, gains: dict, backend: Backend, **options):
     """Case 1/2: :class:`NLinkMonitorLaw`; Case 3: :class:`~.case3.Case3MonitorLaw` (option mask)."""
     _float_only(T, "LyapunovMonitor")
     if gains.get("case", 2) == 3:
         from .case3 import Case3MonitorLaw
         return Case3MonitorLaw(system, regressor, options.pop("mask"), gains, **options)
     _no_options("LyapunovMonitor", options)
-    return NLinkMonitorLaw(system, regressor, gains)
+    return NLinkMonitorLaw(system, regressor, gains, backend)

@@ -22,7 +22,7 @@ Y theta and Y^T r without forming Y   Regressor.times, Regressor.transpose_times
 D, C v, G of an estimate theta_hat    Regressor.mass_matrix/coriolis_times/gravity
 motor inertia J, stiffness K (2.1)    flexible.FlexibleArm
 one-sample fast path (optional       fast (CasADi SX virtual machine; numpy fallback;
-CasADi)                               ``FLEXJOINT_DRAKE_REGRESSOR``), Regressor.at_configuration
+CasADi)                               ``backend=Backend(...)``), Regressor.at_configuration
 timings                               ``python -m flexjoint_drake.rigid.benchmark``
 ====================================  =============================================
 

@@ -19,27 +19,24 @@ unpacked), against ~0.4 ms and ~1.5 ms in numpy; Y^T r costs ~3 / ~9 us.
 Recording takes ~0.6 s (2-link) and ~3.5 s (chain7) on the first
 single-sample call, once per regressor (it is dropped when pickling).
 
-Compilation. When the machine has a C compiler (``$CC``, ``cc`` or ``gcc``), each
-recorded function is also generated as C, compiled once (``-O2 -march=native``,
-see ``_CFLAGS``) and loaded with ``casadi.external``; the library is cached under
-``$FLEXJOINT_DRAKE_CACHE`` (default ~/.cache/flexjoint_drake), keyed by the
-chain's geometry, the recording code in memory (:func:`source_hash`), CasADi's
-version, the compiler and the CPU, so later processes load it at once with no
-recording. Measured on chain7 (at -O1): the 58k-instruction reference bundle
-runs in 21 us instead of 168 us and compiles in ~6 s. ``FLEXJOINT_DRAKE_COMPILE=never``
-(or :func:`set_compile`) keeps the virtual machine; a failed compilation warns
-and falls back to it. Libraries not loaded for :data:`PRUNE_AFTER_DAYS` are
-removed when another is compiled (``flexjoint-drake cache`` shows, prunes or
-clears the cache).
+Compilation. With the laws ``"compiled"`` (:class:`~flexjoint_drake.backend.Backend`),
+each recorded function is also generated as C, compiled once by the back end's compiler
+and cached on disk (:mod:`flexjoint_drake.compile_cache`: keyed by the chain's geometry,
+the recording code in memory, :func:`_sources`, CasADi's version, the compiler and the
+CPU), so later processes load it at once with no recording. Measured on chain7 (at -O1):
+the 58k-instruction reference bundle runs in 21 us instead of 168 us and compiles in ~6 s.
+``"casadi-vm"`` keeps the virtual machine; a failed compilation warns and falls back to it.
 
 The n-link control laws recorded on these building blocks live in
 :mod:`flexjoint_drake.nlink.fused`.
 
-Selection. ``FLEXJOINT_DRAKE_REGRESSOR`` = ``numpy`` (never), ``casadi``
-(always; error if CasADi is missing) or ``auto`` (default: CasADi when it is
-importable), read at import. :func:`set_backend` overrides it in-process. numpy stays
-the reference path; both give the same numbers to rounding
-(tests/test_rigid.py, tests/test_nlink.py).
+Selection. The route is the :class:`~flexjoint_drake.backend.Backend` a system is built
+with, passed to :func:`for_regressor` (and :class:`LawCache`): ``laws="numpy"`` gives
+None (the numpy path), ``"casadi-vm"`` / ``"compiled"`` this module's functions, recorded
+once per regressor and route. numpy stays the reference path; all give the same numbers
+to rounding (tests/test_rigid.py, tests/test_nlink.py). The default
+(:meth:`Backend.default`) is the fastest route available, within the environment
+variables it reads.
 
 CasADi is optional (``pip install casadi``, ~280 MB installed, 93 MB wheel).
 """
@@ -47,70 +44,14 @@ CasADi is optional (``pip install casadi``, ~280 MB installed, 93 MB wheel).
 from __future__ import annotations
 
 import hashlib
-import inspect
-import os
-import shutil
-import subprocess
-import tempfile
-import threading
 import time
-import warnings
-from pathlib import Path
 
 import numpy as np
 
+from ..backend import Backend, resolve
+from ..compile_cache import _Compiled, compiled, library, load, source_hash
 from .chain import _Terms
 from .jet import PLAIN, JetOps, from_taylor, to_taylor
-
-_BACKENDS = ("auto", "numpy", "casadi")
-_override: str | None = None
-_GENERATION = [0]   # counts back-end changes (LawCache looks its law up again)
-#: Read once, at import (the check runs several times per evaluation).
-_ENV = os.environ.get("FLEXJOINT_DRAKE_REGRESSOR", "auto")
-
-
-def set_backend(name: str | None) -> None:
-    """``numpy``, ``casadi``, ``auto``, or None (back to ``FLEXJOINT_DRAKE_REGRESSOR``)."""
-    global _override
-    if name is not None and name not in _BACKENDS:
-        raise ValueError(f"backend must be one of {_BACKENDS}, got {name!r}")
-    _override = name
-    _GENERATION[0] += 1
-
-
-def backend() -> str:
-    """The back end in force: :func:`set_backend`'s, else ``FLEXJOINT_DRAKE_REGRESSOR``'s."""
-    name = _override or _ENV
-    if name not in _BACKENDS:
-        raise ValueError(f"FLEXJOINT_DRAKE_REGRESSOR must be one of {_BACKENDS}, got {name!r}")
-    return name
-
-
-_AVAILABLE: bool | None = None
-
-
-def casadi_available() -> bool:
-    global _AVAILABLE
-    if _AVAILABLE is None:
-        try:
-            import casadi  # noqa: F401
-            _AVAILABLE = True
-        except ImportError:
-            _AVAILABLE = False
-    return _AVAILABLE
-
-
-def use_casadi(reg) -> bool:
-    """Whether ``reg``'s per-sample products go through CasADi now."""
-    name = backend()
-    if name == "numpy":
-        return False
-    if name == "casadi":
-        if not casadi_available():
-            raise ImportError("FLEXJOINT_DRAKE_REGRESSOR=casadi but casadi is not installed "
-                              "(pip install casadi)")
-        return True
-    return casadi_available()
 
 
 def _symbols(ca, name, shape):
@@ -123,169 +64,6 @@ def _symbols(ca, name, shape):
 
 def _column(ca, arr):
     return ca.vertcat(*[ca.SX(x) if not isinstance(x, ca.SX) else x for x in np.ravel(arr)])
-
-
-_COMPILE_CHOICES = ("auto", "never")
-#: ``auto`` (default): compile the recorded functions to C with the machine's C compiler
-#: (``$CC``, else ``cc``/``gcc``) when there is one, cached on disk; ``never``: CasADi's
-#: SX virtual machine only. Read at import; :func:`set_compile` overrides it in-process.
-_COMPILE_ENV = os.environ.get("FLEXJOINT_DRAKE_COMPILE", "auto")
-_compile_override: str | None = None
-#: -O2 -march=native (the library is built for, and cached per, this machine's CPU):
-#: chain7's controller 43 us against 53 us at -O1, Case 3's 86 against 143 us, for ~25 %
-#: more compile time (96 vs 77 s for all of chain7's laws; measured, benchmarks/nlink.py).
-#: -O1 alone or -march=native with -O1 gain little. A compiler that refuses -march=native
-#: builds with _PORTABLE_CFLAGS.
-_CFLAGS = ("-O2", "-march=native", "-fPIC", "-shared")
-_PORTABLE_CFLAGS = ("-O1", "-fPIC", "-shared")
-
-
-def _cpu() -> str:
-    """This machine's processor (model and instruction-set flags): part of every cache key,
-    since -march=native code may not run on another CPU sharing the cache."""
-    key = _cpu.__dict__.get("key")
-    if key is None:
-        import platform
-        text = platform.machine() + platform.processor()
-        try:
-            with open("/proc/cpuinfo") as f:
-                seen = set()
-                for line in f:
-                    name = line.split(":", 1)[0].strip()
-                    if name in ("model name", "flags", "Features", "CPU part") and name not in seen:
-                        seen.add(name)
-                        text += line
-        except OSError:
-            pass
-        key = _cpu.key = hashlib.sha256(text.encode()).hexdigest()
-    return key
-
-
-def set_compile(choice: str | None) -> None:
-    """``auto``, ``never``, or None (back to ``FLEXJOINT_DRAKE_COMPILE``)."""
-    global _compile_override
-    if choice is not None and choice not in _COMPILE_CHOICES:
-        raise ValueError(f"compile must be one of {_COMPILE_CHOICES}, got {choice!r}")
-    _compile_override = choice
-    _GENERATION[0] += 1
-
-
-def _compiler() -> str | None:
-    choice = _compile_override or _COMPILE_ENV
-    if choice not in _COMPILE_CHOICES:
-        raise ValueError(f"FLEXJOINT_DRAKE_COMPILE must be one of {_COMPILE_CHOICES}, got {choice!r}")
-    if choice == "never":
-        return None
-    for name in (os.environ.get("CC"), "cc", "gcc"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
-
-
-def cache_dir() -> Path:
-    """Where compiled functions are kept: ``$FLEXJOINT_DRAKE_CACHE``, else ~/.cache/flexjoint_drake."""
-    root = os.environ.get("FLEXJOINT_DRAKE_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "flexjoint_drake"
-
-
-#: name -> seconds spent compiling in this process (0 for a cache hit), for benchmarks/notes.
-COMPILE_TIMES: dict = {}
-
-#: A compiled library not loaded for this many days is removed when another is compiled
-#: (every load marks its file as used): editing the recording code or using many arms
-#: leaves libraries no key names any more.
-PRUNE_AFTER_DAYS = 30.0
-
-
-def cache_info() -> dict:
-    """The compile cache: ``dir``, ``files`` (count of libraries), ``bytes``, ``oldest_days``
-    (since the least recently used library was last loaded)."""
-    d = cache_dir()
-    libs = sorted(d.glob("*.so")) if d.is_dir() else []
-    stats = [f.stat() for f in libs]
-    now = time.time()
-    return {"dir": str(d), "files": len(libs), "bytes": sum(st.st_size for st in stats),
-            "oldest_days": max(((now - st.st_mtime) / 86400.0 for st in stats), default=0.0)}
-
-
-def prune_cache(older_than_days: float = PRUNE_AFTER_DAYS) -> int:
-    """Remove the cached libraries not loaded for ``older_than_days`` (0: all of them);
-    returns how many were removed. Libraries that are in use stay valid (they are mapped)."""
-    if not older_than_days >= 0.0:
-        raise ValueError(f"older_than_days must be >= 0, got {older_than_days}")
-    d = cache_dir()
-    if not d.is_dir():
-        return 0
-    limit = time.time() - older_than_days * 86400.0
-    removed = 0
-    for f in d.glob("*.so"):
-        try:
-            if older_than_days == 0.0 or f.stat().st_mtime < limit:
-                f.unlink()
-                removed += 1
-        except OSError:             # removed by another process meanwhile
-            pass
-    return removed
-
-def _stable(x) -> str:
-    # repr of plain values; other objects by their type alone (their repr may hold a
-    # memory address, which would make the key differ from process to process)
-    if x is None or isinstance(x, (bool, int, float, complex, str, bytes)):
-        return repr(x)
-    if isinstance(x, (tuple, list, frozenset, set)):
-        items = sorted(map(_stable, x)) if isinstance(x, (frozenset, set)) else map(_stable, x)
-        return f"{type(x).__name__}({', '.join(items)})"
-    if isinstance(x, dict):
-        return "dict(" + ", ".join(f"{_stable(k)}: {_stable(v)}" for k, v in x.items()) + ")"
-    return f"<{type(x).__module__}.{type(x).__qualname__}>"
-
-
-def _hash_code(h, code) -> None:
-    # The compiled code itself (bytecode, names, constants, nested code), not its file or
-    # line numbers: editing other parts of a module, or moving a function, keeps the key.
-    h.update(code.co_code)
-    h.update(repr((code.co_names, code.co_varnames, code.co_freevars)).encode())
-    for c in code.co_consts:
-        if hasattr(c, "co_code"):
-            _hash_code(h, c)
-        else:
-            h.update(_stable(c).encode())
-
-
-def _hash_function(h, fn) -> None:
-    fn = inspect.unwrap(getattr(fn, "__func__", fn))
-    h.update(fn.__qualname__.encode())
-    _hash_code(h, fn.__code__)
-    h.update(_stable(fn.__defaults__).encode())
-    h.update(_stable(fn.__kwdefaults__).encode())
-
-
-def source_hash(functions=(), modules=()) -> str:
-    """sha256 of the code in memory of ``functions``, and of ``modules``' functions, their
-    classes' methods (LeafSystems and classes marked ``system_glue = True``, a system's law
-    object, excepted: calcs are glue, not recorded math) and their
-    numeric / string constants: the part of a cache key that changes when the recording
-    code or the formulas it runs change (their docstrings are constants of their code, so
-    those count too), and not when a system's calc or the layout of the file does."""
-    from pydrake.systems.framework import LeafSystem
-    h = hashlib.sha256()
-    for fn in functions:
-        _hash_function(h, fn)
-    for module in modules:
-        for name, obj in sorted(vars(module).items()):
-            if getattr(obj, "__module__", None) != module.__name__:
-                if isinstance(obj, (int, float, str, tuple)) and not name.startswith("__"):
-                    h.update(f"{name}={_stable(obj)}".encode())
-                continue
-            if inspect.isfunction(obj):
-                _hash_function(h, obj)
-            elif (inspect.isclass(obj) and not issubclass(obj, LeafSystem)
-                  and not vars(obj).get("system_glue", False)):
-                for _, member in sorted(vars(obj).items()):
-                    member = getattr(member, "__func__", getattr(member, "fget", member))
-                    if inspect.isfunction(member):
-                        _hash_function(h, member)
-    return h.hexdigest()
 
 
 def _sources() -> str:
@@ -302,130 +80,24 @@ def _sources() -> str:
     return key
 
 
-def _library(name: str, key: str) -> Path | None:
-    """The cache path of ``name``'s compiled library for ``key`` (None: compilation off)."""
-    import casadi as ca
-    cc = _compiler()
-    if cc is None:
-        return None
-    full = hashlib.sha256(" ".join((key, cc, *_CFLAGS, ca.__version__, _cpu())).encode()).hexdigest()[:20]
-    return cache_dir() / f"{name}-{full}.so"
-
-
-def compiled(function, lib: Path | None = None):
-    """``function`` compiled to C by the machine's compiler, loaded from ``lib``.
-
-    ``lib`` None: cached under the hash of the generated source. Returns ``function``
-    itself when compilation is off or fails (a warning; the virtual machine gives the
-    same numbers, tests/test_nlink_fused.py).
-    """
-    import casadi as ca
-    name = function.name()
-    gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-    gen.add(function)
-    code = gen.dump().encode()
-    if lib is None:
-        lib = _library(name, hashlib.sha256(code).hexdigest())
-        if lib is None:
-            return function
-    cc = _compiler()
-    start = time.perf_counter()
-    if not lib.exists():
-        with tempfile.TemporaryDirectory() as tmp:
-            src = Path(tmp) / f"{name}.c"
-            src.write_bytes(code)
-            try:
-                lib.parent.mkdir(parents=True, exist_ok=True)
-                part = lib.with_suffix(f".{os.getpid()}.part")
-                try:
-                    subprocess.run([cc, *_CFLAGS, str(src), "-o", str(part)], check=True,
-                                   capture_output=True, timeout=900)
-                except subprocess.CalledProcessError:      # e.g. no -march=native here
-                    subprocess.run([cc, *_PORTABLE_CFLAGS, str(src), "-o", str(part)],
-                                   check=True, capture_output=True, timeout=900)
-                os.replace(part, lib)   # atomic: concurrent processes see all or nothing
-                prune_cache()
-            except (OSError, subprocess.SubprocessError) as exc:
-                warnings.warn(f"flexjoint_drake: compiling {name} with {cc} failed ({exc}); "
-                              "using CasADi's virtual machine", RuntimeWarning, stacklevel=2)
-                return function
-    COMPILE_TIMES[name] = COMPILE_TIMES.get(name, 0.0) + time.perf_counter() - start
-    loaded = _load(ca, name, lib)
-    return function if loaded is None else loaded
-
-
-def _load(ca, name, lib):
-    """The compiled ``name`` from ``lib``, or None (with a warning) when it does not load
-    (a damaged or foreign file): the file is removed so that the next use compiles anew."""
-    try:
-        function = ca.external(name, str(lib))
-        try:
-            os.utime(lib)           # marks it as used (prune_cache removes the unused)
-        except OSError:             # a read-only cache: it is simply never pruned
-            pass
-        return function
-    except RuntimeError as exc:
-        warnings.warn(f"flexjoint_drake: could not load {lib} ({str(exc).splitlines()[0]}); "
-                      "removed it, recording again", RuntimeWarning, stacklevel=3)
-        lib.unlink(missing_ok=True)
-        return None
-
-
-class _Compiled:
-    """A CasADi Function evaluated through a preallocated buffer (zero-copy in and out).
-
-    ``Function.buffer`` skips the Python <-> DM conversions of ``f(x)`` (~5-20 us a
-    call). The buffers are shared, so a lock makes concurrent calls (threads) safe.
-    """
-
-    def __init__(self, function):
-        self.function = function
-        self._in = np.zeros(function.nnz_in(0))
-        self._out = np.zeros(function.nnz_out(0))
-        self._buf, self._trigger = function.buffer()
-        self._buf.set_arg(0, memoryview(self._in))
-        self._buf.set_res(0, memoryview(self._out))
-        self._lock = threading.Lock()
-
-    def __call__(self, x):
-        with self._lock:
-            self._in[:] = x
-            self._trigger()
-            return self._out.copy()
-
-    def into(self, parts, out) -> None:
-        """Evaluate on the concatenation of ``parts`` (vectors, in input order) and write the
-        result into ``out`` (e.g. a Drake output's ``get_mutable_value()``): no intermediate
-        arrays, for the calcs that run every derivative evaluation."""
-        with self._lock:
-            x, at = self._in, 0
-            for part in parts:
-                k = len(part)
-                x[at:at + k] = part
-                at += k
-            if at != len(x):
-                raise ValueError(f"{self.function.name()}: got {at} inputs, needs {len(x)}")
-            self._trigger()
-            out[:] = self._out
-
 
 class LawCache:
-    """A system's compiled law for the regressor ``reg``, looked up again only when the back
-    end changes (:func:`set_backend`, :func:`set_compile`).
+    """A system's compiled law for the regressor ``reg`` on ``backend``, made on first use.
 
-    ``get()`` returns ``make(for_regressor(reg))`` (a :class:`_Compiled`), or None for the
-    numpy route (no CasADi, or ``make`` returns None): a calc that runs every derivative
-    evaluation then pays one integer comparison.
+    ``get()`` returns ``make(for_regressor(reg, backend))`` (a :class:`_Compiled`), or None
+    for the numpy route (``backend.laws == "numpy"``, or ``make`` returns None). The route
+    is the backend's, fixed at construction: a calc then pays one attribute test.
     """
 
-    def __init__(self, reg, make):
-        self._reg, self._make, self._generation, self._law = reg, make, -1, None
+    def __init__(self, reg, make, backend: Backend):
+        self._reg, self._make, self._backend = reg, make, backend
+        self._made = not backend.casadi      # the numpy route: nothing to make
+        self._law = None
 
     def get(self):
-        if self._generation != _GENERATION[0]:
-            cr = for_regressor(self._reg)
-            self._law = None if cr is None else self._make(cr)
-            self._generation = _GENERATION[0]
+        if not self._made:
+            self._law = self._make(for_regressor(self._reg, self._backend))
+            self._made = True
         return self._law
 
 
@@ -460,12 +132,13 @@ class CasadiRegressor:
 
     Built lazily by :func:`for_regressor`. Each bundle is recorded on first use, unless
     its compiled library is in the cache (its key: the chain's geometry, the recording
-    code, CasADi's version and the compiler; see :func:`_library`), which then loads at
+    code, CasADi's version and the compiler; see :func:`~flexjoint_drake.compile_cache.library`), which then loads at
     once. ``record_time`` [s]: the recording done in this process.
     """
 
-    def __init__(self, reg):
+    def __init__(self, reg, compiler: str | None = None):
         import casadi as ca
+        self.compiler = compiler            # None: CasADi's virtual machine, nothing compiled
         self._ca = ca
         self.n, self.p = reg.n, reg.n_theta
         self._chain, self._idx, self._lumped = reg.chain, reg.independent, reg.lumped_from_theta
@@ -570,8 +243,8 @@ class CasadiRegressor:
         c = self._compiled.get(name)
         if c is None:
             ca = self._ca
-            lib = _library(name, self._key + source)
-            function = _load(ca, name, lib) if lib is not None and lib.exists() else None
+            lib = None if self.compiler is None else library(name, self._key + source, self.compiler)
+            function = load(ca, name, lib) if lib is not None and lib.exists() else None
             if function is None:
                 start = time.perf_counter()
                 if build is not None:
@@ -583,7 +256,7 @@ class CasadiRegressor:
                     function = ca.Function(name, xs, function.call(xs))
                 self.record_time += time.perf_counter() - start
                 if lib is not None:
-                    function = compiled(function, lib)
+                    function = compiled(function, lib, self.compiler)
             c = _Compiled(function)
             self._compiled[name] = c
         return c
@@ -728,12 +401,15 @@ def _cse(ca, expr):
     return ca.cse(expr) if hasattr(ca, "cse") else expr
 
 
-def for_regressor(reg) -> CasadiRegressor | None:
-    """The recorded CasADi functions of ``reg`` (built on first use), or None (numpy path)."""
-    if not use_casadi(reg):
+def for_regressor(reg, backend: Backend | None = None) -> CasadiRegressor | None:
+    """The recorded CasADi functions of ``reg`` on ``backend`` (None: :meth:`Backend.default`),
+    or None for its numpy route. Built on first use and kept on ``reg``, one per route
+    (compiled by one compiler, or the virtual machine): memoization, not a switch."""
+    backend = resolve(backend)
+    if not backend.casadi:
         return None
-    fast = reg.__dict__.get("_casadi")
+    routes = reg.__dict__.setdefault("_casadi", {})
+    fast = routes.get(backend.compiler)
     if fast is None:
-        fast = CasadiRegressor(reg)
-        reg.__dict__["_casadi"] = fast
+        fast = routes[backend.compiler] = CasadiRegressor(reg, backend.compiler)
     return fast

@@ -206,16 +206,22 @@ class Regressor:
     def _args(self, q, qdot, v, a):
         return joint_arrays(self.n, q=q, qdot=qdot, v=v, a=a)
 
-    def _single(self, *args):
+    def _single(self, backend, *args):
         # The CasADi back end (fast.py) for one float sample, or None (numpy path).
         if all(isinstance(x, np.ndarray) and x.shape == (self.n,) and x.dtype == float
                for x in args):
-            return fast.for_regressor(self)
+            return fast.for_regressor(self, backend)
         return None
 
-    def __call__(self, q, qdot, v, a) -> np.ndarray:
-        """Y(q, q', v, a), shape (..., n, n_theta)."""
-        f = self._single(q, qdot, v, a)
+    def __call__(self, q, qdot, v, a, *, backend=None) -> np.ndarray:
+        """Y(q, q', v, a), shape (..., n, n_theta).
+
+        ``backend`` (a :class:`~flexjoint_drake.backend.Backend`; None: its default) routes
+        one float sample through CasADi (:mod:`.fast`) unless its laws are numpy; batches
+        and other scalars always take the numpy code. The same holds for
+        :meth:`transpose_times` and :meth:`jet`.
+        """
+        f = self._single(backend, q, qdot, v, a)
         if f is not None:
             return f.regressor(q, qdot, v, a)
         return self.lumped(q, qdot, v, a)[..., self.independent]
@@ -233,15 +239,15 @@ class Regressor:
         pi = self.lumped_from_theta(theta)
         return _Terms(self.chain, *self._args(q, qdot, v, a), PLAIN).times(pi)
 
-    def transpose_times(self, q, qdot, v, a, r) -> np.ndarray:
+    def transpose_times(self, q, qdot, v, a, r, *, backend=None) -> np.ndarray:
         """Y(q, q', v, a)^T r without forming Y (the adaptation law's product), (..., n_theta)."""
-        f = self._single(q, qdot, v, a, r)
+        f = self._single(backend, q, qdot, v, a, r)
         if f is not None:
             return f.transpose_times(q, qdot, v, a, r)
         q, qdot, v, a, r = joint_arrays(self.n, q=q, qdot=qdot, v=v, a=a, r=r)
         return _Terms(self.chain, q, qdot, v, a, PLAIN).transpose_times(r)[..., self.independent]
 
-    def jet(self, q, qdot, v, a) -> np.ndarray:
+    def jet(self, q, qdot, v, a, *, backend=None) -> np.ndarray:
         """Time derivatives of Y along a trajectory.
 
         Each argument is a derivative stack of shape (K+1, ..., n): row k is
@@ -252,8 +258,9 @@ class Regressor:
         ``jet(...)`` with that row minus the same with it zero.
         """
         args = [np.asarray(x, dtype=float) for x in (q, qdot, v, a)]
-        if all(x.shape == (3, self.n) for x in args) and fast.for_regressor(self) is not None:
-            return fast.for_regressor(self).jet2(*args)
+        f = fast.for_regressor(self, backend) if all(x.shape == (3, self.n) for x in args) else None
+        if f is not None:
+            return f.jet2(*args)
         K = args[0].shape[0] - 1
         if K < 1 or any(x.shape[0] != K + 1 for x in args):
             raise ModelError("jet arguments need the same number (>= 2) of derivative rows, "
