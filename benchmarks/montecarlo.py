@@ -36,8 +36,9 @@ paper's box (StudySpec(seed=0)). What it measures, on this machine's cores:
    the number of samples).
 
 Compiled kernels: with numba installed (the ``montecarlo`` extra) the
-ensemble's calcs run compiled per-sample loops; ``FLEXJOINT_DRAKE_JIT=0``
-measures the pure numpy path (same results, bitwise).
+ensemble's calcs run compiled per-sample loops (the default
+:class:`~flexjoint_drake.backend.Backend`); ``FLEXJOINT_DRAKE_JIT=0``, which
+that default reads in every worker, measures the pure numpy path (same results, bitwise).
 
 The last line of stdout is one JSON object. The machine is shared and noisy
 (+-30 % run to run, other jobs may be running): figures are from one run.
@@ -169,8 +170,9 @@ def in_fresh_process(fn, *args):
 
 
 def _kernels() -> str:
-    from flexjoint_drake import _batch
-    return "numba" if _batch.enabled() else "numpy"
+    # the studies build with the default backend (in every worker process)
+    from flexjoint_drake import Backend
+    return "numba" if Backend.default().kernels else "numpy"
 
 
 def matched_tolerance(errors: dict, target: float):

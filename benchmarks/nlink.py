@@ -12,7 +12,8 @@ one-link reference run is made in the same process and ratios are against it):
    in Case 3 with the CLI's gains, from rest), for each
    regressor back end (``numpy``; ``casadi-vm``, CasADi's virtual machine, and
    ``casadi``, compiled to C when the machine has a compiler, when CasADi is
-   importable; see flexjoint_drake/rigid/fast.py):
+   importable: the diagrams are built with ``backend=Backend(...)``, see
+   flexjoint_drake/backend.py and flexjoint_drake/rigid/fast.py):
 
    - ``controller``: the estimator, reference and sliding calcs (the controller's
      ``u`` with the plant's measurement and the sources' outputs already cached),
@@ -43,7 +44,8 @@ import time
 
 import numpy as np
 
-from flexjoint_drake import KwanYeungConfig, simulate
+from flexjoint_drake import Backend, KwanYeungConfig, compile_cache, simulate
+from flexjoint_drake.backend import find_compiler
 from flexjoint_drake.config import TrajectoryConfig
 from flexjoint_drake.nlink import (
     NLinkBox,
@@ -55,12 +57,11 @@ from flexjoint_drake.rigid import (
     FlexibleArm,
     MultibodyArm,
     PlanarTwoLinkParameters,
-    fast,
     planar_two_link_urdf,
 )
 
 
-def two_link_system(log_period=0.01, f_bound="auto"):
+def two_link_system(log_period=0.01, f_bound="auto", backend=None):
     """The CLI's / tests' 2-link Case 2 setup: true plant inside a +/-3 % box, on the surface."""
     nom = PlanarTwoLinkParameters()
     nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(nom)), J=[1.0, 1.0], K=20.0)
@@ -69,19 +70,19 @@ def two_link_system(log_period=0.01, f_bound="auto"):
                        J=[1.03, 1.03], K=21.0)
     box = NLinkBox.around(nominal.rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05,
                           k_rel=0.1)
-    return _system(nominal, true, box, log_period, f_bound)
+    return _system(nominal, true, box, log_period, f_bound, backend)
 
 
-def chain7_system(log_period=0.01, f_bound="auto"):
+def chain7_system(log_period=0.01, f_bound="auto", backend=None):
     rigid = MultibodyArm.chain7()
     n = rigid.n
     nominal = FlexibleArm(rigid, J=np.ones(n), K=20.0)
     true = FlexibleArm(rigid, J=np.full(n, 1.03), K=21.0)
     box = NLinkBox.around(rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
-    return _system(nominal, true, box, log_period, f_bound)
+    return _system(nominal, true, box, log_period, f_bound, backend)
 
 
-def chain7_case3_system(log_period=0.01, f_bound="auto"):
+def chain7_case3_system(log_period=0.01, f_bound="auto", backend=None):
     """chain7, Case 3, as the CLI's `--case 3 --stiffness 500 --kp 100 --kv 20 --gamma-inv 1e-6`."""
     from flexjoint_drake.nlink.case3 import Case3Box
     rigid = MultibodyArm.chain7()
@@ -95,18 +96,27 @@ def chain7_case3_system(log_period=0.01, f_bound="auto"):
             for s in sign]
     gains = NLinkGains(case=3, lam=2.0, kp=100.0, kv=20.0, gamma_inv=1e-6, f_bound=f_bound)
     system = build_nlink_diagram(true, nominal, box=box, gains=gains, trajectories=traj,
-                                 log_period=log_period)
+                                 log_period=log_period, backend=backend)
     return system, system.create_context(pretension=True)
 
 
-def _system(nominal, true, box, log_period, f_bound="auto"):
+def _system(nominal, true, box, log_period, f_bound="auto", backend=None):
     n = nominal.n
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 2.0), waypoints=(0.0, float(0.5 * s)))
             for s in sign]
     system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(lam=2.0, f_bound=f_bound),
-                                 trajectories=traj, log_period=log_period)
+                                 trajectories=traj, log_period=log_period, backend=backend)
     return system, system.create_context(q1=0.05 * sign, on_surface=True)
+
+
+def backend_named(name: str) -> Backend:
+    """The Backend of a ``--backends`` name: numpy, casadi-vm, or casadi (compiled when the
+    machine has a C compiler, else the virtual machine); kernels as the default's."""
+    kernels = Backend.default().kernels
+    if name == "casadi":
+        return Backend("compiled" if find_compiler() else "casadi-vm", kernels=kernels)
+    return Backend(name, kernels=kernels)
 
 
 def _states(system, context, count):
@@ -271,29 +281,29 @@ def main(argv=None) -> dict:
     parser.add_argument("--backends", nargs="+", default=None,
                         help="regressor back ends to time (default: numpy, and casadi if importable)")
     args = parser.parse_args(argv)
-    have = fast.casadi_available()
+    default = Backend.default()
+    have = default.casadi
     backends = args.backends or (["numpy"] + (["casadi-vm", "casadi"] if have else []))
     out = {"backends": backends, "default_backend": "casadi" if have else "numpy",
-           "compiler": fast._compiler(), "per_eval_us": {}}
+           "default": str(default), "compiler": find_compiler(), "per_eval_us": {}}
     for backend in backends:
         # casadi-vm: CasADi's virtual machine; casadi: compiled to C (cached; the first
         # use on a machine compiles, see setup_s and compile_s)
-        fast.set_backend(backend.split("-")[0])
-        fast.set_compile("never" if backend == "casadi-vm" else None)
+        b = backend_named(backend)
         for name, make, bound in (("two-link", two_link_system, "auto"),
                                   ("chain7", chain7_system, "vertices"),
                                   ("chain7", chain7_system, "linear"),
                                   ("chain7-case3", chain7_case3_system, "linear")):
-            compile_before = sum(fast.COMPILE_TIMES.values())
+            compile_before = sum(compile_cache.COMPILE_TIMES.values())
             start = time.perf_counter()
-            system, context = make(f_bound=bound)
+            system, context = make(f_bound=bound, backend=b)
             system.diagram.CalcTimeDerivatives(context, system.diagram.AllocateTimeDerivatives())
             setup = time.perf_counter() - start      # build + (casadi) recording / compiling
             cost = per_evaluation(system, context, args.evals)
             cost["floor"] = floor_cost(system, args.evals)
             cost["controller_over_floor"] = cost["controller"] / cost["floor"]
             cost["setup_s"] = setup
-            cost["compile_s"] = sum(fast.COMPILE_TIMES.values()) - compile_before
+            cost["compile_s"] = sum(compile_cache.COMPILE_TIMES.values()) - compile_before
             cost["f_bound"] = system.reference.f_bound
             key = f"{name}/{backend}/{cost['f_bound']}"
             out["per_eval_us"][key] = cost
@@ -303,10 +313,8 @@ def main(argv=None) -> dict:
                                                               "controller_over_floor"))
                   + f" (controller / floor {cost['controller_over_floor']:.2f})",
                   flush=True)
-    fast.set_compile(None)
-    fast.set_backend(None)
     system, context = two_link_system()
-    print(f"\nprofile of 2-link evaluations ({out['default_backend']} back end):")
+    print(f"\nprofile of 2-link evaluations (default back end: {default}):")
     print(profile_top(system, context, args.evals))
     if not args.skip_runs:
         one = simulate(KwanYeungConfig())
