@@ -50,11 +50,11 @@ import numpy as np
 from IPython.display import Image, display
 
 from flexjoint_drake import (PAPER_BOX, TRUE_PLANT, KwanYeungConfig, PlantParameters,
-                             SimulationOptions, build_kwan_yeung_diagram, show_diagram, simulate)
+                             SimulationOptions, show_diagram, simulate)
 from flexjoint_drake.config import NAMES
 from flexjoint_drake.ensemble import METRIC_NAMES, build_ensemble_system
 from flexjoint_drake.plotting import plot_runs
-from flexjoint_drake.study import (StudySpec, Uniform, envelope, load_samples, run_study,
+from flexjoint_drake.study import (StudySpec, envelope, load_samples, run_study,
                                    sample_rows, sample_seed)
 
 # The test suite sets FLEXJOINT_NOTEBOOK_SHORT=1: 24 samples of 5 s instead of

@@ -46,7 +46,7 @@ from IPython.display import display
 from flexjoint_drake import show_diagram
 from flexjoint_drake.animation import animate_arm, plot_arm_strobe
 from flexjoint_drake.nlink import simulate_nlink
-from flexjoint_drake.nlink.example import (CASES, TRAJECTORIES, build_example, example_arms,
+from flexjoint_drake.nlink.example import (CASES, build_example, example_arms,
                                            plot_cases)
 from flexjoint_drake.rigid import MultibodyArm, planar_two_link_urdf
 

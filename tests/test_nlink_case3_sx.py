@@ -32,7 +32,7 @@ def test_sx_case3_regressors_equal_the_numpy_route(name):
     from flexjoint_drake.nlink import fused
     from flexjoint_drake.rigid import fast
     reg = _arm(name).regressor_model
-    n, p = reg.n, reg.n_theta
+    n = reg.n
     mask = case3.active_columns(reg)
     cr = fast.for_regressor(reg, Backend("casadi-vm"))
     s = ca.SX.sym("s", 6 * n)

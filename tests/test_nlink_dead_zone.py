@@ -19,7 +19,8 @@ from scipy.optimize import minimize
 from flexjoint_drake.config import ConfigError, TrajectoryConfig
 from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, case3, simulate_nlink
 from flexjoint_drake.nlink import model as nmodel
-from flexjoint_drake.nlink.cli import add_cli_arguments, run_nlink
+from flexjoint_drake.nlink.cli import run_nlink
+from flexjoint_drake.simulate_options import add_simulate_arguments, resolve
 from flexjoint_drake.rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
 from flexjoint_drake.nlink.verification import port_reader, rate_along_loop
 
@@ -350,9 +351,10 @@ def test_dead_zone_defaults_off_and_valid_values_resolve():
 
 def test_cli_dead_zone_option(tmp_path):
     p = argparse.ArgumentParser()
-    add_cli_arguments(p)
-    assert p.parse_args([]).dead_zone == "0"
-    args = p.parse_args(["--dead-zone", "nope", "--out", str(tmp_path)])
+    add_simulate_arguments(p)
+    assert resolve(p.parse_args(["--model", "two-link"]))[1].dead_zone == "0"
+    _, args = resolve(p.parse_args(["--model", "two-link", "--dead-zone", "nope",
+                                    "--out", str(tmp_path)]))
     with pytest.raises(ConfigError, match="--dead-zone"):
         run_nlink(args)
 

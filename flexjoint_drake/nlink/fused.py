@@ -40,7 +40,6 @@ reference law (~75 s before) and ~15 s for its Case 3 adaptation law).
 from __future__ import annotations
 
 import hashlib
-from pathlib import Path
 
 import numpy as np
 
