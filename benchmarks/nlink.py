@@ -84,7 +84,7 @@ def chain7_system(log_period=0.01, f_bound="auto", backend=None):
 
 def chain7_case3_system(log_period=0.01, f_bound="auto", backend=None):
     """chain7, Case 3, as the CLI's `--case 3 --stiffness 500 --kp 100 --kv 20 --gamma-inv 1e-6`."""
-    from flexjoint_drake.nlink.case3 import Case3Box
+    from flexjoint_drake.nlink.craig import Case3Box
     rigid = MultibodyArm.chain7()
     n = rigid.n
     nominal = FlexibleArm(rigid, J=np.ones(n), K=500.0)

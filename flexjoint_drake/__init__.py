@@ -8,7 +8,7 @@ paper                       code
 (3.1a), (3.1b) plant        plant.FlexibleJointPlant, model.link_acceleration,
                             model.motor_acceleration
 (2.13) theta, Y             model.regressor, config.PlantParameters.theta
-e1, v, r, a (Sec. 2.1)      estimator.tracking_errors
+e1, v, r, a (Sec. 2.1)      tracking.tracking_errors
 (2.14b) adaptation law      estimator.adaptation_law, estimator.AdaptiveEstimator
 Remark 2 dead zone          estimator.dead_zone_radius, Gains.dead_zone
 (2.14a)/(3.3) zd            reference.reference_signal, reference.ReferenceGenerator

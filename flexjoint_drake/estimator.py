@@ -25,32 +25,18 @@ from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribut
                      unpack)
 from .backend import resolve
 from .config import Gains
+from .tracking import tracking_errors, tracking_signals
 
-__all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adaptation_law",
-           "dead_zone_radius", "TRACKING_NAMES", "THETA_NAMES"]
+__all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "adaptation_law", "dead_zone_radius",
+           "THETA_NAMES"]
 
-TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "v", "a", "a_dot")
 THETA_NAMES = ("theta_hat_1", "theta_hat_2", "theta_hat_1_dot", "theta_hat_2_dot")
-
-
-def tracking_errors(q1, q1dot, q1ddot, qd, lam):
-    """[e1, e1', e1'', r, r', a, a'] from the measurement and q1d derivatives ``qd``."""
-    e1, e1dot, e1ddot = q1 - qd[0], q1dot - qd[1], q1ddot - qd[2]
-    return (e1, e1dot, e1ddot,
-            e1dot + lam * e1, e1ddot + lam * e1dot,      # r, r'
-            qd[2] - lam * e1dot, qd[3] - lam * e1ddot)   # a = v', a'
-
-
-def tracking_signals(q1, q1dot, q1ddot, qd, lam):
-    """The ``tracking_error`` port's signals [e1, e1', e1'', r, r', v, a, a'] (v = q1d' - lambda e1)."""
-    e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
-    return e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot
 
 
 def adaptation_law(q1, q1dot, tracking, g1, g2):
     """(th1', th2', th1'', th2''): (2.14b) while adapting, and its time derivative.
 
-    ``tracking`` = [e1, e1', e1'', r, r', v, a, a'] (:func:`tracking_signals`).
+    ``tracking`` = [e1, e1', e1'', r, r', v, a, a'] (:func:`.tracking.tracking_signals`).
     """
     r, rdot, a, adot = tracking[3], tracking[4], tracking[6], tracking[7]
     s, c = m.sin(q1), m.cos(q1)
@@ -127,7 +113,7 @@ def AdaptiveEstimator_(T):
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, **options)
             if regressor is not None:
-                from .nlink.systems import estimator_law
+                from .nlink.laws import estimator_law
                 self.gains, self.theta_hat0, self.batch_size = gains, theta_hat0, 1
                 self._impl = estimator_law(self, T, regressor, gains, theta_hat0, self.backend,
                                            **options)

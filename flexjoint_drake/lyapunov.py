@@ -87,7 +87,7 @@ def LyapunovMonitor_(T):
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, **options)
             if regressor is not None:
-                from .nlink.systems import monitor_law
+                from .nlink.laws import monitor_law
                 self.gains, self.batch_size = gains, 1
                 self._impl = monitor_law(self, T, regressor, gains, self.backend, **options)
                 return

@@ -68,7 +68,7 @@ def FlexibleJointPlant_(T):
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, theta_r=theta_r, J=J, K=K)
             if regressor is not None:
-                from .nlink.systems import plant_law
+                from .nlink.laws import plant_law
                 self._impl = plant_law(self, T, regressor, theta_r, J, K, self.backend)
                 self.parameters, self.samples, self._active = None, [None], None
                 return

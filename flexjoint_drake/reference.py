@@ -29,7 +29,8 @@ from . import model
 from ._drake import declare_parameter, law_attribute, pack, parameters, unpack
 from .backend import resolve
 from .config import Gains, ParameterBox
-from .estimator import adaptation_law, tracking_signals
+from .estimator import adaptation_law
+from .tracking import tracking_signals
 
 __all__ = ["ReferenceGenerator", "ReferenceGenerator_", "reference_signal", "ZD_NAMES"]
 
@@ -108,7 +109,7 @@ def ReferenceGenerator_(T):
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._model = None, dict(regressor=regressor, **options)
             if regressor is not None:
-                from .nlink.systems import reference_law
+                from .nlink.laws import reference_law
                 self.gains, self.box, self.batch_size = gains, box, 1
                 self._impl = reference_law(self, T, regressor, gains, box, self.backend, **options)
                 return

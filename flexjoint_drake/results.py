@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .estimator import THETA_NAMES, TRACKING_NAMES
+from .estimator import THETA_NAMES
+from .tracking import TRACKING_NAMES
 from .lyapunov import LYAPUNOV_NAMES
 from .plant import MEASUREMENT_NAMES
 from .reference import ZD_NAMES

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from flexjoint_drake.config import ConfigError, TrajectoryConfig
-from flexjoint_drake.nlink import NLinkGains, build_nlink_diagram, case3, simulate_nlink
+from flexjoint_drake.nlink import NLinkGains, build_nlink_diagram, case3, craig, simulate_nlink
 from flexjoint_drake.nlink import model as nmodel
 from flexjoint_drake.rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
 from flexjoint_drake.rigid.regressor import sample_points
@@ -31,7 +31,7 @@ def arms():
     nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(NOM)), J=[1.0, 1.0], K=K_NOM)
     true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(TRUE)), J=[1.03, 1.03], K=K_TRUE)
     # +/-2 %, +/-6 %: on +/-3 %, +/-10 % the sampled D1_hat turns singular near q2 = 0
-    box = case3.Case3Box.around(nominal.rigid.theta(), nominal.J, K_NOM, theta_rel=0.02, J_rel=0.05,
+    box = craig.Case3Box.around(nominal.rigid.theta(), nominal.J, K_NOM, theta_rel=0.02, J_rel=0.05,
                                 k_rel=0.06)
     return nominal, true, box
 
@@ -43,7 +43,7 @@ def _random_context(system, rng, box):
     ctx = system.create_context(q1=q1, q1dot=q1dot, q2=q1 + 0.3 * rng.standard_normal(n),
                                 q2dot=q1dot + 0.3 * rng.standard_normal(n))
     ctx.SetTime(rng.uniform(0, 2))
-    lo, hi = case3.parameter_bounds(system.estimator.mask, box)
+    lo, hi = craig.parameter_bounds(system.estimator.mask, box)
     system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(lo + rng.uniform(0, 1, len(lo)) * (hi - lo))
     return ctx
 
@@ -52,8 +52,8 @@ def test_case3_parameters_reproduce_K_inverse_dynamics(arms):
     """Y1 theta = K^-1 (D q'' + C q' + G): the blocks theta_r / K_i and the active-column mask."""
     nominal, true, _ = arms
     reg = nominal.rigid.regressor_model
-    mask = case3.active_columns(reg)
-    theta = case3.case3_theta(mask, reg.theta(true.rigid.lumped_parameters()), true.K)
+    mask = craig.active_columns(reg)
+    theta = craig.case3_theta(mask, reg.theta(true.rigid.lumped_parameters()), true.K)
     q, qdot, _, qddot = sample_points(reg.n, 20, seed=7)
     Y = reg(q, qdot, qdot, qddot)                                   # (20, n, p)
     blocks = np.zeros(mask.shape)
@@ -68,7 +68,7 @@ def test_case3_parameters_reproduce_K_inverse_dynamics(arms):
 def test_lyapunov_matrix_solves_the_lyapunov_equation():
     kp, kv = np.array([4.0, 9.0]), np.array([4.0, 6.0])
     Q = np.diag([1.0, 2.0, 3.0, 4.0])
-    P, A = case3.lyapunov_matrix(kp, kv, Q)
+    P, A = craig.lyapunov_matrix(kp, kv, Q)
     # Drake's solver: residual at rounding level of |P| ~ 1
     np.testing.assert_allclose(A.T @ P + P @ A, -Q, atol=1e-12)
     assert np.linalg.eigvalsh(P).min() > 0.0
@@ -109,18 +109,18 @@ def test_case3_V_dot_identity_off_nominal_plant(arms):
 
 def test_projection_is_smooth_and_keeps_the_sign_of_the_Lyapunov_term():
     lo, hi = np.zeros(3), np.ones(3)
-    adapt, band = case3.projection_band(lo, hi)
+    adapt, band = craig.projection_band(lo, hi)
     theta = np.array([0.5, 1.05, -0.2])
     raw = np.array([1.0, 1.0, -1.0])
-    rate, c, dc = case3.project_rate(theta, raw, lo, hi, adapt, band)
+    rate, c, dc = craig.project_rate(theta, raw, lo, hi, adapt, band)
     np.testing.assert_allclose(c, [1.0, 0.5, 0.0])      # inside, half-way across the band, beyond it
     np.testing.assert_allclose(dc, [0.0, -10.0, 0.0])
     # any true theta in [lo, hi]: th~ (rate - raw) <= 0 (Gamma = 1)
     for true in (lo, hi, 0.5 * (lo + hi)):
         assert np.all((theta - true) * (rate - raw) <= 0.0)
     # continuity in theta across the box edge
-    r1, _, _ = case3.project_rate(np.array([1.0 - 1e-12]), np.array([1.0]), lo[:1], hi[:1], adapt[:1], band[:1])
-    r2, _, _ = case3.project_rate(np.array([1.0 + 1e-12]), np.array([1.0]), lo[:1], hi[:1], adapt[:1], band[:1])
+    r1, _, _ = craig.project_rate(np.array([1.0 - 1e-12]), np.array([1.0]), lo[:1], hi[:1], adapt[:1], band[:1])
+    r2, _, _ = craig.project_rate(np.array([1.0 + 1e-12]), np.array([1.0]), lo[:1], hi[:1], adapt[:1], band[:1])
     assert abs(r1[0] - r2[0]) < 1e-10                   # c changes by 2e-12 / band = 2e-11
 
 
@@ -183,7 +183,7 @@ def _min_rcond_along(system, r):
         T, _, _ = nmodel.mass_and_bias_regressors(reg, q, np.zeros(n))
         blocks = np.zeros(mask.shape)
         blocks[mask] = r.ports["theta_hat"][k][:m]
-        worst = min(worst, 1.0 / np.linalg.cond(case3.d1_hat(T, blocks)))
+        worst = min(worst, 1.0 / np.linalg.cond(craig.d1_hat(T, blocks)))
     return worst
 
 
@@ -198,11 +198,11 @@ def test_projection_keeps_estimate_in_box_and_D1_hat_invertible_from_a_bad_start
     """
     nominal, true, box = arms
     reg = nominal.rigid.regressor_model
-    mask = case3.active_columns(reg)
-    lo, hi = case3.parameter_bounds(mask, box)
-    adapt, band = case3.projection_band(lo, hi)
+    mask = craig.active_columns(reg)
+    lo, hi = craig.parameter_bounds(mask, box)
+    adapt, band = craig.projection_band(lo, hi)
     lo_w, hi_w = lo - np.where(adapt, band, 0.0), hi + np.where(adapt, band, 0.0)
-    truth = case3.case3_theta(mask, reg.theta(true.rigid.lumped_parameters()), true.K)
+    truth = craig.case3_theta(mask, reg.theta(true.rigid.lumped_parameters()), true.K)
     bad = np.where(truth > 0.5 * (lo + hi), lo_w, hi_w)     # the corner farthest from the truth
     system = build_nlink_diagram(true, nominal, box=box, gains=GAINS, trajectories=TRAJ, theta_hat0=bad,
                                  log_period=0.005)
@@ -233,8 +233,8 @@ def test_case3_bad_input_gives_clear_errors(arms):
     with pytest.raises(ConfigError, match="outside the projection box"):
         build_nlink_diagram(true, nominal, box=box, gains=GAINS, theta_hat0=np.full(box.p + 3, 10.0))
     with pytest.raises(ConfigError, match="does not contain K0"):
-        case3.Case3Box(box.rigid, K_NOM, [21.0, 10.0], [25.0, 20.0])
-    wide = case3.Case3Box.around(nominal.rigid.theta(), nominal.J, K_NOM, theta_rel=0.95, k_rel=0.9)
+        craig.Case3Box(box.rigid, K_NOM, [21.0, 10.0], [25.0, 20.0])
+    wide = craig.Case3Box.around(nominal.rigid.theta(), nominal.J, K_NOM, theta_rel=0.95, k_rel=0.9)
     with pytest.raises(ConfigError, match="D1_hat"):
         build_nlink_diagram(true, nominal, box=wide, gains=GAINS)
     with pytest.raises(ConfigError, match="case must be 1"):
@@ -331,9 +331,9 @@ def test_fused_case3_reference_equals_the_step_by_step_route(arms):
         T, _, _ = nmodel.mass_and_bias_regressors(est.reg, meas[0], meas[1])
         Yb = nmodel.jerk_bias_regressor(est.reg, meas[0], meas[1], meas[2])
         j0 = nmodel.nominal_jerk(T, Yb, theta0, 1.0, K0 * (meas[4] - meas[1]))
-        slow = case3.craig_reference_signals(est.reg, est.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc,
+        slow = craig.craig_reference_signals(est.reg, est.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc,
                                              w, gi, j0)
-        fast = case3.fast_craig_reference_signals(est.reg, est.mask, meas, qd, kp, kv, P, theta, rate, raw,
+        fast = craig.fast_craig_reference_signals(est.reg, est.mask, meas, qd, kp, kv, P, theta, rate, raw,
                                                   c, dc, w, gi, theta0, K0 * (meas[4] - meas[1]))
         zdd_scale = np.max(np.abs(slow[2]))
         for k, (a, b) in enumerate(zip(slow, fast[:5])):
@@ -354,8 +354,8 @@ def test_case3_regressor_bundle_casadi_equals_numpy(arms):
     rng = np.random.default_rng(9)
     for _ in range(3):
         args = rng.uniform(-1, 1, (6, reg.n))
-        a = case3.craig_regressors(reg, *args, backend=numpy)
-        b = case3.craig_regressors(reg, *args, backend=casadi)
+        a = craig.craig_regressors(reg, *args, backend=numpy)
+        b = craig.craig_regressors(reg, *args, backend=casadi)
         for key in a:
             assert np.max(np.abs(a[key] - b[key])) <= 1e-13 * max(1.0, np.max(np.abs(a[key]))), key
 
@@ -393,12 +393,12 @@ def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
 @pytest.mark.parametrize("projection", [True, False])
 @pytest.mark.parametrize("dead_zone", [0.0, 0.5])
 def test_fused_case3_adaptation_equals_the_numpy_route(arms, projection, dead_zone, kernel):
-    """Case3EstimatorLaw's theta_hat port (case3.adaptation_terms recorded on SX and compiled,
+    """Case3EstimatorLaw's theta_hat port (craig.adaptation_terms recorded on SX and compiled,
     nlink/fused.py, projection and dead zone as symbolic if_else) equals terms() on the
     numpy back end, with theta_hat inside the box, in the projection band (both rate signs)
     and beyond it, and (dead_zone 0.5) both inside and outside the zone.
 
-    ``kernel``: with numba the projection runs in case3._projection_kernel on the free law's
+    ``kernel``: with numba the projection runs in craig._projection_kernel on the free law's
     output; without, inside the compiled law. Both are compared with the numpy route.
 
     1e-11 of each block's scale: the same code; w = D1_hat^-T s by QR (CasADi) against LU
@@ -423,7 +423,7 @@ def _check_fused_case3_adaptation(arms, projection, dead_zone, casadi):
         for b in (casadi, numpy_backend()))
     est, est_np = system.estimator, numpy_system.estimator
     m = est.m
-    lo, hi = case3.parameter_bounds(est.mask, box)
+    lo, hi = craig.parameter_bounds(est.mask, box)
     rng = np.random.default_rng(12)
     seen = {"band": False, "inside": False, "outside": False}
     for k in range(9):

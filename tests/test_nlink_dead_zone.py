@@ -17,7 +17,7 @@ import pytest
 from scipy.optimize import minimize
 
 from flexjoint_drake.config import ConfigError, TrajectoryConfig
-from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, case3, simulate_nlink
+from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, craig, simulate_nlink
 from flexjoint_drake.nlink import model as nmodel
 from flexjoint_drake.nlink.cli import run_nlink
 from flexjoint_drake.simulate_options import add_simulate_arguments, resolve
@@ -44,7 +44,7 @@ def arms():
                NLinkBox.around(rn.theta(), [1.0, 1.0], K0, theta_rel=0.03, J_rel=0.05, k_rel=0.1)),
            1: (FlexibleArm(rn, J=[1.0, 1.0], K=K1), FlexibleArm(rt, J=[1.03, 1.03], K=K1),
                NLinkBox.around(rn.theta(), [1.0, 1.0], 25.0, theta_rel=0.03, J_rel=0.05))}
-    box3 = case3.Case3Box.around(rn.theta(), [1.0, 1.0], K3_NOM, theta_rel=0.01, J_rel=0.05, k_rel=0.05)
+    box3 = craig.Case3Box.around(rn.theta(), [1.0, 1.0], K3_NOM, theta_rel=0.01, J_rel=0.05, k_rel=0.05)
     true3 = FlexibleArm(_rigid(TRUE3), J=[1.03, 1.03], K=K3_TRUE)
     assert box3.contains(true3.rigid.theta(), true3.J, true3.K) == []
     out[3] = (FlexibleArm(rn, J=[1.0, 1.0], K=K3_NOM), true3, box3)
@@ -172,10 +172,10 @@ def _case3_setup(system):
     est = system.estimator
     ctx = est.CreateDefaultContext()
     p = est.parameters(ctx)
-    adapt, band = case3.projection_band(p["lower"], p["upper"])
+    adapt, band = craig.projection_band(p["lower"], p["upper"])
     lo_w, hi_w = p["lower"] - np.where(adapt, band, 0.0), p["upper"] + np.where(adapt, band, 0.0)
-    d = case3.max_d1_hat_inverse_norm(est.reg, est.mask, lo_w, hi_w)
-    P, _ = case3.lyapunov_matrix(p["kp"], p["kv"], np.eye(2 * system.n))
+    d = craig.max_d1_hat_inverse_norm(est.reg, est.mask, lo_w, hi_w)
+    P, _ = craig.lyapunov_matrix(p["kp"], p["kv"], np.eye(2 * system.n))
     return p["P"], P, d, (lo_w, hi_w)
 
 
@@ -188,7 +188,7 @@ def test_case3_radius_against_brute_force(arms):
     np.testing.assert_allclose(P, P_check, rtol=1e-12)              # Q = 1 (default): same solve
     Q = np.eye(2 * n)
     e = np.sqrt(n) * 0.1 / 25.0
-    R = case3.dead_zone_radius(P, Q, np.full(n, 0.1), np.full(n, 25.0), d)
+    R = craig.dead_zone_radius(P, Q, np.full(n, 0.1), np.full(n, 25.0), d)
     assert system.estimator.dead_zone == R
     BtP = P[n:]
     bound = lambda X: -0.5 * np.sum(X * (X @ Q), axis=1) + d * e * np.linalg.norm(X @ BtP.T, axis=1)  # noqa: E731
@@ -197,7 +197,7 @@ def test_case3_radius_against_brute_force(arms):
     assert np.all(bound(1.01 * R * U) <= 0.0)    # 1 % margin, as in Cases 1 and 2
     assert np.max(bound(0.9 * R * U)) > 0.0      # Q = I: sharp in x for this d
     # the actual w^T eta at sampled D1_hat (the very samples behind d) stays under the bound
-    M = case3._sampled_d1_hat(system.estimator.reg, system.estimator.mask, lo_w, hi_w, 4096, 3)
+    M = craig._sampled_d1_hat(system.estimator.reg, system.estimator.mask, lo_w, hi_w, 4096, 3)
     X = 1.01 * R * U[:200]
     S = X @ BtP.T                                                    # (200, n): B^T P x
     Wv = np.linalg.solve(np.swapaxes(M[:50, None], -1, -2), S[None, :, :, None])[..., 0]
@@ -210,7 +210,7 @@ def test_case3_sampled_inverse_norm_converges_on_the_narrow_box(arms):
     nominal, true, box = arms[3]
     system = build_nlink_diagram(true, nominal, box=box, gains=GAINS3)
     _, _, d, (lo_w, hi_w) = _case3_setup(system)
-    d_many = case3.max_d1_hat_inverse_norm(system.estimator.reg, system.estimator.mask, lo_w, hi_w,
+    d_many = craig.max_d1_hat_inverse_norm(system.estimator.reg, system.estimator.mask, lo_w, hi_w,
                                            samples=65536, seed=6)
     # measured: 652.5 vs 655.2 (0.4 %); a sampled maximum approaches the supremum from below
     assert d <= d_many * 1.001 and d >= 0.99 * d_many
@@ -223,7 +223,7 @@ def test_case3_refuses_a_box_where_D1_hat_gets_singular(arms):
     ||D1_hat^-1|| there) must refuse it.
     """
     nominal = arms[3][0]
-    wide = case3.Case3Box.around(nominal.rigid.theta(), nominal.J, K3_NOM, theta_rel=0.03, J_rel=0.05,
+    wide = craig.Case3Box.around(nominal.rigid.theta(), nominal.J, K3_NOM, theta_rel=0.03, J_rel=0.05,
                                  k_rel=0.1)
     with pytest.raises(ConfigError, match="singular"):
         build_nlink_diagram(nominal, nominal, box=wide, gains=GAINS3)

@@ -315,7 +315,7 @@ def test_fused_plant_measurement_equals_the_numpy_route(arms):
 
 
 def _case3_box(arm, rel):
-    from flexjoint_drake.nlink.case3 import Case3Box
+    from flexjoint_drake.nlink.craig import Case3Box
     return Case3Box.around(arm.rigid.theta(), arm.J, np.full(arm.n, K0), theta_rel=rel, J_rel=0.05,
                            k_rel=rel)
 
@@ -323,7 +323,7 @@ def _case3_box(arm, rel):
 def test_case3_linear_bound_is_the_vertex_maximum_of_a_tiny_box(arms):
     """Case 3 (K diagonal): as the Case 2 test above, box +/-1e-5, all 2^(6+2) vertices; the
     same error budget (second-order rest <= 1.6e-4 relative, rounding ~1e-11)."""
-    from flexjoint_drake.nlink.case3 import jerk_deviation_bound_diag, jerk_deviation_linear_diag
+    from flexjoint_drake.nlink.craig import jerk_deviation_bound_diag, jerk_deviation_linear_diag
     nominal, _ = arms
     box = _case3_box(nominal, 1e-5)
     theta_c, K_c, exhaustive = box.corners()
@@ -344,9 +344,9 @@ def test_case3_default_margin_covers_the_deviation_sampled_over_the_box(arms):
     """Case 3's box of the CLI and example (+/-2 % theta_r, +/-6 % K) on chain7: the sup over
     2000 vertices + 2000 interior points per state stays below 1.5 x the first-order bound
     (measured ratio <= 1.08)."""
-    from flexjoint_drake.nlink.case3 import jerk_deviation_linear_diag
+    from flexjoint_drake.nlink.craig import jerk_deviation_linear_diag
     arm = FlexibleArm(MultibodyArm.chain7(), J=np.ones(7), K=K0)
-    from flexjoint_drake.nlink.case3 import Case3Box
+    from flexjoint_drake.nlink.craig import Case3Box
     box = Case3Box.around(arm.rigid.theta(), arm.J, np.full(7, 500.0), theta_rel=0.02, J_rel=0.05,
                           k_rel=0.06)
     r = box.rigid

@@ -61,7 +61,7 @@ __all__ = ["cli_main", "run_nlink"]
 
 def _arms(args):
     from ..rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
-    from .case3 import Case3Box
+    from .craig import Case3Box
     from .model import NLinkBox
     if args.model == "two-link":
         nom = PlanarTwoLinkParameters()

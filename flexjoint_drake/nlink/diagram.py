@@ -140,7 +140,7 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     gains : NLinkGains
         ``gains.case`` selects Case 1 (2.3) or Case 2 (2.14). ``gains.dead_zone``
         "auto" is resolved here to :func:`model.dead_zone_radius` (Case 1 with
-        W = K) or, Case 3, :func:`case3.dead_zone_radius` with the sampled
+        W = K) or, Case 3, :func:`craig.dead_zone_radius` with the sampled
         max ||D1_hat^-1|| over the widened projection box; the radius used is
         ``estimator.dead_zone``.
     trajectories, disturbances : sequences of n TrajectoryConfig / DisturbanceConfig
@@ -202,32 +202,32 @@ def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, d
                  theta_hat0, log_period, backend: Backend):
     """Case 3 (K diagonal, unknown; Craig's law with projection): see :mod:`.case3`;
     ``backend`` handed to every system."""
-    from . import case3
+    from . import craig
     n = nominal_arm.n
     K0 = np.asarray(nominal_arm.K, float)
     if box is None:
-        box = case3.Case3Box.around(theta0, nominal_arm.J, K0)
+        box = craig.Case3Box.around(theta0, nominal_arm.J, K0)
     elif isinstance(box, NLinkBox):           # its relative k width, per joint around K0
-        box = case3.Case3Box(box, K0, K0 * box.k_lower / box.k0, K0 * box.k_upper / box.k0)
-    if not isinstance(box, case3.Case3Box):
+        box = craig.Case3Box(box, K0, K0 * box.k_lower / box.k0, K0 * box.k_upper / box.k0)
+    if not isinstance(box, craig.Case3Box):
         raise ConfigError(f"Case 3 needs a Case3Box or an NLinkBox, got {type(box).__name__}")
-    mask = case3.active_columns(reg)
+    mask = craig.active_columns(reg)
     m = int(mask.sum())
     g = gains.resolved(n, m)
-    g["P"], _ = case3.lyapunov_matrix(g["kp"], g["kv"], g["Q"])
+    g["P"], _ = craig.lyapunov_matrix(g["kp"], g["kv"], g["Q"])
     g["switching"], g["case"] = gains.switching, 3
-    lower, upper = case3.parameter_bounds(mask, box)
-    adapt, band = case3.projection_band(lower, upper)
+    lower, upper = craig.parameter_bounds(mask, box)
+    adapt, band = craig.projection_band(lower, upper)
     lo_w, hi_w = lower - np.where(adapt, band, 0.0), upper + np.where(adapt, band, 0.0)
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
-        case3.check_invertible_over_box(reg, mask, lo_w, hi_w)
+        craig.check_invertible_over_box(reg, mask, lo_w, hi_w)
     if g["dead_zone"] == "auto":              # Remark 2 / 3 with the sampled max ||D1_hat^-1||
         if not g["projection"]:
             raise ConfigError("dead_zone 'auto' in Case 3 needs the projection: without it "
                               "||D1_hat^-1|| has no bound (give a radius instead)")
-        g["d1_inv_norm"] = case3.max_d1_hat_inverse_norm(reg, mask, lo_w, hi_w)
-        g["dead_zone"] = case3.dead_zone_radius(g["P"], g["Q"], g["delta"], g["phi"], g["d1_inv_norm"])
-    theta_hat0 = case3.case3_theta(mask, box.theta0, box.K0) if theta_hat0 is None else theta_hat0
+        g["d1_inv_norm"] = craig.max_d1_hat_inverse_norm(reg, mask, lo_w, hi_w)
+        g["dead_zone"] = craig.dead_zone_radius(g["P"], g["Q"], g["delta"], g["phi"], g["d1_inv_norm"])
+    theta_hat0 = craig.case3_theta(mask, box.theta0, box.K0) if theta_hat0 is None else theta_hat0
     theta_hat0 = np.array(theta_hat0, dtype=float)
     if theta_hat0.shape != (m,):
         raise ModelError(f"Case 3 theta_hat0 must have {m} entries (active blocks of theta_r / K_i), "

@@ -12,7 +12,7 @@ runs compare the controllers, not the plants:
   each K_i in [18.8, 21.2], unknown, and a +/-2 % box (Case 3's box is the
   interval quotient of the theta_r and K bounds, and on the +/-3 %, +/-10 %
   box of Case 2 the sampled D1_hat turns singular near the stretched arm,
-  q2 = 0: see case3.check_invertible_over_box);
+  q2 = 0: see craig.check_invertible_over_box);
 * desired moves: joint 1 0 -> 0.6 -> -0.3 -> 0 rad, joint 2 0 -> -0.5 -> 0.4
   -> 0 rad, C^4 rest-to-rest segments of 2 s each (then held);
 * start at rest on the trajectory with the motors pre-tensioned against
@@ -57,7 +57,7 @@ GAINS = {1: dict(k_D=10.0 * K_TRUE, gamma_inv=K_TRUE), 2: dict(k_D=10.0, gamma_i
 def example_arms(case: int):
     """(true arm, nominal arm, box) of the example for ``case``."""
     from ..rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
-    from .case3 import Case3Box
+    from .craig import Case3Box
     from .model import NLinkBox
     nom = PlanarTwoLinkParameters()
     rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))

@@ -13,12 +13,12 @@ the same numbers (to the rounding of QR against LU solves).
   vertices (``"vertices"``, only while m n^2 p <= :data:`MAX_VERTEX_WORK`):
   model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound.
 - :func:`case3_reference_law`: Case3ReferenceLaw's output, by recording
-  case3.fast_craig_reference_signals itself on SX (the same code as the numpy route).
+  craig.fast_craig_reference_signals itself on SX (the same code as the numpy route).
 - :func:`plant_measurement`: NLinkPlantLaw's measurement, q1'' by the solve with D.
 - :func:`case3_adaptation_function`: Case3EstimatorLaw's rates, projection and w
-  (case3.adaptation_terms itself on SX).
+  (craig.adaptation_terms itself on SX).
 - :func:`adaptation_rate`: NLinkEstimatorLaw's theta_hat' = -Gamma^-1 Y^T r
-  (2.14b) with the tracking errors of estimator.tracking_errors (the same
+  (2.14b) with the tracking errors of tracking.tracking_errors (the same
   function, run on SX).
 
 Measured on chain7 (``python benchmarks/nlink.py``): the reference law is
@@ -43,10 +43,10 @@ import hashlib
 
 import numpy as np
 
-from ..estimator import tracking_errors
+from ..tracking import tracking_errors
 from ..compile_cache import source_hash
 from ..rigid.fast import _column, _cse, _elements, _matrix
-from . import model
+from . import craig, model
 
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
            "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes",
@@ -63,13 +63,13 @@ def _source() -> str:
     # they run on SX, compile_cache.source_hash): part of the cache key.
     key = _source.__dict__.get("key")
     if key is None:
-        from .. import estimator
-        from . import _linalg, case3
+        from .. import tracking
+        from . import _linalg, craig
         key = _source.key = source_hash(
             [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
              _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
              _record_case3_reference, _record_case3_adaptation, _craig_regressors],
-            [estimator, case3, model, _linalg])
+            [tracking, craig, model, _linalg])
     return key
 
 
@@ -161,10 +161,10 @@ def case3_reference_function(cr, mask, vertices: int = 0):
 
 
 def case3_reference_law(cr, mask, x, vertices: int = 0):
-    """Case3ReferenceLaw's [zd, zd', zd''_0, F] (4n) in one call: case3.fast_craig_reference_signals
+    """Case3ReferenceLaw's [zd, zd', zd''_0, F] (4n) in one call: craig.fast_craig_reference_signals
     itself, run once on SX symbols (its regressors from the Case 3 bundle, recorded inline),
-    with the linear bound (``vertices`` 0, case3.jerk_deviation_linear_diag) or the bound
-    over ``vertices`` vertices (case3.jerk_deviation_bound_diag).
+    with the linear bound (``vertices`` 0, craig.jerk_deviation_linear_diag) or the bound
+    over ``vertices`` vertices (craig.jerk_deviation_bound_diag).
 
     ``x`` = [meas (5n), qd (5n), theta_hat port (5m + n), kp, kv (n), gamma_inv (m),
     theta0 (p), K0 (n), P (4n^2), dtheta (p), dK (n), margin] (+ the vertices: theta_c
@@ -175,7 +175,7 @@ def case3_reference_law(cr, mask, x, vertices: int = 0):
 
 def case3_adaptation_function(cr, mask, projection: bool = True):
     """Case3EstimatorLaw's [theta^' (projected), raw rate, c, dc, w] (4m + n) in one call:
-    case3.adaptation_terms itself, run once on SX symbols (projection and dead zone as
+    craig.adaptation_terms itself, run once on SX symbols (projection and dead zone as
     symbolic if_else). ``f(x)``, x = [meas (5n), qd (5n), the estimator's numeric parameter
     (lam, kp, kv (n), gamma_inv, lower, upper (m), P (4n^2), dead_zone (1)), theta^ (m),
     band (1)] (:func:`case3_adaptation_sizes`)."""
@@ -193,7 +193,6 @@ def case3_adaptation_sizes(n, m):
 
 
 def _record_case3_adaptation(cr, ca, mask, projection, name):
-    from . import case3                      # case3 imports this module's users: import late
     n, p = cr.n, cr.p
     m = int(np.sum(mask))
     s, _, E = _inputs(ca, case3_adaptation_sizes(n, m))
@@ -204,7 +203,7 @@ def _record_case3_adaptation(cr, ca, mask, projection, name):
     tau0 = cr.block("tau_free")
 
     def regressors(q, qdot, qddot):
-        # (T, Y1, d1) (case3.adaptation_terms): no T, D1^ row by row instead: row i of
+        # (T, Y1, d1) (craig.adaptation_terms): no T, D1^ row by row instead: row i of
         # D(theta_i) is its column i (D = D^T), the product Y(q, 0, 0, e_i) theta_i without
         # gravity (as T[i] theta_i with T = Y(q, 0, 0, e_k) - Y(q, 0, 0, 0), to rounding)
         def d1(blocks):
@@ -215,7 +214,7 @@ def _record_case3_adaptation(cr, ca, mask, projection, name):
         return None, Y1, d1
 
     # band as a (1,) array: SX * ndarray would make one SX matrix, not an array of entries
-    t = case3.adaptation_terms(None, mask, meas, qd, E["kp"], E["kv"], E["P"].reshape(2 * n, 2 * n),
+    t = craig.adaptation_terms(None, mask, meas, qd, E["kp"], E["kv"], E["P"].reshape(2 * n, 2 * n),
                                E["theta"], E["gamma_inv"], E["lower"], E["upper"], E["band"],
                                projection, E["dead_zone"][0], regressors=regressors)
     out = _cse(ca, _column(ca, np.concatenate([t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]])))
@@ -231,7 +230,6 @@ def case3_sizes(n, p, m, vertices=0):
 
 
 def _record_case3_reference(cr, ca, mask, vertices):
-    from . import case3                      # case3 imports this module's users: import late
     n, p = cr.n, cr.p
     m = int(np.sum(mask))
     s, _, E = _inputs(ca, case3_sizes(n, p, m, vertices))
@@ -241,19 +239,19 @@ def _record_case3_reference(cr, ca, mask, vertices):
     w = th[5 * m:]
     regs = {}
 
-    def craig(*args):
+    def record_regressors(*args):
         regs.update(_craig_regressors(cr, ca, *args))
         return regs
 
     zdot = meas[4] - meas[1]
-    zd, zd_dot, zd_ddot0, Psi, _, _, T, Yb = case3.fast_craig_reference_signals(
+    zd, zd_dot, zd_ddot0, Psi, _, _, T, Yb = craig.fast_craig_reference_signals(
         None, mask, meas, qd, E["kp"], E["kv"], E["P"].reshape(2 * n, 2 * n), theta, rate, raw,
-        c, dc, w, E["gamma_inv"], E["theta0"], E["K0"] * zdot, craig=craig)
+        c, dc, w, E["gamma_inv"], E["theta0"], E["K0"] * zdot, craig=record_regressors)
     if vertices:
-        dev = case3.jerk_deviation_bound_diag(T, Yb, zdot, E["theta0"], E["K0"], (
+        dev = craig.jerk_deviation_bound_diag(T, Yb, zdot, E["theta0"], E["K0"], (
             E["theta_c"].reshape(vertices, p), E["K_c"].reshape(vertices, n)))
     else:
-        dev = case3.jerk_deviation_linear_diag(T, Yb, zdot, E["theta0"], E["K0"], E["dtheta"],
+        dev = craig.jerk_deviation_linear_diag(T, Yb, zdot, E["theta0"], E["K0"], E["dtheta"],
                                                E["dK"], E["margin"],   # (1,): not SX * array
                                                T_times=regs["T_times"])
     F = np.abs(Psi) @ dev
@@ -263,7 +261,7 @@ def _record_case3_reference(cr, ca, mask, vertices):
 
 
 def _craig_regressors(cr, ca, q, qdot, qddot, ac, acd, acdd0):
-    # case3.craig_regressors' dict on SX from the Y and Y-jet blocks, with less work than
+    # craig.craig_regressors' dict on SX from the Y and Y-jet blocks, with less work than
     # the craig bundle (rigid/fast.py) and the same values to rounding:
     # - the mass columns T[:, k] = Y(q, 0, 0, e_k) - Y(q, 0, 0, 0) from the block without
     #   gravity (Y_free; the difference is its value), so G is never computed, and only
@@ -271,9 +269,9 @@ def _craig_regressors(cr, ca, q, qdot, qddot, ac, acd, acdd0):
     # - T is symmetric in (i, k) (D = D^T for every theta, so the regressor rows of D_ik and
     #   D_ki are equal): T[i, k] for i > k is taken from column i's point (row k), so column
     #   k's point needs its rows i <= k only (CasADi drops the rest);
-    # - no T' (n n p): D1_jet gives D1^ and T' theta (case3._d1_hat_jet) by products;
+    # - no T' (n n p): D1_jet gives D1^ and T' theta (craig._d1_hat_jet) by products;
     # - T_times(x) = sum_k T[:, k] x_k (Y linear in a) as one point Y_free(q, 0, 0, x);
-    # - C_rows(theta) = (Yqv[k] + Yvq[k])_i . theta_i (case3._c_rows) by products instead of
+    # - C_rows(theta) = (Yqv[k] + Yvq[k])_i . theta_i (craig._c_rows) by products instead of
     #   the 2n regressor points Yqv, Yvq: see below.
     n, p = cr.n, cr.p
     J, Y0, tau0, tauJ0 = (cr.block(k) for k in ("J", "Y_free", "tau_free", "tauJ_free"))

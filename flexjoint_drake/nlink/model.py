@@ -57,7 +57,7 @@ of b, O(n^2 p)), times ``f_margin`` for the second-order rest. Measured on
 +/-3 % theta boxes (random states; the sup over the box estimated from 4000
 vertex and interior samples each): the sup exceeded the first-order bound by
 up to 22 % (planar 2-link) and 27 % (chain7); Case 3's +/-2 % theta_r,
-+/-6 % K box on chain7: 8 % (case3.jerk_deviation_linear_diag). Hence the
++/-6 % K box on chain7: 8 % (craig.jerk_deviation_linear_diag). Hence the
 default margin 1.5 (tests/test_nlink_fused.py checks it on these boxes).
 The vertex bound is no proof either when its vertices are sampled: on
 chain7 the sup exceeded the bound of the 256 sampled vertices by up to 27 %
@@ -166,7 +166,7 @@ class NLinkGains:
     "vertices" when all vertices are used, else "linear").
     ``dead_zone`` (Remark 2, every case): 0 (off, the default), a radius > 0,
     or "auto": adaptation stops while ||[e1; e1']|| <= radius; "auto" is
-    :func:`dead_zone_radius` (Cases 1, 2) or :func:`.case3.dead_zone_radius`
+    :func:`dead_zone_radius` (Cases 1, 2) or :func:`.craig.dead_zone_radius`
     (Case 3), computed by the diagram builder.
     Call :meth:`resolved` to get validated arrays for an arm.
     """

@@ -19,7 +19,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, NumericParameterIndex
 
 from ..config import ConfigError, Gains
-from ..estimator import tracking_errors, tracking_signals
+from ..tracking import tracking_errors, tracking_signals
 from ..backend import Backend
 from ..rigid import fast
 from ..rigid.base import ModelError
@@ -27,8 +27,7 @@ from ..sliding import SlidingController
 from . import fused, model
 
 __all__ = ["NLinkPlantLaw", "NLinkEstimatorLaw", "NLinkReferenceLaw", "NLinkMonitorLaw",
-           "sliding_controller", "sliding_joint_values", "plant_law", "estimator_law",
-           "reference_law", "monitor_law"]
+           "sliding_controller", "sliding_joint_values"]
 
 
 def _param(system, values):
@@ -370,7 +369,7 @@ def sliding_joint_values(gains: dict, box, K=None) -> dict:
 
     [phi, delta, eps, J0, dJ, Jmax, k0, dk] (n each): Case 2 k0 = the nominal k,
     dk = max |k - k0| over the box; Case 1 k0 = K (known), dk = 0 (u = ... + K z, no
-    stiffness-mismatch term in k_s); Case 3 (``box`` a :class:`~.case3.Case3Box`) K0 and
+    stiffness-mismatch term in k_s); Case 3 (``box`` a :class:`~.craig.Case3Box`) K0 and
     dK per joint.
     """
     n = box.n
@@ -463,61 +462,3 @@ class NLinkMonitorLaw:
                              + self.reg.transpose_times(q1, q1dot, v, a, r, backend=self.backend)))
         V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta + frozen
         output.SetFromVector([V, V_dot, r_eta])
-
-
-# --- The regressor model's laws inside the library's systems -----------------------------
-# FlexibleJointPlant, AdaptiveEstimator, ReferenceGenerator and LyapunovMonitor (one class
-# each for n = 1 and n > 1) take ``regressor=``; these functions attach the law that
-# declares the ports, parameters and state on that system and computes its calcs.
-
-def _float_only(T, name: str) -> None:
-    if T is not float:
-        raise TypeError(f"{name} with a regressor model runs on float only (its laws are "
-                        "compiled numpy/CasADi code); scalar conversion to AutoDiffXd or "
-                        "Expression needs the closed-form one-link model (no regressor)")
-
-
-def _no_options(name: str, options: dict) -> None:
-    if options:
-        raise TypeError(f"{name}: unknown option(s) {sorted(options)} for this case")
-
-
-def plant_law(system, T, regressor, theta_r, J, K, backend: Backend):
-    """The plant of a regressor model: :class:`NLinkPlantLaw` (true theta_r, J, K)."""
-    _float_only(T, "FlexibleJointPlant")
-    return NLinkPlantLaw(system, regressor, theta_r, J, K, backend)
-
-
-def estimator_law(system, T, regressor, gains: dict, theta_hat0, backend: Backend, **options):
-    """Case 1/2: :class:`NLinkEstimatorLaw`; Case 3 (``gains["case"]``): Craig's law with
-    ``options`` mask, lower, upper, projection (:class:`~.case3.Case3EstimatorLaw`)."""
-    _float_only(T, "AdaptiveEstimator")
-    if gains.get("case", 2) == 3:
-        from .case3 import Case3EstimatorLaw
-        return Case3EstimatorLaw(system, regressor, options.pop("mask"), gains, theta_hat0,
-                                 backend=backend, **options)
-    _no_options("AdaptiveEstimator", options)
-    return NLinkEstimatorLaw(system, regressor, gains, theta_hat0, backend)
-
-
-def reference_law(system, T, regressor, gains: dict, box, backend: Backend, **options):
-    """Case 1/2: :class:`NLinkReferenceLaw` (option K, the known stiffness of Case 1);
-    Case 3: :class:`~.case3.Case3ReferenceLaw` (option mask)."""
-    _float_only(T, "ReferenceGenerator")
-    if gains.get("case", 2) == 3:
-        from .case3 import Case3ReferenceLaw
-        return Case3ReferenceLaw(system, regressor, options.pop("mask"), gains, box, backend,
-                                 **options)
-    K = options.pop("K", None)
-    _no_options("ReferenceGenerator", options)
-    return NLinkReferenceLaw(system, regressor, gains, box, K, backend)
-
-
-def monitor_law(system, T, regressor, gains: dict, backend: Backend, **options):
-    """Case 1/2: :class:`NLinkMonitorLaw`; Case 3: :class:`~.case3.Case3MonitorLaw` (option mask)."""
-    _float_only(T, "LyapunovMonitor")
-    if gains.get("case", 2) == 3:
-        from .case3 import Case3MonitorLaw
-        return Case3MonitorLaw(system, regressor, options.pop("mask"), gains, **options)
-    _no_options("LyapunovMonitor", options)
-    return NLinkMonitorLaw(system, regressor, gains, backend)

@@ -321,7 +321,7 @@ class CasadiRegressor:
         # Inputs [q, q', q'', a_c, a_c', a_c''(j = 0)]; outputs, n p each, in the order
         # jet of G (3 rows), jets of Y(q, 0, 0, e_k) (k = 1..n, 3 rows each), jet of the
         # Y1m point (3), jet of the Yc point (3), Y(q, e_k, q', 0) and Y(q, q', e_k, 0)
-        # (k = 1..n) (see nlink.case3.craig_regressors).
+        # (k = 1..n) (see nlink.craig.craig_regressors).
         n = self.n
         s = ca.SX.sym("s", 6 * n)
         q, qd, qdd, ac, acd, acdd0 = (s[i * n:(i + 1) * n] for i in range(6))
@@ -338,7 +338,7 @@ class CasadiRegressor:
         return ca.Function("craig", [s], [out])
 
     def craig_regressors(self, q, qdot, qddot, ac, acd, acdd0):
-        """The dict of :func:`flexjoint_drake.nlink.case3.craig_regressors`."""
+        """The dict of :func:`flexjoint_drake.nlink.craig.craig_regressors`."""
         out = self._get("craig")(np.concatenate([q, qdot, qddot, ac, acd, acdd0]))
         return unpack_craig(out, self.n, self.p)
 
@@ -376,7 +376,7 @@ class CasadiRegressor:
 
 
 def unpack_craig(out, n, p):
-    """The dict of nlink.case3.craig_regressors from the Case 3 bundle's output vector
+    """The dict of nlink.craig.craig_regressors from the Case 3 bundle's output vector
     (floats, or an object array of SX entries)."""
     k = 3 * (n + 3) * n * p
     jets = out[:k].reshape(n + 3, 3, n, p)

@@ -1,0 +1,28 @@
+"""The tracking errors of Section 2.1, for one joint or n (elementwise):
+
+    e1 = q1 - q1d,  v = q1d' - lambda e1,  r = q1' - v = e1' + lambda e1,  a = v'
+
+Pure arithmetic on floats, AutoDiffXd, numpy arrays (joints, batches) and CasADi
+symbols alike: the estimator, the reference generator, the n-link laws and their
+recorded (compiled) versions all call these two functions.
+"""
+
+from __future__ import annotations
+
+__all__ = ["tracking_errors", "tracking_signals", "TRACKING_NAMES"]
+
+TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "v", "a", "a_dot")
+
+
+def tracking_errors(q1, q1dot, q1ddot, qd, lam):
+    """[e1, e1', e1'', r, r', a, a'] from the measurement and q1d derivatives ``qd``."""
+    e1, e1dot, e1ddot = q1 - qd[0], q1dot - qd[1], q1ddot - qd[2]
+    return (e1, e1dot, e1ddot,
+            e1dot + lam * e1, e1ddot + lam * e1dot,      # r, r'
+            qd[2] - lam * e1dot, qd[3] - lam * e1ddot)   # a = v', a'
+
+
+def tracking_signals(q1, q1dot, q1ddot, qd, lam):
+    """The ``tracking_error`` port's signals [e1, e1', e1'', r, r', v, a, a'] (v = q1d' - lambda e1)."""
+    e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
+    return e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot
