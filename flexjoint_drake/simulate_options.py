@@ -22,7 +22,6 @@ from .spong import SpongGains
 
 __all__ = ["add_simulate_arguments", "resolve", "ONE_LINK_ONLY", "N_LINK_ONLY", "model_kind"]
 
-MODELS = ("one-link", "two-link")
 ONE_LINK = "one-link"
 N_LINK = "n-link"
 

@@ -120,12 +120,6 @@ class NLinkPlantLaw:
         theta_r, J, K = _split(context, self._p, (self.p, self.n, self.n))
         return theta_r.copy(), J.copy(), K.copy()
 
-    def _accelerations(self, context):
-        """(q1, q1', q2, q2', q1'', J, K) from the cached measurement port."""
-        q1, q1dot, q1ddot, q2, q2dot = _blocks(self._meas.Eval(context), self.n)
-        _, J, K = _split(context, self._p, (self.p, self.n, self.n))
-        return q1, q1dot, q2, q2dot, q1ddot, J, K
-
     def _calc_measurement(self, context, output):
         # q1'' = D^-1 (K z - C q1' - G) (model.link_acceleration), with D and C q1' + G
         # formed as products with theta_r (model.mass_and_bias: one regressor call).

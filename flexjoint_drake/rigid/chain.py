@@ -331,13 +331,3 @@ class _Terms:
 def lumped_regressor(chain: SerialChain, q, qdot, v, a, ops=PLAIN):
     """W(q, q', v, a) with W pi = D a + C(q, q') v + G: shape (..., n, 10 nb)."""
     return _Terms(chain, q, qdot, v, a, ops).regressor()
-
-
-def lumped_torque(chain: SerialChain, q, qdot, v, a, pi, ops=PLAIN):
-    """W(q, q', v, a) pi without forming W: shape (..., n)."""
-    return _Terms(chain, q, qdot, v, a, ops).times(np.asarray(pi))
-
-
-def lumped_transpose_times(chain: SerialChain, q, qdot, v, a, r, ops=PLAIN):
-    """W(q, q', v, a)^T r without forming W: shape (..., 10 nb)."""
-    return _Terms(chain, q, qdot, v, a, ops).transpose_times(r)
