@@ -98,30 +98,25 @@ def AdaptiveEstimator_(T):
         Numeric parameter: [lambda, g1, g2, dead_zone]. With ``batch_size`` N
         (an ensemble) every signal has N entries; ``q1d`` is shared.
 
-        n joints: ``AdaptiveEstimator(gains, theta_hat0, regressor=reg)`` with the
+        n joints: ``AdaptiveEstimator(gains, theta_hat0, law=nlink.laws.estimator_law(reg))`` with the
         resolved n-link gains (a dict, :meth:`~flexjoint_drake.nlink.NLinkGains.resolved`)
         runs (2.14b) / (2.3b) for that arm, the same ports with n entries per signal
         and theta_hat of p entries (:class:`~flexjoint_drake.nlink.systems.NLinkEstimatorLaw`);
-        ``gains["case"] == 3`` runs Craig's law (options ``mask``, ``lower``,
+        ``gains["case"] == 3`` runs Craig's law (law options ``mask``, ``lower``,
         ``upper``, ``projection``; :class:`~flexjoint_drake.nlink.case3.Case3EstimatorLaw`).
         Float only.
         """
 
         def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), batch_size: int = 1,
-                       converter=None, *, regressor=None, backend=None, **options):
+                       converter=None, *, law=None, backend=None):
             LeafSystem_[T].__init__(self, converter)
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
-            self._impl, self._model = None, dict(regressor=regressor, **options)
-            if regressor is not None:
-                from .nlink.laws import estimator_law
+            self._impl, self._law = None, law
+            if law is not None:
                 self.gains, self.theta_hat0, self.batch_size = gains, theta_hat0, 1
-                self._impl = estimator_law(self, T, regressor, gains, theta_hat0, self.backend,
-                                           **options)
+                self._impl = law(self, T, self.backend, gains, theta_hat0)
                 self._active = None
                 return
-            if options:
-                raise TypeError(f"AdaptiveEstimator: unknown option(s) {sorted(options)} "
-                                "(they are for a regressor model)")
             self.gains, self.theta_hat0, self.batch_size = gains, tuple(theta_hat0), int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, *gains.gamma_inv, gains.dead_zone])
@@ -143,7 +138,7 @@ def AdaptiveEstimator_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.theta_hat0, other.batch_size, converter=converter,
-                            backend=other.backend, **other._model)
+                            backend=other.backend, law=other._law)
 
         __getattr__ = law_attribute
 

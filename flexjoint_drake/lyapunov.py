@@ -75,25 +75,21 @@ def LyapunovMonitor_(T):
         controller's; the diagram builder keeps them equal). With
         ``batch_size`` N every signal has N entries (one V per sample).
 
-        n joints: ``LyapunovMonitor(gains, regressor=reg)`` gives V and V' of Case 1
+        n joints: ``LyapunovMonitor(gains, law=nlink.laws.monitor_law(reg))`` gives V and V' of Case 1
         or 2 for that arm (:class:`~flexjoint_drake.nlink.systems.NLinkMonitorLaw`),
         ``gains["case"] == 3`` those of Craig's law (option ``mask``;
         :class:`~flexjoint_drake.nlink.case3.Case3MonitorLaw`). Float only.
         """
 
         def _construct(self, gains: Gains = Gains(), batch_size: int = 1, converter=None, *,
-                       regressor=None, backend=None, **options):
+                       law=None, backend=None):
             LeafSystem_[T].__init__(self, converter)
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
-            self._impl, self._model = None, dict(regressor=regressor, **options)
-            if regressor is not None:
-                from .nlink.laws import monitor_law
+            self._impl, self._law = None, law
+            if law is not None:
                 self.gains, self.batch_size = gains, 1
-                self._impl = monitor_law(self, T, regressor, gains, self.backend, **options)
+                self._impl = law(self, T, self.backend, gains)
                 return
-            if options:
-                raise TypeError(f"LyapunovMonitor: unknown option(s) {sorted(options)} "
-                                "(they are for a regressor model)")
             self.gains, self.batch_size = gains, int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, gains.k_D, *gains.gamma_inv])
@@ -107,7 +103,7 @@ def LyapunovMonitor_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.batch_size, converter=converter,
-                            backend=other.backend, **other._model)
+                            backend=other.backend, law=other._law)
 
         __getattr__ = law_attribute
 

@@ -55,7 +55,7 @@ def FlexibleJointPlant_(T):
         hold N entries per signal, signal by signal ([q1 of all samples, q1'
         of all samples, ...]).
 
-        n joints: ``FlexibleJointPlant(regressor=reg, theta_r=..., J=..., K=...)``
+        n joints: ``FlexibleJointPlant(law=nlink.laws.plant_law(reg, theta_r, J, K))``
         with a derived rigid model ``reg`` (:mod:`flexjoint_drake.rigid`) simulates
         (2.1)-(2.2) for that arm (float only): the same ports with n entries per
         signal (``true_parameters`` = [theta_r (p), J (n), K (n)]; ``K`` a scalar
@@ -63,13 +63,12 @@ def FlexibleJointPlant_(T):
         """
 
         def _construct(self, parameters: PlantParameters | Sequence[PlantParameters] = PlantParameters(),
-                       converter=None, *, regressor=None, theta_r=None, J=None, K=None, backend=None):
+                       converter=None, *, law=None, backend=None):
             LeafSystem_[T].__init__(self, converter)
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
-            self._impl, self._model = None, dict(regressor=regressor, theta_r=theta_r, J=J, K=K)
-            if regressor is not None:
-                from .nlink.laws import plant_law
-                self._impl = plant_law(self, T, regressor, theta_r, J, K, self.backend)
+            self._impl, self._law = None, law
+            if law is not None:
+                self._impl = law(self, T, self.backend)
                 self.parameters, self.samples, self._active = None, [None], None
                 return
             self.parameters = parameters
@@ -93,7 +92,7 @@ def FlexibleJointPlant_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.parameters, converter=converter, backend=other.backend,
-                            **other._model)
+                            law=other._law)
 
         __getattr__ = law_attribute
 

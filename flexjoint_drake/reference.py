@@ -94,7 +94,7 @@ def ReferenceGenerator_(T):
         formed here. Numeric parameter: [lambda, k_D, g1, g2, I0, MgL0, k0, A_z, A_g].
         With ``batch_size`` N every signal has N entries (``q1d`` is shared).
 
-        n joints: ``ReferenceGenerator(gains, box, regressor=reg)`` with resolved n-link
+        n joints: ``ReferenceGenerator(gains, box, law=nlink.laws.reference_law(reg))`` with resolved n-link
         gains and an :class:`~flexjoint_drake.nlink.NLinkBox` forms (2.14a) or, Case 1
         (option ``K``, the known stiffness), (2.3a) for that arm, with F from the box's
         vertices or its linear bound (:class:`~flexjoint_drake.nlink.systems.NLinkReferenceLaw`);
@@ -103,19 +103,14 @@ def ReferenceGenerator_(T):
         """
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
-                       batch_size: int = 1, converter=None, *, regressor=None, backend=None,
-                       **options):
+                       batch_size: int = 1, converter=None, *, law=None, backend=None):
             LeafSystem_[T].__init__(self, converter)
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
-            self._impl, self._model = None, dict(regressor=regressor, **options)
-            if regressor is not None:
-                from .nlink.laws import reference_law
+            self._impl, self._law = None, law
+            if law is not None:
                 self.gains, self.box, self.batch_size = gains, box, 1
-                self._impl = reference_law(self, T, regressor, gains, box, self.backend, **options)
+                self._impl = law(self, T, self.backend, gains, box)
                 return
-            if options:
-                raise TypeError(f"ReferenceGenerator: unknown option(s) {sorted(options)} "
-                                "(they are for a regressor model)")
             self.gains, self.box, self.batch_size = gains, box, int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, _parameter_values(gains, box))
@@ -129,7 +124,7 @@ def ReferenceGenerator_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.box, other.batch_size, converter=converter,
-                            backend=other.backend, **other._model)
+                            backend=other.backend, law=other._law)
 
         __getattr__ = law_attribute
 

@@ -268,10 +268,12 @@ def test_regressor_model_systems_are_float_only_and_reject_unknown_options(arms)
         system.plant.ToAutoDiffXd()
     from flexjoint_drake import build_kwan_yeung_diagram
     build_kwan_yeung_diagram(KwanYeungConfig()).plant.ToAutoDiffXd()   # the closed form converts
+    with pytest.raises(TypeError, match="unexpected keyword argument 'mask'"):
+        AdaptiveEstimator(Gains(), mask=[True])                # the closed form takes no law options
+    from flexjoint_drake.nlink.laws import reference_law
     with pytest.raises(TypeError, match=r"unknown option\(s\) \['mask'\]"):
-        AdaptiveEstimator(Gains(), mask=[True])
-    with pytest.raises(TypeError, match=r"unknown option\(s\) \['mask'\]"):
-        ReferenceGenerator(dict(case=2), box, regressor=nominal.rigid.regressor_model, mask=[True])
+        ReferenceGenerator(dict(case=2), box, law=reference_law(nominal.rigid.regressor_model,
+                                                                 mask=[True]))
 
 
 @pytest.mark.parametrize("kwargs, words", [

@@ -33,7 +33,7 @@ from ..simulation import advance
 from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
-from . import model
+from . import laws, model
 from .model import NLinkBox, NLinkGains
 from ..backend import Backend, resolve
 from .systems import sliding_controller
@@ -178,12 +178,13 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     if theta_hat0 is None:
         theta_hat0 = theta0 if case == 1 else theta0 / k0
     systems = dict(
-        plant=FlexibleJointPlant(regressor=reg, theta_r=true_theta(reg, true_arm.rigid), J=true_arm.J,
-                                 K=K if case == 1 else case2_stiffness(true_arm), backend=backend),
-        estimator=AdaptiveEstimator(g, theta_hat0, regressor=reg, backend=backend),
-        reference=ReferenceGenerator(g, box, regressor=reg, K=K, backend=backend),
+        plant=FlexibleJointPlant(law=laws.plant_law(reg, true_theta(reg, true_arm.rigid), true_arm.J,
+                                                    K if case == 1 else case2_stiffness(true_arm)),
+                                 backend=backend),
+        estimator=AdaptiveEstimator(g, theta_hat0, law=laws.estimator_law(reg), backend=backend),
+        reference=ReferenceGenerator(g, box, law=laws.reference_law(reg, K=K), backend=backend),
         controller=sliding_controller(g, box, K, backend),
-        monitor=LyapunovMonitor(g, regressor=reg, backend=backend))
+        monitor=LyapunovMonitor(g, law=laws.monitor_law(reg), backend=backend))
     return _wire(systems, trajectories, disturbances, log_period, case)
 
 
@@ -238,13 +239,13 @@ def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, d
                           f"(theta_r bounds / K bounds, widened by the projection band): start the "
                           f"estimate inside it")
     systems = dict(
-        plant=FlexibleJointPlant(regressor=reg, theta_r=true_theta(reg, true_arm.rigid), J=true_arm.J,
-                                 K=true_arm.K, backend=backend),
-        estimator=AdaptiveEstimator(g, theta_hat0, regressor=reg, mask=mask, lower=lower, upper=upper,
-                                    projection=g["projection"], backend=backend),
-        reference=ReferenceGenerator(g, box, regressor=reg, mask=mask, backend=backend),
+        plant=FlexibleJointPlant(law=laws.plant_law(reg, true_theta(reg, true_arm.rigid), true_arm.J,
+                                                    true_arm.K), backend=backend),
+        estimator=AdaptiveEstimator(g, theta_hat0, backend=backend, law=laws.estimator_law(
+            reg, mask=mask, lower=lower, upper=upper, projection=g["projection"])),
+        reference=ReferenceGenerator(g, box, law=laws.reference_law(reg, mask=mask), backend=backend),
         controller=sliding_controller(g, box, backend=backend),
-        monitor=LyapunovMonitor(g, regressor=reg, mask=mask, backend=backend))
+        monitor=LyapunovMonitor(g, law=laws.monitor_law(reg, mask=mask), backend=backend))
     return _wire(systems, trajectories, disturbances, log_period, 3)
 
 

@@ -1,8 +1,9 @@
 """The n-link laws inside the library's systems, chosen by case.
 
 ``FlexibleJointPlant``, ``AdaptiveEstimator``, ``ReferenceGenerator`` and ``LyapunovMonitor``
-(one class each for n = 1 and n > 1) take ``regressor=``; these functions attach the law
-object (:mod:`.systems` for Cases 1 and 2, :mod:`.case3` for Case 3) that declares the
+(one class each for n = 1 and n > 1) take ``law=``, one of these functions bound to an arm's
+regressor model; the base systems never import this package (it plugs into them). It attaches
+the law object (:mod:`.systems` for Cases 1 and 2, :mod:`.case3` for Case 3) that declares the
 ports, parameters and state on that system and computes its calcs.
 """
 
@@ -27,39 +28,54 @@ def _no_options(name: str, options: dict) -> None:
         raise TypeError(f"{name}: unknown option(s) {sorted(options)} for this case")
 
 
-def plant_law(system, T, regressor, theta_r, J, K, backend: Backend):
-    """The plant of a regressor model: :class:`NLinkPlantLaw` (true theta_r, J, K)."""
-    _float_only(T, "FlexibleJointPlant")
-    return NLinkPlantLaw(system, regressor, theta_r, J, K, backend)
+def plant_law(regressor, theta_r, J, K):
+    """``FlexibleJointPlant(law=plant_law(regressor, theta_r, J, K))``: the arm of a regressor
+    model with the true theta_r, J, K (:class:`NLinkPlantLaw`)."""
+    def attach(system, T, backend: Backend):
+        _float_only(T, "FlexibleJointPlant")
+        return NLinkPlantLaw(system, regressor, theta_r, J, K, backend)
+    return attach
 
 
-def estimator_law(system, T, regressor, gains: dict, theta_hat0, backend: Backend, **options):
-    """Case 1/2: :class:`NLinkEstimatorLaw`; Case 3 (``gains["case"]``): Craig's law with
-    ``options`` mask, lower, upper, projection (:class:`~.case3.Case3EstimatorLaw`)."""
-    _float_only(T, "AdaptiveEstimator")
-    if gains.get("case", 2) == 3:
-        return Case3EstimatorLaw(system, regressor, options.pop("mask"), gains, theta_hat0,
-                                 backend=backend, **options)
-    _no_options("AdaptiveEstimator", options)
-    return NLinkEstimatorLaw(system, regressor, gains, theta_hat0, backend)
+def estimator_law(regressor, **options):
+    """``AdaptiveEstimator(gains, theta_hat0, law=estimator_law(regressor, ...))``: Case 1/2
+    :class:`NLinkEstimatorLaw`; Case 3 (``gains["case"]``): Craig's law with ``options`` mask,
+    lower, upper, projection (:class:`~.case3.Case3EstimatorLaw`)."""
+    def attach(system, T, backend: Backend, gains: dict, theta_hat0):
+        _float_only(T, "AdaptiveEstimator")
+        opts = dict(options)
+        if gains.get("case", 2) == 3:
+            return Case3EstimatorLaw(system, regressor, opts.pop("mask"), gains, theta_hat0,
+                                     backend=backend, **opts)
+        _no_options("AdaptiveEstimator", opts)
+        return NLinkEstimatorLaw(system, regressor, gains, theta_hat0, backend)
+    return attach
 
 
-def reference_law(system, T, regressor, gains: dict, box, backend: Backend, **options):
-    """Case 1/2: :class:`NLinkReferenceLaw` (option K, the known stiffness of Case 1);
-    Case 3: :class:`~.case3.Case3ReferenceLaw` (option mask)."""
-    _float_only(T, "ReferenceGenerator")
-    if gains.get("case", 2) == 3:
-        return Case3ReferenceLaw(system, regressor, options.pop("mask"), gains, box, backend,
-                                 **options)
-    K = options.pop("K", None)
-    _no_options("ReferenceGenerator", options)
-    return NLinkReferenceLaw(system, regressor, gains, box, K, backend)
+def reference_law(regressor, **options):
+    """``ReferenceGenerator(gains, box, law=reference_law(regressor, ...))``: Case 1/2
+    :class:`NLinkReferenceLaw` (option K, the known stiffness of Case 1); Case 3:
+    :class:`~.case3.Case3ReferenceLaw` (option mask)."""
+    def attach(system, T, backend: Backend, gains: dict, box):
+        _float_only(T, "ReferenceGenerator")
+        opts = dict(options)
+        if gains.get("case", 2) == 3:
+            return Case3ReferenceLaw(system, regressor, opts.pop("mask"), gains, box, backend,
+                                     **opts)
+        K = opts.pop("K", None)
+        _no_options("ReferenceGenerator", opts)
+        return NLinkReferenceLaw(system, regressor, gains, box, K, backend)
+    return attach
 
 
-def monitor_law(system, T, regressor, gains: dict, backend: Backend, **options):
-    """Case 1/2: :class:`NLinkMonitorLaw`; Case 3: :class:`~.case3.Case3MonitorLaw` (option mask)."""
-    _float_only(T, "LyapunovMonitor")
-    if gains.get("case", 2) == 3:
-        return Case3MonitorLaw(system, regressor, options.pop("mask"), gains, **options)
-    _no_options("LyapunovMonitor", options)
-    return NLinkMonitorLaw(system, regressor, gains, backend)
+def monitor_law(regressor, **options):
+    """``LyapunovMonitor(gains, law=monitor_law(regressor, ...))``: Case 1/2
+    :class:`NLinkMonitorLaw`; Case 3: :class:`~.case3.Case3MonitorLaw` (option mask)."""
+    def attach(system, T, backend: Backend, gains: dict):
+        _float_only(T, "LyapunovMonitor")
+        opts = dict(options)
+        if gains.get("case", 2) == 3:
+            return Case3MonitorLaw(system, regressor, opts.pop("mask"), gains, **opts)
+        _no_options("LyapunovMonitor", opts)
+        return NLinkMonitorLaw(system, regressor, gains, backend)
+    return attach
