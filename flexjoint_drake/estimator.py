@@ -25,32 +25,18 @@ from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribut
                      unpack)
 from .backend import resolve
 from .config import Gains
+from .tracking import tracking_errors, tracking_signals
 
-__all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "tracking_errors", "adaptation_law",
-           "dead_zone_radius", "TRACKING_NAMES", "THETA_NAMES"]
+__all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "adaptation_law", "dead_zone_radius",
+           "THETA_NAMES"]
 
-TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "v", "a", "a_dot")
 THETA_NAMES = ("theta_hat_1", "theta_hat_2", "theta_hat_1_dot", "theta_hat_2_dot")
-
-
-def tracking_errors(q1, q1dot, q1ddot, qd, lam):
-    """[e1, e1', e1'', r, r', a, a'] from the measurement and q1d derivatives ``qd``."""
-    e1, e1dot, e1ddot = q1 - qd[0], q1dot - qd[1], q1ddot - qd[2]
-    return (e1, e1dot, e1ddot,
-            e1dot + lam * e1, e1ddot + lam * e1dot,      # r, r'
-            qd[2] - lam * e1dot, qd[3] - lam * e1ddot)   # a = v', a'
-
-
-def tracking_signals(q1, q1dot, q1ddot, qd, lam):
-    """The ``tracking_error`` port's signals [e1, e1', e1'', r, r', v, a, a'] (v = q1d' - lambda e1)."""
-    e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
-    return e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot
 
 
 def adaptation_law(q1, q1dot, tracking, g1, g2):
     """(th1', th2', th1'', th2''): (2.14b) while adapting, and its time derivative.
 
-    ``tracking`` = [e1, e1', e1'', r, r', v, a, a'] (:func:`tracking_signals`).
+    ``tracking`` = [e1, e1', e1'', r, r', v, a, a'] (:func:`.tracking.tracking_signals`).
     """
     r, rdot, a, adot = tracking[3], tracking[4], tracking[6], tracking[7]
     s, c = m.sin(q1), m.cos(q1)
@@ -112,30 +98,25 @@ def AdaptiveEstimator_(T):
         Numeric parameter: [lambda, g1, g2, dead_zone]. With ``batch_size`` N
         (an ensemble) every signal has N entries; ``q1d`` is shared.
 
-        n joints: ``AdaptiveEstimator(gains, theta_hat0, regressor=reg)`` with the
+        n joints: ``AdaptiveEstimator(gains, theta_hat0, law=nlink.laws.estimator_law(reg))`` with the
         resolved n-link gains (a dict, :meth:`~flexjoint_drake.nlink.NLinkGains.resolved`)
         runs (2.14b) / (2.3b) for that arm, the same ports with n entries per signal
         and theta_hat of p entries (:class:`~flexjoint_drake.nlink.systems.NLinkEstimatorLaw`);
-        ``gains["case"] == 3`` runs Craig's law (options ``mask``, ``lower``,
+        ``gains["case"] == 3`` runs Craig's law (law options ``mask``, ``lower``,
         ``upper``, ``projection``; :class:`~flexjoint_drake.nlink.case3.Case3EstimatorLaw`).
         Float only.
         """
 
         def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), batch_size: int = 1,
-                       converter=None, *, regressor=None, backend=None, **options):
+                       converter=None, *, law=None, backend=None):
             LeafSystem_[T].__init__(self, converter)
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
-            self._impl, self._model = None, dict(regressor=regressor, **options)
-            if regressor is not None:
-                from .nlink.systems import estimator_law
+            self._impl, self._law = None, law
+            if law is not None:
                 self.gains, self.theta_hat0, self.batch_size = gains, theta_hat0, 1
-                self._impl = estimator_law(self, T, regressor, gains, theta_hat0, self.backend,
-                                           **options)
+                self._impl = law(self, T, self.backend, gains, theta_hat0)
                 self._active = None
                 return
-            if options:
-                raise TypeError(f"AdaptiveEstimator: unknown option(s) {sorted(options)} "
-                                "(they are for a regressor model)")
             self.gains, self.theta_hat0, self.batch_size = gains, tuple(theta_hat0), int(batch_size)
             N = self.batch_size
             self._p = declare_parameter(self, T, [gains.lam, *gains.gamma_inv, gains.dead_zone])
@@ -157,7 +138,7 @@ def AdaptiveEstimator_(T):
 
         def _construct_copy(self, other, converter=None):
             Impl._construct(self, other.gains, other.theta_hat0, other.batch_size, converter=converter,
-                            backend=other.backend, **other._model)
+                            backend=other.backend, law=other._law)
 
         __getattr__ = law_attribute
 
