@@ -21,6 +21,8 @@ reaching time               sliding.SlidingController (witness function)
 (2.9a) V, (2.9b) V'         lyapunov.lyapunov_function, lyapunov.lyapunov_derivative
 Fig. 2, Spong (1989) law    spong.spong_control, spong.SpongController, spong.SpongConfig
 closed-loop eigenvalues     analysis.linearize_closed_loop, analysis.stability_map
+any closed loop             closed_loop.build_closed_loop, closed_loop.simulate
+                            (KwanYeungConfig, SpongConfig, nlink.NLinkConfig)
 ==========================  ==================================================
 
 Quick use::
@@ -28,6 +30,9 @@ Quick use::
     from flexjoint_drake import KwanYeungConfig, simulate
     result = simulate(KwanYeungConfig())       # the paper's example
     print(result.table()); result.plot("fig1.png")
+
+``simulate`` and ``build_closed_loop`` take a :class:`SpongConfig` or an
+:class:`~flexjoint_drake.nlink.NLinkConfig` (n links) the same way.
 """
 
 from .backend import Backend
@@ -41,8 +46,9 @@ from .lyapunov import LyapunovMonitor
 from .plant import FlexibleJointPlant
 from .reference import ReferenceGenerator
 from .results import Result, load_trajectory_csv, write_summary
-from .simulation import DivergenceGuard, make_simulator, simulate
+from .simulation import DivergenceGuard, make_simulator, simulate_kwan_yeung
 from .spong import SpongConfig, SpongController, SpongGains, build_spong_diagram
+from .closed_loop import build_closed_loop, simulate
 from .analysis import linearize_closed_loop, stability_map
 from .sliding import SlidingController
 from .testing import LyapunovIncreaseError, assert_lyapunov_nonincreasing
@@ -58,7 +64,8 @@ __all__ = [
     "KwanYeungDiagram", "add_kwan_yeung", "build_kwan_yeung_diagram",
     "DisturbanceSource", "AdaptiveEstimator", "dead_zone_radius", "LyapunovMonitor",
     "FlexibleJointPlant", "ReferenceGenerator", "Result", "load_trajectory_csv",
-    "write_summary", "DivergenceGuard", "make_simulator", "simulate", "SlidingController",
+    "write_summary", "DivergenceGuard", "make_simulator", "simulate", "simulate_kwan_yeung",
+    "build_closed_loop", "SlidingController",
     "LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "DesiredTrajectory",
     "save_diagram", "show_diagram",
     "SpongConfig", "SpongController", "SpongGains", "build_spong_diagram",

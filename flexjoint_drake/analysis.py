@@ -76,6 +76,7 @@ from pydrake.systems.primitives import FirstOrderTaylorApproximation
 
 from .config import (DELTA, NOMINAL, TRUE_PLANT, DisturbanceConfig, KwanYeungConfig, ParameterBox,
                      SimulationOptions)
+from .closed_loop import simulate
 from .spong import SpongConfig, SpongGains
 
 __all__ = ["OPERATING_TIME", "CONTROLLERS", "nominal_stiffness_box", "stiffness_box",
@@ -127,7 +128,11 @@ def config_for_stiffness(controller: str, k: float, *, spong_gains: SpongGains |
 
 
 def build_closed_loop(config, log_period=None):
-    """The diagram handle of ``config``'s controller (Kwan-Yeung or Spong)."""
+    """The diagram handle of ``config``'s controller (Kwan-Yeung or Spong), for linearizing.
+
+    Unlike :func:`flexjoint_drake.build_closed_loop` (every config, the run's diagram),
+    the Kwan-Yeung loop is built without its reaching-time witness (see below).
+    """
     if getattr(config, "controller", "kwan_yeung") == "spong":
         from .spong import build_spong_diagram
         return build_spong_diagram(config, log_period=log_period)
@@ -372,7 +377,6 @@ def growth_rate(t, x, min_peaks: int = 4) -> float:
 
 
 def _simulate_summary(config) -> dict:
-    from .simulation import simulate
     res = simulate(config, name="map")
     s = res.summary()
     return {"diverged": s["diverged"], "divergence_time": s["divergence_time"],

@@ -15,6 +15,7 @@ from .config import (ConfigError, DisturbanceConfig, Gains, InitialState,
                      TrajectoryConfig)
 from .estimator import dead_zone_radius
 from .analysis import nominal_stiffness_box
+from .closed_loop import simulate
 from .simulate_options import ONE_LINK, add_simulate_arguments, resolve
 from .spong import SpongConfig, SpongGains
 
@@ -23,7 +24,6 @@ __all__ = ["main", "reproduce", "build_parser", "config_from_args", "stability_m
 
 def _run_and_save(config, name, out: Path, plot: bool):
     from .results import write_summary
-    from .simulation import simulate
     print(f"[{name}] simulating {config.simulation.t_final:g} s ...", flush=True)
     res = simulate(config, name=name)
     from .analysis import eigenvalue_record
@@ -57,7 +57,6 @@ def reproduce(out="results", plot: bool = True) -> dict:
     from .comparison import run_comparison
     from .plotting import plot_runs
     from .results import write_summary
-    from .simulation import simulate
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"

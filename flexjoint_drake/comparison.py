@@ -28,6 +28,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .analysis import eigenvalue_record, stiffness_box
+from .closed_loop import simulate
 from .config import KwanYeungConfig, TRUE_PLANT
 from .spong import SpongConfig, plot_fig2
 
@@ -54,7 +55,6 @@ def run_comparison(out, summary_path, plot: bool = True, reference=None) -> dict
     drawn in Fig. 2 for contrast. Returns the results by run name.
     """
     from .results import write_summary
-    from .simulation import simulate
     out = Path(out)
     results = {}
     for name, cfg in comparison_configs().items():

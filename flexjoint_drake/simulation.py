@@ -16,12 +16,12 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorC
 import numpy as np
 from pydrake.systems.framework import EventStatus
 
-from .config import DivergenceBounds, KwanYeungConfig, SimulationOptions
+from .config import ConfigError, DivergenceBounds, KwanYeungConfig, SimulationOptions
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
 from .results import Result, collect_result
 
-__all__ = ["simulate", "advance", "RunOutcome", "make_simulator", "DivergenceGuard",
-           "SIGN_FIXED_STEP"]
+__all__ = ["simulate_kwan_yeung", "advance", "RunOutcome", "make_simulator", "DivergenceGuard",
+           "Progress", "SIGN_FIXED_STEP"]
 
 #: Fixed step [s] used for the ideal ``sign`` switching when none is given.
 #: The discontinuity of sgn(sigma) is not located by events (on the surface it
@@ -191,25 +191,61 @@ def advance(system, context, options: SimulationOptions, switching: str = "sat",
                       steps=simulator.get_num_steps_taken())
 
 
-def simulate(config: KwanYeungConfig = KwanYeungConfig(), *, name: str | None = None,
-             system: KwanYeungDiagram | None = None) -> Result:
-    """Simulate one closed-loop run described by ``config``.
+class Progress:
+    """A progress line every ``period`` s of wall time; pass it as :func:`advance`'s ``report``.
 
-    Returns a :class:`~flexjoint_drake.results.Result` with the logged arrays, the reaching
-    time (from the controller's witness function), and the divergence report.
-    A :class:`~flexjoint_drake.spong.SpongConfig` runs Spong's controller
-    instead (:func:`~flexjoint_drake.spong.simulate_spong`). ``name``
-    defaults to ``"kwan_yeung"`` (``"spong"``).
+    ``write`` (e.g. ``print``) receives ``"[label] t = ... / t_final s, steps, wall"``.
     """
-    if getattr(config, "controller", "kwan_yeung") == "spong":
-        from .spong import simulate_spong
-        return simulate_spong(config, name=name or "spong", system=system)
+
+    def __init__(self, write, period: float, t_final: float, label: str = "run"):
+        self.write, self.period, self.t_final, self.label = write, float(period), t_final, label
+        self.start = time.perf_counter()
+        self.next = self.start + self.period
+
+    def __call__(self, t, steps):
+        now = time.perf_counter()
+        if now >= self.next:
+            self.next = now + self.period
+            self.write(f"[{self.label}] t = {t:.4g} / {self.t_final:g} s, "
+                       f"{steps:,} steps, {now - self.start:.0f} s wall")
+
+
+def simulate_kwan_yeung(config: KwanYeungConfig = KwanYeungConfig(), *, name: str | None = None,
+                        system: KwanYeungDiagram | None = None, progress=None,
+                        progress_period: float = 5.0) -> Result:
+    """Simulate one one-link Kwan-Yeung run described by ``config``.
+
+    The lower-level route of :func:`flexjoint_drake.simulate` (which takes every
+    closed-loop config, :mod:`flexjoint_drake.closed_loop`).
+
+    Parameters
+    ----------
+    config : KwanYeungConfig
+        The run; any other type raises :class:`~flexjoint_drake.config.ConfigError`.
+    name : str, optional
+        The run's name (default ``"kwan_yeung"``).
+    system : KwanYeungDiagram, optional
+        A diagram built from ``config`` with ``log_period = config.simulation.log_period``,
+        reused (default: built here).
+    progress : callable, optional
+        Called with a progress line every ``progress_period`` seconds of wall time.
+
+    Returns
+    -------
+    Result
+        The logged arrays, the reaching time (from the controller's witness
+        function) and the divergence report.
+    """
+    if not isinstance(config, KwanYeungConfig):
+        raise ConfigError(f"simulate_kwan_yeung takes a KwanYeungConfig, got "
+                          f"{type(config).__name__} (flexjoint_drake.simulate takes every "
+                          f"closed-loop config)")
     name = name or "kwan_yeung"
     opts = config.simulation
     if system is None:
         system = build_kwan_yeung_diagram(config, log_period=opts.log_period)
     context = system.create_context()
-    outcome = advance(system, context, opts, config.gains.switching)
+    report = None if progress is None else Progress(progress, progress_period, opts.t_final, name)
+    outcome = advance(system, context, opts, config.gains.switching, report=report)
     return collect_result(name=name, system=system, context=context, config=config,
                           outcome=outcome)
-

@@ -88,8 +88,11 @@ from . import _math as m
 from .config import (ClosedLoopConfig, ConfigError, Gains, ParameterBox, PlantParameters, _Replaceable, _nonnegative, _positive)
 from .diagram import ClosedLoopHandles
 from .disturbance import DisturbanceSource
+from .ensemble import default_stepper, logged_signal, run_ensemble
 from .estimator import AdaptiveEstimator
 from .plant import FlexibleJointPlant
+from .results import Result, config_record, logged_ports, signals_of
+from .simulation import Progress, advance
 from .trajectories import DesiredTrajectory
 
 __all__ = ["SpongGains", "SpongConfig", "critical_fast_damping", "SpongController",
@@ -378,7 +381,6 @@ def collect_spong_result(*, name, system: SpongDiagram, context, config: SpongCo
     The Kwan-Yeung-only signals of the CSV contract (sigma, eta, zd, r_eta)
     are NaN: they have no meaning for this controller.
     """
-    from .results import Result, config_record, logged_ports, signals_of
     t, ports = logged_ports(system.logs, context)
     signals = signals_of(ports, 1)
     if "spong" in ports:
@@ -411,14 +413,22 @@ def _peaks(signals: dict) -> dict:
 
 
 def simulate_spong(config: SpongConfig = SpongConfig(), *, name: str = "spong",
-                   system: SpongDiagram | None = None):
-    """Simulate one Spong run (same integrator set-up and divergence guard as Kwan-Yeung)."""
-    from .simulation import advance
+                   system: SpongDiagram | None = None, progress=None,
+                   progress_period: float = 5.0) -> Result:
+    """Simulate one Spong run (same integrator set-up and divergence guard as Kwan-Yeung).
+
+    The lower-level route of :func:`flexjoint_drake.simulate` for a :class:`SpongConfig`.
+    ``system``: a diagram built from ``config`` with its ``simulation.log_period``, reused;
+    ``progress`` (e.g. ``print``): called with a line every ``progress_period`` s of wall time.
+    """
+    if not isinstance(config, SpongConfig):
+        raise ConfigError(f"simulate_spong takes a SpongConfig, got {type(config).__name__}")
     opts = config.simulation
     if system is None:
         system = build_spong_diagram(config, log_period=opts.log_period)
     context = system.create_context()
-    outcome = advance(system, context, opts)
+    report = None if progress is None else Progress(progress, progress_period, opts.t_final, name)
+    outcome = advance(system, context, opts, report=report)
     return collect_spong_result(name=name, system=system, context=context, config=config,
                                 outcome=outcome)
 
@@ -453,7 +463,6 @@ def simulate_spong_ensemble(config: SpongConfig, plants, *, fixed_step: float | 
     ``stepper``, reused. ``stepper``: ``"numpy"`` (default for RK3) or
     ``"simulator"``, bitwise the same results (as for Kwan-Yeung ensembles).
     """
-    from .ensemble import default_stepper, run_ensemble
     stepper = default_stepper(integrator, stepper)
     return run_ensemble(config, plants, lambda c, p: build_spong_ensemble_system(c, p, stepper),
                         _spong_signals, fixed_step=fixed_step, integrator=integrator, system=system,
@@ -468,7 +477,6 @@ def _spong_probes(system):
 def _spong_signals(system, context, N):
     """Logged (t, e1, sigma, u, V) of a Spong ensemble: no sliding variable, and V
     (only used after reaching) is not defined, so both are NaN."""
-    from .ensemble import logged_signal
     t, tracking = logged_signal(system, context, "tracking_error")
     _, spong = logged_signal(system, context, "spong")
     e1, u = tracking[:N], spong[2 * N:3 * N]

@@ -96,3 +96,22 @@ def sign_surface_config(h: float, t_final: float = 2.0) -> KwanYeungConfig:
         gains=Gains(switching="sign"),
         initial=InitialState(q1=0.2, q1dot=1.0, on_surface=True),
         simulation=SimulationOptions(t_final=t_final, log_period=0.01, fixed_step=h))
+
+
+def planar_two_link_arms():
+    """(nominal, true, box) of the planar 2-link tests: nominal K = 20 I, true arm with link
+    masses +2 %, link-1 inertia 0.085, J +3 %, K = 21 I; a +/-3 % base-parameter box.
+
+    +/-3 % on the base parameters: at q2 = 0 the planar D is poorly conditioned, and
+    +/-10 % vertices give det D 3x smaller than nominal, i.e. a far larger (but valid) F.
+    """
+    from flexjoint_drake.nlink import NLinkBox
+    from flexjoint_drake.rigid import (FlexibleArm, MultibodyArm, PlanarTwoLinkParameters,
+                                       planar_two_link_urdf)
+    nom = PlanarTwoLinkParameters()
+    true = nom.replace(m1=1.02, m2=1.02, I1=0.085)
+    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(nom)), J=[1.0, 1.0], K=20.0)
+    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(true)), J=[1.03, 1.03], K=21.0)
+    box = NLinkBox.around(nominal.rigid.theta(), nominal.J, 20.0, theta_rel=0.03, J_rel=0.05,
+                          k_rel=0.1)
+    return nominal, true, box

@@ -17,6 +17,8 @@ from flexjoint_drake.rigid import (FlexibleArm, ModelError, MultibodyArm, Planar
                                    planar_two_link_urdf)
 from flexjoint_drake.nlink.verification import port_reader, rate_along_loop
 
+from conftest import planar_two_link_arms
+
 NOM = PlanarTwoLinkParameters()
 TRUE = NOM.replace(m1=1.02, m2=1.02, I1=0.085)   # inside the +/-3 % box below
 K0 = 20.0
@@ -24,12 +26,7 @@ K0 = 20.0
 
 @pytest.fixture(scope="module")
 def arms():
-    nominal = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(NOM)), J=[1.0, 1.0], K=K0)
-    true = FlexibleArm(MultibodyArm.from_string(planar_two_link_urdf(TRUE)), J=[1.03, 1.03], K=21.0)
-    # +/-3 % on the base parameters: at q2 = 0 the planar D is poorly conditioned, and
-    # +/-10 % vertices give det D 3x smaller than nominal, i.e. a far larger (but valid) F.
-    box = NLinkBox.around(nominal.rigid.theta(), nominal.J, K0, theta_rel=0.03, J_rel=0.05, k_rel=0.1)
-    return nominal, true, box
+    return planar_two_link_arms()     # (nominal, true, box) with NOM, TRUE, K0 as above
 
 
 def _random_context(system, rng, scale=0.3):

@@ -28,7 +28,8 @@ sigma, u (2.7), k_s (inequality after 2.7)  sliding.SlidingController (per joint
 V, V' (2.9) (Case 2: divided by k)         systems.NLinkMonitorLaw
 Case 3: (2.16) zd, (2.23) + projection,     case3.Case3ReferenceLaw, case3.Case3EstimatorLaw,
 (2.21) V, (2.24) V', P from Q               case3.Case3MonitorLaw, case3.lyapunov_matrix
-closed loop                                 diagram.build_nlink_diagram, simulate_nlink
+closed loop                                 config.NLinkConfig with flexjoint_drake.simulate;
+                                            diagram.build_nlink_diagram, simulate_nlink
 the 2-link example, Cases 1-3               example.run_example
 ==========================================  ==============================================
 
@@ -41,10 +42,11 @@ in tests use finite differences along runs instead.
 from .diagram import (NLinkDiagram, build_nlink_diagram, case1_stiffness,
                       case2_stiffness, simulate_nlink)
 from .case3 import Case3Box
+from .config import NLinkConfig
 from .model import NLinkBox, NLinkGains
 from .systems import sliding_controller
 
-__all__ = ["Case3Box", "NLinkBox", "NLinkDiagram", "NLinkGains",
+__all__ = ["Case3Box", "NLinkBox", "NLinkConfig", "NLinkDiagram", "NLinkGains",
            "sliding_controller", "build_nlink_diagram", "case1_stiffness",
            "case2_stiffness",
            "simulate_nlink"]

@@ -12,7 +12,6 @@ regressor model (``regressor=``); the same wires.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +28,7 @@ from ..lyapunov import LyapunovMonitor
 from ..plant import FlexibleJointPlant
 from ..reference import ReferenceGenerator
 from ..results import Result, logged_ports, reaching_of, signals_of
-from ..simulation import advance
+from ..simulation import Progress, advance
 from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
@@ -310,7 +309,7 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
     options = SimulationOptions(t_final=t_final, integrator=integrator, accuracy=accuracy,
                                 max_step=max_step, log_period=log_period, fixed_step=fixed_step,
                                 divergence=DivergenceBounds() if bounds is None else bounds)
-    report = None if progress is None else _Progress(progress, progress_period, t_final)
+    report = None if progress is None else Progress(progress, progress_period, t_final, "nlink")
     outcome = advance(system, context, options, report=report)
     t, ports = logged_ports(system.logs, context)
     reach, per_joint = reaching_of(system.controller, context)
@@ -321,19 +320,3 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
                   divergence_reason=outcome.divergence_reason, wall_time=outcome.wall_time,
                   steps=outcome.steps, n=system.n, ports=ports, record=dict(record or {}),
                   estimates=getattr(est, "m", getattr(est, "p", 0)))
-
-
-class _Progress:
-    """A progress line every ``period`` s of wall time (called after each step)."""
-
-    def __init__(self, write, period, t_final):
-        self.write, self.period, self.t_final = write, float(period), t_final
-        self.start = time.perf_counter()
-        self.next = self.start + self.period
-
-    def __call__(self, t, steps):
-        now = time.perf_counter()
-        if now >= self.next:
-            self.next = now + self.period
-            self.write(f"[nlink] t = {t:.4g} / {self.t_final:g} s, "
-                       f"{steps:,} steps, {now - self.start:.0f} s wall")

@@ -33,9 +33,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import DisturbanceConfig, TrajectoryConfig
+from ..closed_loop import build_closed_loop, simulate
+from ..config import DisturbanceConfig, SimulationOptions, TrajectoryConfig
+from .config import NLinkConfig
 
-__all__ = ["example_arms", "build_example", "run_example", "plot_cases", "CASES"]
+__all__ = ["example_arms", "example_config", "build_example", "run_example", "plot_cases", "CASES"]
 
 CASES = (1, 2, 3)
 
@@ -74,14 +76,28 @@ def example_arms(case: int):
     return true, nominal, box
 
 
-def build_example(case: int, log_period: float = 0.01, lam: float = 2.0, delta: float = 0.1):
-    """(NLinkDiagram, context) of the example for ``case``, ready to simulate."""
-    from .diagram import build_nlink_diagram
+def example_config(case: int, t_final: float = 8.0, log_period: float = 0.01, lam: float = 2.0,
+                   delta: float = 0.1) -> NLinkConfig:
+    """The :class:`~flexjoint_drake.nlink.NLinkConfig` of the example for ``case``.
+
+    ``t_final`` [s] and ``log_period`` [s] of the run; ``lam`` [1/s] and ``delta`` [rad/s]
+    the gains lambda and the boundary layer. The start is ``rest``: pre-tension,
+    q2 = q1 + zd(0) (eta(0) = 0), motors at rest (q2' = 0, so sigma(0) = -zd'(0)).
+    The integration is simulate_nlink's default (RK3, accuracy 1e-4).
+    """
     from .model import NLinkGains
     true, nominal, box = example_arms(case)
     gains = NLinkGains(case=case, lam=lam, delta=delta, **GAINS[case])
-    system = build_nlink_diagram(true, nominal, box=box, gains=gains, trajectories=TRAJECTORIES,
-                                 disturbances=RIPPLE, log_period=log_period)
+    return NLinkConfig(true_arm=true, nominal_arm=nominal, box=box, gains=gains,
+                       trajectories=TRAJECTORIES, disturbances=RIPPLE, start="rest",
+                       simulation=SimulationOptions(t_final=t_final, log_period=log_period,
+                                                    accuracy=1e-4))
+
+
+def build_example(case: int, log_period: float = 0.01, lam: float = 2.0, delta: float = 0.1):
+    """(NLinkDiagram, context) of the example for ``case``, ready to simulate."""
+    config = example_config(case, log_period=log_period, lam=lam, delta=delta)
+    system = build_closed_loop(config, log_period=log_period)
     # pre-tension: q2 = q1 + zd(0) (eta(0) = 0), motors at rest (q2' = 0, so sigma(0) = -zd'(0))
     return system, system.create_context(pretension=True)
 
@@ -90,17 +106,18 @@ def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float =
                 plot: bool = True, progress=print) -> dict:
     """Simulate each case for ``t_final`` s; returns {case: (Result, NLinkDiagram)}.
 
+    Each run is :func:`example_config` through :func:`flexjoint_drake.simulate`.
     With ``out``: writes ``summary.json`` (runs ``two_link_case<c>``), each run's
     ``trajectory.csv`` and ``two_link_cases.png``.
     """
-    from .diagram import simulate_nlink
     results = {}
     for case in cases:
-        system, ctx = build_example(case, log_period=log_period)
+        config = example_config(case, t_final=t_final, log_period=log_period)
+        system = build_closed_loop(config, log_period=log_period)
         start = time.perf_counter()
         if progress:
             progress(f"[two-link] Case {case}: simulating {t_final:g} s ...")
-        res = simulate_nlink(system, t_final, ctx, progress=progress or None)
+        res = simulate(config, system=system, progress=progress or None)
         if progress:
             progress(f"[two-link] Case {case}: {res.steps} steps, {time.perf_counter() - start:.1f} s wall"
                      + (f"; DIVERGED at t = {res.divergence_time:.4g} s: {res.divergence_reason}"

@@ -1,0 +1,201 @@
+"""Configuration of one n-link closed-loop run: :class:`NLinkConfig`.
+
+The n-link counterpart of :class:`~flexjoint_drake.config.KwanYeungConfig`: frozen,
+validated when made (a bad value raises :class:`~flexjoint_drake.config.ConfigError`
+naming the field and the rule), ``.replace()`` rejecting unknown names. Run it with
+:func:`flexjoint_drake.simulate`, build it with :func:`flexjoint_drake.build_closed_loop`;
+the lower-level route is :func:`~flexjoint_drake.nlink.build_nlink_diagram` +
+:meth:`~flexjoint_drake.nlink.NLinkDiagram.create_context` +
+:func:`~flexjoint_drake.nlink.simulate_nlink`.
+
+Unlike the one-link configs it holds arms (:class:`~flexjoint_drake.rigid.FlexibleArm`,
+which hold Drake plants), so it does not pickle: hand worker processes what builds the
+arms instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import (ConfigError, DisturbanceConfig, SimulationOptions, TrajectoryConfig,
+                      _Replaceable)
+from ..rigid import FlexibleArm
+from .case3 import Case3Box
+from .model import NLinkBox, NLinkGains
+
+__all__ = ["NLinkConfig", "STARTS"]
+
+#: Initial states of :attr:`NLinkConfig.start`, as :meth:`NLinkDiagram.create_context` sets them:
+#: ``rest``: q2 = q1 + zd(0) (springs pre-tensioned, eta(0) = 0), motors at rest
+#: (``pretension=True``); ``surface``: also q2' = q1' + zd'(0), so sigma(0) = 0 (a motor
+#: speed step: a torque spike at t = 0; ``on_surface=True``); ``unloaded``: q2 = q1, q2' = 0.
+STARTS = ("rest", "surface", "unloaded")
+
+
+def _default_simulation() -> SimulationOptions:
+    # 2 s covers the default trajectories' 0 -> 0.5 rad move (2 s) and is affordable on
+    # every shipped arm (the one-link default, 10 s, costs minutes on chain7). Accuracy
+    # 1e-4 is simulate_nlink's measured default: RK3 at 1e-4 stays within 1.1e-9 rad of an
+    # RK5 1e-10 reference on the 2-link run with 23 % fewer evaluations than at 1e-6, whose
+    # steps are set by stability in the boundary layer, not by the accuracy.
+    return SimulationOptions(t_final=2.0, accuracy=1e-4)
+
+
+def _joint_configs(name: str, value, typ: type, n: int):
+    if value is None:
+        return None
+    if isinstance(value, typ):
+        raise ConfigError(f"{name} must be a sequence of {n} {typ.__name__} (one per joint), "
+                          f"got a single {typ.__name__}")
+    items = tuple(value)
+    if len(items) != n:
+        raise ConfigError(f"{name} must have one {typ.__name__} per joint ({n}), got {len(items)}")
+    for i, x in enumerate(items):
+        if not isinstance(x, typ):
+            raise ConfigError(f"{name}[{i}] must be a {typ.__name__}, got {type(x).__name__}")
+    return items
+
+
+def _finite_vector(name: str, value, size: int | None, what: str):
+    if value is None:
+        return None
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be {what} real numbers, got {value!r}") from None
+    if arr.ndim != 1 or (size is not None and arr.shape != (size,)):
+        raise ConfigError(f"{name} must have {what} entries, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite, got {arr.tolist()}")
+    return tuple(float(x) for x in arr)
+
+
+@dataclass(frozen=True, eq=False)
+class NLinkConfig(_Replaceable):
+    """Everything one n-link Kwan-Yeung run needs (Cases 1, 2, 3: ``gains.case``).
+
+    Parameters
+    ----------
+    true_arm, nominal_arm : FlexibleArm
+        The simulated plant and the controller's model, the same number n of joints
+        (same geometry, other inertias allowed; Case 2: both K = k I; Case 1: the same K).
+    gains : NLinkGains
+        Design gains; ``gains.case`` selects the case.
+    box : NLinkBox or Case3Box, optional
+        Parameter bounds (Assumption 1); None: the builder's default around the nominal
+        arm (:meth:`NLinkBox.around`, Case 3 :meth:`Case3Box.around`).
+    trajectories : tuple of n TrajectoryConfig, optional
+        q1d per joint [rad]; None: smooth 0 -> 0.5 rad moves over 2 s.
+    disturbances : tuple of n DisturbanceConfig, optional
+        d per motor [N m]; None: no disturbance.
+    theta_hat0 : tuple of float, optional
+        Initial estimates (Case 2: theta_r/k, Case 1: theta_r, Case 3: the active blocks
+        of theta_r/K_i); None: the nominal arm's. Their number is checked by the builder.
+    start : {"rest", "surface", "unloaded"}
+        The initial motor state (:data:`STARTS`): ``rest`` pre-tensions the springs,
+        q2 = q1 + zd(0), motors at rest; ``surface`` also sets q2' so sigma(0) = 0;
+        ``unloaded``: q2 = q1, q2' = 0. The links start at ``q1`` at rest.
+    q1 : tuple of n float, optional
+        Initial link angles [rad]; None: zeros.
+    simulation : SimulationOptions
+        Integration and logging; default ``t_final=2.0`` s, ``accuracy=1e-4``.
+    name : str, optional
+        The run's name; None: the diagram's (``kwan_yeung_nlink_case<c>``).
+    """
+
+    true_arm: FlexibleArm
+    nominal_arm: FlexibleArm
+    gains: NLinkGains = field(default_factory=NLinkGains)
+    box: NLinkBox | Case3Box | None = None
+    trajectories: tuple | None = None
+    disturbances: tuple | None = None
+    theta_hat0: tuple | None = None
+    start: str = "rest"
+    q1: tuple | None = None
+    simulation: SimulationOptions = field(default_factory=_default_simulation)
+    name: str | None = None
+
+    def __post_init__(self):
+        for f in ("true_arm", "nominal_arm"):
+            if not isinstance(getattr(self, f), FlexibleArm):
+                raise ConfigError(f"{f} must be a FlexibleArm, got {type(getattr(self, f)).__name__}")
+        n = self.nominal_arm.n
+        if self.true_arm.n != n:
+            raise ConfigError(f"true_arm has {self.true_arm.n} joints, nominal_arm {n}: "
+                              f"both arms must have the same joints")
+        if not isinstance(self.gains, NLinkGains):
+            raise ConfigError(f"gains must be an NLinkGains, got {type(self.gains).__name__}")
+        if self.box is not None and not isinstance(self.box, (NLinkBox, Case3Box)):
+            raise ConfigError(f"box must be an NLinkBox, a Case3Box or None, got "
+                              f"{type(self.box).__name__}")
+        set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
+        set_("trajectories", _joint_configs("trajectories", self.trajectories, TrajectoryConfig, n))
+        set_("disturbances", _joint_configs("disturbances", self.disturbances, DisturbanceConfig, n))
+        set_("theta_hat0", _finite_vector("theta_hat0", self.theta_hat0, None, "1-d"))
+        if self.start not in STARTS:
+            raise ConfigError(f"start must be one of {STARTS}, got {self.start!r}")
+        set_("q1", _finite_vector("q1", self.q1, n, f"{n} (one per joint)"))
+        if not isinstance(self.simulation, SimulationOptions):
+            raise ConfigError(f"simulation must be a SimulationOptions, got "
+                              f"{type(self.simulation).__name__}")
+        if self.name is not None and not isinstance(self.name, str):
+            raise ConfigError(f"name must be a str or None, got {type(self.name).__name__}")
+
+    @property
+    def n(self) -> int:
+        """The number of joints."""
+        return self.nominal_arm.n
+
+    def to_dict(self) -> dict:
+        """A JSON-ready description (the arms as their theta_r, J, K; see :meth:`record`)."""
+        return self.record()
+
+    def record(self, dead_zone: float | None = None) -> dict:
+        """The description of the run in its summary (``Result.record``).
+
+        ``model`` (the arm's source file, if it has one), ``case``, the true and
+        nominal ``theta_r`` (in the nominal arm's base-parameter basis), ``J`` [kg m^2],
+        ``K`` [N m/rad], ``gains``, the start, the trajectories and disturbances (None:
+        the builder's defaults). ``dead_zone``: the radius the built estimator uses
+        (resolves ``gains.dead_zone="auto"``).
+        """
+        reg = self.nominal_arm.rigid.regressor_model
+        n = self.n
+
+        def arm(a):
+            return {"theta_r": np.asarray(reg.theta(a.rigid.lumped_parameters()), float).tolist(),
+                    "J": np.asarray(a.J, float).tolist(),
+                    "K": np.broadcast_to(np.asarray(a.K, float), (n,)).tolist()}
+
+        gains = {k: _plain(v) for k, v in dataclasses.asdict(self.gains).items()}
+        if dead_zone is not None:
+            gains["dead_zone"] = float(dead_zone)
+        return {
+            "model": getattr(self.nominal_arm.rigid, "source", type(self.nominal_arm.rigid).__name__),
+            "case": int(self.gains.case),
+            "true_parameters": arm(self.true_arm),
+            "nominal_parameters": arm(self.nominal_arm),
+            "gains": gains,
+            "initial_state": {"start": self.start,
+                              "q1": list(self.q1) if self.q1 is not None else [0.0] * n},
+            "theta_hat0": list(self.theta_hat0) if self.theta_hat0 is not None else None,
+            "trajectories": (None if self.trajectories is None else
+                             [dataclasses.asdict(t) for t in self.trajectories]),
+            "disturbances": (None if self.disturbances is None else
+                             [dataclasses.asdict(d) for d in self.disturbances]),
+        }
+
+
+def _plain(x):
+    """A JSON-ready gain value: arrays as lists, numbers as float, strings and None kept."""
+    if x is None or isinstance(x, (str, bool)):
+        return x
+    arr = np.asarray(x)
+    if arr.ndim == 0:
+        v = arr.item()
+        return v if isinstance(v, (int, str)) else (float(v) if math.isfinite(v) else None)
+    return arr.astype(float).tolist()
