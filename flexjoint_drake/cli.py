@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_example_parser(sub) -> None:
-    from .nlink.example import __doc__ as doc
+    from .two_link_example import __doc__ as doc
     ex = sub.add_parser("two-link-example", allow_abbrev=False,
                         formatter_class=argparse.RawDescriptionHelpFormatter,
                         help="the planar 2-link arm, Cases 1-3 side by side (two_link_cases.png)",
@@ -282,7 +282,7 @@ def main(argv=None) -> int:
         elif args.command == "cache":
             cache_command(args)
         elif args.command == "two-link-example":
-            from .nlink.example import run_example
+            from .two_link_example import run_example
             if not args.t_final > 0.0:
                 raise ConfigError(f"--t-final must be > 0, got {args.t_final}")
             results = run_example(args.t_final, cases=tuple(args.cases), out=args.out,

@@ -46,7 +46,7 @@ from IPython.display import display
 from flexjoint_drake import show_diagram
 from flexjoint_drake.animation import animate_arm, plot_arm_strobe
 from flexjoint_drake.nlink import simulate_nlink
-from flexjoint_drake.nlink.example import (CASES, build_example, example_arms,
+from flexjoint_drake.two_link_example import (CASES, build_example, example_arms,
                                            plot_cases)
 from flexjoint_drake.rigid import MultibodyArm, planar_two_link_urdf
 
@@ -96,7 +96,7 @@ show_diagram(system3.diagram, hide_loggers=True)
 # %% [markdown]
 # ## The example: rest-to-rest moves with parameter uncertainty and torque ripple
 #
-# One true arm for all three cases (`flexjoint_drake.nlink.example`): link
+# One true arm for all three cases (`flexjoint_drake.two_link_example`): link
 # masses +1.5 % and link-1 inertia +1.4 % against the model, motor inertias
 # +3 %, $K = 21 I$ N m/rad, ripple $d_i = 0.5\sin(t + i)$ N m. Case 1 is told
 # $K$; Case 2 knows only $k \in [18, 22]$ (and that $K = kI$); Case 3 knows

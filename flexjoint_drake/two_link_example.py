@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..closed_loop import build_closed_loop, simulate
-from ..config import DisturbanceConfig, SimulationOptions, TrajectoryConfig
-from .config import NLinkConfig
+from .closed_loop import build_closed_loop, simulate
+from .config import DisturbanceConfig, SimulationOptions, TrajectoryConfig
+from .nlink.config import NLinkConfig
 
 __all__ = ["example_arms", "example_config", "build_example", "run_example", "plot_cases", "CASES"]
 
@@ -58,9 +58,9 @@ GAINS = {1: dict(k_D=10.0 * K_TRUE, gamma_inv=K_TRUE), 2: dict(k_D=10.0, gamma_i
 
 def example_arms(case: int):
     """(true arm, nominal arm, box) of the example for ``case``."""
-    from ..rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
-    from .craig import Case3Box
-    from .model import NLinkBox
+    from .rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
+    from .nlink.craig import Case3Box
+    from .nlink.model import NLinkBox
     nom = PlanarTwoLinkParameters()
     rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))
     rigid_true = MultibodyArm.from_string(planar_two_link_urdf(true_links(nom)))
@@ -85,7 +85,7 @@ def example_config(case: int, t_final: float = 8.0, log_period: float = 0.01, la
     q2 = q1 + zd(0) (eta(0) = 0), motors at rest (q2' = 0, so sigma(0) = -zd'(0)).
     The integration is simulate_nlink's default (RK3, accuracy 1e-4).
     """
-    from .model import NLinkGains
+    from .nlink.model import NLinkGains
     true, nominal, box = example_arms(case)
     gains = NLinkGains(case=case, lam=lam, delta=delta, **GAINS[case])
     return NLinkConfig(true_arm=true, nominal_arm=nominal, box=box, gains=gains,
@@ -124,7 +124,7 @@ def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float =
                         if res.diverged else ""))
         results[case] = (res, system)
     if out is not None:
-        from ..results import write_summary
+        from .results import write_summary
         out = Path(out)
         runs = {}
         for case, (res, system) in results.items():
