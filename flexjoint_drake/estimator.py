@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydrake.systems.framework import NumericParameterIndex, BasicVector_, LeafSystem_
+from pydrake.systems.framework import NumericParameterIndex, BasicVector_, LeafSystem_, SystemScalarConverter
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
@@ -109,7 +109,9 @@ def AdaptiveEstimator_(T):
 
         def _construct(self, gains: Gains = Gains(), theta_hat0=(0.2, 2.0), batch_size: int = 1,
                        converter=None, *, law=None, backend=None):
-            LeafSystem_[T].__init__(self, converter)
+            # A law's system runs on float only and declares so: an empty scalar converter
+            # (Drake then says which conversion it lacks), not a TypeError inside a conversion.
+            LeafSystem_[T].__init__(self, converter if law is None else SystemScalarConverter())
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._law = None, law
             if law is not None:

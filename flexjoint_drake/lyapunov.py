@@ -15,7 +15,7 @@ n-link monitor's (flexjoint_drake.nlink) at n = 1, and its port layouts.
 
 from __future__ import annotations
 
-from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
+from pydrake.systems.framework import NumericParameterIndex, LeafSystem_, SystemScalarConverter
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _math as m
@@ -83,7 +83,9 @@ def LyapunovMonitor_(T):
 
         def _construct(self, gains: Gains = Gains(), batch_size: int = 1, converter=None, *,
                        law=None, backend=None):
-            LeafSystem_[T].__init__(self, converter)
+            # A law's system runs on float only and declares so: an empty scalar converter
+            # (Drake then says which conversion it lacks), not a TypeError inside a conversion.
+            LeafSystem_[T].__init__(self, converter if law is None else SystemScalarConverter())
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._law = None, law
             if law is not None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
+from pydrake.systems.framework import NumericParameterIndex, LeafSystem_, SystemScalarConverter
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
@@ -64,7 +64,9 @@ def FlexibleJointPlant_(T):
 
         def _construct(self, parameters: PlantParameters | Sequence[PlantParameters] = PlantParameters(),
                        converter=None, *, law=None, backend=None):
-            LeafSystem_[T].__init__(self, converter)
+            # A law's system runs on float only and declares so: an empty scalar converter
+            # (Drake then says which conversion it lacks), not a TypeError inside a conversion.
+            LeafSystem_[T].__init__(self, converter if law is None else SystemScalarConverter())
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._law = None, law
             if law is not None:

@@ -20,7 +20,7 @@ and f - f0 = -(zd'' - zd''_0) (see sliding.py), so |f - f0| <= F.
 
 from __future__ import annotations
 
-from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
+from pydrake.systems.framework import NumericParameterIndex, LeafSystem_, SystemScalarConverter
 from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
@@ -104,7 +104,9 @@ def ReferenceGenerator_(T):
 
         def _construct(self, gains: Gains = Gains(), box: ParameterBox = ParameterBox(),
                        batch_size: int = 1, converter=None, *, law=None, backend=None):
-            LeafSystem_[T].__init__(self, converter)
+            # A law's system runs on float only and declares so: an empty scalar converter
+            # (Drake then says which conversion it lacks), not a TypeError inside a conversion.
+            LeafSystem_[T].__init__(self, converter if law is None else SystemScalarConverter())
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._law = None, law
             if law is not None:

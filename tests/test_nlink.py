@@ -256,15 +256,25 @@ def test_one_set_of_systems_for_one_link_and_n_links(arms):
 
 
 def test_regressor_model_systems_are_float_only_and_reject_unknown_options(arms):
-    """A regressor-model system says why it cannot convert; an option meant for one model
-    given to the other is named."""
+    """A regressor-model system declares that it is float only (its scalar converter has no
+    conversion, so Drake names the one it lacks), the closed form declares and does every
+    conversion; an option meant for one model given to the other is named."""
+    from pydrake.autodiffutils import AutoDiffXd
+    from pydrake.symbolic import Expression
     from flexjoint_drake import AdaptiveEstimator, Gains, ReferenceGenerator
     nominal, true, box = arms
     system = build_nlink_diagram(true, nominal, box=box)
-    with pytest.raises(TypeError, match="float only"):
-        system.plant.ToAutoDiffXd()
     from flexjoint_drake import build_kwan_yeung_diagram
-    build_kwan_yeung_diagram(KwanYeungConfig()).plant.ToAutoDiffXd()   # the closed form converts
+    one_link = build_kwan_yeung_diagram(KwanYeungConfig())
+    for role in ("plant", "estimator", "reference", "monitor"):
+        law_system, closed_form = getattr(system, role), getattr(one_link, role)
+        converter = law_system.get_system_scalar_converter()
+        assert not converter.IsConvertible[AutoDiffXd, float]()
+        assert not converter.IsConvertible[Expression, float]()
+        assert closed_form.get_system_scalar_converter().IsConvertible[AutoDiffXd, float]()
+        with pytest.raises(RuntimeError, match="AutoDiffXd"):
+            law_system.ToAutoDiffXd()
+        closed_form.ToAutoDiffXd()                                    # the closed form converts
     with pytest.raises(TypeError, match="unexpected keyword argument 'mask'"):
         AdaptiveEstimator(Gains(), mask=[True])                # the closed form takes no law options
     from flexjoint_drake.nlink.laws import reference_law
