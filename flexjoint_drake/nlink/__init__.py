@@ -10,7 +10,7 @@ the sliding controller.
 The systems are the library's own (:class:`~flexjoint_drake.FlexibleJointPlant`,
 :class:`~flexjoint_drake.AdaptiveEstimator`, :class:`~flexjoint_drake.ReferenceGenerator`,
 :class:`~flexjoint_drake.SlidingController`, :class:`~flexjoint_drake.LyapunovMonitor`,
-...), one class each for n = 1 and n > 1: given ``regressor=`` they run the laws of
+...), one class each for n = 1 and n > 1: given ``law=`` (:mod:`.laws`) they run the laws of
 :mod:`.systems` and :mod:`.case3` below, with the one-link port layouts at n joints.
 
 Equation map (details and the derivations in :mod:`.model`):

@@ -7,7 +7,7 @@
     LyapunovMonitor <-- measurement, tracking_error, theta_hat, sliding, true_parameters
 
 The same systems as the one-link loop (flexjoint_drake.diagram), given the arm's
-regressor model (``regressor=``); the same wires.
+regressor model's laws (``law=``, :mod:`.laws`); the same wires.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 :class:`~flexjoint_drake.FlexibleJointPlant`, :class:`~flexjoint_drake.AdaptiveEstimator`,
 :class:`~flexjoint_drake.ReferenceGenerator` and :class:`~flexjoint_drake.LyapunovMonitor`
-are one class each for every arm: given ``regressor=`` (a derived rigid model, any n),
+are one class each for every arm: given ``law=`` (:mod:`.laws`, bound to a derived rigid model, any n),
 they hand their ports, parameters, state and calcs to the laws here (Case 3: to those of
 :mod:`.case3`); without it they run the paper's closed-form one-link model (batched,
 scalar-convertible). The port layouts are the same: the one-link ones are these at n = 1.
