@@ -271,7 +271,7 @@ def main(argv=None) -> int:
         elif args.command == "simulate":
             kind, resolved = resolve(args)
             if kind != ONE_LINK:
-                from .nlink.cli import cli_main as nlink_main
+                from .simulate_arm import cli_main as nlink_main
                 return nlink_main(resolved)
             cfg = config_from_args(args)
             res = _run_and_save(cfg, resolved.name, Path(resolved.out), plot=not resolved.no_plot)

@@ -64,7 +64,8 @@ def test_simulate_urdf_arm_by_path_shares_the_options(tmp_path):
                  "--out", str(tmp_path)]) == 0
     run = json.loads((tmp_path / "summary.json").read_text())["runs"]["c7"]
     assert run["n"] == 7 and run["model"] == str(urdf)
-    assert run["disturbance"]["amplitude"] == 0.2 and run["trajectory"]["kind"] == "sinusoid"
+    assert run["disturbances"][0]["amplitude"] == 0.2 and run["trajectories"][0]["kind"] == "sinusoid"
+    assert run["trajectories"][1]["amplitude"] == -0.1          # alternating sign per joint
     assert run["gains"]["gamma_inv"] == 1e-6
     assert set(run["max_abs_e1"]) == {"whole", "last_half", "last_second"}
     assert len(run["per_joint"]["u_range"]) == 7 and run["true_parameters"]["K"] == [525.0] * 7

@@ -41,7 +41,7 @@ def test_chain7_simulates_and_tracks_with_each_case(tmp_path, case, extra, e1_bo
     assert run["max_abs_e1"]["whole"] <= e1_bound
     # started on the surface at rest: the reaching condition keeps |sigma| <= delta = 0.1
     assert run["max_abs_sigma"] <= 0.1 and run["reaching_time"] == 0.0
-    assert run["gains"]["f_bound"] == "linear"  # 2^44 (Cases 1, 2) or 2^50 (Case 3) vertices
+    assert run["f_bound"] == "linear"         # 2^44 (Cases 1, 2) or 2^50 (Case 3) vertices
     csv = load_trajectory_csv(tmp_path / "c7" / "trajectory.csv")
     assert {"q1_7", "e1_7", "u_7", "sigma_7", "V", "V_dot"} <= set(csv)
     assert np.all(np.isfinite(csv["V"]))

@@ -19,7 +19,7 @@ from scipy.optimize import minimize
 from flexjoint_drake.config import ConfigError, TrajectoryConfig
 from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, craig, simulate_nlink
 from flexjoint_drake.nlink import model as nmodel
-from flexjoint_drake.nlink.cli import run_nlink
+from flexjoint_drake.simulate_arm import run_nlink
 from flexjoint_drake.simulate_options import add_simulate_arguments, resolve
 from flexjoint_drake.rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
 from flexjoint_drake.nlink.verification import port_reader, rate_along_loop

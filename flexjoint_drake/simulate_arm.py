@@ -53,16 +53,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import ConfigError, DisturbanceConfig, TrajectoryConfig
-from ..results import write_summary
+from .config import ConfigError, DisturbanceConfig, SimulationOptions, TrajectoryConfig
+from .results import write_summary
 
 __all__ = ["cli_main", "run_nlink"]
 
 
 def _arms(args):
-    from ..rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
-    from .craig import Case3Box
-    from .model import NLinkBox
+    from .rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
+    from .nlink.craig import Case3Box
+    from .nlink.model import NLinkBox
     if args.model == "two-link":
         nom = PlanarTwoLinkParameters()
         rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))
@@ -113,8 +113,9 @@ def _kd(args, nominal):
 
 def run_nlink(args) -> dict:
     """Build, run and save one n-link run described by parsed ``args``; returns the summary."""
-    from .diagram import build_nlink_diagram, simulate_nlink, true_theta
-    from .model import NLinkGains
+    from .closed_loop import simulate
+    from .nlink.config import NLinkConfig
+    from .nlink.model import NLinkGains
     if not args.t_final > 0.0 or not args.log_period > 0.0:
         raise ConfigError("--t-final and --log-period must be > 0")
     nominal, true, box = _arms(args)
@@ -132,33 +133,18 @@ def run_nlink(args) -> dict:
     dist = [DisturbanceConfig(amplitude=args.disturbance_amplitude,
                               frequency=args.disturbance_frequency,
                               offset=args.disturbance_offset, phase=float(i)) for i in range(n)]
-    system = build_nlink_diagram(true, nominal, box=box, gains=gains, trajectories=traj,
-                                 disturbances=dist, log_period=args.log_period)
-    ctx = system.create_context(q1=args.q1_offset * sign, on_surface=args.start == "surface",
-                                pretension=args.start == "rest")
+    name = args.name or f"nlink_{Path(args.model).stem}_case{args.case}"
+    config = NLinkConfig(true_arm=true, nominal_arm=nominal, gains=gains, box=box,
+                         trajectories=tuple(traj), disturbances=tuple(dist), start=args.start,
+                         q1=tuple(args.q1_offset * sign), name=name,
+                         simulation=SimulationOptions(t_final=args.t_final, log_period=args.log_period,
+                                                      integrator=args.integrator,
+                                                      accuracy=args.accuracy,
+                                                      fixed_step=args.fixed_step))
     print(f"[nlink] {args.model}, n = {n}, case {args.case}: simulating {args.t_final:g} s ...",
           flush=True)
-    name = args.name or f"nlink_{Path(args.model).stem}_case{args.case}"
-    reg = nominal.rigid.regressor_model
-    arm_record = lambda arm: {"theta_r": true_theta(reg, arm.rigid).tolist(),  # noqa: E731
-                              "J": np.asarray(arm.J, float).tolist(),
-                              "K": np.broadcast_to(np.asarray(arm.K, float), (n,)).tolist()}
-    record = dict(model=args.model, case=args.case, true_parameters=arm_record(true),
-                  nominal_parameters=arm_record(nominal),
-                  gains=dict(lam=args.lam, k_D=np.broadcast_to(np.asarray(kd, float), (n,)).tolist(),
-                             gamma_inv=float(gi), phi=args.phi, delta=args.boundary_layer,
-                             f_bound=getattr(system.reference, "f_bound", "vertices"),
-                             dead_zone=float(system.estimator.dead_zone)),
-                  initial_state=dict(start=args.start, q1_offset=args.q1_offset),
-                  disturbance=dict(amplitude=args.disturbance_amplitude,
-                                   frequency=args.disturbance_frequency,
-                                   offset=args.disturbance_offset),
-                  trajectory=dict(kind=args.trajectory, amplitude=args.amplitude,
-                                  frequency=args.frequency),
-                  vertex_bound_exhaustive=bool(system.reference.exhaustive))
-    res = simulate_nlink(system, args.t_final, ctx, accuracy=args.accuracy, name=name,
-                         integrator=args.integrator, fixed_step=args.fixed_step, record=record,
-                         progress=lambda line: print(line, flush=True))
+    res = simulate(config, progress=lambda line: print(line, flush=True))
+    res.record["model"] = args.model
     res.extra["finite"] = bool(all(np.all(np.isfinite(v)) for v in res.ports.values()))
     summary = res.summary()
     out = Path(args.out)
@@ -198,7 +184,7 @@ def _dead_zone_arg(value):
 
 
 def cli_main(args) -> int:
-    from ..rigid.base import ModelError
+    from .rigid.base import ModelError
     try:
         summary = run_nlink(args)
     except ModelError as exc:
