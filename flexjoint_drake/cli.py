@@ -7,7 +7,10 @@ Also ``python -m flexjoint_drake ...``. Every option's default is the paper's va
 from __future__ import annotations
 
 import argparse
+import difflib
+import re
 import sys
+import tempfile
 from pathlib import Path
 
 from .config import (ConfigError, DisturbanceConfig, Gains, InitialState,
@@ -16,6 +19,7 @@ from .config import (ConfigError, DisturbanceConfig, Gains, InitialState,
 from .estimator import dead_zone_radius
 from .analysis import nominal_stiffness_box
 from .closed_loop import simulate
+from . import __version__
 from .simulate_options import ONE_LINK, add_simulate_arguments, resolve
 from .spong import SpongConfig, SpongGains
 
@@ -126,11 +130,12 @@ def config_from_args(a: argparse.Namespace) -> KwanYeungConfig | SpongConfig:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="flexjoint-drake", allow_abbrev=False,
         description="Kwan & Yeung (1993) robust adaptive sliding control of a flexible joint, "
                     "simulated as a Drake diagram.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     r = sub.add_parser("reproduce", help="reproduce the paper's figures (Fig. 1, Fig. 2) into --out",
                        description="Simulate Section 3's one-link example with Kwan-Yeung's and "
                                    "Spong's controllers and write fig1_kwan_yeung.png, "
@@ -260,10 +265,44 @@ def stability_map_command(args) -> dict:
     return result
 
 
+def check_writable(out) -> Path:
+    """Create the output folder ``out`` if needed and check that files can be written in it,
+    before anything is simulated; raises :class:`ConfigError` naming ``--out`` otherwise."""
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-check-"):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ConfigError(f"cannot write --out {out}: {reason}") from None
+    return path
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with "did you mean" for a mistyped option (exit status 2, as argparse's)."""
+
+    def error(self, message):
+        match = re.search(r"unrecognized arguments: (\S+)", message)
+        if match:
+            options = [s for a in self._actions for s in a.option_strings]
+            for sub in self._subparsers._group_actions if self._subparsers else ():
+                for parser in getattr(sub, "choices", {}).values():
+                    options += [s for a in parser._actions for s in a.option_strings]
+            close = difflib.get_close_matches(match.group(1).split("=")[0], options, n=1)
+            if close:
+                message += f" (did you mean {close[0]}?)"
+        super().error(message)
+
+
 def main(argv=None) -> int:
     argv = _alias(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     try:
+        out = getattr(args, "out", None)
+        if out is not None and args.command in ("reproduce", "simulate", "montecarlo",
+                                                "two-link-example", "stability-map"):
+            check_writable(out)
         if args.command == "reproduce":
             reproduce(args.out, plot=not args.no_plot)
         elif args.command == "stability-map":

@@ -421,7 +421,9 @@ class ClosedLoopConfig(_Replaceable):
         if outside and not self.allow_outside_box:
             raise ConfigError(
                 "true plant lies outside the parameter box (" + "; ".join(outside) +
-                "); pass allow_outside_box=True (CLI: --allow-outside-box) to simulate it anyway")
+                "); move the box with box=... (CLI: --box-k0 K0, the stiffness box K0 +/- K0/2, "
+                "e.g. --box-k0 100 for k = 100) or pass allow_outside_box=True (CLI: "
+                "--allow-outside-box) to simulate it anyway")
 
 
 @dataclass(frozen=True)

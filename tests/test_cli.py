@@ -69,3 +69,24 @@ def test_simulate_urdf_arm_by_path_shares_the_options(tmp_path):
     assert run["gains"]["gamma_inv"] == 1e-6
     assert set(run["max_abs_e1"]) == {"whole", "last_half", "last_second"}
     assert len(run["per_joint"]["u_range"]) == 7 and run["true_parameters"]["K"] == [525.0] * 7
+
+
+def test_input_errors_stop_before_simulating_and_point_the_way(tmp_path, capsys):
+    """A bad --out fails at once with one line naming it (nothing simulated), a mistyped
+    option suggests the right one, the box error names --box-k0, --version answers."""
+    import pytest
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    for out in ("/proc/x", str(afile)):
+        assert main(["simulate", "--t-final", "20", "--out", out]) == 2
+        err = capsys.readouterr()
+        assert err.err.startswith(f"flexjoint-drake: error: cannot write --out {out}: ")
+        assert "simulating" not in err.out                  # it failed before the run
+    with pytest.raises(SystemExit) as stop:
+        main(["simulate", "--stifness", "5", "--out", str(tmp_path)])
+    assert stop.value.code == 2 and "did you mean --stiffness?" in capsys.readouterr().err
+    assert main(["simulate", "--stiffness", "100", "--out", str(tmp_path)]) == 2
+    assert "--box-k0" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0 and capsys.readouterr().out.startswith("flexjoint-drake 0.")
