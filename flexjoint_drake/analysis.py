@@ -38,7 +38,7 @@ the *whole diagram* at that point, by scalar conversion to AutoDiffXd:
 Drake's :func:`~pydrake.systems.primitives.FirstOrderTaylorApproximation`
 linearises both loops. It needs a diagram with only continuous state (with
 discrete state it aborts the process, so :func:`taylor_jacobian` refuses
-such a diagram up front): :func:`build_closed_loop` therefore builds the
+such a diagram up front): :func:`linearizable_loop` therefore builds the
 Kwan-Yeung loop without its reaching-time witness (``detect_reaching=False``),
 whose discrete state is not part of the dynamics. ``taylor_jacobian(...,
 "autodiff")`` computes the same Jacobian directly (``ToAutoDiffXd()``, state
@@ -81,7 +81,7 @@ from .spong import SpongConfig, SpongGains
 
 __all__ = ["OPERATING_TIME", "CONTROLLERS", "nominal_stiffness_box", "stiffness_box",
            "config_for_stiffness",
-           "build_closed_loop", "taylor_jacobian", "operating_point", "ClosedLoopLinearization",
+           "linearizable_loop", "taylor_jacobian", "operating_point", "ClosedLoopLinearization",
            "linearize_closed_loop", "growth_rate", "stability_map", "stability_threshold",
            "stiffness_threshold", "eigenvalue_record", "save_stability_map",
            "plot_stability_map"]
@@ -127,7 +127,7 @@ def config_for_stiffness(controller: str, k: float, *, spong_gains: SpongGains |
     raise ValueError(f"controller must be one of {CONTROLLERS}, got {controller!r}")
 
 
-def build_closed_loop(config, log_period=None):
+def linearizable_loop(config, log_period=None):
     """The diagram handle of ``config``'s controller (Kwan-Yeung or Spong), for linearizing.
 
     Unlike :func:`flexjoint_drake.build_closed_loop` (every config, the run's diagram),
@@ -338,7 +338,7 @@ def linearize_closed_loop(config_or_system, *, t: float = OPERATING_TIME,
     """Linearise a closed loop (a config or a built diagram handle) at its operating point."""
     system = config_or_system
     if not hasattr(system, "diagram"):
-        system = build_closed_loop(config_or_system)
+        system = linearizable_loop(config_or_system)
     op = operating_point(system, t=t)
     context = op.context
     names = system.state_names()

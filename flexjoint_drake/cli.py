@@ -179,11 +179,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_example_parser(sub) -> None:
-    from .two_link_example import __doc__ as doc
     ex = sub.add_parser("two-link-example", allow_abbrev=False,
-                        formatter_class=argparse.RawDescriptionHelpFormatter,
                         help="the planar 2-link arm, Cases 1-3 side by side (two_link_cases.png)",
-                        description=doc)
+                        description="One true planar 2-link arm (masses +1.5 %, link-1 inertia +1.4 %, motor inertias "
+                                    "+3 %, K = 21 I, torque ripple 0.5 sin(t + i) N m) tracking "
+                                    "rest-to-rest moves with each case's controller, each told "
+                                    "what its case allows. Writes two_link_cases.png, "
+                                    "summary.json (runs two_link_case1..3) and "
+                                    "<run>/trajectory.csv into --out. The derivations: "
+                                    "flexjoint_drake/two_link_example.py.")
     ex.add_argument("--t-final", type=float, default=8.0, help="duration [s] (default 8)")
     ex.add_argument("--cases", type=int, nargs="+", choices=(1, 2, 3), default=[1, 2, 3],
                     help="which cases (default 1 2 3)")

@@ -51,7 +51,7 @@ TRAJECTORIES = (TrajectoryConfig(kind="waypoints", times=(0.0, 2.0, 4.0, 6.0), w
                 TrajectoryConfig(kind="waypoints", times=(0.0, 2.0, 4.0, 6.0), waypoints=(0.0, -0.5, 0.4, 0.0)))
 RIPPLE = tuple(DisturbanceConfig(amplitude=0.5, frequency=1.0, phase=float(i)) for i in range(2))
 #: Per-case gains: Case 1 works on the torque scale (k_D, gamma_inv times K; the same closed
-#: loop as Case 2 for K = k I), Case 3 on Craig's (Kp = lambda^2, Kv = 2 lambda, see nlink.cli).
+#: loop as Case 2 for K = k I), Case 3 on Craig's (Kp = lambda^2, Kv = 2 lambda, see simulate_arm).
 GAINS = {1: dict(k_D=10.0 * K_TRUE, gamma_inv=K_TRUE), 2: dict(k_D=10.0, gamma_inv=1.0),
          3: dict(gamma_inv=0.005, kp=100.0, kv=20.0)}
 

@@ -47,7 +47,7 @@ import numpy as np
 from flexjoint_drake import (DivergenceBounds, KwanYeungConfig, SimulationOptions, SpongConfig,
                              SpongGains, build_spong_diagram, linearize_closed_loop,
                              show_diagram, simulate, stability_map)
-from flexjoint_drake.analysis import (build_closed_loop, config_for_stiffness, growth_rate,
+from flexjoint_drake.analysis import (linearizable_loop, config_for_stiffness, growth_rate,
                                       operating_point, plot_stability_map, stability_threshold,
                                       stiffness_threshold)
 from flexjoint_drake.comparison import comparison_configs
@@ -271,7 +271,7 @@ slope_fig2 = growth_rate(t[early], e1[early])
 
 cfg = configs["spong_k7.5"]
 cfg = cfg.replace(disturbance=cfg.disturbance.replace(amplitude=0.0))
-system = build_closed_loop(cfg, log_period=0.01)
+system = linearizable_loop(cfg, log_period=0.01)
 context = operating_point(system).context
 x0 = context.get_continuous_state_vector().CopyToVector()
 mode, vector = lin_soft.dominant_eigenvector(adaptive=True)

@@ -12,7 +12,7 @@ from pydrake.systems.framework import OutputPortSelection
 from pydrake.systems.primitives import FirstOrderTaylorApproximation
 
 from flexjoint_drake import FlexibleJointPlant, TRUE_PLANT, SimulationOptions
-from flexjoint_drake.analysis import (_set_adaptation, build_closed_loop, config_for_stiffness,
+from flexjoint_drake.analysis import (_set_adaptation, linearizable_loop, config_for_stiffness,
                                       eigenvalue_record, growth_rate, linearize_closed_loop,
                                       operating_point, stability_map, stiffness_box,
                                       taylor_jacobian)
@@ -75,14 +75,14 @@ def test_spong_closed_loop_jacobian_by_hand(spong_lin):
 
 def test_taylor_approximation_and_autodiff_jacobian_agree():
     """Drake's FirstOrderTaylorApproximation and the direct AutoDiffXd route: same A."""
-    system = build_closed_loop(config_for_stiffness("spong", 7.5))
+    system = linearizable_loop(config_for_stiffness("spong", 7.5))
     ctx = operating_point(system).context
     f1, A1 = taylor_jacobian(system, ctx, "taylor")
     f2, A2 = taylor_jacobian(system, ctx, "autodiff")
     np.testing.assert_allclose(A1, A2, rtol=0, atol=1e-12)
     np.testing.assert_allclose(f1, f2, rtol=0, atol=1e-12)
     # Kwan-Yeung's linearisation diagram has no reaching-time witness, so Drake's tool applies
-    kwan = build_closed_loop(config_for_stiffness("kwan-yeung", 7.5))
+    kwan = linearizable_loop(config_for_stiffness("kwan-yeung", 7.5))
     kctx = operating_point(kwan).context
     _, K1 = taylor_jacobian(kwan, kctx, "taylor")
     _, K2 = taylor_jacobian(kwan, kctx, "autodiff")
@@ -97,7 +97,7 @@ def test_taylor_approximation_and_autodiff_jacobian_agree():
 def test_kwan_yeung_operating_point_lies_inside_the_boundary_layer():
     """k != k0 needs sigma != 0 at rest (J0 k_s sat(sigma/delta) = (k0 - k) z): inside |sigma| < delta."""
     cfg = config_for_stiffness("kwan-yeung", 7.5)
-    system = build_closed_loop(cfg)
+    system = linearizable_loop(cfg)
     ctx = operating_point(system).context
     sliding = system.controller.GetOutputPort("sliding").Eval(system.controller.GetMyContextFromRoot(ctx))
     sigma, k_s = sliding[0], sliding[3]
@@ -125,7 +125,7 @@ def _perturbed_growth(controller, k, adaptive, duration):
     """Start at the operating point plus 1e-7 along the dominant mode; fit the log-amplitude slope."""
     cfg = config_for_stiffness(controller, k)
     cfg = cfg.replace(disturbance=cfg.disturbance.replace(amplitude=0.0))
-    system = build_closed_loop(cfg, log_period=1e-3)
+    system = linearizable_loop(cfg, log_period=1e-3)
     lin = linearize_closed_loop(system, one_sided=False)
     ctx = operating_point(system).context
     x0 = ctx.get_continuous_state_vector().CopyToVector()
@@ -219,7 +219,7 @@ def test_scalar_conversion_round_trip_of_every_system(controller):
     """Every system of both diagrams converts float -> AutoDiffXd -> float, and the converted
     diagrams compute the same derivatives (AutoDiffXd values) as the original."""
     cfg = config_for_stiffness(controller, 7.5)
-    system = build_closed_loop(cfg)
+    system = linearizable_loop(cfg)
     for leaf in system.diagram.GetSystems():
         ad = leaf.ToAutoDiffXd()
         back = ad.ToScalarType[float]()
