@@ -26,10 +26,22 @@ from .spong import SpongConfig, SpongGains
 __all__ = ["main", "reproduce", "build_parser", "config_from_args", "stability_map_command"]
 
 
+def _print(line: str) -> None:
+    print(line, flush=True)
+
+
+def run_title(config, name: str) -> str:
+    """A figure title that says which run it shows (controller, stiffness, switching, start)."""
+    start = ("on-surface start" if config.initial.on_surface else
+             f"start q1(0) = {config.initial.q1:g} rad, q1'(0) = {config.initial.q1dot:g} rad/s")
+    return (f"Kwan-Yeung controller, run {name}: k = {config.plant.k:g} N m/rad, "
+            f"{config.gains.switching} switching, {start}")
+
+
 def _run_and_save(config, name, out: Path, plot: bool):
     from .results import write_summary
     print(f"[{name}] simulating {config.simulation.t_final:g} s ...", flush=True)
-    res = simulate(config, name=name)
+    res = simulate(config, name=name, progress=_print)
     from .analysis import eigenvalue_record
     res.extra.update(eigenvalue_record(config))
     csv_path = res.to_csv(out / name / "trajectory.csv")
@@ -42,7 +54,7 @@ def _run_and_save(config, name, out: Path, plot: bool):
             from .spong import plot_fig2
             plt.close(plot_fig2([res], out / f"{name}.png", title=f"Spong's controller: {name}"))
         else:
-            plt.close(res.plot(out / f"{name}.png"))
+            plt.close(res.plot(out / f"{name}.png", title=run_title(config, name)))
         print(f"[{name}] wrote {out / f'{name}.png'}")
     return res
 
@@ -73,7 +85,7 @@ def reproduce(out="results", plot: bool = True) -> dict:
     results = {}
     for name, cfg in runs.items():
         print(f"[{name}] simulating {cfg.simulation.t_final:g} s ...", flush=True)
-        res = simulate(cfg, name=name)
+        res = simulate(cfg, name=name, progress=_print)
         res.extra.update(eigenvalue_record(cfg))
         res.to_csv(out / name / "trajectory.csv")
         write_summary(summary_path, {name: res.summary()})

@@ -59,7 +59,7 @@ def run_comparison(out, summary_path, plot: bool = True, reference=None) -> dict
     results = {}
     for name, cfg in comparison_configs().items():
         print(f"[{name}] simulating {cfg.simulation.t_final:g} s ...", flush=True)
-        res = simulate(cfg, name=name)
+        res = simulate(cfg, name=name, progress=lambda line: print(line, flush=True))
         res.extra.update(eigenvalue_record(cfg))
         if name.endswith("k1600"):
             res.extra["parameter_box_rule"] = BOX_RULE

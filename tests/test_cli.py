@@ -90,3 +90,18 @@ def test_input_errors_stop_before_simulating_and_point_the_way(tmp_path, capsys)
     with pytest.raises(SystemExit) as stop:
         main(["--version"])
     assert stop.value.code == 0 and capsys.readouterr().out.startswith("flexjoint-drake 0.")
+
+
+def test_simulate_figure_is_titled_with_its_run():
+    """The one-link figure says which run it shows, not always the paper's Fig. 1."""
+    import matplotlib.pyplot as plt
+    from flexjoint_drake import Gains, InitialState, KwanYeungConfig, SimulationOptions, simulate
+    from flexjoint_drake.cli import run_title
+    cfg = KwanYeungConfig(plant=KwanYeungConfig().plant.replace(k=5.0),
+                          gains=Gains(switching="sign"), initial=InitialState(on_surface=True),
+                          simulation=SimulationOptions(t_final=0.02))
+    fig = simulate(cfg, name="k5").plot(title=run_title(cfg, "k5"))
+    title = fig._suptitle.get_text()
+    plt.close(fig)
+    assert "run k5" in title and "k = 5 N m/rad" in title and "sign switching" in title
+    assert "on-surface start" in title
