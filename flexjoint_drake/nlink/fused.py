@@ -43,7 +43,7 @@ import hashlib
 
 import numpy as np
 
-from ..tracking import tracking_errors
+from ..tracking import tracking_errors, tracking_signals
 from ..compile_cache import source_hash
 from ..rigid.fast import _column, _cse, _elements, _matrix
 from . import craig, model
@@ -351,9 +351,7 @@ def _record_reference_law(cr, ca, m=0):
     gi = np.array([g * E["adaptation"][0] for g in E["gamma_inv"]], dtype=object)  # 0: dead zone
     th, thd, th0 = parts["theta_hat"], parts["theta_hat_dot"], parts["theta0"]
     q, qdot, qddot = meas[0], meas[1], meas[2]
-    e1, e1d, e1dd = q - qd[0], qdot - qd[1], qddot - qd[2]
-    v, a, ad = qd[1] - lam * e1, qd[2] - lam * e1d, qd[3] - lam * e1dd
-    r, rd = e1d + lam * e1, e1dd + lam * e1d
+    e1, e1d, e1dd, r, rd, v, a, ad = tracking_signals(q, qdot, qddot, qd, lam)
     add0 = qd[4] + lam * qd[3]
     Kzdot = E["K0"] * (meas[4] - meas[1])
     zero = np.zeros(n)

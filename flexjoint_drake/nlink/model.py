@@ -117,6 +117,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import ConfigError
+from ..tracking import tracking_signals
 from ..rigid import fast
 from . import _linalg as _la
 from ..rigid.base import ModelError
@@ -491,9 +492,7 @@ def reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_d
     """
     n = reg.n
     q, qdot, qddot = meas[0], meas[1], meas[2]
-    e1, e1dot, e1ddot = q - qd[0], qdot - qd[1], qddot - qd[2]
-    v, a, adot = qd[1] - lam * e1, qd[2] - lam * e1dot, qd[3] - lam * e1ddot
-    r, rdot = e1dot + lam * e1, e1ddot + lam * e1dot
+    e1, e1dot, e1ddot, r, rdot, v, a, adot = tracking_signals(q, qdot, qddot, qd, lam)
     jerks = j0 + np.vstack([np.zeros(n), np.eye(n)])            # (n + 1, n)
     addot = qd[4] - lam * (jerks - qd[3])
     b = np.broadcast_to
@@ -559,9 +558,7 @@ def fast_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_
     Yq[i] theta_hat - lambda_i D_hat[:, i] - K_D e_i, D_hat = T theta_hat.
     """
     q, qdot, qddot = meas[0], meas[1], meas[2]
-    e1, e1dot, e1ddot = q - qd[0], qdot - qd[1], qddot - qd[2]
-    v, a, adot = qd[1] - lam * e1, qd[2] - lam * e1dot, qd[3] - lam * e1ddot
-    r, rdot = e1dot + lam * e1, e1ddot + lam * e1dot
+    e1, e1dot, e1ddot, r, rdot, v, a, adot = tracking_signals(q, qdot, qddot, qd, lam)
     addot0 = qd[4] + lam * qd[3]                   # a'' at j = 0
     T, _, Yb, Y, Yd, Ydd0, Yq = reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0, backend)
     j0 = nominal_jerk(T, Yb, theta0, 1.0, Kzdot)

@@ -19,7 +19,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, NumericParameterIndex
 
 from ..config import ConfigError, Gains
-from ..tracking import tracking_errors, tracking_signals
+from ..tracking import tracking_signals
 from ..backend import Backend
 from ..rigid import fast
 from ..rigid.base import ModelError
@@ -231,8 +231,8 @@ class NLinkEstimatorLaw:
             return
         lam, gamma_inv, _ = _split(context, self._p, (self.n, self.p, 1))
         meas, qd = _blocks(self._meas.Eval(context), self.n), _blocks(self._qd.Eval(context), self.n)
-        e1, _, _, r, _, a, _ = tracking_errors(meas[0], meas[1], meas[2], qd, lam)
-        rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], qd[1] - lam * e1, a, r,
+        _, _, _, r, _, v, a, _ = tracking_signals(meas[0], meas[1], meas[2], qd, lam)
+        rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], v, a, r,
                                                      backend=self.backend)
         output.SetFromVector(np.concatenate([theta, rate]))
 
