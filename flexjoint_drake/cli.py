@@ -20,7 +20,7 @@ from .estimator import dead_zone_radius
 from .analysis import nominal_stiffness_box
 from .closed_loop import simulate
 from . import __version__
-from .simulate_options import ONE_LINK, add_simulate_arguments, resolve
+from .simulate_options import ONE_LINK, add_simulate_arguments, dead_zone_value, resolve
 from .spong import SpongConfig, SpongGains
 
 __all__ = ["main", "reproduce", "build_parser", "config_from_args", "stability_map_command"]
@@ -110,17 +110,11 @@ def config_from_args(a: argparse.Namespace) -> KwanYeungConfig | SpongConfig:
     gains = Gains(lam=a.lam, k_D=a.kd, gamma_inv=tuple(a.gamma_inv), phi=a.phi,
                   delta=a.boundary_layer, eps=a.eps, switching=a.switching)
     spong = getattr(a, "controller", "kwan-yeung") == "spong"
-    if spong and a.dead_zone == "auto":
+    dead_zone = dead_zone_value(a.dead_zone)
+    if spong and dead_zone == "auto":
         raise ConfigError("--dead-zone auto is the Kwan-Yeung boundary-layer radius; "
                           "give a radius for --controller spong")
-    if a.dead_zone == "auto":
-        gains = gains.replace(dead_zone=dead_zone_radius(gains))
-    else:
-        try:
-            dz = float(a.dead_zone)
-        except ValueError:
-            raise ConfigError(f"--dead-zone must be a number or 'auto', got {a.dead_zone!r}") from None
-        gains = gains.replace(dead_zone=dz)
+    gains = gains.replace(dead_zone=dead_zone_radius(gains) if dead_zone == "auto" else dead_zone)
     plant = TRUE_PLANT.replace(I=a.link_inertia, J=a.motor_inertia, MgL=a.mgl, k=a.stiffness)
     box = PAPER_BOX if getattr(a, "box_k0", None) is None else nominal_stiffness_box(a.box_k0)
     if spong:

@@ -24,7 +24,7 @@ from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
 from .nlink.config import NLinkConfig
 from .nlink.diagram import NLinkDiagram, build_nlink_diagram, simulate_nlink
 from .results import Result
-from .simulation import SIGN_FIXED_STEP, simulate_kwan_yeung
+from .simulation import simulate_kwan_yeung
 from .spong import SpongConfig, SpongDiagram, build_spong_diagram, simulate_spong
 
 __all__ = ["build_closed_loop", "simulate", "CONFIG_TYPES"]
@@ -139,14 +139,11 @@ def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -
     context = system.create_context(q1=None if config.q1 is None else np.array(config.q1),
                                     on_surface=config.start == "surface",
                                     pretension=config.start == "rest")
-    fixed = opts.fixed_step
-    if fixed is None and config.gains.switching == "sign":
-        fixed = SIGN_FIXED_STEP
     record = config.record(dead_zone=getattr(system.estimator, "dead_zone", None))
     record["f_bound"] = getattr(system.reference, "f_bound", None)
     result = simulate_nlink(system, opts.t_final, context, accuracy=opts.accuracy,
                             max_step=opts.max_step, integrator=opts.integrator,
                             bounds=opts.divergence, progress=progress, name=name or config.name,
-                            record=record, fixed_step=fixed)
+                            record=record, fixed_step=opts.fixed_step)
     result.config = config
     return result

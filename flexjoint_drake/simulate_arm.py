@@ -55,6 +55,7 @@ import numpy as np
 
 from .config import ConfigError, DisturbanceConfig, SimulationOptions, TrajectoryConfig
 from .results import write_summary
+from .simulate_options import dead_zone_value
 
 __all__ = ["cli_main", "run_nlink"]
 
@@ -126,7 +127,7 @@ def run_nlink(args) -> dict:
     gains = NLinkGains(case=args.case, lam=args.lam, k_D=kd, gamma_inv=gi, phi=args.phi,
                        delta=args.boundary_layer, eps=args.eps, switching=args.switching,
                        kp=args.kp, kv=args.kv, projection=not args.no_projection,
-                       dead_zone=_dead_zone_arg(args.dead_zone), f_bound=args.f_bound,
+                       dead_zone=dead_zone_value(args.dead_zone), f_bound=args.f_bound,
                        f_margin=args.f_margin)
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
     traj = [_trajectory(args, float(s)) for s in sign]
@@ -170,17 +171,6 @@ def _trajectory(args, sign: float) -> TrajectoryConfig:
     if args.trajectory == "sinusoid":
         return TrajectoryConfig(kind="sinusoid", amplitude=amp, frequency=args.frequency)
     return TrajectoryConfig(kind="exponential", final=amp)
-
-
-def _dead_zone_arg(value):
-    """``--dead-zone``: 'auto' or a number (validated again by NLinkGains)."""
-    value = str(value)
-    if value == "auto":
-        return value
-    try:
-        return float(value)
-    except ValueError:
-        raise ConfigError(f"--dead-zone must be a radius [rad] or 'auto', got {value!r}") from None
 
 
 def cli_main(args) -> int:

@@ -20,7 +20,8 @@ from .config import (ConfigError, DisturbanceConfig, Gains, INTEGRATORS, Simulat
                      TRAJECTORY_KINDS, TRUE_PLANT)
 from .spong import SpongGains
 
-__all__ = ["add_simulate_arguments", "resolve", "ONE_LINK_ONLY", "N_LINK_ONLY", "model_kind"]
+__all__ = ["add_simulate_arguments", "resolve", "ONE_LINK_ONLY", "N_LINK_ONLY", "model_kind",
+           "dead_zone_value"]
 
 ONE_LINK = "one-link"
 N_LINK = "n-link"
@@ -80,6 +81,17 @@ DEFAULTS = {
                  case=2, k_error=0.05, bandwidth=50.0, kp=None, no_projection=False,
                  f_bound="auto", f_margin=1.5, start="rest", q1_offset=0.0),
 }
+
+
+def dead_zone_value(value) -> str | float:
+    """``--dead-zone``: ``'auto'`` or a radius [rad] (validated again by the gains)."""
+    value = str(value)
+    if value == "auto":
+        return value
+    try:
+        return float(value)
+    except ValueError:
+        raise ConfigError(f"--dead-zone must be a radius [rad] or 'auto', got {value!r}") from None
 
 
 def model_kind(model: str) -> str:

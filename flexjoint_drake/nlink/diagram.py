@@ -277,7 +277,9 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
     the run contract); ``name`` defaults to the diagram's name, ``record`` (JSON-ready)
     describes the run in its summary (model, case, parameters, ...).
 
-    ``fixed_step`` [s]: a fixed step without error control instead of ``accuracy``.
+    ``fixed_step`` [s]: a fixed step without error control instead of ``accuracy``; the
+    ideal ``sign`` switching without one runs at
+    :data:`~flexjoint_drake.simulation.SIGN_FIXED_STEP`, as one link does (``make_simulator``).
     ``progress`` (e.g. ``print``): called with a line (simulated time, steps, wall
     time) every ``progress_period`` seconds of wall time while the run lasts.
 
@@ -311,7 +313,7 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
                                 max_step=max_step, log_period=log_period, fixed_step=fixed_step,
                                 divergence=DivergenceBounds() if bounds is None else bounds)
     report = None if progress is None else Progress(progress, progress_period, t_final, "nlink")
-    outcome = advance(system, context, options, report=report)
+    outcome = advance(system, context, options, system.controller.switching, report=report)
     t, ports = logged_ports(system.logs, context)
     reach, per_joint = reaching_of(system.controller, context)
     est = system.estimator
