@@ -254,6 +254,30 @@ class _Compiled:
         self._buf.set_arg(0, memoryview(self._in))
         self._buf.set_res(0, memoryview(self._out))
         self._lock = threading.Lock()
+        self._maps: dict[int, _Compiled] = {}
+
+    def mapped(self, N: int) -> "_Compiled":
+        """This function on N samples at once: CasADi's serial map, which calls the one
+        (compiled) function per sample, so each sample gets the same numbers as alone."""
+        c = self._maps.get(N)
+        if c is None:
+            c = self._maps[N] = self if N == 1 else _Compiled(self.function.map(N, "serial"))
+        return c
+
+    def rows_into(self, parts, out) -> None:
+        """A mapped function's :meth:`into`: ``parts`` in input order, each (N, k) (one row
+        per sample) or (k,) (the same for every sample); ``out`` (N, outputs)."""
+        N = out.shape[0]
+        with self._lock:
+            x, at = self._in.reshape(N, -1), 0
+            for part in parts:
+                k = part.shape[-1]
+                x[:, at:at + k] = part
+                at += k
+            if at != x.shape[1]:
+                raise ValueError(f"{self.function.name()}: got {at} inputs a sample, needs {x.shape[1]}")
+            self._trigger()
+            out[:] = self._out.reshape(N, -1)
 
     def __call__(self, x):
         with self._lock:

@@ -55,7 +55,8 @@ from .testing import largest_rise
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
            "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
-           "reaching_time_from_log", "default_stepper"]
+           "reaching_time_from_log", "default_stepper", "advance_numpy", "advance_ensemble",
+           "freeze"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
 #: inside the boundary layer, is near -(J0/J) k_s/delta (a few hundred 1/s for
@@ -103,7 +104,10 @@ def reaching_time_from_log(t, sigma, delta) -> float:
 
 @dataclass
 class EnsembleResult:
-    """Per-sample outcome of an ensemble run (arrays over the N samples)."""
+    """Per-sample outcome of an ensemble run (arrays over the N samples): one-link
+    (:func:`simulate_ensemble`, Spong's) and n-link
+    (:func:`~flexjoint_drake.nlink.ensemble.simulate_nlink_ensemble`, ``plants`` its
+    :class:`~flexjoint_drake.nlink.diagram.ArmParameters`) alike."""
 
     plants: list
     metrics: dict            # name -> (N,) array, see METRIC_NAMES
@@ -111,7 +115,7 @@ class EnsembleResult:
     divergence_time: np.ndarray  # (N,) float, NaN where not diverged
     divergence_reason: list  # (N,) str or None
     t: np.ndarray            # log times
-    e1: np.ndarray           # (N, len(t)) tracking error; NaN after a divergence
+    e1: np.ndarray           # (N, len(t)) tracking error (n-link: (N, len(t), n)); NaN after a divergence
     steps: int
     wall_time: float
     extra: dict = field(default_factory=dict)
@@ -207,12 +211,13 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
     system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), plants)
     system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
     switching = getattr(config.gains, "switching", "sat")
+    restart = _restart(system, context, config)
     if stepper == "numpy":
-        div_t, reasons, steps, wall, t, (e1, sigma, u, V) = _advance_numpy(
-            system, context, config, sim_opts, probes(system))
+        div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
+            system, context, sim_opts, probes(system), restart)
     else:
-        div_t, reasons, steps, wall = _advance_ensemble(system, context, config, sim_opts,
-                                                        switching)
+        div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts, switching,
+                                                       restart)
         t, e1, sigma, u, V = signals(system, context, N)
     metrics = _metrics(t, e1, sigma, u, V, div_t, config)
     e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
@@ -223,14 +228,17 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
                                  **(extra or {})})
 
 
-def _advance_ensemble(system, context, config, sim_opts, switching="sat"):
-    """Advance an ensemble to t_final, freezing each sample that diverges (the others go on).
+def advance_ensemble(system, context, opts, switching="sat", restart=None):
+    """Advance an ensemble to ``opts.t_final`` with Drake's Simulator, freezing each sample
+    that diverges (the others go on).
 
-    Returns (divergence times (N,), NaN where none; reasons; steps; wall time).
-    Shared by :func:`simulate_ensemble` and :func:`~flexjoint_drake.spong.simulate_spong_ensemble`.
+    ``opts``: the :class:`~flexjoint_drake.config.SimulationOptions` (integrator, fixed
+    step, divergence bounds); ``restart(samples)`` replaces a frozen sample's non-finite
+    state by a finite one (:func:`freeze`). Returns (divergence times (N,), NaN where
+    none; reasons; steps; wall time). Shared by every controller's ensembles.
     """
-    N, opts = system.batch_size, config.simulation
-    simulator = make_simulator(system, context, sim_opts, switching)
+    N = system.batch_size
+    simulator = make_simulator(system, context, opts, switching)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
     simulator.set_monitor(guard)
     start = time.perf_counter()
@@ -245,7 +253,7 @@ def _advance_ensemble(system, context, config, sim_opts, switching="sat"):
         new = sorted(set(guard.samples) - guard.ignore)
         if not new or N == 1 or context.get_time() >= opts.t_final:
             break
-        _freeze(system, context, new, config)
+        freeze(system, context, new, restart)
         guard.ignore.update(new)
         if len(guard.ignore) == N:  # every sample diverged: nothing left to integrate
             break
@@ -254,13 +262,15 @@ def _advance_ensemble(system, context, config, sim_opts, switching="sat"):
     return div_t, reasons, simulator.get_num_steps_taken(), wall
 
 
-def _advance_numpy(system, context, config, sim_opts, probes):
-    """:func:`_advance_ensemble` with Drake's fixed-step RK3 redone in numpy (module notes).
+def advance_numpy(system, context, sim_opts, probes, restart=None):
+    """:func:`advance_ensemble` with Drake's fixed-step RK3 redone in numpy (module notes).
 
-    Returns (divergence times, reasons, steps, wall time, log times, the four
-    probed signals, each (N, len(t))).
+    ``probes``: for each signal to record, (subsystem, output port name, block[, width])
+    or None: entries ``block * width .. (block + 1) * width`` of that port (width default
+    N; n-joint arms N n). Returns (divergence times, reasons, steps, wall time, log
+    times, the probed signals, each (width, len(t)); NaN for a None probe).
     """
-    N, opts = system.batch_size, config.simulation
+    N, opts = system.batch_size, sim_opts
     diagram = system.diagram
     kernels = system.plant.backend.kernels   # the RK3 sums' route: the diagram's (backend.py)
     if context.num_discrete_state_groups() or context.num_abstract_states() \
@@ -298,23 +308,24 @@ def _advance_numpy(system, context, config, sim_opts, probes):
     ports = {}
     for probe in probes:
         if probe is not None:
-            sub, name, _ = probe
+            sub, name = probe[:2]
             ports.setdefault((id(sub), name),
                              (sub.GetOutputPort(name), sub.GetMyContextFromRoot(context)))
     T, period, h_max = opts.t_final, opts.log_period, sim_opts.fixed_step
     n_max = int(math.floor(T / period)) + 2
-    rec = [np.full((n_max, N), np.nan) for _ in probes]
+    width = [N if p is None or len(p) < 4 else p[3] for p in probes]
+    rec = [np.full((n_max, w), np.nan) for w in width]
     n_log = 0
 
-    rows = {key: [(j, probe[2]) for j, probe in enumerate(probes)
+    rows = {key: [(j, probe[2], width[j]) for j, probe in enumerate(probes)
                   if probe is not None and (id(probe[0]), probe[1]) == key] for key in ports}
 
     def log(t):
         nonlocal n_log
         for key, (port, ctx) in ports.items():
             value = port.EvalBasicVector(ctx).get_value()  # a view: copied out right away
-            for j, block in rows[key]:
-                rec[j][n_log] = value[block * N:(block + 1) * N]
+            for j, block, w in rows[key]:
+                rec[j][n_log] = value[block * w:(block + 1) * w]
         times[n_log] = t
         n_log += 1
 
@@ -327,8 +338,9 @@ def _advance_numpy(system, context, config, sim_opts, probes):
     b = opts.divergence
     bound = np.full(len(x), np.inf)
     for s, part in zip(leaves, parts):
-        if s is system.plant:
-            bound[part] = np.repeat([b.angle, b.velocity, b.angle, b.velocity], N)
+        if s is system.plant:      # [q1, q1', q2, q2'], N n entries each
+            bound[part] = np.repeat([b.angle, b.velocity, b.angle, b.velocity],
+                                    (part.stop - part.start) // 4)
         elif s is system.estimator:
             bound[part] = b.theta_hat
     next_torque = -math.inf
@@ -380,13 +392,15 @@ def _advance_numpy(system, context, config, sim_opts, probes):
             new = sorted(set(guard.samples) - guard.ignore)
             if N == 1 or t >= T:
                 break
-            _freeze(system, context, new, config)
+            freeze(system, context, new, restart)
             guard.ignore.update(new)
             if len(guard.ignore) == N:
                 break
             x = read_state()
             for s, part in zip(leaves, parts):
-                if s is system.plant or s is system.estimator:
+                if s is system.plant:       # (4, N, n): joint signals
+                    bound[part].reshape(4, N, -1)[:, new] = np.inf
+                elif s is system.estimator:  # (p, N): parameter-indexed
                     bound[part].reshape(-1, N)[:, new] = np.inf
     wall = time.perf_counter() - start
     div_t, reasons = _divergence_report(guard, N, failure, context.get_time())
@@ -455,17 +469,25 @@ def _within(x, bound, kernels: bool) -> bool:
     return bool(np.all(np.abs(x) <= bound))
 
 
-def _freeze(system, context, samples, config):
-    """Mask off the dynamics of diverged samples; replace non-finite state by the initial one."""
+def freeze(system, context, samples, restart=None):
+    """Mask off the dynamics of diverged samples; ``restart(bad)`` gives those of them whose
+    state is not finite a finite one (their initial state), so that the batch stays finite."""
     system.plant.freeze(system.plant.GetMyMutableContextFromRoot(context), samples)
     system.estimator.freeze(system.estimator.GetMyMutableContextFromRoot(context), samples)
-    for sub in (system.plant, system.estimator):
-        ctx = sub.GetMyMutableContextFromRoot(context)
-        x = ctx.get_continuous_state_vector().CopyToVector()
-        if not np.all(np.isfinite(x)):
-            bad = [i for i in samples if not np.all(np.isfinite(x.reshape(-1, system.batch_size)[:, i]))]
-            if bad:
-                system.set_initial_state(context, config.initial.replace(on_surface=False), bad)
+    N = system.batch_size
+    bad = set()
+    for sub, by_sample in ((system.plant, True), (system.estimator, False)):
+        x = sub.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
+        finite = np.isfinite(x.reshape(4, N, -1) if by_sample else x.reshape(-1, N))
+        ok = np.all(finite, axis=(0, 2)) if by_sample else np.all(finite, axis=0)
+        bad.update(i for i in samples if not ok[i])
+    if bad and restart is not None:
+        restart(sorted(bad))
+
+
+def _restart(system, context, config):
+    """The one-link ensembles' restart: the configured initial state, off the surface."""
+    return lambda bad: system.set_initial_state(context, config.initial.replace(on_surface=False), bad)
 
 
 def logged_signal(system, context, name):

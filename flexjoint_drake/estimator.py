@@ -115,8 +115,8 @@ def AdaptiveEstimator_(T):
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._law = None, law
             if law is not None:
-                self.gains, self.theta_hat0, self.batch_size = gains, theta_hat0, 1
-                self._impl = law(self, T, self.backend, gains, theta_hat0)
+                self.gains, self.theta_hat0, self.batch_size = gains, theta_hat0, int(batch_size)
+                self._impl = law(self, T, self.backend, gains, theta_hat0, self.batch_size)
                 self._active = None
                 return
             self.gains, self.theta_hat0, self.batch_size = gains, tuple(theta_hat0), int(batch_size)
@@ -196,6 +196,8 @@ def AdaptiveEstimator_(T):
 
         def freeze(self, context, samples) -> None:
             """Stop adaptation for the given samples of an ensemble."""
+            if self._impl is not None:
+                return self._impl.freeze(context, samples)
             freeze_samples(context, self._active, samples)
 
     return Impl

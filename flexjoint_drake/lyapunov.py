@@ -89,8 +89,8 @@ def LyapunovMonitor_(T):
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._law = None, law
             if law is not None:
-                self.gains, self.batch_size = gains, 1
-                self._impl = law(self, T, self.backend, gains)
+                self.gains, self.batch_size = gains, int(batch_size)
+                self._impl = law(self, T, self.backend, gains, self.batch_size)
                 return
             self.gains, self.batch_size = gains, int(batch_size)
             N = self.batch_size

@@ -71,7 +71,7 @@ def FlexibleJointPlant_(T):
             self._impl, self._law = None, law
             if law is not None:
                 self._impl = law(self, T, self.backend)
-                self.parameters, self.samples, self._active = None, [None], None
+                self.parameters, self.samples, self._active = None, [None] * self._impl.N, None
                 return
             self.parameters = parameters
             self.samples = _as_list(parameters)
@@ -172,6 +172,8 @@ def FlexibleJointPlant_(T):
 
         def freeze(self, context, samples) -> None:
             """Stop the dynamics of the given samples of an ensemble (their state is kept)."""
+            if self._impl is not None:
+                return self._impl.freeze(context, samples)
             freeze_samples(context, self._active, samples)
 
     return Impl

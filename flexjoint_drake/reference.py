@@ -110,8 +110,8 @@ def ReferenceGenerator_(T):
             self.backend = resolve(backend)   # the route of the calcs, fixed here (backend.py)
             self._impl, self._law = None, law
             if law is not None:
-                self.gains, self.box, self.batch_size = gains, box, 1
-                self._impl = law(self, T, self.backend, gains, box)
+                self.gains, self.box, self.batch_size = gains, box, int(batch_size)
+                self._impl = law(self, T, self.backend, gains, box, self.batch_size)
                 return
             self.gains, self.box, self.batch_size = gains, box, int(batch_size)
             N = self.batch_size

@@ -30,7 +30,8 @@ Case 3: (2.16) zd, (2.23) + projection,     case3.Case3ReferenceLaw, case3.Case3
 (2.21) V, (2.24) V', P from Q               case3.Case3MonitorLaw, craig.lyapunov_matrix
 closed loop                                 config.NLinkConfig with flexjoint_drake.simulate;
                                             diagram.build_nlink_diagram, simulate_nlink
-the 2-link example, Cases 1-3               example.run_example
+N arms in one diagram (ensembles)           ensemble.simulate_nlink_ensemble with
+                                            diagram.ArmParameters; port layout: samples
 ==========================================  ==============================================
 
 Scalar type: float only (the closed-form one-link model converts). The regressor's Taylor jets (Y', Y'') take float
@@ -39,14 +40,14 @@ and hence the diagram, cannot be converted to AutoDiffXd; derivative checks
 in tests use finite differences along runs instead.
 """
 
-from .diagram import (NLinkDiagram, build_nlink_diagram, case1_stiffness,
+from .diagram import (ArmParameters, NLinkDiagram, build_nlink_diagram, case1_stiffness,
                       case2_stiffness, simulate_nlink)
+from .ensemble import build_nlink_ensemble, simulate_nlink_ensemble
 from .craig import Case3Box
 from .config import NLinkConfig
 from .model import NLinkBox, NLinkGains
 from .systems import sliding_controller
 
-__all__ = ["Case3Box", "NLinkBox", "NLinkConfig", "NLinkDiagram", "NLinkGains",
-           "sliding_controller", "build_nlink_diagram", "case1_stiffness",
-           "case2_stiffness",
-           "simulate_nlink"]
+__all__ = ["ArmParameters", "Case3Box", "NLinkBox", "NLinkConfig", "NLinkDiagram", "NLinkGains",
+           "sliding_controller", "build_nlink_diagram", "build_nlink_ensemble", "case1_stiffness",
+           "case2_stiffness", "simulate_nlink", "simulate_nlink_ensemble"]

@@ -17,7 +17,10 @@ from . import fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
                     fast_craig_reference_signals,
                     jerk_deviation_bound_diag, jerk_deviation_linear_diag)
-from .systems import _blocks, _param, _split, tracking_vector
+from .._drake import freeze_samples
+from .samples import Layout, joint_signals, rows_into
+from .systems import (_blocks, _param, _split, _split_vector, monitor_layouts, monitor_rows,
+                      tracking_vector)
 
 __all__ = ["Case3EstimatorLaw", "Case3ReferenceLaw", "Case3MonitorLaw"]
 
@@ -45,15 +48,18 @@ class Case3EstimatorLaw:
     (a radius; Remark 2) c = dc = 0 while ||[e1; e1']|| <= radius, so theta^' = 0
     there and the reference's theta^'' = 0 (:func:`adaptation_terms`).
     Numeric parameter: [lambda, Kp, Kv (n), gamma_inv, lower, upper (m), P (4 n^2), dead_zone (1)].
+    Ensembles (``batch_size`` N): the ports and the state stacked as :mod:`.samples`
+    describes (theta^ and the four rates m x N each, w N x n).
     """
 
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
     def __init__(self, system, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
-                 band=PROJECTION_BAND, *, backend: Backend):
+                 band=PROJECTION_BAND, *, backend: Backend, batch_size: int = 1):
         self.system, self.backend = system, backend
         self.reg, self.n, self.mask = regressor, regressor.n, mask
         self.m = m = int(mask.sum())
+        self.N = N = int(batch_size)
         self.projection, self.band = bool(projection), float(band)
         self._band = np.array([self.band])
         # With numba the projection runs in a kernel on the free law's output (half the
@@ -71,20 +77,24 @@ class Case3EstimatorLaw:
         self.dead_zone = dz
         self._p = _param(system, np.concatenate([gains["lam"], gains["kp"], gains["kv"], gains["gamma_inv"],
                                                lower, upper, np.ravel(gains["P"]), [dz]]))
+        self._active = _param(system, np.ones(N)) if N > 1 else None
         self._sizes = (n, n, n, m, m, m, 4 * n * n, 1)
         theta_hat0 = np.array(theta_hat0, dtype=float)
         if theta_hat0.shape != (m,):
             raise ModelError(f"Case 3 theta_hat0 must have {m} entries (active blocks of "
                              f"theta_r / K_i), got shape {theta_hat0.shape}")
-        system.DeclareContinuousState(BasicVector(theta_hat0))
-        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        self._measurements = joint_signals(5, n, N)
+        self.theta_layout = case3_theta_layout(m, n, N)
+        self._rates = Layout([(m, False)] * 4 + [(n, True)], N)   # the port after theta^
+        system.DeclareContinuousState(BasicVector(np.repeat(theta_hat0, N)))
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * n * N)
         self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
         pdeps = {system.all_input_ports_ticket(), system.all_parameters_ticket()}
         self._tracking = system.DeclareVectorOutputPort(
-            "tracking_error", 8 * n, self._calc_tracking, prerequisites_of_calc=pdeps)
+            "tracking_error", 8 * n * N, self._calc_tracking, prerequisites_of_calc=pdeps)
         deps = pdeps | {system.all_state_ticket()}
-        self._theta = system.DeclareVectorOutputPort("theta_hat", 5 * m + n, self._calc_theta,
-                                                   prerequisites_of_calc=deps)
+        self._theta = system.DeclareVectorOutputPort("theta_hat", self.theta_layout.size,
+                                                   self._calc_theta, prerequisites_of_calc=deps)
 
     def parameters(self, context) -> dict:
         """lam, kp, kv, gamma_inv, lower, upper, P from ``context``."""
@@ -93,38 +103,71 @@ class Case3EstimatorLaw:
         return dict(zip(("lam", "kp", "kv", "gamma_inv", "lower", "upper"), v[:6]), P=v[6].reshape(2 * n, 2 * n),
                     dead_zone=float(v[7][0]))
 
-    def terms(self, context) -> dict:
+    def terms(self, context, sample: int = 0) -> dict:
+        """:func:`~.craig.adaptation_terms` of one sample at ``context``."""
         n, g = self.n, self.parameters(context)
-        return adaptation_terms(self.reg, self.mask, _blocks(self._meas.Eval(context), n),
+        meas = self._measurements.rows(self._meas.Eval(context))[sample]
+        theta = context.get_continuous_state_vector().CopyToVector().reshape(self.m, self.N)[:, sample]
+        return adaptation_terms(self.reg, self.mask, _blocks(meas, n),
                                 _blocks(self._qd.Eval(context), n), g["kp"], g["kv"], g["P"],
-                                context.get_continuous_state_vector().CopyToVector(), g["gamma_inv"],
+                                theta, g["gamma_inv"],
                                 g["lower"], g["upper"], self.band, self.projection, g["dead_zone"],
                                 backend=self.backend)
 
     def _calc_tracking(self, context, output):
+        # entry by entry (the samples' joints side by side): the same for a sample alone
         lam = _split(context, self._p, self._sizes)[0]
-        output.SetFromVector(tracking_vector(_blocks(self._meas.Eval(context), self.n),
-                                             _blocks(self._qd.Eval(context), self.n), lam))
+        meas = _blocks(self._meas.Eval(context), self.n * self.N)
+        output.SetFromVector(tracking_vector(meas, np.tile(_blocks(self._qd.Eval(context), self.n),
+                                                           self.N), np.tile(lam, self.N)))
 
     def _calc_theta(self, context, output):
         theta = context.get_continuous_state_vector().CopyToVector()
+        m, N = self.m, self.N
         kernel = self.projection and self.backend.kernels
         law = (self._free_law if kernel else self._law).get()
-        if law is not None:         # the same, recorded as one (compiled) call (fused.py)
-            out = output.get_mutable_value()
-            out[:self.m] = theta
-            values = context.get_numeric_parameter(self._p).get_value()
-            law.into((self._meas.Eval(context), self._qd.Eval(context), values, theta, self._band),
-                     out[self.m:])
-            if kernel:              # the projection, in place (_projection_kernel)
-                lower, upper = _split(context, self._p, self._sizes)[4:6]
-                _projection_kernel(theta, lower, upper, self.band, out[self.m:])
+        out = output.get_mutable_value()
+        out[:m * N] = theta
+        if law is None:             # the numpy route, sample by sample
+            rows = np.array([self._terms_row(context, i) for i in range(N)])
+            self._rates.write(rows, out[m * N:])
             return
-        t = self.terms(context)
-        output.SetFromVector(np.concatenate([theta, t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]]))
+        values = context.get_numeric_parameter(self._p).get_value()
+        lower, upper = _split(context, self._p, self._sizes)[4:6]
+        if N == 1:                  # the same, recorded as one (compiled) call (fused.py)
+            law.into((self._meas.Eval(context), self._qd.Eval(context), values, theta, self._band),
+                     out[m:])
+            if kernel:              # the projection, in place (_projection_kernel)
+                _projection_kernel(theta, lower, upper, self.band, out[m:])
+            return
+        thetas = theta.reshape(m, N).T
+        rows = np.empty((N, self._rates.width))
+        rows_into(law, (self._measurements.rows(self._meas.Eval(context)), self._qd.Eval(context),
+                        values, thetas, self._band), rows)
+        if kernel:
+            for i in range(N):
+                _projection_kernel(np.ascontiguousarray(thetas[i]), lower, upper, self.band, rows[i])
+        self._rates.write(rows, out[m * N:])
+
+    def _terms_row(self, context, sample):
+        t = self.terms(context, sample)
+        return np.concatenate([t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]])
 
     def calc_time_derivatives(self, context, derivatives):
-        derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[self.m:2 * self.m])
+        rates = self._theta.Eval(context)[self.m * self.N:2 * self.m * self.N]
+        if self._active is not None:
+            rates = rates * np.tile(context.get_numeric_parameter(self._active).get_value(), self.m)
+        derivatives.get_mutable_vector().SetFromVector(rates)
+
+    def freeze(self, context, samples) -> None:
+        """Stop adaptation for the given samples of an ensemble."""
+        freeze_samples(context, self._active, samples)
+
+
+def case3_theta_layout(m: int, n: int, N: int) -> Layout:
+    """The Case 3 estimator's ``theta_hat`` port: [theta^, theta^', raw rate, c, dc] (m each,
+    parameter-indexed) and w (a joint signal)."""
+    return Layout([(m, False)] * 5 + [(n, True)], N)
 
 
 class Case3ReferenceLaw:
@@ -143,15 +186,18 @@ class Case3ReferenceLaw:
     ``zd`` = [zd, zd', zd''_0, F] (4n), the layout of the other cases.
     Numeric parameter: [Kp, Kv (n), gamma_inv (m), theta0 (p), K0 (n), P (4 n^2)].
     The box vertices of F are fixed at construction (``exhaustive`` as in
-    NLinkReferenceLaw).
+    NLinkReferenceLaw). Ensembles (``batch_size`` N): the ports stacked as
+    :mod:`.samples` describes (``q1d`` shared).
     """
 
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, mask, gains: dict, box: Case3Box, backend: Backend):
+    def __init__(self, system, regressor, mask, gains: dict, box: Case3Box, backend: Backend,
+                 batch_size: int = 1):
         self.system, self.backend = system, backend
         self.reg, self.n, self.p, self.mask = regressor, regressor.n, regressor.n_theta, mask
         n, p, self.m = self.n, self.p, int(mask.sum())
+        self.N = N = int(batch_size)
         if box.n != n or box.p != p:
             raise ModelError(f"parameter box is for n = {box.n}, p = {box.p}; arm has n = {n}, p = {p}")
         self._p = _param(system, np.concatenate([gains["kp"], gains["kv"], gains["gamma_inv"], box.theta0,
@@ -170,10 +216,13 @@ class Case3ReferenceLaw:
         self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (
             [theta_c.ravel(), K_c.ravel()] if self._m else []))
         self._law = fast.LawCache(regressor, self._fused_law, backend)
-        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        self._measurements = joint_signals(5, n, N)
+        self._thetas = case3_theta_layout(self.m, n, N)
+        self._outputs = joint_signals(4, n, N)
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * n * N)
         self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
-        self._theta = system.DeclareVectorInputPort("theta_hat", 5 * self.m + n)
-        system.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
+        self._theta = system.DeclareVectorInputPort("theta_hat", self._thetas.size)
+        system.DeclareVectorOutputPort("zd", 4 * n * N, self._calc, prerequisites_of_calc={
             system.all_input_ports_ticket(), system.all_parameters_ticket()})
 
     def _fused_law(self, cr):
@@ -183,14 +232,21 @@ class Case3ReferenceLaw:
             return None
         return fused.case3_reference_function(cr, self.mask, self._m)
 
-    def signals(self, context) -> dict:
-        """Everything the reference computes: zd, zd_dot, zd_ddot0, F, Psi, j0, theta_hat_ddot, T, Yb."""
+    def signals(self, context, sample: int = 0) -> dict:
+        """Everything the reference computes for one sample: zd, zd_dot, zd_ddot0, F, Psi, j0,
+        theta_hat_ddot, T, Yb."""
+        meas, th = self._meas.Eval(context), self._theta.Eval(context)
+        if self.N > 1:
+            meas, th = self._measurements.rows(meas)[sample], self._thetas.rows(th)[sample]
+        return self._signals(meas, self._qd.Eval(context), th,
+                             context.get_numeric_parameter(self._p).get_value())
+
+    def _signals(self, meas, qd, th, values) -> dict:
+        # one sample: the numpy route
         n, m = self.n, self.m
-        kp, kv, gi, theta0, K0, P = _split(context, self._p, self._sizes)
+        kp, kv, gi, theta0, K0, P = _split_vector(values, self._sizes)
         P = P.reshape(2 * n, 2 * n)
-        meas = _blocks(self._meas.Eval(context), n)
-        qd = _blocks(self._qd.Eval(context), n)
-        th = self._theta.Eval(context)
+        meas, qd = _blocks(meas, n), _blocks(qd, n)
         theta, rate, raw, c, dc = (th[i * m:(i + 1) * m] for i in range(5))
         w = th[5 * m:]
         q1, q1dot, q1ddot, q2, q2dot = meas
@@ -206,15 +262,28 @@ class Case3ReferenceLaw:
         return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0, theta_hat_ddot=thdd,
                     T=T, Yb=Yb)
 
+    def _row(self, meas, qd, th, values):
+        s = self._signals(meas, qd, th, values)
+        return np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]])
+
     def _calc(self, context, output):
         law = self._law.get()
-        if law is not None:                               # one recorded (compiled) call
-            law.into((self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
-                      context.get_numeric_parameter(self._p).get_value(), self._law_constants),
-                     output.get_mutable_value())
+        meas, qd, th = self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context)
+        values = context.get_numeric_parameter(self._p).get_value()
+        if self.N == 1:
+            if law is not None:                           # one recorded (compiled) call
+                law.into((meas, qd, th, values, self._law_constants), output.get_mutable_value())
+            else:
+                output.SetFromVector(self._row(meas, qd, th, values))
             return
-        s = self.signals(context)
-        output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
+        meas, th = self._measurements.rows(meas), self._thetas.rows(th)
+        out = np.empty((self.N, self._outputs.width))
+        if law is not None:
+            rows_into(law, (meas, qd, th, values, self._law_constants), out)
+        else:
+            for i in range(self.N):
+                out[i] = self._row(meas[i], qd, th[i], values)
+        self._outputs.write(out, output.get_mutable_value())
 
 
 class Case3MonitorLaw:
@@ -237,27 +306,32 @@ class Case3MonitorLaw:
 
     ``lyapunov`` = [V, V', w^T eta] (the layout of the other cases: the
     third entry is the boundary-layer term). Numeric parameter: [gamma_inv (m), P, Q (4 n^2 each)].
+    Ensembles (``batch_size`` N): the ports stacked as :mod:`.samples` describes.
     """
 
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, mask, gains: dict):
+    def __init__(self, system, regressor, mask, gains: dict, batch_size: int = 1):
         self.system = system
         self.reg, self.n, self.p, self.mask = regressor, regressor.n, regressor.n_theta, mask
         n, p, self.m = self.n, self.p, int(mask.sum())
+        self.N = N = int(batch_size)
         self._p = _param(system, np.concatenate([gains["gamma_inv"], np.ravel(gains["P"]), np.ravel(gains["Q"])]))
         self._sizes = (self.m, 4 * n * n, 4 * n * n)
-        self._ports = [system.DeclareVectorInputPort(name, size) for name, size in (
-            ("measurement", 5 * n), ("tracking_error", 8 * n), ("theta_hat", 5 * self.m + n),
-            ("sliding", 6 * n), ("true_parameters", p + 2 * n))]
-        system.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
+        self._layouts = monitor_layouts(n, N, case3_theta_layout(self.m, n, N), p)
+        self._ports = [system.DeclareVectorInputPort(name, layout.size)
+                       for name, layout in self._layouts.items()]
+        system.DeclareVectorOutputPort("lyapunov", 3 * N, self._calc, prerequisites_of_calc={
             system.all_input_ports_ticket(), system.all_parameters_ticket()})
 
     def _calc(self, context, output):
+        output.SetFromVector(monitor_rows(self, context, context.get_numeric_parameter(self._p).get_value()))
+
+    def sample(self, values, meas, tr, th, sl, par):
+        """[V, V', w^T eta] of one sample from its rows of the five input ports."""
         n, p, m = self.n, self.p, self.m
-        gi, P, Q = _split(context, self._p, self._sizes)
+        gi, P, Q = _split_vector(values, self._sizes)
         P, Q = P.reshape(2 * n, 2 * n), Q.reshape(2 * n, 2 * n)
-        _, tr, th, sl, par = (port.Eval(context) for port in self._ports)
         e1, e1dot = _blocks(tr, n)[:2]
         eta = _blocks(sl, n)[1]
         theta, rate, raw, w = th[:m], th[m:2 * m], th[2 * m:3 * m], th[5 * m:]
@@ -266,4 +340,4 @@ class Case3MonitorLaw:
         V = 0.5 * x @ P @ x + 0.5 * tt @ (tt / gi)
         bl = float(w @ eta)
         V_dot = -0.5 * x @ Q @ x + bl + tt @ ((rate - raw) / gi)
-        output.SetFromVector([V, V_dot, bl])
+        return [V, V_dot, bl]

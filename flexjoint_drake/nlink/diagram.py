@@ -37,32 +37,92 @@ from .model import NLinkBox, NLinkGains
 from ..backend import Backend, resolve
 from .systems import sliding_controller
 
-__all__ = ["NLinkDiagram", "build_nlink_diagram", "simulate_nlink", "case2_stiffness",
-           "case1_stiffness"]
+__all__ = ["NLinkDiagram", "ArmParameters", "build_nlink_diagram", "simulate_nlink",
+           "case2_stiffness", "case1_stiffness"]
 
 LOGGED = LOGGED_PORTS    # the one-link loop's logged ports, the same for every n
 
 
-def case2_stiffness(arm: FlexibleArm) -> float:
-    """The common stiffness k of a FlexibleArm with K = k I; ModelError otherwise (Case 2)."""
-    K = np.asarray(arm.K)
-    if not np.allclose(K, K[0], rtol=0.0, atol=0.0):
-        raise ModelError(f"Case 2 needs K = k I (equal stiffness at every joint), got K = {K}")
-    return float(K[0])
+def case2_stiffness(arm) -> float:
+    """The common stiffness k of a FlexibleArm with K = k I; ModelError otherwise (Case 2).
+    ``arm`` may be the (N, n) stiffnesses of an ensemble: then every sample's K = k_s I is
+    checked and the (N,) k_s are returned."""
+    K = np.asarray(arm.K if isinstance(arm, (FlexibleArm, ArmParameters)) else arm, float)
+    rows = np.atleast_2d(K)
+    if not np.all(rows == rows[:, :1]):
+        bad = K if K.ndim == 1 else rows[np.flatnonzero(np.any(rows != rows[:, :1], 1))[0]]
+        raise ModelError(f"Case 2 needs K = k I (equal stiffness at every joint), got K = {bad}")
+    return float(K[0]) if K.ndim == 1 else rows[:, 0].copy()
 
 
-def case1_stiffness(true_arm: FlexibleArm, nominal_arm: FlexibleArm) -> np.ndarray:
-    """The known diagonal K (n) of Case 1: the nominal arm's, which must equal the true arm's."""
-    K_true, K_nom = np.asarray(true_arm.K, float), np.asarray(nominal_arm.K, float)
-    if not np.allclose(K_true, K_nom, rtol=1e-12, atol=0.0):
-        raise ModelError(f"Case 1 assumes K known: true K = {K_true} differs from the "
-                         f"controller's K = {K_nom} (use case 2 for an unknown k)")
+def case1_stiffness(true_arm, nominal_arm: FlexibleArm) -> np.ndarray:
+    """The known diagonal K (n) of Case 1: the nominal arm's, which must equal the true arm's
+    (every true arm's, for an :class:`ArmParameters` ensemble)."""
+    K_nom = np.asarray(nominal_arm.K, float)
+    for K_true in np.atleast_2d(np.asarray(true_arm.K, float)):
+        if not np.allclose(K_true, K_nom, rtol=1e-12, atol=0.0):
+            raise ModelError(f"Case 1 assumes K known: true K = {K_true} differs from the "
+                             f"controller's K = {K_nom} (use case 2 for an unknown k)")
     return K_nom.copy()
 
 
 def true_theta(regressor, rigid) -> np.ndarray:
     """Base parameters of ``rigid`` in ``regressor``'s basis (same geometry, other inertias)."""
     return regressor.theta(rigid.lumped_parameters())
+
+
+@dataclass(frozen=True, eq=False)
+class ArmParameters:
+    """The true parameters of N arms of one geometry: what an ensemble simulates.
+
+    ``theta_r`` (N, p) rigid base parameters in the nominal arm's basis, ``J`` (N, n)
+    motor inertias [kg m^2], ``K`` (N, n) joint stiffnesses [N m/rad]. Plain arrays:
+    they pickle (worker processes rebuild no Drake plant for them).
+    """
+
+    theta_r: np.ndarray
+    J: np.ndarray
+    K: np.ndarray
+
+    def __post_init__(self):
+        arrays = [np.array(getattr(self, f), dtype=float) for f in ("theta_r", "J", "K")]
+        if any(a.ndim != 2 for a in arrays) or len({a.shape[0] for a in arrays}) != 1 \
+                or arrays[1].shape != arrays[2].shape:
+            raise ModelError(f"ArmParameters needs theta_r (N, p), J (N, n) and K (N, n), got shapes "
+                             f"{[a.shape for a in arrays]}")
+        for name, a in zip(("theta_r", "J", "K"), arrays):
+            if not np.all(np.isfinite(a)):
+                raise ModelError(f"ArmParameters.{name} must be finite")
+            object.__setattr__(self, name, a)
+        if np.any(arrays[1] <= 0.0) or np.any(arrays[2] <= 0.0):
+            bad = np.flatnonzero(np.any(arrays[1] <= 0.0, 1) | np.any(arrays[2] <= 0.0, 1))
+            raise ModelError(f"ArmParameters: J and K must be > 0 (samples {bad.tolist()[:5]})")
+
+    @classmethod
+    def of(cls, regressor, arms) -> "ArmParameters":
+        """The parameters of FlexibleArms (one, or a sequence) in ``regressor``'s basis."""
+        arms = [arms] if isinstance(arms, FlexibleArm) else list(arms)
+        n = regressor.n
+        for a in arms:
+            if not isinstance(a, FlexibleArm) or a.n != n:
+                raise ModelError(f"true arms must be FlexibleArms of {n} joints")
+        return cls(np.array([true_theta(regressor, a.rigid) for a in arms]),
+                   np.array([np.broadcast_to(a.J, (n,)) for a in arms]),
+                   np.array([np.broadcast_to(a.K, (n,)) for a in arms]))
+
+    @property
+    def batch_size(self) -> int:
+        return self.theta_r.shape[0]
+
+    def sample(self, i: int) -> "ArmParameters":
+        """Sample ``i`` alone (a batch of one)."""
+        return ArmParameters(self.theta_r[i:i + 1], self.J[i:i + 1], self.K[i:i + 1])
+
+    def law_arguments(self):
+        """(theta_r, J, K) as the plant law takes them: one arm's vectors, or the (N, .) rows."""
+        if self.batch_size == 1:
+            return self.theta_r[0], self.J[0], self.K[0]
+        return self.theta_r, self.J, self.K
 
 
 @dataclass
@@ -85,6 +145,11 @@ class NLinkDiagram:
     def n(self) -> int:
         return self.plant.n
 
+    @property
+    def batch_size(self) -> int:
+        """Number of arms simulated together (1 for a single run)."""
+        return self.plant.batch_size
+
     def create_context(self, q1=None, q1dot=None, q2=None, q2dot=None, on_surface=False,
                        pretension=False):
         """A context with the given initial state (default 0; q2 = q1 when q2 is None).
@@ -97,34 +162,53 @@ class NLinkDiagram:
         ``pretension``: overwrite q2 only, q2 = q1 + zd (eta(0) = 0, springs
         loaded as the controller wants), keeping q2' (default 0, motors at
         rest): sigma(0) = -zd'(0) is small and the reaching phase short.
+        An ensemble: every sample starts from these joint values (q2 set per sample).
         """
-        n = self.n
+        context = self.diagram.CreateDefaultContext()
+        self.set_initial_state(context, q1, q1dot, q2, q2dot, on_surface, pretension)
+        return context
+
+    def set_initial_state(self, context, q1=None, q1dot=None, q2=None, q2dot=None,
+                          on_surface=False, pretension=False, samples=None) -> None:
+        """:meth:`create_context`'s initial state written into ``context`` (the estimates
+        too: the estimator's initial ones); ``samples`` (indices) restricts it to those
+        samples of an ensemble."""
+        n, N = self.n, self.batch_size
+        W = n * N
         vec = {name: model.check_joint_vector(f"initial {name}", np.zeros(n) if x is None else x, n)
                for name, x in (("q1", q1), ("q1dot", q1dot), ("q2", q2), ("q2dot", q2dot))}
         if q2 is None:
             vec["q2"] = vec["q1"].copy()
-        context = self.diagram.CreateDefaultContext()
         pc = self.plant.GetMyMutableContextFromRoot(context)
-        x = np.concatenate([vec["q1"], vec["q1dot"], vec["q2"], vec["q2dot"]])
+        old = pc.get_continuous_state_vector().CopyToVector()
+        x = np.concatenate([np.tile(vec[k], N) for k in ("q1", "q1dot", "q2", "q2dot")])
         pc.SetContinuousState(x)
-        if pretension and not on_surface:
-            port = self.reference.get_output_port(0)
-            x[2 * n:3 * n] = vec["q1"] + port.Eval(self.reference.GetMyContextFromRoot(context))[:n]
+        ec = self.estimator.GetMyMutableContextFromRoot(context)
+        theta_old = ec.get_continuous_state_vector().CopyToVector()
+        ec.SetContinuousState(self.estimator.CreateDefaultContext().get_continuous_state_vector()
+                              .CopyToVector())           # the initial estimates
+        port = self.reference.get_output_port(0)
+        rc = self.reference.GetMyContextFromRoot(context)
+        if on_surface or pretension:
+            x[2 * W:3 * W] = np.tile(vec["q1"], N) + port.Eval(rc)[:W]
             pc.SetContinuousState(x)
         if on_surface:
-            port = self.reference.get_output_port(0)
-            rc = self.reference.GetMyContextFromRoot(context)
-            x[2 * n:3 * n] = vec["q1"] + port.Eval(rc)[:n]
+            x[3 * W:] = np.tile(vec["q1dot"], N) + port.Eval(rc)[W:2 * W]
             pc.SetContinuousState(x)
-            x[3 * n:] = vec["q1dot"] + port.Eval(rc)[n:2 * n]
+        if samples is not None:                 # keep the other samples' state
+            keep = np.ones(N, bool)
+            keep[np.asarray(samples, int)] = False
+            x.reshape(4, N, n)[:, keep] = old.reshape(4, N, n)[:, keep]
             pc.SetContinuousState(x)
-        return context
+            theta = ec.get_continuous_state_vector().CopyToVector()
+            theta.reshape(-1, N)[:, keep] = theta_old.reshape(-1, N)[:, keep]
+            ec.SetContinuousState(theta)
 
 
-def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NLinkBox | None = None,
+def build_nlink_diagram(true_arm, nominal_arm: FlexibleArm, box: NLinkBox | None = None,
                         gains: NLinkGains = NLinkGains(), trajectories=None, disturbances=None,
                         theta_hat0=None, log_period: float | None = None,
-                        backend: Backend | None = None) -> NLinkDiagram:
+                        backend: Backend | None = None, detect_reaching: bool = True) -> NLinkDiagram:
     """Build the Case 1 or Case 2 closed loop (``gains.case``) for an n-link flexible-joint arm.
 
     Parameters
@@ -132,7 +216,10 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     true_arm, nominal_arm : FlexibleArm
         The simulated plant and the controller's model; same geometry (joint
         frames), other inertias allowed. Case 2: both with K = k I. Case 1:
-        any diagonal K, the same in both (K known).
+        any diagonal K, the same in both (K known). ``true_arm`` an
+        :class:`ArmParameters` of N arms: an ensemble, N closed loops in one
+        diagram (every port stacked as :mod:`.samples` describes; the same
+        controller, trajectory and disturbance for all).
     box : NLinkBox, optional
         Parameter bounds; default :meth:`NLinkBox.around` the nominal arm
         (+/-10 % theta_r and J, +/-50 % k; Case 1 ignores the k fields).
@@ -152,23 +239,29 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
     backend : Backend, optional
         The route of the laws and kernels (:class:`~flexjoint_drake.backend.Backend`),
         handed to every system; default :meth:`Backend.default` (the fastest available).
+    detect_reaching : bool
+        The sliding controller's reaching-time witness (False for the fixed-step
+        ensembles, which read the reaching time from their log).
     """
     n = nominal_arm.n
-    if true_arm.n != n:
-        raise ModelError(f"true arm has {true_arm.n} joints, nominal arm {n}")
     reg = nominal_arm.rigid.regressor_model
+    truth = true_arm if isinstance(true_arm, ArmParameters) else ArmParameters.of(reg, true_arm)
+    if truth.J.shape[1] != n or truth.theta_r.shape[1] != reg.n_theta:
+        raise ModelError(f"true arm has {truth.J.shape[1]} joints and {truth.theta_r.shape[1]} base "
+                         f"parameters, nominal arm {n} and {reg.n_theta}")
     theta0 = true_theta(reg, nominal_arm.rigid)
     backend = resolve(backend)
     if gains.case == 3:
-        return _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories,
-                            disturbances, theta_hat0, log_period, backend)
+        return _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories,
+                            disturbances, theta_hat0, log_period, backend, detect_reaching)
     g = gains.resolved(n, reg.n_theta)      # validates gains.case first
     case = gains.case
     if case == 1:
-        K = case1_stiffness(true_arm, nominal_arm)
+        K = case1_stiffness(truth, nominal_arm)
         k0 = float(np.mean(K))           # only a placeholder for the box's (ignored) k fields
     else:
         K, k0 = None, case2_stiffness(nominal_arm)
+        case2_stiffness(truth)           # every true arm with K = k I
     box = box if box is not None else NLinkBox.around(theta0, nominal_arm.J, k0)
     g["switching"], g["case"] = gains.switching, case
     if g["dead_zone"] == "auto":            # Remark 2: W = K (Case 1) or I (Case 2)
@@ -176,14 +269,13 @@ def build_nlink_diagram(true_arm: FlexibleArm, nominal_arm: FlexibleArm, box: NL
                                                 K if case == 1 else None)
     if theta_hat0 is None:
         theta_hat0 = theta0 if case == 1 else theta0 / k0
+    N = truth.batch_size
     systems = dict(
-        plant=FlexibleJointPlant(law=laws.plant_law(reg, true_theta(reg, true_arm.rigid), true_arm.J,
-                                                    K if case == 1 else case2_stiffness(true_arm)),
-                                 backend=backend),
-        estimator=AdaptiveEstimator(g, theta_hat0, law=laws.estimator_law(reg), backend=backend),
-        reference=ReferenceGenerator(g, box, law=laws.reference_law(reg, K=K), backend=backend),
-        controller=sliding_controller(g, box, K, backend),
-        monitor=LyapunovMonitor(g, law=laws.monitor_law(reg), backend=backend))
+        plant=FlexibleJointPlant(law=laws.plant_law(reg, *truth.law_arguments()), backend=backend),
+        estimator=AdaptiveEstimator(g, theta_hat0, N, law=laws.estimator_law(reg), backend=backend),
+        reference=ReferenceGenerator(g, box, N, law=laws.reference_law(reg, K=K), backend=backend),
+        controller=sliding_controller(g, box, K, backend, N, detect_reaching),
+        monitor=LyapunovMonitor(g, N, law=laws.monitor_law(reg), backend=backend))
     return _wire(systems, trajectories, disturbances, log_period, case)
 
 
@@ -198,8 +290,8 @@ def _defaults(n, trajectories, disturbances):
     return trajectories, disturbances
 
 
-def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, disturbances,
-                 theta_hat0, log_period, backend: Backend):
+def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, disturbances,
+                 theta_hat0, log_period, backend: Backend, detect_reaching: bool = True):
     """Case 3 (K diagonal, unknown; Craig's law with projection): see :mod:`.case3`;
     ``backend`` handed to every system."""
     from . import craig
@@ -237,14 +329,15 @@ def _build_case3(true_arm, nominal_arm, reg, theta0, box, gains, trajectories, d
         raise ConfigError(f"Case 3 theta_hat0 entries {bad.tolist()} lie outside the projection box "
                           f"(theta_r bounds / K bounds, widened by the projection band): start the "
                           f"estimate inside it")
+    N = truth.batch_size
     systems = dict(
-        plant=FlexibleJointPlant(law=laws.plant_law(reg, true_theta(reg, true_arm.rigid), true_arm.J,
-                                                    true_arm.K), backend=backend),
-        estimator=AdaptiveEstimator(g, theta_hat0, backend=backend, law=laws.estimator_law(
+        plant=FlexibleJointPlant(law=laws.plant_law(reg, *truth.law_arguments()), backend=backend),
+        estimator=AdaptiveEstimator(g, theta_hat0, N, backend=backend, law=laws.estimator_law(
             reg, mask=mask, lower=lower, upper=upper, projection=g["projection"])),
-        reference=ReferenceGenerator(g, box, law=laws.reference_law(reg, mask=mask), backend=backend),
-        controller=sliding_controller(g, box, backend=backend),
-        monitor=LyapunovMonitor(g, law=laws.monitor_law(reg, mask=mask), backend=backend))
+        reference=ReferenceGenerator(g, box, N, law=laws.reference_law(reg, mask=mask), backend=backend),
+        controller=sliding_controller(g, box, backend=backend, batch_size=N,
+                                      detect_reaching=detect_reaching),
+        monitor=LyapunovMonitor(g, N, law=laws.monitor_law(reg, mask=mask), backend=backend))
     return _wire(systems, trajectories, disturbances, log_period, 3)
 
 
@@ -253,7 +346,7 @@ def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram
     b = DiagramBuilder()
     add = b.AddNamedSystem
     systems = dict(systems, trajectory=DesiredTrajectory(trajectories),
-                   disturbance=DisturbanceSource(disturbances))
+                   disturbance=DisturbanceSource(disturbances, systems["plant"].batch_size))
     h = {name: add(name, system) for name, system in systems.items()}
     connect_closed_loop(b, h)
     logs = {}

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector, NumericParameterIndex
 
+from .._drake import freeze_samples
 from ..config import ConfigError, Gains
 from ..tracking import tracking_signals
 from ..backend import Backend
@@ -25,6 +26,7 @@ from ..rigid import fast
 from ..rigid.base import ModelError
 from ..sliding import SlidingController
 from . import fused, model
+from .samples import Layout, joint_signals, rows_into
 
 __all__ = ["NLinkPlantLaw", "NLinkEstimatorLaw", "NLinkReferenceLaw", "NLinkMonitorLaw",
            "sliding_controller", "sliding_joint_values"]
@@ -51,8 +53,12 @@ def tracking_vector(meas, qd, lam) -> np.ndarray:
 
 
 def _split(context, index, sizes):
+    """A numeric parameter's blocks of the given sizes (views)."""
+    return _split_vector(context.get_numeric_parameter(index).get_value(), sizes)
+
+
+def _split_vector(v, sizes):
     # Plain slices: np.split costs ~10-20 us per call (it is called ~6 times per evaluation).
-    v = context.get_numeric_parameter(index).get_value()
     out, start = [], 0
     for size in sizes:
         out.append(v[start:start + size])
@@ -78,6 +84,11 @@ class NLinkPlantLaw:
     (q1'' from the state: no feedthrough from ``u``). ``true_parameters`` =
     [theta_r (p), J (n), K (n)]: rigid base parameters in the regressor's basis,
     motor inertias, joint stiffnesses (``K`` a scalar means K = k I).
+
+    Ensembles: ``theta_r`` of shape (N, p) (and ``J``, ``K`` per sample (N, n), or
+    shared) simulates N arms, every port stacked as :mod:`.samples` describes
+    (``true_parameters`` = [theta_r (p x N), J (N x n), K (N x n)]); a frozen
+    sample (:meth:`freeze`) keeps its state.
     """
 
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
@@ -86,54 +97,90 @@ class NLinkPlantLaw:
         self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
         n, p = self.n, self.p
+        theta_r = np.array(theta_r, dtype=float)
+        self.N = N = theta_r.shape[0] if theta_r.ndim == 2 else 1
+        self._params = Layout([(p, False), (n, True), (n, True)], N)
+        self._states = joint_signals(4, n, N)
+        self._measurements = joint_signals(5, n, N)
         self._p = _param(system, self._values(theta_r, J, K))
+        # Ensembles: a 0/1 mask per sample (a frozen sample's dynamics are 0)
+        self._active = _param(system, np.ones(N)) if N > 1 else None
         self._law = fast.LawCache(regressor, fused.plant_function, backend)
-        system.DeclareContinuousState(4 * n)
-        self._u = system.DeclareVectorInputPort("u", n)
-        self._d = system.DeclareVectorInputPort("d", n)
+        W = N * n
+        system.DeclareContinuousState(4 * W)
+        self._u = system.DeclareVectorInputPort("u", W)
+        self._d = system.DeclareVectorInputPort("d", W)
         deps = {system.all_state_ticket(), _ticket(system, self._p)}
-        self._meas = system.DeclareVectorOutputPort("measurement", 5 * n, self._calc_measurement,
+        self._meas = system.DeclareVectorOutputPort("measurement", 5 * W, self._calc_measurement,
                                                   prerequisites_of_calc=deps)
-        system.DeclareVectorOutputPort("state", 4 * n, self._calc_state,
+        system.DeclareVectorOutputPort("state", 4 * W, self._calc_state,
                                      prerequisites_of_calc={system.all_state_ticket()})
-        system.DeclareVectorOutputPort("true_parameters", p + 2 * n, self._calc_parameters,
+        system.DeclareVectorOutputPort("true_parameters", self._params.size, self._calc_parameters,
                                      prerequisites_of_calc={_ticket(system, self._p)})
 
     def _values(self, theta_r, J, K):
+        """The numeric parameter (the ``true_parameters`` layout) of one or N arms."""
         theta_r = np.array(theta_r, dtype=float)
-        if theta_r.shape != (self.p,):
-            raise ModelError(f"theta_r must have {self.p} entries (base parameters), "
-                             f"got shape {theta_r.shape}")
-        J = model.check_joint_vector("J (motor inertia)", J, self.n)
-        K = model.check_joint_vector("K (joint stiffness)", np.broadcast_to(K, (self.n,))
-                                     if np.ndim(K) == 0 else K, self.n)
+        N = self.N
+        if theta_r.shape != ((self.p,) if N == 1 else (N, self.p)):
+            want = f"{self.p}" if N == 1 else f"({N}, {self.p})"
+            raise ModelError(f"theta_r must have shape {want} (base parameters"
+                             f"{'' if N == 1 else ' per sample'}), got shape {theta_r.shape}")
+        rows = np.empty((N, self._params.width))
+        rows[:, :self.p] = theta_r.reshape(N, self.p)
+        for at, name, x in ((self.p, "J (motor inertia)", J), (self.p + self.n, "K (joint stiffness)", K)):
+            x = np.array(x, dtype=float)
+            x = np.full(self.n, float(x)) if x.ndim == 0 else x       # K scalar: K = k I
+            x = np.broadcast_to(x, (N,) + x.shape) if x.ndim == 1 else x   # shared by the samples
+            if x.ndim != 2 or x.shape[0] != N:
+                raise ModelError(f"{name} must have {self.n} entries (one per joint) or shape "
+                                 f"({N}, {self.n}) (one row per sample), got shape {np.shape(x)}")
+            for i in range(N):
+                rows[i, at:at + self.n] = model.check_joint_vector(name, x[i], self.n)
+        J, K = rows[:, self.p:self.p + self.n], rows[:, self.p + self.n:]
         if np.any(K <= 0.0) or np.any(J <= 0.0):
-            raise ModelError(f"J and K must be > 0, got J = {J}, K = {K}")
-        return np.concatenate([theta_r, J, K])
+            raise ModelError(f"J and K must be > 0, got J = {J.squeeze()}, K = {K.squeeze()}")
+        return self._params.vector(rows)
 
     def set_parameters(self, context, theta_r, J, K) -> None:
-        """Write true parameters into this system's ``context`` (``K`` scalar: K = k I)."""
+        """Write true parameters into this system's ``context`` (``K`` scalar: K = k I;
+        an ensemble: ``theta_r`` (N, p), ``J``, ``K`` per sample or shared)."""
         context.get_mutable_numeric_parameter(self._p).SetFromVector(self._values(theta_r, J, K))
 
     def get_parameters(self, context):
-        """(theta_r, J, K) in ``context``; K is the (n,) diagonal."""
-        theta_r, J, K = _split(context, self._p, (self.p, self.n, self.n))
-        return theta_r.copy(), J.copy(), K.copy()
+        """(theta_r, J, K) in ``context``; K is the (n,) diagonal (an ensemble: (N, p), (N, n), (N, n))."""
+        rows = self._params.rows(context.get_numeric_parameter(self._p).get_value())
+        theta_r, J, K = rows[:, :self.p], rows[:, self.p:self.p + self.n], rows[:, self.p + self.n:]
+        return (theta_r[0], J[0], K[0]) if self.N == 1 else (theta_r, J, K)
 
     def _calc_measurement(self, context, output):
         # q1'' = D^-1 (K z - C q1' - G) (model.link_acceleration), with D and C q1' + G
         # formed as products with theta_r (model.mass_and_bias: one regressor call).
         x = context.get_continuous_state_vector().CopyToVector()
+        values = context.get_numeric_parameter(self._p).get_value()
         law = self._law.get()
-        if law is not None:         # the same, recorded as one (compiled) call (fused.py)
-            law.into((x, context.get_numeric_parameter(self._p).get_value()),
-                     output.get_mutable_value())
+        if self.N == 1:
+            if law is not None:     # the same, recorded as one (compiled) call (fused.py)
+                law.into((x, values), output.get_mutable_value())
+            else:
+                output.SetFromVector(self._measurement(x, values))
             return
-        theta_r, _, K = _split(context, self._p, (self.p, self.n, self.n))
+        states, params = self._states.rows(x), self._params.rows(values)
+        out = np.empty((self.N, self._measurements.width))
+        if law is not None:
+            rows_into(law, (states, params), out)
+        else:
+            for i in range(self.N):
+                out[i] = self._measurement(states[i], params[i])
+        self._measurements.write(out, output.get_mutable_value())
+
+    def _measurement(self, x, values):
+        """One sample's measurement from its state and [theta_r, J, K] (the numpy route)."""
+        theta_r, _, K = (values[:self.p], values[self.p:self.p + self.n], values[self.p + self.n:])
         q1, q1dot, q2, q2dot = _blocks(x, self.n)
         D, h = model.mass_and_bias(self.reg, q1, q1dot, theta_r, self.backend)
         q1ddot = np.linalg.solve(D, K * (q2 - q1) - h)
-        output.SetFromVector(np.concatenate([q1, q1dot, q1ddot, q2, q2dot]))
+        return np.concatenate([q1, q1dot, q1ddot, q2, q2dot])
 
     def _calc_state(self, context, output):
         output.SetFromVector(context.get_continuous_state_vector().CopyToVector())
@@ -143,12 +190,23 @@ class NLinkPlantLaw:
 
     def calc_time_derivatives(self, context, derivatives):
         # The cached measurement port: q1'' is computed once per evaluation (the
-        # controller evaluated it already through its inputs).
-        q1, q1dot, q1ddot, q2, q2dot = _blocks(self._meas.Eval(context), self.n)
-        _, J, k = _split(context, self._p, (self.p, self.n, self.n))
+        # controller evaluated it already through its inputs). Entry by entry, so the
+        # same for a sample alone or in an ensemble.
+        q1, q1dot, q1ddot, q2, q2dot = _blocks(self._meas.Eval(context), self.n * self.N)
+        values = context.get_numeric_parameter(self._p).get_value()
+        W = self.n * self.N
+        J, k = values[self.p * self.N:self.p * self.N + W], values[self.p * self.N + W:]
         u, d = self._u.Eval(context), self._d.Eval(context)
         q2ddot = (u + d - k * (q2 - q1)) / J
-        derivatives.get_mutable_vector().SetFromVector(np.concatenate([q1dot, q1ddot, q2dot, q2ddot]))
+        xdot = np.concatenate([q1dot, q1ddot, q2dot, q2ddot])
+        if self._active is not None:
+            xdot = xdot * np.tile(np.repeat(context.get_numeric_parameter(self._active).get_value(),
+                                            self.n), 4)
+        derivatives.get_mutable_vector().SetFromVector(xdot)
+
+    def freeze(self, context, samples) -> None:
+        """Stop the dynamics of the given samples of an ensemble (their state is kept)."""
+        freeze_samples(context, self._active, samples)
 
 
 class NLinkEstimatorLaw:
@@ -176,68 +234,100 @@ class NLinkEstimatorLaw:
     where ||[e1; e1']|| crosses the radius (as in the one-link estimator), so
     zd' and sigma jump there too; the integrator's error control has to
     step over these instants.
+
+    Ensembles (``batch_size`` N): the ports and the state stacked as :mod:`.samples`
+    describes (theta_hat p x N, ``adaptation`` one flag a sample); the gains are shared.
     """
 
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, gains: dict, theta_hat0, backend: Backend):
+    def __init__(self, system, regressor, gains: dict, theta_hat0, backend: Backend,
+                 batch_size: int = 1):
         self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
-        n, p = self.n, self.p
+        self.N = N = int(batch_size)
+        n, p, W = self.n, self.p, N * self.n
         theta_hat0 = np.array(theta_hat0, dtype=float)
         if theta_hat0.shape != (p,):
             raise ModelError(f"theta_hat0 must have {p} entries, got shape {theta_hat0.shape}")
         self.dead_zone = _dead_zone_radius_value(gains)
         self._p = _param(system, np.concatenate([gains["lam"], gains["gamma_inv"], [self.dead_zone]]))
+        self._active = _param(system, np.ones(N)) if N > 1 else None
+        self._measurements = joint_signals(5, n, N)
         self._law = fast.LawCache(regressor, fused.adaptation_function, backend)
-        system.DeclareContinuousState(BasicVector(theta_hat0))
-        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        system.DeclareContinuousState(BasicVector(np.repeat(theta_hat0, N)))
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * W)
         self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
         deps = {system.all_input_ports_ticket(), _ticket(system, self._p)}
-        self._tracking = system.DeclareVectorOutputPort("tracking_error", 8 * n, self._calc_tracking,
+        self._tracking = system.DeclareVectorOutputPort("tracking_error", 8 * W, self._calc_tracking,
                                                       prerequisites_of_calc=deps)
         self._theta = system.DeclareVectorOutputPort(
-            "theta_hat", 2 * p, self._calc_theta,
+            "theta_hat", 2 * p * N, self._calc_theta,
             prerequisites_of_calc=deps | {system.all_state_ticket()})
-        self._adaptation = system.DeclareVectorOutputPort("adaptation", 1, self._calc_adaptation,
+        self._adaptation = system.DeclareVectorOutputPort("adaptation", N, self._calc_adaptation,
                                                         prerequisites_of_calc=deps)
 
     def _calc_tracking(self, context, output):
+        # entry by entry (the samples' joints side by side): the same for a sample alone
         lam, _, _ = _split(context, self._p, (self.n, self.p, 1))
-        output.SetFromVector(tracking_vector(_blocks(self._meas.Eval(context), self.n),
-                                             _blocks(self._qd.Eval(context), self.n), lam))
+        meas = _blocks(self._meas.Eval(context), self.n * self.N)
+        output.SetFromVector(tracking_vector(meas, np.tile(_blocks(self._qd.Eval(context), self.n),
+                                                           self.N), np.tile(lam, self.N)))
 
     def _calc_adaptation(self, context, output):
         dz = context.get_numeric_parameter(self._p).get_value()[-1]
-        inside = False
+        flags = np.ones(self.N)
         if dz > 0.0:
-            e1, e1dot = _blocks(self._tracking.Eval(context), self.n)[:2]
-            inside = bool(e1 @ e1 + e1dot @ e1dot <= dz * dz)
-        output.SetFromVector([0.0 if inside else 1.0])
+            e1, e1dot = _blocks(self._tracking.Eval(context), self.N * self.n)[:2]
+            for i in range(self.N):
+                a, b = e1[i * self.n:(i + 1) * self.n], e1dot[i * self.n:(i + 1) * self.n]
+                flags[i] = 0.0 if bool(a @ a + b @ b <= dz * dz) else 1.0
+        output.SetFromVector(flags)
 
     def _calc_theta(self, context, output):
         values = context.get_numeric_parameter(self._p).get_value()  # [lambda, gamma_inv, dz]
         theta = context.get_continuous_state_vector().CopyToVector()
-        if values[-1] > 0.0 and self._adaptation.Eval(context)[0] == 0.0:   # Remark 2 dead zone
-            output.SetFromVector(np.concatenate([theta, np.zeros(self.p)]))
-            return
+        N, p = self.N, self.p
         # e1, r, a from tracking_errors directly, not through the tracking_error port: no
         # derivative evaluation needs that port, so integration never computes it.
         law = self._law.get()
-        if law is not None:         # the same, recorded as one (compiled) call (fused.py)
-            out = output.get_mutable_value()
-            out[:self.p] = theta
-            law.into((self._meas.Eval(context), self._qd.Eval(context), values), out[self.p:])
+        out = output.get_mutable_value()
+        out[:p * N] = theta
+        if N == 1:
+            if values[-1] > 0.0 and self._adaptation.Eval(context)[0] == 0.0:   # Remark 2 dead zone
+                out[p:] = 0.0
+            elif law is not None:   # the same, recorded as one (compiled) call (fused.py)
+                law.into((self._meas.Eval(context), self._qd.Eval(context), values), out[p:])
+            else:
+                out[p:] = self._rate(self._meas.Eval(context), self._qd.Eval(context), values)
             return
-        lam, gamma_inv, _ = _split(context, self._p, (self.n, self.p, 1))
-        meas, qd = _blocks(self._meas.Eval(context), self.n), _blocks(self._qd.Eval(context), self.n)
+        meas, qd = self._measurements.rows(self._meas.Eval(context)), self._qd.Eval(context)
+        rates = np.empty((N, p))
+        if law is not None:
+            rows_into(law, (meas, qd, values), rates)
+        else:
+            for i in range(N):
+                rates[i] = self._rate(meas[i], qd, values)
+        if values[-1] > 0.0:                                               # Remark 2 dead zone
+            rates[self._adaptation.Eval(context) == 0.0] = 0.0
+        out[p * N:].reshape(p, N)[:] = rates.T
+
+    def _rate(self, meas, qd, values):
+        """One sample's theta_hat' = -Gamma^-1 Y^T r (the numpy route)."""
+        lam, gamma_inv = values[:self.n], values[self.n:self.n + self.p]
+        meas, qd = _blocks(meas, self.n), _blocks(qd, self.n)
         _, _, _, r, _, v, a, _ = tracking_signals(meas[0], meas[1], meas[2], qd, lam)
-        rate = -gamma_inv * self.reg.transpose_times(meas[0], meas[1], v, a, r,
-                                                     backend=self.backend)
-        output.SetFromVector(np.concatenate([theta, rate]))
+        return -gamma_inv * self.reg.transpose_times(meas[0], meas[1], v, a, r, backend=self.backend)
 
     def calc_time_derivatives(self, context, derivatives):
-        derivatives.get_mutable_vector().SetFromVector(self._theta.Eval(context)[self.p:])
+        rates = self._theta.Eval(context)[self.p * self.N:]
+        if self._active is not None:
+            rates = rates * np.tile(context.get_numeric_parameter(self._active).get_value(), self.p)
+        derivatives.get_mutable_vector().SetFromVector(rates)
+
+    def freeze(self, context, samples) -> None:
+        """Stop adaptation for the given samples of an ensemble."""
+        freeze_samples(context, self._active, samples)
 
 
 def _dead_zone_radius_value(gains: dict) -> float:
@@ -279,13 +369,18 @@ class NLinkReferenceLaw:
     One code path for both cases (see model.py, "Case 1"): Step 1 runs on
     Y theta_hat - K_D r, the jerk on K0 z', and zd, zd', zd''_0 and Psi are
     multiplied by ``zscale``.
+
+    Ensembles (``batch_size`` N): the ports stacked as :mod:`.samples` describes
+    (``q1d`` shared); the gains and the box are shared.
     """
 
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, gains: dict, box: model.NLinkBox, K, backend: Backend):
+    def __init__(self, system, regressor, gains: dict, box: model.NLinkBox, K, backend: Backend,
+                 batch_size: int = 1):
         self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
+        self.N = N = int(batch_size)
         n, p = self.n, self.p
         if box.n != n or box.p != p:
             raise ModelError(f"parameter box is for n = {box.n}, p = {box.p}; arm has n = {n}, p = {p}")
@@ -306,24 +401,38 @@ class NLinkReferenceLaw:
         self._m = 0 if self.f_bound == "linear" else len(self.corners[1])
         self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]] + (
             [self.corners[0].ravel(), self.corners[1]] if self._m else []))
-        self._one = np.ones(1)
+        self._one = np.ones(N)
         self._law = fast.LawCache(regressor, self._fused_law, backend)
-        self._meas = system.DeclareVectorInputPort("measurement", 5 * n)
+        self._measurements = joint_signals(5, n, N)
+        self._thetas = Layout([(p, False), (p, False)], N)
+        self._outputs = joint_signals(4, n, N)
+        self._meas = system.DeclareVectorInputPort("measurement", 5 * n * N)
         self._qd = system.DeclareVectorInputPort("q1d", 5 * n)
-        self._theta = system.DeclareVectorInputPort("theta_hat", 2 * p)
-        self._adaptation = system.DeclareVectorInputPort("adaptation", 1)
-        system.DeclareVectorOutputPort("zd", 4 * n, self._calc, prerequisites_of_calc={
+        self._theta = system.DeclareVectorInputPort("theta_hat", 2 * p * N)
+        self._adaptation = system.DeclareVectorInputPort("adaptation", N)
+        system.DeclareVectorOutputPort("zd", 4 * n * N, self._calc, prerequisites_of_calc={
             system.all_input_ports_ticket(), _ticket(system, self._p)})
 
-    def signals(self, context):
-        """Everything the reference computes: dict of zd, zd_dot, zd_ddot0, Psi, j0, F, ..."""
+    def _inputs(self, context):
+        """The ports' values (measurement, q1d, theta_hat, adaptation), unconnected adaptation: 1."""
+        adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
+        return self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context), adapt
+
+    def signals(self, context, sample: int = 0) -> dict:
+        """Everything the reference computes for one sample: dict of zd, zd_dot, zd_ddot0,
+        Psi, j0, F, ..."""
+        meas, qd, th, adapt = self._inputs(context)
+        if self.N > 1:
+            meas, th = self._measurements.rows(meas)[sample], self._thetas.rows(th)[sample]
+        return self._signals(meas, qd, th, adapt[sample],
+                             context.get_numeric_parameter(self._p).get_value())
+
+    def _signals(self, meas, qd, th, adapt, values) -> dict:
+        # one sample: the numpy route
         n, p = self.n, self.p
-        lam, k_D, gamma_inv, theta0, K0, zscale = _split(context, self._p, (n, n, p, p, n, n))
-        meas = _blocks(self._meas.Eval(context), n)
-        qd = _blocks(self._qd.Eval(context), n)
-        th = self._theta.Eval(context)
-        if self._adaptation.HasValue(context):      # 0 in the dead zone: theta_hat'' = 0
-            gamma_inv = gamma_inv * self._adaptation.Eval(context)[0]
+        lam, k_D, gamma_inv, theta0, K0, zscale = _split_vector(values, (n, n, p, p, n, n))
+        meas, qd = _blocks(meas, n), _blocks(qd, n)
+        gamma_inv = gamma_inv * adapt                # 0 in the dead zone: theta_hat'' = 0
         Kzdot = K0 * (meas[4] - meas[1])             # K0 z': the jerk's stiffness term
         # One regressor call for T, Yb, Y, Y', Y'' and Psi (model.fast_reference_signals; it
         # equals the jerk_bias_regressor + nominal_jerk + reference_signals route).
@@ -339,16 +448,29 @@ class NLinkReferenceLaw:
         return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0,
                     theta_hat_ddot=th_ddot, T=T, Yb=Yb)
 
+    def _row(self, meas, qd, th, adapt, values):
+        s = self._signals(meas, qd, th, adapt, values)
+        return np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]])
+
     def _calc(self, context, output):
         law = self._law.get()
-        if law is not None:         # one recorded (compiled) call
-            adapt = self._adaptation.Eval(context) if self._adaptation.HasValue(context) else self._one
-            law.into((self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
-                      adapt, context.get_numeric_parameter(self._p).get_value(),
-                      self._law_constants), output.get_mutable_value())
+        meas, qd, th, adapt = self._inputs(context)
+        values = context.get_numeric_parameter(self._p).get_value()
+        if self.N == 1:
+            if law is not None:     # one recorded (compiled) call
+                law.into((meas, qd, th, adapt, values, self._law_constants),
+                         output.get_mutable_value())
+            else:
+                output.SetFromVector(self._row(meas, qd, th, adapt[0], values))
             return
-        s = self.signals(context)
-        output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
+        meas, th = self._measurements.rows(meas), self._thetas.rows(th)
+        out = np.empty((self.N, self._outputs.width))
+        if law is not None:
+            rows_into(law, (meas, qd, th, adapt[:, None], values, self._law_constants), out)
+        else:
+            for i in range(self.N):
+                out[i] = self._row(meas[i], qd, th[i], adapt[i], values)
+        self._outputs.write(out, output.get_mutable_value())
 
     def _fused_law(self, cr):
         # fused.reference_law's callable for the regressor's CasADi functions ``cr`` (None:
@@ -378,15 +500,18 @@ def sliding_joint_values(gains: dict, box, K=None) -> dict:
                 Jmax=box.J_upper, k0=K0, dk=dk)
 
 
-def sliding_controller(gains: dict, box, K=None, backend: Backend | None = None):
+def sliding_controller(gains: dict, box, K=None, backend: Backend | None = None,
+                       batch_size: int = 1, detect_reaching: bool = True):
     """The n-link sliding law u = K0 z + J0 (-f0 - k_s sat(sigma/delta)) per joint: the
     one-link :class:`~flexjoint_drake.sliding.SlidingController` itself with per-joint
     values (:func:`sliding_joint_values`), ports of n entries per signal, and the same
     reaching-time witness (each joint's first |sigma_i| <= delta_i; the arm's reaching time
     is the last of them). ``backend``: whether its float calcs run the numba kernel (None:
-    the default).
+    the default). ``batch_size`` N: an ensemble's (the same values for every sample);
+    ``detect_reaching`` False: no witness (ensembles read the reaching time from their log).
     """
-    return SlidingController(Gains(switching=gains.get("switching", "sat")),
+    return SlidingController(Gains(switching=gains.get("switching", "sat")), batch_size=batch_size,
+                             detect_reaching=detect_reaching,
                              joints=sliding_joint_values(gains, box, K), backend=backend)
 
 
@@ -419,26 +544,33 @@ class NLinkMonitorLaw:
 
     from D r' + C r = K z - (D a + C v + G) = Y th~ - K_D r + K eta (zd of (2.3a)).
     ``lyapunov`` = [V, V', boundary-layer term]. Numeric parameter: [lambda, k_D (n), gamma_inv (p)].
+    Ensembles (``batch_size`` N): the ports stacked as :mod:`.samples` describes
+    (``lyapunov`` = [V (N), V' (N), term (N)]).
     """
 
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
-    def __init__(self, system, regressor, gains: dict, backend: Backend):
+    def __init__(self, system, regressor, gains: dict, backend: Backend, batch_size: int = 1):
         self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
+        self.N = N = int(batch_size)
         n, p = self.n, self.p
         self.case = gains.get("case", 2)
         self._p = _param(system, np.concatenate([gains["lam"], gains["k_D"], gains["gamma_inv"]]))
-        self._ports = [system.DeclareVectorInputPort(name, size) for name, size in (
-            ("measurement", 5 * n), ("tracking_error", 8 * n), ("theta_hat", 2 * p),
-            ("sliding", 6 * n), ("true_parameters", p + 2 * n))]
-        system.DeclareVectorOutputPort("lyapunov", 3, self._calc, prerequisites_of_calc={
+        self._layouts = monitor_layouts(n, N, Layout([(p, False)] * 2, N), p)
+        self._ports = [system.DeclareVectorInputPort(name, layout.size)
+                       for name, layout in self._layouts.items()]
+        system.DeclareVectorOutputPort("lyapunov", 3 * N, self._calc, prerequisites_of_calc={
             system.all_input_ports_ticket(), _ticket(system, self._p)})
 
     def _calc(self, context, output):
+        values = context.get_numeric_parameter(self._p).get_value()
+        output.SetFromVector(monitor_rows(self, context, values))
+
+    def sample(self, values, meas, tr, th, sl, par):
+        """[V, V', r^T eta] of one sample from its rows of the five input ports."""
         n, p = self.n, self.p
-        lam, k_D, gamma_inv = _split(context, self._p, (n, n, p))
-        meas, tr, th, sl, par = (port.Eval(context) for port in self._ports)
+        lam, k_D, gamma_inv = _split_vector(values, (n, n, p))
         q1, q1dot = _blocks(meas, n)[:2]
         e1, e1dot, _, r = _blocks(tr, n)[:4]
         eta = _blocks(sl, n)[1]
@@ -455,4 +587,19 @@ class NLinkMonitorLaw:
         frozen = float(tt @ (th[p:2 * p] / gamma_inv
                              + self.reg.transpose_times(q1, q1dot, v, a, r, backend=self.backend)))
         V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta + frozen
-        output.SetFromVector([V, V_dot, r_eta])
+        return [V, V_dot, r_eta]
+
+
+def monitor_layouts(n: int, N: int, theta_hat: Layout, p: int) -> dict:
+    """The Lyapunov monitor's input ports (name -> :class:`.samples.Layout`), every case:
+    ``theta_hat`` is the estimator's (Cases 1, 2: [theta_hat, theta_hat'], Case 3 its own)."""
+    return {"measurement": joint_signals(5, n, N), "tracking_error": joint_signals(8, n, N),
+            "theta_hat": theta_hat, "sliding": joint_signals(6, n, N),
+            "true_parameters": Layout([(p, False), (n, True), (n, True)], N)}
+
+
+def monitor_rows(law, context, values) -> np.ndarray:
+    """The ``lyapunov`` port of a monitor law: ``law.sample`` per sample, stacked [V, V', term]."""
+    rows = [layout.rows(port.Eval(context)) for layout, port in zip(law._layouts.values(), law._ports)]
+    out = np.array([law.sample(values, *(r[i] for r in rows)) for i in range(law.N)])
+    return out.T.ravel()

@@ -1,0 +1,173 @@
+"""Ensembles of n-link arms: N true arms of one geometry under one controller, in one diagram.
+
+The n-link counterpart of :func:`flexjoint_drake.ensemble.simulate_ensemble`: the same
+systems as a single run (:func:`.build_nlink_diagram` given an :class:`.ArmParameters`
+of N arms), every port stacked as :mod:`.samples` describes, every law run per sample
+(a compiled law as CasADi's serial map of the one-sample function). Integration is
+the one-link ensembles' fixed-step RK3 (Drake's Simulator, or the numpy stepper that
+repeats it operation for operation: :mod:`flexjoint_drake.ensemble`), with no witness
+function, so each sample's trajectory is bitwise the same whatever batch it is in and
+whatever the batch size (tests/test_nlink_ensemble.py). A sample that diverges is
+frozen and reported; the others go on. Cases 1, 2 and 3, any arm.
+
+The fixed step must resolve the fastest pole of the loop, inside the boundary layer
+near -(J0/J) k_s/delta; :data:`NLINK_FIXED_STEP` does for the shipped arms and gains
+from the default ``rest`` start (an ``surface`` start has k_s(0) ~ 1e6: use an
+error-controlled single run, or a much smaller step).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..backend import Backend
+from ..config import ConfigError
+from ..ensemble import (EnsembleResult, advance_ensemble, advance_numpy, default_stepper,
+                        logged_signal, reaching_time_from_log)
+from ..testing import largest_rise
+from .config import NLinkConfig
+from .diagram import ArmParameters, NLinkDiagram, build_nlink_diagram
+
+__all__ = ["NLINK_FIXED_STEP", "NLINK_METRIC_NAMES", "build_nlink_ensemble",
+           "simulate_nlink_ensemble"]
+
+#: Default fixed step [s] of n-link ensembles (RK3).
+NLINK_FIXED_STEP = 1e-4
+
+#: Per-sample metrics (N,) of :func:`simulate_nlink_ensemble`: over joints the largest
+#: (``reaching_time``: the last joint's; ``tv_u``, ``rms_e1``: over all joints), and per
+#: joint (N, n) under the same name + ``_per_joint``.
+NLINK_METRIC_NAMES = ("max_abs_e1", "max_abs_e1_last_second", "rms_e1", "max_abs_u", "tv_u",
+                      "reaching_time", "V_rise_after_reaching", "left_layer_after_reaching")
+
+
+def _arms(config: NLinkConfig, arms) -> ArmParameters:
+    reg = config.nominal_arm.rigid.regressor_model
+    if isinstance(arms, ArmParameters):
+        return arms
+    try:
+        return ArmParameters.of(reg, arms)
+    except TypeError:
+        raise ConfigError("arms must be an ArmParameters or a sequence of FlexibleArms") from None
+
+
+def build_nlink_ensemble(config: NLinkConfig, arms, stepper: str = "numpy",
+                         backend: Backend | None = None) -> NLinkDiagram:
+    """The diagram :func:`simulate_nlink_ensemble` builds for the N ``arms`` (an
+    :class:`.ArmParameters` or a sequence of FlexibleArms; ``config.true_arm`` is not used).
+
+    Pass it back as ``system=`` to simulate other arms of the same count without building
+    again. ``stepper="simulator"`` adds the log sinks that stepper reads.
+    """
+    if not isinstance(config, NLinkConfig):
+        raise ConfigError(f"config must be an NLinkConfig, got {type(config).__name__}")
+    opts = config.simulation
+    return build_nlink_diagram(_arms(config, arms), config.nominal_arm, box=config.box,
+                               gains=config.gains, trajectories=config.trajectories,
+                               disturbances=config.disturbances, theta_hat0=config.theta_hat0,
+                               log_period=opts.log_period if stepper == "simulator" else None,
+                               backend=backend, detect_reaching=False)
+
+
+def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | None = None,
+                            integrator: str = "runge_kutta3", system: NLinkDiagram | None = None,
+                            stepper: str | None = None,
+                            backend: Backend | None = None) -> EnsembleResult:
+    """Simulate one closed loop per arm of ``arms``, all in one diagram (fixed step).
+
+    ``config`` supplies everything but the true arms (nominal arm, gains, box, start,
+    trajectories, disturbances, t_final, log period, divergence bounds); ``arms``: an
+    :class:`.ArmParameters` of N arms or a sequence of FlexibleArms. ``fixed_step``
+    [s]: default ``config.simulation.fixed_step`` or :data:`NLINK_FIXED_STEP`.
+    ``stepper``: ``"numpy"`` (default for RK3) or ``"simulator"`` (Drake's Simulator
+    with log sinks; bitwise the same). ``system``: a diagram from
+    :func:`build_nlink_ensemble` for the same config, count and stepper, reused.
+
+    Returns an :class:`~flexjoint_drake.ensemble.EnsembleResult`: ``metrics``
+    (:data:`NLINK_METRIC_NAMES`, (N,) each, and ``<name>_per_joint`` (N, n)),
+    ``diverged``, ``divergence_time``, ``divergence_reason``, the log times ``t`` and
+    ``e1`` of shape (N, len(t), n) (NaN after a divergence); ``plants`` is ``arms``.
+    """
+    arms = _arms(config, arms)
+    N = arms.batch_size
+    opts = config.simulation
+    h = fixed_step or opts.fixed_step or NLINK_FIXED_STEP
+    sim_opts = opts.replace(fixed_step=h, integrator=integrator)
+    stepper = default_stepper(integrator, stepper)
+    if system is None:
+        system = build_nlink_ensemble(config, arms, stepper, backend)
+    elif system.batch_size != N:
+        raise ValueError(f"system was built for {system.batch_size} arms, got {N}")
+    if stepper == "simulator" and not system.logs:
+        raise ValueError("system has no log sinks (built for the numpy stepper); build it "
+                         "with stepper='simulator'")
+    n = system.n
+    context = system.diagram.CreateDefaultContext()
+    system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context),
+                                *arms.law_arguments())
+    start = dict(q1=None if config.q1 is None else np.array(config.q1),
+                 on_surface=config.start == "surface", pretension=config.start == "rest")
+    system.set_initial_state(context, **start)
+
+    def restart(bad):
+        system.set_initial_state(context, **dict(start, on_surface=False), samples=bad)
+
+    W = N * n
+    if stepper == "numpy":
+        probes = [(system.estimator, "tracking_error", 0, W), (system.controller, "sliding", 0, W),
+                  (system.controller, "sliding", 5, W), (system.monitor, "lyapunov", 0, N)]
+        div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
+            system, context, sim_opts, probes, restart)
+    else:
+        div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts,
+                                                       config.gains.switching, restart)
+        t, tracking = logged_signal(system, context, "tracking_error")
+        _, sliding = logged_signal(system, context, "sliding")
+        _, lyap = logged_signal(system, context, "lyapunov")
+        e1, sigma, u, V = tracking[:W], sliding[:W], sliding[5 * W:6 * W], lyap[:N]
+    # (W, T) -> (N, T, n): sample s, joint j at row s n + j
+    e1, sigma, u = (np.ascontiguousarray(x.reshape(N, n, -1).transpose(0, 2, 1)) for x in (e1, sigma, u))
+    delta = np.broadcast_to(np.asarray(system.controller.joints["delta"], float), (n,))
+    metrics = nlink_metrics(t, e1, sigma, u, V, div_t, opts.t_final, delta)
+    e1 = np.where((t[None, :] > div_t[:, None])[..., None], np.nan, e1)
+    return EnsembleResult(plants=arms, metrics=metrics, diverged=~np.isnan(div_t),
+                          divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
+                          steps=steps, wall_time=wall,
+                          extra={"fixed_step": h, "integrator": integrator, "stepper": stepper,
+                                 "n": n, "case": int(config.gains.case)})
+
+
+def nlink_metrics(t, e1, sigma, u, V, div_t, t_final: float, delta) -> dict:
+    """Per-sample metrics of n-link logs (see :data:`NLINK_METRIC_NAMES`).
+
+    ``e1``, ``sigma``, ``u``: (N, T, n); ``V``: (N, T); ``div_t``: (N,) (NaN: none);
+    ``delta``: (n,) the boundary layers. Only the samples logged up to a divergence count.
+    """
+    N, _, n = e1.shape
+    out = {name: np.full(N, np.nan) for name in NLINK_METRIC_NAMES}
+    per = {name: np.full((N, n), np.nan) for name in ("max_abs_e1", "max_abs_u", "reaching_time")}
+    for i in range(N):
+        valid = t <= div_t[i] if np.isfinite(div_t[i]) else np.ones(len(t), bool)
+        ti, ei, si, ui = t[valid], e1[i, valid], sigma[i, valid], u[i, valid]
+        if len(ti) == 0:
+            continue
+        per["max_abs_e1"][i] = np.max(np.abs(ei), axis=0)
+        per["max_abs_u"][i] = np.max(np.abs(ui), axis=0)
+        out["max_abs_e1"][i] = per["max_abs_e1"][i].max()
+        out["max_abs_u"][i] = per["max_abs_u"][i].max()
+        last = ti >= t_final - 1.0
+        out["max_abs_e1_last_second"][i] = np.max(np.abs(ei[last])) if np.any(last) else np.nan
+        out["rms_e1"][i] = math.sqrt(float(np.mean(ei * ei)))
+        out["tv_u"][i] = float(np.sum(np.abs(np.diff(ui, axis=0))))
+        reach = np.array([reaching_time_from_log(ti, si[:, j], delta[j]) for j in range(n)])
+        per["reaching_time"][i] = reach
+        if np.all(np.isfinite(reach)):
+            out["reaching_time"][i] = reach.max()
+            after = ti >= reach.max()
+            out["V_rise_after_reaching"][i] = largest_rise(ti[after], V[i, valid][after])[0]
+            left = [np.any(np.abs(si[ti > reach[j], j]) > delta[j]) for j in range(n)]
+            out["left_layer_after_reaching"][i] = float(any(left))
+    out.update({f"{name}_per_joint": value for name, value in per.items()})
+    return out
