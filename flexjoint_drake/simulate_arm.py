@@ -57,21 +57,32 @@ from .config import ConfigError, DisturbanceConfig, SimulationOptions, Trajector
 from .results import write_summary
 from .simulate_options import dead_zone_value
 
-__all__ = ["cli_main", "run_nlink"]
+__all__ = ["cli_main", "run_nlink", "nlink_config", "nominal_arm"]
 
 
-def _arms(args):
-    from .rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
-    from .nlink.craig import Case3Box
-    from .nlink.model import NLinkBox
-    if args.model == "two-link":
+def _rigid_arms(model: str):
+    """(nominal, true) rigid arms of ``--model``: the planar 2-link arm and its perturbed
+    twin, or the file's arm twice."""
+    from .rigid import MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
+    if model == "two-link":
         nom = PlanarTwoLinkParameters()
-        rigid_nom = MultibodyArm.from_string(planar_two_link_urdf(nom))
-        rigid_true = MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.015, m2=1.015,
-                                                                               I1=0.0845)))
-    else:
-        rigid_nom = rigid_true = MultibodyArm.from_file(args.model)
-    n = rigid_nom.n
+        return (MultibodyArm.from_string(planar_two_link_urdf(nom)),
+                MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.015, m2=1.015,
+                                                                          I1=0.0845))))
+    rigid = MultibodyArm.from_file(model)
+    return rigid, rigid
+
+
+def nominal_arm(args):
+    """The nominal FlexibleArm of the resolved options (``--model``, ``--stiffness``,
+    ``--motor-inertia``)."""
+    from .rigid import FlexibleArm
+    rigid_nom, _ = _rigid_arms(args.model)
+    J0, K = _joint_values(args, rigid_nom.n)
+    return FlexibleArm(rigid_nom, J=J0, K=K)
+
+
+def _joint_values(args, n):
     K = np.array(args.stiffness, dtype=float)
     J0 = np.array(args.motor_inertia, dtype=float)
     for name, x in (("--stiffness", K), ("--motor-inertia", J0)):
@@ -81,7 +92,15 @@ def _arms(args):
             raise ConfigError(f"{name} must be finite and > 0, got {x.tolist()}")
     if args.case == 2 and K.shape != (1,) and not np.all(K == K[0]):
         raise ConfigError("Case 2 needs K = k I: give one --stiffness (or use --case 1 or 3)")
-    K, J0 = np.broadcast_to(K, (n,)).copy(), np.broadcast_to(J0, (n,)).copy()
+    return np.broadcast_to(J0, (n,)).copy(), np.broadcast_to(K, (n,)).copy()
+
+
+def _arms(args):
+    from .rigid import FlexibleArm
+    from .nlink.craig import Case3Box
+    from .nlink.model import NLinkBox
+    rigid_nom, rigid_true = _rigid_arms(args.model)
+    J0, K = _joint_values(args, rigid_nom.n)
     k_rel = 0.06 if args.case == 3 else 0.1
     if args.case in (2, 3) and not abs(args.k_error) <= k_rel:
         raise ConfigError(f"--k-error must lie in the +/-{100 * k_rel:g} % K box of Case {args.case}, "
@@ -112,14 +131,16 @@ def _kd(args, nominal):
     return args.bandwidth * D0 if args.case == 1 else args.bandwidth * D0 / K
 
 
-def run_nlink(args) -> dict:
-    """Build, run and save one n-link run described by parsed ``args``; returns the summary."""
-    from .closed_loop import simulate
+def nlink_config(args, arms=None):
+    """The :class:`~flexjoint_drake.nlink.NLinkConfig` that the resolved n-link options
+    ``args`` describe (arms, box, gains, trajectories, disturbances, start, simulation);
+    ``arms``: (nominal, true, box) instead of the ones ``--model`` and ``--k-error`` make
+    (the n-link studies pass their derived box)."""
     from .nlink.config import NLinkConfig
     from .nlink.model import NLinkGains
     if not args.t_final > 0.0 or not args.log_period > 0.0:
         raise ConfigError("--t-final and --log-period must be > 0")
-    nominal, true, box = _arms(args)
+    nominal, true, box = _arms(args) if arms is None else arms
     n, K = nominal.n, np.asarray(nominal.K, float)
     kd = _kd(args, nominal)
     default_gi = {1: float(np.mean(K)), 2: 1.0, 3: 0.005}[args.case]
@@ -135,13 +156,20 @@ def run_nlink(args) -> dict:
                               frequency=args.disturbance_frequency,
                               offset=args.disturbance_offset, phase=float(i)) for i in range(n)]
     name = args.name or f"nlink_{Path(args.model).stem}_case{args.case}"
-    config = NLinkConfig(true_arm=true, nominal_arm=nominal, gains=gains, box=box,
-                         trajectories=tuple(traj), disturbances=tuple(dist), start=args.start,
-                         q1=tuple(args.q1_offset * sign), name=name,
-                         simulation=SimulationOptions(t_final=args.t_final, log_period=args.log_period,
-                                                      integrator=args.integrator,
-                                                      accuracy=args.accuracy,
-                                                      fixed_step=args.fixed_step))
+    return NLinkConfig(true_arm=true, nominal_arm=nominal, gains=gains, box=box,
+                       trajectories=tuple(traj), disturbances=tuple(dist), start=args.start,
+                       q1=tuple(args.q1_offset * sign), name=name,
+                       simulation=SimulationOptions(t_final=args.t_final, log_period=args.log_period,
+                                                    integrator=args.integrator,
+                                                    accuracy=args.accuracy,
+                                                    fixed_step=args.fixed_step))
+
+
+def run_nlink(args) -> dict:
+    """Build, run and save one n-link run described by parsed ``args``; returns the summary."""
+    from .closed_loop import simulate
+    config = nlink_config(args)
+    n, name = config.n, config.name
     print(f"[nlink] {args.model}, n = {n}, case {args.case}: simulating {args.t_final:g} s ...",
           flush=True)
     res = simulate(config, progress=lambda line: print(line, flush=True))

@@ -51,7 +51,8 @@ from . import craig, model
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
            "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes",
            "reference_function", "adaptation_function", "plant_function",
-           "case3_reference_function", "case3_adaptation_function", "case3_adaptation_sizes"]
+           "case3_reference_function", "case3_adaptation_function", "case3_adaptation_sizes",
+           "monitor_function", "monitor_sizes"]
 
 #: The vertex bound is recorded only while m n^2 p (its multiplications) stays below
 #: this (planar 2-link: 32 x 4 x 6); above, NLinkReferenceLaw uses the numpy route.
@@ -68,7 +69,8 @@ def _source() -> str:
         key = _source.key = source_hash(
             [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
              _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
-             _record_case3_reference, _record_case3_adaptation, _craig_regressors],
+             _record_case3_reference, _record_case3_adaptation, _craig_regressors, monitor_sizes,
+             _record_monitor],
             [tracking, craig, model, _linalg])
     return key
 
@@ -317,6 +319,42 @@ def _craig_regressors(cr, ca, q, qdot, qddot, ac, acd, acdd0):
 
     return dict(T=T, Y1m=m1[0], Y1m_d0=m1[1], Yb=m1[1], Yc=yc[0], Yc_d=yc[1],
                 Yc_dd0=yc[2], T_times=T_times, C_rows=C_rows, D1_jet=D1_jet)
+
+
+def monitor_sizes(n, p):
+    """(name, size) of the Case 1 / 2 monitor law's inputs: NLinkMonitorLaw's five ports
+    (one sample's rows) and its numeric parameter."""
+    return (("meas", 5 * n), ("tracking", 8 * n), ("theta_hat", 2 * p), ("sliding", 6 * n),
+            ("true_parameters", p + 2 * n), ("lam", n), ("k_D", n), ("gamma_inv", p))
+
+
+def monitor_function(cr, case: int):
+    """NLinkMonitorLaw's [V, V', r^T W eta] (Case ``case``, 1 or 2) as a compiled callable:
+    model.lyapunov_values recorded on SX, D r and Y^T r by the regressor's products."""
+    return cr.function(f"monitor_case{case}", lambda cr, ca: _record_monitor(cr, ca, case),
+                       _source())
+
+
+def _record_monitor(cr, ca, case):
+    n, p = cr.n, cr.p
+    s, parts, E = _inputs(ca, monitor_sizes(n, p))
+    meas, tr = E["meas"].reshape(5, n), E["tracking"].reshape(8, n)
+    e1, e1dot, r, v, a = tr[0], tr[1], tr[3], tr[5], tr[6]
+    th, par = E["theta_hat"], E["true_parameters"]
+    theta_r, K = par[:p], par[p + n:]
+    # k as a 0-d object array: numpy then divides entry by entry (an SX divisor would turn
+    # theta_r / k into one SX column)
+    k, w = (np.array(K[0], dtype=object), np.ones(n)) if case == 2 else (1.0, K)
+    zero = np.zeros(n)
+    tau, yt = cr.block("tau"), cr.block("yt")
+    col = lambda *xs: ca.vertcat(*[_column(ca, x) for x in xs])   # noqa: E731
+    # D r = Y(q, 0, 0, r) theta_r - G (linear in a)
+    Dr = (_elements(tau(ca.vertcat(col(meas[0], zero, zero, r), parts["true_parameters"][:p])))
+          - _elements(tau(ca.vertcat(col(meas[0], zero, zero, zero), parts["true_parameters"][:p]))))
+    YTr = _elements(yt(col(meas[0], meas[1], v, a, r)))
+    values = model.lyapunov_values(Dr, YTr, theta_r, k, w, e1, e1dot, r, E["sliding"].reshape(6, n)[1],
+                                   th[:p], th[p:], E["lam"], E["k_D"], E["gamma_inv"])
+    return ca.Function(f"monitor_case{case}", [s], [ca.densify(_cse(ca, ca.vertcat(*values)))])
 
 
 def _inputs(ca, sizes):

@@ -94,7 +94,7 @@ K0 z' (K0 = k0 1 in Case 2, K in Case 1) with unit stiffness in
 :func:`nominal_jerk` / :func:`jerk_deviation_bound`; a Case 2 vertex k_c
 enters as the ratio k_c / k0 (k_c D^-1 z' = (k_c / k0) D^-1 (k0 z')), a
 Case 1 vertex has ratio 1 (only theta_r varies). k_s has dk = 0 (no K
-mismatch). V (2.9a) is :func:`lyapunov_function` with k = 1 and
+mismatch). V (2.9a) is :func:`lyapunov_values` with k = 1 and
 V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T K eta (systems.NLinkMonitorLaw).
 See :func:`case_stiffness`.
 
@@ -126,7 +126,7 @@ __all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias"
            "reference_regressors", "fast_reference_signals",
            "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound",
            "jerk_deviation_linear", "F_BOUNDS", "reference_signals",
-           "lyapunov_function", "dead_zone_radius", "check_dead_zone", "MAX_CORNERS"]
+           "lyapunov_values", "dead_zone_radius", "check_dead_zone", "MAX_CORNERS"]
 
 #: Above this many box vertices, a fixed random subset of vertices is used (chain7: 2^43).
 MAX_CORNERS = 256
@@ -572,14 +572,25 @@ def fast_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_
     return zd, zd_dot, zd_ddot0, PsiY - np.diag(k_D), theta_hat_ddot, j0, T, Yb
 
 
-def lyapunov_function(T, theta_r, k, e1, r, theta_hat, lam, k_D, gamma_inv):
-    """V = 1/2 r^T (D/k) r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~, th~ = theta_hat - theta_r/k.
+def lyapunov_values(Dr, YTr, theta_r, k, w, e1, e1dot, r, eta, theta_hat, theta_hat_dot, lam, k_D,
+                    gamma_inv):
+    """[V, V', r^T W eta] of Cases 1 and 2 (systems.NLinkMonitorLaw has the derivation).
 
-    Case 2 (2.9 divided by k); ``k = 1`` gives Case 1's V (2.9a), P = 2 Lambda K_D.
+    V  = 1/2 r^T (D/k) r + e1^T Lambda K_D e1 + 1/2 th~^T Gamma th~,  th~ = theta_hat - theta_r/k
+    V' = -e1'^T K_D e1' - e1^T Lambda K_D Lambda e1 + r^T W eta + th~^T (Gamma theta_hat' + Y^T r)
+
+    Case 2 (2.9 divided by k): ``k`` the true k, W = I (``w`` ones); Case 1 (2.9a,
+    P = 2 Lambda K_D): k = 1, W = K (``w`` the known K). ``Dr`` = D(q1) r and ``YTr`` =
+    Y(q1, q1', v, a)^T r are the two regressor products (numpy, or recorded symbols:
+    nlink/fused.py records this function itself). The last term is 0 while the law
+    (2.14b)/(2.3b) runs, not in the dead zone (theta_hat' = 0 there).
     """
-    D = T @ theta_r
     tt = theta_hat - theta_r / k
-    return 0.5 * r @ D @ r / k + e1 @ (lam * k_D * e1) + 0.5 * tt @ (tt / gamma_inv)
+    V = 0.5 * (r @ Dr) / k + e1 @ (lam * k_D * e1) + 0.5 * tt @ (tt / gamma_inv)
+    r_eta = r @ (w * eta)
+    frozen = tt @ (theta_hat_dot / gamma_inv + YTr)
+    V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta + frozen
+    return V, V_dot, r_eta
 
 
 def case_stiffness(case, box, K, n):

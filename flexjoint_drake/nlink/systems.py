@@ -560,34 +560,36 @@ class NLinkMonitorLaw:
         self._layouts = monitor_layouts(n, N, Layout([(p, False)] * 2, N), p)
         self._ports = [system.DeclareVectorInputPort(name, layout.size)
                        for name, layout in self._layouts.items()]
+        self._law = fast.LawCache(regressor, lambda cr: fused.monitor_function(cr, self.case),
+                                  backend)
         system.DeclareVectorOutputPort("lyapunov", 3 * N, self._calc, prerequisites_of_calc={
             system.all_input_ports_ticket(), _ticket(system, self._p)})
 
     def _calc(self, context, output):
         values = context.get_numeric_parameter(self._p).get_value()
-        output.SetFromVector(monitor_rows(self, context, values))
+        law = self._law.get()
+        if law is None:
+            output.SetFromVector(monitor_rows(self, context, values))
+            return
+        # one recorded (compiled) call per sample (a batch: CasADi's serial map)
+        rows = [layout.rows(port.Eval(context)) for layout, port in zip(self._layouts.values(), self._ports)]
+        out = np.empty((self.N, 3))
+        rows_into(law, (*rows, values), out)
+        output.get_mutable_value()[:] = out.T.ravel()
 
     def sample(self, values, meas, tr, th, sl, par):
-        """[V, V', r^T eta] of one sample from its rows of the five input ports."""
+        """[V, V', r^T eta] of one sample from its rows of the five input ports (numpy route)."""
         n, p = self.n, self.p
         lam, k_D, gamma_inv = _split_vector(values, (n, n, p))
         q1, q1dot = _blocks(meas, n)[:2]
-        e1, e1dot, _, r = _blocks(tr, n)[:4]
-        eta = _blocks(sl, n)[1]
+        e1, e1dot, _, r, _, v, a, _ = _blocks(tr, n)
         theta_r, K = par[:p], par[p + n:]
         # Case 2: V divided by k, term r^T eta; Case 1: k -> 1, term r^T K eta
         k, w = (K[0], np.ones(n)) if self.case == 2 else (1.0, K)
         T, _, _ = model.mass_and_bias_regressors(self.reg, q1, q1dot, self.backend)
-        V = model.lyapunov_function(T, theta_r, k, e1, r, th[:p], lam, k_D, gamma_inv)
-        r_eta = float(r @ (w * eta))
-        # th~^T (Gamma theta_hat' + Y^T r): 0 while the law (2.14b)/(2.3b) runs, not in the
-        # dead zone (theta_hat' = 0 there)
-        v, a = _blocks(tr, n)[5:7]
-        tt = th[:p] - theta_r / k
-        frozen = float(tt @ (th[p:2 * p] / gamma_inv
-                             + self.reg.transpose_times(q1, q1dot, v, a, r, backend=self.backend)))
-        V_dot = -e1dot @ (k_D * e1dot) - e1 @ (lam * k_D * lam * e1) + r_eta + frozen
-        return [V, V_dot, r_eta]
+        YTr = self.reg.transpose_times(q1, q1dot, v, a, r, backend=self.backend)
+        return model.lyapunov_values((T @ theta_r) @ r, YTr, theta_r, k, w, e1, e1dot, r,
+                                     _blocks(sl, n)[1], th[:p], th[p:2 * p], lam, k_D, gamma_inv)
 
 
 def monitor_layouts(n: int, N: int, theta_hat: Layout, p: int) -> dict:

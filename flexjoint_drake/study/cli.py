@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ..config import NAMES, ConfigError, KwanYeungConfig, SimulationOptions
 from ..ensemble import ENSEMBLE_FIXED_STEP
+from .arms import CASE_FIXED_STEPS
 from .backends import BACKENDS
 from .distributions import parse_distribution
 from .run import MAX_AUTO_BATCH, run_study
@@ -17,15 +18,34 @@ from .spec import CONTROLLERS, StudySpec
 __all__ = ["add_cli_arguments", "spec_from_args", "cli_main"]
 
 
+#: Defaults of the options a study file may also set (None on the command line: not given).
+_DEFAULTS = dict(samples=1000, seed=0, model="one-link", case="2",
+                 uncertainty="mass=0.03,inertia=0.03,J=0.05,K=0.05", controller="kwan-yeung",
+                 t_final=None, fixed_step=None, backend="processes", workers=None,
+                 batch_size=None, out=None, allow_outside_box=False)
+
+#: Options of one kind of study only, with what the other kind offers instead.
+_ONE_LINK_ONLY = {"param": "an n-link arm's uncertainty is --uncertainty",
+                  "controller": "n-link studies run Kwan-Yeung's Cases: use --case",
+                  "allow_outside_box": "an n-link study's box is derived from --uncertainty"}
+_N_LINK_ONLY = {"case": "the one-link example is Case 2: use --controller",
+                "uncertainty": "use --param NAME=DIST for --model one-link"}
+
+
 def add_cli_arguments(p) -> None:
     """The options of ``flexjoint-drake montecarlo`` (added to the sub-parser ``p``)."""
     s = SimulationOptions()
-    p.add_argument("--samples", type=int, default=1000, help="number of plant samples (default 1000)")
-    p.add_argument("--seed", type=int, default=0, help="study seed; sample i's seed derives from "
-                                                      "(seed, i) (default 0)")
-    p.add_argument("--controller", choices=("kwan-yeung", "spong", "both"), default="kwan-yeung",
-                   help="controller(s) run on the same samples (default kwan-yeung)")
-    p.add_argument("--backend", choices=BACKENDS, default="processes",
+    p.add_argument("--study", default=None, metavar="FILE.toml",
+                   help="a study file ([study] table: model, case, samples, seed, uncertainty, "
+                        "t_final, fixed_step, out, ...; [options]: simulate's n-link options); "
+                        "options given here override it")
+    p.add_argument("--model", default=None,
+                   help="one-link (the paper's example, default), two-link (the planar 2-link "
+                        "arm) or a URDF/SDF file")
+    p.add_argument("--samples", type=int, default=None, help="number of samples (default 1000)")
+    p.add_argument("--seed", type=int, default=None, help="study seed; sample i's seed derives from "
+                                                         "(seed, i) (default 0)")
+    p.add_argument("--backend", choices=BACKENDS, default=None,
                    help="serial (this process), processes (all cores) or dask (default processes)")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDR",
@@ -34,48 +54,136 @@ def add_cli_arguments(p) -> None:
     p.add_argument("--batch-size", type=int, default=None, metavar="B",
                    help=f"samples per diagram (default: samples / workers, at most {MAX_AUTO_BATCH}); "
                         "results do not depend on it")
-    p.add_argument("--param", action="append", default=[], metavar="NAME=DIST",
-                   help="distribution of I, J, MgL or k: uniform (the box, the default), "
-                        "uniform:LO:HI, normal:MEAN:STD (truncated to the box), "
-                        "normal:MEAN:STD:LO:HI, fixed:VALUE; repeatable")
-    p.add_argument("--allow-outside-box", action="store_true",
-                   help="let distributions leave the parameter box (invalid draws become error rows)")
-    p.add_argument("--t-final", type=float, default=s.t_final, help=f"duration [s] (default {s.t_final:g})")
-    p.add_argument("--fixed-step", type=float, default=ENSEMBLE_FIXED_STEP,
-                   help=f"fixed RK3 step [s] (default {ENSEMBLE_FIXED_STEP:g})")
+    p.add_argument("--t-final", type=float, default=None,
+                   help=f"duration [s] (default: one-link {s.t_final:g}, n-link 2)")
+    p.add_argument("--fixed-step", type=float, default=None,
+                   help=f"fixed RK3 step [s] (default: one-link {ENSEMBLE_FIXED_STEP:g}; n-link "
+                        + ", ".join(f"Case {c} {h:g}" for c, h in CASE_FIXED_STEPS.items()) + ")")
+    one = p.add_argument_group("one-link studies (--model one-link)")
+    one.add_argument("--controller", choices=("kwan-yeung", "spong", "both"), default=None,
+                     help="controller(s) run on the same samples (default kwan-yeung)")
+    one.add_argument("--param", action="append", default=None, metavar="NAME=DIST",
+                     help="distribution of I, J, MgL or k: uniform (the box, the default), "
+                          "uniform:LO:HI, normal:MEAN:STD (truncated to the box), "
+                          "normal:MEAN:STD:LO:HI, fixed:VALUE; repeatable")
+    one.add_argument("--allow-outside-box", action="store_true", default=None,
+                     help="let distributions leave the parameter box (invalid draws become error rows)")
+    arm = p.add_argument_group("n-link studies (--model two-link or a URDF/SDF file)")
+    arm.add_argument("--case", choices=("1", "2", "3", "all"), default=None,
+                     help="Kwan-Yeung Case 1 (K known), 2 (K = k I) or 3 (K diagonal), or all "
+                          "three on the same sampled arms (default 2)")
+    arm.add_argument("--uncertainty", default=None, metavar="SPEC",
+                     help="relative half-widths of each link's mass, centre of mass (com) and "
+                          "principal moments (inertia), each motor inertia J and stiffness K, e.g. "
+                          "mass=0.05,com=0.02,inertia=0.05,J=0.05,K=0.1 (one value for all links, "
+                          "or one per link: mass=0.05:0.03); default "
+                          + _DEFAULTS["uncertainty"] + "; the controller's box is derived from it")
     p.add_argument("--resume", action="store_true", help="continue the study in --out, skipping "
                                                          "finished samples")
     p.add_argument("--overwrite", action="store_true", help="replace a study already in --out")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", default=None, help="output directory (required, here or in --study)")
     p.add_argument("--no-plot", action="store_true", help="do not write figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def spec_from_args(a) -> StudySpec:
-    """The :class:`StudySpec` that ``montecarlo``'s options describe."""
+def _study_file(path) -> tuple[dict, dict]:
+    """([study] table, [options] table) of a study file."""
+    import tomllib
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"cannot read --study {path}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--study {path} is not valid TOML: {exc}") from None
+    unknown = sorted(set(data) - {"study", "options"})
+    if unknown:
+        raise ConfigError(f"--study {path}: unknown table(s) {unknown}; use [study] and [options]")
+    study, options = dict(data.get("study", {})), dict(data.get("options", {}))
+    known = set(_DEFAULTS) | {"param"}
+    bad = sorted(set(study) - known)
+    if bad:
+        raise ConfigError(f"--study {path}: unknown [study] key(s) {bad}; valid: {sorted(known)}")
+    if "case" in study:
+        study["case"] = str(study["case"])
+    return study, options
+
+
+def resolved_options(a) -> tuple[dict, dict]:
+    """(the study's options: command line over the study file over the defaults, the n-link
+    simulate options of the file's [options] table)."""
+    study, options = _study_file(a.study) if a.study else ({}, {})
+    given = {k: v for k, v in vars(a).items() if v is not None and k in set(_DEFAULTS) | {"param"}}
+    values = {**_DEFAULTS, "param": [], **study, **given}
+    model = values["model"]
+    foreign = _N_LINK_ONLY if model == "one-link" else _ONE_LINK_ONLY
+    for dest, advice in foreign.items():
+        if dest in given or dest in study:
+            raise ConfigError(f"--{dest.replace('_', '-')} does not apply to --model {model}: {advice}")
+    if model == "one-link" and options:
+        raise ConfigError("the study file's [options] are simulate's n-link options: they do not "
+                          "apply to --model one-link")
+    if values["out"] is None:
+        raise ConfigError("montecarlo needs --out DIR (or out = \"DIR\" in the --study file)")
+    return values, options
+
+
+def spec_from_args(a):
+    """The study spec that ``montecarlo``'s options describe: a :class:`StudySpec` (one-link)
+    or an :class:`~.arms.ArmStudySpec` (n-link)."""
+    v, options = resolved_options(a)
+    if v["model"] != "one-link":
+        from ..nlink.uncertainty import Uncertainty
+        from .arms import ArmStudySpec
+        if v["t_final"] is not None:
+            options = {**options, "t_final": v["t_final"]}
+        cases = (1, 2, 3) if v["case"] == "all" else (int(v["case"]),)
+        return ArmStudySpec(samples=v["samples"], seed=v["seed"], model=v["model"], cases=cases,
+                            uncertainty=Uncertainty.parse(v["uncertainty"]), options=options,
+                            fixed_step=v["fixed_step"])
     dists = {}
-    for item in a.param:
+    for item in v["param"]:
         name, sep, text = item.partition("=")
         if not sep or name.strip() not in NAMES:
             raise ConfigError(f"--param must be NAME=DIST with NAME in {list(NAMES)}, got {item!r}")
         dists[name.strip()] = parse_distribution(text)
-    controllers = CONTROLLERS if a.controller == "both" else (a.controller,)
-    base = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
-    return StudySpec(samples=a.samples, seed=a.seed, distributions=dists, controllers=controllers,
-                     base=base, fixed_step=a.fixed_step, allow_outside_box=a.allow_outside_box)
+    controllers = CONTROLLERS if v["controller"] == "both" else (v["controller"],)
+    t_final = v["t_final"] if v["t_final"] is not None else SimulationOptions().t_final
+    base = KwanYeungConfig(simulation=SimulationOptions(t_final=t_final))
+    return StudySpec(samples=v["samples"], seed=v["seed"], distributions=dists,
+                     controllers=controllers, base=base,
+                     fixed_step=v["fixed_step"] or ENSEMBLE_FIXED_STEP,
+                     allow_outside_box=bool(v["allow_outside_box"]))
 
 
 def cli_main(a) -> int:
     """Run ``flexjoint-drake montecarlo`` with parsed options; 0 done, 130 interrupted."""
     spec = spec_from_args(a)
-    backend = "dask" if a.scheduler else a.backend
-    print(f"montecarlo: {spec.samples} samples, seed {spec.seed}, controllers "
-          f"{', '.join(spec.controllers)}, {spec.base.simulation.t_final:g} s each, backend "
-          f"{backend}" + (f" ({a.scheduler})" if a.scheduler else ""), flush=True)
+    v, _ = resolved_options(a)
+    out = Path(v["out"])
+    if a.study:                       # the command line's --out was checked before
+        from ..cli import check_writable
+        check_writable(out)
+    backend = "dask" if a.scheduler else v["backend"]
+    if hasattr(spec, "cases"):
+        from .arms import prepare
+        print(f"montecarlo: {spec.samples} sampled arms of {spec.model}, seed {spec.seed}, "
+              f"cases {', '.join(map(str, spec.cases))}, {spec.args(spec.cases[0]).t_final:g} s "
+              f"each, uncertainty {spec.uncertainty.to_text()}, backend {backend}", flush=True)
+        print("preparing (the arm, the derived box, the compiled laws; not counted in the "
+              "samples/s) ...", flush=True)
+        startup = prepare(spec)
+        print("  ready in " + ", ".join(f"{c} {t:.1f} s" for c, t in startup.items()), flush=True)
+    else:
+        startup = None
+        print(f"montecarlo: {spec.samples} samples, seed {spec.seed}, controllers "
+              f"{', '.join(spec.controllers)}, {spec.base.simulation.t_final:g} s each, backend "
+              f"{backend}" + (f" ({a.scheduler})" if a.scheduler else ""), flush=True)
     try:
-        summary = run_study(spec, a.out, backend=backend, workers=a.workers,
-                            batch_size=a.batch_size, scheduler=a.scheduler, resume=a.resume,
-                            overwrite=a.overwrite, progress=not a.no_progress, plot=not a.no_plot)
+        summary = run_study(spec, out, backend=backend, workers=v["workers"],
+                            batch_size=v["batch_size"], scheduler=a.scheduler, resume=a.resume,
+                            overwrite=a.overwrite, progress=not a.no_progress, plot=not a.no_plot,
+                            startup=startup)
     except KeyboardInterrupt:
         return 130
     for c in spec.controllers:
@@ -90,8 +198,8 @@ def cli_main(a) -> int:
     print(f"  {t['samples_this_run']} samples in {t['wall_time_s']:.1f} s "
           f"({_num(summary['samples_per_s'])} samples/s, {t['workers']} workers, batch size "
           f"{t['batch_size']})")
-    print(f"wrote {Path(a.out) / 'samples.csv'}, summary.json and {len(summary['files'])} files "
-          f"in {a.out}")
+    print(f"wrote {out / 'samples.csv'}, summary.json and {len(summary['files'])} files "
+          f"in {out}")
     return 0
 
 

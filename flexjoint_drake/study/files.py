@@ -73,11 +73,12 @@ class _StudyFiles:
     def __init__(self, out: Path, spec: StudySpec, resume: bool, overwrite: bool):
         self.out, self.spec = out, spec
         self.csv_path = out / "samples.csv"
-        self.header = ",".join(COLUMNS) + "\n"
+        self.columns = getattr(spec, "columns", COLUMNS)    # the n-link studies' own
+        self.header = ",".join(self.columns) + "\n"
         self.counts = {c: dict.fromkeys(STATUSES, 0) for c in spec.controllers}
         out.mkdir(parents=True, exist_ok=True)
         study_path = out / "study.json"
-        meta = {"spec": spec.to_dict(), "columns": list(COLUMNS), "grid_period": spec.envelope_period,
+        meta = {"spec": spec.to_dict(), "columns": list(self.columns), "grid_period": spec.envelope_period,
                 "grid_points": len(spec.grid), "e1_files": {c: f"e1_{c}.npy" for c in spec.controllers},
                 "format": 1}
         exists = self.csv_path.exists() or study_path.exists()
@@ -140,7 +141,7 @@ class _StudyFiles:
                     break
                 pos += len(line)
                 row = next(csv.reader([line.decode()]))
-                if len(row) != len(COLUMNS) or row[0] != str(done) \
+                if len(row) != len(self.columns) or row[0] != str(done) \
                         or row[1] != ctrls[len(group)] or row[3] not in STATUSES:
                     break
                 group.append(row)
@@ -182,21 +183,23 @@ def load_samples(path) -> dict:
     """``samples.csv`` (a path or a study directory) as {column: array}.
 
     Numeric columns are float arrays (``index`` and ``seed``: int arrays),
-    ``controller`` and ``status`` str arrays, ``reason`` an object array of str.
+    ``controller`` and ``status`` str arrays, ``reason`` an object array of str. The
+    columns are the file's (:data:`COLUMNS` for one-link studies, the spec's for n-link
+    studies); the first five are every study's.
     """
     path = Path(path)
     if path.is_dir():
         path = path / "samples.csv"
     text_cols = ("controller", "status", "reason")
-    cols: dict = {c: ([] if c in text_cols else array("q") if c == "index"
-                      else array("Q") if c == "seed" else array("d")) for c in COLUMNS}
     with open(path, newline="") as fh:
         reader = csv.reader(fh)
-        header = next(reader)
-        if tuple(header) != COLUMNS:
-            raise ConfigError(f"{path}: unexpected columns {header}")
+        header = tuple(next(reader))
+        if header[:5] != COLUMNS[:5] or len(set(header)) != len(header):
+            raise ConfigError(f"{path}: unexpected columns {list(header)[:8]}...")
+        cols: dict = {c: ([] if c in text_cols else array("q") if c == "index"
+                          else array("Q") if c == "seed" else array("d")) for c in header}
         for row in reader:
-            for c, v in zip(COLUMNS, row):
+            for c, v in zip(header, row):
                 cols[c].append(v if c in text_cols else int(v) if c in ("index", "seed")
                                else float(v))
     # numeric columns arrive as typed arrays (8 bytes a value), not lists of objects

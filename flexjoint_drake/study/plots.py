@@ -131,19 +131,28 @@ def _quantiles(v) -> dict:
 
 
 def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True) -> dict:
-    """Write ``summary.json``, ``envelope.csv`` (and the figures) of the study in ``out``."""
+    """Write ``summary.json``, ``envelope.csv`` (and the figures) of the study in ``out``.
+
+    ``spec``: a one-link :class:`~.spec.StudySpec`, or a spec that names its own sampled
+    parameters and metrics (``parameter_names``, ``metric_names``), describes itself
+    (``describe()``) and draws its own figures (``plot_study``), as the n-link
+    :class:`~.arms.ArmStudySpec` does.
+    """
     out = Path(out)
+    names = getattr(spec, "parameter_names", NAMES)
+    metrics = getattr(spec, "metric_names", METRIC_NAMES)
     data = load_samples(out)
     n_rows = len(data["index"])
     done = n_rows // len(spec.controllers)
     per = {c: {k: v[data["controller"] == c] for k, v in data.items()} for c in spec.controllers}
+    study = spec.describe() if hasattr(spec, "describe") else {
+        "samples": spec.samples, "seed": spec.seed,
+        "distributions": {n: spec.distributions[n].to_dict() for n in NAMES},
+        "t_final": spec.base.simulation.t_final, "fixed_step": spec.fixed_step,
+        "integrator": spec.integrator, "log_period": spec.base.simulation.log_period,
+        "allow_outside_box": spec.allow_outside_box}
     summary: dict = {
-        "study": {"samples": spec.samples, "completed": done, "seed": spec.seed,
-                  "controllers": list(spec.controllers),
-                  "distributions": {n: spec.distributions[n].to_dict() for n in NAMES},
-                  "t_final": spec.base.simulation.t_final, "fixed_step": spec.fixed_step,
-                  "integrator": spec.integrator, "log_period": spec.base.simulation.log_period,
-                  "allow_outside_box": spec.allow_outside_box},
+        "study": {**study, "completed": done, "controllers": list(spec.controllers)},
         "counts": {}, "fraction_diverged": {}, "failures": {}, "quantiles": {}, "worst": {},
         "drivers": {},
     }
@@ -158,19 +167,19 @@ def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True)
             "listed": [{"index": int(d["index"][i]), "seed": int(d["seed"][i]),
                         "status": str(status[i]), "reason": str(d["reason"][i]),
                         "divergence_time": float(d["divergence_time"][i]),
-                        "parameters": {n: float(d[n][i]) for n in NAMES}}
+                        "parameters": {n: float(d[n][i]) for n in names}}
                        for i in bad[:MAX_LISTED]]}
         ok = status == "ok"
-        summary["quantiles"][c] = {m: _quantiles(d[m][ok]) for m in METRIC_NAMES}
+        summary["quantiles"][c] = {m: _quantiles(d[m][ok]) for m in metrics}
         worst = {}
-        for m in METRIC_NAMES:
+        for m in metrics:
             v = np.where(ok & np.isfinite(d[m]), d[m], -np.inf)
             if len(v) and np.isfinite(v.max()):
                 i = int(np.argmax(v))
                 worst[m] = {"index": int(d["index"][i]), "seed": int(d["seed"][i]),
-                            "value": float(v[i]), "parameters": {n: float(d[n][i]) for n in NAMES}}
+                            "value": float(v[i]), "parameters": {n: float(d[n][i]) for n in names}}
         summary["worst"][c] = worst
-        drivers = {m: {n: spearman(d[n][ok], d[m][ok]) for n in spec.varied} for m in METRIC_NAMES}
+        drivers = {m: {n: spearman(d[n][ok], d[m][ok]) for n in spec.varied} for m in metrics}
         valid = status != "error"
         drivers["diverged"] = {n: spearman(d[n][valid], (status[valid] == "diverged").astype(float))
                                for n in spec.varied}
@@ -196,7 +205,9 @@ def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True)
     summary["timing"] = timing
     files = ["samples.csv", "study.json", "envelope.csv"] + [f"e1_{c}.npy" for c in spec.controllers]
     if plot:
-        files += _plot_all(out, spec, per, envelopes, summary)
+        plots = getattr(spec, "plot_study", None)
+        files += (plots(out, per, envelopes, summary) if plots is not None
+                  else _plot_all(out, spec, per, envelopes, summary))
     summary["files"] = files
     summary = _clean(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")

@@ -16,7 +16,6 @@ from ..config import ConfigError
 from .backends import BACKENDS, _dask_batches, _process_batches, _serial_batches
 from .files import _StudyFiles
 from .plots import summarize_study
-from .spec import StudySpec
 from .worker import _peak_rss_mb
 
 __all__ = ["run_study", "MAX_AUTO_BATCH"]
@@ -51,10 +50,12 @@ def _progress(total: int, initial: int, enabled: bool):
             return text_tqdm(**kw)
 
 
-def run_study(spec: StudySpec, out, *, backend: str = "serial", workers: int | None = None,
+def run_study(spec, out, *, backend: str = "serial", workers: int | None = None,
               batch_size: int | None = None, scheduler: str | None = None, resume: bool = False,
-              overwrite: bool = False, progress: bool = True, plot: bool = True) -> dict:
-    """Run (or resume) the study ``spec`` into directory ``out``; returns the summary.
+              overwrite: bool = False, progress: bool = True, plot: bool = True,
+              startup: dict | None = None) -> dict:
+    """Run (or resume) the study ``spec`` (a one-link :class:`~.spec.StudySpec` or an n-link
+    :class:`~.arms.ArmStudySpec`) into directory ``out``; returns the summary.
 
     Parameters
     ----------
@@ -73,6 +74,10 @@ def run_study(spec: StudySpec, out, *, backend: str = "serial", workers: int | N
         Start again even if ``out`` holds a study.
     progress : bool
         Show a tqdm bar (terminal or Jupyter) with samples/s.
+    startup : dict, optional
+        Seconds spent preparing before this call (e.g. building arms and compiling laws,
+        :func:`~.arms.prepare`): recorded in the timing as ``startup_s``, not counted in
+        ``samples_per_s``.
     plot : bool
         Write the figures when the study completes.
 
@@ -137,11 +142,12 @@ def run_study(spec: StudySpec, out, *, backend: str = "serial", workers: int | N
               "samples_per_s": round(run_now / wall, 3) if wall > 0 and run_now else None,
               "worker_busy_s": round(sim_time, 3), "backend": backend, "workers": workers,
               "batch_size": B, "batches": len(ranges), "resumed_from": done0,
+              "startup_s": startup,
               "peak_rss_mb": {"this_process": round(_peak_rss_mb(), 1),
                               "largest_worker": round(worker_rss, 1) if ranges else None}}
     return summarize_study(out, spec, timing, plot=plot)
 
 
 def _postfix(counts: dict) -> dict:
-    return {("" if len(counts) == 1 else f"{c[:2]} ") + s: n[s]
+    return {("" if len(counts) == 1 else f"{c if c.startswith('case') else c[:2]} ") + s: n[s]
             for c, n in counts.items() for s in ("diverged", "error")}

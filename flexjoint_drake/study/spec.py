@@ -158,8 +158,10 @@ class StudySpec:
     @property
     def grid(self) -> np.ndarray:
         """Times [s] at which e1 is kept for the envelope."""
-        n = int(math.floor(self.base.simulation.t_final / self.envelope_period + 1e-9)) + 1
-        return np.arange(n) * self.envelope_period
+        t_final = self.base.simulation.t_final
+        n = int(math.floor(t_final / self.envelope_period + 1e-9)) + 1
+        # clipped: 6 x 0.05 is 0.30000000000000004, past a 0.3 s run's last log time
+        return np.minimum(np.arange(n) * self.envelope_period, t_final)
 
     @property
     def varied(self) -> tuple[str, ...]:

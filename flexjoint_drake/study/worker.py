@@ -187,8 +187,11 @@ def run_batch(spec: StudySpec, start: int, stop: int) -> BatchResult:
     """Simulate samples ``start`` .. ``stop - 1`` of ``spec`` (module level: workers call it).
 
     Never raises for a sample's sake: invalid parameters, simulation errors
-    and divergences are rows with their status and reason.
+    and divergences are rows with their status and reason. A spec with its own
+    ``run_batch`` (the n-link studies, :class:`~.arms.ArmStudySpec`) runs that.
     """
+    if hasattr(spec, "run_batch"):
+        return spec.run_batch(start, stop)
     t0 = time.perf_counter()
     indices = range(start, stop)
     seeds = [spec.sample_seed(i) for i in indices]
@@ -239,6 +242,8 @@ def _peak_rss_mb() -> float:
 
 def _failed_batch(spec: StudySpec, start: int, stop: int, reason: str) -> BatchResult:
     """Every sample of the range as an ``error`` row (the batch was lost with its worker)."""
+    if hasattr(spec, "failed_batch"):
+        return spec.failed_batch(start, stop, reason)
     seeds = [spec.sample_seed(i) for i in range(start, stop)]
     params = [_parameters_from_seed(spec.distributions, s) for s in seeds]
     outcomes = {c: [_error_outcome(spec, reason) for _ in seeds] for c in spec.controllers}

@@ -1,0 +1,351 @@
+"""Monte Carlo studies of n-link arms: :class:`ArmStudySpec` and its batches.
+
+The arm is the 2-link example (``two-link``) or a URDF/SDF file, its uncertainty
+stated per physical quantity (:class:`~flexjoint_drake.nlink.uncertainty.Uncertainty`:
+each link's mass, centre of mass and principal moments, each J_i and K_i). Each
+sample is one true arm (drawn from its own seed, :func:`~.spec.sample_seed`, so it
+does not depend on the batch); every case of the study (1, 2, 3) runs on the same
+sampled arms (Case 1 keeps the nominal K, which it assumes known; Case 2 draws one
+stiffness factor for all joints). The controller's box is derived from the
+uncertainty by machine (:func:`~flexjoint_drake.nlink.uncertainty.derive_box`), so
+every sampled arm lies inside it; ``summary.json`` records how.
+
+A batch runs as one ensemble per case
+(:func:`~flexjoint_drake.nlink.ensemble.simulate_nlink_ensemble`, fixed-step RK3,
+each sample bitwise as alone). Workers get this spec (plain data) and build the arm
+from the model name themselves, once per process. The rest (backends, files in
+index order, resume, Ctrl-C safety, progress) is the one-link studies' machinery
+(:func:`~flexjoint_drake.study.run.run_study`).
+
+The closed loop is ``simulate --model``'s for the same options (gains, trajectories,
+disturbance, start: :func:`flexjoint_drake.simulate_arm.nlink_config`); ``options``
+overrides its n-link defaults (e.g. ``{"kd": "5", "stiffness": [20.0]}``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+
+from ..config import ConfigError
+from ..nlink.ensemble import (NLINK_METRIC_NAMES, build_nlink_ensemble,
+                              simulate_nlink_ensemble)
+from ..nlink.uncertainty import Uncertainty, derive_box, factor_names, sample_arms
+from .spec import STATUSES, sample_seed
+from .worker import BatchResult, _on_grid, _peak_rss_mb, _reason
+
+__all__ = ["ArmStudySpec", "CASE_FIXED_STEPS", "prepare"]
+
+#: Default fixed step [s] per case: stable for the planar 2-link arm from the ``rest``
+#: start (tests/test_nlink_ensemble.py; Case 3's default gains are stiffer).
+CASE_FIXED_STEPS = {1: 1e-3, 2: 1e-3, 3: 5e-4}
+
+#: Per-joint metrics (``<name>_<joint>`` columns).
+_PER_JOINT = ("max_abs_e1", "max_abs_u", "reaching_time")
+
+#: The simulate options a study may set (the rest are simulate's n-link defaults).
+_OPTIONS = ("stiffness", "motor_inertia", "lam", "kd", "gamma_inv", "phi", "boundary_layer",
+            "eps", "switching", "dead_zone", "kp", "kv", "disturbance_amplitude",
+            "disturbance_frequency", "disturbance_offset", "trajectory", "amplitude",
+            "frequency", "t_final", "log_period", "bandwidth", "no_projection", "f_bound",
+            "f_margin", "start", "q1_offset")
+
+
+@dataclass(frozen=True)
+class ArmStudySpec:
+    """Everything that determines an n-link study's results (plain data; pickles).
+
+    Parameters
+    ----------
+    samples : int
+        Number of sampled true arms, >= 1.
+    seed : int
+        Study seed, >= 0.
+    model : str
+        ``two-link`` or a URDF/SDF path (the nominal arm).
+    cases : tuple of int
+        Cases run on the same arms (1, 2, 3).
+    uncertainty : Uncertainty
+        Relative half-widths per physical quantity.
+    options : mapping
+        simulate's n-link options over their defaults (names as in
+        ``flexjoint-drake simulate --help``, dashes as underscores); ``t_final``
+        defaults to 2 s here.
+    fixed_step : float, optional
+        The ensembles' RK3 step [s]; None: :data:`CASE_FIXED_STEPS` per case.
+    envelope_period : float
+        Spacing [s] of the grid on which max_j |e1_j| is kept for the envelope.
+    """
+
+    samples: int
+    seed: int = 0
+    model: str = "two-link"
+    cases: tuple = (2,)
+    uncertainty: Uncertainty = field(default_factory=lambda: Uncertainty(
+        mass=(0.03,), inertia=(0.03,), J=(0.05,), K=(0.05,)))
+    options: Mapping = field(default_factory=dict)
+    fixed_step: float | None = None
+    envelope_period: float = 0.05
+
+    def __post_init__(self):
+        for name, lo in (("samples", 1), ("seed", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ConfigError(f"{name} must be an integer >= {lo}, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        cases = (self.cases,) if isinstance(self.cases, (int, np.integer)) else tuple(self.cases)
+        if not cases or any(c not in (1, 2, 3) for c in cases) or len(set(cases)) != len(cases):
+            raise ConfigError(f"cases must be distinct values of 1, 2, 3, got {self.cases!r}")
+        object.__setattr__(self, "cases", tuple(int(c) for c in sorted(cases)))
+        if not isinstance(self.uncertainty, Uncertainty):
+            raise ConfigError(f"uncertainty must be an Uncertainty, got {type(self.uncertainty).__name__}")
+        unknown = sorted(set(self.options) - set(_OPTIONS))
+        if unknown:
+            raise ConfigError(f"unknown option(s) {unknown} for an n-link study; valid: {list(_OPTIONS)}")
+        options = {k: (list(v) if isinstance(v, (list, tuple)) else v)
+                   for k, v in dict(self.options).items()}
+        options.setdefault("t_final", 2.0)
+        object.__setattr__(self, "options", options)
+        if self.fixed_step is not None and not (self.fixed_step > 0.0 and math.isfinite(self.fixed_step)):
+            raise ConfigError(f"fixed_step must be > 0 (or None: per case), got {self.fixed_step!r}")
+        t_final, log_period = self.args(self.cases[0]).t_final, self.args(self.cases[0]).log_period
+        if not (t_final > 0 and log_period > 0):
+            raise ConfigError("t_final and log_period must be > 0")
+        if not log_period <= self.envelope_period <= t_final:
+            raise ConfigError(f"envelope_period ({self.envelope_period}) must lie between the "
+                              f"log period ({log_period}) and t_final ({t_final})")
+
+    # --- what the study machinery reads ---------------------------------------
+    @property
+    def controllers(self) -> tuple[str, ...]:
+        """The runs of each sample, one per case: ``case1``, ``case2``, ``case3``."""
+        return tuple(f"case{c}" for c in self.cases)
+
+    @property
+    def parameter_names(self) -> tuple[str, ...]:
+        return tuple(factor_names(_nominal(self)))
+
+    @property
+    def metric_names(self) -> tuple[str, ...]:
+        n = _nominal(self).n
+        return NLINK_METRIC_NAMES + tuple(f"{m}_{j}" for m in _PER_JOINT for j in range(n))
+
+    @property
+    def columns(self) -> tuple[str, ...]:
+        return (("index", "controller", "seed", "status", "reason", "redraws")
+                + self.parameter_names + ("divergence_time",) + self.metric_names)
+
+    @property
+    def varied(self) -> tuple[str, ...]:
+        """The sampled quantities that vary (non-zero half-width)."""
+        u, arm = self.uncertainty, _nominal(self)
+        names, out = self.parameter_names, []
+        nb = len(arm.rigid.regressor_model.chain.body_names)
+        w = {"m": u.per("mass", nb, "links"), "c": u.per("com", nb, "links"),
+             "l": u.per("inertia", nb, "links"), "J": u.per("J", arm.n, "joints"),
+             "K": u.per("K", arm.n, "joints")}
+        for k, name in enumerate(names):
+            group = name[0] if name[0] in "mclJK" else None
+            index = k // 7 if group in "mcl" else int(name.rsplit("_", 1)[1])
+            if group and w[group][index] > 0.0 and (group != "K" or self.cases != (1,)):
+                out.append(name)
+        return tuple(out)
+
+    @property
+    def grid(self) -> np.ndarray:
+        t_final = self.args(self.cases[0]).t_final
+        n = int(math.floor(t_final / self.envelope_period + 1e-9)) + 1
+        # clipped: 6 x 0.05 is 0.30000000000000004, past a 0.3 s run's last log time
+        return np.minimum(np.arange(n) * self.envelope_period, t_final)
+
+    def sample_seed(self, index: int) -> int:
+        return sample_seed(self.seed, index)
+
+    def args(self, case: int) -> argparse.Namespace:
+        """simulate's resolved n-link options for ``case``."""
+        from ..simulate_options import DEFAULTS, N_LINK
+        values = {**DEFAULTS[N_LINK], **self.options, "model": self.model, "case": case,
+                  "fixed_step": None, "name": None}
+        for k in ("stiffness", "motor_inertia", "gamma_inv"):
+            if values.get(k) is not None and np.ndim(values[k]) == 0:
+                values[k] = [values[k]]
+        if values.get("gamma_inv") is not None:
+            g = values["gamma_inv"]
+            values["gamma_inv"] = g[0] if len(g) == 1 else list(g)
+        return argparse.Namespace(**values)
+
+    def step(self, case: int) -> float:
+        return self.fixed_step if self.fixed_step is not None else CASE_FIXED_STEPS[case]
+
+    def to_dict(self) -> dict:
+        return {"kind": "n-link", "samples": self.samples, "seed": self.seed, "model": self.model,
+                "cases": list(self.cases), "uncertainty": self.uncertainty.to_dict(),
+                "options": dict(self.options), "fixed_step": self.fixed_step,
+                "fixed_steps": {f"case{c}": self.step(c) for c in self.cases},
+                "envelope_period": self.envelope_period}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "ArmStudySpec":
+        d = dict(d)
+        d.pop("kind", None)
+        d.pop("fixed_steps", None)
+        d["uncertainty"] = Uncertainty(**d["uncertainty"])
+        d["cases"] = tuple(d["cases"])
+        return cls(**d)
+
+    def describe(self) -> dict:
+        """The ``study`` entry of ``summary.json``: the resolved specification and the boxes."""
+        return {**self.to_dict(), "t_final": self.args(self.cases[0]).t_final,
+                "boxes": {f"case{c}": _prepared(self, c)[1] for c in self.cases}}
+
+    def plot_study(self, out, per, envelopes, summary) -> list[str]:
+        from .arm_plots import plot_arm_study
+        return plot_arm_study(self, out, per, envelopes, summary)
+
+    # --- batches ----------------------------------------------------------------
+    def run_batch(self, start: int, stop: int) -> BatchResult:
+        return run_arm_batch(self, start, stop)
+
+    def failed_batch(self, start: int, stop: int, reason: str) -> BatchResult:
+        seeds = [self.sample_seed(i) for i in range(start, stop)]
+        nan = [math.nan] * len(self.parameter_names)
+        outcomes = {c: [_error(self, reason) for _ in seeds] for c in self.controllers}
+        return _assemble(self, start, stop, seeds, {c: [(nan, 0)] * len(seeds) for c in self.controllers},
+                         outcomes, 0.0)
+
+
+# --- per-process caches (plain data in, Drake objects built here) ------------------
+_NOMINAL: dict = {}
+_PREPARED: dict = {}
+_SYSTEMS: dict = {}
+
+
+def _nominal(spec: ArmStudySpec):
+    key = (spec.model, repr(sorted(spec.options.items())))
+    if key not in _NOMINAL:
+        from ..simulate_arm import nominal_arm
+        _NOMINAL[key] = nominal_arm(spec.args(spec.cases[0]))
+    return _NOMINAL[key]
+
+
+def _prepared(spec: ArmStudySpec, case: int):
+    """(NLinkConfig, box record) of ``case``: the nominal arm, the derived box, the gains."""
+    key = (spec.model, repr(sorted(spec.options.items())), spec.uncertainty, case)
+    if key not in _PREPARED:
+        from ..simulate_arm import nlink_config
+        nominal = _nominal(spec)
+        box, record = derive_box(nominal, spec.uncertainty, case)
+        args = spec.args(case)
+        config = nlink_config(args, arms=(nominal, nominal, box))
+        config = config.replace(simulation=config.simulation.replace(fixed_step=spec.step(case)))
+        _PREPARED[key] = (config, record)
+    return _PREPARED[key]
+
+
+def prepare(spec: ArmStudySpec) -> dict:
+    """Build every case's closed loop once (the nominal arm, the derived box, the compiled
+    laws: the compile cache then serves the workers) and check it: a box that the case
+    cannot use (e.g. Case 3's D1_hat singular inside it) raises ConfigError here, before any
+    sample runs. Returns {case: seconds}."""
+    times = {}
+    for c in spec.cases:
+        t0 = time.perf_counter()
+        config, _ = _prepared(spec, c)
+        one = sample_arms(config.nominal_arm, spec.uncertainty, c, [spec.sample_seed(0)])[0]
+        opts = config.simulation
+        simulate_nlink_ensemble(config.replace(simulation=opts.replace(t_final=opts.log_period)), one)
+        times[f"case{c}"] = time.perf_counter() - t0
+    return times
+
+
+@dataclass
+class _Outcome:
+    status: str
+    reason: str
+    divergence_time: float
+    metrics: dict
+    e1: np.ndarray
+
+
+def _error(spec, reason) -> _Outcome:
+    return _Outcome("error", reason, math.nan, {m: math.nan for m in spec.metric_names},
+                    np.full(len(spec.grid), np.nan, np.float32))
+
+
+def _case_outcomes(spec, case, arms_list) -> list[_Outcome]:
+    """Simulate the arms (a list of one-arm ArmParameters) as one ensemble; if it raises,
+    each alone."""
+    from ..nlink.diagram import ArmParameters
+    config, _ = _prepared(spec, case)
+    arms = ArmParameters(np.concatenate([a.theta_r for a in arms_list]),
+                         np.concatenate([a.J for a in arms_list]),
+                         np.concatenate([a.K for a in arms_list]))
+    try:
+        key = (id(config), arms.batch_size)
+        if key not in _SYSTEMS:
+            _SYSTEMS[key] = build_nlink_ensemble(config, arms)
+        res = simulate_nlink_ensemble(config, arms, system=_SYSTEMS[key])
+    except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
+        if len(arms_list) == 1:
+            return [_error(spec, _reason(exc))]
+        return [o for a in arms_list for o in _case_outcomes(spec, case, [a])]
+    grid, out = spec.grid, []
+    n = res.e1.shape[2]
+    for i in range(arms.batch_size):
+        div = bool(res.diverged[i])
+        m = {k: float(res.metrics[k][i]) for k in NLINK_METRIC_NAMES}
+        for k in _PER_JOINT:
+            m.update({f"{k}_{j}": float(res.metrics[f"{k}_per_joint"][i, j]) for j in range(n)})
+        worst = np.max(np.abs(res.e1[i]), axis=1)          # max_j |e1_j| (NaN after divergence)
+        out.append(_Outcome("diverged" if div else "ok", (res.divergence_reason[i] or "") if div else "",
+                            float(res.divergence_time[i]), m, _on_grid(res.t, worst, grid)))
+    return out
+
+
+def run_arm_batch(spec: ArmStudySpec, start: int, stop: int) -> BatchResult:
+    """Samples ``start`` .. ``stop - 1`` of ``spec``, every case (never raises for a sample)."""
+    t0 = time.perf_counter()
+    seeds = [spec.sample_seed(i) for i in range(start, stop)]
+    draws, outcomes = {}, {}
+    for case, label in zip(spec.cases, spec.controllers):
+        config, _ = _prepared(spec, case)
+        got, valid, arms = [None] * len(seeds), [], []
+        draws[label] = []
+        for k, seed in enumerate(seeds):
+            try:
+                a, factors, redraws = sample_arms(config.nominal_arm, spec.uncertainty, case, [seed])
+                draws[label].append((factors[0], int(redraws[0])))
+                valid.append(k)
+                arms.append(a)
+            except ConfigError as exc:
+                draws[label].append(([math.nan] * len(spec.parameter_names), 0))
+                got[k] = _error(spec, f"invalid sampled arm: {exc}")
+        if valid:
+            for k, o in zip(valid, _case_outcomes(spec, case, arms)):
+                got[k] = o
+        outcomes[label] = got
+    res = _assemble(spec, start, stop, seeds, draws, outcomes, time.perf_counter() - t0)
+    res.peak_rss_mb = _peak_rss_mb()
+    return res
+
+
+def _assemble(spec, start, stop, seeds, draws, outcomes, wall) -> BatchResult:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    f = lambda x: repr(float(x))   # noqa: E731
+    for k, seed in enumerate(seeds):
+        for c in spec.controllers:
+            o, (factors, redraws) = outcomes[c][k], draws[c][k]
+            w.writerow([start + k, c, seed, o.status, o.reason, redraws] + [f(x) for x in factors]
+                       + [f(o.divergence_time)] + [f(o.metrics[m]) for m in spec.metric_names])
+    counts = {c: {s: sum(o.status == s for o in outcomes[c]) for s in STATUSES}
+              for c in spec.controllers}
+    e1 = {c: np.stack([o.e1 for o in outcomes[c]], axis=1) for c in spec.controllers}
+    return BatchResult(start, stop, buf.getvalue(), e1, counts, wall)

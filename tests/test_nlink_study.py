@@ -1,0 +1,129 @@
+"""Monte Carlo studies of n-link arms: the uncertainty per physical quantity, the derived
+box, the study files and the command line (flexjoint_drake.study.arms, nlink.uncertainty)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from flexjoint_drake.cli import main
+from flexjoint_drake.config import ConfigError
+from flexjoint_drake.nlink.uncertainty import (Uncertainty, body_parameters, derive_box,
+                                               sample_arms)
+from flexjoint_drake.study import load_samples, run_study
+from flexjoint_drake.study.arms import ArmStudySpec
+
+from conftest import planar_two_link_arms
+
+U = Uncertainty.parse("mass=0.05,com=0.02,inertia=0.05,J=0.05,K=0.1")
+
+
+@pytest.fixture(scope="module")
+def nominal():
+    return planar_two_link_arms()[0]
+
+
+def test_uncertainty_parse_and_bad_input():
+    assert U.mass == (0.05,) and U.K == (0.1,) and U.com == (0.02,)
+    per_link = Uncertainty.parse("mass=0.05:0.03")
+    assert per_link.mass == (0.05, 0.03) and per_link.J == (0.0,)
+    for text, match in (("mas=0.1", "NAME in"), ("mass=1.5", r"\[0, 1\)"), ("mass=x", "not a number"),
+                        ("mass=0.1,mass=0.2", "twice"), ("K=-0.1", r"\[0, 1\)")):
+        with pytest.raises(ConfigError, match=match):
+            Uncertainty.parse(text)
+    with pytest.raises(ConfigError, match="one per link"):
+        Uncertainty.parse("mass=0.1:0.1:0.1").per("mass", 2, "links")
+
+
+@pytest.mark.parametrize("case", [1, 2, 3])
+def test_derived_box_contains_every_sampled_arm_and_is_not_loose(nominal, case):
+    """2000 sampled arms lie in the derived box; the box is the sampled range within a few %.
+
+    A derivation that drops a term (e.g. the parallel-axis m |c|^2) puts samples outside;
+    one that pads the box shows up as the sampled range covering less of it."""
+    box, record = derive_box(nominal, U, case)
+    arms, factors, redraws = sample_arms(nominal, U, case, range(2000))
+    rigid = box.rigid if case == 3 else box
+    # 1e-12 relative: the interval bound and the sample are the same products rounded apart
+    tol = 1e-12 * np.maximum(1.0, np.abs(rigid.theta0))
+    assert np.all(arms.theta_r >= rigid.theta_lower - tol)
+    assert np.all(arms.theta_r <= rigid.theta_upper + tol)
+    assert np.all((arms.J >= rigid.J_lower - 1e-15) & (arms.J <= rigid.J_upper + 1e-15))
+    width = rigid.theta_upper - rigid.theta_lower
+    varied = width > 0
+    coverage = (arms.theta_r.max(0) - arms.theta_r.min(0))[varied] / width[varied]
+    # measured 0.92-1.0 on this arm (2000 uniform draws nearly reach the corners); 0.8
+    # catches a box padded by a quarter
+    assert np.all(coverage > 0.8), coverage
+    if case == 1:
+        assert np.all(arms.K == np.asarray(nominal.K))          # K known: not sampled
+    elif case == 2:
+        assert np.all(arms.K == arms.K[:, :1])                 # K = k I per arm
+        assert np.all((arms.K >= box.k_lower) & (arms.K <= box.k_upper))
+    else:
+        assert np.all((arms.K >= box.K_lower) & (arms.K <= box.K_upper))
+    assert record["method"].startswith("interval arithmetic")
+    assert redraws.sum() < 20          # +/-5 % moments rarely break a triangle inequality
+
+
+def test_sampled_links_are_physical_and_redraws_are_counted(nominal):
+    wide = Uncertainty.parse("mass=0.5,inertia=0.9")
+    arms, factors, redraws = sample_arms(nominal, wide, 2, range(300))
+    # every sampled link: positive mass and principal moments meeting the triangle inequality
+    nb = len(body_parameters(nominal.rigid.lumped_parameters()))
+    f = factors[:, :7 * nb].reshape(300, nb, 7)
+    assert np.all(f[..., 0] > 0)
+    lam = np.sort(f[..., 4:7], axis=-1)
+    assert np.all(lam[..., 0] + lam[..., 1] >= lam[..., 2])
+    assert redraws.sum() > 0           # +/-90 % moments do break it, and are re-drawn
+    # a sample depends on its seed only
+    again, f2, _ = sample_arms(nominal, wide, 2, [7, 3])
+    assert np.array_equal(again.theta_r[1], arms.theta_r[3]) and np.array_equal(f2[0], factors[7])
+
+
+def test_arm_study_files_and_batch_independence(tmp_path):
+    """Three cases on the same arms; samples.csv is the same byte for byte for any batch size."""
+    spec = ArmStudySpec(samples=5, seed=3, cases=(1, 2, 3),
+                        uncertainty=Uncertainty.parse("mass=0.02,inertia=0.02,J=0.05,K=0.05"),
+                        options={"t_final": 0.3})
+    a = run_study(spec, tmp_path / "a", backend="serial", batch_size=5, progress=False)
+    b = run_study(spec, tmp_path / "b", backend="serial", batch_size=2, progress=False, plot=False)
+    assert (tmp_path / "a" / "samples.csv").read_bytes() == (tmp_path / "b" / "samples.csv").read_bytes()
+    assert a["counts"] == {c: {"ok": 5, "diverged": 0, "error": 0} for c in ("case1", "case2", "case3")}
+    for name in ("cases.png", "envelope.png", "summary.json"):
+        assert (tmp_path / "a" / name).stat().st_size > 1000
+    e1 = np.load(tmp_path / "a" / "e1_case3.npy")
+    assert e1.shape == (len(spec.grid), 5) and np.all(np.isfinite(e1)) and np.all(e1 >= 0)
+    data = load_samples(tmp_path / "a")
+    assert list(data["controller"][:3]) == ["case1", "case2", "case3"]
+    # the same sampled arm in every case (the link factors), K only where the case samples it
+    rows = {c: data["controller"] == c for c in ("case1", "case2", "case3")}
+    assert np.array_equal(data["m_link1"][rows["case1"]], data["m_link1"][rows["case3"]])
+    assert np.all(data["K_0"][rows["case2"]] == data["K_1"][rows["case2"]])
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert summary["study"]["boxes"]["case2"]["method"].startswith("interval arithmetic")
+    assert summary["quantiles"]["case2"]["max_abs_e1_0"]["n"] == 5
+
+
+def test_montecarlo_cli_n_link_options_and_study_file(tmp_path, capsys):
+    assert main(["montecarlo", "--model", "two-link", "--param", "I=uniform",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "--param does not apply to --model two-link" in capsys.readouterr().err
+    assert main(["montecarlo", "--case", "3", "--out", str(tmp_path / "x")]) == 2
+    assert "--case does not apply to --model one-link" in capsys.readouterr().err
+    study = tmp_path / "study.toml"
+    study.write_text('[study]\nmodel = "two-link"\ncase = 2\nsamples = 3\nseed = 4\n'
+                     f'out = "{tmp_path / "s"}"\nuncertainty = "mass=0.02,J=0.05"\n'
+                     't_final = 0.3\nbackend = "serial"\n[options]\nkd = "auto"\n')
+    assert main(["montecarlo", "--study", str(study), "--samples", "2", "--no-plot",
+                 "--no-progress"]) == 0
+    summary = json.loads((tmp_path / "s" / "summary.json").read_text())
+    assert summary["study"]["samples"] == 2 and summary["study"]["seed"] == 4   # CLI over file
+    assert summary["study"]["uncertainty"]["mass"] == [0.02]
+    assert summary["timing"]["startup_s"]["case2"] >= 0.0
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[study]\nsampels = 3\n')
+    assert main(["montecarlo", "--study", str(bad), "--out", str(tmp_path / "y")]) == 2
+    assert "unknown [study] key(s) ['sampels']" in capsys.readouterr().err
