@@ -323,7 +323,7 @@ class _ModelScene:
 
 
 def _copy_world_welds(arm_plant, plant):
-    """Weld to the world the root links that the arm's plant welded (``weld_base``)."""
+    """Weld to the world the root links that the arm's plant welded (``base_link``)."""
     children = {plant.get_joint(j).child_body().index() for j in plant.GetJointIndices()}
     ctx = arm_plant.CreateDefaultContext()
     for i in range(1, plant.num_bodies()):

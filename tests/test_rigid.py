@@ -347,7 +347,7 @@ BASE_WELD = """  <joint name="base_weld" type="fixed">
 
 def _urdf_variant(kind):
     u = planar_two_link_urdf(PARAMS)
-    if kind == "floating":
+    if kind == "floating":                    # root link 'base', no joint to the world
         return u.replace(BASE_WELD, "")
     if kind == "prismatic":
         u = u.replace('name="joint2" type="continuous"', 'name="joint2" type="prismatic"')
@@ -373,7 +373,6 @@ def _urdf_variant(kind):
 
 
 @pytest.mark.parametrize("kind, words", [
-    ("floating", ["floating base", "'base'", "weld_base='base'"]),
     ("prismatic", ["joint 'joint2'", "prismatic", "only revolute"]),
     ("no_inertial", ["link 'link2'", "joint 'joint2'", "mass > 0"]),
     ("branch", ["not a serial chain", "'joint2'", "'joint3'"]),
@@ -385,10 +384,141 @@ def test_bad_models_are_rejected_clearly(kind, words):
         assert w in str(err.value)
 
 
-def test_weld_base_fixes_a_floating_base(closed_form):
-    arm = MultibodyArm.from_string(_urdf_variant("floating"), weld_base="base")
-    q = points(2)[0]
-    close(arm.mass_matrix(q), closed_form.mass_matrix(q))
+# ---- robot descriptions as they come: the root link welded to the world ------------------
+
+def _chain7_as_shipped_by_vendors():
+    """chain7 without its joint from 'world': root link 'link_0', as Drake's iiwa URDFs
+    (drake_models, not available offline) have 'iiwa_link_0'."""
+    from flexjoint_drake.rigid.multibody import chain7_urdf_path
+    with open(chain7_urdf_path()) as f:
+        text = f.read()
+    weld = text[text.index('  <joint name="base_weld"'):text.index("</joint>") + len("</joint>\n")]
+    assert '<parent link="world"/>' in weld and '<child link="link_0"/>' in weld
+    return text.replace(weld, "")
+
+
+def _mounted(weld_mount: bool = False):
+    """The planar arm's 'base' fixed to a root link 'mount' through a fixed 'adapter', both
+    fixed joints rotated and offset (so the two compose in one order only): which link is
+    welded to the world decides how gravity falls on the arm."""
+    to_world = ('  <joint name="mount_weld" type="fixed">\n    <parent link="world"/>\n'
+                '    <child link="mount"/>\n  </joint>\n') if weld_mount else ""
+    return _urdf_variant("floating").replace('  <link name="base"/>', f"""  <link name="mount"/>
+  <link name="adapter"/>
+  <link name="base"/>
+{to_world}  <joint name="mount_adapter" type="fixed">
+    <parent link="mount"/><child link="adapter"/>
+    <origin xyz="0.1 -0.2 0.3" rpy="0.3 0.5 -0.2"/>
+  </joint>
+  <joint name="adapter_base" type="fixed">
+    <parent link="adapter"/><child link="base"/>
+    <origin xyz="0.05 0.4 -0.1" rpy="-0.4 0.2 0.7"/>
+  </joint>""")
+
+
+def _same_dynamics(arm, ref, n, rtol=RTOL):
+    """D, C v and G of two RigidArms agree at random points (rtol: see each caller)."""
+    q, qd, v, _ = points(n, count=6)
+    close(arm.mass_matrix(q), ref.mass_matrix(q), rtol)
+    close(arm.coriolis_times(q, qd, v), ref.coriolis_times(q, qd, v), rtol)
+    close(arm.gravity(q), ref.gravity(q), rtol)
+
+
+def test_a_root_link_without_world_joint_is_welded_by_default(chain7, closed_form):
+    """An iiwa-style description (root link, no joint to 'world') loads with its root link
+    welded at the world origin, reported, and has the dynamics of the explicitly welded file.
+
+    Tolerance RTOL (module docstring): against the explicitly welded file, the same tree
+    built from the same numbers (measured bitwise equal; RTOL only allows Drake to order the
+    weld's arithmetic differently); against the closed form, different formulas."""
+    arm = MultibodyArm.from_string(_chain7_as_shipped_by_vendors())
+    assert arm.welded_base == "link_0" and arm.n == 7
+    assert arm.base_note == "welded root link 'link_0' to the world"
+    _same_dynamics(arm, chain7, 7)
+    close(arm.theta(), chain7.theta())
+    planar = MultibodyArm.from_string(_urdf_variant("floating"))
+    assert planar.welded_base == "base"
+    _same_dynamics(planar, closed_form, 2)
+    assert chain7.welded_base is None and chain7.base_note is None    # attached: left as it is
+
+
+def test_base_link_chooses_the_link_whose_frame_is_the_world_frame(closed_form):
+    """Default: the root 'mount' is welded (the arm as a file welding 'mount' to 'world');
+    base_link='base': the arm's 'base' frame is the world frame (the closed-form planar arm),
+    through both rotated fixed joints.
+
+    Tolerance RTOL (module docstring): Drake's numbers against the same plant or the closed
+    form by different formulas; the composed fixed poses add a few roundings of O(1) numbers.
+    The two choices differ by O(1) (gravity falls on the arm at another angle)."""
+    default = MultibodyArm.from_string(_mounted())
+    assert default.welded_base == "mount"
+    _same_dynamics(default, MultibodyArm.from_string(_mounted(weld_mount=True)), 2)
+    chosen = MultibodyArm.from_string(_mounted(), base_link="base")
+    assert chosen.welded_base == "base"
+    assert chosen.base_note == ("welded link 'base' to the world, as asked (root link 'mount' "
+                                "is fixed to it)")
+    _same_dynamics(chosen, closed_form, 2)
+    q = points(2, count=6)[0]
+    # G is O(10) N m here and the two bases are tilted ~0.5 rad apart: measured difference
+    # 3.5 N m; 0.1 is well below it and ten orders above rounding.
+    assert np.max(np.abs(default.gravity(q) - chosen.gravity(q))) > 0.1
+    root = MultibodyArm.from_string(_mounted(), base_link="mount")      # the default, by name
+    _same_dynamics(root, default, 2)
+
+
+def test_weld_base_is_the_deprecated_name_of_base_link(closed_form):
+    with pytest.warns(DeprecationWarning, match="base_link"):
+        arm = MultibodyArm.from_string(_urdf_variant("floating"), weld_base="base")
+    _same_dynamics(arm, closed_form, 2)
+    with pytest.raises(ModelError, match="base_link or weld_base"):
+        MultibodyArm.from_string(_urdf_variant("floating"), base_link="base", weld_base="base")
+
+
+CART = """  <link name="cart">
+    <inertial>
+      <mass value="1"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/>
+    </inertial>
+  </link>
+</robot>"""
+
+
+@pytest.mark.parametrize("text, base_link, words", [
+    # a mistyped name: did you mean, and the links that can be the base
+    (_mounted(), "bsae", ["base_link (--base-link) 'bsae' is not a link", "did you mean 'base'",
+                          "'mount', 'adapter', 'base'"]),
+    # a link that a revolute joint moves cannot be welded (it would close a loop)
+    (_mounted(), "link1", ["'link1' is moved by revolute joint 'joint1'", "'mount'"]),
+    # two root links: which is the base is a guess
+    (_urdf_variant("floating").replace("</robot>", CART), None,
+     ["floating base", "2 links have no parent joint", "'base', 'cart'", "--base-link NAME"]),
+    # naming one of them leaves the other free
+    (_urdf_variant("floating").replace("</robot>", CART), "base",
+     ["floating body", "'cart' still has no joint", "fixed joints"]),
+    # a free body beside an arm attached to the world
+    (planar_two_link_urdf(PARAMS).replace("</robot>", CART), None,
+     ["floating body", "'cart'", "'base_weld'", "--base-link cart"]),
+    # a file attached to the world already
+    (planar_two_link_urdf(PARAMS), "base", ["attached to the world already", "'base_weld'",
+                                            "leave it unset"]),
+    (planar_two_link_urdf(PARAMS), "nope", ["'nope' is not a link", "attached to the world"]),
+])
+def test_a_base_that_cannot_be_welded_unambiguously_is_an_error(text, base_link, words):
+    with pytest.raises(ModelError) as err:
+        MultibodyArm.from_string(text, base_link=base_link)
+    for w in words:
+        assert w in str(err.value), str(err.value)
+
+
+def test_a_built_plant_with_a_floating_base_is_rejected():
+    """A plant given as built is not welded (the loader's job): its free joint is an error
+    saying how to weld it."""
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import MultibodyPlant
+    plant = MultibodyPlant(0.0)
+    Parser(plant).AddModelsFromString(_urdf_variant("floating"), "urdf")
+    plant.Finalize()
+    with pytest.raises(ModelError, match="floating base: link 'base'.*WeldFrames"):
+        MultibodyArm(plant)
 
 
 def test_singular_mass_matrix_is_rejected():
@@ -403,7 +533,7 @@ def test_singular_mass_matrix_is_rejected():
 
 @pytest.mark.parametrize("text, kw, words", [
     ("<robot", {}, ["could not parse"]),
-    (planar_two_link_urdf(PARAMS), {"weld_base": "nope"}, ["weld_base", "'nope'"]),
+    (planar_two_link_urdf(PARAMS), {"base_link": "nope"}, ["base_link", "'nope'"]),
     (planar_two_link_urdf(PARAMS), {"gravity": [0, -9.81]}, ["gravity", "3 finite"]),
 ])
 def test_bad_load_arguments(text, kw, words):

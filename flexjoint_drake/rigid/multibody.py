@@ -8,8 +8,13 @@ Rules (each broken rule raises :class:`~.base.ModelError` naming the joint or
 link):
 
 * every joint is revolute (URDF ``revolute``/``continuous``) or fixed;
-* the base is welded to the world (a root link with no joint to ``world``
-  would get a free 6-dof joint from Drake: rejected, or pass ``weld_base``);
+* the base is fixed to the world. A model whose links are not attached to
+  the world (most robot descriptions: Drake would give their root link a
+  free 6-dof joint) gets its root link welded to the world at the origin,
+  reported in :attr:`MultibodyArm.welded_base`; ``base_link=NAME`` welds
+  another link, fixed to the root one, so that NAME's frame is the world's.
+  Several root links, or a free body beside an arm fixed to the world, are
+  rejected (which one is the base would be a guess);
 * the revolute joints form one serial chain from the world to the tip
   (fixed joints may attach more bodies to any link);
 * every group of links moved by a joint has mass > 0 (a URDF link without
@@ -23,7 +28,9 @@ reported in :attr:`MultibodyArm.reflected_rotor_inertia`.
 
 from __future__ import annotations
 
+import difflib
 import os
+import warnings
 from importlib import resources
 
 import numpy as np
@@ -70,6 +77,13 @@ class MultibodyArm:
     reflected_rotor_inertia : array (n,)
         Rotor inertia times gear ratio squared declared in the file [kg m^2]
         (0 where none), kept out of D.
+    welded_base : str or None
+        The link the loader welded to the world (its frame is the world
+        frame), or None when the model was already attached to the world
+        (or the plant was given as built).
+    base_note : str or None
+        One sentence saying what was welded, for a log or the command line
+        (e.g. ``"welded root link 'iiwa_link_0' to the world"``), or None.
     """
 
     def __init__(self, plant: MultibodyPlant, source: str = "model"):
@@ -94,33 +108,46 @@ class MultibodyArm:
                     "(a URDF link without <inertial> gets mass 0)")
         self._check_positive_definite()
         self._regressor = None
+        self.welded_base: str | None = None
+        self.base_note: str | None = None
 
     # ---- loading ------------------------------------------------------------------------
     @classmethod
-    def from_string(cls, text: str, file_type: str = "urdf", *, weld_base: str | None = None,
-                    gravity=None) -> MultibodyArm:
+    def from_string(cls, text: str, file_type: str = "urdf", *, base_link: str | None = None,
+                    gravity=None, weld_base: str | None = None) -> MultibodyArm:
         """Load a model from URDF (``file_type="urdf"``) or SDFormat (``"sdf"``) text.
 
         Parameters
         ----------
-        weld_base : str, optional
-            Name of a link to weld to the world (for files whose root link has
-            no joint to ``world``).
+        base_link : str, optional
+            The link fixed to the world, for a model not attached to the world
+            (no joint from ``world``). None (the default): the model's root
+            link (the one link without a parent joint) is welded at the world
+            origin, and several root links are an error. A name: that link's
+            frame becomes the world frame; it must be a root link or a link
+            joined to one by fixed joints only. Either way
+            :attr:`welded_base` says which link was welded. A model already
+            attached to the world is loaded as it is (``base_link`` must then
+            be None).
         gravity : array (3,), optional
             Gravity in the world frame [m/s^2] (default Drake's [0, 0, -9.81]).
+        weld_base : str, optional
+            Deprecated name of ``base_link``.
         """
         if file_type not in ("urdf", "sdf"):
             raise ModelError(f"file_type must be 'urdf' or 'sdf', got {file_type!r}")
         return cls._load(lambda p: p.AddModelsFromString(text, file_type),
-                         f"{file_type.upper()} text", weld_base, gravity)
+                         f"{file_type.upper()} text", _base_link(base_link, weld_base), gravity)
 
     @classmethod
-    def from_file(cls, path, *, weld_base: str | None = None, gravity=None) -> MultibodyArm:
+    def from_file(cls, path, *, base_link: str | None = None, gravity=None,
+                  weld_base: str | None = None) -> MultibodyArm:
         """Load a ``.urdf`` or ``.sdf`` file (see :meth:`from_string` for the options)."""
         path = os.fspath(path)
         if not os.path.isfile(path):
             raise ModelError(f"no such model file: {path}")
-        return cls._load(lambda p: p.AddModels(path), path, weld_base, gravity)
+        return cls._load(lambda p: p.AddModels(path), path, _base_link(base_link, weld_base),
+                         gravity)
 
     @classmethod
     def chain7(cls) -> MultibodyArm:
@@ -128,23 +155,22 @@ class MultibodyArm:
         return cls.from_file(chain7_urdf_path())
 
     @classmethod
-    def _load(cls, add, source, weld_base, gravity):
+    def _load(cls, add, source, base_link, gravity):
         plant = MultibodyPlant(time_step=0.0)
         try:
             add(Parser(plant))
         except RuntimeError as e:
             raise ModelError(f"{source}: Drake could not parse it: {e}") from None
-        if weld_base is not None:
-            if not plant.HasBodyNamed(weld_base):
-                raise ModelError(f"{source}: weld_base link '{weld_base}' does not exist")
-            plant.WeldFrames(plant.world_frame(), plant.GetBodyByName(weld_base).body_frame())
+        welded, note = _weld_base(plant, source, base_link)
         if gravity is not None:
             g = np.asarray(gravity, dtype=float)
             if g.shape != (3,) or not np.all(np.isfinite(g)):
                 raise ModelError(f"gravity must be 3 finite numbers [m/s^2], got {gravity!r}")
             plant.mutable_gravity_field().set_gravity_vector(g)
         plant.Finalize()
-        return cls(plant, source)
+        arm = cls(plant, source)
+        arm.welded_base, arm.base_note = welded, note
+        return arm
 
     # ---- parameters and regressor -------------------------------------------------------
     @property
@@ -245,6 +271,111 @@ class MultibodyArm:
                     "have no inertia about its axis (check their <inertia>)")
 
 
+def _base_link(base_link, weld_base):
+    """``base_link``, or the deprecated ``weld_base`` (not both)."""
+    if weld_base is None:
+        return base_link
+    if base_link is not None:
+        raise ModelError("give base_link or weld_base (its old name), not both")
+    warnings.warn("weld_base is deprecated: use base_link", DeprecationWarning, stacklevel=3)
+    return weld_base
+
+
+def _names(names) -> str:
+    return ", ".join(f"'{x}'" for x in names)
+
+
+def _weld_base(plant, source, base_link):
+    """Weld the model's base to the world (before Finalize): ``(link, note)`` or ``(None, None)``.
+
+    Root links are the links without a parent joint (Drake would give each a
+    free 6-dof joint). The candidates for ``base_link`` are the root links
+    and the links joined to one by fixed joints only.
+    """
+    world = plant.world_body().index()
+    inboard = {}
+    for ji in plant.GetJointIndices():
+        joint = plant.get_joint(ji)
+        inboard[joint.child_body().index()] = joint
+    bodies = [plant.get_body(BodyIndex(i)) for i in range(plant.num_bodies()) if i != int(world)]
+    roots = [b for b in bodies if b.index() not in inboard]
+    attached = [j for j in inboard.values() if j.parent_body().index() == world]
+
+    def fixed_to_root(body):
+        """``(root, X_RB)`` for a body fixed to a root link; ``(None, joint)`` otherwise
+        (the first non-fixed joint above it, or the joint attaching it to the world)."""
+        X_RB = RigidTransform()
+        while body.index() in inboard:
+            joint = inboard[body.index()]
+            if joint.type_name() != "weld" or joint.parent_body().index() == world:
+                return None, joint
+            X_PC = (joint.frame_on_parent().GetFixedPoseInBodyFrame() @ joint.X_FM()
+                    @ joint.frame_on_child().GetFixedPoseInBodyFrame().inverse())
+            X_RB, body = X_PC @ X_RB, joint.parent_body()
+        return body, X_RB
+
+    candidates = [b.name() for b in bodies if fixed_to_root(b)[0] is not None]
+    option = "base_link=NAME (command line: --base-link NAME)"
+    if base_link is None:
+        if not roots:
+            return None, None
+        if len(roots) == 1 and not attached:
+            root = roots[0]
+            plant.WeldFrames(plant.world_frame(), root.body_frame())
+            return root.name(), f"welded root link '{root.name()}' to the world"
+        names, one = _names(b.name() for b in roots), len(roots) == 1
+        if attached:
+            also = (f", or weld it to the world too with base_link='{roots[0].name()}' "
+                    f"(command line: --base-link {roots[0].name()})" if one else "")
+            raise ModelError(
+                f"{source}: floating body: {names} {'has' if one else 'have'} no joint to the "
+                f"world or to the arm (which joint '{attached[0].name()}' attaches to the "
+                f"world), so Drake would give {'it' if one else 'each'} a free 6-dof joint: "
+                f"join {'it' if one else 'them'} to the arm with fixed joints in the file{also}")
+        raise ModelError(
+            f"{source}: floating base: {len(roots)} links have no parent joint ({names}), so "
+            "which one to weld to the world is ambiguous: an arm has one root link. Join the "
+            f"others to it with fixed joints in the file; then {option} may choose the link "
+            "welded to the world among it and the links fixed to it")
+    matches = [b for b in bodies if b.name() == base_link]
+    if not matches:
+        close = difflib.get_close_matches(base_link, [b.name() for b in bodies], n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        where = (f"it must be a root link or a link fixed to one: {_names(candidates)}"
+                 if candidates else "the model is attached to the world already: leave it unset")
+        raise ModelError(f"{source}: base_link (--base-link) '{base_link}' is not a link of "
+                         f"the model{hint}; {where}")
+    if len(matches) > 1:
+        models = _names(plant.GetModelInstanceName(b.model_instance()) for b in matches)
+        raise ModelError(f"{source}: base_link (--base-link) '{base_link}' names a link of "
+                         f"several models ({models}); a serial arm is one model")
+    body = matches[0]
+    root, X_RB = fixed_to_root(body)
+    if root is None:
+        joint = X_RB
+        if not candidates:
+            raise ModelError(
+                f"{source}: base_link (--base-link) '{base_link}': the model is attached to "
+                f"the world already (joint '{attached[0].name()}'); base_link is for a model "
+                "whose root link has no joint to the world: leave it unset")
+        how = ("is fixed to the world already by joint" if joint.type_name() == "weld" else
+               f"is moved by {joint.type_name()} joint")
+        raise ModelError(
+            f"{source}: base_link (--base-link) '{base_link}' {how} '{joint.name()}'; "
+            f"the base must be a root link or a link fixed to one: {_names(candidates)}")
+    plant.WeldFrames(plant.world_frame(), root.body_frame(), X_RB.inverse())
+    others = [b.name() for b in roots if b.index() != root.index()]
+    if others:
+        one = len(others) == 1
+        raise ModelError(
+            f"{source}: floating body: {_names(others)} still {'has' if one else 'have'} no "
+            f"joint to the world or to the arm after welding '{base_link}', so Drake would "
+            f"give {'it' if one else 'each'} a free 6-dof joint: an arm has one root link; "
+            f"join {'it' if one else 'them'} to the arm with fixed joints in the file")
+    extra = "" if root.name() == base_link else f" (root link '{root.name()}' is fixed to it)"
+    return base_link, f"welded link '{base_link}' to the world, as asked{extra}"
+
+
 def _serial_chain(plant, source):
     """The revolute joints base to tip, and the bodies each one moves.
 
@@ -265,11 +396,13 @@ def _serial_chain(plant, source):
         joint = plant.get_joint(ji)
         kind = joint.type_name()
         if kind in _FLOATING:
+            name = joint.child_body().name()
             raise ModelError(
-                f"{source}: floating base: link '{joint.child_body().name()}' is not attached "
-                "to the world, so Drake gives it a free 6-dof joint; a fixed base is required "
-                f"(add a fixed joint from 'world' to '{joint.child_body().name()}', or pass "
-                f"weld_base='{joint.child_body().name()}')")
+                f"{source}: floating base: link '{name}' is not attached to the world, so "
+                "Drake gave it a free 6-dof joint; a fixed base is required (weld it with "
+                f"plant.WeldFrames before Finalize, add a fixed joint from 'world' to '{name}' "
+                "in the file, or load the file with MultibodyArm.from_file, which welds a "
+                "single root link)")
         if kind == "weld":
             parent[find(joint.child_body().index())] = find(joint.parent_body().index())
         elif kind == "revolute":
