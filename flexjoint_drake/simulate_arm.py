@@ -11,6 +11,10 @@ Models: ``two-link`` (the planar 2-link arm of :mod:`flexjoint_drake.rigid.plana
 the true plant is a perturbed arm inside the +/-3 % base-parameter box, as in
 tests/test_nlink.py) or a ``.urdf`` / ``.sdf`` file (the true plant is the
 file's arm itself: no inertia mismatch; only J differs, by half the J box).
+A file whose links are not attached to the world gets its root link welded to
+the world (``--base-link NAME`` welds another, see
+:meth:`~flexjoint_drake.rigid.MultibodyArm.from_string`); the run prints which
+and records it as ``welded_base`` (None: the file was attached already).
 
 Desired trajectories: joint i moves 0 -> +/-``--amplitude`` rad (alternating sign)
 with a C^4 rest-to-rest segment over 2 s (``--trajectory waypoints``, the default;
@@ -70,7 +74,11 @@ def _arms(args):
         rigid_true = MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.015, m2=1.015,
                                                                                I1=0.0845)))
     else:
-        rigid_nom = rigid_true = MultibodyArm.from_file(args.model)
+        base_link = getattr(args, "base_link", None)
+        rigid_nom = rigid_true = MultibodyArm.from_file(args.model, base_link=base_link)
+        if rigid_nom.base_note is not None:
+            hint = " (choose another with --base-link)" if base_link is None else ""
+            print(f"[nlink] {rigid_nom.base_note}{hint}", flush=True)
     n = rigid_nom.n
     K = np.array(args.stiffness, dtype=float)
     J0 = np.array(args.motor_inertia, dtype=float)
@@ -146,6 +154,7 @@ def run_nlink(args) -> dict:
           flush=True)
     res = simulate(config, progress=lambda line: print(line, flush=True))
     res.record["model"] = args.model
+    res.record["welded_base"] = getattr(nominal.rigid, "welded_base", None)
     res.extra["finite"] = bool(all(np.all(np.isfinite(v)) for v in res.ports.values()))
     summary = res.summary()
     out = Path(args.out)

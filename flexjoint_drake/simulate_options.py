@@ -5,7 +5,8 @@ is an alias). Options that make sense for every arm (gains, disturbance, traject
 integrator, output, and the plant's stiffness and motor inertia) are shared; their
 defaults depend on the arm (the paper's values for one link). An option that applies
 to one kind of arm only fails on the other with exit status 2 and a message that names
-what to use instead (:class:`~flexjoint_drake.config.ConfigError`).
+what to use instead (:class:`~flexjoint_drake.config.ConfigError`); so does an option of
+robot descriptions (``--base-link``) given with the built-in ``two-link`` arm.
 
 :func:`add_simulate_arguments` declares the options (every default None: "not given");
 :func:`resolve` checks them against the model and fills in the model's defaults.
@@ -20,8 +21,8 @@ from .config import (ConfigError, DisturbanceConfig, Gains, INTEGRATORS, Simulat
                      TRAJECTORY_KINDS, TRUE_PLANT)
 from .spong import SpongGains
 
-__all__ = ["add_simulate_arguments", "resolve", "ONE_LINK_ONLY", "N_LINK_ONLY", "model_kind",
-           "dead_zone_value"]
+__all__ = ["add_simulate_arguments", "resolve", "ONE_LINK_ONLY", "N_LINK_ONLY", "FILE_ONLY",
+           "model_kind", "dead_zone_value"]
 
 ONE_LINK = "one-link"
 N_LINK = "n-link"
@@ -55,6 +56,13 @@ N_LINK_ONLY = {
     "f_margin": "the one-link bound F is exact (a maximum over the box's vertices)",
     "start": "use --on-surface or --q1-0 --q1dot-0 --q2-0 --q2dot-0 for --model one-link",
     "q1_offset": "use --q1-0 for --model one-link",
+    "base_link": "the one-link example has no robot description; --base-link is for --model "
+                 "ARM.urdf|ARM.sdf",
+}
+#: Options of robot descriptions (files) only, with what the built-in two-link arm offers.
+FILE_ONLY = {
+    "base_link": "the built-in two-link arm is fixed to the world; --base-link is for --model "
+                 "ARM.urdf|ARM.sdf",
 }
 
 _G, _D, _S, _SG = Gains(), DisturbanceConfig(), SimulationOptions(), SpongGains()
@@ -79,7 +87,7 @@ DEFAULTS = {
                  t_final=0.5, log_period=0.01, integrator="runge_kutta3", accuracy=1e-4,
                  fixed_step=None, on_surface=False, name=None, out="results", no_plot=False,
                  case=2, k_error=0.05, bandwidth=50.0, kp=None, no_projection=False,
-                 f_bound="auto", f_margin=1.5, start="rest", q1_offset=0.0),
+                 f_bound="auto", f_margin=1.5, start="rest", q1_offset=0.0, base_link=None),
 }
 
 
@@ -118,7 +126,9 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
     arm = p.add_argument_group("arm")
     arm.add_argument("--model", default=None, metavar="one-link|two-link|ARM.urdf|ARM.sdf",
                      help="the arm: the paper's one-link example (default), the planar "
-                          "two-link arm, or a serial revolute arm from a URDF/SDF file")
+                          "two-link arm, or a serial revolute arm from a URDF/SDF file (a file "
+                          "that does not attach it to the world gets its root link welded, "
+                          "see --base-link)")
     arm.add_argument("--model-file", default=None, metavar="ARM.urdf",
                      help="alias of --model ARM.urdf")
     arm.add_argument("--stiffness", type=float, nargs="+", default=None, metavar="K",
@@ -252,6 +262,11 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                            "sigma(0) = 0; unloaded: q2 = q1")
     nl_g.add_argument("--q1-offset", type=float, default=None,
                       help="|q1(0) - q1d(0)| [rad], alternating sign per joint (default 0)")
+    nl_g.add_argument("--base-link", default=None, metavar="NAME",
+                      help="URDF/SDF files: the link welded to the world (its frame becomes the "
+                           "world frame), a root link or one fixed to it (default: a file "
+                           "not attached to the world gets its one root link welded; a file "
+                           "with a joint from 'world' is used as it is)")
 
 
 def resolve(args: argparse.Namespace) -> tuple[str, argparse.Namespace]:
@@ -263,6 +278,8 @@ def resolve(args: argparse.Namespace) -> tuple[str, argparse.Namespace]:
     model = args.model_file or args.model or ONE_LINK
     kind = model_kind(model)
     foreign = ONE_LINK_ONLY if kind == N_LINK else N_LINK_ONLY
+    if model == "two-link":
+        foreign = {**foreign, **FILE_ONLY}
     for dest, advice in foreign.items():
         if getattr(args, dest, None) is not None:
             option = "--" + dest.replace("_", "-")

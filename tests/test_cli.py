@@ -105,3 +105,81 @@ def test_simulate_figure_is_titled_with_its_run():
     plt.close(fig)
     assert "run k5" in title and "k = 5 N m/rad" in title and "sign switching" in title
     assert "on-surface start" in title
+
+
+def _robot_descriptions(tmp_path):
+    """URDF files of the planar two-link arm as vendors ship arms: 'root.urdf' (root link
+    'base', no joint to the world), 'welded.urdf' (the same with a fixed joint from 'world'),
+    'mounted.urdf' ('base' fixed to a root link 'mount', rotated), 'two_roots.urdf' (plus a
+    free link 'cart')."""
+    from flexjoint_drake.rigid import planar_two_link_urdf
+    welded = planar_two_link_urdf()
+    weld = ('  <joint name="base_weld" type="fixed">\n    <parent link="world"/>\n'
+            '    <child link="base"/>\n  </joint>\n')
+    assert weld in welded
+    root = welded.replace(weld, "")
+    mounted = root.replace('  <link name="base"/>', """  <link name="mount"/>
+  <link name="base"/>
+  <joint name="mount_base" type="fixed">
+    <parent link="mount"/><child link="base"/><origin rpy="0.3 0.5 -0.2"/>
+  </joint>""")
+    cart = ('  <link name="cart"><inertial><mass value="1"/><inertia ixx="0.1" iyy="0.1" '
+            'izz="0.1" ixy="0" ixz="0" iyz="0"/></inertial></link>\n</robot>')
+    files = {"root": root, "welded": welded, "mounted": mounted,
+             "two_roots": root.replace("</robot>", cart)}
+    for name, text in files.items():
+        (tmp_path / f"{name}.urdf").write_text(text)
+    return {name: str(tmp_path / f"{name}.urdf") for name in files}
+
+
+def test_a_urdf_without_world_joint_runs_with_its_root_link_welded(tmp_path, capsys):
+    """`simulate --model ARM.urdf` on a file whose root link has no joint to the world welds
+    it, prints one line saying so, records it, and runs the explicitly welded file's run;
+    --base-link chooses another link."""
+    import numpy as np
+    files = _robot_descriptions(tmp_path)
+    run = ["--t-final", "2e-3", "--log-period", "1e-3", "--no-plot", "--out", str(tmp_path)]
+    assert main(["simulate", "--model", files["root"], "--name", "root"] + run) == 0
+    out = capsys.readouterr().out
+    line = "[nlink] welded root link 'base' to the world (choose another with --base-link)"
+    assert out.splitlines().count(line) == 1
+    assert main(["simulate", "--model", files["welded"], "--name", "welded"] + run) == 0
+    assert "welded root link" not in capsys.readouterr().out     # attached: nothing to say
+    runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
+    assert runs["root"]["welded_base"] == "base" and runs["welded"]["welded_base"] is None
+    # No tolerance: the two plants give bitwise the same dynamics (tests/test_rigid.py), so
+    # the runs are the same floating-point operations.
+    a, b = (np.loadtxt(tmp_path / name / "trajectory.csv", delimiter=",", skiprows=1)
+            for name in ("root", "welded"))
+    assert a.shape[0] >= 3 and np.array_equal(a, b)
+    assert main(["simulate", "--model", files["mounted"], "--base-link", "base",
+                 "--name", "chosen"] + run) == 0
+    assert ("[nlink] welded link 'base' to the world, as asked (root link 'mount' is fixed "
+            "to it)") in capsys.readouterr().out.splitlines()
+    runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
+    assert runs["chosen"]["welded_base"] == "base"
+
+
+def test_a_base_that_cannot_be_welded_exits_2_with_one_line(tmp_path, capsys):
+    """A mistyped --base-link (did you mean), several root links, or --base-link with an arm
+    that has no file: exit 2, one line naming --base-link, nothing simulated, no traceback."""
+    files = _robot_descriptions(tmp_path)
+    out = ["--out", str(tmp_path), "--no-plot"]
+    for argv, words in [
+        (["--model", files["root"], "--base-link", "bsae"],
+         ["base_link (--base-link) 'bsae' is not a link", "did you mean 'base'?"]),
+        (["--model", files["mounted"], "--base-link", "link2"],
+         ["'link2' is moved by revolute joint 'joint2'", "'mount', 'base'"]),
+        (["--model", files["two_roots"]],
+         ["floating base", "'base', 'cart'", "--base-link NAME"]),
+        (["--model", "two-link", "--base-link", "base"],
+         ["--base-link does not apply to --model two-link", "ARM.urdf"]),
+        (["--base-link", "base"], ["--base-link does not apply to --model one-link"]),
+    ]:
+        assert main(["simulate"] + argv + out) == 2
+        captured = capsys.readouterr()
+        lines = captured.err.splitlines()
+        assert len(lines) == 1 and lines[0].startswith("flexjoint-drake: error: "), captured.err
+        assert "Traceback" not in captured.err and "simulating" not in captured.out
+        for w in words:
+            assert w in lines[0], lines[0]
