@@ -466,6 +466,27 @@ def test_base_link_chooses_the_link_whose_frame_is_the_world_frame(closed_form):
     _same_dynamics(root, default, 2)
 
 
+def test_an_sdformat_root_link_is_welded_at_its_pose_in_the_file(closed_form):
+    """SDFormat places every link in the model frame: the default weld keeps the root link's
+    <pose>, so the arm is the one authored (the closed form, as the file welding 'base' to
+    'world'; a weld at the origin would tilt it by 0.4 rad); base_link='base' puts that
+    link's frame at the world's instead.
+
+    Tolerance RTOL (module docstring): the same plant, or the closed form by other formulas;
+    the tilt the identity weld would give changes G by 4.5 N m (measured)."""
+    weld = '<joint name="base_weld" type="fixed"><parent>world</parent><child>base</child></joint>'
+    posed = planar_two_link_sdf(PARAMS).replace(
+        '<link name="base"/>', '<link name="base"><pose>0.1 0 0.5 0 0.4 0</pose></link>')
+    assert weld in posed
+    arm = MultibodyArm.from_string(posed.replace(weld, ""), "sdf")
+    assert arm.base_note == "welded root link 'base' to the world at its pose in the file"
+    _same_dynamics(arm, MultibodyArm.from_string(posed, "sdf"), 2)
+    _same_dynamics(arm, closed_form, 2)
+    chosen = MultibodyArm.from_string(posed.replace(weld, ""), "sdf", base_link="base")
+    X_WB = chosen.plant.GetBodyByName("base").EvalPoseInWorld(chosen.context)
+    assert X_WB.IsExactlyIdentity()          # a weld at the identity: no arithmetic, exact
+
+
 def test_weld_base_is_the_deprecated_name_of_base_link(closed_form):
     with pytest.warns(DeprecationWarning, match="base_link"):
         arm = MultibodyArm.from_string(_urdf_variant("floating"), weld_base="base")

@@ -10,9 +10,10 @@ link):
 * every joint is revolute (URDF ``revolute``/``continuous``) or fixed;
 * the base is fixed to the world. A model whose links are not attached to
   the world (most robot descriptions: Drake would give their root link a
-  free 6-dof joint) gets its root link welded to the world at the origin,
-  reported in :attr:`MultibodyArm.welded_base`; ``base_link=NAME`` welds
-  another link, fixed to the root one, so that NAME's frame is the world's.
+  free 6-dof joint) gets its root link welded to the world at its pose in
+  the file (for URDF the world origin), reported in
+  :attr:`MultibodyArm.welded_base`; ``base_link=NAME`` welds the root link
+  so that NAME's frame (the root's or a link fixed to it) is the world's.
   Several root links, or a free body beside an arm fixed to the world, are
   rejected (which one is the base would be a guess);
 * the revolute joints form one serial chain from the world to the tip
@@ -122,10 +123,11 @@ class MultibodyArm:
         base_link : str, optional
             The link fixed to the world, for a model not attached to the world
             (no joint from ``world``). None (the default): the model's root
-            link (the one link without a parent joint) is welded at the world
-            origin, and several root links are an error. A name: that link's
-            frame becomes the world frame; it must be a root link or a link
-            joined to one by fixed joints only. Either way
+            link (the one link without a parent joint) is welded to the world
+            at its pose in the file (URDF: the origin; SDFormat: its
+            ``<pose>``), and several root links are an error. A name: that
+            link's frame becomes the world frame; it must be a root link or a
+            link joined to one by fixed joints only. Either way
             :attr:`welded_base` says which link was welded. A model already
             attached to the world is loaded as it is (``base_link`` must then
             be None).
@@ -321,8 +323,10 @@ def _weld_base(plant, source, base_link):
             return None, None
         if len(roots) == 1 and not attached:
             root = roots[0]
-            plant.WeldFrames(plant.world_frame(), root.body_frame())
-            return root.name(), f"welded root link '{root.name()}' to the world"
+            X_WR = plant.GetDefaultFloatingBaseBodyPose(root)     # URDF: the identity
+            plant.WeldFrames(plant.world_frame(), root.body_frame(), X_WR)
+            where = "" if X_WR.IsExactlyIdentity() else " at its pose in the file"
+            return root.name(), f"welded root link '{root.name()}' to the world{where}"
         names, one = _names(b.name() for b in roots), len(roots) == 1
         if attached:
             also = (f", or weld it to the world too with base_link='{roots[0].name()}' "
