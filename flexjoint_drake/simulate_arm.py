@@ -11,6 +11,10 @@ Models: ``two-link`` (the planar 2-link arm of :mod:`flexjoint_drake.rigid.plana
 the true plant is a perturbed arm inside the +/-3 % base-parameter box, as in
 tests/test_nlink.py) or a ``.urdf`` / ``.sdf`` file (the true plant is the
 file's arm itself: no inertia mismatch; only J differs, by half the J box).
+A file whose links are not attached to the world gets its root link welded to
+the world (``--base-link NAME`` welds another, see
+:meth:`~flexjoint_drake.rigid.MultibodyArm.from_string`); the run prints which
+and records it as ``welded_base`` (None: the file was attached already).
 
 Desired trajectories: joint i moves 0 -> +/-``--amplitude`` rad (alternating sign)
 with a C^4 rest-to-rest segment over 2 s (``--trajectory waypoints``, the default;
@@ -60,24 +64,28 @@ from .simulate_options import dead_zone_value
 __all__ = ["cli_main", "run_nlink", "nlink_config", "nominal_arm"]
 
 
-def _rigid_arms(model: str):
+def _rigid_arms(model: str, base_link: str | None = None, quiet: bool = False):
     """(nominal, true) rigid arms of ``--model``: the planar 2-link arm and its perturbed
-    twin, or the file's arm twice."""
+    twin, or the file's arm twice (its root link welded to the world, or ``base_link``'s;
+    the weld is printed unless ``quiet``)."""
     from .rigid import MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
     if model == "two-link":
         nom = PlanarTwoLinkParameters()
         return (MultibodyArm.from_string(planar_two_link_urdf(nom)),
                 MultibodyArm.from_string(planar_two_link_urdf(nom.replace(m1=1.015, m2=1.015,
                                                                           I1=0.0845))))
-    rigid = MultibodyArm.from_file(model)
+    rigid = MultibodyArm.from_file(model, base_link=base_link)
+    if rigid.base_note is not None and not quiet:
+        hint = " (choose another with --base-link)" if base_link is None else ""
+        print(f"[nlink] {rigid.base_note}{hint}", flush=True)
     return rigid, rigid
 
 
-def nominal_arm(args):
-    """The nominal FlexibleArm of the resolved options (``--model``, ``--stiffness``,
-    ``--motor-inertia``)."""
+def nominal_arm(args, quiet: bool = False):
+    """The nominal FlexibleArm of the resolved options (``--model``, ``--base-link``,
+    ``--stiffness``, ``--motor-inertia``)."""
     from .rigid import FlexibleArm
-    rigid_nom, _ = _rigid_arms(args.model)
+    rigid_nom, _ = _rigid_arms(args.model, getattr(args, "base_link", None), quiet)
     J0, K = _joint_values(args, rigid_nom.n)
     return FlexibleArm(rigid_nom, J=J0, K=K)
 
@@ -99,7 +107,7 @@ def _arms(args):
     from .rigid import FlexibleArm
     from .nlink.craig import Case3Box
     from .nlink.model import NLinkBox
-    rigid_nom, rigid_true = _rigid_arms(args.model)
+    rigid_nom, rigid_true = _rigid_arms(args.model, getattr(args, "base_link", None))
     J0, K = _joint_values(args, rigid_nom.n)
     k_rel = 0.06 if args.case == 3 else 0.1
     if args.case in (2, 3) and not abs(args.k_error) <= k_rel:
@@ -174,6 +182,7 @@ def run_nlink(args) -> dict:
           flush=True)
     res = simulate(config, progress=lambda line: print(line, flush=True))
     res.record["model"] = args.model
+    res.record["welded_base"] = getattr(config.nominal_arm.rigid, "welded_base", None)
     res.extra["finite"] = bool(all(np.all(np.isfinite(v)) for v in res.ports.values()))
     summary = res.summary()
     out = Path(args.out)

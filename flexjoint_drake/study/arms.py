@@ -55,7 +55,7 @@ _OPTIONS = ("stiffness", "motor_inertia", "lam", "kd", "gamma_inv", "phi", "boun
             "eps", "switching", "dead_zone", "kp", "kv", "disturbance_amplitude",
             "disturbance_frequency", "disturbance_offset", "trajectory", "amplitude",
             "frequency", "t_final", "log_period", "bandwidth", "no_projection", "f_bound",
-            "f_margin", "start", "q1_offset")
+            "f_margin", "start", "q1_offset", "base_link")
 
 
 @dataclass(frozen=True)
@@ -168,10 +168,15 @@ class ArmStudySpec:
     def sample_seed(self, index: int) -> int:
         return sample_seed(self.seed, index)
 
+    def nominal_arm(self):
+        """The nominal FlexibleArm (built once per process)."""
+        return _nominal(self)
+
     def args(self, case: int) -> argparse.Namespace:
         """simulate's resolved n-link options for ``case``."""
         from ..simulate_options import DEFAULTS, N_LINK
-        values = {**DEFAULTS[N_LINK], **self.options, "model": self.model, "case": case,
+        values = {**DEFAULTS[N_LINK], "base_link": None, **self.options, "model": self.model,
+                  "case": case,
                   "fixed_step": None, "name": None}
         for k in ("stiffness", "motor_inertia", "gamma_inv"):
             if values.get(k) is not None and np.ndim(values[k]) == 0:
@@ -231,7 +236,7 @@ def _nominal(spec: ArmStudySpec):
     key = (spec.model, repr(sorted(spec.options.items())))
     if key not in _NOMINAL:
         from ..simulate_arm import nominal_arm
-        _NOMINAL[key] = nominal_arm(spec.args(spec.cases[0]))
+        _NOMINAL[key] = nominal_arm(spec.args(spec.cases[0]), quiet=True)
     return _NOMINAL[key]
 
 

@@ -78,6 +78,9 @@ def add_cli_arguments(p) -> None:
                           "mass=0.05,com=0.02,inertia=0.05,J=0.05,K=0.1 (one value for all links, "
                           "or one per link: mass=0.05:0.03); default "
                           + _DEFAULTS["uncertainty"] + "; the controller's box is derived from it")
+    arm.add_argument("--base-link", default=None, metavar="NAME",
+                     help="the link welded to the world for a URDF/SDF arm (default: its one root "
+                          "link)")
     p.add_argument("--resume", action="store_true", help="continue the study in --out, skipping "
                                                          "finished samples")
     p.add_argument("--overwrite", action="store_true", help="replace a study already in --out")
@@ -137,6 +140,8 @@ def spec_from_args(a):
         from .arms import ArmStudySpec
         if v["t_final"] is not None:
             options = {**options, "t_final": v["t_final"]}
+        if getattr(a, "base_link", None) is not None:
+            options = {**options, "base_link": a.base_link}
         cases = (1, 2, 3) if v["case"] == "all" else (int(v["case"]),)
         return ArmStudySpec(samples=v["samples"], seed=v["seed"], model=v["model"], cases=cases,
                             uncertainty=Uncertainty.parse(v["uncertainty"]), options=options,
@@ -174,6 +179,9 @@ def cli_main(a) -> int:
               "samples/s) ...", flush=True)
         startup = prepare(spec)
         print("  ready in " + ", ".join(f"{c} {t:.1f} s" for c, t in startup.items()), flush=True)
+        note = getattr(spec.nominal_arm().rigid, "base_note", None)
+        if note:
+            print(f"  {note} (choose another with --base-link)", flush=True)
     else:
         startup = None
         print(f"montecarlo: {spec.samples} samples, seed {spec.seed}, controllers "
