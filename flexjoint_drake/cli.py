@@ -10,12 +10,12 @@ import argparse
 import difflib
 import re
 import sys
-import tempfile
 from pathlib import Path
 
 from .config import (ConfigError, DisturbanceConfig, Gains, InitialState,
                      KwanYeungConfig, PAPER_BOX, SimulationOptions, TRUE_PLANT,
                      TrajectoryConfig)
+from .results import check_writable
 from .estimator import dead_zone_radius
 from .analysis import nominal_stiffness_box
 from .closed_loop import simulate
@@ -273,20 +273,6 @@ def stability_map_command(args) -> dict:
                              f"linearly stable (estimates frozen) for every swept k >= {k:.4g} N m/rad"))
     print(f"wrote {json_path} and {png_path}")
     return result
-
-
-def check_writable(out) -> Path:
-    """Create the output folder ``out`` if needed and check that files can be written in it,
-    before anything is simulated; raises :class:`ConfigError` naming ``--out`` otherwise."""
-    path = Path(out)
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-check-"):
-            pass
-    except OSError as exc:
-        reason = exc.strerror or type(exc).__name__
-        raise ConfigError(f"cannot write --out {out}: {reason}") from None
-    return path
 
 
 class _Parser(argparse.ArgumentParser):

@@ -10,11 +10,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .config import ConfigError
 from .estimator import THETA_NAMES
 from .tracking import TRACKING_NAMES
 from .lyapunov import LYAPUNOV_NAMES
@@ -24,7 +26,7 @@ from .trajectories import Q1D_NAMES
 from .sliding import SLIDING_NAMES
 from .testing import largest_rise
 
-__all__ = ["Result", "run_contract", "collect_result", "write_summary", "CSV_COLUMNS",
+__all__ = ["Result", "run_contract", "collect_result", "write_summary", "check_writable", "CSV_COLUMNS",
            "max_rise", "load_trajectory_csv", "logged_ports", "signals_of", "config_record",
            "reaching_of", "PORT_SIGNALS"]
 
@@ -362,3 +364,17 @@ def collect_result(*, name, system, context, config, outcome) -> Result:
         divergence_time=outcome.divergence_time, divergence_reason=outcome.divergence_reason,
         wall_time=outcome.wall_time, steps=outcome.steps, config=config,
         record=config_record(config), ports=ports)
+
+
+def check_writable(out) -> Path:
+    """Create the output folder ``out`` if needed and check that files can be written in it,
+    before anything is simulated; raises :class:`ConfigError` naming ``--out`` otherwise."""
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".write-check-"):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ConfigError(f"cannot write --out {out}: {reason}") from None
+    return path

@@ -167,7 +167,7 @@ def cli_main(a) -> int:
     v, _ = resolved_options(a)
     out = Path(v["out"])
     if a.study:                       # the command line's --out was checked before
-        from ..cli import check_writable
+        from ..results import check_writable
         check_writable(out)
     backend = "dask" if a.scheduler else v["backend"]
     if hasattr(spec, "cases"):
