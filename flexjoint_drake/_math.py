@@ -94,3 +94,10 @@ def where(cond, a, b):
     if isinstance(cond, (bool, np.bool_)):
         return a if cond else b
     return np.where(cond, a, b)
+
+
+def sample_seed(seed: int, index: int) -> int:
+    """The seed of sample ``index`` of a study with seed ``seed`` (a 64-bit integer):
+    ``SeedSequence(entropy=seed, spawn_key=(index,))`` reduced to one integer."""
+    ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(int(index),))
+    return int(ss.generate_state(1, np.uint64)[0])

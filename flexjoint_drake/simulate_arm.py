@@ -103,11 +103,44 @@ def _joint_values(args, n):
     return np.broadcast_to(J0, (n,)).copy(), np.broadcast_to(K, (n,)).copy()
 
 
+def _uncertain_arms(args, rigid_nom):
+    """(nominal, true, box) of ``--uncertainty``: the box derived from it, the true arm
+    ``--true-arm`` (nominal, random with ``--seed``, or a file)."""
+    from .rigid import FlexibleArm, MultibodyArm
+    from .nlink.uncertainty import Uncertainty, derive_box, sample_arms
+    from ._math import sample_seed
+    J0, K = _joint_values(args, rigid_nom.n)
+    nominal = FlexibleArm(rigid_nom, J=J0, K=K)
+    uncertainty = Uncertainty.parse(args.uncertainty)
+    box, _ = derive_box(nominal, uncertainty, args.case)
+    choice = args.true_arm or "nominal"
+    if choice == "nominal":
+        true = nominal
+    elif choice == "random":
+        true = sample_arms(nominal, uncertainty, args.case, [sample_seed(args.seed, 0)])[0]
+    else:
+        true = FlexibleArm(MultibodyArm.from_file(choice, base_link=getattr(args, "base_link", None)),
+                           J=J0, K=K)
+        if true.rigid.regressor_model.n_theta != rigid_nom.regressor_model.n_theta or true.n != nominal.n:
+            raise ConfigError(f"--true-arm {choice} is not an arm of --model {args.model}'s geometry")
+        missing = box.contains(true.rigid.theta(), J0, float(K[0])) if args.case != 3 else \
+            box.rigid.contains(true.rigid.theta(), J0, float(K[0]))
+        missing = [m for m in missing if not m.startswith("k")]
+        if missing:
+            raise ConfigError(f"--true-arm {choice} lies outside the box --uncertainty derives: "
+                              f"{'; '.join(missing[:3])}")
+    return nominal, true, box
+
+
 def _arms(args):
     from .rigid import FlexibleArm
     from .nlink.craig import Case3Box
     from .nlink.model import NLinkBox
     rigid_nom, rigid_true = _rigid_arms(args.model, getattr(args, "base_link", None))
+    if getattr(args, "uncertainty", None) is not None:
+        return _uncertain_arms(args, rigid_nom)
+    if getattr(args, "true_arm", None) is not None:
+        raise ConfigError("--true-arm needs --uncertainty (the box it must lie in)")
     J0, K = _joint_values(args, rigid_nom.n)
     k_rel = 0.06 if args.case == 3 else 0.1
     if args.case in (2, 3) and not abs(args.k_error) <= k_rel:
@@ -183,6 +216,11 @@ def run_nlink(args) -> dict:
     res = simulate(config, progress=lambda line: print(line, flush=True))
     res.record["model"] = args.model
     res.record["welded_base"] = getattr(config.nominal_arm.rigid, "welded_base", None)
+    if getattr(args, "uncertainty", None) is not None:
+        from .nlink.uncertainty import Uncertainty
+        res.record["uncertainty"] = Uncertainty.parse(args.uncertainty).to_dict()
+        res.record["true_arm"] = {"choice": args.true_arm or "nominal",
+                                  "seed": args.seed if args.true_arm == "random" else None}
     res.extra["finite"] = bool(all(np.all(np.isfinite(v)) for v in res.ports.values()))
     summary = res.summary()
     out = Path(args.out)

@@ -54,6 +54,11 @@ N_LINK_ONLY = {
     "no_projection": "--no-projection is Case 3's (n-link arms)",
     "f_bound": "the one-link bound F is exact (a maximum over the box's vertices)",
     "f_margin": "the one-link bound F is exact (a maximum over the box's vertices)",
+    "uncertainty": "set the true plant with --link-inertia, --mgl, --stiffness, --motor-inertia "
+                   "and the box with --box-k0 for --model one-link",
+    "true_arm": "set the true plant with --link-inertia, --mgl, --stiffness, --motor-inertia "
+                "for --model one-link",
+    "seed": "the one-link run draws nothing (montecarlo --seed draws plants)",
     "start": "use --on-surface or --q1-0 --q1dot-0 --q2-0 --q2dot-0 for --model one-link",
     "q1_offset": "use --q1-0 for --model one-link",
     "base_link": "the one-link example has no robot description; --base-link is for --model "
@@ -87,7 +92,8 @@ DEFAULTS = {
                  t_final=0.5, log_period=0.01, integrator="runge_kutta3", accuracy=1e-4,
                  fixed_step=None, on_surface=False, name=None, out="results", no_plot=False,
                  case=2, k_error=0.05, bandwidth=50.0, kp=None, no_projection=False,
-                 f_bound="auto", f_margin=1.5, start="rest", q1_offset=0.0, base_link=None),
+                 f_bound="auto", f_margin=1.5, start="rest", q1_offset=0.0, base_link=None,
+                 uncertainty=None, true_arm=None, seed=0),
 }
 
 
@@ -257,6 +263,16 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                            "are used; the default)")
     nl_g.add_argument("--f-margin", type=float, default=None,
                       help="margin of --f-bound linear on its second-order rest (default 1.5)")
+    nl_g.add_argument("--uncertainty", default=None, metavar="SPEC",
+                      help="the arm's uncertainty per physical quantity, e.g. mass=0.05,com=0.02,"
+                           "inertia=0.05,J=0.05,K=0.1 (relative half-widths, one value or one per "
+                           "link): the controller's box is derived from it (default: a +/-3 %% "
+                           "base-parameter box, Case 3 +/-2 %%, and --k-error)")
+    nl_g.add_argument("--true-arm", default=None, metavar="nominal|random|FILE",
+                      help="with --uncertainty: the simulated arm, the nominal one (default), one "
+                           "drawn with --seed, or another URDF/SDF file of the same geometry")
+    nl_g.add_argument("--seed", type=int, default=None,
+                      help="--true-arm random: the draw's seed (default 0)")
     nl_g.add_argument("--start", choices=("rest", "surface", "unloaded"), default=None,
                       help="rest: springs pre-tensioned, motors at rest (default); surface: "
                            "sigma(0) = 0; unloaded: q2 = q1")

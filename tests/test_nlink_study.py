@@ -127,3 +127,23 @@ def test_montecarlo_cli_n_link_options_and_study_file(tmp_path, capsys):
     bad.write_text('[study]\nsampels = 3\n')
     assert main(["montecarlo", "--study", str(bad), "--out", str(tmp_path / "y")]) == 2
     assert "unknown [study] key(s) ['sampels']" in capsys.readouterr().err
+
+
+def test_simulate_with_uncertainty_and_a_true_arm(tmp_path, capsys):
+    """The same uncertainty drives one run: the derived box, a random true arm by --seed
+    (study sample 0 of that seed), recorded in the summary; bad combinations exit 2."""
+    out = tmp_path / "run"
+    assert main(["simulate", "--model", "two-link", "--uncertainty", "mass=0.05,J=0.05,K=0.1",
+                 "--true-arm", "random", "--seed", "3", "--t-final", "0.2", "--out", str(out),
+                 "--no-plot"]) == 0
+    run = json.loads((out / "summary.json").read_text())["runs"]["nlink_two-link_case2"]
+    assert run["uncertainty"]["mass"] == [0.05] and run["true_arm"] == {"choice": "random", "seed": 3}
+    spec = ArmStudySpec(samples=1, seed=3, uncertainty=Uncertainty.parse("mass=0.05,J=0.05,K=0.1"))
+    drawn = sample_arms(spec.nominal_arm(), spec.uncertainty, 2, [spec.sample_seed(0)])[0]
+    assert run["true_parameters"]["theta_r"] == drawn.theta_r[0].tolist()
+    assert not run["diverged"]
+    capsys.readouterr()
+    assert main(["simulate", "--model", "two-link", "--true-arm", "random", "--out", str(out)]) == 2
+    assert "--true-arm needs --uncertainty" in capsys.readouterr().err
+    assert main(["simulate", "--uncertainty", "mass=0.1", "--out", str(out)]) == 2
+    assert "--uncertainty does not apply to --model one-link" in capsys.readouterr().err

@@ -25,6 +25,7 @@ from ..config import (ConfigError, DisturbanceConfig, SimulationOptions, Traject
                       _Replaceable)
 from ..rigid import FlexibleArm
 from .craig import Case3Box
+from .diagram import ArmParameters
 from .model import NLinkBox, NLinkGains
 
 __all__ = ["NLinkConfig", "STARTS"]
@@ -81,7 +82,8 @@ class NLinkConfig(_Replaceable):
     Parameters
     ----------
     true_arm, nominal_arm : FlexibleArm
-        The simulated plant and the controller's model, the same number n of joints
+        The simulated plant (or the :class:`~.diagram.ArmParameters` of one arm, e.g. a
+        sampled one) and the controller's model, the same number n of joints
         (same geometry, other inertias allowed; Case 2: both K = k I; Case 1: the same K).
     gains : NLinkGains
         Design gains; ``gains.case`` selects the case.
@@ -120,12 +122,16 @@ class NLinkConfig(_Replaceable):
     name: str | None = None
 
     def __post_init__(self):
-        for f in ("true_arm", "nominal_arm"):
-            if not isinstance(getattr(self, f), FlexibleArm):
-                raise ConfigError(f"{f} must be a FlexibleArm, got {type(getattr(self, f)).__name__}")
+        if not isinstance(self.nominal_arm, FlexibleArm):
+            raise ConfigError(f"nominal_arm must be a FlexibleArm, got {type(self.nominal_arm).__name__}")
+        if not isinstance(self.true_arm, (FlexibleArm, ArmParameters)) or (
+                isinstance(self.true_arm, ArmParameters) and self.true_arm.batch_size != 1):
+            raise ConfigError(f"true_arm must be a FlexibleArm or the ArmParameters of one arm, got "
+                              f"{type(self.true_arm).__name__}")
         n = self.nominal_arm.n
-        if self.true_arm.n != n:
-            raise ConfigError(f"true_arm has {self.true_arm.n} joints, nominal_arm {n}: "
+        n_true = self.true_arm.n if isinstance(self.true_arm, FlexibleArm) else self.true_arm.J.shape[1]
+        if n_true != n:
+            raise ConfigError(f"true_arm has {n_true} joints, nominal_arm {n}: "
                               f"both arms must have the same joints")
         if not isinstance(self.gains, NLinkGains):
             raise ConfigError(f"gains must be an NLinkGains, got {type(self.gains).__name__}")
@@ -167,6 +173,8 @@ class NLinkConfig(_Replaceable):
         n = self.n
 
         def arm(a):
+            if isinstance(a, ArmParameters):
+                return {"theta_r": a.theta_r[0].tolist(), "J": a.J[0].tolist(), "K": a.K[0].tolist()}
             return {"theta_r": np.asarray(reg.theta(a.rigid.lumped_parameters()), float).tolist(),
                     "J": np.asarray(a.J, float).tolist(),
                     "K": np.broadcast_to(np.asarray(a.K, float), (n,)).tolist()}

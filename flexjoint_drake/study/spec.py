@@ -18,6 +18,7 @@ from typing import Mapping
 
 import numpy as np
 
+from .._math import sample_seed
 from ..config import INTEGRATORS, NAMES, ConfigError, KwanYeungConfig, _positive
 from ..ensemble import ENSEMBLE_FIXED_STEP
 from ..spong import SpongGains
@@ -29,10 +30,6 @@ CONTROLLERS = ("kwan_yeung", "spong")
 STATUSES = ("ok", "diverged", "error")
 
 
-def sample_seed(seed: int, index: int) -> int:
-    """The seed of sample ``index`` of a study with seed ``seed`` (a 64-bit integer)."""
-    ss = np.random.SeedSequence(entropy=int(seed), spawn_key=(int(index),))
-    return int(ss.generate_state(1, np.uint64)[0])
 
 
 def _parameters_from_seed(distributions: Mapping, seed: int) -> dict:
