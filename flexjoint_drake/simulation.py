@@ -21,7 +21,7 @@ from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
 from .results import Result, collect_result
 
 __all__ = ["simulate_kwan_yeung", "advance", "RunOutcome", "make_simulator", "DivergenceGuard",
-           "Progress", "SIGN_FIXED_STEP"]
+           "Progress", "SIGN_FIXED_STEP", "fixed_step_of"]
 
 #: Fixed step [s] used for the ideal ``sign`` switching when none is given.
 #: The discontinuity of sgn(sigma) is not located by events (on the surface it
@@ -122,13 +122,19 @@ class DivergenceGuard:
         return EventStatus.ReachedTermination(self._controller, found[i0])
 
 
+def fixed_step_of(options: SimulationOptions, switching: str = "sat") -> float | None:
+    """The fixed step [s] a run takes: ``options.fixed_step``, else :data:`SIGN_FIXED_STEP`
+    for ``sign`` switching, else None (error control)."""
+    if options.fixed_step is None and switching == "sign":
+        return SIGN_FIXED_STEP
+    return options.fixed_step
+
+
 def make_simulator(system: KwanYeungDiagram, context, options: SimulationOptions,
                    switching: str = "sat") -> Simulator:
     """A Simulator for ``system`` set up from ``options`` (integrator, step, accuracy)."""
     simulator = Simulator(system.diagram, context)
-    fixed = options.fixed_step
-    if fixed is None and switching == "sign":
-        fixed = SIGN_FIXED_STEP
+    fixed = fixed_step_of(options, switching)
     cfg = SimulatorConfig(
         integration_scheme=options.integrator,
         max_step_size=fixed if fixed is not None else options.max_step,
