@@ -1,4 +1,17 @@
-"""Figures of one run: the paper's Fig. 1 panels with V(t) and theta_hat(t); n-joint runs."""
+"""Figures of one run: the paper's Fig. 1 panels with V(t) and theta_hat(t); n-joint runs.
+
+The helpers here are shared by every run figure (and Fig. 2, :func:`flexjoint_drake.spong.plot_fig2`):
+
+* :func:`clip_spikes`: a start-up spike (the on-surface start's torque) does not set the
+  axis; the axis stays on the body of the signal and a triangle on its edge marks the
+  clipped peak, its value and time in the legend;
+* :func:`draw_signal`: a signal logged more densely than a panel has pixel columns (the
+  ideal sgn switching logged at every step) is drawn as its min/max band per bin with the
+  bin mean; :func:`sign_sampling` tells when a sgn run is logged too coarsely to show its
+  chattering (it is then drawn as dots, with a note saying so);
+* :func:`draw_lyapunov`: V on a log axis, or V - V(0) when V spans less than a decade
+  (a log axis would label it 1.1625x10^-7, 1.1630x10^-7, ...).
+"""
 
 from __future__ import annotations
 
@@ -8,8 +21,26 @@ from pathlib import Path
 # display, honours MPLBACKEND, and keeps Jupyter's inline backend in notebooks.
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.colors import is_color_like
 
-__all__ = ["plot_run", "plot_runs", "plot_arm_run"]
+__all__ = ["plot_run", "plot_runs", "plot_arm_run", "clip_spikes", "draw_signal",
+           "draw_lyapunov", "sign_sampling", "BAND_BINS"]
+
+#: Bins of a min/max band across a panel: about one per pixel column (the panels of these
+#: figures are 400-700 pixels wide). A signal with more than 4 samples a bin is banded.
+BAND_BINS = 500
+#: Fraction of the samples in each tail left out of a signal's body: a start-up spike is
+#: shorter than 2 % of the run (the on-surface start's torque: 10 of 1001 samples).
+SPIKE_TAIL = 0.02
+#: A side of the axis is clipped when the signal sticks out past its body by more than
+#: SPIKE_HEIGHT body heights (drawn whole, the body would fill less than half the axis);
+#: the axis then ends SPIKE_MARGIN body heights past the values kept.
+SPIKE_HEIGHT = 1.0
+SPIKE_MARGIN = 0.25
+#: gid of the mark (a triangle on the axis edge) of a clipped peak.
+CLIPPED_PEAK = "clipped_peak"
+#: gid of the boundary-layer band |sigma| <= delta.
+BOUNDARY_LAYER = "boundary_layer"
 
 
 def _mark_reaching(ax, res, color):
@@ -17,60 +48,223 @@ def _mark_reaching(ax, res, color):
         ax.axvline(res.reaching_time, color=color, lw=0.8, ls=":", alpha=0.8)
 
 
+def sign_sampling(res):
+    """(fixed step h [s], log period [s]) of a sgn-switching run logged more coarsely than
+    it steps, else None.
+
+    Such a run's torque and sigma switch at every step; samples every log period are
+    aliased draws of that chattering (often phase-locked to one side), not its range.
+    """
+    config = getattr(res, "config", None)
+    if getattr(getattr(config, "gains", None), "switching", "sat") != "sign":
+        return None
+    from .simulation import fixed_step_of
+    h = fixed_step_of(config.simulation, "sign")
+    period = config.simulation.log_period
+    return (h, period) if period > h * (1.0 + 1e-9) else None  # 1e-9: round-off of equal floats
+
+
+def _sign_note(res, label: str = "") -> str:
+    """The figure's note on a run :func:`sign_sampling` finds too coarsely logged."""
+    h, period = sign_sampling(res)
+    return (f"{label + ': ' if label else ''}sgn switching chatters at the {1e3 * h:g} ms step; "
+            f"the dots of u and sigma are samples every {1e3 * period:g} ms, not their range "
+            f"(--log-period {h:g} draws it)")
+
+
+def _binned(t, x, bins: int):
+    """(bin centre, min, max, mean) of x over ``bins`` equal bins of t (t sorted; NaN ignored)."""
+    edges = np.linspace(t[0], t[-1], bins + 1)
+    starts = np.unique(np.searchsorted(t, edges[:-1], side="left"))
+    starts = starts[starts < len(t)]
+    finite = np.isfinite(x)
+    count = np.add.reduceat(finite.astype(float), starts)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.add.reduceat(np.where(finite, x, 0.0), starts) / count
+    lo, hi = np.fmin.reduceat(x, starts), np.fmax.reduceat(x, starts)
+    centre = 0.5 * (t[starts] + t[np.r_[starts[1:] - 1, len(t) - 1]])
+    return centre, lo, hi, np.where(count > 0, mean, np.nan)
+
+
+def draw_signal(ax, t, x, *, color, ls="-", lw=1.5, label=None, dots: bool = False) -> bool:
+    """Draw x(t) on ``ax``: a line, dots (``dots``), or, when it has more than 4 samples per
+    bin of :data:`BAND_BINS`, its min/max band per bin with the bin mean as the line
+    (the mean of a chattering torque is its equivalent control). Returns whether it banded.
+    """
+    t, x = np.asarray(t, float), np.asarray(x, float)
+    if dots:
+        ax.plot(t, x, ".", color=color, ms=2.5, label=label)
+        return False
+    if len(t) <= 4 * BAND_BINS:
+        ax.plot(t, x, color=color, ls=ls, lw=lw, label=label)
+        return False
+    centre, lo, hi, mean = _binned(t, x, BAND_BINS)
+    ax.fill_between(centre, lo, hi, color=color, alpha=0.3, lw=0)
+    ax.plot(centre, mean, color=color, ls=ls, lw=lw, label=label)
+    return True
+
+
+def clip_spikes(ax, series, unit: str = "") -> list:
+    """Keep the y axis of ``ax`` on the body of the drawn signals; mark each clipped peak.
+
+    ``series``: (t, x, color, name) for each signal drawn (x (T,) or (T, n), column j
+    named joint j + 1; ``color`` one, or one per column). The body is the range between the :data:`SPIKE_TAIL` and
+    1 - SPIKE_TAIL quantiles of all their values. Values beyond it by more than
+    :data:`SPIKE_HEIGHT` body heights are a spike: the axis ends :data:`SPIKE_MARGIN`
+    body heights past the other values on that side, and a triangle on the axis edge at
+    the time of each series' clipped peak (gid :data:`CLIPPED_PEAK`), pointing off the
+    axis, is labelled with the peak's value and time for the panel's legend. A side
+    without a spike keeps the data's extreme. Returns the triangles (none when nothing
+    is clipped).
+    """
+    values = np.concatenate([np.ravel(np.asarray(x, float)) for _, x, _, _ in series])
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return []
+    lo, hi = np.quantile(values, [SPIKE_TAIL, 1.0 - SPIKE_TAIL])
+    height = max(hi - lo, 1e-6 * float(np.max(np.abs(values))))  # 1e-6: a constant body
+    if height == 0.0:
+        return []
+    spike_top, spike_bottom = hi + SPIKE_HEIGHT * height, lo - SPIKE_HEIGHT * height
+    clip_top, clip_bottom = values.max() > spike_top, values.min() < spike_bottom
+    if not (clip_top or clip_bottom):
+        return []
+    body = values[(values <= spike_top) & (values >= spike_bottom)]
+    top = body.max() + SPIKE_MARGIN * height if clip_top else values.max()
+    bottom = body.min() - SPIKE_MARGIN * height if clip_bottom else values.min()
+    pad = 0.05 * (top - bottom)  # matplotlib's own margin, on a side not clipped
+    ax.set_ylim(bottom - (0.0 if clip_bottom else pad), top + (0.0 if clip_top else pad))
+    marks = []
+    for side, clipped, edge, marker in ((1.0, clip_top, top, "^"), (-1.0, clip_bottom, bottom, "v")):
+        if not clipped:
+            continue
+        for t, x, color, name in series:
+            x = np.asarray(x, float).reshape(len(t), -1)
+            i, j = divmod(int(np.argmax(np.where(np.isfinite(x), side * x, -np.inf))), x.shape[1])
+            if not side * x[i, j] > side * edge:
+                continue
+            joint = f" (joint {j + 1})" if x.shape[1] > 1 else ""
+            mark, = ax.plot([t[i]], [edge], marker=marker, ms=9, ls="none",
+                            color=color if is_color_like(color) else color[j],
+                            clip_on=False, zorder=5,
+                            label=f"{name + ': ' if name else ''}off scale, peak "
+                                  f"{x[i, j]:.3g}{unit}{joint} at t = {t[i]:.3g} s")
+            mark.set_gid(CLIPPED_PEAK)
+            marks.append(mark)
+    return marks
+
+
+def draw_lyapunov(ax, series, unit: str = "", floor: float = 1e-300) -> bool:
+    """V of each (t, V, color, label) on ``ax``: on a log axis (values below ``floor``
+    drawn at it), or, when all of them together span less than a decade (no decade tick
+    on a log axis), as V(t) - V(0) with V(0) in the label. Returns whether relative."""
+    positive = np.concatenate([v[np.isfinite(v) & (v > 0)] for _, v, _, _ in series])
+    relative = len(positive) > 0 and positive.max() < 10.0 * positive.min()
+    suffix = f" [{unit}]" if unit else ""
+    for t, V, color, label in series:
+        if relative:
+            draw_signal(ax, t, V - V[0], color=color,
+                        label=f"{label + ', ' if label else ''}V(0) = {V[0]:.6g} {unit}".rstrip())
+        else:
+            draw_signal(ax, t, np.maximum(V, floor), color=color, label=label or None)
+    if relative:
+        ax.set_ylabel("V(t) - V(0)" + suffix)
+    else:
+        ax.set_yscale("log")
+        ax.set_ylabel("V (log scale)" + suffix)
+    return relative
+
+
 def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link flexible joint"):
     """Fig. 1 panels (q1 with q1d, q2, e1, u, sigma) plus V, V' and theta_hat.
 
-    ``results`` is a list of :class:`Result`, drawn over each other
-    (labelled by name). Dotted vertical lines mark the reaching time.
-    Saves a PNG to ``path`` when given; returns the figure.
+    ``results`` is a list of :class:`Result`, drawn over each other (labelled by name);
+    q1d (the first run's) is drawn dashed on top. Dotted vertical lines mark the reaching
+    time. The torque axis is kept on the body of the signals (:func:`clip_spikes`); sigma
+    is on a symmetric log axis, linear inside the boundary layer, when it starts far
+    outside it; the layer |sigma| <= delta is shaded for ``sat`` switching only (sgn has
+    none). Saves a PNG to ``path`` when given; returns the figure.
     """
     fig, axes = plt.subplots(4, 2, figsize=(11, 11), sharex=True)
     ax = axes.ravel()
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    torques, lyapunov, notes = [], [], []
     for i, res in enumerate(results):
         c = colors[i % len(colors)]
         t, lab = res.t, res.name
-        ax[0].plot(t, res["q1"], color=c, label=f"q1 ({lab})")
-        if i == 0:
-            ax[0].plot(t, res["q1d"], "k--", lw=1, label="q1d = 1 - exp(-t)"
-                       if res.config.trajectory.kind == "exponential" else "q1d")
-        ax[1].plot(t, res["q2"], color=c, label=lab)
-        ax[2].plot(t, res["e1"], color=c, label=lab)
-        ax[3].plot(t, res["u"], color=c, label=lab)
-        ax[4].plot(t, res["sigma"], color=c, label=lab)
-        ax[5].semilogy(t, np.maximum(res["V"], 1e-12), color=c, label=lab)
-        ax[6].plot(t, res["V_dot"], color=c, label=f"V' ({lab})")
-        ax[6].plot(t, res["r_eta"], color=c, ls="--", lw=0.8, label=f"r eta ({lab})")
+        dots = sign_sampling(res) is not None
+        if dots:
+            notes.append(_sign_note(res, lab if len(results) > 1 else ""))
+        draw_signal(ax[0], t, res["q1"], color=c, label=f"q1 ({lab})")
+        draw_signal(ax[1], t, res["q2"], color=c, label=lab)
+        draw_signal(ax[2], t, res["e1"], color=c, label=lab)
+        draw_signal(ax[3], t, res["u"], color=c, label=lab, dots=dots)
+        draw_signal(ax[4], t, res["sigma"], color=c, label=lab, dots=dots)
+        torques.append((t, res["u"], c, lab if len(results) > 1 else ""))
+        lyapunov.append((t, res["V"], c, lab))
+        draw_signal(ax[6], t, res["V_dot"], color=c, label=f"V' ({lab})")
+        draw_signal(ax[6], t, res["r_eta"], color=c, ls="--", lw=0.8, label=f"r eta ({lab})")
         for j in (1, 2):
-            ax[7].plot(t, res[f"theta_hat_{j}"], color=c, ls="-" if j == 1 else "-.",
-                       label=f"theta_hat_{j} ({lab})")
+            draw_signal(ax[7], t, res[f"theta_hat_{j}"], color=c, ls="-" if j == 1 else "-.",
+                        label=f"theta_hat_{j} ({lab})")
         for a in ax:
             _mark_reaching(a, res, c)
     res0 = results[0]
-    th = res0.config.plant.theta
-    for j, val in enumerate(th):
+    exponential = res0.config.trajectory.kind == "exponential"
+    ax[0].plot(res0.t, res0["q1d"], color="k", ls=(0, (4, 3)), lw=1.2, zorder=3,
+               label="q1d = 1 - exp(-t)" if exponential else "q1d")
+    for j, val in enumerate(res0.config.plant.theta):
         ax[7].axhline(val, color="k", lw=0.8, ls=":" if j else "--",
                       label=f"true theta_{j + 1} = {val:.3g}")
-    d = res0.config.gains.delta
-    ax[4].axhspan(-d, d, color="0.85", label=f"boundary layer |sigma| <= {d}")
-    labels = [("link angle q1 [rad]", "q1, q1d"), ("motor angle q2 [rad]", "q2"),
-              ("tracking error e1 = q1 - q1d [rad]", "e1"), ("control torque u [N m]", "u"),
-              ("sliding variable sigma [rad/s]", "sigma"), ("Lyapunov function V", "V (log)"),
-              ("V' [1/s] and boundary-layer term r eta", "V'"),
-              ("estimates theta_hat = [I/k, MgL/k]", "theta_hat")]
+    sigma_title = _sigma_axis(ax[4], results)
+    relative = draw_lyapunov(ax[5], lyapunov, unit="rad^2", floor=1e-12)
+    clip_spikes(ax[3], torques, " N m")
+    labels = [("link angle q1 and desired q1d", "q1, q1d [rad]"), ("motor angle q2", "q2 [rad]"),
+              ("tracking error e1 = q1 - q1d", "e1 [rad]"), ("control torque u", "u [N m]"),
+              (sigma_title, "sigma [rad/s]"),
+              ("Lyapunov function V (2.9a)" + (", change from t = 0" if relative else ""), None),
+              ("V' and its boundary-layer term r eta", "V', r eta [rad^2/s]"),
+              ("estimates theta_hat = [I/k, MgL/k]", "I/k [s^2], MgL/k [rad]")]
     for a, (ttl, ylab) in zip(ax, labels):
         a.set_title(ttl, fontsize=10)
-        a.set_ylabel(ylab)
+        if ylab:
+            a.set_ylabel(ylab)
         a.grid(True, alpha=0.3)
         a.legend(fontsize=7, loc="best")
     for a in axes[-1]:
         a.set_xlabel("time t [s]")
-    fig.suptitle(title + "\n(dotted verticals: reaching time, first |sigma| <= delta)", fontsize=11)
+    banded = any(len(r.t) > 4 * BAND_BINS for r in results)  # as draw_signal decides
+    fig.suptitle(title + "\n(dotted verticals: reaching time, first |sigma| <= delta"
+                 + ("; shaded: min-max of the samples in each bin, line: their mean"
+                    if banded else "") + ")" + "".join("\n" + note for note in notes),
+                 fontsize=11)
     fig.tight_layout()
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=110)
     return fig
+
+
+def _sigma_axis(ax, results) -> str:
+    """Shade the boundary layer of the first ``sat`` run (none for sgn); make the sigma
+    axis symmetric-log, linear within |sigma| <= delta, when sigma goes beyond 20 delta
+    (the layer would be a hairline). Returns the panel's title."""
+    layer = next((r.config.gains.delta for r in results if r.config.gains.switching == "sat"),
+                 None)
+    if layer is not None:
+        band = ax.axhspan(-layer, layer, color="0.85", zorder=0,
+                          label=f"boundary layer |sigma| <= {layer:g} rad/s")
+        band.set_gid(BOUNDARY_LAYER)
+    scale = layer if layer is not None else results[0].config.gains.delta
+    sigma = np.concatenate([np.ravel(r["sigma"]) for r in results])
+    sigma = sigma[np.isfinite(sigma)]
+    title = "sliding variable sigma" + ("" if layer is not None else " (sgn switching: no layer)")
+    if len(sigma) and np.max(np.abs(sigma)) > 20.0 * scale:
+        ax.set_yscale("symlog", linthresh=scale, linscale=1.0)
+        # 2: 0.3 decade of margin beyond the data, at least the layer on each side
+        ax.set_ylim(-2.0 * max(-sigma.min(), scale), 2.0 * max(sigma.max(), scale))
+        title += f"\nsymmetric log axis, linear for |sigma| <= {scale:g}"
+    return title
 
 
 def plot_run(result, path=None, **kwargs):
@@ -81,31 +275,58 @@ def plot_run(result, path=None, **kwargs):
 def plot_arm_run(res, path=None, title: str = "", axes=None):
     """An n-joint run: q1 against q1d, e1, u and sigma per joint, and V. Returns the figure.
 
-    ``res`` is a :class:`~flexjoint_drake.results.Result`; saves a PNG to ``path`` when given.
+    One legend, above the top panel, names the joints (the colours of every panel) and
+    the line styles of q1 and q1d. Dotted verticals mark each joint's reaching time (the
+    arm's is the last). The torque axis is kept on the body of the signal
+    (:func:`clip_spikes`); V spanning less than a decade is drawn as V - V(0)
+    (:func:`draw_lyapunov`). ``res`` is a :class:`~flexjoint_drake.results.Result`; saves
+    a PNG to ``path`` when given.
     """
+    from matplotlib.lines import Line2D
     n = res.n
     if axes is None:
-        fig, axes = plt.subplots(5, 1, figsize=(8, 10), sharex=True)
+        fig, axes = plt.subplots(5, 1, figsize=(9, 10), sharex=True)
     else:
         fig = axes[0].figure
     as_joints = lambda x: np.reshape(x, (len(res.t), n))  # noqa: E731  (one joint: (T,) -> (T, 1))
     q1, q1d, e1 = as_joints(res["q1"]), as_joints(res["q1d"]), as_joints(res["e1"])
     u, sigma = as_joints(res["u"]), as_joints(res["sigma"])
+    dots = sign_sampling(res) is not None
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    times = res.reaching_times if res.reaching_times is not None else [res.reaching_time] * n
     for i in range(n):
-        line, = axes[0].plot(res.t, q1[:, i], label=f"q1,{i + 1}")
-        axes[0].plot(res.t, q1d[:, i], "--", color=line.get_color(), lw=1, label=f"q1d,{i + 1}")
-        axes[1].plot(res.t, e1[:, i], label=f"joint {i + 1}")
-        axes[2].plot(res.t, u[:, i], label=f"joint {i + 1}")
-        axes[3].plot(res.t, sigma[:, i], label=f"joint {i + 1}")
-    axes[4].semilogy(res.t, np.maximum(res["V"], 1e-300))
-    for ax, lab in zip(axes, ("q1, q1d [rad]", "e1 [rad]", "u [N m]", "sigma", "V")):
+        c = colors[i % len(colors)]
+        draw_signal(axes[0], res.t, q1[:, i], color=c)
+        axes[0].plot(res.t, q1d[:, i], color=c, ls=(0, (4, 3)), lw=1)
+        draw_signal(axes[1], res.t, e1[:, i], color=c)
+        draw_signal(axes[2], res.t, u[:, i], color=c, dots=dots)
+        draw_signal(axes[3], res.t, sigma[:, i], color=c, dots=dots)
+        if times[i] is not None and np.isfinite(times[i]):
+            for ax in axes:
+                ax.axvline(times[i], color=c, lw=0.8, ls=":", alpha=0.8)
+    clip_spikes(axes[2], [(res.t, u, [colors[i % len(colors)] for i in range(n)], "")], " N m")
+    draw_lyapunov(axes[4], [(res.t, res["V"], colors[0], "")])
+    for ax, lab in zip(axes[:4], ("q1, q1d [rad]", "e1 [rad]", "u [N m]", "sigma [rad/s]")):
         ax.set_ylabel(lab)
+    for ax in axes:
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="best", fontsize=7, ncol=2)
-    axes[1].legend(loc="best", fontsize=7)
+    for ax in axes[2:]:
+        if ax.get_legend_handles_labels()[0]:  # clipped peaks (u), V(0) (V)
+            ax.legend(loc="best", fontsize=7)
+    handles = [Line2D([], [], color=colors[i % len(colors)], label=f"joint {i + 1}")
+               for i in range(n)]
+    handles += [Line2D([], [], color="0.4", label="q1 (solid)"),
+                Line2D([], [], color="0.4", ls=(0, (4, 3)), lw=1, label="q1d (dashed)"),
+                Line2D([], [], color="0.4", ls=":", lw=0.8, label="reaching time")]
+    ncol = max(5, -(-len(handles) // 2))  # at most two rows above the top panel
+    axes[0].legend(handles=handles, loc="lower left", bbox_to_anchor=(0.0, 1.02), ncol=ncol,
+                   fontsize=8, borderaxespad=0.0, frameon=False)
     axes[-1].set_xlabel("t [s]")
-    if title:
-        fig.suptitle(title)
+    lines = [title] if title else []
+    if dots:
+        lines.append(_sign_note(res))
+    if lines:
+        fig.suptitle("\n".join(lines), fontsize=11)
     fig.tight_layout()
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

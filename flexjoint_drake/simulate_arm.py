@@ -157,7 +157,8 @@ def run_nlink(args) -> dict:
         import matplotlib
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        fig = res.plot(out / f"{name}.png", title=f"Kwan-Yeung Case {args.case}, {args.model} (n = {n})")
+        fig = res.plot(out / f"{name}.png",
+                       title=f"Kwan-Yeung Case {args.case}, {Path(args.model).name} (n = {n})")
         plt.close(fig)
         print(f"[nlink] wrote {out / f'{name}.png'}")
     return summary

@@ -1,0 +1,188 @@
+"""The run figures read at a glance: spikes clipped and marked, sgn switching drawn honestly,
+Fig. 1's q1d, sigma axis and units, n-link legends and V axis.
+
+Real runs where the issue saw the fault (the on-surface starts, sgn switching); synthetic
+:class:`~flexjoint_drake.results.Result` objects where only the drawing logic is tested.
+"""
+
+from __future__ import annotations
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from conftest import sign_surface_config
+from matplotlib.collections import PolyCollection
+
+from flexjoint_drake import InitialState, KwanYeungConfig, SimulationOptions, simulate
+from flexjoint_drake.plotting import (BAND_BINS, BOUNDARY_LAYER, CLIPPED_PEAK, clip_spikes,
+                                      plot_arm_run, plot_runs, sign_sampling)
+from flexjoint_drake.results import Result
+from flexjoint_drake.simulation import SIGN_FIXED_STEP
+
+
+def _marks(ax):
+    return [line for line in ax.get_lines() if line.get_gid() == CLIPPED_PEAK]
+
+
+def _torque_axis(fig):
+    return next(ax for ax in fig.axes if ax.get_ylabel() == "u [N m]")
+
+
+def _sigma_axis(fig):
+    return next(ax for ax in fig.axes if ax.get_ylabel() == "sigma [rad/s]")
+
+
+def test_fig1_torque_axis_on_the_body_and_the_spike_marked(paper_run, surface_run, tmp_path):
+    """Fig. 1 (the paper's run and the on-surface start): the on-surface start's -190 N m
+    at t = 0 is off the axis, marked with its value and time; the zero start's own dip
+    (-4 N m at 0.07 s, part of the body) stays in view."""
+    assert surface_run["u"].min() < -150.0 < -10.0 < paper_run["u"].min()  # the case drawn
+    fig = plot_runs([paper_run, surface_run], tmp_path / "fig1.png")
+    ax = _torque_axis(fig)
+    bottom, top = ax.get_ylim()
+    # the zero start's torque lies in [-4.3, 14.6] N m: the axis holds it; its bottom,
+    # measured -16.0 N m, is the lowest value kept (the spike's tail within one body height,
+    # 13 N m, of the body) less a quarter body height, not -190
+    assert -17.0 < bottom < paper_run["u"].min() and top > paper_run["u"].max()
+    marks = _marks(ax)
+    assert len(marks) == 1 and marks[0].get_ydata()[0] == bottom  # on the lower edge
+    label = marks[0].get_label()
+    assert "on_surface" in label and "-190 N m" in label and "t = 0 s" in label
+    assert label in [t.get_text() for t in ax.get_legend().get_texts()]
+    assert (tmp_path / "fig1.png").stat().st_size > 50_000  # a real 1210 x 1210 picture
+    plt.close(fig)
+
+
+def test_fig1_q1d_on_top_sigma_layer_visible_and_units(paper_run, surface_run):
+    fig = plot_runs([paper_run, surface_run])
+    q1_ax = fig.axes[0]
+    q1d = next(line for line in q1_ax.get_lines() if line.get_label().startswith("q1d"))
+    assert q1d.get_linestyle() == "--"
+    assert q1d.get_zorder() > max(line.get_zorder() for line in q1_ax.get_lines()
+                                  if line.get_label().startswith("q1 ("))
+    ax = _sigma_axis(fig)
+    # sigma(0) = -250 rad/s against the layer delta = 0.1: a symmetric log axis, linear
+    # inside the layer, so the band |sigma| <= delta is a visible part of the axis
+    assert ax.get_yscale() == "symlog" and ax.get_ylim()[0] < -250.0
+    band = [p for p in ax.patches if p.get_gid() == BOUNDARY_LAYER]
+    assert len(band) == 1
+    lo, hi = (ax.transData.transform([(0.0, y)])[0, 1] for y in (-0.1, 0.1))
+    # measured 36 % of the axis' height; 5 % is still plainly visible (linear: < 0.1 %)
+    assert hi - lo > 0.05 * ax.bbox.height
+    for ax in fig.axes:
+        assert "[" in ax.get_ylabel(), ax.get_title()  # every axis has its unit
+    plt.close(fig)
+
+
+def test_on_surface_start_without_q1dot_keeps_its_3_5e4_spike_off_the_axis():
+    """`simulate --on-surface` alone: u(0) = 3.5e4 N m against a body of about 13 N m."""
+    cfg = KwanYeungConfig(initial=InitialState(on_surface=True),
+                          simulation=SimulationOptions(t_final=5.0))
+    run = simulate(cfg, name="on_surface")
+    assert run["u"].max() > 3e4
+    fig = run.plot()
+    ax = _torque_axis(fig)
+    # the torque after the first 0.2 s stays within [-1.4, 13.1] N m: the axis shows that;
+    # its top, measured 27.4 N m, is the highest value kept (24.3 N m, the spike's tail
+    # within one body height, 12.5 N m, of the body) plus a quarter body height
+    assert ax.get_ylim()[1] < 30.0 and ax.get_ylim()[0] < run["u"][run.t > 0.2].min()
+    marks = _marks(ax)
+    assert len(marks) == 1 and "peak 3.5e+04 N m at t = 0 s" in marks[0].get_label()
+    plt.close(fig)
+
+
+def test_clip_spikes_leaves_a_signal_without_spike_alone():
+    fig, ax = plt.subplots()
+    t = np.linspace(0.0, 10.0, 1001)
+    x = np.sin(t) + 0.2 * (t < 0.05)  # a start-up bump of a fifth of the body: no spike
+    ax.plot(t, x)
+    before = ax.get_ylim()
+    assert clip_spikes(ax, [(t, x, "C0", "")], " N m") == []
+    assert ax.get_ylim() == before
+    x[0] = 50.0  # one sample at 25 body heights: a spike
+    assert len(clip_spikes(ax, [(t, x, "C0", "")], " N m")) == 1
+    assert ax.get_ylim()[1] < 2.0  # the body is sin in [-1, 1.2]: on it, not on the 50
+    plt.close(fig)
+
+
+def test_sign_switching_logged_coarsely_is_drawn_as_samples_with_a_note():
+    run = simulate(sign_surface_config(SIGN_FIXED_STEP, t_final=0.5), name="sgn")
+    assert sign_sampling(run) == (SIGN_FIXED_STEP, 0.01)
+    fig = run.plot()
+    u_line = next(line for line in _torque_axis(fig).get_lines() if line.get_label() == "sgn")
+    assert u_line.get_linestyle() == "None" and u_line.get_marker() == "."
+    assert not [p for p in _sigma_axis(fig).patches if p.get_gid() == BOUNDARY_LAYER]
+    assert "no layer" in _sigma_axis(fig).get_title()
+    note = fig._suptitle.get_text()
+    assert "chatters at the 0.2 ms step" in note and "--log-period 0.0002" in note
+    plt.close(fig)
+
+
+def test_sign_switching_logged_at_every_step_is_drawn_as_its_band():
+    """Logged at the step, the chattering is in the data: a min/max band per bin."""
+    cfg = sign_surface_config(SIGN_FIXED_STEP, t_final=0.5)
+    cfg = cfg.replace(simulation=cfg.simulation.replace(log_period=SIGN_FIXED_STEP))
+    run = simulate(cfg, name="sgn")
+    assert sign_sampling(run) is None
+    fig = run.plot()
+    ax = _torque_axis(fig)
+    bands = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    assert len(bands) == 1
+    mean = next(line for line in ax.get_lines() if line.get_label() == "sgn")
+    assert len(mean.get_xdata()) <= BAND_BINS < len(run.t)  # drawn per bin, not per sample
+    # the band runs through each bin's min and max of the samples (BAND_BINS equal bins)
+    u, edges = run["u"], np.linspace(run.t[0], run.t[-1], BAND_BINS + 1)
+    k = np.minimum(np.searchsorted(edges, run.t, side="right") - 1, BAND_BINS - 1)
+    drawn = set(bands[0].get_paths()[0].vertices[:, 1])
+    assert {u[k == i].min() for i in np.unique(k)} <= drawn
+    assert {u[k == i].max() for i in np.unique(k)} <= drawn
+    assert max(drawn) == u.max() and min(drawn) == u.min()
+    assert "chatters" not in fig._suptitle.get_text()
+    plt.close(fig)
+
+
+def _synthetic(n, T=51, controller="kwan_yeung", name="run", config=None, V=None):
+    """A Result with smooth signals of n joints (n = 1: (T,) arrays) over 0.5 s."""
+    t = np.linspace(0.0, 0.5, T)
+    shape = (T,) if n == 1 else (T, n)
+    wave = np.sin(np.outer(t, np.arange(1, n + 1))).reshape(shape)
+    signals = {k: wave for k in ("q1", "q1d", "e1", "u", "sigma", "q2", "q1_ddot")}
+    signals.update(theta_hat_1=np.ones(T), theta_hat_2=2.0 * np.ones(T),
+                   V=1.1634e-7 + 4e-11 * np.cos(t) if V is None else V)
+    return Result(name=name, t=t, signals=signals, t_final=0.5, reaching_time=0.1,
+                  diverged=False, divergence_time=None, divergence_reason=None, wall_time=0.0,
+                  steps=T, controller=controller, n=n, config=config,
+                  reaching_times=tuple(0.1 * (i + 1) / n for i in range(n)) if n > 1 else None)
+
+
+def test_nlink_figure_one_joint_legend_relative_V_and_reaching_marks():
+    """chain7's figure: one legend (7 joints, the two line styles, the reaching mark) above
+    the panels, not 14 entries over q1; V that varies by 4e-11 around 1.1634e-7 drawn as
+    V - V(0) on a linear axis; a dotted mark at each joint's reaching time; sigma's unit."""
+    res = _synthetic(7)
+    u = res["u"].copy()
+    u[0, 3] = 30.0  # a start-up torque spike on joint 4
+    res.signals["u"] = u
+    fig = plot_arm_run(res)
+    axes = fig.axes
+    legend = axes[0].get_legend()
+    assert [t.get_text() for t in legend.get_texts()][:7] == [f"joint {i}" for i in range(1, 8)]
+    assert len(legend.get_texts()) == 10 and axes[1].get_legend() is None
+    assert axes[4].get_yscale() == "linear" and axes[4].get_ylabel() == "V(t) - V(0)"
+    V_line = next(line for line in axes[4].get_lines() if line.get_linestyle() == "-")
+    assert np.max(np.abs(V_line.get_ydata())) < 1e-10  # the change (< 8e-11), not V itself
+    assert "V(0) = 1.1638e-07" in axes[4].get_legend().get_texts()[0].get_text()
+    assert axes[3].get_ylabel() == "sigma [rad/s]"
+    verticals = [line for line in axes[3].get_lines() if line.get_linestyle() == ":"]
+    assert sorted(line.get_xdata()[0] for line in verticals) == pytest.approx(res.reaching_times)
+    marks = _marks(axes[2])
+    # the body is sin in [0, 1] N m: an axis ending below 2 N m is on it, not on the 30
+    assert len(marks) == 1 and "(joint 4)" in marks[0].get_label() and axes[2].get_ylim()[1] < 2.0
+    plt.close(fig)
+
+
+def test_nlink_V_over_decades_stays_on_a_log_axis():
+    t = np.linspace(0.0, 0.5, 51)
+    fig = plot_arm_run(_synthetic(2, V=np.exp(-20.0 * t)))  # 4.3 decades
+    assert fig.axes[4].get_yscale() == "log"
+    plt.close(fig)
