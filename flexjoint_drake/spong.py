@@ -484,49 +484,76 @@ def _spong_signals(system, context, N):
     return t, e1, nan, u, nan
 
 
+def _fig2_rows(results) -> list:
+    """Rows of :func:`plot_fig2`: (keys, [(name, unit)] per key, title, clip, controller).
+
+    Each controller's estimates get a row of their own: Spong's are of [I + J, MgL],
+    Kwan-Yeung's of [I/k, MgL/k], different quantities (``controller``: the only runs
+    drawn in the row; None: every run)."""
+    rows = [(("q1",), [("q1", "rad")], "link angle q1", 3.0, None),
+            (("q2",), [("q2", "rad")], "motor angle q2", 5.0, None)]
+    estimates = ("theta_hat_1", "theta_hat_2")
+    if any(r.controller == "spong" for r in results):
+        rows.append((estimates, [("I + J", "kg m^2"), ("MgL", "N m")],
+                     "Spong's estimates of I + J, MgL", 30.0, "spong"))
+    if any(r.controller != "spong" for r in results):
+        rows.append((estimates, [("I/k", "s^2"), ("MgL/k", "rad")],
+                     "Kwan-Yeung's estimates of I/k, MgL/k", 20.0, "kwan_yeung"))
+    return rows + [(("u",), [("u", "N m")], "control torque u", 200.0, None),
+                   (("q1_ddot",), [("q1''", "rad/s^2")], "link acceleration q1''", 50.0, None)]
+
+
 def plot_fig2(results, path=None, title="Kwan & Yeung (1993), Fig. 2: Spong's adaptive controller"):
-    """Fig. 2 panels: q1, q2, the estimates, u and q1'', signed and as |value| on a log axis.
+    """Fig. 2 panels: q1, q2, each controller's estimates, u and q1'', signed and as |value|
+    on a log axis.
 
     ``results`` is a list of :class:`~flexjoint_drake.results.Result`
     (Spong runs and, for contrast, Kwan-Yeung runs). The right column shows
     |value| on a log axis, where a blow-up is a straight line whose slope is
     the growth rate; the left column the signed values, clipped to the
     tracking scale. A cross marks where the divergence guard ended a run.
-    Saves a PNG to ``path`` when given; returns the figure.
+    Spong's estimates ([I + J, MgL]) and Kwan-Yeung's ([I/k, MgL/k]) are on rows of
+    their own; every panel has its legend. Saves a PNG to ``path`` when given;
+    returns the figure.
     """
+    from matplotlib.lines import Line2D
+
     from .plotting import plt
-    panels = [("q1", "link angle q1 [rad]", 3.0), ("q2", "motor angle q2 [rad]", 5.0),
-              ("theta_hat_1", "estimates th1 (solid), th2 (dashed): Spong [I+J, MgL], "
-               "K-Y [I/k, MgL/k]", 30.0),
-              ("u", "control torque u [N m]", 200.0),
-              ("q1_ddot", "link acceleration q1'' [rad/s^2]", 50.0)]
-    fig, axes = plt.subplots(len(panels), 2, figsize=(11, 13), sharex=True)
+    rows = _fig2_rows(results)
+    fig, axes = plt.subplots(len(rows), 2, figsize=(11, 2.5 * len(rows) + 1.0), sharex=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    top = np.full(len(panels), 1.0)
-    for i, res in enumerate(results):
-        c = colors[i % len(colors)]
-        lab = res.name + (f" (diverged at {res.divergence_time:.2f} s)" if res.diverged else "")
-        for row, (key, _, _) in enumerate(panels):
-            keys = [key, "theta_hat_2"] if key == "theta_hat_1" else [key]
-            for key_, ls in zip(keys, ("-", "--")):
-                x = res[key_]
-                ax_ = np.abs(x)
-                if np.any(np.isfinite(ax_)):
-                    top[row] = max(top[row], float(np.nanmax(ax_)))
-                axes[row, 0].plot(res.t, x, color=c, ls=ls, label=lab if ls == "-" else None)
-                axes[row, 1].semilogy(res.t, np.where(ax_ > 0.0, ax_, np.nan), color=c, ls=ls,
-                                      label=lab if ls == "-" else None)
+    for row, (keys, names, label, lim, controller) in enumerate(rows):
+        top = 1.0
+        for i, res in enumerate(results):
+            if controller is not None and res.controller != controller:
+                continue
+            c = colors[i % len(colors)]
+            lab = res.name + (f" (diverged at {res.divergence_time:.2f} s)" if res.diverged else "")
+            for key, ls in zip(keys, ("-", "--")):
+                x = res[key]
+                mag = np.abs(x)
+                if np.any(np.isfinite(mag)):
+                    top = max(top, float(np.nanmax(mag)))
+                first = ls == "-"
+                axes[row, 0].plot(res.t, x, color=c, ls=ls, label=lab if first else None)
+                axes[row, 1].semilogy(res.t, np.where(mag > 0.0, mag, np.nan), color=c, ls=ls,
+                                      label=lab if first else None)
                 if res.diverged and len(res.t):
                     axes[row, 1].plot(res.t[-1], abs(x[-1]), "x", color=c, ms=8)
-    for row, (key, label, lim) in enumerate(panels):
-        axes[row, 0].set_title(label + " (clipped)", fontsize=10)
+        unit = f" {names[0][1]}" if len(names) == 1 else ""
+        axes[row, 0].set_title(f"{label}, clipped to +/-{lim:g}{unit}", fontsize=10)
         axes[row, 0].set_ylim(-lim, lim)
-        axes[row, 1].set_title(f"|{key}|" + (", |theta_hat_2|" if key == "theta_hat_1" else "")
-                               + " (log scale)", fontsize=10)
-        axes[row, 1].set_ylim(1e-3, 10.0 * top[row])
+        axes[row, 0].set_ylabel(", ".join(f"{n} [{u}]" for n, u in names))
+        axes[row, 1].set_title(f"{label}: magnitude, log scale", fontsize=10)
+        axes[row, 1].set_ylabel(", ".join(f"|{n}| [{u}]" for n, u in names))
+        axes[row, 1].set_ylim(1e-3, 10.0 * top)
+        styles = ([Line2D([], [], color="0.4", ls=ls, label=f"{n} ({style})")
+                   for (n, _), ls, style in zip(names, ("-", "--"), ("solid", "dashed"))]
+                  if len(keys) > 1 else [])
         for ax in axes[row]:
             ax.grid(True, alpha=0.3)
-    axes[0, 1].legend(fontsize=7, loc="upper left")
+            handles = ax.get_legend_handles_labels()[0]
+            ax.legend(handles=handles + styles, fontsize=6.5, loc="best", framealpha=0.85)
     for ax in axes[-1]:
         ax.set_xlabel("time t [s]")
     fig.suptitle(title + "\n(paper's Fig. 2: link angle ~4e4 rad, torque ~2e8 N m within 5 s)",

@@ -1,5 +1,5 @@
 """The run figures read at a glance: spikes clipped and marked, sgn switching drawn honestly,
-Fig. 1's q1d, sigma axis and units, n-link legends and V axis.
+Fig. 1's q1d, sigma axis and units, n-link legends and V axis, Fig. 2's panels.
 
 Real runs where the issue saw the fault (the on-surface starts, sgn switching); synthetic
 :class:`~flexjoint_drake.results.Result` objects where only the drawing logic is tested.
@@ -18,6 +18,7 @@ from flexjoint_drake.plotting import (BAND_BINS, BOUNDARY_LAYER, CLIPPED_PEAK, c
                                       plot_arm_run, plot_runs, sign_sampling)
 from flexjoint_drake.results import Result
 from flexjoint_drake.simulation import SIGN_FIXED_STEP
+from flexjoint_drake.spong import SpongConfig, plot_fig2
 
 
 def _marks(ax):
@@ -185,4 +186,28 @@ def test_nlink_V_over_decades_stays_on_a_log_axis():
     t = np.linspace(0.0, 0.5, 51)
     fig = plot_arm_run(_synthetic(2, V=np.exp(-20.0 * t)))  # 4.3 decades
     assert fig.axes[4].get_yscale() == "log"
+    plt.close(fig)
+
+
+def test_fig2_estimates_on_their_own_axes_legends_and_units():
+    """Spong's [I + J, MgL] and Kwan-Yeung's [I/k, MgL/k] estimates on separate rows; a
+    legend in every panel; the unit in every axis label, the log panels' too."""
+    spong = _synthetic(1, controller="spong", name="spong_k7.5", config=SpongConfig())
+    ky = _synthetic(1, name="kwan_yeung", config=KwanYeungConfig())
+    fig = plot_fig2([spong, ky])
+    rows = {ax.get_ylabel(): ax for ax in fig.axes}
+    spong_rows = [ax for label, ax in rows.items() if "I + J" in label]
+    ky_rows = [ax for label, ax in rows.items() if "I/k" in label]
+    assert len(spong_rows) == len(ky_rows) == 2  # signed and log, each
+    for ax in spong_rows:
+        assert {line.get_label() for line in ax.get_lines()} & {"kwan_yeung"} == set()
+    for ax in ky_rows:
+        assert "spong_k7.5" not in {line.get_label() for line in ax.get_lines()}
+    for ax in fig.axes:
+        assert ax.get_legend() is not None
+        assert "[" in ax.get_ylabel()
+    assert "|q1| [rad]" in rows and "|u| [N m]" in rows
+    plt.close(fig)
+    fig = plot_fig2([spong])  # a Spong run alone: no Kwan-Yeung estimate row
+    assert not [ax for ax in fig.axes if "I/k" in ax.get_ylabel()] and len(fig.axes) == 10
     plt.close(fig)
