@@ -266,6 +266,66 @@ def test_cli_both_controllers_with_figures(tmp_path):
     assert cli_main(["montecarlo", "--samples", "4", "--out", str(out), "--no-progress"]) == 2
 
 
+def _study_data(out, spec):
+    """{controller: {column: array}} of a study's samples, as summarize_study reads them."""
+    data = load_samples(out)
+    return {c: {k: v[data["controller"] == c] for k, v in data.items()} for c in spec.controllers}
+
+
+def _left_out(fig) -> str:
+    return "\n".join(t.get_text() for t in fig.texts if t.get_gid() == "left_out")
+
+
+def test_study_figures_drop_what_has_nothing_to_draw_and_say_so():
+    """A metric identically 0 (V's rise, when V never rises) gets no histogram (one bar on
+    [0, 1e-12]) and no scatter row; without diverged samples the divergence-time row
+    ("no diverged samples" in every panel) is gone too; a line at the bottom says so."""
+    from flexjoint_drake.study import plots
+    rng = np.random.default_rng(0)
+    n = 20
+    columns = {m: rng.uniform(1.0, 2.0, n) for m in METRIC_NAMES}
+    columns.update({p: rng.uniform(0.5, 1.5, n) for p in ("I", "J", "MgL", "k")},
+                   V_rise_after_reaching=np.zeros(n), divergence_time=np.full(n, np.nan),
+                   status=np.array(["ok"] * n))
+    spec = StudySpec(samples=n)
+    per = {"kwan_yeung": columns}
+    summary = {"counts": {"kwan_yeung": {"ok": n, "diverged": 0, "error": 0}},
+               "drivers": {"kwan_yeung": {m: {p: 0.1 for p in spec.varied}
+                                          for m in list(METRIC_NAMES) + ["divergence_time"]}}}
+    rise = plots.METRIC_LABELS["V_rise_after_reaching"]
+    fig = plots._plot_histograms(None, spec, per, None, summary)
+    titles = [ax.get_title() for ax in fig.axes if ax.axison]
+    assert rise not in titles and len(titles) == len(METRIC_NAMES)  # 6 metrics + status
+    assert f"{rise}: 0 for all {n} ok samples" in _left_out(fig)
+    fig = plots._plot_scatter(None, spec, per, None, summary)
+    assert len(fig.axes) == (len(METRIC_NAMES) - 1) * len(spec.varied)  # rise, divergence out
+    assert "divergence time [s]: no diverged samples" in _left_out(fig)
+    ylabels = [ax.get_ylabel() for ax in fig.axes if ax.get_ylabel()]
+    assert rise not in ylabels and not any("divergence" in y for y in ylabels)
+    for ax in fig.axes:
+        # 9 pt titles and labels, 8 pt ticks: read at the figure's 100 dpi (was 7 pt)
+        assert ax.title.get_fontsize() >= 9 and ax.yaxis.label.get_fontsize() >= 9
+        assert all(t.get_fontsize() >= 8 for t in ax.get_xticklabels())
+    assert [ax.get_xlabel() for ax in fig.axes[-4:]] == [
+        "link inertia I [kg m^2]", "motor inertia J [kg m^2]", "gravity moment MgL [N m]",
+        "joint stiffness k [N m/rad]"]
+
+
+def test_study_figure_titles_fit_their_figures(reference):
+    """The envelope's title (one controller: a 6.5-inch figure) is wrapped, not cut off."""
+    from flexjoint_drake.study import plots
+    out, summary = reference
+    envelopes = {c: plots.envelope(out, SPEC, c) for c in SPEC.controllers}
+    per = _study_data(out, SPEC)
+    for draw in (plots._plot_envelope, plots._plot_histograms, plots._plot_scatter):
+        fig = draw(out, SPEC, per, envelopes, summary)
+        fig.canvas.draw()
+        box = fig._suptitle.get_window_extent()
+        assert 0.0 <= box.x0 and box.x1 <= fig.bbox.width, draw.__name__
+        for ax in fig.axes:  # and it does not run into the panels' titles
+            assert ax.title.get_window_extent().y1 <= box.y0 + 1.0, draw.__name__  # 1 px: rounding
+
+
 def test_reused_ensemble_diagram_is_bitwise_fresh():
     """A worker reuses one diagram per batch size; a fresh context must carry the new plants
     (also for on_surface, whose initial q2, q2' depend on the true parameters)."""

@@ -14,13 +14,17 @@ again without simulating: :func:`summarize_study`.
   at its divergence time; ``error`` samples never count), and that count.
 * ``e1_envelope.png``, ``metric_histograms.png``, ``metric_vs_parameter.png``,
   and with several controllers ``controllers.png`` (fraction diverged against
-  each parameter, side by side on the same samples).
+  each parameter, side by side on the same samples). A metric with nothing to
+  draw (no value, or the same value for every sample: V's rise when V never
+  rises; the divergence time without diverged samples) gets no histogram and
+  no scatter row; a line at the figure's bottom says which and why.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -42,8 +46,10 @@ METRIC_LABELS = {
     "max_abs_u": "max |u| [N m]",
     "tv_u": "total variation of u [N m]",
     "reaching_time": "reaching time |sigma| <= delta [s]",
-    "V_rise_after_reaching": "largest rise of V after reaching",
+    "V_rise_after_reaching": "largest rise of V after reaching [rad^2]",
 }
+PARAMETER_LABELS = {"I": "link inertia I [kg m^2]", "J": "motor inertia J [kg m^2]",
+                    "MgL": "gravity moment MgL [N m]", "k": "joint stiffness k [N m/rad]"}
 LABELS = {"kwan_yeung": "Kwan-Yeung", "spong": "Spong"}
 SHORT = {"kwan_yeung": "KY", "spong": "Sp"}
 
@@ -252,6 +258,53 @@ def _title(spec, done) -> str:
             f"varied: {', '.join(spec.varied) or 'none'}")
 
 
+def _wrapped(fig, lines, fontsize: float, share: float = 0.9) -> str:
+    """``lines`` wrapped to ``share`` of the figure's width (a longer line is cut off)."""
+    # a character of DejaVu Sans is on average 0.55 em wide
+    width = int(share * fig.get_figwidth() * 72.0 / (0.55 * fontsize))
+    return "\n".join(textwrap.fill(line, width) for line in lines)
+
+
+def _height(fig, text: str, fontsize: float) -> float:
+    """The fraction of the figure's height ``text`` takes (1.25 em a line, 0.6 em margin)."""
+    return (text.count("\n") + 1.6) * 1.25 * fontsize / (72.0 * fig.get_figheight())
+
+
+def _layout(fig, title, left_out=(), fontsize: float = 11.0) -> None:
+    """Title ``fig`` with the lines ``title``, write ``left_out`` (what the figure does not
+    draw, and why) at its bottom, both wrapped to its width, and lay the panels out
+    between them."""
+    # tight_layout makes room for the title as if it were at the top: put it there (its
+    # default place, 2 % of the height below the top, is 0.4 inch down a 21-inch figure)
+    fig.suptitle(_wrapped(fig, title, fontsize), fontsize=fontsize,
+                 y=1.0 - 0.1 / fig.get_figheight())
+    bottom = 0.0
+    if left_out:
+        note = _wrapped(fig, ["Not drawn: " + why for why in left_out], 10.0, share=0.95)
+        fig.text(0.01, 0.005, note, fontsize=10.0, va="bottom", ha="left", gid="left_out")
+        bottom = _height(fig, note, 10.0)
+    fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
+
+
+def _nothing_to_draw(values: np.ndarray, label: str, samples: str, empty: str):
+    """Why ``values`` (their finite ones, of the ``samples``) make no histogram or scatter
+    worth drawing (``empty`` when none is finite, the value when all are equal), or None."""
+    v = values[np.isfinite(values)]
+    if len(v) == 0:
+        return f"{label}: {empty}"
+    if v.min() == v.max():
+        return f"{label}: {v[0]:g} for all {len(v)} {samples}"
+    return None
+
+
+def _axis_label(label: str, width: int = 34) -> str:
+    """A metric's label on at most a few lines of ``width``, its [unit] kept whole."""
+    if len(label) <= width or " [" not in label:
+        return label
+    name, unit = label.rsplit(" [", 1)
+    return textwrap.fill(name, width) + "\n[" + unit
+
+
 def _plot_envelope(out, spec, per, envelopes, summary):
     from ..plotting import plt
     cs = spec.controllers
@@ -284,46 +337,44 @@ def _plot_envelope(out, spec, per, envelopes, summary):
         ax2.grid(True, alpha=0.3)
         frac = summary["fraction_diverged"][c]
         ax2.set_title(f"not diverged (fraction diverged by t_final: {frac:.3f})", fontsize=9)
-    fig.suptitle("e1(t) envelope: quantiles over the samples still running (where >= 10 % "
-                 "of them run)\n" +
-                 _title(spec, len(per[cs[0]]["status"])), fontsize=11)
-    fig.tight_layout()
+    _layout(fig, ["e1(t) envelope: quantiles over the samples still running",
+                  "(drawn where at least 10 % of them run)", _title(spec, len(per[cs[0]]["status"]))])
     return fig
 
 
-def _hist_values(v):
-    v = v[np.isfinite(v)]
-    return v
-
-
 def _plot_histograms(out, spec, per, envelopes, summary):
+    """A histogram per metric over the ok samples (none for a metric constant over them:
+    a footnote says so), and the fraction of samples by status."""
     from ..plotting import plt
     cs, colors = spec.controllers, _colors()
-    fig, axes = plt.subplots(2, 4, figsize=(16, 7.5))
+    vals = {m: {c: per[c][m][per[c]["status"] == "ok"] for c in cs} for m in METRIC_NAMES}
+    left_out = {m: _nothing_to_draw(np.concatenate(list(vals[m].values())), METRIC_LABELS[m],
+                                    "ok samples", "no ok sample has a value")
+                for m in METRIC_NAMES}
+    drawn = [m for m in METRIC_NAMES if left_out[m] is None]
+    ncols = 4
+    nrows = -(-(len(drawn) + 1) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(16, 3.75 * nrows), squeeze=False)
     axes = axes.ravel()
-    for k, m in enumerate(METRIC_NAMES):
-        ax = axes[k]
-        vals = {c: _hist_values(per[c][m][per[c]["status"] == "ok"]) for c in cs}
-        allv = np.concatenate([v for v in vals.values()]) if vals else np.zeros(0)
-        if len(allv) == 0:
-            ax.text(0.5, 0.5, "no ok samples with a value", ha="center", transform=ax.transAxes)
-        else:
-            lo, hi = float(allv.min()), float(allv.max())
-            log = lo > 0 and hi / lo > 1e3
-            bins = (np.geomspace(lo, hi, 41) if log else
-                    np.linspace(lo, hi if hi > lo else lo + 1e-12, 41))
-            for i, c in enumerate(cs):
-                if len(vals[c]):
-                    ax.hist(vals[c], bins=bins, color=colors[i], alpha=0.6,
-                            label=f"{LABELS.get(c, c)} ({len(vals[c])})")
-            if log:
-                ax.set_xscale("log")
+    for ax in axes[len(drawn) + 1:]:
+        ax.set_axis_off()
+    for ax, m in zip(axes, drawn):
+        finite = {c: v[np.isfinite(v)] for c, v in vals[m].items()}
+        allv = np.concatenate(list(finite.values()))
+        lo, hi = float(allv.min()), float(allv.max())
+        log = lo > 0 and hi / lo > 1e3
+        bins = np.geomspace(lo, hi, 41) if log else np.linspace(lo, hi, 41)
+        for i, c in enumerate(cs):
+            if len(finite[c]):
+                ax.hist(finite[c], bins=bins, color=colors[i], alpha=0.6,
+                        label=f"{LABELS.get(c, c)} ({len(finite[c])})")
+        if log:
+            ax.set_xscale("log")
         ax.set_title(METRIC_LABELS[m], fontsize=10)
         ax.set_ylabel("samples")
         ax.grid(True, alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7)
-    ax = axes[-1]
+        ax.legend(fontsize=7)
+    ax = axes[len(drawn)]
     width = 0.8 / len(cs)
     for i, c in enumerate(cs):
         counts = summary["counts"][c]
@@ -336,47 +387,57 @@ def _plot_histograms(out, spec, per, envelopes, summary):
     ax.set_title("fraction of samples by status", fontsize=10)
     ax.grid(True, alpha=0.3, axis="y")
     ax.legend(fontsize=7)
-    fig.suptitle("Metric histograms over the ok samples\n" + _title(spec, len(per[cs[0]]["status"])),
-                 fontsize=11)
-    fig.tight_layout()
+    _layout(fig, ["Metric histograms over the ok samples", _title(spec, len(per[cs[0]]["status"]))],
+            [why for why in left_out.values() if why])
     return fig
 
 
 def _plot_scatter(out, spec, per, envelopes, summary):
+    """Each metric (ok samples) and the divergence time (diverged samples) against each
+    varied parameter; rows with nothing to draw (no diverged samples, a metric constant
+    over the samples) are left out, and a footnote says so."""
+    from matplotlib.ticker import MaxNLocator
+
     from ..plotting import plt
     cs, colors = spec.controllers, _colors()
     params = spec.varied or NAMES
-    rows = list(METRIC_NAMES) + ["divergence_time"]
-    fig, axes = plt.subplots(len(rows), len(params), figsize=(3.3 * len(params), 2.1 * len(rows)),
+    chosen = {m: {c: (per[c]["status"] == ("diverged" if m == "divergence_time" else "ok"))
+                  for c in cs} for m in list(METRIC_NAMES) + ["divergence_time"]}
+    label = dict(METRIC_LABELS, divergence_time="divergence time [s] (diverged samples)")
+    left_out = {m: _nothing_to_draw(np.concatenate([per[c][m][sel[c]] for c in cs]),
+                                    *(("divergence time [s]", "diverged samples",
+                                       "no diverged samples") if m == "divergence_time" else
+                                      (label[m], "ok samples", "no ok sample has a value")))
+                for m, sel in chosen.items()}
+    rows = [m for m in chosen if left_out[m] is None]
+    fig, axes = plt.subplots(max(1, len(rows)), len(params),
+                             figsize=(3.8 * len(params), 2.8 * max(1, len(rows)) + 1.2),
                              squeeze=False, sharex="col")
     for r, m in enumerate(rows):
         for k, n in enumerate(params):
             ax = axes[r, k]
             rhos = []
             for i, c in enumerate(cs):
-                d = per[c]
-                sel = (d["status"] == "diverged") if m == "divergence_time" else (d["status"] == "ok")
-                ax.scatter(d[n][sel], d[m][sel], s=3, color=colors[i], alpha=0.5, lw=0,
+                d, sel = per[c], chosen[m][c]
+                ax.scatter(d[n][sel], d[m][sel], s=8, color=colors[i], alpha=0.5, lw=0,
                            rasterized=True, label=LABELS.get(c, c))
                 rho = summary["drivers"][c][m].get(n)
-                if rho is not None:
-                    rhos.append(f"{SHORT.get(c, c)} {rho:+.2f}")
-            if m == "divergence_time" and not any(np.any(per[c]["status"] == "diverged")
-                                                  for c in cs):
-                ax.text(0.5, 0.5, "no diverged samples", ha="center", va="center",
-                        transform=ax.transAxes, fontsize=8)
-            ax.set_title("rho " + ", ".join(rhos), fontsize=7)
+                rhos.append(f"{SHORT.get(c, c)} {rho:+.2f}" if rho is not None
+                            else f"{SHORT.get(c, c)} n/a")
+            ax.set_title("Spearman rho: " + ", ".join(rhos), fontsize=9)
+            ax.tick_params(labelsize=8)
+            ax.xaxis.set_major_locator(MaxNLocator(5))
             ax.grid(True, alpha=0.3)
             if k == 0:
-                ax.set_ylabel(METRIC_LABELS.get(m, "divergence time [s]\n(diverged samples)"),
-                              fontsize=7)
-            if r == len(rows) - 1:
-                ax.set_xlabel(n)
-    axes[0, 0].legend(fontsize=7, markerscale=3)
-    fig.suptitle("Each metric against each varied parameter (ok samples; last row: diverged "
-                 "samples); rho = Spearman rank correlation\n" +
-                 _title(spec, len(per[cs[0]]["status"])), fontsize=10)
-    fig.tight_layout()
+                ax.set_ylabel(_axis_label(label[m]), fontsize=9)
+    for k, n in enumerate(params):
+        axes[-1, k].set_xlabel(PARAMETER_LABELS.get(n, n), fontsize=10)
+    if rows:
+        axes[0, 0].legend(fontsize=8, markerscale=3)
+    _layout(fig, [("Each metric against each varied parameter (ok samples; divergence time: "
+                   "diverged samples); rho = Spearman rank correlation"),
+                  _title(spec, len(per[cs[0]]["status"]))],
+            [why for why in left_out.values() if why])
     return fig
 
 
@@ -406,12 +467,11 @@ def _plot_controllers(out, spec, per, envelopes, summary):
             frac = [np.mean(div[b == j]) if np.any(b == j) else np.nan for j in range(len(mid))]
             ax.plot(mid, frac, "o-", color=colors[i], label=LABELS.get(c, c))
         ax.set_ylim(-0.05, 1.05)
-        ax.set_xlabel(n)
+        ax.set_xlabel(PARAMETER_LABELS.get(n, n))
         ax.set_title(f"fraction diverged vs {n} (deciles)", fontsize=10)
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7)
-    fig.suptitle("Kwan-Yeung and Spong on the same samples: " + _title(spec, len(per[cs[0]]["status"])),
-                 fontsize=10)
-    fig.tight_layout()
+    _layout(fig, ["Kwan-Yeung and Spong on the same samples: "
+                  + _title(spec, len(per[cs[0]]["status"]))], fontsize=10)
     return fig
