@@ -1,6 +1,6 @@
 """Figures of one run: the paper's Fig. 1 panels with V(t) and theta_hat(t); n-joint runs.
 
-The helpers here are shared by every run figure (and Fig. 2, :func:`flexjoint_drake.spong.plot_fig2`):
+The helpers here are shared by the one-link and the n-link figures:
 
 * :func:`clip_spikes`: a start-up spike (the on-surface start's torque) does not set the
   axis; the axis stays on the body of the signal and a triangle on its edge marks the
@@ -15,6 +15,7 @@ The helpers here are shared by every run figure (and Fig. 2, :func:`flexjoint_dr
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 # No backend is forced here: matplotlib falls back to Agg on a machine without a
@@ -24,28 +25,54 @@ import numpy as np
 from matplotlib.colors import is_color_like
 
 __all__ = ["plot_run", "plot_runs", "plot_arm_run", "clip_spikes", "draw_signal",
-           "draw_lyapunov", "sign_sampling", "BAND_BINS"]
+           "draw_lyapunov", "sign_sampling", "top_title", "wrap_lines", "BAND_BINS"]
 
 #: Bins of a min/max band across a panel: about one per pixel column (the panels of these
 #: figures are 400-700 pixels wide). A signal with more than 4 samples a bin is banded.
 BAND_BINS = 500
 #: Fraction of the samples in each tail left out of a signal's body: a start-up spike is
-#: shorter than 2 % of the run (the on-surface start's torque: 10 of 1001 samples).
+#: shorter than 2 % of the run (the on-surface start's torque over 10 s: 12 of 1001 samples).
 SPIKE_TAIL = 0.02
 #: A side of the axis is clipped when the signal sticks out past its body by more than
 #: SPIKE_HEIGHT body heights (drawn whole, the body would fill less than half the axis);
 #: the axis then ends SPIKE_MARGIN body heights past the values kept.
 SPIKE_HEIGHT = 1.0
 SPIKE_MARGIN = 0.25
+#: Passes that trim the spike off the body: a spike longer than SPIKE_TAIL of the run
+#: (the on-surface start's torque over 5 s: 12 of 501 samples) is in the first pass's
+#: quantiles, so its outer part is trimmed and the body measured again, until nothing
+#: sticks out (an exponential decay needs a pass per halving of its excess).
+SPIKE_PASSES = 10
 #: gid of the mark (a triangle on the axis edge) of a clipped peak.
 CLIPPED_PEAK = "clipped_peak"
 #: gid of the boundary-layer band |sigma| <= delta.
 BOUNDARY_LAYER = "boundary_layer"
+#: Dashes of the desired trajectory q1d, drawn over q1 (longer than matplotlib's "--").
+Q1D_DASHES = (0, (4, 3))
 
 
-def _mark_reaching(ax, res, color):
-    if res.reaching_time is not None:
-        ax.axvline(res.reaching_time, color=color, lw=0.8, ls=":", alpha=0.8)
+def wrap_lines(fig, text: str, fontsize: float, share: float = 0.9) -> str:
+    """Each line of ``text`` wrapped to ``share`` of the width of ``fig`` (a longer line
+    is cut off at the figure's edges)."""
+    # a character of DejaVu Sans is on average 0.55 em wide
+    width = int(share * fig.get_figwidth() * 72.0 / (0.55 * fontsize))
+    return "\n".join(textwrap.fill(line, width) for line in text.split("\n"))
+
+
+def top_title(fig, text: str, fontsize: float = 11.0):
+    """``fig.suptitle`` of ``text``, wrapped to the figure's width (:func:`wrap_lines`),
+    0.1 inch below the figure's top: ``tight_layout`` makes room for a title as if it
+    were at the top; at its default place, 2 % of the height down (0.3 inch on a 16-inch
+    figure), it runs into the panels' titles."""
+    return fig.suptitle(wrap_lines(fig, text, fontsize), fontsize=fontsize,
+                        y=1.0 - 0.1 / fig.get_figheight())
+
+
+def _mark_reaching(axes, time, color):
+    """A dotted vertical at the reaching time ``time`` (None or NaN: not reached) on ``axes``."""
+    if time is not None and np.isfinite(time):
+        for ax in axes:
+            ax.axvline(time, color=color, lw=0.8, ls=":", alpha=0.8)
 
 
 def sign_sampling(res):
@@ -67,9 +94,9 @@ def sign_sampling(res):
 def _sign_note(res, label: str = "") -> str:
     """The figure's note on a run :func:`sign_sampling` finds too coarsely logged."""
     h, period = sign_sampling(res)
-    return (f"{label + ': ' if label else ''}sgn switching chatters at the {1e3 * h:g} ms step; "
-            f"the dots of u and sigma are samples every {1e3 * period:g} ms, not their range "
-            f"(--log-period {h:g} draws it)")
+    return (f"{label + ': ' if label else ''}sgn switching chatters on the surface at the "
+            f"{1e3 * h:g} ms step; the dots of u and sigma are samples every {1e3 * period:g} ms, "
+            f"not their range (--log-period {h:g} draws it)")
 
 
 def _binned(t, x, bins: int):
@@ -86,56 +113,65 @@ def _binned(t, x, bins: int):
     return centre, lo, hi, np.where(count > 0, mean, np.nan)
 
 
-def draw_signal(ax, t, x, *, color, ls="-", lw=1.5, label=None, dots: bool = False) -> bool:
+def _banded(t) -> bool:
+    """Whether :func:`draw_signal` draws signals over ``t`` as bands (> 4 samples a bin)."""
+    return len(t) > 4 * BAND_BINS
+
+
+def draw_signal(ax, t, x, *, color, ls="-", lw=1.5, label=None, dots: bool = False) -> None:
     """Draw x(t) on ``ax``: a line, dots (``dots``), or, when it has more than 4 samples per
     bin of :data:`BAND_BINS`, its min/max band per bin with the bin mean as the line
-    (the mean of a chattering torque is its equivalent control). Returns whether it banded.
-    """
+    (the mean of a chattering torque is its equivalent control)."""
     t, x = np.asarray(t, float), np.asarray(x, float)
     if dots:
         ax.plot(t, x, ".", color=color, ms=2.5, label=label)
-        return False
-    if len(t) <= 4 * BAND_BINS:
+    elif not _banded(t):
         ax.plot(t, x, color=color, ls=ls, lw=lw, label=label)
-        return False
-    centre, lo, hi, mean = _binned(t, x, BAND_BINS)
-    ax.fill_between(centre, lo, hi, color=color, alpha=0.3, lw=0)
-    ax.plot(centre, mean, color=color, ls=ls, lw=lw, label=label)
-    return True
+    else:
+        centre, lo, hi, mean = _binned(t, x, BAND_BINS)
+        ax.fill_between(centre, lo, hi, color=color, alpha=0.3, lw=0)
+        ax.plot(centre, mean, color=color, ls=ls, lw=lw, label=label)
 
 
 def clip_spikes(ax, series, unit: str = "") -> list:
     """Keep the y axis of ``ax`` on the body of the drawn signals; mark each clipped peak.
 
     ``series``: (t, x, color, name) for each signal drawn (x (T,) or (T, n), column j
-    named joint j + 1; ``color`` one, or one per column). The body is the range between the :data:`SPIKE_TAIL` and
-    1 - SPIKE_TAIL quantiles of all their values. Values beyond it by more than
-    :data:`SPIKE_HEIGHT` body heights are a spike: the axis ends :data:`SPIKE_MARGIN`
-    body heights past the other values on that side, and a triangle on the axis edge at
-    the time of each series' clipped peak (gid :data:`CLIPPED_PEAK`), pointing off the
-    axis, is labelled with the peak's value and time for the panel's legend. A side
-    without a spike keeps the data's extreme. Returns the triangles (none when nothing
-    is clipped).
+    named joint j + 1; ``color`` one, or one per column). The body is the range between
+    the :data:`SPIKE_TAIL` and 1 - SPIKE_TAIL quantiles of all their values (measured
+    again without the values that stick out, :data:`SPIKE_PASSES`). Values beyond it by
+    more than :data:`SPIKE_HEIGHT` body heights are a spike: the axis ends
+    :data:`SPIKE_MARGIN` body heights past the other values on that side, and a triangle
+    on the axis edge at the time of each series' clipped peak (gid :data:`CLIPPED_PEAK`),
+    pointing off the axis, is labelled with the peak's value and time for the panel's
+    legend. A side without a spike keeps the data's extreme. Returns the triangles (none
+    when nothing is clipped).
     """
     values = np.concatenate([np.ravel(np.asarray(x, float)) for _, x, _, _ in series])
     values = values[np.isfinite(values)]
     if not len(values):
         return []
-    lo, hi = np.quantile(values, [SPIKE_TAIL, 1.0 - SPIKE_TAIL])
-    height = max(hi - lo, 1e-6 * float(np.max(np.abs(values))))  # 1e-6: a constant body
-    if height == 0.0:
-        return []
-    spike_top, spike_bottom = hi + SPIKE_HEIGHT * height, lo - SPIKE_HEIGHT * height
+    body = values
+    for _ in range(SPIKE_PASSES):  # a spike's tail in the quantiles widens the body: trim
+        lo, hi = np.quantile(body, [SPIKE_TAIL, 1.0 - SPIKE_TAIL])
+        height = max(hi - lo, 1e-6 * float(np.max(np.abs(body))))  # 1e-6: a constant body
+        if height == 0.0:
+            return []
+        spike_top, spike_bottom = hi + SPIKE_HEIGHT * height, lo - SPIKE_HEIGHT * height
+        inside = (body <= spike_top) & (body >= spike_bottom)
+        if inside.all():
+            break
+        body = body[inside]
     clip_top, clip_bottom = values.max() > spike_top, values.min() < spike_bottom
     if not (clip_top or clip_bottom):
         return []
-    body = values[(values <= spike_top) & (values >= spike_bottom)]
     top = body.max() + SPIKE_MARGIN * height if clip_top else values.max()
     bottom = body.min() - SPIKE_MARGIN * height if clip_bottom else values.min()
     pad = 0.05 * (top - bottom)  # matplotlib's own margin, on a side not clipped
     ax.set_ylim(bottom - (0.0 if clip_bottom else pad), top + (0.0 if clip_top else pad))
     marks = []
-    for side, clipped, edge, marker in ((1.0, clip_top, top, "^"), (-1.0, clip_bottom, bottom, "v")):
+    for side, clipped, edge, marker in ((1.0, clip_top, top, "^"),
+                                        (-1.0, clip_bottom, bottom, "v")):
         if not clipped:
             continue
         for t, x, color, name in series:
@@ -207,11 +243,10 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
         for j in (1, 2):
             draw_signal(ax[7], t, res[f"theta_hat_{j}"], color=c, ls="-" if j == 1 else "-.",
                         label=f"theta_hat_{j} ({lab})")
-        for a in ax:
-            _mark_reaching(a, res, c)
+        _mark_reaching(ax, res.reaching_time, c)
     res0 = results[0]
     exponential = res0.config.trajectory.kind == "exponential"
-    ax[0].plot(res0.t, res0["q1d"], color="k", ls=(0, (4, 3)), lw=1.2, zorder=3,
+    ax[0].plot(res0.t, res0["q1d"], color="k", ls=Q1D_DASHES, lw=1.2, zorder=3,
                label="q1d = 1 - exp(-t)" if exponential else "q1d")
     for j, val in enumerate(res0.config.plant.theta):
         ax[7].axhline(val, color="k", lw=0.8, ls=":" if j else "--",
@@ -233,11 +268,10 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
         a.legend(fontsize=7, loc="best")
     for a in axes[-1]:
         a.set_xlabel("time t [s]")
-    banded = any(len(r.t) > 4 * BAND_BINS for r in results)  # as draw_signal decides
-    fig.suptitle(title + "\n(dotted verticals: reaching time, first |sigma| <= delta"
-                 + ("; shaded: min-max of the samples in each bin, line: their mean"
-                    if banded else "") + ")" + "".join("\n" + note for note in notes),
-                 fontsize=11)
+    banded = any(_banded(r.t) for r in results)
+    top_title(fig, title + "\n(dotted verticals: reaching time, first |sigma| <= delta"
+              + ("; shaded: min-max of the samples in each bin, line: their mean"
+                 if banded else "") + ")" + "".join("\n" + note for note in notes))
     fig.tight_layout()
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -297,13 +331,11 @@ def plot_arm_run(res, path=None, title: str = "", axes=None):
     for i in range(n):
         c = colors[i % len(colors)]
         draw_signal(axes[0], res.t, q1[:, i], color=c)
-        axes[0].plot(res.t, q1d[:, i], color=c, ls=(0, (4, 3)), lw=1)
+        axes[0].plot(res.t, q1d[:, i], color=c, ls=Q1D_DASHES, lw=1)
         draw_signal(axes[1], res.t, e1[:, i], color=c)
         draw_signal(axes[2], res.t, u[:, i], color=c, dots=dots)
         draw_signal(axes[3], res.t, sigma[:, i], color=c, dots=dots)
-        if times[i] is not None and np.isfinite(times[i]):
-            for ax in axes:
-                ax.axvline(times[i], color=c, lw=0.8, ls=":", alpha=0.8)
+        _mark_reaching(axes, times[i], c)
     clip_spikes(axes[2], [(res.t, u, [colors[i % len(colors)] for i in range(n)], "")], " N m")
     draw_lyapunov(axes[4], [(res.t, res["V"], colors[0], "")])
     for ax, lab in zip(axes[:4], ("q1, q1d [rad]", "e1 [rad]", "u [N m]", "sigma [rad/s]")):
@@ -316,7 +348,7 @@ def plot_arm_run(res, path=None, title: str = "", axes=None):
     handles = [Line2D([], [], color=colors[i % len(colors)], label=f"joint {i + 1}")
                for i in range(n)]
     handles += [Line2D([], [], color="0.4", label="q1 (solid)"),
-                Line2D([], [], color="0.4", ls=(0, (4, 3)), lw=1, label="q1d (dashed)"),
+                Line2D([], [], color="0.4", ls=Q1D_DASHES, lw=1, label="q1d (dashed)"),
                 Line2D([], [], color="0.4", ls=":", lw=0.8, label="reaching time")]
     ncol = max(5, -(-len(handles) // 2))  # at most two rows above the top panel
     axes[0].legend(handles=handles, loc="lower left", bbox_to_anchor=(0.0, 1.02), ncol=ncol,
@@ -326,7 +358,7 @@ def plot_arm_run(res, path=None, title: str = "", axes=None):
     if dots:
         lines.append(_sign_note(res))
     if lines:
-        fig.suptitle("\n".join(lines), fontsize=11)
+        top_title(fig, "\n".join(lines))
     fig.tight_layout()
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

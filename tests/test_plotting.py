@@ -84,8 +84,8 @@ def test_on_surface_start_without_q1dot_keeps_its_3_5e4_spike_off_the_axis():
     fig = run.plot()
     ax = _torque_axis(fig)
     # the torque after the first 0.2 s stays within [-1.4, 13.1] N m: the axis shows that;
-    # its top, measured 27.4 N m, is the highest value kept (24.3 N m, the spike's tail
-    # within one body height, 12.5 N m, of the body) plus a quarter body height
+    # its top, measured 27.7 N m, is the highest value kept (24.3 N m, the spike's tail
+    # within one body height, about 13 N m, of the body) plus a quarter body height
     assert ax.get_ylim()[1] < 30.0 and ax.get_ylim()[0] < run["u"][run.t > 0.2].min()
     marks = _marks(ax)
     assert len(marks) == 1 and "peak 3.5e+04 N m at t = 0 s" in marks[0].get_label()
@@ -115,7 +115,7 @@ def test_sign_switching_logged_coarsely_is_drawn_as_samples_with_a_note():
     assert not [p for p in _sigma_axis(fig).patches if p.get_gid() == BOUNDARY_LAYER]
     assert "no layer" in _sigma_axis(fig).get_title()
     note = fig._suptitle.get_text()
-    assert "chatters at the 0.2 ms step" in note and "--log-period 0.0002" in note
+    assert "chatters on the surface at the 0.2 ms step" in note and "--log-period 0.0002" in note
     plt.close(fig)
 
 
@@ -207,6 +207,9 @@ def test_fig2_estimates_on_their_own_axes_legends_and_units():
         assert ax.get_legend() is not None
         assert "[" in ax.get_ylabel()
     assert "|q1| [rad]" in rows and "|u| [N m]" in rows
+    fig.canvas.draw()  # a 16-inch figure: the title stays clear of the panels' titles
+    title = fig._suptitle.get_window_extent()
+    assert max(ax.title.get_window_extent().y1 for ax in fig.axes) <= title.y0 + 1.0  # 1 px
     plt.close(fig)
     fig = plot_fig2([spong])  # a Spong run alone: no Kwan-Yeung estimate row
     assert not [ax for ax in fig.axes if "I/k" in ax.get_ylabel()] and len(fig.axes) == 10

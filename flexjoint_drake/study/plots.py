@@ -258,13 +258,6 @@ def _title(spec, done) -> str:
             f"varied: {', '.join(spec.varied) or 'none'}")
 
 
-def _wrapped(fig, lines, fontsize: float, share: float = 0.9) -> str:
-    """``lines`` wrapped to ``share`` of the figure's width (a longer line is cut off)."""
-    # a character of DejaVu Sans is on average 0.55 em wide
-    width = int(share * fig.get_figwidth() * 72.0 / (0.55 * fontsize))
-    return "\n".join(textwrap.fill(line, width) for line in lines)
-
-
 def _height(fig, text: str, fontsize: float) -> float:
     """The fraction of the figure's height ``text`` takes (1.25 em a line, 0.6 em margin)."""
     return (text.count("\n") + 1.6) * 1.25 * fontsize / (72.0 * fig.get_figheight())
@@ -274,13 +267,12 @@ def _layout(fig, title, left_out=(), fontsize: float = 11.0) -> None:
     """Title ``fig`` with the lines ``title``, write ``left_out`` (what the figure does not
     draw, and why) at its bottom, both wrapped to its width, and lay the panels out
     between them."""
-    # tight_layout makes room for the title as if it were at the top: put it there (its
-    # default place, 2 % of the height below the top, is 0.4 inch down a 21-inch figure)
-    fig.suptitle(_wrapped(fig, title, fontsize), fontsize=fontsize,
-                 y=1.0 - 0.1 / fig.get_figheight())
+    from ..plotting import top_title, wrap_lines
+    top_title(fig, "\n".join(title), fontsize)
     bottom = 0.0
     if left_out:
-        note = _wrapped(fig, ["Not drawn: " + why for why in left_out], 10.0, share=0.95)
+        note = wrap_lines(fig, "\n".join("Not drawn: " + why for why in left_out), 10.0,
+                          share=0.95)
         fig.text(0.01, 0.005, note, fontsize=10.0, va="bottom", ha="left", gid="left_out")
         bottom = _height(fig, note, 10.0)
     fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
@@ -338,7 +330,8 @@ def _plot_envelope(out, spec, per, envelopes, summary):
         frac = summary["fraction_diverged"][c]
         ax2.set_title(f"not diverged (fraction diverged by t_final: {frac:.3f})", fontsize=9)
     _layout(fig, ["e1(t) envelope: quantiles over the samples still running",
-                  "(drawn where at least 10 % of them run)", _title(spec, len(per[cs[0]]["status"]))])
+                  "(drawn where at least 10 % of them run)",
+                  _title(spec, len(per[cs[0]]["status"]))])
     return fig
 
 
