@@ -118,11 +118,13 @@ def _random_context(system, rng):
     return ctx
 
 
-@pytest.mark.parametrize("bound", ["linear", "vertices"])
+@pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")     # the uncertified bounds warn
+@pytest.mark.parametrize("bound", ["certified", "linear", "vertices"])
 @pytest.mark.parametrize("case, dead_zone", [(2, 0.0), (1, 0.0), (2, 1e3)])
 def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound):
     """NLinkReferenceLaw's zd port (one recorded, compiled call) equals signals() on the numpy
-    back end (model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound).
+    back end (model.fast_reference_signals + certified.jerk_deviation_certified /
+    jerk_deviation_linear / jerk_deviation_bound).
 
     Tolerance 1e-11 of each block's scale: the same sums in another order, but CasADi
     solves with D0 by QR and numpy by LU; cond(D0) <~ 1e2 on the planar arm, so ~1e-14.
@@ -152,10 +154,15 @@ def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound
         assert np.all(s["F"] > 0)
 
 
-def test_auto_bound_uses_vertices_when_all_are_used_and_errors(arms):
+def test_auto_bound_is_certified_the_others_warn_and_errors(arms):
     nominal, true = arms
     box = _box(nominal, 0.03)
-    assert build_nlink_diagram(true, nominal, box=box).reference.f_bound == "vertices"
+    ref = build_nlink_diagram(true, nominal, box=box).reference
+    assert ref.f_bound == "certified" and 0.0 < ref.rho < 1.0
+    for bound in ("linear", "vertices"):          # the uncertified route: used, with a warning
+        with pytest.warns(UserWarning, match="not proven"):
+            assert build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(f_bound=bound)
+                                       ).reference.f_bound == bound
     with pytest.raises(ConfigError, match="f_bound"):
         NLinkGains(f_bound="interval").resolved(2, 6)
     with pytest.raises(ConfigError, match="f_margin"):

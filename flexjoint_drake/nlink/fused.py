@@ -9,9 +9,11 @@ parameter concatenated, and gets its output back. The numpy route of
 the same numbers (to the rounding of QR against LU solves).
 
 - :func:`reference_law`: NLinkReferenceLaw's [zd, zd', zd''_0, F] (4n) with the
-  linearized bound F (``f_bound="linear"``) or with the bound over the box's m
-  vertices (``"vertices"``, only while m n^2 p <= :data:`MAX_VERTEX_WORK`):
-  model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound.
+  certified bound F (``f_bound="certified"``: certified.jerk_deviation_certified
+  itself on SX, +inf where the certificate fails), the linearized one (``"linear"``)
+  or the bound over the box's m vertices (``"vertices"``, only while
+  m n^2 p <= :data:`MAX_VERTEX_WORK`): model.fast_reference_signals +
+  jerk_deviation_linear / jerk_deviation_bound.
 - :func:`case3_reference_law`: Case3ReferenceLaw's output, by recording
   craig.fast_craig_reference_signals itself on SX (the same code as the numpy route).
 - :func:`plant_measurement`: NLinkPlantLaw's measurement, q1'' by the solve with D.
@@ -47,6 +49,7 @@ from ..tracking import tracking_errors, tracking_signals
 from ..compile_cache import source_hash
 from ..rigid.fast import _column, _cse, _elements, _matrix
 from . import craig, model
+from .certified import jerk_deviation_certified
 
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
            "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes",
@@ -64,12 +67,12 @@ def _source() -> str:
     key = _source.__dict__.get("key")
     if key is None:
         from .. import tracking
-        from . import _linalg, craig
+        from . import _linalg, certified, craig
         key = _source.key = source_hash(
             [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
              _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
              _record_case3_reference, _record_case3_adaptation, _craig_regressors],
-            [tracking, craig, model, _linalg])
+            [tracking, craig, model, certified, _linalg])
     return key
 
 
@@ -87,22 +90,28 @@ def reference_law_sizes(n, p, m=0):
     return base + ((("theta_c", m * p), ("k_c", m)) if m else ())
 
 
-def reference_function(cr, vertices: int = 0):
+def _reference_name(vertices, certified):
+    return (f"reference_law_v{vertices}" if vertices else
+            "reference_law_certified" if certified else "reference_law")
+
+
+def reference_function(cr, vertices: int = 0, certified: bool = False):
     """:func:`reference_law` as its compiled callable (``f(x)``, or ``f.into(parts, out)``)."""
-    name = f"reference_law_v{vertices}" if vertices else "reference_law"
-    return cr.function(name, lambda cr, ca: _record_reference_law(cr, ca, vertices), _source())
+    return cr.function(_reference_name(vertices, certified),
+                       lambda cr, ca: _record_reference_law(cr, ca, vertices, certified), _source())
 
 
-def reference_law(cr, x, vertices: int = 0):
+def reference_law(cr, x, vertices: int = 0, certified: bool = False):
     """[zd, zd', zd''_0, F] (4n) of NLinkReferenceLaw in one call.
 
     ``cr``: the arm's :class:`~..rigid.fast.CasadiRegressor`. ``x`` concatenates the
     inputs of :func:`reference_law_sizes`: meas (5n), qd (5n), theta_hat, theta_hat_dot
     (p each), adaptation (1: adapting, 0: in the dead zone), lam, k_D (n), gamma_inv,
     theta0 (p), K0, zscale (n), dtheta (p), dk, margin; with ``vertices`` = m > 0 (the
-    vertex bound) then the m vertices theta_c (m p) and their k / k0 (m).
+    vertex bound) then the m vertices theta_c (m p) and their k / k0 (m). ``certified``
+    (with ``vertices`` 0): the certified bound (``margin`` unused) instead of the linear one.
     """
-    return reference_function(cr, vertices)(x)
+    return reference_function(cr, vertices, certified)(x)
 
 
 def adaptation_function(cr):
@@ -339,7 +348,7 @@ def _record_adaptation_rate(cr, ca):
     return ca.Function("adaptation_rate", [s], [ca.densify(_column(ca, rate))])
 
 
-def _record_reference_law(cr, ca, m=0):
+def _record_reference_law(cr, ca, m=0, certified=False):
     # The products Y theta by the Newton-Euler terms (building blocks tau, tauJt, ytJ)
     # instead of the n x p regressors, but for the few the bound needs (Y, J), and the
     # solves with D0 symbolic (QR). Formulas: model.fast_reference_signals.
@@ -387,17 +396,21 @@ def _record_reference_law(cr, ca, m=0):
     zd_dot = Yjet[1] - k_D * rd
     zd_ddot0 = Yjet[2] + PsiY @ j0 - k_D * rdd
     Psi = zscale[:, None] * (PsiY - np.diag(k_D))
+    if m or certified:
+        T = np.stack([reg(eye[k]) - Yg for k in range(n)], 1)              # (n, n, p)
     if m:
         # model.jerk_deviation_bound itself on SX (T from the n columns of D)
-        T = np.stack([reg(eye[k]) - Yg for k in range(n)], 1)              # (n, n, p)
         dev = model.jerk_deviation_bound(T, Yb, Kzdot, E["theta0"], 1.0,
                                          (E["theta_c"].reshape(m, p), E["k_c"]))
+    elif certified:
+        # certified.jerk_deviation_certified itself on SX (dk as a (1,) array: not SX * array)
+        dev = jerk_deviation_certified(T, Yb, Kzdot, E["theta0"], dth, E["dk"])
     else:
         dev = _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin)
     F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
     out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
                               _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
-    return ca.Function(f"reference_law_v{m}" if m else "reference_law", [s], [ca.densify(out)])
+    return ca.Function(_reference_name(m, certified), [s], [ca.densify(out)])
 
 
 def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):

@@ -49,8 +49,13 @@ and bound each joint's two parts by their largest magnitude over the
 
     F = |Psi| (max_c |(k_c D_c^-1 - k0 D0^-1) z'| + max_c |D_c^-1 b_c - D0^-1 b0|)
 
-``f_bound="linear"`` (NLinkGains; the default when the vertices are too many to
-use them all, e.g. chain7's 2^44) replaces the vertex maxima by the exact
+Neither bound below is a proof; ``f_bound="certified"`` (the default,
+:mod:`.certified`) is: F = |Psi| (I - E_bar)^-1 L, exact in the parameters,
+with the Neumann-series certificate rho(E_bar) < 1 checked at every state.
+The two sampled or first-order bounds remain as the uncertified route.
+
+``f_bound="linear"`` (NLinkGains; before "certified" the default when the vertices
+are too many to use them all, e.g. chain7's 2^44) replaces the vertex maxima by the exact
 maximum of their first-order change over the *whole* box
 (:func:`jerk_deviation_linear`: D0^-1 times the theta-derivatives of D x and
 of b, O(n^2 p)), times ``f_margin`` for the second-order rest. Measured on
@@ -131,8 +136,8 @@ __all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias"
 #: Above this many box vertices, a fixed random subset of vertices is used (chain7: 2^43).
 MAX_CORNERS = 256
 
-#: Choices of NLinkGains.f_bound.
-F_BOUNDS = ("auto", "vertices", "linear")
+#: Choices of NLinkGains.f_bound ("auto" is "certified", :mod:`.certified`).
+F_BOUNDS = ("auto", "certified", "vertices", "linear")
 
 
 def _per_joint(name, value, n, positive=True) -> np.ndarray:
@@ -161,10 +166,12 @@ class NLinkGains:
     2n diagonal entries or a 2n x 2n SPD matrix; default 1, P then solves
     A^T P + P A = -Q), ``projection`` (keep theta_hat in the box, default True).
     ``f_bound``: how F >= |f - f0| is bounded over the box (module
-    doc, "Bound F"): "vertices" (the largest deviation over the box's vertices),
-    "linear" (first order over the whole box, times ``f_margin`` >= 1, default
-    1.5; O(n^2 p) a call, for arms with many parameters) or "auto" (the default:
-    "vertices" when all vertices are used, else "linear").
+    doc, "Bound F"): "certified" (proven over the whole box at every state,
+    :mod:`.certified`; a box it cannot certify is refused with a ConfigError),
+    "auto" (the default: "certified"), or, uncertified (the ``--uncertified``
+    route; the builder warns), "vertices" (the largest deviation over the box's
+    vertices) or "linear" (first order over the whole box, times ``f_margin``
+    >= 1, default 1.5; O(n^2 p) a call).
     ``dead_zone`` (Remark 2, every case): 0 (off, the default), a radius > 0,
     or "auto": adaptation stops while ||[e1; e1']|| <= radius; "auto" is
     :func:`dead_zone_radius` (Cases 1, 2) or :func:`.craig.dead_zone_radius`

@@ -24,7 +24,7 @@ from ..backend import Backend
 from ..rigid import fast
 from ..rigid.base import ModelError
 from ..sliding import SlidingController
-from . import fused, model
+from . import certified, fused, model
 
 __all__ = ["NLinkPlantLaw", "NLinkEstimatorLaw", "NLinkReferenceLaw", "NLinkMonitorLaw",
            "sliding_controller", "sliding_joint_values"]
@@ -295,15 +295,17 @@ class NLinkReferenceLaw:
                                                box.theta0, K0, zscale]))
         theta_c, k_c, self.exhaustive = box.corners()
         self.corners = (theta_c, k_c / box.k0)
-        bound = gains.get("f_bound", "auto")
-        self.f_bound = ("vertices" if self.exhaustive else "linear") if bound == "auto" else bound
         self.f_margin = float(gains.get("f_margin", 1.5))
-        # The linear bound's box: half-widths about theta0 and of k / k0 (Case 1: 0).
+        # The linear and certified bounds' box: half-widths about theta0 and of k / k0 (Case 1: 0).
         self._dtheta = np.maximum(box.theta_upper - box.theta0, box.theta0 - box.theta_lower)
         self._dk = float(np.max(np.abs(self.corners[1] - 1.0)))
+        # "auto" = "certified" (refused here if the box cannot be certified; rho: its sampled
+        # max spectral radius); "linear" / "vertices" warn (certified.choose_bound)
+        self.f_bound, self.rho = certified.choose_bound(gains.get("f_bound", "auto"), regressor,
+                                                        box.theta0, self._dtheta)
         # The fused law's constant inputs (rigid/fast.py): the linear bound's box, and for
         # the vertex bound its m vertices.
-        self._m = 0 if self.f_bound == "linear" else len(self.corners[1])
+        self._m = len(self.corners[1]) if self.f_bound == "vertices" else 0
         self._law_constants = np.concatenate([self._dtheta, [self._dk, self.f_margin]] + (
             [self.corners[0].ravel(), self.corners[1]] if self._m else []))
         self._one = np.ones(1)
@@ -330,7 +332,9 @@ class NLinkReferenceLaw:
         zd, zd_dot, zd_ddot0, Psi, th_ddot, j0, T, Yb = model.fast_reference_signals(
             self.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], theta0, Kzdot, self.backend)
         zd, zd_dot, zd_ddot0, Psi = zscale * zd, zscale * zd_dot, zscale * zd_ddot0, zscale[:, None] * Psi
-        if self.f_bound == "linear":
+        if self.f_bound == "certified":            # +inf where the certificate fails
+            dev = certified.jerk_deviation_certified(T, Yb, Kzdot, theta0, self._dtheta, self._dk)
+        elif self.f_bound == "linear":
             dev = model.jerk_deviation_linear(T, Yb, Kzdot, theta0, self._dtheta, self._dk,
                                               self.f_margin)
         else:
@@ -346,16 +350,29 @@ class NLinkReferenceLaw:
             law.into((self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
                       adapt, context.get_numeric_parameter(self._p).get_value(),
                       self._law_constants), output.get_mutable_value())
+            self._check(context, output)
             return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
+        self._check(context, output)
+
+    def _check(self, context, output):
+        # certified F = inf: rho(E_bar) >= 1 at this q; CertificateError naming it
+        if self.f_bound != "certified":
+            return
+        F = output.get_value()[3 * self.n:]
+        if not np.all(np.isfinite(F)):
+            q = _blocks(self._meas.Eval(context), self.n)[0]
+            T, _, _ = model.mass_and_bias_regressors(self.reg, q, np.zeros(self.n), self.backend)
+            theta0 = _split(context, self._p, (self.n, self.n, self.p, self.p))[3]
+            certified.check_certified(F, T, theta0, self._dtheta, q, context.get_time())
 
     def _fused_law(self, cr):
         # fused.reference_law's callable for the regressor's CasADi functions ``cr`` (None:
         # the numpy route: no CasADi, or a vertex bound too large to record)
-        if not (self.f_bound == "linear" or fused.records_vertex_law(cr, self._m)):
+        if not (self.f_bound != "vertices" or fused.records_vertex_law(cr, self._m)):
             return None
-        return fused.reference_function(cr, self._m)
+        return fused.reference_function(cr, self._m, certified=self.f_bound == "certified")
 
 
 def sliding_joint_values(gains: dict, box, K=None) -> dict:
