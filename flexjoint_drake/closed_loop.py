@@ -21,6 +21,7 @@ import numpy as np
 from .backend import Backend
 from .config import ConfigError, KwanYeungConfig
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
+from .nlink.certified import bound_kind
 from .nlink.config import NLinkConfig
 from .nlink.diagram import NLinkDiagram, build_nlink_diagram, simulate_nlink
 from .results import Result
@@ -141,6 +142,7 @@ def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -
                                     pretension=config.start == "rest")
     record = config.record(dead_zone=getattr(system.estimator, "dead_zone", None))
     record["f_bound"] = getattr(system.reference, "f_bound", None)
+    record["bound"] = bound_kind(record["f_bound"])     # "certified" | "first-order" | "vertices"
     result = simulate_nlink(system, opts.t_final, context, accuracy=opts.accuracy,
                             max_step=opts.max_step, integrator=opts.integrator,
                             bounds=opts.divergence, progress=progress, name=name or config.name,

@@ -112,6 +112,16 @@ def _kd(args, nominal):
     return args.bandwidth * D0 if args.case == 1 else args.bandwidth * D0 / K
 
 
+def _f_bound(args) -> str:
+    """--f-bound, or with --uncertified the first-order bound ("linear") unless --f-bound names
+    another uncertified one."""
+    if not args.uncertified:
+        return args.f_bound
+    if args.f_bound == "certified":
+        raise ConfigError("--uncertified contradicts --f-bound certified")
+    return "linear" if args.f_bound == "auto" else args.f_bound
+
+
 def run_nlink(args) -> dict:
     """Build, run and save one n-link run described by parsed ``args``; returns the summary."""
     from .closed_loop import simulate
@@ -127,7 +137,7 @@ def run_nlink(args) -> dict:
     gains = NLinkGains(case=args.case, lam=args.lam, k_D=kd, gamma_inv=gi, phi=args.phi,
                        delta=args.boundary_layer, eps=args.eps, switching=args.switching,
                        kp=args.kp, kv=args.kv, projection=not args.no_projection,
-                       dead_zone=dead_zone_value(args.dead_zone), f_bound=args.f_bound,
+                       dead_zone=dead_zone_value(args.dead_zone), f_bound=_f_bound(args),
                        f_margin=args.f_margin)
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
     traj = [_trajectory(args, float(s)) for s in sign]

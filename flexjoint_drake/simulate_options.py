@@ -53,6 +53,7 @@ N_LINK_ONLY = {
     "no_projection": "--no-projection is Case 3's (n-link arms)",
     "f_bound": "the one-link bound F is exact (a maximum over the box's vertices)",
     "f_margin": "the one-link bound F is exact (a maximum over the box's vertices)",
+    "uncertified": "the one-link bound F is exact (a maximum over the box's vertices)",
     "start": "use --on-surface or --q1-0 --q1dot-0 --q2-0 --q2dot-0 for --model one-link",
     "q1_offset": "use --q1-0 for --model one-link",
 }
@@ -79,7 +80,7 @@ DEFAULTS = {
                  t_final=0.5, log_period=0.01, integrator="runge_kutta3", accuracy=1e-4,
                  fixed_step=None, on_surface=False, name=None, out="results", no_plot=False,
                  case=2, k_error=0.05, bandwidth=50.0, kp=None, no_projection=False,
-                 f_bound="auto", f_margin=1.5, start="rest", q1_offset=0.0),
+                 f_bound="auto", f_margin=1.5, uncertified=False, start="rest", q1_offset=0.0),
 }
 
 
@@ -241,12 +242,16 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
     nl_g.add_argument("--kp", type=float, default=None, help="Case 3: Kp (default lambda^2)")
     nl_g.add_argument("--no-projection", action="store_true", default=None,
                       help="Case 3: adapt without parameter projection (D1_hat may become singular)")
-    nl_g.add_argument("--f-bound", choices=("auto", "vertices", "linear"), default=None,
-                      help="how F >= |f - f0| is bounded over the box: the box's vertices, first "
-                           "order over the whole box times --f-margin, or auto (vertices when all "
-                           "are used; the default)")
+    nl_g.add_argument("--f-bound", choices=("auto", "certified", "vertices", "linear"), default=None,
+                      help="how F >= |f - f0| is bounded over the box: certified (proven over "
+                           "the whole box; a box it cannot certify is refused), or, not proven, "
+                           "the box's vertices or first order over the whole box times "
+                           "--f-margin; auto = certified (the default)")
     nl_g.add_argument("--f-margin", type=float, default=None,
                       help="margin of --f-bound linear on its second-order rest (default 1.5)")
+    nl_g.add_argument("--uncertified", action="store_true", default=None,
+                      help="run a box the certified bound refuses with the first-order bound "
+                           "(--f-bound linear, not proven; warns)")
     nl_g.add_argument("--start", choices=("rest", "surface", "unloaded"), default=None,
                       help="rest: springs pre-tensioned, motors at rest (default); surface: "
                            "sigma(0) = 0; unloaded: q2 = q1")

@@ -360,10 +360,11 @@ def test_case3_regressor_bundle_casadi_equals_numpy(arms):
             assert np.max(np.abs(a[key] - b[key])) <= 1e-13 * max(1.0, np.max(np.abs(a[key]))), key
 
 
-@pytest.mark.parametrize("bound", ["vertices", "linear"])
+@pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")     # the uncertified bounds warn
+@pytest.mark.parametrize("bound", ["certified", "vertices", "linear"])
 def test_fused_case3_reference_equals_the_numpy_route(arms, bound):
     """Case3ReferenceLaw's zd port (fast_craig_reference_signals recorded on SX and compiled,
-    nlink/fused.py) equals signals() on the numpy back end, for both F bounds.
+    nlink/fused.py) equals signals() on the numpy back end, for the three F bounds.
 
     1e-11 of each block's scale: the same code; CasADi solves by QR and numpy by LU with
     D1_hat / D0 of cond <~ 1e3 on this box (~1e-13).

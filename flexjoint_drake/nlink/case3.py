@@ -13,7 +13,7 @@ from ..backend import Backend
 from ..config import ConfigError
 from ..rigid import fast
 from ..rigid.base import ModelError
-from . import fused, model
+from . import certified, fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
                     fast_craig_reference_signals,
                     jerk_deviation_bound_diag, jerk_deviation_linear_diag)
@@ -159,14 +159,15 @@ class Case3ReferenceLaw:
         self._sizes = (n, n, self.m, p, n, 4 * n * n)
         theta_c, K_c, self.exhaustive = box.corners()
         self.corners = (theta_c, K_c)
-        bound = gains.get("f_bound", "auto")
-        self.f_bound = ("vertices" if self.exhaustive else "linear") if bound == "auto" else bound
         self.f_margin = float(gains.get("f_margin", 1.5))
         r = box.rigid                    # the linear bound's box: half-widths about theta0, K0
         self._dtheta = np.maximum(r.theta_upper - r.theta0, r.theta0 - r.theta_lower)
         self._dK = np.maximum(box.K_upper - box.K0, box.K0 - box.K_lower)
+        # "auto" = "certified" (refused here if the box cannot be certified, as NLinkReferenceLaw)
+        self.f_bound, self.rho = certified.choose_bound(gains.get("f_bound", "auto"), regressor,
+                                                        r.theta0, self._dtheta)
         # the fused law's constants (nlink/fused.py): the linear bound's box, or the vertices
-        self._m = 0 if self.f_bound == "linear" else len(K_c)
+        self._m = len(K_c) if self.f_bound == "vertices" else 0
         self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (
             [theta_c.ravel(), K_c.ravel()] if self._m else []))
         self._law = fast.LawCache(regressor, self._fused_law, backend)
@@ -179,9 +180,10 @@ class Case3ReferenceLaw:
     def _fused_law(self, cr):
         # fused.case3_reference_law's callable (None: the numpy route, a vertex bound too
         # large to record)
-        if not (self.f_bound == "linear" or fused.records_vertex_law(cr, self._m)):
+        if not (self.f_bound != "vertices" or fused.records_vertex_law(cr, self._m)):
             return None
-        return fused.case3_reference_function(cr, self.mask, self._m)
+        return fused.case3_reference_function(cr, self.mask, self._m,
+                                              certified=self.f_bound == "certified")
 
     def signals(self, context) -> dict:
         """Everything the reference computes: zd, zd_dot, zd_ddot0, F, Psi, j0, theta_hat_ddot, T, Yb."""
@@ -197,7 +199,11 @@ class Case3ReferenceLaw:
         zd, zd_dot, zd_ddot0, Psi, thdd, j0, T, Yb = fast_craig_reference_signals(
             self.reg, self.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc, w, gi, theta0,
             K0 * (q2dot - q1dot), backend=self.backend)
-        if self.f_bound == "linear":
+        if self.f_bound == "certified":              # +inf where the certificate fails
+            dev = certified.jerk_deviation_certified(T, Yb, K0 * (q2dot - q1dot), theta0,
+                                                     self._dtheta,
+                                                     dKzdot=np.abs(q2dot - q1dot) * self._dK)
+        elif self.f_bound == "linear":
             dev = jerk_deviation_linear_diag(T, Yb, q2dot - q1dot, theta0, K0, self._dtheta,
                                              self._dK, self.f_margin)
         else:
@@ -212,9 +218,21 @@ class Case3ReferenceLaw:
             law.into((self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context),
                       context.get_numeric_parameter(self._p).get_value(), self._law_constants),
                      output.get_mutable_value())
+            self._check(context, output)
             return
         s = self.signals(context)
         output.SetFromVector(np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]]))
+        self._check(context, output)
+
+    def _check(self, context, output):
+        # certified F = inf: rho(E_bar) >= 1 at this q; CertificateError naming it
+        if self.f_bound != "certified":
+            return
+        F = output.get_value()[3 * self.n:]
+        if not np.all(np.isfinite(F)):
+            certified.check_certified(F, self.reg, self._meas.Eval(context)[:self.n],
+                                      _split(context, self._p, self._sizes)[3], self._dtheta,
+                                      context.get_time(), self.backend)
 
 
 class Case3MonitorLaw:

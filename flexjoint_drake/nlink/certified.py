@@ -76,7 +76,7 @@ import numpy as np
 
 from ..config import ConfigError
 from . import _linalg as _la
-from .model import _rows_times
+from .model import _rows_times, mass_and_bias_regressors
 
 __all__ = ["BUILD_SAMPLES", "CertificateError", "bound_kind", "check_box", "check_certified",
            "choose_bound", "deviation_matrix", "jerk_deviation_certified", "sampled_mass_columns",
@@ -205,10 +205,12 @@ def bound_kind(f_bound) -> str | None:
     return {"certified": "certified", "linear": "first-order", "vertices": "vertices"}.get(f_bound)
 
 
-def check_certified(F, T, theta0, dtheta, q, t=None):
-    """CertificateError if the certified ``F`` is not finite (rho(E_bar) >= 1 at ``q``)."""
+def check_certified(F, reg, q, theta0, dtheta, t=None, backend=None):
+    """CertificateError if the certified ``F`` is not finite: rho(E_bar) >= 1 at configuration ``q``
+    (the reference laws call it after each evaluation of F; rho computed only then)."""
     if np.all(np.isfinite(F)):
         return
+    T = mass_and_bias_regressors(reg, q, np.zeros_like(q), backend)[0]
     rho = float(spectral_radius(deviation_matrix(T, theta0, dtheta)))
     at = "" if t is None else f"at t = {t:.6g} s, "
     raise CertificateError(

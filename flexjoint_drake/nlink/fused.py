@@ -161,25 +161,31 @@ def _record_plant_measurement(cr, ca):
     return ca.Function("plant_measurement", [s], [ca.densify(_cse(ca, out))])
 
 
-def case3_reference_function(cr, mask, vertices: int = 0):
+def _case3_name(vertices, certified):
+    return (f"case3_reference_v{vertices}" if vertices else
+            "case3_reference_certified" if certified else "case3_reference")
+
+
+def case3_reference_function(cr, mask, vertices: int = 0, certified: bool = False):
     """:func:`case3_reference_law` as its compiled callable."""
     tag = hashlib.sha256(np.asarray(mask, bool).tobytes()).hexdigest()[:12]
-    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
-    return cr.function(name, lambda cr, ca: _record_case3_reference(cr, ca, mask, vertices),
+    return cr.function(_case3_name(vertices, certified),
+                       lambda cr, ca: _record_case3_reference(cr, ca, mask, vertices, certified),
                        _source() + tag)
 
 
-def case3_reference_law(cr, mask, x, vertices: int = 0):
+def case3_reference_law(cr, mask, x, vertices: int = 0, certified: bool = False):
     """Case3ReferenceLaw's [zd, zd', zd''_0, F] (4n) in one call: craig.fast_craig_reference_signals
     itself, run once on SX symbols (its regressors from the Case 3 bundle, recorded inline),
-    with the linear bound (``vertices`` 0, craig.jerk_deviation_linear_diag) or the bound
-    over ``vertices`` vertices (craig.jerk_deviation_bound_diag).
+    with the linear bound (``vertices`` 0, craig.jerk_deviation_linear_diag), the certified
+    one (``certified``, certified.jerk_deviation_certified) or the bound over ``vertices``
+    vertices (craig.jerk_deviation_bound_diag).
 
     ``x`` = [meas (5n), qd (5n), theta_hat port (5m + n), kp, kv (n), gamma_inv (m),
     theta0 (p), K0 (n), P (4n^2), dtheta (p), dK (n), margin] (+ the vertices: theta_c
     (V p), K_c (V n)): the reference's ports, numeric parameter and bound constants.
     """
-    return case3_reference_function(cr, mask, vertices)(x)
+    return case3_reference_function(cr, mask, vertices, certified)(x)
 
 
 def case3_adaptation_function(cr, mask, projection: bool = True):
@@ -238,7 +244,7 @@ def case3_sizes(n, p, m, vertices=0):
     return base + ((("theta_c", vertices * p), ("K_c", vertices * n)) if vertices else ())
 
 
-def _record_case3_reference(cr, ca, mask, vertices):
+def _record_case3_reference(cr, ca, mask, vertices, certified=False):
     n, p = cr.n, cr.p
     m = int(np.sum(mask))
     s, _, E = _inputs(ca, case3_sizes(n, p, m, vertices))
@@ -259,14 +265,16 @@ def _record_case3_reference(cr, ca, mask, vertices):
     if vertices:
         dev = craig.jerk_deviation_bound_diag(T, Yb, zdot, E["theta0"], E["K0"], (
             E["theta_c"].reshape(vertices, p), E["K_c"].reshape(vertices, n)))
+    elif certified:
+        dev = jerk_deviation_certified(T, Yb, E["K0"] * zdot, E["theta0"], E["dtheta"],
+                                       dKzdot=np.abs(zdot) * E["dK"])
     else:
         dev = craig.jerk_deviation_linear_diag(T, Yb, zdot, E["theta0"], E["K0"], E["dtheta"],
                                                E["dK"], E["margin"],   # (1,): not SX * array
                                                T_times=regs["T_times"])
     F = np.abs(Psi) @ dev
     out = _cse(ca, _column(ca, np.concatenate([zd, zd_dot, zd_ddot0, F])))
-    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
-    return ca.Function(name, [s], [ca.densify(out)])
+    return ca.Function(_case3_name(vertices, certified), [s], [ca.densify(out)])
 
 
 def _craig_regressors(cr, ca, q, qdot, qddot, ac, acd, acdd0):

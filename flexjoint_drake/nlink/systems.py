@@ -362,10 +362,9 @@ class NLinkReferenceLaw:
             return
         F = output.get_value()[3 * self.n:]
         if not np.all(np.isfinite(F)):
-            q = _blocks(self._meas.Eval(context), self.n)[0]
-            T, _, _ = model.mass_and_bias_regressors(self.reg, q, np.zeros(self.n), self.backend)
-            theta0 = _split(context, self._p, (self.n, self.n, self.p, self.p))[3]
-            certified.check_certified(F, T, theta0, self._dtheta, q, context.get_time())
+            certified.check_certified(F, self.reg, self._meas.Eval(context)[:self.n],
+                                      _split(context, self._p, (self.n, self.n, self.p, self.p))[3],
+                                      self._dtheta, context.get_time(), self.backend)
 
     def _fused_law(self, cr):
         # fused.reference_law's callable for the regressor's CasADi functions ``cr`` (None:
