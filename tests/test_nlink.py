@@ -162,6 +162,7 @@ def _one_link_arm(I, MgL, J, k):
     return FlexibleArm(MultibodyArm.from_string(urdf, gravity=[0, 0, -1.0]), J=[J], K=k)
 
 
+@pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")
 def test_one_link_through_general_code_matches_one_link_example():
     cfg = KwanYeungConfig(simulation=SimulationOptions(t_final=2.0, accuracy=1e-7))
     ref = simulate(cfg)
@@ -185,10 +186,13 @@ def test_one_link_through_general_code_matches_one_link_example():
     # model omits; adaptation gain 1e-12 keeps its estimate at 0 (|change| < 1e-9).
     gamma = np.where(np.arange(len(th0)) == iI, g.gamma_inv[0], g.gamma_inv[1])
     gamma[[i for i in range(len(th0)) if i != iI and i not in imc]] = 1e-12
+    # f_bound "vertices": the one-link example's F (its vertex maximum, exact for n = 1:
+    # model.py "Bound F"); the default certified F is another valid bound (n = 1:
+    # L / (1 - dI/I0)), and with it q1 differs from the example's by up to 5.7e-3 rad
     system = build_nlink_diagram(true, nominal, box=box, trajectories=[cfg.trajectory],
                                  disturbances=[cfg.disturbance],
                                  gains=NLinkGains(lam=g.lam, k_D=g.k_D, gamma_inv=gamma, phi=g.phi,
-                                                  delta=g.delta, eps=g.eps),
+                                                  delta=g.delta, eps=g.eps, f_bound="vertices"),
                                  log_period=cfg.simulation.log_period)
     res = simulate_nlink(system, 2.0, accuracy=1e-7)
     q_ref = np.interp(res.t, ref.t, ref["q1"])

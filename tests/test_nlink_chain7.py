@@ -3,8 +3,8 @@
 `flexjoint-drake simulate --model-file chain7.urdf --case C` for 1 s of the
 CLI's move (each joint 0 -> +/-0.5 rad over 2 s, C^4 smoothstep: 0.25 rad
 covered by t = 1 s), K = 500 I, started at rest (springs pre-tensioned).
-Every case uses the linearized F bound (f_bound auto: 2^44 or 2^50 vertices);
-Cases 1 and 2 also the fused reference law.
+Every case uses the certified F bound (f_bound auto; the CLI's boxes, +/-3 % and Case 3's
++/-2 %, certify: sampled max rho(E_bar) 0.32 and 0.21), recorded in the fused reference law.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ def test_chain7_simulates_and_tracks_with_each_case(tmp_path, case, extra, e1_bo
     assert run["max_abs_e1"]["whole"] <= e1_bound
     # started on the surface at rest: the reaching condition keeps |sigma| <= delta = 0.1
     assert run["max_abs_sigma"] <= 0.1 and run["reaching_time"] == 0.0
-    assert run["f_bound"] == "linear"         # 2^44 (Cases 1, 2) or 2^50 (Case 3) vertices
+    assert run["f_bound"] == "certified" and run["bound"] == "certified"
     csv = load_trajectory_csv(tmp_path / "c7" / "trajectory.csv")
     assert {"q1_7", "e1_7", "u_7", "sigma_7", "V", "V_dot"} <= set(csv)
     assert np.all(np.isfinite(csv["V"]))

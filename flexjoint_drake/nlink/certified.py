@@ -103,8 +103,10 @@ def jerk_deviation_certified(T, Yb, Kzdot, theta0, dtheta, dk=0.0, dKzdot=None):
     D0 = _rows_times(theta0, T.reshape(n * n, -1)).reshape(n, n)     # as model.nominal_jerk
     b0 = _rows_times(theta0, Yb)
     extra = [] if dKzdot is None else [np.eye(n)]
-    S = _la.solve(D0, np.concatenate([Kzdot[:, None], b0[:, None], Yb, T.reshape(n, n * p)]
-                                     + extra, 1))
+    rhs = np.concatenate([Kzdot[:, None], b0[:, None], Yb, T.reshape(n, n * p)] + extra, 1)
+    # on SX D0^-1 once and then products, which fold T's structural zeros (about half of
+    # its entries on chain7): fewer instructions than a QR solve with n p + p + 2 columns
+    S = _la.inv(D0) @ rhs if _la.symbolic(D0) else np.linalg.solve(D0, rhs)
     x1, j0 = S[:, 0], S[:, 0] - S[:, 1]
     A = S[:, 2 + p:2 + p + n * p].reshape(n, n, p)                   # A[:, :, m] = D0^-1 T_m
     E_bar = np.abs(A) @ dtheta                                       # (n, n)

@@ -404,8 +404,10 @@ def _record_reference_law(cr, ca, m=0, certified=False):
     zd_dot = Yjet[1] - k_D * rd
     zd_ddot0 = Yjet[2] + PsiY @ j0 - k_D * rdd
     Psi = zscale[:, None] * (PsiY - np.diag(k_D))
-    if m or certified:
-        T = np.stack([reg(eye[k]) - Yg for k in range(n)], 1)              # (n, n, p)
+    if m or certified:       # T[:, k] = Y(q, 0, 0, e_k) without gravity: no G to subtract
+        free = cr.block("Y_free")
+        T = np.stack([_elements(free(col(q, zero, zero, eye[k]))).reshape(n, p)
+                      for k in range(n)], 1)                                # (n, n, p)
     if m:
         # model.jerk_deviation_bound itself on SX (T from the n columns of D)
         dev = model.jerk_deviation_bound(T, Yb, Kzdot, E["theta0"], 1.0,
