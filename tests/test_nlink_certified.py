@@ -221,3 +221,24 @@ def test_case3_certified_bound_covers_the_densely_sampled_deviation(which, rel, 
         assert m >= POINTS and np.all(np.isfinite(cert))
         worst = max(worst, float(np.max(sup / cert)))
     assert worst <= 1 + RTOL, worst
+
+
+def test_cli_records_the_bound_and_runs_uncertified_on_request(tmp_path, capsys):
+    """`simulate --model two-link`: the summary records bound "certified" (its +/-3 % box
+    certifies); --uncertified runs the first-order bound with a warning and records
+    "first-order"; --uncertified with --f-bound certified, or on the one-link model, exits 2."""
+    import json
+
+    from flexjoint_drake.cli import main
+    out = ["--model", "two-link", "--t-final", "0.02", "--out", str(tmp_path), "--no-plot"]
+    assert main(["simulate", *out, "--name", "c"]) == 0
+    with pytest.warns(UserWarning, match="first-order, not proven"):
+        assert main(["simulate", *out, "--name", "u", "--uncertified"]) == 0
+    runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
+    assert (runs["c"]["bound"], runs["c"]["f_bound"]) == ("certified", "certified")
+    assert (runs["u"]["bound"], runs["u"]["f_bound"]) == ("first-order", "linear")
+    capsys.readouterr()
+    assert main(["simulate", *out, "--uncertified", "--f-bound", "certified"]) == 2
+    assert "--uncertified contradicts --f-bound certified" in capsys.readouterr().err
+    assert main(["simulate", "--uncertified", "--out", str(tmp_path)]) == 2
+    assert "--uncertified does not apply to --model one-link" in capsys.readouterr().err

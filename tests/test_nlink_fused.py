@@ -232,8 +232,11 @@ def test_compiler_without_native_flags_builds_portable(tmp_path, monkeypatch):
     assert np.array_equal(np.array(g(x)).ravel(), np.array(f(x)).ravel())
 
 
-def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
-    """A 2-link run with f_bound="linear": sigma stays in the layer and |f - f0| <= F along it.
+@pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")
+@pytest.mark.parametrize("bound", ["linear", "certified"])
+def test_run_with_linear_bound_keeps_the_reaching_condition(arms, bound):
+    """A 2-link run with f_bound="linear" or "certified": sigma stays in the layer and
+    |f - f0| <= F along it.
 
     f - f0 = -Psi (j - j0) with the true jerk j = D^-1 (k z' - b) (as in test_nlink.py's
     vertex version); 1e-9 absolute is the rounding of the D^-1 solves.
@@ -245,7 +248,7 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 1.0), waypoints=(0.0, 0.3)),
             TrajectoryConfig(kind="waypoints", times=(0.0, 1.0), waypoints=(0.0, -0.2))]
     system = build_nlink_diagram(true, nominal, box=box, trajectories=traj, log_period=0.01,
-                                 gains=NLinkGains(delta=0.1, lam=2.0, f_bound="linear"))
+                                 gains=NLinkGains(delta=0.1, lam=2.0, f_bound=bound))
     r = simulate_nlink(system, 1.0, system.create_context(on_surface=True))
     assert not r.diverged
     # started on sigma = 0: the reaching condition keeps |sigma| <= delta; 1.05 allows the
@@ -255,7 +258,7 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
         system.diagram.CreateDefaultContext()))
     # signals(): the numpy route (a twin diagram), checked equal to the port above
     numpy_system = build_nlink_diagram(true, nominal, box=box, trajectories=traj,
-                                       gains=NLinkGains(delta=0.1, lam=2.0, f_bound="linear"),
+                                       gains=NLinkGains(delta=0.1, lam=2.0, f_bound=bound),
                                        backend=numpy_backend())
     ref, n = numpy_system.reference, numpy_system.n
     ctx = numpy_system.diagram.CreateDefaultContext()
