@@ -8,7 +8,8 @@ one-link reference run is made in the same process and ratios are against it):
 
 1. Per derivative evaluation, for the planar 2-link arm and the 7-joint chain7
    (Case 2, started on the sliding surface, the states of a short run; chain7 with
-   both F bounds, ``f_bound`` = vertices and linear, see nlink/model.py; and chain7
+   the F bounds ``f_bound`` = certified (the default), vertices and linear, see
+   nlink/model.py and nlink/certified.py; and chain7
    in Case 3 with the CLI's gains, from rest), for each
    regressor back end (``numpy``; ``casadi-vm``, CasADi's virtual machine, and
    ``casadi``, compiled to C when the machine has a compiler, when CasADi is
@@ -291,8 +292,10 @@ def main(argv=None) -> dict:
         # use on a machine compiles, see setup_s and compile_s)
         b = backend_named(backend)
         for name, make, bound in (("two-link", two_link_system, "auto"),
+                                  ("chain7", chain7_system, "certified"),
                                   ("chain7", chain7_system, "vertices"),
                                   ("chain7", chain7_system, "linear"),
+                                  ("chain7-case3", chain7_case3_system, "certified"),
                                   ("chain7-case3", chain7_case3_system, "linear")):
             compile_before = sum(compile_cache.COMPILE_TIMES.values())
             start = time.perf_counter()

@@ -143,6 +143,7 @@ def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -
     record = config.record(dead_zone=getattr(system.estimator, "dead_zone", None))
     record["f_bound"] = getattr(system.reference, "f_bound", None)
     record["bound"] = bound_kind(record["f_bound"])     # "certified" | "first-order" | "vertices"
+    record["certificate_rho"] = getattr(system.reference, "rho", None)   # sampled max rho(E_bar)
     result = simulate_nlink(system, opts.t_final, context, accuracy=opts.accuracy,
                             max_step=opts.max_step, integrator=opts.integrator,
                             bounds=opts.divergence, progress=progress, name=name or config.name,

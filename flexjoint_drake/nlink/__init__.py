@@ -22,8 +22,9 @@ paper                                       here
 e1, v, r, a; adaptation (2.3b) / (2.14b)    systems.NLinkEstimatorLaw
 zd (2.3a) / (2.14a), zd', zd''_0, jerk      model.reference_signals, model.nominal_jerk,
 elimination                                 model.case_stiffness, systems.NLinkReferenceLaw
-bound F >= |f - f0| (box vertices, or       model.jerk_deviation_bound,
-first order over the box x margin)          model.jerk_deviation_linear
+bound F >= |f - f0|, proven over the box    certified.jerk_deviation_certified (default),
+(uncertified: vertices, first order x       certified.choose_bound; model.jerk_deviation_bound,
+margin)                                     model.jerk_deviation_linear
 sigma, u (2.7), k_s (inequality after 2.7)  sliding.SlidingController (per joint)
 V, V' (2.9) (Case 2: divided by k)         systems.NLinkMonitorLaw
 Case 3: (2.16) zd, (2.23) + projection,     case3.Case3ReferenceLaw, case3.Case3EstimatorLaw,

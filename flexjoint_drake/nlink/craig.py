@@ -33,7 +33,14 @@ at a bound whose unprojected rate points out of the box is frozen. The box
 guarantees D1^ invertible only if D1 is invertible for every theta in it:
 :func:`check_invertible_over_box` samples that (random q and theta in the
 box), and the builder refuses a box where the sampled D1^ gets singular. It
-is a sampled check, not a proof.
+is a sampled check, not a proof. The Neumann-series certificate of
+:mod:`.certified` applied to D1^'s independently estimated rows (centre D1c of the
+widened projection box, |D1^ - D1c| <= B elementwise, rho(|D1c^-1| B) < 1) would prove
+it at each configuration, but it does not hold on the boxes used here: sampled
+rho 1.56 (2-link) and 3.9 (chain7) on the CLI's +/-2 % theta_r, +/-6 % K box;
+it holds only from about +/-0.5 %, +/-2 % on the 2-link arm
+(benchmarks/certified_bound.py). The row-wise K scaling, harmless for
+invertibility, counts as a perturbation there.
 
 Step 2 (sliding) is the code of Cases 1 and 2 with per-joint nominal
 stiffness K0 and mismatch dK_i = max |K_i - K0_i| over the box:
@@ -43,9 +50,11 @@ and 2, zd'' is evaluated exactly at the nominal jerk j0 = D0^-1 (K0 z' - b0)
 and at j0 + e_i, giving zd''_0 and Psi = d zd''/dj, and
 F = |Psi| (max_c |(D_c^-1 K_c - D0^-1 K0) z'| + max_c |D_c^-1 b_c - D0^-1 b0|)
 over the vertices c of the theta_r x K box (:meth:`Case3Box.corners`), or
-(``f_bound="linear"``, the default when the vertices are too many to use
-all) the first-order change over the whole box times ``f_margin``
-(:func:`jerk_deviation_linear_diag`; as model.py's "Bound F").
+(``f_bound="linear"``) the first-order change over the whole box times
+``f_margin`` (:func:`jerk_deviation_linear_diag`; as model.py's "Bound F");
+neither is a proof. The default (``"certified"``) is
+certified.jerk_deviation_certified with the K part |D0^-1| (|z'| dK): proven
+over the theta_r x K box (the Neumann-series certificate, as Cases 1 and 2).
 
 Time derivatives (all exact, from the regressor's Taylor jets):
 D1^' = T'(q1, q1') theta^ + T theta^' (T: Y's mass columns),
