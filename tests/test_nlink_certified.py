@@ -201,8 +201,7 @@ def test_certified_bound_handles_the_stiffness_interval_exactly():
 def test_case3_certified_bound_covers_the_densely_sampled_deviation(which, rel, k_rel):
     """Case 3 (K diagonal, each K_i in K0 (1 +/- k_rel) on its own): the same check with
     dKzdot = |z'| dK, K = 500 I as the CLI's chain7 Case 3 (the CLI's box is +/-2 %, +/-6 %).
-    Only |j - j0| (F = |Psi| times it is monotone in it, as the Case 2 test checks); chain7
-    at 150 states (300 take ~25 s on 2 shared cores: beyond this file's ~20 s per test)."""
+    Only |j - j0| (F = |Psi| times it is monotone in it, as the Case 2 test checks)."""
     rigid = _rigid(which)
     reg, theta0 = rigid.regressor_model, rigid.theta()
     n, K = reg.n, 500.0
@@ -210,7 +209,7 @@ def test_case3_certified_bound_covers_the_densely_sampled_deviation(which, rel, 
     certified.check_box(reg, theta0, dtheta)
     rng = np.random.default_rng(8)
     worst = 0.0
-    for s in range(STATES if n == 2 else STATES // 2):
+    for s in range(STATES):
         q = np.zeros(n) if s == 0 else rng.uniform(-np.pi, np.pi, n)
         q1dot, q1ddot, zdot = rng.standard_normal((3, n))
         T, _, _ = model.mass_and_bias_regressors(reg, q, q1dot, numpy_backend())

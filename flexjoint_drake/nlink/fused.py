@@ -28,6 +28,8 @@ Measured on chain7 (``python benchmarks/nlink.py``): the reference law is
 columns were one product each), ~16 us compiled at -O1 and ~11 us at
 -O2 -march=native (~180 us on CasADi's virtual machine), against ~0.5 ms for
 the regressor bundle, numpy and the 256-vertex bound it replaces.
+The certified bound (the default) adds ~16k (chain7's reference law ~69k; compiled in
+~58 s against ~27 s for the linear one, one session under load; benchmarks/README.md).
 chain7's Case 3 laws: the reference ~68k instructions (104k when it ran the
 craig bundle of rigid/fast.py; :func:`_craig_regressors` says what changed), the
 adaptation ~18k (22k with the n x n x p T); compiled, ~21 -> ~15 us and ~8 -> ~7 us

@@ -13,6 +13,8 @@ import itertools
 
 import numpy as np
 
+from .model import _rows_times
+
 __all__ = ["port_reader", "rate_along_loop", "sampled_jerk_deviation"]
 
 
@@ -64,7 +66,7 @@ def sampled_jerk_deviation(T, Yb, Kzdot, theta0, dtheta, dk, points: int = 10_00
     j0 = np.linalg.solve(D0.reshape(n, n), Kzdot - Yb @ theta0)
 
     def jerks(U):
-        Db = (theta0 + U[:, :p] * dtheta) @ TY
+        Db = _rows_times(theta0 + U[:, :p] * dtheta, TY.T)     # not a (threaded) gemm
         D = Db[:, :n * n].reshape(-1, n, n)
         rhs = (1.0 + U[:, p:] * dk) * Kzdot - Db[:, n * n:]
         return D, np.linalg.solve(D, rhs[..., None])[..., 0]
