@@ -59,6 +59,7 @@ N_LINK_ONLY = {
     "true_arm": "set the true plant with --link-inertia, --mgl, --stiffness, --motor-inertia "
                 "for --model one-link",
     "seed": "the one-link run draws nothing (montecarlo --seed draws plants)",
+    "uncertified": "the one-link bound F is exact (a maximum over the box's vertices)",
     "start": "use --on-surface or --q1-0 --q1dot-0 --q2-0 --q2dot-0 for --model one-link",
     "q1_offset": "use --q1-0 for --model one-link",
     "base_link": "the one-link example has no robot description; --base-link is for --model "
@@ -92,8 +93,8 @@ DEFAULTS = {
                  t_final=0.5, log_period=0.01, integrator="runge_kutta3", accuracy=1e-4,
                  fixed_step=None, on_surface=False, name=None, out="results", no_plot=False,
                  case=2, k_error=0.05, bandwidth=50.0, kp=None, no_projection=False,
-                 f_bound="auto", f_margin=1.5, start="rest", q1_offset=0.0, base_link=None,
-                 uncertainty=None, true_arm=None, seed=0),
+                 f_bound="auto", f_margin=1.5, uncertified=False, start="rest", q1_offset=0.0,
+                 base_link=None, uncertainty=None, true_arm=None, seed=0),
 }
 
 
@@ -257,10 +258,11 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
     nl_g.add_argument("--kp", type=float, default=None, help="Case 3: Kp (default lambda^2)")
     nl_g.add_argument("--no-projection", action="store_true", default=None,
                       help="Case 3: adapt without parameter projection (D1_hat may become singular)")
-    nl_g.add_argument("--f-bound", choices=("auto", "vertices", "linear"), default=None,
-                      help="how F >= |f - f0| is bounded over the box: the box's vertices, first "
-                           "order over the whole box times --f-margin, or auto (vertices when all "
-                           "are used; the default)")
+    nl_g.add_argument("--f-bound", choices=("auto", "certified", "vertices", "linear"), default=None,
+                      help="how F >= |f - f0| is bounded over the box: certified (proven over "
+                           "the whole box; a box it cannot certify is refused), or, not proven, "
+                           "the box's vertices or first order over the whole box times "
+                           "--f-margin; auto = certified (the default)")
     nl_g.add_argument("--f-margin", type=float, default=None,
                       help="margin of --f-bound linear on its second-order rest (default 1.5)")
     nl_g.add_argument("--uncertainty", default=None, metavar="SPEC",
@@ -273,6 +275,9 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                            "drawn with --seed, or another URDF/SDF file of the same geometry")
     nl_g.add_argument("--seed", type=int, default=None,
                       help="--true-arm random: the draw's seed (default 0)")
+    nl_g.add_argument("--uncertified", action="store_true", default=None,
+                      help="run a box the certified bound refuses with the first-order bound "
+                           "(--f-bound linear, not proven; warns)")
     nl_g.add_argument("--start", choices=("rest", "surface", "unloaded"), default=None,
                       help="rest: springs pre-tensioned, motors at rest (default); surface: "
                            "sigma(0) = 0; unloaded: q2 = q1")

@@ -118,11 +118,13 @@ def _random_context(system, rng):
     return ctx
 
 
-@pytest.mark.parametrize("bound", ["linear", "vertices"])
+@pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")     # the uncertified bounds warn
+@pytest.mark.parametrize("bound", ["certified", "linear", "vertices"])
 @pytest.mark.parametrize("case, dead_zone", [(2, 0.0), (1, 0.0), (2, 1e3)])
 def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound):
     """NLinkReferenceLaw's zd port (one recorded, compiled call) equals signals() on the numpy
-    back end (model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound).
+    back end (model.fast_reference_signals + certified.jerk_deviation_certified /
+    jerk_deviation_linear / jerk_deviation_bound).
 
     Tolerance 1e-11 of each block's scale: the same sums in another order, but CasADi
     solves with D0 by QR and numpy by LU; cond(D0) <~ 1e2 on the planar arm, so ~1e-14.
@@ -152,10 +154,15 @@ def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound
         assert np.all(s["F"] > 0)
 
 
-def test_auto_bound_uses_vertices_when_all_are_used_and_errors(arms):
+def test_auto_bound_is_certified_the_others_warn_and_errors(arms):
     nominal, true = arms
     box = _box(nominal, 0.03)
-    assert build_nlink_diagram(true, nominal, box=box).reference.f_bound == "vertices"
+    ref = build_nlink_diagram(true, nominal, box=box).reference
+    assert ref.f_bound == "certified" and 0.0 < ref.rho < 1.0
+    for bound in ("linear", "vertices"):          # the uncertified route: used, with a warning
+        with pytest.warns(UserWarning, match="not proven"):
+            assert build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(f_bound=bound)
+                                       ).reference.f_bound == bound
     with pytest.raises(ConfigError, match="f_bound"):
         NLinkGains(f_bound="interval").resolved(2, 6)
     with pytest.raises(ConfigError, match="f_margin"):
@@ -225,8 +232,11 @@ def test_compiler_without_native_flags_builds_portable(tmp_path, monkeypatch):
     assert np.array_equal(np.array(g(x)).ravel(), np.array(f(x)).ravel())
 
 
-def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
-    """A 2-link run with f_bound="linear": sigma stays in the layer and |f - f0| <= F along it.
+@pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")
+@pytest.mark.parametrize("bound", ["linear", "certified"])
+def test_run_with_linear_bound_keeps_the_reaching_condition(arms, bound):
+    """A 2-link run with f_bound="linear" or "certified": sigma stays in the layer and
+    |f - f0| <= F along it.
 
     f - f0 = -Psi (j - j0) with the true jerk j = D^-1 (k z' - b) (as in test_nlink.py's
     vertex version); 1e-9 absolute is the rounding of the D^-1 solves.
@@ -238,7 +248,7 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
     traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 1.0), waypoints=(0.0, 0.3)),
             TrajectoryConfig(kind="waypoints", times=(0.0, 1.0), waypoints=(0.0, -0.2))]
     system = build_nlink_diagram(true, nominal, box=box, trajectories=traj, log_period=0.01,
-                                 gains=NLinkGains(delta=0.1, lam=2.0, f_bound="linear"))
+                                 gains=NLinkGains(delta=0.1, lam=2.0, f_bound=bound))
     r = simulate_nlink(system, 1.0, system.create_context(on_surface=True))
     assert not r.diverged
     # started on sigma = 0: the reaching condition keeps |sigma| <= delta; 1.05 allows the
@@ -248,7 +258,7 @@ def test_run_with_linear_bound_keeps_the_reaching_condition(arms):
         system.diagram.CreateDefaultContext()))
     # signals(): the numpy route (a twin diagram), checked equal to the port above
     numpy_system = build_nlink_diagram(true, nominal, box=box, trajectories=traj,
-                                       gains=NLinkGains(delta=0.1, lam=2.0, f_bound="linear"),
+                                       gains=NLinkGains(delta=0.1, lam=2.0, f_bound=bound),
                                        backend=numpy_backend())
     ref, n = numpy_system.reference, numpy_system.n
     ctx = numpy_system.diagram.CreateDefaultContext()

@@ -13,7 +13,7 @@ from ..backend import Backend
 from ..config import ConfigError
 from ..rigid import fast
 from ..rigid.base import ModelError
-from . import fused, model
+from . import certified, fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
                     fast_craig_reference_signals,
                     jerk_deviation_bound_diag, jerk_deviation_linear_diag)
@@ -205,14 +205,15 @@ class Case3ReferenceLaw:
         self._sizes = (n, n, self.m, p, n, 4 * n * n)
         theta_c, K_c, self.exhaustive = box.corners()
         self.corners = (theta_c, K_c)
-        bound = gains.get("f_bound", "auto")
-        self.f_bound = ("vertices" if self.exhaustive else "linear") if bound == "auto" else bound
         self.f_margin = float(gains.get("f_margin", 1.5))
         r = box.rigid                    # the linear bound's box: half-widths about theta0, K0
         self._dtheta = np.maximum(r.theta_upper - r.theta0, r.theta0 - r.theta_lower)
         self._dK = np.maximum(box.K_upper - box.K0, box.K0 - box.K_lower)
+        # "auto" = "certified" (refused here if the box cannot be certified, as NLinkReferenceLaw)
+        self.f_bound, self.rho = certified.choose_bound(gains.get("f_bound", "auto"), regressor,
+                                                        r.theta0, self._dtheta)
         # the fused law's constants (nlink/fused.py): the linear bound's box, or the vertices
-        self._m = 0 if self.f_bound == "linear" else len(K_c)
+        self._m = len(K_c) if self.f_bound == "vertices" else 0
         self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (
             [theta_c.ravel(), K_c.ravel()] if self._m else []))
         self._law = fast.LawCache(regressor, self._fused_law, backend)
@@ -228,9 +229,10 @@ class Case3ReferenceLaw:
     def _fused_law(self, cr):
         # fused.case3_reference_law's callable (None: the numpy route, a vertex bound too
         # large to record)
-        if not (self.f_bound == "linear" or fused.records_vertex_law(cr, self._m)):
+        if not (self.f_bound != "vertices" or fused.records_vertex_law(cr, self._m)):
             return None
-        return fused.case3_reference_function(cr, self.mask, self._m)
+        return fused.case3_reference_function(cr, self.mask, self._m,
+                                              certified=self.f_bound == "certified")
 
     def signals(self, context, sample: int = 0) -> dict:
         """Everything the reference computes for one sample: zd, zd_dot, zd_ddot0, F, Psi, j0,
@@ -253,7 +255,11 @@ class Case3ReferenceLaw:
         zd, zd_dot, zd_ddot0, Psi, thdd, j0, T, Yb = fast_craig_reference_signals(
             self.reg, self.mask, meas, qd, kp, kv, P, theta, rate, raw, c, dc, w, gi, theta0,
             K0 * (q2dot - q1dot), backend=self.backend)
-        if self.f_bound == "linear":
+        if self.f_bound == "certified":              # +inf where the certificate fails
+            dev = certified.jerk_deviation_certified(T, Yb, K0 * (q2dot - q1dot), theta0,
+                                                     self._dtheta,
+                                                     dKzdot=np.abs(q2dot - q1dot) * self._dK)
+        elif self.f_bound == "linear":
             dev = jerk_deviation_linear_diag(T, Yb, q2dot - q1dot, theta0, K0, self._dtheta,
                                              self._dK, self.f_margin)
         else:
@@ -275,6 +281,7 @@ class Case3ReferenceLaw:
                 law.into((meas, qd, th, values, self._law_constants), output.get_mutable_value())
             else:
                 output.SetFromVector(self._row(meas, qd, th, values))
+            self._check(context, output)
             return
         meas, th = self._measurements.rows(meas), self._thetas.rows(th)
         out = np.empty((self.N, self._outputs.width))
@@ -284,6 +291,21 @@ class Case3ReferenceLaw:
             for i in range(self.N):
                 out[i] = self._row(meas[i], qd, th[i], values)
         self._outputs.write(out, output.get_mutable_value())
+        self._check(context, output)
+
+    def _check(self, context, output):
+        # certified F = inf: rho(E_bar) >= 1 at this q; CertificateError naming it
+        if self.f_bound != "certified":
+            return
+        W = self.n * self.N
+        F = output.get_value()[3 * W:]
+        if not np.all(np.isfinite(F)):
+            i = int(np.flatnonzero(~np.isfinite(F))[0]) // self.n      # the first such sample
+            q1 = self._meas.Eval(context)[i * self.n:(i + 1) * self.n]
+            F = F[i * self.n:(i + 1) * self.n]
+            certified.check_certified(F, self.reg, q1,
+                                      _split(context, self._p, self._sizes)[3], self._dtheta,
+                                      context.get_time(), self.backend)
 
 
 class Case3MonitorLaw:

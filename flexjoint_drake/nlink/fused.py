@@ -9,9 +9,11 @@ parameter concatenated, and gets its output back. The numpy route of
 the same numbers (to the rounding of QR against LU solves).
 
 - :func:`reference_law`: NLinkReferenceLaw's [zd, zd', zd''_0, F] (4n) with the
-  linearized bound F (``f_bound="linear"``) or with the bound over the box's m
-  vertices (``"vertices"``, only while m n^2 p <= :data:`MAX_VERTEX_WORK`):
-  model.fast_reference_signals + jerk_deviation_linear / jerk_deviation_bound.
+  certified bound F (``f_bound="certified"``: certified.jerk_deviation_certified
+  itself on SX, +inf where the certificate fails), the linearized one (``"linear"``)
+  or the bound over the box's m vertices (``"vertices"``, only while
+  m n^2 p <= :data:`MAX_VERTEX_WORK`): model.fast_reference_signals +
+  jerk_deviation_linear / jerk_deviation_bound.
 - :func:`case3_reference_law`: Case3ReferenceLaw's output, by recording
   craig.fast_craig_reference_signals itself on SX (the same code as the numpy route).
 - :func:`plant_measurement`: NLinkPlantLaw's measurement, q1'' by the solve with D.
@@ -26,6 +28,8 @@ Measured on chain7 (``python benchmarks/nlink.py``): the reference law is
 columns were one product each), ~16 us compiled at -O1 and ~11 us at
 -O2 -march=native (~180 us on CasADi's virtual machine), against ~0.5 ms for
 the regressor bundle, numpy and the 256-vertex bound it replaces.
+The certified bound (the default) adds ~16k (chain7's reference law ~69k; compiled in
+~58 s against ~27 s for the linear one, one session under load; benchmarks/README.md).
 chain7's Case 3 laws: the reference ~68k instructions (104k when it ran the
 craig bundle of rigid/fast.py; :func:`_craig_regressors` says what changed), the
 adaptation ~18k (22k with the n x n x p T); compiled, ~21 -> ~15 us and ~8 -> ~7 us
@@ -47,6 +51,7 @@ from ..tracking import tracking_errors, tracking_signals
 from ..compile_cache import source_hash
 from ..rigid.fast import _column, _cse, _elements, _matrix
 from . import craig, model
+from .certified import jerk_deviation_certified
 
 __all__ = ["MAX_VERTEX_WORK", "reference_law", "records_vertex_law", "adaptation_rate",
            "plant_measurement", "reference_law_sizes", "case3_reference_law", "case3_sizes",
@@ -65,13 +70,13 @@ def _source() -> str:
     key = _source.__dict__.get("key")
     if key is None:
         from .. import tracking
-        from . import _linalg, craig
+        from . import _linalg, certified, craig
         key = _source.key = source_hash(
             [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
              _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
              _record_case3_reference, _record_case3_adaptation, _craig_regressors, monitor_sizes,
              _record_monitor],
-            [tracking, craig, model, _linalg])
+            [tracking, craig, model, certified, _linalg])
     return key
 
 
@@ -89,22 +94,28 @@ def reference_law_sizes(n, p, m=0):
     return base + ((("theta_c", m * p), ("k_c", m)) if m else ())
 
 
-def reference_function(cr, vertices: int = 0):
+def _reference_name(vertices, certified):
+    return (f"reference_law_v{vertices}" if vertices else
+            "reference_law_certified" if certified else "reference_law")
+
+
+def reference_function(cr, vertices: int = 0, certified: bool = False):
     """:func:`reference_law` as its compiled callable (``f(x)``, or ``f.into(parts, out)``)."""
-    name = f"reference_law_v{vertices}" if vertices else "reference_law"
-    return cr.function(name, lambda cr, ca: _record_reference_law(cr, ca, vertices), _source())
+    return cr.function(_reference_name(vertices, certified),
+                       lambda cr, ca: _record_reference_law(cr, ca, vertices, certified), _source())
 
 
-def reference_law(cr, x, vertices: int = 0):
+def reference_law(cr, x, vertices: int = 0, certified: bool = False):
     """[zd, zd', zd''_0, F] (4n) of NLinkReferenceLaw in one call.
 
     ``cr``: the arm's :class:`~..rigid.fast.CasadiRegressor`. ``x`` concatenates the
     inputs of :func:`reference_law_sizes`: meas (5n), qd (5n), theta_hat, theta_hat_dot
     (p each), adaptation (1: adapting, 0: in the dead zone), lam, k_D (n), gamma_inv,
     theta0 (p), K0, zscale (n), dtheta (p), dk, margin; with ``vertices`` = m > 0 (the
-    vertex bound) then the m vertices theta_c (m p) and their k / k0 (m).
+    vertex bound) then the m vertices theta_c (m p) and their k / k0 (m). ``certified``
+    (with ``vertices`` 0): the certified bound (``margin`` unused) instead of the linear one.
     """
-    return reference_function(cr, vertices)(x)
+    return reference_function(cr, vertices, certified)(x)
 
 
 def adaptation_function(cr):
@@ -154,25 +165,31 @@ def _record_plant_measurement(cr, ca):
     return ca.Function("plant_measurement", [s], [ca.densify(_cse(ca, out))])
 
 
-def case3_reference_function(cr, mask, vertices: int = 0):
+def _case3_name(vertices, certified):
+    return (f"case3_reference_v{vertices}" if vertices else
+            "case3_reference_certified" if certified else "case3_reference")
+
+
+def case3_reference_function(cr, mask, vertices: int = 0, certified: bool = False):
     """:func:`case3_reference_law` as its compiled callable."""
     tag = hashlib.sha256(np.asarray(mask, bool).tobytes()).hexdigest()[:12]
-    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
-    return cr.function(name, lambda cr, ca: _record_case3_reference(cr, ca, mask, vertices),
+    return cr.function(_case3_name(vertices, certified),
+                       lambda cr, ca: _record_case3_reference(cr, ca, mask, vertices, certified),
                        _source() + tag)
 
 
-def case3_reference_law(cr, mask, x, vertices: int = 0):
+def case3_reference_law(cr, mask, x, vertices: int = 0, certified: bool = False):
     """Case3ReferenceLaw's [zd, zd', zd''_0, F] (4n) in one call: craig.fast_craig_reference_signals
     itself, run once on SX symbols (its regressors from the Case 3 bundle, recorded inline),
-    with the linear bound (``vertices`` 0, craig.jerk_deviation_linear_diag) or the bound
-    over ``vertices`` vertices (craig.jerk_deviation_bound_diag).
+    with the linear bound (``vertices`` 0, craig.jerk_deviation_linear_diag), the certified
+    one (``certified``, certified.jerk_deviation_certified) or the bound over ``vertices``
+    vertices (craig.jerk_deviation_bound_diag).
 
     ``x`` = [meas (5n), qd (5n), theta_hat port (5m + n), kp, kv (n), gamma_inv (m),
     theta0 (p), K0 (n), P (4n^2), dtheta (p), dK (n), margin] (+ the vertices: theta_c
     (V p), K_c (V n)): the reference's ports, numeric parameter and bound constants.
     """
-    return case3_reference_function(cr, mask, vertices)(x)
+    return case3_reference_function(cr, mask, vertices, certified)(x)
 
 
 def case3_adaptation_function(cr, mask, projection: bool = True):
@@ -231,7 +248,7 @@ def case3_sizes(n, p, m, vertices=0):
     return base + ((("theta_c", vertices * p), ("K_c", vertices * n)) if vertices else ())
 
 
-def _record_case3_reference(cr, ca, mask, vertices):
+def _record_case3_reference(cr, ca, mask, vertices, certified=False):
     n, p = cr.n, cr.p
     m = int(np.sum(mask))
     s, _, E = _inputs(ca, case3_sizes(n, p, m, vertices))
@@ -252,14 +269,16 @@ def _record_case3_reference(cr, ca, mask, vertices):
     if vertices:
         dev = craig.jerk_deviation_bound_diag(T, Yb, zdot, E["theta0"], E["K0"], (
             E["theta_c"].reshape(vertices, p), E["K_c"].reshape(vertices, n)))
+    elif certified:
+        dev = jerk_deviation_certified(T, Yb, E["K0"] * zdot, E["theta0"], E["dtheta"],
+                                       dKzdot=np.abs(zdot) * E["dK"])
     else:
         dev = craig.jerk_deviation_linear_diag(T, Yb, zdot, E["theta0"], E["K0"], E["dtheta"],
                                                E["dK"], E["margin"],   # (1,): not SX * array
                                                T_times=regs["T_times"])
     F = np.abs(Psi) @ dev
     out = _cse(ca, _column(ca, np.concatenate([zd, zd_dot, zd_ddot0, F])))
-    name = f"case3_reference_v{vertices}" if vertices else "case3_reference"
-    return ca.Function(name, [s], [ca.densify(out)])
+    return ca.Function(_case3_name(vertices, certified), [s], [ca.densify(out)])
 
 
 def _craig_regressors(cr, ca, q, qdot, qddot, ac, acd, acdd0):
@@ -377,7 +396,7 @@ def _record_adaptation_rate(cr, ca):
     return ca.Function("adaptation_rate", [s], [ca.densify(_column(ca, rate))])
 
 
-def _record_reference_law(cr, ca, m=0):
+def _record_reference_law(cr, ca, m=0, certified=False):
     # The products Y theta by the Newton-Euler terms (building blocks tau, tauJt, ytJ)
     # instead of the n x p regressors, but for the few the bound needs (Y, J), and the
     # solves with D0 symbolic (QR). Formulas: model.fast_reference_signals.
@@ -425,17 +444,23 @@ def _record_reference_law(cr, ca, m=0):
     zd_dot = Yjet[1] - k_D * rd
     zd_ddot0 = Yjet[2] + PsiY @ j0 - k_D * rdd
     Psi = zscale[:, None] * (PsiY - np.diag(k_D))
+    if m or certified:       # T[:, k] = Y(q, 0, 0, e_k) without gravity: no G to subtract
+        free = cr.block("Y_free")
+        T = np.stack([_elements(free(col(q, zero, zero, eye[k]))).reshape(n, p)
+                      for k in range(n)], 1)                                # (n, n, p)
     if m:
         # model.jerk_deviation_bound itself on SX (T from the n columns of D)
-        T = np.stack([reg(eye[k]) - Yg for k in range(n)], 1)              # (n, n, p)
         dev = model.jerk_deviation_bound(T, Yb, Kzdot, E["theta0"], 1.0,
                                          (E["theta_c"].reshape(m, p), E["k_c"]))
+    elif certified:
+        # certified.jerk_deviation_certified itself on SX (dk as a (1,) array: not SX * array)
+        dev = jerk_deviation_certified(T, Yb, Kzdot, E["theta0"], dth, E["dk"])
     else:
         dev = _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin)
     F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
     out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
                               _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
-    return ca.Function(f"reference_law_v{m}" if m else "reference_law", [s], [ca.densify(out)])
+    return ca.Function(_reference_name(m, certified), [s], [ca.densify(out)])
 
 
 def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
