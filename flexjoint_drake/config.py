@@ -38,6 +38,8 @@ __all__ = [
     "DisturbanceConfig",
     "TrajectoryConfig",
     "SimulationOptions",
+    "SIGN_FIXED_STEP",
+    "fixed_step_of",
     "DivergenceBounds",
     "ClosedLoopConfig",
     "KwanYeungConfig",
@@ -443,3 +445,19 @@ class KwanYeungConfig(ClosedLoopConfig):
     def theta_hat0(self) -> tuple[float, float]:
         """Initial estimates: the given ones, or the nominal theta0."""
         return self.initial.theta_hat if self.initial.theta_hat is not None else self.box.nominal.theta
+
+
+#: Fixed step [s] used for the ideal ``sign`` switching when none is given.
+#: The discontinuity of sgn(sigma) is not located by events (on the surface it
+#: would switch at every step, Zeno-like); with a fixed step the state chatters
+#: in a band |sigma| = O(k_s h) about sigma = 0, a discretisation of the
+#: Filippov sliding motion that converges to it as h -> 0.
+SIGN_FIXED_STEP = 2e-4
+
+
+def fixed_step_of(options: SimulationOptions, switching: str = "sat") -> float | None:
+    """The fixed step [s] a run takes: ``options.fixed_step``, else :data:`SIGN_FIXED_STEP`
+    for ``sign`` switching, else None (error control)."""
+    if options.fixed_step is None and switching == "sign":
+        return SIGN_FIXED_STEP
+    return options.fixed_step

@@ -85,7 +85,7 @@ def sign_sampling(res):
     config = getattr(res, "config", None)
     if getattr(getattr(config, "gains", None), "switching", "sat") != "sign":
         return None
-    from .simulation import fixed_step_of
+    from .config import fixed_step_of
     h = fixed_step_of(config.simulation, "sign")
     period = config.simulation.log_period
     return (h, period) if period > h * (1.0 + 1e-9) else None  # 1e-9: round-off of equal floats

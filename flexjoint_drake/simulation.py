@@ -16,20 +16,13 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator, SimulatorC
 import numpy as np
 from pydrake.systems.framework import EventStatus
 
-from .config import ConfigError, DivergenceBounds, KwanYeungConfig, SimulationOptions
+from .config import (SIGN_FIXED_STEP, ConfigError, DivergenceBounds, KwanYeungConfig,
+                     SimulationOptions, fixed_step_of)
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
 from .results import Result, collect_result
 
 __all__ = ["simulate_kwan_yeung", "advance", "RunOutcome", "make_simulator", "DivergenceGuard",
            "Progress", "SIGN_FIXED_STEP", "fixed_step_of"]
-
-#: Fixed step [s] used for the ideal ``sign`` switching when none is given.
-#: The discontinuity of sgn(sigma) is not located by events (on the surface it
-#: would switch at every step, Zeno-like); with a fixed step the state chatters
-#: in a band |sigma| = O(k_s h) about sigma = 0, a discretisation of the
-#: Filippov sliding motion that converges to it as h -> 0.
-SIGN_FIXED_STEP = 2e-4
-
 
 @dataclass
 class DivergenceGuard:
@@ -120,14 +113,6 @@ class DivergenceGuard:
         i0 = min(found)
         self.tripped, self.time, self.reason = True, t, found[i0]
         return EventStatus.ReachedTermination(self._controller, found[i0])
-
-
-def fixed_step_of(options: SimulationOptions, switching: str = "sat") -> float | None:
-    """The fixed step [s] a run takes: ``options.fixed_step``, else :data:`SIGN_FIXED_STEP`
-    for ``sign`` switching, else None (error control)."""
-    if options.fixed_step is None and switching == "sign":
-        return SIGN_FIXED_STEP
-    return options.fixed_step
 
 
 def make_simulator(system: KwanYeungDiagram, context, options: SimulationOptions,

@@ -89,7 +89,7 @@ def test_arm_study_files_and_batch_independence(tmp_path):
                         uncertainty=Uncertainty.parse("mass=0.02,inertia=0.02,J=0.05,K=0.05"),
                         options={"t_final": 0.3})
     a = run_study(spec, tmp_path / "a", backend="serial", batch_size=5, progress=False)
-    b = run_study(spec, tmp_path / "b", backend="serial", batch_size=2, progress=False, plot=False)
+    run_study(spec, tmp_path / "b", backend="serial", batch_size=2, progress=False, plot=False)
     assert (tmp_path / "a" / "samples.csv").read_bytes() == (tmp_path / "b" / "samples.csv").read_bytes()
     assert a["counts"] == {c: {"ok": 5, "diverged": 0, "error": 0} for c in ("case1", "case2", "case3")}
     for name in ("cases.png", "envelope.png", "summary.json"):
