@@ -41,7 +41,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["jitable", "kernel", "use_kernel", "vector_reader", "parameter_reader", "blocks"]
+__all__ = ["jitable", "kernel", "compiled", "use_kernel", "vector_reader", "parameter_reader", "blocks"]
 
 _JITABLE: list = []   # scalar functions kernels call (compiled together with them)
 _KERNELS: list = []
@@ -71,6 +71,15 @@ def kernel(fn) -> _Kernel:
     k = _Kernel(fn)
     _KERNELS.append(k)
     return k
+
+
+def compiled(k: _Kernel):
+    """The numba dispatcher of kernel ``k`` (compiled on this call if not yet): for a loop
+    that calls a kernel many times (the numpy stepper's fused evaluation), without the
+    per-call check of :class:`_Kernel`."""
+    if k._compiled is None:
+        _compile()
+    return k._compiled
 
 
 def use_kernel(x, count: int, kernels: bool) -> bool:

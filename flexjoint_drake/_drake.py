@@ -48,6 +48,14 @@ def freeze_samples(context, index, samples) -> None:
     context.get_mutable_numeric_parameter(index).SetFromVector(mask)
 
 
+def require_fused(system, ok: bool) -> None:
+    """Raise unless ``system`` can hand out fused calcs (``fused_calcs``): a float ensemble
+    (more than one sample) of the one-link closed form whose backend runs kernels."""
+    if not (ok and system.backend.kernels):
+        raise ValueError(f"{system.get_name() or type(system).__name__}: fused calcs need a "
+                         "float one-link ensemble (batch_size > 1) built with kernels")
+
+
 def parameters(context, index: int, count: int | None = None) -> list:
     """A numeric parameter's values: a list of scalars, or ``count`` blocks (see unpack)."""
     values = context.get_numeric_parameter(index).CopyToVector()

@@ -10,7 +10,7 @@ from . import _math as m
 from ._drake import declare_parameter, parameters
 from .config import ConfigError, DisturbanceConfig
 
-__all__ = ["DisturbanceSource", "DisturbanceSource_"]
+__all__ = ["DisturbanceSource", "DisturbanceSource_", "disturbance", "disturbance_bound"]
 
 
 @TemplateSystem.define("DisturbanceSource_")
@@ -60,12 +60,26 @@ def DisturbanceSource_(T):
             return parameters(context, self._p) if self.n == 1 else parameters(context, self._p, 4)
 
         def _calc_d(self, context, output):
-            A, w, ph, off = self._params(context)
-            _fill(output, off + A * m.sin(w * context.get_time() + ph), self.batch_size)
+            _fill(output, disturbance(*self._params(context), context.get_time()), self.batch_size)
 
         def _calc_bound(self, context, output):
-            A, _, _, off = self._params(context)
-            _fill(output, abs(off) + abs(A), self.batch_size)
+            _fill(output, disturbance_bound(*self._params(context)), self.batch_size)
+
+        def fused_calcs(self, context) -> dict:
+            """``d(t, out)`` and ``d_bound(out)`` (N n each): the ports' values as functions,
+            the numeric parameters of ``context`` (this system's) bound (the numpy stepper's
+            fused evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+            values = self._params(context)
+            if self.n != 1:
+                raise ValueError("fused calcs are for one joint")
+
+            def d(t, out):
+                out[:] = disturbance(*values, t)
+
+            def d_bound(out):
+                out[:] = disturbance_bound(*values)
+
+            return {"d": d, "d_bound": d_bound}
 
         def set_disturbance(self, context, config) -> None:
             """Write a new disturbance (one config, or one per joint) into ``context`` (this
@@ -79,6 +93,16 @@ def DisturbanceSource_(T):
 
 
 DisturbanceSource = DisturbanceSource_[None]
+
+
+def disturbance(A, w, ph, off, t):
+    """d(t) = offset + amplitude sin(frequency t + phase) [N m] (per joint: blocks of n)."""
+    return off + A * m.sin(w * t + ph)
+
+
+def disturbance_bound(A, w, ph, off):
+    """The bound |d(t)| <= |offset| + |amplitude| the switching gain uses [N m]."""
+    return abs(off) + abs(A)
 
 
 def _values(configs) -> list:

@@ -56,7 +56,7 @@ from .testing import largest_rise
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
            "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
            "reaching_time_from_log", "default_stepper", "advance_numpy", "advance_ensemble",
-           "freeze"]
+           "freeze", "fused_derivatives", "state_parts"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
 #: inside the boundary layer, is near -(J0/J) k_s/delta (a few hundred 1/s for
@@ -161,7 +161,8 @@ def build_ensemble_system(config: KwanYeungConfig, plants, stepper: str = "numpy
 def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | None = None,
                       integrator: str = "runge_kutta3", system=None,
                       stepper: str | None = None,
-                      backend: Backend | None = None) -> EnsembleResult:
+                      backend: Backend | None = None,
+                      fused: bool | None = None) -> EnsembleResult:
     """Simulate one closed loop per entry of ``plants`` (PlantParameters), all in one diagram.
 
     ``config`` supplies everything but the true plant (gains, box, initial state,
@@ -171,15 +172,21 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     ``plants``). ``stepper``: ``"numpy"`` (default for RK3) or ``"simulator"``
     (see the module notes; bitwise the same results). ``backend``: see
     :func:`build_ensemble_system` (ignored with ``system``, which has its own).
+    ``fused``: the numpy stepper evaluates the derivatives with :func:`fused_derivatives`
+    (bitwise the same, without the ports' cost); None: wherever it applies (more than one
+    sample, a backend with kernels); False: through the ports.
     """
     stepper = default_stepper(integrator, stepper)
     return run_ensemble(config, plants, lambda c, p: build_ensemble_system(c, p, stepper, backend),
                         _kwan_yeung_signals, fixed_step=fixed_step, integrator=integrator,
-                        system=system, stepper=stepper, probes=_kwan_yeung_probes)
+                        system=system, stepper=stepper, probes=_kwan_yeung_probes,
+                        fused=fused_derivatives if fused is not False else None,
+                        fused_required=bool(fused))
 
 
 def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator="runge_kutta3",
-                 system=None, extra=None, stepper="simulator", probes=None) -> EnsembleResult:
+                 system=None, extra=None, stepper="simulator", probes=None, fused=None,
+                 fused_required=False) -> EnsembleResult:
     """The ensemble run shared by both controllers.
 
     ``build(config, plants)`` makes the diagram (unless ``system`` is given).
@@ -188,7 +195,9 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
     such signal. Numpy stepper: ``probes(system)`` lists, for (e1, sigma, u,
     V), the (subsystem, output port name, block) whose entries
     ``block * N .. (block + 1) * N`` of that port are the signal (None: NaN);
-    they are read at the log times.
+    they are read at the log times. ``fused``: see :func:`advance_numpy`; used where
+    it applies (numpy stepper, N > 1, a backend with kernels), else an error with
+    ``fused_required``.
     """
     plants = list(plants)
     if not plants or not all(isinstance(p, PlantParameters) for p in plants):
@@ -212,9 +221,14 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
     system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
     switching = getattr(config.gains, "switching", "sat")
     restart = _restart(system, context, config)
+    if fused is not None and not (stepper == "numpy" and N > 1 and system.plant.backend.kernels):
+        if fused_required:
+            raise ValueError("fused derivatives need the numpy stepper, more than one sample "
+                             "and a backend with kernels")
+        fused = None
     if stepper == "numpy":
         div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
-            system, context, sim_opts, probes(system), restart)
+            system, context, sim_opts, probes(system), restart, fused)
     else:
         div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts, switching,
                                                        restart)
@@ -262,12 +276,15 @@ def advance_ensemble(system, context, opts, switching="sat", restart=None):
     return div_t, reasons, simulator.get_num_steps_taken(), wall
 
 
-def advance_numpy(system, context, sim_opts, probes, restart=None):
+def advance_numpy(system, context, sim_opts, probes, restart=None, fused=None):
     """:func:`advance_ensemble` with Drake's fixed-step RK3 redone in numpy (module notes).
 
     ``probes``: for each signal to record, (subsystem, output port name, block[, width])
     or None: entries ``block * width .. (block + 1) * width`` of that port (width default
-    N; n-joint arms N n). Returns (divergence times, reasons, steps, wall time, log
+    N; n-joint arms N n). ``fused(system, context)``: a factory of ``derivatives(t, x,
+    out)``, the diagram's time derivatives evaluated without its ports
+    (:func:`fused_derivatives`; called again after samples are frozen); None: the
+    leaves' ``EvalTimeDerivatives``. Returns (divergence times, reasons, steps, wall time, log
     times, the probed signals, each (width, len(t)); NaN for a None probe).
     """
     N, opts = system.batch_size, sim_opts
@@ -281,10 +298,8 @@ def advance_numpy(system, context, sim_opts, probes, restart=None):
         raise ValueError("the numpy stepper starts at t = 0")
     # The diagram's state is the concatenation of its leaves' states (in GetSystems order);
     # each leaf's is contiguous, so set and read it leaf by leaf.
-    leaves = [s for s in diagram.GetSystems() if s.num_continuous_states()]
+    leaves, parts = state_parts(diagram)
     contexts = [s.GetMyMutableContextFromRoot(context) for s in leaves]
-    ends = np.cumsum([s.num_continuous_states() for s in leaves])
-    parts = [slice(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends)]
     x = context.get_continuous_state_vector().CopyToVector()
     xdot = [np.empty_like(x) for _ in range(3)]
 
@@ -293,12 +308,14 @@ def advance_numpy(system, context, sim_opts, probes, restart=None):
         for c, part in zip(contexts, parts):
             c.SetContinuousState(x[part])
 
-    def derivatives(t, x, out):
+    def port_derivatives(t, x, out):
         if x is not None:  # None: the context holds the state already (its caches are kept)
             set_state(t, x)
         for s, c, part in zip(leaves, contexts, parts):
             out[part] = s.EvalTimeDerivatives(c).get_vector().get_value()  # a view: copied
         return out
+
+    derivatives = port_derivatives if fused is None else fused(system, context)
 
     def read_state():
         return np.concatenate([c.get_continuous_state_vector().CopyToVector() for c in contexts])
@@ -375,7 +392,7 @@ def advance_numpy(system, context, sim_opts, probes, restart=None):
         try:  # RungeKutta3Integrator::DoStep, sums in PlusEqScaled's order (see _rk3_*)
             # The context holds (t, x) (set after the last step, or the initial / refrozen
             # state), so, as in Drake, k1 reuses what the logs and the guard just evaluated.
-            k1 = derivatives(t, None, xdot[0])
+            k1 = derivatives(t, None if fused is None else x, xdot[0])
             k2 = derivatives(t + h / 2, _rk3_stage2(x, k1, h / 2, stage[0], kernels), xdot[1])
             k3 = derivatives(t + h, _rk3_stage3(x, k1, k2, -h, 2 * h, stage[0], kernels), xdot[2])
             h6 = h / 6.0
@@ -397,6 +414,8 @@ def advance_numpy(system, context, sim_opts, probes, restart=None):
             if len(guard.ignore) == N:
                 break
             x = read_state()
+            if fused is not None:   # the frozen samples' masks are bound anew
+                derivatives = fused(system, context)
             for s, part in zip(leaves, parts):
                 if s is system.plant:       # (4, N, n): joint signals
                     bound[part].reshape(4, N, -1)[:, new] = np.inf
@@ -408,6 +427,70 @@ def advance_numpy(system, context, sim_opts, probes, restart=None):
     while rec:  # one signal at a time: its time-major record is freed once transposed
         signals.append(np.ascontiguousarray(rec.pop(0)[:n_log].T))
     return div_t, reasons, steps, wall, times[:n_log].copy(), signals
+
+
+def state_parts(diagram):
+    """(leaves with continuous state, in GetSystems order; the slice of each one's state in
+    the diagram's state vector, their concatenation)."""
+    leaves = [s for s in diagram.GetSystems() if s.num_continuous_states()]
+    ends = np.cumsum([s.num_continuous_states() for s in leaves])
+    return leaves, [slice(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends)]
+
+
+def fused_derivatives(system, context):
+    """``derivatives(t, x, out)`` of a one-link Kwan-Yeung ensemble (:func:`build_ensemble_system`)
+    without its ports: the time derivatives ``EvalTimeDerivatives`` gives at (t, x),
+    computed by the systems' own calcs on arrays (each system's ``fused_calcs``: the kernels
+    its ports run, the numeric parameters of ``context`` bound), called in the order the
+    diagram's wires (:data:`~flexjoint_drake.diagram.WIRES`) make them depend on each other:
+
+        measurement(x_plant); q1d(t); d(t), d_bound
+        -> tracking_error -> adaptation -> theta_hat(theta) -> zd -> sliding (u)
+        -> plant derivatives (meas, u, d), estimator derivatives (theta_hat rates).
+
+    The same operations on the same values as the ports, so bitwise the same derivatives
+    (tests/test_ensemble_fused.py compares whole runs), without a port evaluation's cost
+    in Python (~0.7 ms per evaluation of the diagram at any N, 15,000 evaluations in a
+    10 s run). Parameters are read once: call again after a change of the context's
+    parameters (a frozen sample's mask). Raises ValueError for a diagram it does not
+    describe (not one-link, N = 1, no kernels, a reaching witness).
+    """
+    plant, estimator = system.plant, system.estimator
+    leaves, parts = state_parts(system.diagram)
+    if [id(s) for s in leaves] != [id(plant), id(estimator)]:
+        raise ValueError("fused derivatives: the diagram's state is not [plant, estimator]")
+    calcs = {}
+    for s in (plant, system.trajectory, system.disturbance, estimator, system.reference,
+              system.controller):
+        calcs.update(s.fused_calcs(s.GetMyContextFromRoot(context)))
+    N = system.batch_size
+    px, ex = parts
+    meas, qd, d, d_bound = np.empty(5 * N), np.empty(5), np.empty(N), np.empty(N)
+    tracking, flag, theta = np.empty(8 * N), np.empty(N), np.empty(4 * N)
+    zd, sliding = np.empty(4 * N), np.empty(6 * N)
+    calcs["d_bound"](d_bound)
+    measurement, q1d, dist = calcs["measurement"], calcs["q1d"], calcs["d"]
+    tracking_error, adaptation, theta_hat = (calcs["tracking_error"], calcs["adaptation"],
+                                             calcs["theta_hat"])
+    reference, controller = calcs["zd"], calcs["sliding"]
+    plant_derivatives, estimator_derivatives = (calcs["plant_derivatives"],
+                                                calcs["estimator_derivatives"])
+
+    def derivatives(t, x, out):
+        xp, xe = x[px], x[ex]
+        measurement(xp, meas)
+        q1d(t, qd)
+        dist(t, d)
+        tracking_error(meas, qd, tracking)
+        adaptation(tracking, flag)
+        theta_hat(meas, tracking, xe, flag, theta)
+        reference(meas, qd, theta, flag, zd)
+        controller(meas, zd, d_bound, sliding)
+        plant_derivatives(xp, meas, sliding[5 * N:], d, out[px])
+        estimator_derivatives(theta, out[ex])
+        return out
+
+    return derivatives
 
 
 # The RK3 sums, x + sum_j (c_j k_j) as PlusEqScaled forms them ((0.0 + c1 k1) + c2 k2 ...),

@@ -22,7 +22,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from . import _batch as batch
 from . import _math as m
 from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribute, pack, parameters,
-                     unpack)
+                     require_fused, unpack)
 from .backend import resolve
 from .config import Gains
 from .tracking import tracking_errors, tracking_signals
@@ -193,6 +193,39 @@ def AdaptiveEstimator_(T):
                 np.multiply(batch.blocks(rates, 2), self._param(context, self._active), out=out)
                 return
             derivatives.get_mutable_vector().SetFromVector(apply_mask(context, self._active, rates, 2))
+
+        def fused_calcs(self, context) -> dict:
+            """This ensemble's port calcs as functions of arrays, the numeric parameters of
+            ``context`` (this system's) bound: what the ports run, for the numpy stepper's
+            fused evaluation (:func:`~flexjoint_drake.ensemble.fused_derivatives`).
+
+            ``tracking_error(meas, q1d, out)`` (8N), ``adaptation(tracking, out)`` (N),
+            ``theta_hat(meas, tracking, theta, flag, out)`` (4N; theta the state, 2N) and
+            ``estimator_derivatives(theta_hat, out)`` (2N, masked as the port's).
+            """
+            require_fused(self, self._impl is None and T is float and self.batch_size > 1)
+            tracking_kernel = batch.compiled(_tracking_kernel)
+            theta_kernel = batch.compiled(_theta_kernel)
+            N = self.batch_size
+            lam, g1, g2, dz = parameters(context, self._p)
+            active = self._param(context, self._active).copy()
+
+            def tracking_error(meas, qd, out):
+                tracking_kernel(batch.blocks(meas, 5), qd, lam, batch.blocks(out, 8))
+
+            def adaptation(tracking, out):
+                out[:] = 1.0 if dz <= 0.0 else adapting(tracking[:N], tracking[N:2 * N], dz)
+
+            def theta_hat(meas, tracking, theta, flag, out):
+                theta_kernel(batch.blocks(meas, 5), batch.blocks(tracking, 8),
+                             batch.blocks(theta, 2), flag, g1, g2, batch.blocks(out, 4))
+
+            def derivatives(theta_port, out):
+                np.multiply(batch.blocks(theta_port[2 * N:4 * N], 2), active,
+                            out=batch.blocks(out, 2))
+
+            return {"tracking_error": tracking_error, "adaptation": adaptation,
+                    "theta_hat": theta_hat, "estimator_derivatives": derivatives}
 
         def freeze(self, context, samples) -> None:
             """Stop adaptation for the given samples of an ensemble."""

@@ -26,7 +26,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 from . import _batch as batch
 from . import _math as m
 from . import model
-from ._drake import declare_parameter, law_attribute, pack, parameters, unpack
+from ._drake import declare_parameter, law_attribute, pack, parameters, require_fused, unpack
 from .backend import resolve
 from .config import Gains, ParameterBox
 from .estimator import adaptation_law
@@ -147,6 +147,20 @@ def ReferenceGenerator_(T):
             out = reference_signal(meas, qd, theta, adapt[0], lam, k_D, g1, g2, (I0, MgL0, k0),
                                    a_z, a_g)
             output.SetFromVector(pack(out))
+
+        def fused_calcs(self, context) -> dict:
+            """``zd(meas, q1d, theta_hat, adaptation, out)`` (4N): this ensemble's port calc on
+            arrays, the numeric parameters of ``context`` bound (the numpy stepper's fused
+            evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+            require_fused(self, self._impl is None and T is float and self.batch_size > 1)
+            reference_kernel = batch.compiled(_reference_kernel)
+            values = parameters(context, self._p)
+
+            def zd(meas, qd, theta, adapt, out):
+                reference_kernel(batch.blocks(meas, 5), qd, batch.blocks(theta, 4), adapt,
+                                 *values, batch.blocks(out, 4))
+
+            return {"zd": zd}
 
     return Impl
 

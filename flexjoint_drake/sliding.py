@@ -31,7 +31,7 @@ from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
 from . import _math as m
-from ._drake import declare_parameter, pack, parameters, unpack
+from ._drake import declare_parameter, pack, parameters, require_fused, unpack
 from .backend import resolve
 from .config import ConfigError, Gains, ParameterBox
 
@@ -235,6 +235,22 @@ def SlidingController_(T):
                     output.get_mutable_value()[:] = out[5 * W:]
                     return
             output.SetFromVector(self._read(self._sliding, context)[5 * W:6 * W])
+
+        def fused_calcs(self, context) -> dict:
+            """``sliding(meas, zd, d_bound, out)`` (6N; u its last block): this one-joint
+            ensemble's port calc on arrays, the numeric parameters of ``context`` bound (the
+            numpy stepper's fused evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+            require_fused(self, self.n == 1 and T is float and self.batch_size > 1
+                          and not self.detect_reaching)
+            sliding_kernel = batch.compiled(_sliding_kernel)
+            values = parameters(context, self._p)
+            saturate = self.switching == "sat"
+
+            def sliding(meas, zd, d_bound, out):
+                sliding_kernel(batch.blocks(meas, 5), batch.blocks(zd, 4), d_bound, *values,
+                               saturate, batch.blocks(out, 6))
+
+            return {"sliding": sliding}
 
         # -- reaching time (witness) -------------------------------------------
         def reaching_times(self, context) -> np.ndarray:

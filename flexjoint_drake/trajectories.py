@@ -147,6 +147,18 @@ def DesiredTrajectory_(T):
             kind = float if isinstance(t, float) else object
             output.SetFromVector(np.array(rows, dtype=kind).T.ravel())
 
+        def fused_calcs(self, context=None) -> dict:
+            """``q1d(t, out)`` (5 entries): the one-joint port's value as a function of t (the
+            numpy stepper's fused evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+            if self.n != 1:
+                raise ValueError("fused calcs are for one joint")
+            cfg = self.configs[0]
+
+            def q1d(t, out):
+                out[:] = trajectory_derivatives(cfg, t)
+
+            return {"q1d": q1d}
+
     return Impl
 
 

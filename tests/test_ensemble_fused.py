@@ -1,0 +1,101 @@
+"""The numpy stepper's fused derivative evaluation (ensemble.fused_derivatives) against the ports.
+
+The fused evaluation calls each system's own kernels (``fused_calcs``) on arrays in the
+order of the diagram's wires, instead of evaluating the ports through Drake. It must
+give the very numbers ``EvalTimeDerivatives`` gives: the checks are bitwise (any
+difference means the fused order or a bound parameter has drifted from the diagram).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from flexjoint_drake import (Backend, DisturbanceConfig, DivergenceBounds, Gains,
+                             KwanYeungConfig, PlantParameters, SimulationOptions, TrajectoryConfig)
+from flexjoint_drake.ensemble import (METRIC_NAMES, build_ensemble_system, freeze,
+                                      fused_derivatives, simulate_ensemble)
+from flexjoint_drake.study import StudySpec, Uniform
+
+pytest.importorskip("numba")
+
+N = 7
+SPEC = StudySpec(samples=N, seed=4)
+PLANTS = [PlantParameters(**SPEC.sample_parameters(i)) for i in range(N)]
+CASES = {
+    "paper": KwanYeungConfig(),
+    # ideal signum switching, a dead zone holding some samples (Remark 2), a disturbance
+    # with an offset and phase, a sinusoidal reference
+    "sign_dead_zone": KwanYeungConfig(
+        gains=Gains(switching="sign", dead_zone=0.27),
+        disturbance=DisturbanceConfig(amplitude=0.3, frequency=2.0, phase=0.4, offset=0.1),
+        trajectory=TrajectoryConfig(kind="sinusoid", amplitude=0.5, frequency=1.5)),
+}
+
+
+def _context(cfg, t=0.3, seed=0):
+    system = build_ensemble_system(cfg, PLANTS, backend=Backend("numpy", kernels=True))
+    context = system.diagram.CreateDefaultContext()
+    system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context), PLANTS)
+    rng = np.random.default_rng(seed)
+    x = np.array([0.3, 0.5, 0.4, 0.2])[:, None] + rng.normal(0.0, 0.05, (4, N))
+    theta = np.array([0.2, 2.0])[:, None] + rng.normal(0.0, 0.1, (2, N))
+    context.SetTime(t)
+    system.plant.GetMyMutableContextFromRoot(context).SetContinuousState(x.ravel())
+    system.estimator.GetMyMutableContextFromRoot(context).SetContinuousState(theta.ravel())
+    return system, context
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_fused_derivatives_equal_the_ports(case):
+    """At a perturbed state, before and after freezing two samples: bitwise equal."""
+    system, context = _context(CASES[case])
+    for frozen in ([], [1, 4]):
+        if frozen:
+            freeze(system, context, frozen)
+        expected = system.diagram.EvalTimeDerivatives(context).CopyToVector()
+        x = context.get_continuous_state_vector().CopyToVector()
+        got = fused_derivatives(system, context)(context.get_time(), x, np.full_like(x, np.nan))
+        assert np.array_equal(got, expected), frozen
+        if frozen:  # the frozen samples' derivatives are masked off, the others' are not
+            blocks = got.reshape(6, N)
+            assert not blocks[:, frozen].any() and blocks[:, 0].any()
+    if case == "sign_dead_zone":   # the dead zone holds some samples and not others
+        rates = got.reshape(6, N)[4:]
+        assert 0 < np.count_nonzero(rates[0] == 0.0) < N
+
+
+@pytest.mark.parametrize("case", ["paper_divergences", "sign_dead_zone"])
+def test_fused_run_equals_port_run(case):
+    """Whole ensemble runs, fused and through the ports: the same trajectories, metrics,
+    divergence times and reasons, bitwise; the first case has samples that diverge and are
+    frozen mid-run (the fused evaluation is rebuilt with their masks)."""
+    if case == "paper_divergences":
+        spec = StudySpec(samples=12, seed=5, distributions={"I": Uniform(0.05, 1.1)},
+                         allow_outside_box=True, base=KwanYeungConfig(simulation=SimulationOptions(
+                             t_final=2.0, divergence=DivergenceBounds(theta_hat=6.1))))
+        cfg, plants = spec.base, [PlantParameters(**spec.sample_parameters(i)) for i in range(12)]
+    else:
+        cfg = CASES[case].replace(simulation=SimulationOptions(t_final=1.0))
+        plants = PLANTS
+    runs = {f: simulate_ensemble(cfg, plants, fused=f) for f in (True, False)}
+    a, b = runs[True], runs[False]
+    assert np.array_equal(a.t, b.t) and np.array_equal(a.e1, b.e1, equal_nan=True)
+    assert np.array_equal(a.divergence_time, b.divergence_time, equal_nan=True)
+    assert a.divergence_reason == b.divergence_reason and a.steps == b.steps
+    for m in METRIC_NAMES:
+        assert np.array_equal(a.metrics[m], b.metrics[m], equal_nan=True), m
+    if case == "paper_divergences":   # the case exercises freezing: some, not all, diverge
+        assert 0 < a.diverged.sum() < len(plants)
+
+
+def test_fused_refused_where_it_does_not_apply():
+    """A single sample, or a backend without kernels: fused=True is an error, not ignored."""
+    cfg = KwanYeungConfig(simulation=SimulationOptions(t_final=0.1))
+    with pytest.raises(ValueError, match="more than one sample"):
+        simulate_ensemble(cfg, PLANTS[:1], fused=True)
+    with pytest.raises(ValueError, match="kernels"):
+        simulate_ensemble(cfg, PLANTS, fused=True, backend=Backend("numpy", kernels=False))
+    numpy = build_ensemble_system(KwanYeungConfig(), PLANTS, backend=Backend("numpy", kernels=False))
+    with pytest.raises(ValueError, match="kernels"):
+        fused_derivatives(numpy, numpy.diagram.CreateDefaultContext())
