@@ -104,35 +104,50 @@ def _joint_values(args, n):
 
 
 def _uncertain_arms(args, rigid_nom):
-    """(nominal, true, box) of ``--uncertainty``: the box derived from it, the true arm
-    ``--true-arm`` (nominal, random with ``--seed``, or a file)."""
+    """((nominal, true, box), record) of ``--uncertainty``: the box derived from it, the true
+    arm ``--true-arm`` (nominal, random with ``--seed``, vertex: the corner worst for F at
+    random states and the run's reference, or a file) and its record (the summary's
+    ``true_arm``: the choice and the true arm's physical values,
+    :func:`~flexjoint_drake.nlink.uncertainty.choose_true_arm`)."""
     from .rigid import FlexibleArm, MultibodyArm
-    from .nlink.uncertainty import Uncertainty, derive_box, sample_arms
-    from ._math import sample_seed
+    from .nlink.uncertainty import (TRUE_ARM_CHOICES, Uncertainty, choose_true_arm, derive_box,
+                                    jerk_states, nominal_factors, factor_names)
     J0, K = _joint_values(args, rigid_nom.n)
     nominal = FlexibleArm(rigid_nom, J=J0, K=K)
     uncertainty = Uncertainty.parse(args.uncertainty)
     box, _ = derive_box(nominal, uncertainty, args.case)
     choice = args.true_arm or "nominal"
-    if choice == "nominal":
-        true = nominal
-    elif choice == "random":
-        true = sample_arms(nominal, uncertainty, args.case, [sample_seed(args.seed, 0)])[0]
-    else:
-        true = FlexibleArm(MultibodyArm.from_file(choice, base_link=getattr(args, "base_link", None)),
-                           J=J0, K=K)
-        if true.rigid.regressor_model.n_theta != rigid_nom.regressor_model.n_theta or true.n != nominal.n:
-            raise ConfigError(f"--true-arm {choice} is not an arm of --model {args.model}'s geometry")
-        missing = box.contains(true.rigid.theta(), J0, float(K[0])) if args.case != 3 else \
-            box.rigid.contains(true.rigid.theta(), J0, float(K[0]))
-        missing = [m for m in missing if not m.startswith("k")]
-        if missing:
-            raise ConfigError(f"--true-arm {choice} lies outside the box --uncertainty derives: "
-                              f"{'; '.join(missing[:3])}")
-    return nominal, true, box
+    if choice in TRUE_ARM_CHOICES:
+        states = None
+        if choice == "vertex":
+            if not args.t_final > 0.0:
+                raise ConfigError("--t-final must be > 0")
+            states = jerk_states(nominal, _trajectories(args, nominal.n), args.t_final)
+        true, record = choose_true_arm(nominal, uncertainty, args.case, choice, seed=args.seed,
+                                       states=states)
+        return (nominal, true, box), record
+    if Path(choice).suffix.lower() not in (".urdf", ".sdf"):
+        raise ConfigError(f"--true-arm takes {', '.join(TRUE_ARM_CHOICES)} or a .urdf/.sdf file, "
+                          f"got {choice!r}")
+    if not Path(choice).is_file():
+        raise ConfigError(f"--true-arm {choice}: no such file")
+    true = FlexibleArm(MultibodyArm.from_file(choice, base_link=getattr(args, "base_link", None)),
+                       J=J0, K=K)
+    if true.rigid.regressor_model.n_theta != rigid_nom.regressor_model.n_theta or true.n != nominal.n:
+        raise ConfigError(f"--true-arm {choice} is not an arm of --model {args.model}'s geometry")
+    missing = box.contains(true.rigid.theta(), J0, float(K[0])) if args.case != 3 else \
+        box.rigid.contains(true.rigid.theta(), J0, float(K[0]))
+    missing = [m for m in missing if not m.startswith("k")]
+    if missing:
+        raise ConfigError(f"--true-arm {choice} lies outside the box --uncertainty derives: "
+                          f"{'; '.join(missing[:3])}")
+    # the file's link values (its principal moments in ascending order, as the nominal's)
+    factors = dict(zip(factor_names(nominal), nominal_factors(true).tolist()))
+    return (nominal, true, box), {"choice": choice, "seed": None, "factors": factors}
 
 
-def _arms(args):
+def _resolved_arms(args):
+    """((nominal, true, box), true-arm record or None) of the resolved options."""
     from .rigid import FlexibleArm
     from .nlink.craig import Case3Box
     from .nlink.model import NLinkBox
@@ -154,7 +169,11 @@ def _arms(args):
     else:
         box = NLinkBox.around(rigid_nom.theta(), nominal.J, float(np.mean(K)), theta_rel=0.03,
                               J_rel=0.05, k_rel=0.1)
-    return nominal, true, box
+    return (nominal, true, box), None
+
+
+def _arms(args):
+    return _resolved_arms(args)[0]
 
 
 def _kd(args, nominal):
@@ -201,8 +220,8 @@ def nlink_config(args, arms=None):
                        kp=args.kp, kv=args.kv, projection=not args.no_projection,
                        dead_zone=dead_zone_value(args.dead_zone), f_bound=_f_bound(args),
                        f_margin=args.f_margin)
+    traj = _trajectories(args, n)
     sign = np.where(np.arange(n) % 2 == 0, 1.0, -1.0)
-    traj = [_trajectory(args, float(s)) for s in sign]
     dist = [DisturbanceConfig(amplitude=args.disturbance_amplitude,
                               frequency=args.disturbance_frequency,
                               offset=args.disturbance_offset, phase=float(i)) for i in range(n)]
@@ -219,7 +238,8 @@ def nlink_config(args, arms=None):
 def run_nlink(args) -> dict:
     """Build, run and save one n-link run described by parsed ``args``; returns the summary."""
     from .closed_loop import simulate
-    config = nlink_config(args)
+    arms, true_record = _resolved_arms(args)
+    config = nlink_config(args, arms=arms)
     n, name = config.n, config.name
     print(f"[nlink] {args.model}, n = {n}, case {args.case}: simulating {args.t_final:g} s ...",
           flush=True)
@@ -229,8 +249,7 @@ def run_nlink(args) -> dict:
     if getattr(args, "uncertainty", None) is not None:
         from .nlink.uncertainty import Uncertainty
         res.record["uncertainty"] = Uncertainty.parse(args.uncertainty).to_dict()
-        res.record["true_arm"] = {"choice": args.true_arm or "nominal",
-                                  "seed": args.seed if args.true_arm == "random" else None}
+        res.record["true_arm"] = true_record
     res.extra["finite"] = bool(all(np.all(np.isfinite(v)) for v in res.ports.values()))
     summary = res.summary()
     out = Path(args.out)
@@ -247,6 +266,11 @@ def run_nlink(args) -> dict:
         plt.close(fig)
         print(f"[nlink] wrote {out / f'{name}.png'}")
     return summary
+
+
+def _trajectories(args, n: int) -> list[TrajectoryConfig]:
+    """The joints' desired trajectories (:func:`_trajectory`, sign alternating by joint)."""
+    return [_trajectory(args, 1.0 if i % 2 == 0 else -1.0) for i in range(n)]
 
 
 def _trajectory(args, sign: float) -> TrajectoryConfig:

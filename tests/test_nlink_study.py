@@ -137,10 +137,12 @@ def test_simulate_with_uncertainty_and_a_true_arm(tmp_path, capsys):
                  "--true-arm", "random", "--seed", "3", "--t-final", "0.2", "--out", str(out),
                  "--no-plot"]) == 0
     run = json.loads((out / "summary.json").read_text())["runs"]["nlink_two-link_case2"]
-    assert run["uncertainty"]["mass"] == [0.05] and run["true_arm"] == {"choice": "random", "seed": 3}
+    assert run["uncertainty"]["mass"] == [0.05]
+    assert run["true_arm"]["choice"] == "random" and run["true_arm"]["seed"] == 3
     spec = ArmStudySpec(samples=1, seed=3, uncertainty=Uncertainty.parse("mass=0.05,J=0.05,K=0.1"))
-    drawn = sample_arms(spec.nominal_arm(), spec.uncertainty, 2, [spec.sample_seed(0)])[0]
+    drawn, factors, _ = sample_arms(spec.nominal_arm(), spec.uncertainty, 2, [spec.sample_seed(0)])
     assert run["true_parameters"]["theta_r"] == drawn.theta_r[0].tolist()
+    assert list(run["true_arm"]["factors"].values()) == factors[0].tolist()
     assert not run["diverged"]
     capsys.readouterr()
     assert main(["simulate", "--model", "two-link", "--true-arm", "random", "--out", str(out)]) == 2
