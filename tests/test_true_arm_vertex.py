@@ -164,7 +164,8 @@ def test_worst_corner_is_a_valid_corner_in_the_box_and_beats_random_arms(nominal
     r_sampled = _independent_ratio(nominal, U, case, states, sampled.theta_r, sampled.K)
     assert np.all(r_sampled <= record["ratio"] + 1e-12), r_sampled.max()
     # the corner matters: it uses clearly more of the bound than a typical interior arm
-    # (measured ratio 0.96-0.97 against a sampled median 0.4-0.6)
+    # (measured at these states: ratio 0.92-0.99 against a sampled median 0.26-0.47 and
+    # a sampled max 0.75-0.87)
     assert record["ratio"] > np.median(r_sampled) + 0.1
 
 
@@ -269,11 +270,11 @@ RUNS = [(1, "vertex"), (1, "random"), (2, "vertex"), (2, "random"), (3, "vertex"
 #: max |e1| in the last second (arm at rest at +/-0.5 rad). Nominal true arm (measured):
 #: 1.2e-11 (Cases 1, 2), 6.8e-11 (Case 3): the model is exact, only the integrator errs.
 #: Off-nominal (measured): Cases 1, 2: 2.4e-5 / 1.2e-5 (Case 1 vertex / random),
-#: 4.2e-5 / 1.9e-5 (Case 2); 1e-3 = 0.2 % of the move, 25x the worst, is what a layer of
-#: |eta| <= delta/phi = 4e-3 rad gives at most in e1 on the slow rigid loop, and far below
-#: a loop that does not track (an error of the order of the move). Case 3 (Craig's law,
-#: Kp = lambda^2 = 4, adaptation slow): the error is the parameter error's response,
-#: 2.5e-2 / 7.9e-3 measured; 5e-2 = 10 % of the move, as in the chain7 Case 3 test.
+#: 4.2e-5 / 1.9e-5 (Case 2): the off-nominal error is the boundary layer's (|sigma| <=
+#: delta, not 0) and the estimate's. 1e-3 = 0.2 % of the move, 25x the worst measured and
+#: far below a loop that does not track (an error of the order of the move). Case 3
+#: (Craig's law, Kp = lambda^2 = 4, adaptation slow): the error is the parameter error's
+#: response, 2.5e-2 / 7.9e-3 measured; 5e-2 = 10 % of the move (as the chain7 Case 3 test).
 E1_LAST = {1: 1e-3, 2: 1e-3, 3: 5e-2}
 
 
@@ -286,7 +287,8 @@ def test_offnominal_two_link_tracks(case, choice):
     last = res.t >= T_FINAL - 1.0 - 1e-12
     e1 = np.abs(res["e1"])
     assert e1[last].max() <= E1_LAST[case], e1[last].max(0)
-    # the move is tracked all along, too (measured whole-run max 6.5e-4, Case 3 2.5e-2)
+    # the move is tracked all along, too (measured whole-run max 6.5e-4 in Cases 1, 2,
+    # 4.3e-2 in Case 3: the move's error, up to 2x the one at rest)
     assert e1.max() <= 2 * E1_LAST[case]
 
 
