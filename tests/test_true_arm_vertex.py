@@ -187,6 +187,14 @@ def test_local_search_finds_the_enumerated_worst_corner(nominal, states, case, m
     assert fallback["ratio"] >= fallback["best_random_ratio"]
 
 
+def test_worst_corner_with_nothing_that_changes_the_jerk(nominal):
+    """Only J uncertain: F sees no difference (r = 0 at every corner); J at its high end."""
+    arm, row, record = worst_corner(nominal, Uncertainty.parse("J=0.05"), 2)
+    assert record["active_factors"] == [] and record["ratio"] == 0.0
+    assert np.array_equal(arm.J[0], [1.05, 1.05]) and np.array_equal(arm.K[0], [20.0, 20.0])
+    assert np.allclose(arm.theta_r[0], nominal.rigid.theta(), rtol=1e-14, atol=1e-15)  # rounding
+
+
 def test_choose_true_arm_and_a_wrong_choice(nominal):
     arm, record = choose_true_arm(nominal, U12, 2, "random", seed=4)
     assert record["choice"] == "random" and record["seed"] == 4

@@ -470,9 +470,9 @@ class _CornerSpace:
         finite = np.isfinite(B)
         self.uncertified = int(np.sum(~np.all(finite, 1)))
         self.ok = finite & (B > 1e-12 * np.max(B, initial=0.0, where=finite))
-        if not self.ok.any():
-            raise ConfigError("worst corner: the certified bound is 0 or not finite at every "
-                              "scoring state (no state to score corners at)")
+        if not finite.any():
+            raise ConfigError("worst corner: the box cannot be certified at any scoring state "
+                              "(rho(E_bar) >= 1): narrow the uncertainty")
         self.B = np.where(self.ok, B, 1.0)
         self.j0 = self.jerks(self.theta0[None], self.K0[None])[0]
 
@@ -572,17 +572,15 @@ def worst_corner(nominal_arm, uncertainty: Uncertainty, case: int, states=None,
     scored, and if one beats the search it is climbed the same way and taken. The record
     says which (``search``, ``best_random_ratio``).
 
-    Raises ConfigError when no factor is active (nothing uncertain changes the jerk) or
-    no scored corner is a body.
+    With no active factor (only J uncertain, say) every corner is as bad for F (r = 0 for
+    all) and the corner is the inert one (J high). Raises ConfigError when no scored corner
+    is a body.
     """
     box, _ = derive_box(nominal_arm, uncertainty, case)
     states = jerk_states(nominal_arm) if states is None else np.asarray(states, float)
     space = _CornerSpace(nominal_arm, uncertainty, case, box, states)
     a = len(space.active)
     names = factor_names(nominal_arm)
-    if a == 0:
-        raise ConfigError(f"uncertainty {uncertainty.to_text()}: no uncertain factor changes "
-                          f"theta_r or K in Case {case}, so no corner is worse than another for F")
     record = {"definition": "max over states and joints of |j - j0| / B (j: the corner arm's "
                             "link jerk, j0 the nominal's, B the certified jerk bound of the "
                             "derived box)",
