@@ -47,9 +47,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import _batch as batch
+from . import model
 from .backend import Backend
 from .config import KwanYeungConfig, PlantParameters
 from .diagram import build_kwan_yeung_diagram
+from .estimator import adaptation_law, outside_dead_zone
+from .reference import reference_signal
+from .sliding import _sliding_law
+from .tracking import tracking_signals
 from .simulation import DivergenceGuard, make_simulator
 from .testing import largest_rise
 
@@ -439,58 +444,84 @@ def state_parts(diagram):
 
 def fused_derivatives(system, context):
     """``derivatives(t, x, out)`` of a one-link Kwan-Yeung ensemble (:func:`build_ensemble_system`)
-    without its ports: the time derivatives ``EvalTimeDerivatives`` gives at (t, x),
-    computed by the systems' own calcs on arrays (each system's ``fused_calcs``: the kernels
-    its ports run, the numeric parameters of ``context`` bound), called in the order the
-    diagram's wires (:data:`~flexjoint_drake.diagram.WIRES`) make them depend on each other:
+    without its ports: the time derivatives ``EvalTimeDerivatives`` gives at (t, x), computed
+    by one compiled loop over the samples (:func:`_closed_loop_kernel`) that calls, per
+    sample, the law functions the systems' port calcs call, in the order the diagram's
+    wires (:data:`~flexjoint_drake.diagram.WIRES`) make them depend on each other:
 
-        measurement(x_plant); q1d(t); d(t), d_bound
-        -> tracking_error -> adaptation -> theta_hat(theta) -> zd -> sliding (u)
-        -> plant derivatives (meas, u, d), estimator derivatives (theta_hat rates).
+        q1d(t), d(t), d_bound (the sources' values, shared by the samples);
+        measurement (link_acceleration) -> tracking_signals -> adaptation flag
+        (outside_dead_zone) -> theta_hat rates (adaptation_law) -> zd (reference_signal)
+        -> u (the sliding law) -> plant derivatives (motor_acceleration), estimator rates,
 
+    each with the numeric parameters its system reads (each system's ``fused_parameters``).
     The same operations on the same values as the ports, so bitwise the same derivatives
-    (tests/test_ensemble_fused.py compares whole runs), without a port evaluation's cost
-    in Python (~0.7 ms per evaluation of the diagram at any N, 15,000 evaluations in a
-    10 s run). Parameters are read once: call again after a change of the context's
-    parameters (a frozen sample's mask). Raises ValueError for a diagram it does not
-    describe (not one-link, N = 1, no kernels, a reaching witness).
+    (tests/test_ensemble_fused.py compares evaluations and whole runs), without the ports'
+    cost in Python (~0.7 ms per evaluation of the diagram at any N; a 10 s run makes
+    15,000) or the arrays between the calcs. Parameters are read once: call again after a
+    change of the context's parameters (a frozen sample's mask). Raises ValueError for a
+    diagram it does not describe (not one-link, N = 1, no kernels, a reaching witness).
     """
     plant, estimator = system.plant, system.estimator
     leaves, parts = state_parts(system.diagram)
     if [id(s) for s in leaves] != [id(plant), id(estimator)]:
         raise ValueError("fused derivatives: the diagram's state is not [plant, estimator]")
-    calcs = {}
-    for s in (plant, system.trajectory, system.disturbance, estimator, system.reference,
-              system.controller):
-        calcs.update(s.fused_calcs(s.GetMyContextFromRoot(context)))
-    N = system.batch_size
+
+    def own(s):
+        return s.GetMyContextFromRoot(context)
+
+    p, plant_active = plant.fused_parameters(own(plant))
+    lam, g1, g2, dz, estimator_active = estimator.fused_parameters(own(estimator))
+    ref = system.reference.fused_parameters(own(system.reference))
+    sl, saturate = system.controller.fused_parameters(own(system.controller))
+    q1d = system.trajectory.fused_calcs()["q1d"]
+    sources = system.disturbance.fused_calcs(own(system.disturbance))
+    d_bound = np.empty(1)
+    sources["d_bound"](d_bound)
+    qd, d = np.empty(5), np.empty(1)
+    kernel = batch.compiled(_closed_loop_kernel)
     px, ex = parts
-    meas, qd, d, d_bound = np.empty(5 * N), np.empty(5), np.empty(N), np.empty(N)
-    tracking, flag, theta = np.empty(8 * N), np.empty(N), np.empty(4 * N)
-    zd, sliding = np.empty(4 * N), np.empty(6 * N)
-    calcs["d_bound"](d_bound)
-    measurement, q1d, dist = calcs["measurement"], calcs["q1d"], calcs["d"]
-    tracking_error, adaptation, theta_hat = (calcs["tracking_error"], calcs["adaptation"],
-                                             calcs["theta_hat"])
-    reference, controller = calcs["zd"], calcs["sliding"]
-    plant_derivatives, estimator_derivatives = (calcs["plant_derivatives"],
-                                                calcs["estimator_derivatives"])
+    N = system.batch_size
 
     def derivatives(t, x, out):
-        xp, xe = x[px], x[ex]
-        measurement(xp, meas)
         q1d(t, qd)
-        dist(t, d)
-        tracking_error(meas, qd, tracking)
-        adaptation(tracking, flag)
-        theta_hat(meas, tracking, xe, flag, theta)
-        reference(meas, qd, theta, flag, zd)
-        controller(meas, zd, d_bound, sliding)
-        plant_derivatives(xp, meas, sliding[5 * N:], d, out[px])
-        estimator_derivatives(theta, out[ex])
+        sources["d"](t, d)
+        kernel(qd, d[0], d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N),
+               plant_active, estimator_active, lam, g1, g2, dz, ref, sl, saturate,
+               out[px].reshape(4, N), out[ex].reshape(2, N))
         return out
 
     return derivatives
+
+
+@batch.kernel
+def _closed_loop_kernel(qd, d, d_bound, p, x, theta, plant_active, estimator_active,
+                        lam, g1, g2, dz, ref, sl, saturate, out_x, out_theta):
+    """The one-link closed loop's time derivatives per sample (column): the calcs of
+    plant.measurement, estimator.tracking_error / adaptation / theta_hat, reference.zd,
+    controller.sliding and the two DoCalcTimeDerivatives, as their kernels run them."""
+    for i in range(x.shape[1]):
+        I, MgL, J, k = p[0, i], p[1, i], p[2, i], p[3, i]
+        q1, q1dot, q2, q2dot = x[0, i], x[1, i], x[2, i], x[3, i]
+        q1ddot = model.link_acceleration(I, MgL, k, q1, q2 - q1)
+        meas = (q1, q1dot, q1ddot, q2, q2dot)
+        tr = tracking_signals(q1, q1dot, q1ddot, qd, lam)
+        if dz <= 0.0:
+            flag = 1.0
+        else:
+            flag = tr[0] * 0.0 + (1.0 if outside_dead_zone(tr[0], tr[1], dz) else 0.0)
+        rate1, rate2, _, _ = adaptation_law(q1, q1dot, tr, g1, g2)
+        rate1, rate2 = flag * rate1, flag * rate2
+        zd = reference_signal(meas, qd, (theta[0, i], theta[1, i], rate1, rate2), flag,
+                              ref[0], ref[1], ref[2], ref[3], (ref[4], ref[5], ref[6]),
+                              ref[7], ref[8])
+        u = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5], sl[6],
+                         sl[7], saturate)[0]
+        a = plant_active[i]
+        out_x[0, i], out_x[1, i], out_x[2, i] = q1dot * a, q1ddot * a, q2dot * a
+        out_x[3, i] = model.motor_acceleration(J, k, q2 - q1, u, d) * a
+        b = estimator_active[i]
+        out_theta[0, i], out_theta[1, i] = rate1 * b, rate2 * b
 
 
 # The RK3 sums, x + sum_j (c_j k_j) as PlusEqScaled forms them ((0.0 + c1 k1) + c2 k2 ...),

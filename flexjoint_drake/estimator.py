@@ -27,7 +27,8 @@ from .backend import resolve
 from .config import Gains
 from .tracking import tracking_errors, tracking_signals
 
-__all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "adaptation_law", "dead_zone_radius",
+__all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "adaptation_law", "adapting",
+           "outside_dead_zone", "dead_zone_radius",
            "THETA_NAMES"]
 
 THETA_NAMES = ("theta_hat_1", "theta_hat_2", "theta_hat_1_dot", "theta_hat_2_dot")
@@ -44,6 +45,11 @@ def adaptation_law(q1, q1dot, tracking, g1, g2):
             -g1 * (adot * r + a * rdot), -g2 * (c * q1dot * r + s * rdot))
 
 
+def outside_dead_zone(e1, e1dot, dead_zone):
+    """||[e1, e1']|| > ``dead_zone`` (on float values or arrays of them), the Remark 2 test."""
+    return e1 * e1 + e1dot * e1dot > dead_zone * dead_zone
+
+
 def adapting(e1, e1dot, dead_zone):
     """The ``adaptation`` port: 1 while adapting, 0 inside the Remark 2 dead zone.
 
@@ -53,8 +59,7 @@ def adapting(e1, e1dot, dead_zone):
     """
     if dead_zone <= 0.0:
         return e1 * 0.0 + 1.0
-    v_e1, v_e1dot = m.value(e1), m.value(e1dot)
-    outside = v_e1 * v_e1 + v_e1dot * v_e1dot > dead_zone * dead_zone
+    outside = outside_dead_zone(m.value(e1), m.value(e1dot), dead_zone)
     if isinstance(outside, np.ndarray):
         return e1 * 0.0 + outside.astype(float)
     return e1 * 0.0 + (1.0 if outside else 0.0)
@@ -194,38 +199,12 @@ def AdaptiveEstimator_(T):
                 return
             derivatives.get_mutable_vector().SetFromVector(apply_mask(context, self._active, rates, 2))
 
-        def fused_calcs(self, context) -> dict:
-            """This ensemble's port calcs as functions of arrays, the numeric parameters of
-            ``context`` (this system's) bound: what the ports run, for the numpy stepper's
-            fused evaluation (:func:`~flexjoint_drake.ensemble.fused_derivatives`).
-
-            ``tracking_error(meas, q1d, out)`` (8N), ``adaptation(tracking, out)`` (N),
-            ``theta_hat(meas, tracking, theta, flag, out)`` (4N; theta the state, 2N) and
-            ``estimator_derivatives(theta_hat, out)`` (2N, masked as the port's).
-            """
+        def fused_parameters(self, context):
+            """(lambda, g1, g2, dead-zone radius, the 0/1 sample mask (N,)): the numeric
+            parameters this ensemble's port calcs read from ``context`` (this system's), for
+            the numpy stepper's fused evaluation (:func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
             require_fused(self, self._impl is None and T is float and self.batch_size > 1)
-            tracking_kernel = batch.compiled(_tracking_kernel)
-            theta_kernel = batch.compiled(_theta_kernel)
-            N = self.batch_size
-            lam, g1, g2, dz = parameters(context, self._p)
-            active = self._param(context, self._active).copy()
-
-            def tracking_error(meas, qd, out):
-                tracking_kernel(batch.blocks(meas, 5), qd, lam, batch.blocks(out, 8))
-
-            def adaptation(tracking, out):
-                out[:] = 1.0 if dz <= 0.0 else adapting(tracking[:N], tracking[N:2 * N], dz)
-
-            def theta_hat(meas, tracking, theta, flag, out):
-                theta_kernel(batch.blocks(meas, 5), batch.blocks(tracking, 8),
-                             batch.blocks(theta, 2), flag, g1, g2, batch.blocks(out, 4))
-
-            def derivatives(theta_port, out):
-                np.multiply(batch.blocks(theta_port[2 * N:4 * N], 2), active,
-                            out=batch.blocks(out, 2))
-
-            return {"tracking_error": tracking_error, "adaptation": adaptation,
-                    "theta_hat": theta_hat, "estimator_derivatives": derivatives}
+            return (*parameters(context, self._p), self._param(context, self._active).copy())
 
         def freeze(self, context, samples) -> None:
             """Stop adaptation for the given samples of an ensemble."""
@@ -241,6 +220,7 @@ AdaptiveEstimator = AdaptiveEstimator_[None]
 batch.jitable(tracking_errors)
 batch.jitable(tracking_signals)
 batch.jitable(adaptation_law)
+batch.jitable(outside_dead_zone)
 
 
 @batch.kernel

@@ -171,29 +171,14 @@ def FlexibleJointPlant_(T):
                          model.motor_acceleration(J, k, q2 - q1, unpack(u, 1)[0], unpack(d, 1)[0])))
             derivatives.get_mutable_vector().SetFromVector(apply_mask(context, self._active, xdot, 4))
 
-        def fused_calcs(self, context) -> dict:
-            """This ensemble's port calcs as functions of arrays, the numeric parameters of
-            ``context`` (this system's) bound: the kernels the ports run, for the numpy
-            stepper's fused evaluation (:func:`~flexjoint_drake.ensemble.fused_derivatives`).
-
-            ``measurement(x, out)``: x the plant's state (4N), out (5N);
-            ``plant_derivatives(x, meas, u, d, out)``: out (4N), masked as the port's.
-            """
+        def fused_parameters(self, context):
+            """(true parameters (4, N): rows I, MgL, J, k; the 0/1 sample mask (N,)): the
+            numeric parameters this ensemble's port calcs read from ``context`` (this
+            system's), copied, for the numpy stepper's fused evaluation
+            (:func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
             require_fused(self, self._impl is None and T is float and self.batch_size > 1)
-            measurement_kernel = batch.compiled(_measurement_kernel)
-            derivative_kernel = batch.compiled(_derivative_kernel)
-            N = self.batch_size
-            p = batch.blocks(self._param(context, self._p).copy(), 4)
-            active = self._param(context, self._active).copy()
-
-            def measurement(x, out):
-                measurement_kernel(p, batch.blocks(x, 4), batch.blocks(out, 5))
-
-            def derivatives(x, meas, u, d, out):
-                derivative_kernel(p, batch.blocks(x, 4), meas[2 * N:3 * N], u, d, active,
-                                  batch.blocks(out, 4))
-
-            return {"measurement": measurement, "plant_derivatives": derivatives}
+            return (batch.blocks(self._param(context, self._p).copy(), 4),
+                    self._param(context, self._active).copy())
 
         def freeze(self, context, samples) -> None:
             """Stop the dynamics of the given samples of an ensemble (their state is kept)."""

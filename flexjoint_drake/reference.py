@@ -148,19 +148,12 @@ def ReferenceGenerator_(T):
                                    a_z, a_g)
             output.SetFromVector(pack(out))
 
-        def fused_calcs(self, context) -> dict:
-            """``zd(meas, q1d, theta_hat, adaptation, out)`` (4N): this ensemble's port calc on
-            arrays, the numeric parameters of ``context`` bound (the numpy stepper's fused
-            evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+        def fused_parameters(self, context) -> tuple:
+            """(lambda, k_D, g1, g2, I0, MgL0, k0, A_z, A_g): the numeric parameter this
+            ensemble's port calc reads from ``context`` (this system's), for the numpy
+            stepper's fused evaluation (:func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
             require_fused(self, self._impl is None and T is float and self.batch_size > 1)
-            reference_kernel = batch.compiled(_reference_kernel)
-            values = parameters(context, self._p)
-
-            def zd(meas, qd, theta, adapt, out):
-                reference_kernel(batch.blocks(meas, 5), qd, batch.blocks(theta, 4), adapt,
-                                 *values, batch.blocks(out, 4))
-
-            return {"zd": zd}
+            return tuple(parameters(context, self._p))
 
     return Impl
 

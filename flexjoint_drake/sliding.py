@@ -236,21 +236,14 @@ def SlidingController_(T):
                     return
             output.SetFromVector(self._read(self._sliding, context)[5 * W:6 * W])
 
-        def fused_calcs(self, context) -> dict:
-            """``sliding(meas, zd, d_bound, out)`` (6N; u its last block): this one-joint
-            ensemble's port calc on arrays, the numeric parameters of ``context`` bound (the
-            numpy stepper's fused evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+        def fused_parameters(self, context) -> tuple:
+            """((phi, delta, eps, J0, dJ, Jmax, k0, dk), saturate): the numeric parameter this
+            one-joint ensemble's port calc reads from ``context`` (this system's) and the
+            switching as a flag, for the numpy stepper's fused evaluation
+            (:func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
             require_fused(self, self.n == 1 and T is float and self.batch_size > 1
                           and not self.detect_reaching)
-            sliding_kernel = batch.compiled(_sliding_kernel)
-            values = parameters(context, self._p)
-            saturate = self.switching == "sat"
-
-            def sliding(meas, zd, d_bound, out):
-                sliding_kernel(batch.blocks(meas, 5), batch.blocks(zd, 4), d_bound, *values,
-                               saturate, batch.blocks(out, 6))
-
-            return {"sliding": sliding}
+            return tuple(parameters(context, self._p)), self.switching == "sat"
 
         # -- reaching time (witness) -------------------------------------------
         def reaching_times(self, context) -> np.ndarray:
