@@ -55,7 +55,8 @@ from .testing import largest_rise
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
            "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
-           "reaching_time_from_log", "default_stepper", "advance_numpy", "advance_ensemble",
+           "reaching_time_from_log", "reaching_violation", "LoopRates", "RATE_STEP",
+           "REACHING_RESOLUTION", "default_stepper", "advance_numpy", "advance_ensemble",
            "freeze"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
@@ -66,7 +67,16 @@ ENSEMBLE_FIXED_STEP = 2e-3
 
 #: Per-sample metrics of :func:`simulate_ensemble`.
 METRIC_NAMES = ("max_abs_e1", "max_abs_e1_last_second", "rms_e1", "max_abs_u", "tv_u",
-                "reaching_time", "V_rise_after_reaching")
+                "reaching_time", "V_rise_after_reaching", "reaching_violation")
+
+#: Step [s] of the central differences that measure sigma' along the loop (:class:`LoopRates`).
+RATE_STEP = 1e-6
+
+#: The reaching condition counts as held (a study's summary) where the measured violation
+#: (:func:`reaching_violation`) is at most this [rad^2/s^3]: ~100x the error of sigma sigma'
+#: as :class:`LoopRates` measures it (|sigma| <= 10), and 1e-3 of the smallest required
+#: decrease eps |sigma| outside the layer at the default eps delta = 10 x 0.1.
+REACHING_RESOLUTION = 1e-3
 
 
 #: How an ensemble is advanced (see the module notes): the numpy RK3 loop or Drake's Simulator.
@@ -100,6 +110,107 @@ def reaching_time_from_log(t, sigma, delta) -> float:
         return float(t[0])
     frac = (a[k - 1] - delta) / (a[k - 1] - a[k])
     return float(t[k - 1] + frac * (t[k] - t[k - 1]))
+
+
+def reaching_violation(sigma, sigma_dot, delta, eps, axis: int = 0):
+    """The largest violation of the reaching condition sigma sigma' <= -eps |sigma| outside
+    the boundary layer: max over the entries along ``axis`` where |sigma| > delta of
+    max(0, sigma sigma' + eps |sigma|); 0 when it held (or sigma never left the layer).
+
+    ``sigma``, ``sigma_dot``: arrays of one shape (e.g. (T,) for one joint, or (T, n) with
+    ``delta``, ``eps`` of shape (n,) broadcast over the joints). NaN where delta or eps is
+    not finite (a law without a layer) and where an entry outside the layer has a NaN rate.
+    The one formula of the one-link and the n-link metrics.
+    """
+    sigma, sigma_dot = np.asarray(sigma, float), np.asarray(sigma_dot, float)
+    delta, eps = np.asarray(delta, float), np.asarray(eps, float)
+    a = np.abs(sigma)
+    excess = np.where(a > delta, np.maximum(0.0, sigma * sigma_dot + eps * a), 0.0)
+    out = np.max(excess, axis=axis, initial=0.0)       # NaN rates outside propagate
+    no_layer = np.broadcast_to(~(np.isfinite(delta) & np.isfinite(eps)), np.shape(out))
+    return np.where(no_layer, np.nan, out)
+
+
+class LoopRates:
+    """Time derivatives along the closed loop of port entries, measured at the log times.
+
+    ``probes``: (subsystem, output port name, block, width), as :func:`advance_numpy`'s
+    (entries ``block * width .. (block + 1) * width`` of the port). At a log time, root
+    context state (t, x) and derivative x' = f(t, x), each entry y is evaluated along the
+    straight line (t + s, x + s x') at s = 0 (the context's own value), h and 2h (on a
+    clone), h = :data:`RATE_STEP`, and its rate is the second-order forward difference
+    (4 y(h) - 3 y(0) - y(2h)) / (2h). d/ds y(t + s, x + s x') at s = 0 is y' along the loop
+    exactly (chain rule), so the only errors are the difference's: h^2/3 times the third
+    derivative of y along that line, plus rounding ~ 4 eps_mach |y| / h. For y = sigma
+    (sigma = eta' + phi eta, a smooth function of the state: the switching sat(sigma/delta)
+    enters sigma' through u, not sigma itself) both are tiny. Forward, not centered: the
+    centered difference reaches t - h < 0 at the start, where the loop's signals are not
+    smooth in t (measured on the 2-link arm: an error first order in h there, h = 1e-5 and
+    1e-6 differing by 9e-5 rad/s^2 at t = 0 only), and at a kink of sigma in the state
+    (e.g. a projection's band) a forward difference gives the right derivative, the one the
+    trajectory follows.
+
+    Measured along runs (planar 2-link arm, Cases 1-3, 0.3 s, |sigma'| up to 20, 250 and
+    600 rad/s^2): h = 1e-5 and 1e-6 agree to 5e-8, 8e-7 and 4e-4 rad/s^2 (truncation, ~h^2:
+    100x less at 1e-6); h = 1e-7 and 1e-6 to 4e-7, 6e-6 and 4e-6 (rounding, ~1/h: 10x less
+    at 1e-6). So at h = 1e-6 sigma' is good to ~1e-6 rad/s^2 (Case 3 ~5e-6), and sigma
+    sigma' to ~1e-5 for |sigma| <= 10: :data:`REACHING_RESOLUTION` is 100x that. At random
+    states (tests/test_reaching_violation.py) the rates equal the model's exact sigma' =
+    phi eta' + z'' - zd'' (z'' from the plant's derivatives, zd'' = zd''_0 + Psi (j - j0)
+    with the true link jerk j) to <= 3e-9 of its largest term, one-link and n-link; and
+    they agree with centered differences of sigma logged every 1e-4 s (Case 3: 1e-5 s, its
+    sigma moves faster) to those differences' own O(period^2) error.
+    The logged sigma differenced over the studies' log period (10 ms) would not do:
+    inside the layer sigma relaxes with the pole (J0/J) k_s/delta ~ 1e2-1e4 1/s, faster
+    than one log period; against these rates a centered difference of the 10 ms log was
+    off by up to 2, 130 and 72 rad/s^2 (Cases 1-3, 0.4 s), and in Case 2 it showed a
+    violation of 1.06 rad^2/s^3 where the rates show the condition held with a margin.
+
+    Both steppers call :meth:`record` at every log time before a sample found diverged
+    there is frozen (the numpy stepper with the x' it evaluates anyway for the next step's
+    first stage, the Simulator's monitor with the diagram's), so the rates are bitwise the
+    same for both, and for a sample whatever its batch (the laws run per sample). Cost: two
+    evaluations of the probed ports (and of what they depend on) and a context clone per
+    log time.
+    """
+
+    def __init__(self, system, probes, period: float, h: float = RATE_STEP):
+        self.system, self.probes, self.period, self.h = system, list(probes), period, h
+        self._values: dict = {}
+
+    def is_log_time(self, t: float) -> bool:
+        """Whether ``t`` is one of the periodic log times k * period (Drake's event times)."""
+        return round(t / self.period) * self.period == t
+
+    def record(self, context, xdot=None):
+        """Measure the rates at ``context`` (once per time: the first call wins, as the
+        log's first entry at a time does, :func:`logged_signal`)."""
+        t = context.get_time()
+        if t in self._values:
+            return
+        if xdot is None:
+            xdot = self.system.diagram.EvalTimeDerivatives(context).CopyToVector()
+        x = context.get_continuous_state_vector().CopyToVector()
+
+        def read(ctx):
+            return [sub.GetOutputPort(name).Eval(sub.GetMyContextFromRoot(ctx))
+                    [block * w:(block + 1) * w].copy() for sub, name, block, w in self.probes]
+
+        vals = [read(context)]       # s = 0: the values the log has just read (cached)
+        c = context.Clone()
+        for s in (self.h, 2 * self.h):
+            c.SetTime(t + s)
+            c.SetContinuousState(x + s * xdot)
+            vals.append(read(c))
+        self._values[t] = [(4.0 * b - 3.0 * a - c2) / (2.0 * self.h) for a, b, c2 in zip(*vals)]
+
+    def signals(self, t) -> list:
+        """Each probe's rates at the log times ``t``, (width, len(t)); NaN where not recorded."""
+        out = [np.full((w, len(t)), np.nan) for *_, w in self.probes]
+        for k, tk in enumerate(np.asarray(t, float)):
+            for o, v in zip(out, self._values.get(float(tk), ())):
+                o[:, k] = v
+        return out
 
 
 @dataclass
@@ -175,11 +286,13 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     stepper = default_stepper(integrator, stepper)
     return run_ensemble(config, plants, lambda c, p: build_ensemble_system(c, p, stepper, backend),
                         _kwan_yeung_signals, fixed_step=fixed_step, integrator=integrator,
-                        system=system, stepper=stepper, probes=_kwan_yeung_probes)
+                        system=system, stepper=stepper, probes=_kwan_yeung_probes,
+                        rate_probes=_kwan_yeung_rates)
 
 
 def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator="runge_kutta3",
-                 system=None, extra=None, stepper="simulator", probes=None) -> EnsembleResult:
+                 system=None, extra=None, stepper="simulator", probes=None,
+                 rate_probes=None) -> EnsembleResult:
     """The ensemble run shared by both controllers.
 
     ``build(config, plants)`` makes the diagram (unless ``system`` is given).
@@ -188,7 +301,9 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
     such signal. Numpy stepper: ``probes(system)`` lists, for (e1, sigma, u,
     V), the (subsystem, output port name, block) whose entries
     ``block * N .. (block + 1) * N`` of that port are the signal (None: NaN);
-    they are read at the log times.
+    they are read at the log times. ``rate_probes(system)``: the (subsystem, port, block,
+    width) whose entries are sigma, measured as sigma' along the loop (:class:`LoopRates`)
+    for the ``reaching_violation`` metric (None: no sliding surface, NaN).
     """
     plants = list(plants)
     if not plants or not all(isinstance(p, PlantParameters) for p in plants):
@@ -212,14 +327,16 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
     system.set_initial_state(context, config.initial)  # after the parameters (on_surface)
     switching = getattr(config.gains, "switching", "sat")
     restart = _restart(system, context, config)
+    rates = None if rate_probes is None else LoopRates(system, rate_probes(system), opts.log_period)
     if stepper == "numpy":
         div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
-            system, context, sim_opts, probes(system), restart)
+            system, context, sim_opts, probes(system), restart, rates)
     else:
         div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts, switching,
-                                                       restart)
+                                                       restart, rates)
         t, e1, sigma, u, V = signals(system, context, N)
-    metrics = _metrics(t, e1, sigma, u, V, div_t, config)
+    sigma_dot = np.full_like(sigma, np.nan) if rates is None else rates.signals(t)[0]
+    metrics = _metrics(t, e1, sigma, u, V, div_t, config, sigma_dot)
     e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
     return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
                           divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
@@ -228,19 +345,27 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
                                  **(extra or {})})
 
 
-def advance_ensemble(system, context, opts, switching="sat", restart=None):
+def advance_ensemble(system, context, opts, switching="sat", restart=None, rates=None):
     """Advance an ensemble to ``opts.t_final`` with Drake's Simulator, freezing each sample
     that diverges (the others go on).
 
     ``opts``: the :class:`~flexjoint_drake.config.SimulationOptions` (integrator, fixed
     step, divergence bounds); ``restart(samples)`` replaces a frozen sample's non-finite
-    state by a finite one (:func:`freeze`). Returns (divergence times (N,), NaN where
-    none; reasons; steps; wall time). Shared by every controller's ensembles.
+    state by a finite one (:func:`freeze`); ``rates``: a :class:`LoopRates`, recorded at
+    every log time. Returns (divergence times (N,), NaN where none; reasons; steps; wall
+    time). Shared by every controller's ensembles.
     """
     N = system.batch_size
     simulator = make_simulator(system, context, opts, switching)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
-    simulator.set_monitor(guard)
+    if rates is None:
+        simulator.set_monitor(guard)
+    else:
+        def monitor(ctx):   # after the step (and a log time's publish), before any freeze
+            if rates.is_log_time(ctx.get_time()):
+                rates.record(ctx)
+            return guard(ctx)
+        simulator.set_monitor(monitor)
     start = time.perf_counter()
     simulator.Initialize()
     failure = None
@@ -262,13 +387,14 @@ def advance_ensemble(system, context, opts, switching="sat", restart=None):
     return div_t, reasons, simulator.get_num_steps_taken(), wall
 
 
-def advance_numpy(system, context, sim_opts, probes, restart=None):
+def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None):
     """:func:`advance_ensemble` with Drake's fixed-step RK3 redone in numpy (module notes).
 
     ``probes``: for each signal to record, (subsystem, output port name, block[, width])
     or None: entries ``block * width .. (block + 1) * width`` of that port (width default
-    N; n-joint arms N n). Returns (divergence times, reasons, steps, wall time, log
-    times, the probed signals, each (width, len(t)); NaN for a None probe).
+    N; n-joint arms N n). ``rates``: a :class:`LoopRates`, recorded at every log time. Returns
+    (divergence times, reasons, steps, wall time, log times, the probed signals, each
+    (width, len(t)); NaN for a None probe).
     """
     N, opts = system.batch_size, sim_opts
     diagram = system.diagram
@@ -328,6 +454,10 @@ def advance_numpy(system, context, sim_opts, probes, restart=None):
                 rec[j][n_log] = value[block * w:(block + 1) * w]
         times[n_log] = t
         n_log += 1
+        if rates is not None:
+            # x' at the log state: the leaves' cached derivatives, which the next step's
+            # first stage reuses (so this changes no value and adds no evaluation)
+            rates.record(context, derivatives(t, None, xdot[0]).copy())
 
     times = np.empty(n_max)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
@@ -503,6 +633,11 @@ def _kwan_yeung_probes(system):
             (system.controller, "sliding", 5), (system.monitor, "lyapunov", 0)]
 
 
+def _kwan_yeung_rates(system):
+    """sigma, whose rate along the loop :class:`LoopRates` measures."""
+    return [(system.controller, "sliding", 0, system.batch_size)]
+
+
 def _kwan_yeung_signals(system, context, N):
     t, tracking = logged_signal(system, context, "tracking_error")
     _, sliding = logged_signal(system, context, "sliding")
@@ -510,10 +645,11 @@ def _kwan_yeung_signals(system, context, N):
     return t, tracking[:N], sliding[:N], sliding[5 * N:6 * N], lyap[:N]
 
 
-def _metrics(t, e1, sigma, u, V, div_t, config):
+def _metrics(t, e1, sigma, u, V, div_t, config, sigma_dot):
     N = e1.shape[0]
     T = config.simulation.t_final
     delta = getattr(config.gains, "delta", math.nan)  # Spong: no sliding layer
+    eps = getattr(config.gains, "eps", math.nan)
     out = {name: np.full(N, np.nan) for name in METRIC_NAMES}
     for i in range(N):
         valid = t <= div_t[i] if np.isfinite(div_t[i]) else np.ones(len(t), bool)
@@ -528,6 +664,8 @@ def _metrics(t, e1, sigma, u, V, div_t, config):
         out["tv_u"][i] = float(np.sum(np.abs(np.diff(ui))))
         reach = reaching_time_from_log(ti, sigma[i, valid], delta)
         out["reaching_time"][i] = reach
+        out["reaching_violation"][i] = reaching_violation(sigma[i, valid], sigma_dot[i, valid],
+                                                          delta, eps)
         if np.isfinite(reach):
             after = ti >= reach
             out["V_rise_after_reaching"][i] = largest_rise(ti[after], V[i, valid][after])[0]

@@ -24,23 +24,34 @@ import numpy as np
 
 from ..backend import Backend
 from ..config import ConfigError
-from ..ensemble import (EnsembleResult, advance_ensemble, advance_numpy, default_stepper,
-                        logged_signal, reaching_time_from_log)
+from ..ensemble import (EnsembleResult, LoopRates, advance_ensemble, advance_numpy,
+                        default_stepper, logged_signal, reaching_time_from_log,
+                        reaching_violation)
 from ..testing import largest_rise
 from .config import NLinkConfig
 from .diagram import ArmParameters, NLinkDiagram, build_nlink_diagram
 
-__all__ = ["NLINK_FIXED_STEP", "NLINK_METRIC_NAMES", "build_nlink_ensemble",
-           "simulate_nlink_ensemble"]
+__all__ = ["NLINK_FIXED_STEP", "NLINK_METRIC_NAMES", "NLINK_PER_JOINT", "build_nlink_ensemble",
+           "simulate_nlink_ensemble", "nlink_metrics"]
 
 #: Default fixed step [s] of n-link ensembles (RK3).
 NLINK_FIXED_STEP = 1e-4
 
 #: Per-sample metrics (N,) of :func:`simulate_nlink_ensemble`: over joints the largest
-#: (``reaching_time``: the last joint's; ``tv_u``, ``rms_e1``: over all joints), and per
-#: joint (N, n) under the same name + ``_per_joint``.
+#: (``reaching_time``: the last joint's; ``tv_u``, ``rms_e1``: over all joints), and for
+#: :data:`NLINK_PER_JOINT` per joint (N, n) under the same name + ``_per_joint``.
+#: ``V_rise_after_reaching``: from the last joint's reaching time; ``left_layer_after_reaching``:
+#: 1.0 if some joint's |sigma_j| > delta_j at a log time after its reaching time, else 0.0
+#: (both NaN while a joint has not reached); ``reaching_violation``: the largest of
+#: max(0, sigma_j sigma_j' + eps_j |sigma_j|) at the log times with |sigma_j| > delta_j
+#: (:func:`~flexjoint_drake.ensemble.reaching_violation`; 0 when the reaching condition
+#: held; sigma' measured along the loop, :class:`~flexjoint_drake.ensemble.LoopRates`).
 NLINK_METRIC_NAMES = ("max_abs_e1", "max_abs_e1_last_second", "rms_e1", "max_abs_u", "tv_u",
-                      "reaching_time", "V_rise_after_reaching", "left_layer_after_reaching")
+                      "reaching_time", "V_rise_after_reaching", "left_layer_after_reaching",
+                      "reaching_violation")
+
+#: The metrics also given per joint (``<name>_per_joint``, (N, n)).
+NLINK_PER_JOINT = ("max_abs_e1", "max_abs_u", "reaching_time", "reaching_violation")
 
 
 def _arms(config: NLinkConfig, arms) -> ArmParameters:
@@ -115,22 +126,26 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
         system.set_initial_state(context, **dict(start, on_surface=False), samples=bad)
 
     W = N * n
+    rates = LoopRates(system, [(system.controller, "sliding", 0, W)], opts.log_period)  # sigma'
     if stepper == "numpy":
         probes = [(system.estimator, "tracking_error", 0, W), (system.controller, "sliding", 0, W),
                   (system.controller, "sliding", 5, W), (system.monitor, "lyapunov", 0, N)]
         div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
-            system, context, sim_opts, probes, restart)
+            system, context, sim_opts, probes, restart, rates)
     else:
         div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts,
-                                                       config.gains.switching, restart)
+                                                       config.gains.switching, restart, rates)
         t, tracking = logged_signal(system, context, "tracking_error")
         _, sliding = logged_signal(system, context, "sliding")
         _, lyap = logged_signal(system, context, "lyapunov")
         e1, sigma, u, V = tracking[:W], sliding[:W], sliding[5 * W:6 * W], lyap[:N]
+    sigma_dot = rates.signals(t)[0]
     # (W, T) -> (N, T, n): sample s, joint j at row s n + j
-    e1, sigma, u = (np.ascontiguousarray(x.reshape(N, n, -1).transpose(0, 2, 1)) for x in (e1, sigma, u))
-    delta = np.broadcast_to(np.asarray(system.controller.joints["delta"], float), (n,))
-    metrics = nlink_metrics(t, e1, sigma, u, V, div_t, opts.t_final, delta)
+    e1, sigma, sigma_dot, u = (np.ascontiguousarray(x.reshape(N, n, -1).transpose(0, 2, 1))
+                               for x in (e1, sigma, sigma_dot, u))
+    joints = system.controller.joints
+    delta, eps = (np.broadcast_to(np.asarray(joints[k], float), (n,)) for k in ("delta", "eps"))
+    metrics = nlink_metrics(t, e1, sigma, u, V, div_t, opts.t_final, delta, sigma_dot, eps)
     e1 = np.where((t[None, :] > div_t[:, None])[..., None], np.nan, e1)
     return EnsembleResult(plants=arms, metrics=metrics, diverged=~np.isnan(div_t),
                           divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
@@ -139,15 +154,18 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
                                  "n": n, "case": int(config.gains.case)})
 
 
-def nlink_metrics(t, e1, sigma, u, V, div_t, t_final: float, delta) -> dict:
+def nlink_metrics(t, e1, sigma, u, V, div_t, t_final: float, delta, sigma_dot=None,
+                  eps=None) -> dict:
     """Per-sample metrics of n-link logs (see :data:`NLINK_METRIC_NAMES`).
 
-    ``e1``, ``sigma``, ``u``: (N, T, n); ``V``: (N, T); ``div_t``: (N,) (NaN: none);
-    ``delta``: (n,) the boundary layers. Only the samples logged up to a divergence count.
+    ``e1``, ``sigma``, ``u``, ``sigma_dot`` (sigma' at the log times): (N, T, n); ``V``:
+    (N, T); ``div_t``: (N,) (NaN: none); ``delta``, ``eps``: (n,) the boundary layers and
+    reaching margins (``sigma_dot`` or ``eps`` None: reaching_violation NaN). Only the
+    samples logged up to a divergence count.
     """
     N, _, n = e1.shape
     out = {name: np.full(N, np.nan) for name in NLINK_METRIC_NAMES}
-    per = {name: np.full((N, n), np.nan) for name in ("max_abs_e1", "max_abs_u", "reaching_time")}
+    per = {name: np.full((N, n), np.nan) for name in NLINK_PER_JOINT}
     for i in range(N):
         valid = t <= div_t[i] if np.isfinite(div_t[i]) else np.ones(len(t), bool)
         ti, ei, si, ui = t[valid], e1[i, valid], sigma[i, valid], u[i, valid]
@@ -163,6 +181,9 @@ def nlink_metrics(t, e1, sigma, u, V, div_t, t_final: float, delta) -> dict:
         out["tv_u"][i] = float(np.sum(np.abs(np.diff(ui, axis=0))))
         reach = np.array([reaching_time_from_log(ti, si[:, j], delta[j]) for j in range(n)])
         per["reaching_time"][i] = reach
+        if sigma_dot is not None and eps is not None:
+            per["reaching_violation"][i] = reaching_violation(si, sigma_dot[i, valid], delta, eps)
+            out["reaching_violation"][i] = per["reaching_violation"][i].max()
         if np.all(np.isfinite(reach)):
             out["reaching_time"][i] = reach.max()
             after = ti >= reach.max()

@@ -35,7 +35,7 @@ from typing import Mapping
 import numpy as np
 
 from ..config import ConfigError
-from ..nlink.ensemble import (NLINK_METRIC_NAMES, build_nlink_ensemble,
+from ..nlink.ensemble import (NLINK_METRIC_NAMES, NLINK_PER_JOINT, build_nlink_ensemble,
                               simulate_nlink_ensemble)
 from ..nlink.uncertainty import Uncertainty, derive_box, factor_names, sample_arms
 from .spec import STATUSES, sample_seed
@@ -48,7 +48,7 @@ __all__ = ["ArmStudySpec", "CASE_FIXED_STEPS", "prepare"]
 CASE_FIXED_STEPS = {1: 1e-3, 2: 1e-3, 3: 5e-4}
 
 #: Per-joint metrics (``<name>_<joint>`` columns).
-_PER_JOINT = ("max_abs_e1", "max_abs_u", "reaching_time")
+_PER_JOINT = NLINK_PER_JOINT
 
 #: The simulate options a study may set (the rest are simulate's n-link defaults).
 _OPTIONS = ("stiffness", "motor_inertia", "lam", "kd", "gamma_inv", "phi", "boundary_layer",
