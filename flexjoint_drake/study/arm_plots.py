@@ -55,8 +55,11 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
                 ax.text(0.5, 0.5, what, ha="center", va="center", transform=ax.transAxes)
             if r == 0:
                 n = summary["counts"][c]
+                rc = summary.get("reaching_condition", {}).get(c) or {}
+                held = (f"\nreaching condition held: {rc['held']} of {rc['measured']}"
+                        if rc.get("measured") else "")
                 ax.set_title(f"Case {c[-1]} (ok {n['ok']}, diverged {n['diverged']}, "
-                             f"error {n['error']})", fontsize=10)
+                             f"error {n['error']}){held}", fontsize=10)
             ax.set_xlabel(label, fontsize=9)
             ax.grid(True, alpha=0.3)
             if k == 0:

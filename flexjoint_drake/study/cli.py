@@ -202,6 +202,11 @@ def cli_main(a) -> int:
         print(f"  {c}: ok {n['ok']}, diverged {n['diverged']}, error {n['error']}; "
               f"max|e1| last second median {_num(med)}, 95 % {_num(q95)} rad; "
               f"max|u| 95 % {_num(q['max_abs_u'].get('q95'))} N m")
+        rc = summary.get("reaching_condition", {}).get(c, {})
+        if rc.get("measured"):
+            print(f"    reaching condition held in {rc['held']} of {rc['measured']} samples "
+                  f"({rc['fraction_held']:.3f}; violation <= {rc['resolution']:g}), largest "
+                  f"violation {_num(rc['largest_violation'])} rad^2/s^3")
     t = summary["timing"]
     print(f"  {t['samples_this_run']} samples in {t['wall_time_s']:.1f} s "
           f"({_num(summary['samples_per_s'])} samples/s, {t['workers']} workers, batch size "

@@ -9,6 +9,11 @@ again without simulating: :func:`summarize_study`.
   samples, the worst sample of each metric, Spearman rank correlations of each
   metric (and of divergence) with each varied parameter ("which parameter
   drives the worst case"), and the run's timing (wall time, samples/s).
+  ``reaching_condition``: per controller, of the samples whose ``reaching_violation``
+  was measured (``ok`` and ``diverged`` rows, up to the divergence; none for Spong's
+  law), how many held sigma sigma' <= -eps |sigma| outside the layer at every log time:
+  violation <= :data:`~flexjoint_drake.ensemble.REACHING_RESOLUTION` (the measurement's
+  resolution, recorded alongside), and that fraction (None when none was measured).
 * ``envelope.csv``: per controller, quantiles of e1 across samples at every
   grid time, over the samples still running then (a diverged sample drops out
   at its divergence time; ``error`` samples never count), and that count.
@@ -31,10 +36,11 @@ from pathlib import Path
 import numpy as np
 
 from ..config import NAMES
-from ..ensemble import METRIC_NAMES
+from ..ensemble import METRIC_NAMES, REACHING_RESOLUTION
 from .files import load_samples
 
-__all__ = ["summarize_study", "envelope", "spearman", "MAX_LISTED", "ENVELOPE_QUANTILES"]
+__all__ = ["summarize_study", "envelope", "spearman", "reaching_condition_summary", "MAX_LISTED",
+           "ENVELOPE_QUANTILES"]
 
 MAX_LISTED = 50
 ENVELOPE_QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -47,6 +53,7 @@ METRIC_LABELS = {
     "tv_u": "total variation of u [N m]",
     "reaching_time": "reaching time |sigma| <= delta [s]",
     "V_rise_after_reaching": "largest rise of V after reaching [rad^2]",
+    "reaching_violation": "reaching condition: largest violation [rad^2/s^3]",
 }
 PARAMETER_LABELS = {"I": "link inertia I [kg m^2]", "J": "motor inertia J [kg m^2]",
                     "MgL": "gravity moment MgL [N m]", "k": "joint stiffness k [N m/rad]"}
@@ -136,6 +143,19 @@ def _quantiles(v) -> dict:
     return d
 
 
+def reaching_condition_summary(d: dict, status) -> dict:
+    """How many of the measured samples (status ok or diverged, finite violation) held the
+    reaching condition (violation <= REACHING_RESOLUTION), and the fraction."""
+    v = np.asarray(d["reaching_violation"], float) if "reaching_violation" in d \
+        else np.full(len(status), np.nan)           # an older study's samples.csv: none
+    measured = (status != "error") & np.isfinite(v)
+    held = measured & (np.where(measured, v, np.inf) <= REACHING_RESOLUTION)
+    n, k = int(np.count_nonzero(measured)), int(np.count_nonzero(held))
+    worst = float(np.max(v[measured])) if n else None
+    return {"measured": n, "held": k, "fraction_held": k / n if n else None,
+            "largest_violation": worst, "resolution": REACHING_RESOLUTION}
+
+
 def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True) -> dict:
     """Write ``summary.json``, ``envelope.csv`` (and the figures) of the study in ``out``.
 
@@ -159,14 +179,15 @@ def summarize_study(out, spec, timing: dict | None = None, *, plot: bool = True)
         "allow_outside_box": spec.allow_outside_box}
     summary: dict = {
         "study": {**study, "completed": done, "controllers": list(spec.controllers)},
-        "counts": {}, "fraction_diverged": {}, "failures": {}, "quantiles": {}, "worst": {},
-        "drivers": {},
+        "counts": {}, "fraction_diverged": {}, "reaching_condition": {}, "failures": {},
+        "quantiles": {}, "worst": {}, "drivers": {},
     }
     for c, d in per.items():
         status = d["status"]
         counts = {s: int(np.count_nonzero(status == s)) for s in ("ok", "diverged", "error")}
         summary["counts"][c] = counts
         summary["fraction_diverged"][c] = counts["diverged"] / len(status) if len(status) else None
+        summary["reaching_condition"][c] = reaching_condition_summary(d, status)
         bad = np.flatnonzero(status != "ok")
         summary["failures"][c] = {
             "total": int(len(bad)),
