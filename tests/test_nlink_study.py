@@ -105,6 +105,15 @@ def test_arm_study_files_and_batch_independence(tmp_path):
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert summary["study"]["boxes"]["case2"]["method"].startswith("interval arithmetic")
     assert summary["quantiles"]["case2"]["max_abs_e1_0"]["n"] == 5
+    # the reaching condition, per joint and over joints, and its summary: every sampled arm
+    # lies in the derived box, so it held (measured violation 0) for every sample and case
+    for j in (0, 1):
+        assert np.all(data[f"reaching_violation_{j}"] == 0.0)
+    assert np.all(data["reaching_violation"] == 0.0)
+    for c in ("case1", "case2", "case3"):
+        rc = summary["reaching_condition"][c]
+        assert rc["measured"] == 5 and rc["held"] == 5 and rc["fraction_held"] == 1.0, rc
+        assert rc["largest_violation"] == 0.0 and rc["resolution"] > 0.0
 
 
 def test_montecarlo_cli_n_link_options_and_study_file(tmp_path, capsys):
@@ -147,3 +156,95 @@ def test_simulate_with_uncertainty_and_a_true_arm(tmp_path, capsys):
     assert "--true-arm needs --uncertainty" in capsys.readouterr().err
     assert main(["simulate", "--uncertainty", "mass=0.1", "--out", str(out)]) == 2
     assert "--uncertainty does not apply to --model one-link" in capsys.readouterr().err
+
+
+def test_arm_study_resume_after_interrupt_is_byte_identical(tmp_path, monkeypatch, capsys):
+    """`montecarlo --model two-link --case 2`: Ctrl-C while the third batch (of 2 samples)
+    runs leaves 4 whole rows; --resume (another batch size) completes the study, and
+    samples.csv and e1_case2.npy are byte for byte those of an uninterrupted run.
+
+    The Ctrl-C is the KeyboardInterrupt Python's SIGINT handler raises in the main thread,
+    raised where the third batch ends, as tests/test_montecarlo.py does for one-link studies.
+    """
+    from flexjoint_drake.study import backends
+    args = ["montecarlo", "--model", "two-link", "--case", "2", "--samples", "6", "--seed", "2",
+            "--t-final", "0.2", "--backend", "serial", "--no-plot", "--no-progress"]
+    ref, part = tmp_path / "ref", tmp_path / "part"
+    assert main(args + ["--batch-size", "6", "--out", str(ref)]) == 0
+    real = backends.run_batch
+
+    def interrupted(spec, a, b):
+        res = real(spec, a, b)
+        if a >= 4:
+            raise KeyboardInterrupt
+        return res
+
+    monkeypatch.setattr(backends, "run_batch", interrupted)
+    assert main(args + ["--batch-size", "2", "--out", str(part)]) == 130
+    monkeypatch.setattr(backends, "run_batch", real)
+    text = (part / "samples.csv").read_text()
+    assert text.endswith("\n") and len(text.splitlines()) == 1 + 4       # header + 2 batches
+    assert not (part / "summary.json").exists()
+    assert main(args + ["--batch-size", "2", "--out", str(part)]) == 2    # neither --resume nor --overwrite
+    assert main(args + ["--batch-size", "3", "--out", str(part), "--resume"]) == 0
+    for name in ("samples.csv", "e1_case2.npy"):
+        assert (part / name).read_bytes() == (ref / name).read_bytes(), name
+    summary = json.loads((part / "summary.json").read_text())
+    assert summary["timing"]["resumed_from"] == 4 and summary["timing"]["samples_this_run"] == 2
+    assert summary["counts"]["case2"] == {"ok": 6, "diverged": 0, "error": 0}
+    rc = summary["reaching_condition"]["case2"]
+    assert rc["measured"] == 6 and rc["fraction_held"] == 1.0
+    assert "reaching condition held in 6 of 6 samples" in capsys.readouterr().out
+
+
+#: A spatial 2-link arm (a yaw joint about z, then a pitch joint about -y: gravity loads the
+#: second joint only, the first joint's inertia depends on q2), welded to the world.
+YAW_PITCH_URDF = """<?xml version="1.0"?>
+<robot name="yaw_pitch">
+  <link name="base"/>
+  <joint name="weld" type="fixed"><parent link="world"/><child link="base"/></joint>
+  <link name="turret">
+    <inertial><origin xyz="0 0 0.05"/><mass value="2.0"/>
+      <inertia ixx="0.02" iyy="0.02" izz="0.03" ixy="0" ixz="0" iyz="0"/></inertial>
+  </link>
+  <joint name="yaw" type="continuous"><parent link="base"/><child link="turret"/>
+    <origin xyz="0 0 0.1"/><axis xyz="0 0 1"/></joint>
+  <link name="boom">
+    <inertial><origin xyz="0.25 0 0"/><mass value="1.0"/>
+      <inertia ixx="0.002" iyy="0.021" izz="0.021" ixy="0" ixz="0" iyz="0"/></inertial>
+  </link>
+  <joint name="pitch" type="continuous"><parent link="turret"/><child link="boom"/>
+    <origin xyz="0 0 0.1"/><axis xyz="0 -1 0"/></joint>
+</robot>
+"""
+
+
+def test_urdf_arm_study_tracks_and_holds_the_reaching_condition(tmp_path):
+    """A study of an arm from a URDF written here, all three cases on the same sampled arms,
+    started 0.05 rad off the trajectory: every sample tracks (its error shrinks) and the
+    reaching condition held at every log time outside the layer (the sampled arms lie in
+    the derived box), which summary.json reports."""
+    path = tmp_path / "yaw_pitch.urdf"
+    path.write_text(YAW_PITCH_URDF)
+    spec = ArmStudySpec(samples=3, seed=1, model=str(path), cases=(1, 2, 3),
+                        uncertainty=Uncertainty.parse("mass=0.02,inertia=0.02,J=0.05,K=0.05"),
+                        options={"t_final": 1.0, "q1_offset": 0.05})
+    summary = run_study(spec, tmp_path / "s", backend="serial", batch_size=3, progress=False,
+                        plot=False)
+    data = load_samples(tmp_path / "s")
+    for c in spec.controllers:
+        assert summary["counts"][c] == {"ok": 3, "diverged": 0, "error": 0}
+        e1 = np.load(tmp_path / "s" / f"e1_{c}.npy")        # max_j |e1_j| on the grid
+        assert np.all(e1[0] == pytest.approx(0.05))
+        # tracks: Cases 1, 2 decay ~e^{-lambda t} (lambda = 2: 0.14 of the start at 1 s,
+        # measured 0.13), Case 3 slower (measured 0.46-0.60); a loop that does not track
+        # keeps >= the start. 0.7 of the start separates the two for every case.
+        assert np.all(e1[-1] < 0.7 * 0.05), (c, e1[-1])
+        rc = summary["reaching_condition"][c]
+        assert rc["measured"] == 3 and rc["fraction_held"] == 1.0 and rc["largest_violation"] == 0.0
+        rows = data["controller"] == c
+        assert np.all(data["reaching_violation_0"][rows] == 0.0)
+        assert np.all(data["reaching_violation_1"][rows] == 0.0)
+        # the condition was in force: sigma started outside the layer and reached it later
+        # (measured 0.72-0.76 s in Cases 1, 2; 0.05 s in Case 3)
+        assert np.all(data["reaching_time"][rows] > 0.02)
