@@ -47,9 +47,16 @@ _JITABLE: list = []   # scalar functions kernels call (compiled together with th
 _KERNELS: list = []
 
 
-def jitable(fn):
-    """Mark a scalar function that kernels call (it is compiled for them; returned unchanged)."""
+_INLINE: set = set()
+
+
+def jitable(fn, inline: bool = False):
+    """Mark a scalar function that kernels call (it is compiled for them; returned unchanged).
+    ``inline``: numba inlines it into its callers' IR (``inline="always"``), for a function
+    whose callers' loops LLVM must see whole to optimise."""
     _JITABLE.append(fn)
+    if inline:
+        _INLINE.add(fn)
     return fn
 
 
@@ -188,7 +195,8 @@ def _register(numba) -> None:
             return lambda cond, a, b: a if cond else b
 
     for fn in _JITABLE:
-        register_jitable(error_model="numpy")(fn)
+        options = {"inline": "always"} if fn in _INLINE else {}
+        register_jitable(error_model="numpy", **options)(fn)
 
 
 def _compile() -> None:

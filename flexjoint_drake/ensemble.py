@@ -60,7 +60,8 @@ from .testing import largest_rise
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
            "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
-           "reaching_time_from_log", "default_stepper", "advance_numpy", "advance_ensemble",
+           "reaching_time_from_log", "reaching_violation", "LoopRates", "RATE_STEP",
+           "REACHING_RESOLUTION", "default_stepper", "advance_numpy", "advance_ensemble",
            "freeze", "fused_derivatives", "state_parts"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
@@ -71,7 +72,16 @@ ENSEMBLE_FIXED_STEP = 2e-3
 
 #: Per-sample metrics of :func:`simulate_ensemble`.
 METRIC_NAMES = ("max_abs_e1", "max_abs_e1_last_second", "rms_e1", "max_abs_u", "tv_u",
-                "reaching_time", "V_rise_after_reaching")
+                "reaching_time", "V_rise_after_reaching", "reaching_violation")
+
+#: Step [s] of the central differences that measure sigma' along the loop (:class:`LoopRates`).
+RATE_STEP = 1e-6
+
+#: The reaching condition counts as held (a study's summary) where the measured violation
+#: (:func:`reaching_violation`) is at most this [rad^2/s^3]: ~100x the error of sigma sigma'
+#: as :class:`LoopRates` measures it (|sigma| <= 10), and 1e-3 of the smallest required
+#: decrease eps |sigma| outside the layer at the default eps delta = 10 x 0.1.
+REACHING_RESOLUTION = 1e-3
 
 
 #: How an ensemble is advanced (see the module notes): the numpy RK3 loop or Drake's Simulator.
@@ -105,6 +115,112 @@ def reaching_time_from_log(t, sigma, delta) -> float:
         return float(t[0])
     frac = (a[k - 1] - delta) / (a[k - 1] - a[k])
     return float(t[k - 1] + frac * (t[k] - t[k - 1]))
+
+
+def reaching_violation(sigma, sigma_dot, delta, eps, axis: int = 0):
+    """The largest violation of the reaching condition sigma sigma' <= -eps |sigma| outside
+    the boundary layer: max over the entries along ``axis`` where |sigma| > delta of
+    max(0, sigma sigma' + eps |sigma|); 0 when it held (or sigma never left the layer).
+
+    ``sigma``, ``sigma_dot``: arrays of one shape (e.g. (T,) for one joint, or (T, n) with
+    ``delta``, ``eps`` of shape (n,) broadcast over the joints). NaN where delta or eps is
+    not finite (a law without a layer) and where an entry outside the layer has a NaN rate.
+    The one formula of the one-link and the n-link metrics.
+    """
+    sigma, sigma_dot = np.asarray(sigma, float), np.asarray(sigma_dot, float)
+    delta, eps = np.asarray(delta, float), np.asarray(eps, float)
+    a = np.abs(sigma)
+    excess = np.where(a > delta, np.maximum(0.0, sigma * sigma_dot + eps * a), 0.0)
+    out = np.max(excess, axis=axis, initial=0.0)       # NaN rates outside propagate
+    no_layer = np.broadcast_to(~(np.isfinite(delta) & np.isfinite(eps)), np.shape(out))
+    return np.where(no_layer, np.nan, out)
+
+
+class LoopRates:
+    """Time derivatives along the closed loop of port entries, measured at the log times.
+
+    ``probes``: (subsystem, output port name, block, width), as :func:`advance_numpy`'s
+    (entries ``block * width .. (block + 1) * width`` of the port). At a log time, root
+    context state (t, x) and derivative x' = f(t, x), each entry y is evaluated along the
+    straight line (t + s, x + s x') at s = 0 (the context's own value), h and 2h (on a
+    clone), h = :data:`RATE_STEP`, and its rate is the second-order forward difference
+    (4 y(h) - 3 y(0) - y(2h)) / (2h). d/ds y(t + s, x + s x') at s = 0 is y' along the loop
+    exactly (chain rule), so the only errors are the difference's: h^2/3 times the third
+    derivative of y along that line, plus rounding ~ 4 eps_mach |y| / h. For y = sigma
+    (sigma = eta' + phi eta, a smooth function of the state: the switching sat(sigma/delta)
+    enters sigma' through u, not sigma itself) both are tiny. Forward, not centered: the
+    centered difference reaches t - h < 0 at the start, where the loop's signals are not
+    smooth in t (measured on the 2-link arm: an error first order in h there, h = 1e-5 and
+    1e-6 differing by 9e-5 rad/s^2 at t = 0 only), and at a kink of sigma in the state
+    (e.g. a projection's band) a forward difference gives the right derivative, the one the
+    trajectory follows.
+
+    Measured along runs (planar 2-link arm, Cases 1-3, 0.3 s, |sigma'| up to 20, 250 and
+    600 rad/s^2): h = 1e-5 and 1e-6 agree to 5e-8, 8e-7 and 4e-4 rad/s^2 (truncation, ~h^2:
+    100x less at 1e-6); h = 1e-7 and 1e-6 to 4e-7, 6e-6 and 4e-6 (rounding, ~1/h: 10x less
+    at 1e-6). So at h = 1e-6 sigma' is good to ~1e-6 rad/s^2 (Case 3 ~5e-6), and sigma
+    sigma' to ~1e-5 for |sigma| <= 10: :data:`REACHING_RESOLUTION` is 100x that. At random
+    states (tests/test_reaching_violation.py) the rates equal the model's exact sigma' =
+    phi eta' + z'' - zd'' (z'' from the plant's derivatives, zd'' = zd''_0 + Psi (j - j0)
+    with the true link jerk j) to <= 3e-9 of its largest term, one-link and n-link; and
+    they agree with centered differences of sigma logged every 1e-4 s (Case 3: 1e-5 s, its
+    sigma moves faster) to those differences' own O(period^2) error.
+    The logged sigma differenced over the studies' log period (10 ms) would not do:
+    inside the layer sigma relaxes with the pole (J0/J) k_s/delta ~ 1e2-1e4 1/s, faster
+    than one log period; against these rates a centered difference of the 10 ms log was
+    off by up to 2, 130 and 72 rad/s^2 (Cases 1-3, 0.4 s), and in Case 2 it showed a
+    violation of 1.06 rad^2/s^3 where the rates show the condition held with a margin.
+
+    Both steppers call :meth:`record` at every log time before a sample found diverged
+    there is frozen (the numpy stepper with the x' it evaluates anyway for the next step's
+    first stage, the Simulator's monitor with the diagram's), so the rates are bitwise the
+    same for both, and for a sample whatever its batch (the laws run per sample). Cost: two
+    evaluations of the probed ports (and of what they depend on) and a context clone per
+    log time.
+    """
+
+    def __init__(self, system, probes, period: float, h: float = RATE_STEP):
+        self.system, self.probes, self.period, self.h = system, list(probes), period, h
+        self._values: dict = {}
+
+    def is_log_time(self, t: float) -> bool:
+        """Whether ``t`` is one of the periodic log times k * period (Drake's event times)."""
+        return round(t / self.period) * self.period == t
+
+    def record(self, context, xdot=None, evaluate=None):
+        """Measure the rates at ``context`` (once per time: the first call wins, as the
+        log's first entry at a time does, :func:`logged_signal`). ``evaluate(t, x)``: the
+        probes' values at (t, x) without the ports (the fused evaluation's; bitwise the
+        ports' values); None: the ports, on a clone of ``context``."""
+        t = context.get_time()
+        if t in self._values:
+            return
+        if xdot is None:
+            xdot = self.system.diagram.EvalTimeDerivatives(context).CopyToVector()
+        x = context.get_continuous_state_vector().CopyToVector()
+
+        def read(ctx):
+            return [sub.GetOutputPort(name).Eval(sub.GetMyContextFromRoot(ctx))
+                    [block * w:(block + 1) * w].copy() for sub, name, block, w in self.probes]
+
+        if evaluate is not None:
+            vals = [evaluate(t + s, x + s * xdot) for s in (0.0, self.h, 2 * self.h)]
+        else:
+            vals = [read(context)]       # s = 0: the values the log has just read (cached)
+            c = context.Clone()
+            for s in (self.h, 2 * self.h):
+                c.SetTime(t + s)
+                c.SetContinuousState(x + s * xdot)
+                vals.append(read(c))
+        self._values[t] = [(4.0 * b - 3.0 * a - c2) / (2.0 * self.h) for a, b, c2 in zip(*vals)]
+
+    def signals(self, t) -> list:
+        """Each probe's rates at the log times ``t``, (width, len(t)); NaN where not recorded."""
+        out = [np.full((w, len(t)), np.nan) for *_, w in self.probes]
+        for k, tk in enumerate(np.asarray(t, float)):
+            for o, v in zip(out, self._values.get(float(tk), ())):
+                o[:, k] = v
+        return out
 
 
 @dataclass
@@ -185,13 +301,14 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     return run_ensemble(config, plants, lambda c, p: build_ensemble_system(c, p, stepper, backend),
                         _kwan_yeung_signals, fixed_step=fixed_step, integrator=integrator,
                         system=system, stepper=stepper, probes=_kwan_yeung_probes,
+                        rate_probes=_kwan_yeung_rates,
                         fused=fused_derivatives if fused is not False else None,
                         fused_required=bool(fused))
 
 
 def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator="runge_kutta3",
-                 system=None, extra=None, stepper="simulator", probes=None, fused=None,
-                 fused_required=False) -> EnsembleResult:
+                 system=None, extra=None, stepper="simulator", probes=None,
+                 rate_probes=None, fused=None, fused_required=False) -> EnsembleResult:
     """The ensemble run shared by both controllers.
 
     ``build(config, plants)`` makes the diagram (unless ``system`` is given).
@@ -200,9 +317,11 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
     such signal. Numpy stepper: ``probes(system)`` lists, for (e1, sigma, u,
     V), the (subsystem, output port name, block) whose entries
     ``block * N .. (block + 1) * N`` of that port are the signal (None: NaN);
-    they are read at the log times. ``fused``: see :func:`advance_numpy`; used where
-    it applies (numpy stepper, N > 1, a backend with kernels), else an error with
-    ``fused_required``.
+    they are read at the log times. ``rate_probes(system)``: the (subsystem, port, block,
+    width) whose entries are sigma, measured as sigma' along the loop (:class:`LoopRates`)
+    for the ``reaching_violation`` metric (None: no sliding surface, NaN). ``fused``: see
+    :func:`advance_numpy`; used where it applies (numpy stepper, N > 1, a backend with
+    kernels), else an error with ``fused_required``.
     """
     plants = list(plants)
     if not plants or not all(isinstance(p, PlantParameters) for p in plants):
@@ -231,14 +350,16 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
             raise ValueError("fused derivatives need the numpy stepper, more than one sample "
                              "and a backend with kernels")
         fused = None
+    rates = None if rate_probes is None else LoopRates(system, rate_probes(system), opts.log_period)
     if stepper == "numpy":
         div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
-            system, context, sim_opts, probes(system), restart, fused)
+            system, context, sim_opts, probes(system), restart, rates, fused)
     else:
         div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts, switching,
-                                                       restart)
+                                                       restart, rates)
         t, e1, sigma, u, V = signals(system, context, N)
-    metrics = _metrics(t, e1, sigma, u, V, div_t, config)
+    sigma_dot = np.full_like(sigma, np.nan) if rates is None else rates.signals(t)[0]
+    metrics = _metrics(t, e1, sigma, u, V, div_t, config, sigma_dot)
     e1 = np.where(t[None, :] > div_t[:, None], np.nan, e1)
     return EnsembleResult(plants=plants, metrics=metrics, diverged=~np.isnan(div_t),
                           divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
@@ -247,19 +368,27 @@ def run_ensemble(config, plants, build, signals, *, fixed_step=None, integrator=
                                  **(extra or {})})
 
 
-def advance_ensemble(system, context, opts, switching="sat", restart=None):
+def advance_ensemble(system, context, opts, switching="sat", restart=None, rates=None):
     """Advance an ensemble to ``opts.t_final`` with Drake's Simulator, freezing each sample
     that diverges (the others go on).
 
     ``opts``: the :class:`~flexjoint_drake.config.SimulationOptions` (integrator, fixed
     step, divergence bounds); ``restart(samples)`` replaces a frozen sample's non-finite
-    state by a finite one (:func:`freeze`). Returns (divergence times (N,), NaN where
-    none; reasons; steps; wall time). Shared by every controller's ensembles.
+    state by a finite one (:func:`freeze`); ``rates``: a :class:`LoopRates`, recorded at
+    every log time. Returns (divergence times (N,), NaN where none; reasons; steps; wall
+    time). Shared by every controller's ensembles.
     """
     N = system.batch_size
     simulator = make_simulator(system, context, opts, switching)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
-    simulator.set_monitor(guard)
+    if rates is None:
+        simulator.set_monitor(guard)
+    else:
+        def monitor(ctx):   # after the step (and a log time's publish), before any freeze
+            if rates.is_log_time(ctx.get_time()):
+                rates.record(ctx)
+            return guard(ctx)
+        simulator.set_monitor(monitor)
     start = time.perf_counter()
     simulator.Initialize()
     failure = None
@@ -281,16 +410,17 @@ def advance_ensemble(system, context, opts, switching="sat", restart=None):
     return div_t, reasons, simulator.get_num_steps_taken(), wall
 
 
-def advance_numpy(system, context, sim_opts, probes, restart=None, fused=None):
+def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, fused=None):
     """:func:`advance_ensemble` with Drake's fixed-step RK3 redone in numpy (module notes).
 
     ``probes``: for each signal to record, (subsystem, output port name, block[, width])
     or None: entries ``block * width .. (block + 1) * width`` of that port (width default
-    N; n-joint arms N n). ``fused(system, context)``: a factory of ``derivatives(t, x,
-    out)``, the diagram's time derivatives evaluated without its ports
-    (:func:`fused_derivatives`; called again after samples are frozen); None: the
-    leaves' ``EvalTimeDerivatives``. Returns (divergence times, reasons, steps, wall time, log
-    times, the probed signals, each (width, len(t)); NaN for a None probe).
+    N; n-joint arms N n). ``rates``: a :class:`LoopRates`, recorded at every log time.
+    ``fused(system, context)``: a factory of ``derivatives(t, x, out)``, the diagram's time
+    derivatives evaluated without its ports (:func:`fused_derivatives`; called again after
+    samples are frozen); None: the leaves' ``EvalTimeDerivatives``. Returns (divergence
+    times, reasons, steps, wall time, log times, the probed signals, each (width, len(t));
+    NaN for a None probe).
     """
     N, opts = system.batch_size, sim_opts
     diagram = system.diagram
@@ -321,6 +451,13 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, fused=None):
         return out
 
     derivatives = port_derivatives if fused is None else fused(system, context)
+    along = None
+    if fused is not None and rates is not None:
+        if [p[:3] for p in rates.probes] != [(system.controller, "sliding", 0)]:
+            raise ValueError("fused derivatives measure the rate of sigma only")
+
+        def along(t, x):    # the probes' values (sigma) at (t, x), as the ports give them
+            return [derivatives.sigma(t, x)]
 
     def read_state():
         return np.concatenate([c.get_continuous_state_vector().CopyToVector() for c in contexts])
@@ -350,6 +487,13 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, fused=None):
                 rec[j][n_log] = value[block * w:(block + 1) * w]
         times[n_log] = t
         n_log += 1
+        if rates is not None and fused is None:
+            # x' at the log state: the leaves' cached derivatives, which the next step's
+            # first stage reuses (so this changes no value and adds no evaluation)
+            rates.record(context, derivatives(t, None, xdot[0]).copy())
+        elif rates is not None:
+            # fused: x' and sigma along the line from the same compiled loop, no clone
+            rates.record(context, derivatives(t, x, xdot[0]).copy(), evaluate=along)
 
     times = np.empty(n_max)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
@@ -483,6 +627,8 @@ def fused_derivatives(system, context):
     px, ex = parts
     N = system.batch_size
 
+    sigma_kernel = batch.compiled(_closed_loop_sigma_kernel)
+
     def derivatives(t, x, out):
         q1d(t, qd)
         sources["d"](t, d)
@@ -491,37 +637,73 @@ def fused_derivatives(system, context):
                out[px].reshape(4, N), out[ex].reshape(2, N))
         return out
 
+    def sigma_at(t, x):
+        """sigma (N,) at (t, x): the controller's sliding port's first block."""
+        q1d(t, qd)
+        sources["d"](t, d)
+        sigma = np.empty(N)
+        sigma_kernel(qd, d[0], d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N),
+                     lam, g1, g2, dz, ref, sl, saturate, sigma)
+        return sigma
+
+    derivatives.sigma = sigma_at
     return derivatives
+
+
+def _closed_loop_law(qd, I, MgL, k, q1, q1dot, q2, q2dot, th1, th2, lam, g1, g2, dz, ref):
+    """One sample's (measurement, th1' and th2' (the flagged rates), zd): the calcs of
+    plant.measurement, estimator.tracking_error / adaptation / theta_hat and reference.zd,
+    as their kernels run them; the sliding law follows in each kernel."""
+    q1ddot = model.link_acceleration(I, MgL, k, q1, q2 - q1)
+    meas = (q1, q1dot, q1ddot, q2, q2dot)
+    tr = tracking_signals(q1, q1dot, q1ddot, qd, lam)
+    if dz <= 0.0:
+        flag = 1.0
+    else:
+        flag = tr[0] * 0.0 + (1.0 if outside_dead_zone(tr[0], tr[1], dz) else 0.0)
+    rate1, rate2, _, _ = adaptation_law(q1, q1dot, tr, g1, g2)
+    rate1, rate2 = flag * rate1, flag * rate2
+    zd = reference_signal(meas, qd, (th1, th2, rate1, rate2), flag, ref[0], ref[1], ref[2],
+                          ref[3], (ref[4], ref[5], ref[6]), ref[7], ref[8])
+    return meas, rate1, rate2, zd
+
+
+batch.jitable(_closed_loop_law, inline=True)
 
 
 @batch.kernel
 def _closed_loop_kernel(qd, d, d_bound, p, x, theta, plant_active, estimator_active,
                         lam, g1, g2, dz, ref, sl, saturate, out_x, out_theta):
-    """The one-link closed loop's time derivatives per sample (column): the calcs of
-    plant.measurement, estimator.tracking_error / adaptation / theta_hat, reference.zd,
-    controller.sliding and the two DoCalcTimeDerivatives, as their kernels run them."""
+    """The one-link closed loop's time derivatives per sample (column): :func:`_closed_loop_law`,
+    the sliding law's u (controller.sliding) and the plant's q2'', times each system's 0/1
+    sample mask, as the two DoCalcTimeDerivatives apply them."""
     for i in range(x.shape[1]):
-        I, MgL, J, k = p[0, i], p[1, i], p[2, i], p[3, i]
-        q1, q1dot, q2, q2dot = x[0, i], x[1, i], x[2, i], x[3, i]
-        q1ddot = model.link_acceleration(I, MgL, k, q1, q2 - q1)
-        meas = (q1, q1dot, q1ddot, q2, q2dot)
-        tr = tracking_signals(q1, q1dot, q1ddot, qd, lam)
-        if dz <= 0.0:
-            flag = 1.0
-        else:
-            flag = tr[0] * 0.0 + (1.0 if outside_dead_zone(tr[0], tr[1], dz) else 0.0)
-        rate1, rate2, _, _ = adaptation_law(q1, q1dot, tr, g1, g2)
-        rate1, rate2 = flag * rate1, flag * rate2
-        zd = reference_signal(meas, qd, (theta[0, i], theta[1, i], rate1, rate2), flag,
-                              ref[0], ref[1], ref[2], ref[3], (ref[4], ref[5], ref[6]),
-                              ref[7], ref[8])
+        meas, rate1, rate2, zd = _closed_loop_law(
+            qd, p[0, i], p[1, i], p[3, i], x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i],
+            theta[1, i], lam, g1, g2, dz, ref)
         u = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5], sl[6],
                          sl[7], saturate)[0]
+        q2ddot = model.motor_acceleration(p[2, i], p[3, i], x[2, i] - x[0, i], u, d)
         a = plant_active[i]
-        out_x[0, i], out_x[1, i], out_x[2, i] = q1dot * a, q1ddot * a, q2dot * a
-        out_x[3, i] = model.motor_acceleration(J, k, q2 - q1, u, d) * a
+        out_x[0, i], out_x[1, i], out_x[2, i] = x[1, i] * a, meas[2] * a, x[3, i] * a
+        out_x[3, i] = q2ddot * a
         b = estimator_active[i]
         out_theta[0, i], out_theta[1, i] = rate1 * b, rate2 * b
+
+
+@batch.kernel
+def _closed_loop_sigma_kernel(qd, d, d_bound, p, x, theta, lam, g1, g2, dz, ref, sl, saturate,
+                              out_sigma):
+    """sigma per sample (the sliding port's first block): :func:`_closed_loop_law` and the
+    sliding law, as in :func:`_closed_loop_kernel`. A kernel of its own: a store of sigma
+    in :func:`_closed_loop_kernel`'s loop made that loop ~1.7x slower (measured at N = 1000),
+    and sigma is wanted only at log times (:class:`LoopRates`)."""
+    for i in range(x.shape[1]):
+        meas, _, _, zd = _closed_loop_law(
+            qd, p[0, i], p[1, i], p[3, i], x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i],
+            theta[1, i], lam, g1, g2, dz, ref)
+        out_sigma[i] = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5],
+                                    sl[6], sl[7], saturate)[1]
 
 
 # The RK3 sums, x + sum_j (c_j k_j) as PlusEqScaled forms them ((0.0 + c1 k1) + c2 k2 ...),
@@ -617,6 +799,11 @@ def _kwan_yeung_probes(system):
             (system.controller, "sliding", 5), (system.monitor, "lyapunov", 0)]
 
 
+def _kwan_yeung_rates(system):
+    """sigma, whose rate along the loop :class:`LoopRates` measures."""
+    return [(system.controller, "sliding", 0, system.batch_size)]
+
+
 def _kwan_yeung_signals(system, context, N):
     t, tracking = logged_signal(system, context, "tracking_error")
     _, sliding = logged_signal(system, context, "sliding")
@@ -624,10 +811,11 @@ def _kwan_yeung_signals(system, context, N):
     return t, tracking[:N], sliding[:N], sliding[5 * N:6 * N], lyap[:N]
 
 
-def _metrics(t, e1, sigma, u, V, div_t, config):
+def _metrics(t, e1, sigma, u, V, div_t, config, sigma_dot):
     N = e1.shape[0]
     T = config.simulation.t_final
     delta = getattr(config.gains, "delta", math.nan)  # Spong: no sliding layer
+    eps = getattr(config.gains, "eps", math.nan)
     out = {name: np.full(N, np.nan) for name in METRIC_NAMES}
     for i in range(N):
         valid = t <= div_t[i] if np.isfinite(div_t[i]) else np.ones(len(t), bool)
@@ -642,6 +830,8 @@ def _metrics(t, e1, sigma, u, V, div_t, config):
         out["tv_u"][i] = float(np.sum(np.abs(np.diff(ui))))
         reach = reaching_time_from_log(ti, sigma[i, valid], delta)
         out["reaching_time"][i] = reach
+        out["reaching_violation"][i] = reaching_violation(sigma[i, valid], sigma_dot[i, valid],
+                                                          delta, eps)
         if np.isfinite(reach):
             after = ti >= reach
             out["V_rise_after_reaching"][i] = largest_rise(ti[after], V[i, valid][after])[0]
