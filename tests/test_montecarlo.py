@@ -266,6 +266,21 @@ def test_cli_both_controllers_with_figures(tmp_path):
     assert cli_main(["montecarlo", "--samples", "4", "--out", str(out), "--no-progress"]) == 2
 
 
+def test_cli_out_defaults_under_results(tmp_path):
+    """Without --out a study goes to ./results/montecarlo; a study file's out overrides that
+    default and the command line's --out overrides the file."""
+    from flexjoint_drake.cli import build_parser
+    from flexjoint_drake.study.cli import DEFAULT_OUT, resolved_options
+    parse = build_parser().parse_args
+    assert DEFAULT_OUT == "results/montecarlo"
+    assert resolved_options(parse(["montecarlo"]))[0]["out"] == DEFAULT_OUT
+    study = tmp_path / "study.toml"
+    study.write_text('[study]\nout = "from_file"\n')
+    assert resolved_options(parse(["montecarlo", "--study", str(study)]))[0]["out"] == "from_file"
+    assert resolved_options(parse(["montecarlo", "--study", str(study),
+                                   "--out", "cli"]))[0]["out"] == "cli"
+
+
 def _study_data(out, spec):
     """{controller: {column: array}} of a study's samples, as summarize_study reads them."""
     data = load_samples(out)

@@ -18,11 +18,16 @@ from .spec import CONTROLLERS, StudySpec
 __all__ = ["add_cli_arguments", "spec_from_args", "cli_main"]
 
 
+#: Where a study goes without --out (or ``out`` in the study file): under ./results like the
+#: other commands' output, in its own directory, since a study's summary.json is not the
+#: ``{"runs": ...}`` file that reproduce / simulate / two-link-example merge into ./results.
+DEFAULT_OUT = "results/montecarlo"
+
 #: Defaults of the options a study file may also set (None on the command line: not given).
 _DEFAULTS = dict(samples=1000, seed=0, model="one-link", case="2",
                  uncertainty="mass=0.03,inertia=0.03,J=0.05,K=0.05", controller="kwan-yeung",
                  t_final=None, fixed_step=None, backend="processes", workers=None,
-                 batch_size=None, out=None, allow_outside_box=False)
+                 batch_size=None, out=DEFAULT_OUT, allow_outside_box=False)
 
 #: Options of one kind of study only, with what the other kind offers instead.
 _ONE_LINK_ONLY = {"param": "an n-link arm's uncertainty is --uncertainty",
@@ -84,7 +89,8 @@ def add_cli_arguments(p) -> None:
     p.add_argument("--resume", action="store_true", help="continue the study in --out, skipping "
                                                          "finished samples")
     p.add_argument("--overwrite", action="store_true", help="replace a study already in --out")
-    p.add_argument("--out", default=None, help="output directory (required, here or in --study)")
+    p.add_argument("--out", default=None,
+                   help=f"output directory (default ./{DEFAULT_OUT}, or the --study file's out)")
     p.add_argument("--no-plot", action="store_true", help="do not write figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -126,8 +132,6 @@ def resolved_options(a) -> tuple[dict, dict]:
     if model == "one-link" and options:
         raise ConfigError("the study file's [options] are simulate's n-link options: they do not "
                           "apply to --model one-link")
-    if values["out"] is None:
-        raise ConfigError("montecarlo needs --out DIR (or out = \"DIR\" in the --study file)")
     return values, options
 
 
@@ -166,7 +170,7 @@ def cli_main(a) -> int:
     spec = spec_from_args(a)
     v, _ = resolved_options(a)
     out = Path(v["out"])
-    if a.study:                       # the command line's --out was checked before
+    if a.out is None:                 # the command line's --out was checked before
         from ..results import check_writable
         check_writable(out)
     backend = "dask" if a.scheduler else v["backend"]
