@@ -247,7 +247,7 @@ def test_spec_round_trips_and_validates():
         parse_distribution("gamma:1")
 
 
-def test_cli_both_controllers_with_figures(tmp_path):
+def test_cli_both_controllers_with_figures(tmp_path, capsys):
     """Kwan-Yeung and Spong on the same samples (Spong sample by sample), figures written."""
     out = tmp_path / "mc"
     rc = cli_main(["montecarlo", "--samples", "4", "--seed", "2", "--t-final", "2",
@@ -263,6 +263,14 @@ def test_cli_both_controllers_with_figures(tmp_path):
     for name in ("e1_envelope.png", "metric_histograms.png", "metric_vs_parameter.png",
                  "controllers.png", "envelope.csv"):
         assert (out / name).stat().st_size > 0
+    timing = summary["timing"]        # the start-up on its own line, not in the samples/s
+    assert set(timing["startup_parts_s"]) == {"kwan_yeung", "spong"}
+    assert timing["startup_s"] == pytest.approx(sum(timing["startup_parts_s"].values()), abs=2e-3)
+    assert timing["samples_per_s"] == pytest.approx(4 / timing["sampling_s"], rel=1e-2)
+    text = capsys.readouterr().out
+    assert "start-up: building the diagrams ..." in text
+    assert f"4 samples in {timing['sampling_s']:.1f} s" in text
+    assert f"samples/s after {timing['startup_s']:.1f} s start-up" in text
     assert cli_main(["montecarlo", "--samples", "4", "--out", str(out), "--no-progress"]) == 2
 
 

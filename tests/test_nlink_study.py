@@ -122,7 +122,10 @@ def test_montecarlo_cli_n_link_options_and_study_file(tmp_path, capsys):
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
     assert summary["study"]["samples"] == 2 and summary["study"]["seed"] == 4   # CLI over file
     assert summary["study"]["uncertainty"]["mass"] == [0.02]
-    assert summary["timing"]["startup_s"]["case2"] >= 0.0
+    timing = summary["timing"]
+    assert timing["startup_parts_s"]["case2"] == timing["startup_s"] > 0.0
+    assert timing["samples_per_s"] == pytest.approx(2 / timing["sampling_s"], rel=1e-2)
+    assert "start-up: building the arm" in capsys.readouterr().out
     bad = tmp_path / "bad.toml"
     bad.write_text('[study]\nsampels = 3\n')
     assert main(["montecarlo", "--study", str(bad), "--out", str(tmp_path / "y")]) == 2

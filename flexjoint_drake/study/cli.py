@@ -179,18 +179,18 @@ def cli_main(a) -> int:
         print(f"montecarlo: {spec.samples} sampled arms of {spec.model}, seed {spec.seed}, "
               f"cases {', '.join(map(str, spec.cases))}, {spec.args(spec.cases[0]).t_final:g} s "
               f"each, uncertainty {spec.uncertainty.to_text()}, backend {backend}", flush=True)
-        print("preparing (the arm, the derived box, the compiled laws; not counted in the "
-              "samples/s) ...", flush=True)
-        startup = prepare(spec)
-        print("  ready in " + ", ".join(f"{c} {t:.1f} s" for c, t in startup.items()), flush=True)
+        startup = _start_up("building the arm, its box and the diagrams, compiling the laws "
+                            "(or loading them from the cache)", prepare, spec)
         note = getattr(spec.nominal_arm().rigid, "base_note", None)
         if note:
             print(f"  {note} (choose another with --base-link)", flush=True)
     else:
-        startup = None
+        from .worker import prepare
         print(f"montecarlo: {spec.samples} samples, seed {spec.seed}, controllers "
               f"{', '.join(spec.controllers)}, {spec.base.simulation.t_final:g} s each, backend "
               f"{backend}" + (f" ({a.scheduler})" if a.scheduler else ""), flush=True)
+        startup = _start_up("building the diagram" + "s" * (len(spec.controllers) > 1), prepare,
+                            spec)
     try:
         summary = run_study(spec, out, backend=backend, workers=v["workers"],
                             batch_size=v["batch_size"], scheduler=a.scheduler, resume=a.resume,
@@ -207,12 +207,26 @@ def cli_main(a) -> int:
               f"max|e1| last second median {_num(med)}, 95 % {_num(q95)} rad; "
               f"max|u| 95 % {_num(q['max_abs_u'].get('q95'))} N m")
     t = summary["timing"]
-    print(f"  {t['samples_this_run']} samples in {t['wall_time_s']:.1f} s "
-          f"({_num(summary['samples_per_s'])} samples/s, {t['workers']} workers, batch size "
-          f"{t['batch_size']})")
+    print(f"  {t['samples_this_run']} samples in {t['sampling_s']:.1f} s "
+          f"({_num(t['samples_per_s'])} samples/s after {t['startup_s']:.1f} s start-up; "
+          f"{t['workers']} worker{'s' * (t['workers'] != 1)}, batch size {t['batch_size']})")
     print(f"wrote {out / 'samples.csv'}, summary.json and {len(summary['files'])} files "
           f"in {out}")
     return 0
+
+
+def _start_up(what: str, prepare, spec) -> dict:
+    """Run ``prepare(spec)`` (the study's start-up, before any sample) on one line
+    ``start-up: WHAT ... 3.1 s`` (by part when there are several); returns its {part: s}."""
+    print(f"start-up: {what} ...", end="", flush=True)
+    try:
+        parts = prepare(spec)
+    except BaseException:
+        print(flush=True)             # end the line before the error
+        raise
+    each = f" ({', '.join(f'{k} {t:.1f} s' for k, t in parts.items())})" if len(parts) > 1 else ""
+    print(f" {sum(parts.values()):.1f} s{each}; not counted in the samples/s", flush=True)
+    return parts
 
 
 def _num(x) -> str:

@@ -8,7 +8,8 @@ again without simulating: :func:`summarize_study`.
   :data:`MAX_LISTED` per controller), quantiles of each metric over the ``ok``
   samples, the worst sample of each metric, Spearman rank correlations of each
   metric (and of divergence) with each varied parameter ("which parameter
-  drives the worst case"), and the run's timing (wall time, samples/s).
+  drives the worst case"), and the run's timing (start-up, sampling time,
+  samples/s over the sampling only).
 * ``envelope.csv``: per controller, quantiles of e1 across samples at every
   grid time, over the samples still running then (a diverged sample drops out
   at its divergence time; ``error`` samples never count), and that count.

@@ -75,9 +75,10 @@ def run_study(spec, out, *, backend: str = "serial", workers: int | None = None,
     progress : bool
         Show a tqdm bar (terminal or Jupyter) with samples/s.
     startup : dict, optional
-        Seconds spent preparing before this call (e.g. building arms and compiling laws,
-        :func:`~.arms.prepare`): recorded in the timing as ``startup_s``, not counted in
-        ``samples_per_s``.
+        Seconds spent preparing before this call, by part (building the diagrams, compiling
+        laws: :func:`~.worker.prepare`, :func:`~.arms.prepare`): recorded in the timing as
+        ``startup_parts_s`` and their sum ``startup_s``, not counted in ``samples_per_s``
+        (over ``sampling_s``, this call's wall time); ``wall_time_s`` is their sum.
     plot : bool
         Write the figures when the study completes.
 
@@ -138,11 +139,14 @@ def run_study(spec, out, *, backend: str = "serial", workers: int | None = None,
                   f"--resume (resume=True) to finish", flush=True)
     wall = time.perf_counter() - start_wall
     run_now = files.done - done0
-    timing = {"wall_time_s": round(wall, 3), "samples_this_run": run_now,
+    startup_s = sum(startup.values()) if startup else None
+    timing = {"wall_time_s": round(wall + (startup_s or 0.0), 3),
+              "startup_s": None if startup_s is None else round(startup_s, 3),
+              "startup_parts_s": {k: round(v, 3) for k, v in startup.items()} if startup else None,
+              "sampling_s": round(wall, 3), "samples_this_run": run_now,
               "samples_per_s": round(run_now / wall, 3) if wall > 0 and run_now else None,
               "worker_busy_s": round(sim_time, 3), "backend": backend, "workers": workers,
               "batch_size": B, "batches": len(ranges), "resumed_from": done0,
-              "startup_s": startup,
               "peak_rss_mb": {"this_process": round(_peak_rss_mb(), 1),
                               "largest_worker": round(worker_rss, 1) if ranges else None}}
     return summarize_study(out, spec, timing, plot=plot)

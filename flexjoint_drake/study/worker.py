@@ -44,7 +44,7 @@ from ..ensemble import METRIC_NAMES, build_ensemble_system, default_stepper, sim
 from ..spong import SpongConfig, build_spong_ensemble_system, simulate_spong_ensemble
 from .spec import STATUSES, StudySpec, _parameters_from_seed
 
-__all__ = ["run_batch", "BatchResult", "sample_rows"]
+__all__ = ["run_batch", "BatchResult", "sample_rows", "prepare"]
 
 _REASON_MAX = 300
 
@@ -157,6 +157,30 @@ def _spong_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
             return [_error_outcome(spec, _reason(exc))]
         return [o for p in plants for o in _spong_outcomes(spec, [p])]
     return _ensemble_outcomes(spec, res)
+
+
+def prepare(spec: StudySpec) -> dict:
+    """The one-link study's start-up, once, before its samples: each controller's ensemble
+    diagram built for the base plant and stepped for one log period (Drake's systems, the
+    stepper and the controller's modules loaded), so the study's samples/s counts the
+    sampling only. Workers of a process pool still build their own diagrams (counted in the
+    sampling). Returns {controller: seconds}; the n-link counterpart is
+    :func:`~.arms.prepare`."""
+    times = {}
+    plant = [spec.base.plant]
+    for ctrl in spec.controllers:
+        t0 = time.perf_counter()
+        if ctrl == "kwan_yeung":
+            sim = spec.base.simulation
+            config = spec.base.replace(simulation=sim.replace(t_final=sim.log_period))
+            simulate_ensemble(config, plant, fixed_step=spec.fixed_step, integrator=spec.integrator)
+        else:
+            cfg = _spong_config(spec)
+            cfg = cfg.replace(simulation=cfg.simulation.replace(t_final=cfg.simulation.log_period))
+            simulate_spong_ensemble(cfg, plant, fixed_step=spec.fixed_step,
+                                    integrator=spec.integrator)
+        times[ctrl] = time.perf_counter() - t0
+    return times
 
 
 def _fmt(x) -> str:
