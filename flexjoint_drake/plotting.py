@@ -2,7 +2,8 @@
 
 The helpers here are shared by the one-link and the n-link figures:
 
-* :func:`clip_spikes`: a start-up spike (the on-surface start's torque) does not set the
+* :func:`clip_spikes`: a start-up spike (the on-surface start's torque, motor angle and
+  V') does not set the
   axis; the axis stays on the body of the signal and a triangle on its edge marks the
   clipped peak, its value and time in the legend;
 * :func:`draw_signal`: a signal logged more densely than a panel has pixel columns (the
@@ -216,7 +217,8 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
 
     ``results`` is a list of :class:`Result`, drawn over each other (labelled by name);
     q1d (the first run's) is drawn dashed on top. Dotted vertical lines mark the reaching
-    time. The torque axis is kept on the body of the signals (:func:`clip_spikes`); sigma
+    time. The axes of q2, u and V' (where an on-surface start spikes) are kept on the body
+    of the signals (:func:`clip_spikes`); sigma
     is on a symmetric log axis, linear inside the boundary layer, when it starts far
     outside it; the layer |sigma| <= delta is shaded for ``sat`` switching only (sgn has
     none). Saves a PNG to ``path`` when given; returns the figure.
@@ -224,7 +226,7 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
     fig, axes = plt.subplots(4, 2, figsize=(11, 11), sharex=True)
     ax = axes.ravel()
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    torques, lyapunov, notes = [], [], []
+    torques, motors, rates, lyapunov, notes = [], [], [], [], []
     for i, res in enumerate(results):
         c = colors[i % len(colors)]
         t, lab = res.t, res.name
@@ -236,7 +238,11 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
         draw_signal(ax[2], t, res["e1"], color=c, label=lab)
         draw_signal(ax[3], t, res["u"], color=c, label=lab, dots=dots)
         draw_signal(ax[4], t, res["sigma"], color=c, label=lab, dots=dots)
-        torques.append((t, res["u"], c, lab if len(results) > 1 else ""))
+        name = lab if len(results) > 1 else ""
+        torques.append((t, res["u"], c, name))
+        motors.append((t, res["q2"], c, name))
+        rates += [(t, res["V_dot"], c, f"V' ({lab})" if name else "V'"),
+                  (t, res["r_eta"], c, f"r eta ({lab})" if name else "r eta")]
         lyapunov.append((t, res["V"], c, lab))
         draw_signal(ax[6], t, res["V_dot"], color=c, label=f"V' ({lab})")
         draw_signal(ax[6], t, res["r_eta"], color=c, ls="--", lw=0.8, label=f"r eta ({lab})")
@@ -253,7 +259,9 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
                       label=f"true theta_{j + 1} = {val:.3g}")
     sigma_title = _sigma_axis(ax[4], results)
     relative = draw_lyapunov(ax[5], lyapunov, unit="rad^2", floor=1e-12)
-    clip_spikes(ax[3], torques, " N m")
+    for a, series, unit in ((ax[1], motors, " rad"), (ax[3], torques, " N m"),
+                            (ax[6], rates, " rad^2/s")):
+        clip_spikes(a, series, unit)
     labels = [("link angle q1 and desired q1d", "q1, q1d [rad]"), ("motor angle q2", "q2 [rad]"),
               ("tracking error e1 = q1 - q1d", "e1 [rad]"), ("control torque u", "u [N m]"),
               (sigma_title, "sigma [rad/s]"),

@@ -75,7 +75,7 @@ def test_fig1_q1d_on_top_sigma_layer_visible_and_units(paper_run, surface_run):
     plt.close(fig)
 
 
-def test_on_surface_start_without_q1dot_keeps_its_3_5e4_spike_off_the_axis():
+def test_on_surface_start_without_q1dot_keeps_its_spikes_off_the_axes():
     """`simulate --on-surface` alone: u(0) = 3.5e4 N m against a body of about 13 N m."""
     cfg = KwanYeungConfig(initial=InitialState(on_surface=True),
                           simulation=SimulationOptions(t_final=5.0))
@@ -89,6 +89,16 @@ def test_on_surface_start_without_q1dot_keeps_its_3_5e4_spike_off_the_axis():
     assert ax.get_ylim()[1] < 30.0 and ax.get_ylim()[0] < run["u"][run.t > 0.2].min()
     marks = _marks(ax)
     assert len(marks) == 1 and "peak 3.5e+04 N m at t = 0 s" in marks[0].get_label()
+    # the same start-up spike in q2 (10 rad against a body in [0.1, 2.7] rad; the axis top,
+    # measured 5.6 rad, keeps the spike's tail within one body height) and in V' (-10
+    # rad^2/s against a body within 3e-3 of 0): clipped and marked by the same helper
+    q2_ax, rate_ax = (next(a for a in fig.axes if a.get_ylabel().startswith(lab))
+                      for lab in ("q2 [", "V', r eta ["))
+    assert run["q2"][run.t > 0.2].max() < q2_ax.get_ylim()[1] < 6.0
+    assert rate_ax.get_ylim()[0] > -0.1
+    (q2_mark,), (rate_mark,) = _marks(q2_ax), _marks(rate_ax)
+    assert "peak 10 rad at t = 0 s" in q2_mark.get_label()
+    assert rate_mark.get_label().startswith("V': off scale, peak -10 rad^2/s")
     plt.close(fig)
 
 
