@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .backend import Backend
-from .config import ConfigError, KwanYeungConfig
+from .config import ConfigError, KwanYeungConfig, chatter_step_of
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
 from .nlink.certified import bound_kind
 from .nlink.config import NLinkConfig
@@ -62,11 +62,17 @@ def build_closed_loop(config, *, log_period: float | None = None,
     -------
     KwanYeungDiagram, SpongDiagram or NLinkDiagram
         ``diagram`` and the systems by role (``plant``, ``controller``,
-        ``estimator``, ...), ``logs`` when ``log_period`` is given.
+        ``estimator``, ...), ``logs`` when ``log_period`` is given; a ``sign`` run
+        logged more coarsely than its fixed step also logs its sliding port at every step
+        (``step_log``: the min/max band of its chattering per log interval,
+        :func:`~flexjoint_drake.config.chatter_step_of`).
     """
     _check_config(config)
+    switching = getattr(getattr(config, "gains", None), "switching", "sat")
+    step = None if log_period is None else chatter_step_of(config.simulation, switching, log_period)
     if isinstance(config, KwanYeungConfig):
-        return build_kwan_yeung_diagram(config, log_period=log_period, backend=backend)
+        return build_kwan_yeung_diagram(config, log_period=log_period, backend=backend,
+                                        chatter_step=step)
     if isinstance(config, SpongConfig):
         if backend is not None:
             raise ConfigError("backend: Spong's closed loop has one numeric route; pass "
@@ -75,7 +81,7 @@ def build_closed_loop(config, *, log_period: float | None = None,
     return build_nlink_diagram(config.true_arm, config.nominal_arm, box=config.box,
                                gains=config.gains, trajectories=config.trajectories,
                                disturbances=config.disturbances, theta_hat0=config.theta_hat0,
-                               log_period=log_period, backend=backend)
+                               log_period=log_period, backend=backend, chatter_step=step)
 
 
 def simulate(config=KwanYeungConfig(), *, name: str | None = None, system=None,

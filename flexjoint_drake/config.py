@@ -40,6 +40,7 @@ __all__ = [
     "SimulationOptions",
     "SIGN_FIXED_STEP",
     "fixed_step_of",
+    "chatter_step_of",
     "DivergenceBounds",
     "ClosedLoopConfig",
     "KwanYeungConfig",
@@ -461,3 +462,19 @@ def fixed_step_of(options: SimulationOptions, switching: str = "sat") -> float |
     if options.fixed_step is None and switching == "sign":
         return SIGN_FIXED_STEP
     return options.fixed_step
+
+
+def chatter_step_of(options: SimulationOptions, switching: str = "sat",
+                    log_period: float | None = None) -> float | None:
+    """The step [s] at which a ``sign`` run also records its sliding port (sigma, u) for
+    their min/max band per log interval (:func:`~flexjoint_drake.results.chatter_band`):
+    its fixed step, when the log period (``log_period``, default ``options.log_period``) is
+    longer. Such a run's torque and sigma
+    switch at every step; samples every log period are aliased draws of that chattering
+    (often phase-locked to one side), not its range. None otherwise (``sat`` runs, or
+    logged at every step)."""
+    h = fixed_step_of(options, switching)
+    if switching != "sign" or h is None:
+        return None
+    period = options.log_period if log_period is None else log_period
+    return h if period > h * (1.0 + 1e-9) else None  # 1e-9: round-off of equal floats

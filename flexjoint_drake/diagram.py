@@ -30,6 +30,7 @@ from .sliding import SlidingController
 from .trajectories import DesiredTrajectory
 
 __all__ = ["ClosedLoopHandles", "KwanYeungDiagram", "build_kwan_yeung_diagram", "add_kwan_yeung", "LOGGED_PORTS",
+           "add_step_log",
            "WIRES", "connect_closed_loop"]
 
 
@@ -100,6 +101,8 @@ class KwanYeungDiagram(ClosedLoopHandles):
     monitor: object
     config: KwanYeungConfig
     logs: dict
+    #: The sliding port logged at every step of a sgn run (``chatter_step``), or None.
+    step_log: object = None
 
     def set_initial_state(self, context, initial: InitialState, samples=None) -> None:
         """Set plant state and estimates; with ``on_surface``, put sigma(0) on 0.
@@ -204,13 +207,17 @@ def add_kwan_yeung(builder: DiagramBuilder, config: KwanYeungConfig, plants=None
 def build_kwan_yeung_diagram(config: KwanYeungConfig = KwanYeungConfig(),
                              log_period: float | None = None, plants=None,
                              logged=None, detect_reaching: bool = True,
-                             backend: Backend | None = None) -> KwanYeungDiagram:
+                             backend: Backend | None = None,
+                             chatter_step: float | None = None) -> KwanYeungDiagram:
     """Build the paper example's closed loop from ``config``.
 
     With ``log_period`` [s], the ports of :data:`LOGGED_PORTS` (or the names in
     ``logged``) are logged at that period (``KwanYeungDiagram.logs``). Note
     that a logging period makes the integrator stop at every publish time.
     ``plants``, ``backend``: see :func:`add_kwan_yeung` (ensembles, the calcs' route).
+    With ``chatter_step`` [s] (:func:`~flexjoint_drake.config.chatter_step_of`: a sgn run
+    logged more coarsely than it steps), the sliding port is also logged at that period
+    (``step_log``; :func:`add_step_log`).
     """
     builder = DiagramBuilder()
     handles = add_kwan_yeung(builder, config, plants, detect_reaching, backend)
@@ -221,6 +228,19 @@ def build_kwan_yeung_diagram(config: KwanYeungConfig = KwanYeungConfig(),
                 continue
             logs[name] = LogVectorOutput(handles[system].GetOutputPort(port), builder, log_period)
             logs[name].set_name(f"log_{name}")
+    step_log = add_step_log(builder, handles["controller"], chatter_step)
     diagram = builder.Build()
     diagram.set_name("kwan_yeung")
-    return KwanYeungDiagram(diagram=diagram, config=config, logs=logs, **handles)
+    return KwanYeungDiagram(diagram=diagram, config=config, logs=logs, step_log=step_log,
+                            **handles)
+
+
+def add_step_log(builder: DiagramBuilder, controller, chatter_step: float | None):
+    """A log sink of ``controller``'s sliding port (sigma, u, ...) every ``chatter_step``
+    [s], the step of a sgn-switching run, for the min/max band of its chattering per log
+    interval (:func:`~flexjoint_drake.results.chatter_band`); None without a step."""
+    if chatter_step is None:
+        return None
+    sink = LogVectorOutput(controller.GetOutputPort("sliding"), builder, chatter_step)
+    sink.set_name("log_sliding_every_step")
+    return sink

@@ -8,8 +8,10 @@ The helpers here are shared by the one-link and the n-link figures:
   clipped peak, its value and time in the legend;
 * :func:`draw_signal`: a signal logged more densely than a panel has pixel columns (the
   ideal sgn switching logged at every step) is drawn as its min/max band per bin with the
-  bin mean; :func:`sign_sampling` tells when a sgn run is logged too coarsely to show its
-  chattering (it is then drawn as dots, with a note saying so);
+  bin mean; a sgn run logged more coarsely than it steps (:func:`sign_sampling`) records
+  u and sigma at every step too, and they are drawn as their min/max band per log
+  interval with its mean (:func:`chatter_of`); one without that record (a diagram built
+  without it) is drawn as dots, with a note saying that they are samples, not the range;
 * :func:`draw_lyapunov`: V on a log axis, or V - V(0) when V spans less than a decade
   (a log axis would label it 1.1625x10^-7, 1.1630x10^-7, ...).
 """
@@ -26,7 +28,8 @@ import numpy as np
 from matplotlib.colors import is_color_like
 
 __all__ = ["plot_run", "plot_runs", "plot_arm_run", "clip_spikes", "draw_signal",
-           "draw_lyapunov", "sign_sampling", "top_title", "wrap_lines", "BAND_BINS"]
+           "draw_lyapunov", "sign_sampling", "chatter_of", "top_title", "wrap_lines",
+           "BAND_BINS"]
 
 #: Bins of a min/max band across a panel: about one per pixel column (the panels of these
 #: figures are 400-700 pixels wide). A signal with more than 4 samples a bin is banded.
@@ -81,23 +84,45 @@ def sign_sampling(res):
     it steps, else None.
 
     Such a run's torque and sigma switch at every step; samples every log period are
-    aliased draws of that chattering (often phase-locked to one side), not its range.
+    aliased draws of that chattering (often phase-locked to one side), not its range: the
+    run also records them at every step (:func:`chatter_of`), unless built without it.
     """
     config = getattr(res, "config", None)
-    if getattr(getattr(config, "gains", None), "switching", "sat") != "sign":
+    switching = getattr(getattr(config, "gains", None), "switching", "sat")
+    if switching != "sign":
         return None
-    from .config import fixed_step_of
-    h = fixed_step_of(config.simulation, "sign")
-    period = config.simulation.log_period
-    return (h, period) if period > h * (1.0 + 1e-9) else None  # 1e-9: round-off of equal floats
+    from .config import chatter_step_of
+    h = chatter_step_of(config.simulation, switching)
+    return None if h is None else (h, config.simulation.log_period)
+
+
+def chatter_of(res, name: str):
+    """(line, band) of signal ``name`` of ``res``: a sgn run's per-log-interval mean and
+    (min, max) of its every-step record (:func:`~flexjoint_drake.results.chatter_band`:
+    u and sigma), else (the logged signal, None)."""
+    if f"{name}_min" in res.signals:
+        return res[f"{name}_mean"], (res[f"{name}_min"], res[f"{name}_max"])
+    return res[name], None
+
+
+def _extent(t, line, band):
+    """(t, x) covering what is drawn of a signal: its band's min and max, else its line
+    (for :func:`clip_spikes` and the axis limits)."""
+    if band is None:
+        return t, line
+    return np.concatenate([t, t]), np.concatenate([band[0], band[1]])
 
 
 def _sign_note(res, label: str = "") -> str:
-    """The figure's note on a run :func:`sign_sampling` finds too coarsely logged."""
+    """The figure's note on a run :func:`sign_sampling` finds logged more coarsely than it steps."""
     h, period = sign_sampling(res)
-    return (f"{label + ': ' if label else ''}sgn switching chatters on the surface at the "
-            f"{1e3 * h:g} ms step; the dots of u and sigma are samples every {1e3 * period:g} ms, "
-            f"not their range (--log-period {h:g} draws it)")
+    head = (f"{label + ': ' if label else ''}sgn switching chatters on the surface at the "
+            f"{1e3 * h:g} ms step; ")
+    if chatter_of(res, "u")[1] is not None:
+        return head + (f"shaded: min-max of u and sigma over each {1e3 * period:g} ms log "
+                       "interval, line: their mean")
+    return head + (f"the dots of u and sigma are samples every {1e3 * period:g} ms, not "
+                   f"their range (--log-period {h:g} draws it)")
 
 
 def _binned(t, x, bins: int):
@@ -119,12 +144,17 @@ def _banded(t) -> bool:
     return len(t) > 4 * BAND_BINS
 
 
-def draw_signal(ax, t, x, *, color, ls="-", lw=1.5, label=None, dots: bool = False) -> None:
-    """Draw x(t) on ``ax``: a line, dots (``dots``), or, when it has more than 4 samples per
-    bin of :data:`BAND_BINS`, its min/max band per bin with the bin mean as the line
-    (the mean of a chattering torque is its equivalent control)."""
+def draw_signal(ax, t, x, *, color, ls="-", lw=1.5, label=None, dots: bool = False,
+                band=None) -> None:
+    """Draw x(t) on ``ax``: a line, dots (``dots``), the line over a shaded ``band`` (lo, hi)
+    (a sgn run's chattering per log interval, :func:`chatter_of`), or, when it has more
+    than 4 samples per bin of :data:`BAND_BINS`, its min/max band per bin with the bin
+    mean as the line (the mean of a chattering torque is its equivalent control)."""
     t, x = np.asarray(t, float), np.asarray(x, float)
-    if dots:
+    if band is not None:
+        ax.fill_between(t, band[0], band[1], color=color, alpha=0.3, lw=0)
+        ax.plot(t, x, color=color, ls=ls, lw=lw, label=label)
+    elif dots:
         ax.plot(t, x, ".", color=color, ms=2.5, label=label)
     elif not _banded(t):
         ax.plot(t, x, color=color, ls=ls, lw=lw, label=label)
@@ -230,16 +260,18 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
     for i, res in enumerate(results):
         c = colors[i % len(colors)]
         t, lab = res.t, res.name
-        dots = sign_sampling(res) is not None
-        if dots:
+        (u, u_band), (sigma, sigma_band) = chatter_of(res, "u"), chatter_of(res, "sigma")
+        coarse = sign_sampling(res) is not None
+        dots = coarse and u_band is None
+        if coarse:
             notes.append(_sign_note(res, lab if len(results) > 1 else ""))
         draw_signal(ax[0], t, res["q1"], color=c, label=f"q1 ({lab})")
         draw_signal(ax[1], t, res["q2"], color=c, label=lab)
         draw_signal(ax[2], t, res["e1"], color=c, label=lab)
-        draw_signal(ax[3], t, res["u"], color=c, label=lab, dots=dots)
-        draw_signal(ax[4], t, res["sigma"], color=c, label=lab, dots=dots)
+        draw_signal(ax[3], t, u, color=c, label=lab, dots=dots, band=u_band)
+        draw_signal(ax[4], t, sigma, color=c, label=lab, dots=dots, band=sigma_band)
         name = lab if len(results) > 1 else ""
-        torques.append((t, res["u"], c, name))
+        torques.append((*_extent(t, u, u_band), c, name))
         motors.append((t, res["q2"], c, name))
         rates += [(t, res["V_dot"], c, f"V' ({lab})" if name else "V'"),
                   (t, res["r_eta"], c, f"r eta ({lab})" if name else "r eta")]
@@ -298,7 +330,7 @@ def _sigma_axis(ax, results) -> str:
                           label=f"boundary layer |sigma| <= {layer:g} rad/s")
         band.set_gid(BOUNDARY_LAYER)
     scale = layer if layer is not None else results[0].config.gains.delta
-    sigma = np.concatenate([np.ravel(r["sigma"]) for r in results])
+    sigma = np.concatenate([np.ravel(_extent(r.t, *chatter_of(r, "sigma"))[1]) for r in results])
     sigma = sigma[np.isfinite(sigma)]
     title = "sliding variable sigma" + ("" if layer is not None else " (sgn switching: no layer)")
     if len(sigma) and np.max(np.abs(sigma)) > 20.0 * scale:
@@ -332,8 +364,13 @@ def plot_arm_run(res, path=None, title: str = "", axes=None):
         fig = axes[0].figure
     as_joints = lambda x: np.reshape(x, (len(res.t), n))  # noqa: E731  (one joint: (T,) -> (T, 1))
     q1, q1d, e1 = as_joints(res["q1"]), as_joints(res["q1d"]), as_joints(res["e1"])
-    u, sigma = as_joints(res["u"]), as_joints(res["sigma"])
-    dots = sign_sampling(res) is not None
+    (u, u_band), (sigma, sigma_band) = chatter_of(res, "u"), chatter_of(res, "sigma")
+    u, sigma = as_joints(u), as_joints(sigma)
+    bands = {k: None if b is None else tuple(as_joints(x) for x in b)
+             for k, b in (("u", u_band), ("sigma", sigma_band))}
+    coarse = sign_sampling(res) is not None
+    dots = coarse and u_band is None
+    joint = lambda b, i: None if b is None else (b[0][:, i], b[1][:, i])  # noqa: E731
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     times = res.reaching_times if res.reaching_times is not None else [res.reaching_time] * n
     for i in range(n):
@@ -341,10 +378,12 @@ def plot_arm_run(res, path=None, title: str = "", axes=None):
         draw_signal(axes[0], res.t, q1[:, i], color=c)
         axes[0].plot(res.t, q1d[:, i], color=c, ls=Q1D_DASHES, lw=1)
         draw_signal(axes[1], res.t, e1[:, i], color=c)
-        draw_signal(axes[2], res.t, u[:, i], color=c, dots=dots)
-        draw_signal(axes[3], res.t, sigma[:, i], color=c, dots=dots)
+        draw_signal(axes[2], res.t, u[:, i], color=c, dots=dots, band=joint(bands["u"], i))
+        draw_signal(axes[3], res.t, sigma[:, i], color=c, dots=dots,
+                    band=joint(bands["sigma"], i))
         _mark_reaching(axes, times[i], c)
-    clip_spikes(axes[2], [(res.t, u, [colors[i % len(colors)] for i in range(n)], "")], " N m")
+    clip_spikes(axes[2], [(*_extent(res.t, u, bands["u"]), [colors[i % len(colors)] for i in range(n)],
+                           "")], " N m")
     draw_lyapunov(axes[4], [(res.t, res["V"], colors[0], "")])
     for ax, lab in zip(axes[:4], ("q1, q1d [rad]", "e1 [rad]", "u [N m]", "sigma [rad/s]")):
         ax.set_ylabel(lab)
@@ -363,7 +402,7 @@ def plot_arm_run(res, path=None, title: str = "", axes=None):
                    fontsize=8, borderaxespad=0.0, frameon=False)
     axes[-1].set_xlabel("t [s]")
     lines = [title] if title else []
-    if dots:
+    if coarse:
         lines.append(_sign_note(res))
     if lines:
         top_title(fig, "\n".join(lines))

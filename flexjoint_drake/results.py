@@ -28,7 +28,7 @@ from .testing import largest_rise
 
 __all__ = ["Result", "run_contract", "collect_result", "write_summary", "check_writable", "CSV_COLUMNS",
            "max_rise", "load_trajectory_csv", "logged_ports", "signals_of", "config_record",
-           "reaching_of", "PORT_SIGNALS"]
+           "reaching_of", "PORT_SIGNALS", "chatter_band", "CHATTER_SIGNALS"]
 
 JOINT_COLUMNS = ("q1", "q1_dot", "q1_ddot", "q2", "q2_dot", "q1d", "e1", "u", "d",
                  "sigma", "eta", "zd")
@@ -234,7 +234,9 @@ class Result:
 
     def columns(self) -> dict:
         """{column: array} of ``trajectory.csv``: ``t``, per joint i (from 1) the
-        :data:`JOINT_COLUMNS` suffixed ``_i``, ``theta_hat_j`` per estimate, ``V``, ``V_dot``."""
+        :data:`JOINT_COLUMNS` suffixed ``_i``, ``theta_hat_j`` per estimate, ``V``, ``V_dot``;
+        a sgn run recorded at every step adds ``sigma_min_i``, ``sigma_max_i``, ``sigma_mean_i``,
+        ``u_min_i``, ... (:func:`chatter_band`)."""
         cols = {"t": self.t}
         for i in range(self.n):
             for c in JOINT_COLUMNS:
@@ -244,6 +246,12 @@ class Result:
         for j in range(self.estimates):
             cols[f"theta_hat_{j + 1}"] = theta[:, j]
         cols["V"], cols["V_dot"] = self["V"], self["V_dot"]
+        band = [f"{s}_{stat}" for s in CHATTER_SIGNALS for stat in ("min", "max", "mean")
+                if f"{s}_{stat}" in self.signals]
+        for i in range(self.n):
+            for name in band:
+                x = self[name]
+                cols[f"{name}_{i + 1}"] = x if x.ndim == 1 else x[:, i]
         return cols
 
     def to_csv(self, path) -> Path:
@@ -310,6 +318,42 @@ def logged_ports(logs: dict, context) -> tuple[np.ndarray, dict]:
     return t, {k: v[:len(t)] for k, v in ports.items()}
 
 
+#: Signals of the sliding port whose range per log interval a sgn run records
+#: (:func:`chatter_band`): ``<name>_min``, ``<name>_max`` and ``<name>_mean``.
+CHATTER_SIGNALS = ("sigma", "u")
+
+
+def chatter_band(t, step_log, context, n: int) -> dict:
+    """The chattering of a sgn run on its log grid ``t``: for each of :data:`CHATTER_SIGNALS`,
+    ``<name>_min``, ``<name>_max`` and ``<name>_mean`` over the samples of ``step_log`` (the
+    sliding port logged at every step, :func:`~flexjoint_drake.diagram.add_step_log`) within
+    half a log period of each logged time ((T,) for one joint, (T, n) for n). The mean of a
+    chattering torque is its equivalent control. Empty without a ``step_log``."""
+    if step_log is None or len(t) == 0:
+        return {}
+    log = step_log.FindLog(context)
+    t_step = np.array(log.sample_times(), copy=True)
+    fine = signals_of({"sliding": np.array(log.data(), copy=True).T}, n)
+    half = 0.5 * (t[-1] - t[-2]) if len(t) > 1 else 0.0
+    keep = t_step <= t[-1] + half          # a diverged run's last steps past its last log
+    k = np.searchsorted(0.5 * (t[1:] + t[:-1]), t_step[keep], side="right")
+    band = {}
+    for name in CHATTER_SIGNALS:
+        x = fine[name][keep]
+        shape = (len(t),) + x.shape[1:]
+        lo, hi, total = np.full(shape, np.inf), np.full(shape, -np.inf), np.zeros(shape)
+        np.minimum.at(lo, k, x)
+        np.maximum.at(hi, k, x)
+        np.add.at(total, k, x)
+        count = np.bincount(k, minlength=len(t)).reshape((-1,) + (1,) * (x.ndim - 1))
+        empty = np.broadcast_to(count == 0, shape)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            band[f"{name}_min"] = np.where(empty, np.nan, lo)
+            band[f"{name}_max"] = np.where(empty, np.nan, hi)
+            band[f"{name}_mean"] = np.where(empty, np.nan, total / count)
+    return band
+
+
 def signals_of(ports: dict, n: int) -> dict:
     """Named signals of logged ``ports``: each name of :data:`PORT_SIGNALS` a block of ``n``
     joints ((T,) when n = 1), ``theta_hat`` the whole estimate port, V, V_dot, r_eta."""
@@ -358,8 +402,9 @@ def collect_result(*, name, system, context, config, outcome) -> Result:
     """Copy the logs of a one-link Kwan-Yeung run out of ``context`` into a :class:`Result`."""
     t, ports = logged_ports(system.logs, context)
     reach, per_joint = reaching_of(system.controller, context)
+    signals = {**signals_of(ports, 1), **chatter_band(t, system.step_log, context, 1)}
     return Result(
-        name=name, t=t, signals=signals_of(ports, 1), t_final=config.simulation.t_final,
+        name=name, t=t, signals=signals, t_final=config.simulation.t_final,
         reaching_time=reach, reaching_times=per_joint, diverged=outcome.diverged,
         divergence_time=outcome.divergence_time, divergence_reason=outcome.divergence_reason,
         wall_time=outcome.wall_time, steps=outcome.steps, config=config,

@@ -17,7 +17,7 @@ import numpy as np
 from pydrake.systems.framework import EventStatus
 
 from .config import (SIGN_FIXED_STEP, ConfigError, DivergenceBounds, KwanYeungConfig,
-                     SimulationOptions, fixed_step_of)
+                     SimulationOptions, chatter_step_of, fixed_step_of)
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
 from .results import Result, collect_result
 
@@ -234,7 +234,9 @@ def simulate_kwan_yeung(config: KwanYeungConfig = KwanYeungConfig(), *, name: st
     name = name or "kwan_yeung"
     opts = config.simulation
     if system is None:
-        system = build_kwan_yeung_diagram(config, log_period=opts.log_period)
+        system = build_kwan_yeung_diagram(
+            config, log_period=opts.log_period,
+            chatter_step=chatter_step_of(opts, config.gains.switching))
     context = system.create_context()
     report = None if progress is None else Progress(progress, progress_period, opts.t_final, name)
     outcome = advance(system, context, opts, config.gains.switching, report=report)

@@ -116,14 +116,45 @@ def test_clip_spikes_leaves_a_signal_without_spike_alone():
     plt.close(fig)
 
 
-def test_sign_switching_logged_coarsely_is_drawn_as_samples_with_a_note():
+def test_sign_switching_logged_coarsely_is_drawn_as_its_band_per_log_interval():
+    """The default sgn run (logged every 10 ms, stepped every 0.2 ms) also records sigma and
+    u at every step: drawn as their min/max over each log interval (which holds the logged
+    sample) around the interval's mean; no boundary layer (sgn has none)."""
     run = simulate(sign_surface_config(SIGN_FIXED_STEP, t_final=0.5), name="sgn")
     assert sign_sampling(run) == (SIGN_FIXED_STEP, 0.01)
+    for name in ("u", "sigma"):
+        lo, hi = run[f"{name}_min"], run[f"{name}_max"]
+        assert lo.shape == hi.shape == run[name].shape
+        assert np.all(lo <= run[name]) and np.all(run[name] <= hi)
+        assert np.all(lo <= run[f"{name}_mean"]) and np.all(run[f"{name}_mean"] <= hi)
+    # the chattering the 10 ms samples miss: sigma's range within the log intervals
+    assert np.median(run["sigma_max"] - run["sigma_min"]) > 0.0
+    assert {"u_min_1", "u_max_1", "sigma_mean_1"} <= set(run.columns())
+    fig = run.plot()
+    for ax, name in ((_torque_axis(fig), "u"), (_sigma_axis(fig), "sigma")):
+        band, = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        drawn = band.get_paths()[0].vertices[:, 1]
+        assert max(drawn) == run[f"{name}_max"].max() and min(drawn) == run[f"{name}_min"].min()
+        line = next(line for line in ax.get_lines() if line.get_label() == "sgn")
+        assert line.get_marker() == "None" and np.array_equal(line.get_ydata(), run[f"{name}_mean"])
+    assert not [p for p in _sigma_axis(fig).patches if p.get_gid() == BOUNDARY_LAYER]
+    assert "no layer" in _sigma_axis(fig).get_title()
+    note = " ".join(fig._suptitle.get_text().split())     # as wrapped to the figure's width
+    assert "chatters on the surface at the 0.2 ms step" in note
+    assert "min-max of u and sigma over each 10 ms log interval" in note
+    plt.close(fig)
+
+
+def test_sign_switching_without_its_step_record_is_drawn_as_samples_with_a_note():
+    """A diagram built without the every-step record: the 10 ms samples as dots, and a note
+    that they are not the range."""
+    from flexjoint_drake.diagram import build_kwan_yeung_diagram
+    cfg = sign_surface_config(SIGN_FIXED_STEP, t_final=0.2)
+    run = simulate(cfg, name="sgn", system=build_kwan_yeung_diagram(cfg, log_period=0.01))
+    assert "u_min" not in run.signals
     fig = run.plot()
     u_line = next(line for line in _torque_axis(fig).get_lines() if line.get_label() == "sgn")
     assert u_line.get_linestyle() == "None" and u_line.get_marker() == "."
-    assert not [p for p in _sigma_axis(fig).patches if p.get_gid() == BOUNDARY_LAYER]
-    assert "no layer" in _sigma_axis(fig).get_title()
     note = fig._suptitle.get_text()
     assert "chatters on the surface at the 0.2 ms step" in note and "--log-period 0.0002" in note
     plt.close(fig)

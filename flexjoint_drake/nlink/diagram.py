@@ -21,13 +21,13 @@ from pydrake.systems.primitives import LogVectorOutput
 from ..config import (ConfigError, DisturbanceConfig, DivergenceBounds, SimulationOptions,
                       TrajectoryConfig)
 from ..rigid import FlexibleArm
-from ..diagram import LOGGED_PORTS, connect_closed_loop
+from ..diagram import LOGGED_PORTS, add_step_log, connect_closed_loop
 from ..disturbance import DisturbanceSource
 from ..estimator import AdaptiveEstimator
 from ..lyapunov import LyapunovMonitor
 from ..plant import FlexibleJointPlant
 from ..reference import ReferenceGenerator
-from ..results import Result, logged_ports, reaching_of, signals_of
+from ..results import Result, chatter_band, logged_ports, reaching_of, signals_of
 from ..simulation import Progress, advance
 from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
@@ -140,6 +140,8 @@ class NLinkDiagram:
     logs: dict = field(default_factory=dict)
     #: The period [s] of the logs (None: not logged).
     log_period: float | None = None
+    #: The sliding port logged at every step of a sgn run (``chatter_step``), or None.
+    step_log: object = None
 
     @property
     def n(self) -> int:
@@ -208,7 +210,8 @@ class NLinkDiagram:
 def build_nlink_diagram(true_arm, nominal_arm: FlexibleArm, box: NLinkBox | None = None,
                         gains: NLinkGains = NLinkGains(), trajectories=None, disturbances=None,
                         theta_hat0=None, log_period: float | None = None,
-                        backend: Backend | None = None, detect_reaching: bool = True) -> NLinkDiagram:
+                        backend: Backend | None = None, detect_reaching: bool = True,
+                        chatter_step: float | None = None) -> NLinkDiagram:
     """Build the Case 1 or Case 2 closed loop (``gains.case``) for an n-link flexible-joint arm.
 
     Parameters
@@ -242,6 +245,9 @@ def build_nlink_diagram(true_arm, nominal_arm: FlexibleArm, box: NLinkBox | None
     detect_reaching : bool
         The sliding controller's reaching-time witness (False for the fixed-step
         ensembles, which read the reaching time from their log).
+    chatter_step : float, optional
+        Also log the sliding port at this period [s] (``step_log``: a sgn run logged more
+        coarsely than it steps, :func:`~flexjoint_drake.config.chatter_step_of`).
     """
     n = nominal_arm.n
     reg = nominal_arm.rigid.regressor_model
@@ -253,7 +259,8 @@ def build_nlink_diagram(true_arm, nominal_arm: FlexibleArm, box: NLinkBox | None
     backend = resolve(backend)
     if gains.case == 3:
         return _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories,
-                            disturbances, theta_hat0, log_period, backend, detect_reaching)
+                            disturbances, theta_hat0, log_period, backend, detect_reaching,
+                            chatter_step)
     g = gains.resolved(n, reg.n_theta)      # validates gains.case first
     case = gains.case
     if case == 1:
@@ -276,7 +283,7 @@ def build_nlink_diagram(true_arm, nominal_arm: FlexibleArm, box: NLinkBox | None
         reference=ReferenceGenerator(g, box, N, law=laws.reference_law(reg, K=K), backend=backend),
         controller=sliding_controller(g, box, K, backend, N, detect_reaching),
         monitor=LyapunovMonitor(g, N, law=laws.monitor_law(reg), backend=backend))
-    return _wire(systems, trajectories, disturbances, log_period, case)
+    return _wire(systems, trajectories, disturbances, log_period, case, chatter_step)
 
 
 def _defaults(n, trajectories, disturbances):
@@ -291,7 +298,8 @@ def _defaults(n, trajectories, disturbances):
 
 
 def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, disturbances,
-                 theta_hat0, log_period, backend: Backend, detect_reaching: bool = True):
+                 theta_hat0, log_period, backend: Backend, detect_reaching: bool = True,
+                 chatter_step: float | None = None):
     """Case 3 (K diagonal, unknown; Craig's law with projection): see :mod:`.case3`;
     ``backend`` handed to every system."""
     from . import craig
@@ -338,10 +346,11 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
         controller=sliding_controller(g, box, backend=backend, batch_size=N,
                                       detect_reaching=detect_reaching),
         monitor=LyapunovMonitor(g, N, law=laws.monitor_law(reg, mask=mask), backend=backend))
-    return _wire(systems, trajectories, disturbances, log_period, 3)
+    return _wire(systems, trajectories, disturbances, log_period, 3, chatter_step)
 
 
-def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram:
+def _wire(systems, trajectories, disturbances, log_period, case,
+          chatter_step=None) -> NLinkDiagram:
     trajectories, disturbances = _defaults(systems["plant"].n, trajectories, disturbances)
     b = DiagramBuilder()
     add = b.AddNamedSystem
@@ -353,9 +362,10 @@ def _wire(systems, trajectories, disturbances, log_period, case) -> NLinkDiagram
     if log_period is not None:
         for name, (sys, port) in LOGGED.items():
             logs[name] = LogVectorOutput(h[sys].GetOutputPort(port), b, log_period)
+    step_log = add_step_log(b, h["controller"], chatter_step)
     diagram = b.Build()
     diagram.set_name(f"kwan_yeung_nlink_case{case}")
-    return NLinkDiagram(diagram=diagram, logs=logs, log_period=log_period, **h)
+    return NLinkDiagram(diagram=diagram, logs=logs, log_period=log_period, step_log=step_log, **h)
 
 
 def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy: float = 1e-4,
@@ -410,7 +420,8 @@ def simulate_nlink(system: NLinkDiagram, t_final: float, context=None, accuracy:
     t, ports = logged_ports(system.logs, context)
     reach, per_joint = reaching_of(system.controller, context)
     est = system.estimator
-    return Result(name=name or system.diagram.get_name(), t=t, signals=signals_of(ports, system.n),
+    signals = {**signals_of(ports, system.n), **chatter_band(t, system.step_log, context, system.n)}
+    return Result(name=name or system.diagram.get_name(), t=t, signals=signals,
                   t_final=float(t_final), reaching_time=reach, reaching_times=per_joint,
                   diverged=outcome.diverged, divergence_time=outcome.divergence_time,
                   divergence_reason=outcome.divergence_reason, wall_time=outcome.wall_time,
