@@ -531,12 +531,17 @@ def plot_stability_map(result: dict, path=None):
     ax.set_title("Closed-loop stability over stiffness (linearised at the settled point q1 = 1)\n"
                  f"Spong: K_D = {g.get('K_D', float('nan')):g} N m s/rad, {kv}\n"
                  "Kwan-Yeung: paper gains; both: box k0 = k/1.5 +/- 50 %", fontsize=9)
-    for k_mark, text in ((7.5, "paper, k = 7.5"), (1600.0, "Spong's example, k = 1600")):
+    # the two reference stiffnesses: dotted verticals named on a top axis (written along
+    # the verticals, the names ran through the curves and markers)
+    marks = {7.5: "paper\nk = 7.5", 1600.0: "Spong's example\nk = 1600"}
+    for k_mark in marks:
         ax.axvline(k_mark, color="0.5", ls=":", lw=1)
-        ax.annotate(text, (k_mark, 0.97), xycoords=("data", "axes fraction"), rotation=90,
-                    fontsize=7, color="0.4", ha="right", va="top")
+    top = ax.secondary_xaxis("top")
+    top.set_xticks(list(marks), list(marks.values()), fontsize=7, color="0.35")
+    top.tick_params(length=0, pad=2)
+    top.xaxis.set_minor_locator(plt.NullLocator())
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center right")
     fig.tight_layout()
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)

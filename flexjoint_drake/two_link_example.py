@@ -143,36 +143,51 @@ def run_example(t_final: float = 8.0, cases=CASES, out=None, log_period: float =
 
 
 def plot_cases(results: dict):
-    """q1 against q1d, e1 per joint, u per joint and V for each case (columns: joints)."""
+    """q1 against q1d, e1 per joint, u per joint, V and max_i |sigma_i| for each case
+    (columns: joints). One legend above the panels names the cases and q1d; the torque
+    axes are kept on the body of the signals (:func:`~flexjoint_drake.plotting.clip_spikes`:
+    the start-up peaks are marked, their values in the panel's legend); V and |sigma| are
+    on log axes (each decays by decades)."""
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from .plotting import clip_spikes, top_title
     fig, axes = plt.subplots(4, 2, figsize=(11, 10), sharex=True)
     styles = {1: "-", 2: "--", 3: ":"}
+    colors = {1: "C0", 2: "C1", 3: "C2"}
+    torques = [[], []]
     first = True
     for case, (res, _) in results.items():
         q1d, e1, u = res.block("q1d", 0), res.block("tracking_error", 0), res.block("sliding", 5)
+        line = dict(ls=styles[case], color=colors[case])
         for i in range(res.n):
             if first:
-                axes[0, i].plot(res.t, q1d[:, i], color="0.6", lw=3, label="q1d")
-            axes[0, i].plot(res.t, res.q1[:, i], styles[case], label=f"Case {case}")
-            axes[1, i].plot(res.t, e1[:, i], styles[case], label=f"Case {case}")
-            axes[2, i].plot(res.t, u[:, i], styles[case], label=f"Case {case}")
-        axes[3, 0].semilogy(res.t, np.maximum(res.V, 1e-300), styles[case], label=f"Case {case}")
-        axes[3, 1].plot(res.t, np.abs(res.sigma).max(axis=1),
-                        styles[case], label=f"Case {case}")
+                axes[0, i].plot(res.t, q1d[:, i], color="0.6", lw=3)
+            axes[0, i].plot(res.t, res.q1[:, i], **line)
+            axes[1, i].plot(res.t, e1[:, i], **line)
+            axes[2, i].plot(res.t, u[:, i], **line)
+            torques[i].append((res.t, u[:, i], colors[case], f"Case {case}"))
+        axes[3, 0].semilogy(res.t, np.maximum(res.V, 1e-300), **line)
+        axes[3, 1].semilogy(res.t, np.maximum(np.abs(res.sigma).max(axis=1), 1e-300), **line)
         first = False
     for i in range(2):
         axes[0, i].set_title(f"joint {i + 1}")
         axes[0, i].set_ylabel("q1, q1d [rad]")
         axes[1, i].set_ylabel("e1 [rad]")
         axes[2, i].set_ylabel("u [N m]")
-    axes[3, 0].set_ylabel("V (each case's own)")
-    axes[3, 1].set_ylabel("max_i |sigma_i|")
+        if clip_spikes(axes[2, i], torques[i], " N m"):
+            axes[2, i].legend(handles=[h for h in axes[2, i].get_lines() if h.get_label()[0] != "_"],
+                              fontsize=7, loc="best")
+    axes[3, 0].set_ylabel("V (each case's own; log)")
+    axes[3, 1].set_ylabel("max_i |sigma_i| [rad/s] (log)")
     for ax in axes.ravel():
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
     for ax in axes[-1]:
         ax.set_xlabel("t [s]")
-    fig.suptitle("Planar 2-link flexible-joint arm: Kwan-Yeung Cases 1-3, parameter uncertainty, "
-                 "torque ripple 0.5 N m")
-    fig.tight_layout()
+    handles = [Line2D([], [], color="0.6", lw=3, label="q1d")]
+    handles += [Line2D([], [], ls=styles[c], color=colors[c], label=f"Case {c}") for c in results]
+    fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=9,
+               frameon=False, bbox_to_anchor=(0.5, 1.0 - 0.45 / fig.get_figheight()))
+    top_title(fig, "Planar 2-link flexible-joint arm: Kwan-Yeung Cases 1-3, parameter "
+                   "uncertainty, torque ripple 0.5 N m")
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.45 / fig.get_figheight()))
     return fig

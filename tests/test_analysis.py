@@ -256,3 +256,23 @@ def test_routh_bound_on_the_fast_damping_for_stiff_joints(factor, stable):
     bound = p.J * (g.lam + g.K_D / (p.I + p.J))
     cfg = config_for_stiffness("spong", 1e5, spong_gains=SpongGains(Kv=factor * bound))
     assert (linearize_closed_loop(cfg, one_sided=False).max_real < 0.0) is stable
+
+
+def test_stability_map_figure_names_the_reference_stiffnesses_off_the_curves(tmp_path):
+    """The paper's k = 7.5 and Spong's k = 1600 are named on a top axis, not written along
+    their verticals through the curves; one legend; the PNG is a real picture."""
+    from flexjoint_drake.analysis import plot_stability_map
+    ks = np.geomspace(2.0, 5000.0, 5)
+    pts = lambda re, div: [dict(k=k, max_real=r, max_real_adaptive=r + 0.3, diverged=d)  # noqa: E731
+                           for k, r, d in zip(ks, re, div)]
+    result = {"controllers": {"kwan-yeung": pts([-1.0] * 5, [False] * 5),
+                              "spong": pts([1.3, 1.6, -0.5, -1.0, -1.0], [True, True] + [False] * 3)},
+              "spong_gains": {"K_D": 50.0, "Kv": None, "zeta_f": 1.0}}
+    fig = plot_stability_map(result, tmp_path / "map.png")
+    ax, = [a for a in fig.axes if a.get_legend() is not None]
+    assert not ax.texts                                  # nothing written inside the axes
+    names = [t.get_text() for a in ax.child_axes for t in a.get_xticklabels()]  # the top axis
+    assert names == ["paper\nk = 7.5", "Spong's example\nk = 1600"]
+    assert (tmp_path / "map.png").stat().st_size > 30_000
+    import matplotlib.pyplot as plt
+    plt.close(fig)

@@ -258,6 +258,33 @@ def test_two_link_example_command_writes_figure_summary_and_csv(tmp_path):
     assert main(["two-link-example", "--t-final", "-1", "--out", str(tmp_path)]) == 2
 
 
+def test_two_link_cases_figure_reads_at_a_glance(tmp_path):
+    """two_link_cases.png over the first second: one legend above the panels (q1d and the
+    three cases), the torques' start-up peaks (Case 2: -147 N m at joint 1 against a body
+    of about 15-35 N m) off the axes and marked, V and max |sigma| on log axes with units."""
+    import matplotlib.pyplot as plt
+    from flexjoint_drake.plotting import CLIPPED_PEAK
+    from flexjoint_drake.two_link_example import plot_cases, run_example
+    results = run_example(1.0, out=tmp_path, progress=None)
+    assert (tmp_path / "two_link_cases.png").stat().st_size > 50_000
+    fig = plot_cases(results)
+    legend, = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == ["q1d", "Case 1", "Case 2", "Case 3"]
+    axes = fig.axes
+    u_axes = [ax for ax in axes if ax.get_ylabel() == "u [N m]"]
+    u1 = min(res.block("sliding", 5)[:, 0].min() for res, _ in results.values())
+    assert len(u_axes) == 2 and u1 < -100.0 < u_axes[0].get_ylim()[0]
+    marks = [m for m in u_axes[0].get_lines() if m.get_gid() == CLIPPED_PEAK]
+    assert any(f"peak {u1:.3g} N m" in m.get_label() for m in marks)
+    for ax in axes:
+        legend = ax.get_legend()
+        assert legend is None or ax in u_axes      # the panels' legends: clipped peaks only
+    log_axes = [ax for ax in axes if ax.get_yscale() == "log"]
+    assert [ax.get_ylabel() for ax in log_axes] == ["V (each case's own; log)",
+                                                    "max_i |sigma_i| [rad/s] (log)"]
+    plt.close(fig)
+
+
 def test_case3_sigma_dot_along_the_run_matches_f0_Psi_and_the_true_jerk(sliding_run):
     """At logged states of the run (true plant != model): FD of sigma equals
     f0 - Psi (j - j0) + J^-1 (u - K z + d), with the true J, K and jerk j = D^-1 (K z' - b).
