@@ -247,7 +247,7 @@ def test_spec_round_trips_and_validates():
         parse_distribution("gamma:1")
 
 
-def test_cli_both_controllers_with_figures(tmp_path):
+def test_cli_both_controllers_with_figures(tmp_path, capsys):
     """Kwan-Yeung and Spong on the same samples (Spong sample by sample), figures written."""
     out = tmp_path / "mc"
     rc = cli_main(["montecarlo", "--samples", "4", "--seed", "2", "--t-final", "2",
@@ -263,7 +263,30 @@ def test_cli_both_controllers_with_figures(tmp_path):
     for name in ("e1_envelope.png", "metric_histograms.png", "metric_vs_parameter.png",
                  "controllers.png", "envelope.csv"):
         assert (out / name).stat().st_size > 0
+    timing = summary["timing"]        # the start-up on its own line, not in the samples/s
+    assert set(timing["startup_parts_s"]) == {"kwan_yeung", "spong"}
+    assert timing["startup_s"] == pytest.approx(sum(timing["startup_parts_s"].values()), abs=2e-3)
+    assert timing["samples_per_s"] == pytest.approx(4 / timing["sampling_s"], rel=1e-2)
+    text = capsys.readouterr().out
+    assert "start-up: building the diagrams ..." in text
+    assert f"4 samples in {timing['sampling_s']:.1f} s" in text
+    assert f"samples/s after {timing['startup_s']:.1f} s start-up" in text
     assert cli_main(["montecarlo", "--samples", "4", "--out", str(out), "--no-progress"]) == 2
+
+
+def test_cli_out_defaults_under_results(tmp_path):
+    """Without --out a study goes to ./results/montecarlo; a study file's out overrides that
+    default and the command line's --out overrides the file."""
+    from flexjoint_drake.cli import build_parser
+    from flexjoint_drake.study.cli import DEFAULT_OUT, resolved_options
+    parse = build_parser().parse_args
+    assert DEFAULT_OUT == "results/montecarlo"
+    assert resolved_options(parse(["montecarlo"]))[0]["out"] == DEFAULT_OUT
+    study = tmp_path / "study.toml"
+    study.write_text('[study]\nout = "from_file"\n')
+    assert resolved_options(parse(["montecarlo", "--study", str(study)]))[0]["out"] == "from_file"
+    assert resolved_options(parse(["montecarlo", "--study", str(study),
+                                   "--out", "cli"]))[0]["out"] == "cli"
 
 
 def _study_data(out, spec):

@@ -75,7 +75,7 @@ def test_fig1_q1d_on_top_sigma_layer_visible_and_units(paper_run, surface_run):
     plt.close(fig)
 
 
-def test_on_surface_start_without_q1dot_keeps_its_3_5e4_spike_off_the_axis():
+def test_on_surface_start_without_q1dot_keeps_its_spikes_off_the_axes():
     """`simulate --on-surface` alone: u(0) = 3.5e4 N m against a body of about 13 N m."""
     cfg = KwanYeungConfig(initial=InitialState(on_surface=True),
                           simulation=SimulationOptions(t_final=5.0))
@@ -89,6 +89,16 @@ def test_on_surface_start_without_q1dot_keeps_its_3_5e4_spike_off_the_axis():
     assert ax.get_ylim()[1] < 30.0 and ax.get_ylim()[0] < run["u"][run.t > 0.2].min()
     marks = _marks(ax)
     assert len(marks) == 1 and "peak 3.5e+04 N m at t = 0 s" in marks[0].get_label()
+    # the same start-up spike in q2 (10 rad against a body in [0.1, 2.7] rad; the axis top,
+    # measured 5.6 rad, keeps the spike's tail within one body height) and in V' (-10
+    # rad^2/s against a body within 3e-3 of 0): clipped and marked by the same helper
+    q2_ax, rate_ax = (next(a for a in fig.axes if a.get_ylabel().startswith(lab))
+                      for lab in ("q2 [", "V', r eta ["))
+    assert run["q2"][run.t > 0.2].max() < q2_ax.get_ylim()[1] < 6.0
+    assert rate_ax.get_ylim()[0] > -0.1
+    (q2_mark,), (rate_mark,) = _marks(q2_ax), _marks(rate_ax)
+    assert "peak 10 rad at t = 0 s" in q2_mark.get_label()
+    assert rate_mark.get_label().startswith("V': off scale, peak -10 rad^2/s")
     plt.close(fig)
 
 
@@ -106,14 +116,45 @@ def test_clip_spikes_leaves_a_signal_without_spike_alone():
     plt.close(fig)
 
 
-def test_sign_switching_logged_coarsely_is_drawn_as_samples_with_a_note():
+def test_sign_switching_logged_coarsely_is_drawn_as_its_band_per_log_interval():
+    """The default sgn run (logged every 10 ms, stepped every 0.2 ms) also records sigma and
+    u at every step: drawn as their min/max over each log interval (which holds the logged
+    sample) around the interval's mean; no boundary layer (sgn has none)."""
     run = simulate(sign_surface_config(SIGN_FIXED_STEP, t_final=0.5), name="sgn")
     assert sign_sampling(run) == (SIGN_FIXED_STEP, 0.01)
+    for name in ("u", "sigma"):
+        lo, hi = run[f"{name}_min"], run[f"{name}_max"]
+        assert lo.shape == hi.shape == run[name].shape
+        assert np.all(lo <= run[name]) and np.all(run[name] <= hi)
+        assert np.all(lo <= run[f"{name}_mean"]) and np.all(run[f"{name}_mean"] <= hi)
+    # the chattering the 10 ms samples miss: sigma's range within the log intervals
+    assert np.median(run["sigma_max"] - run["sigma_min"]) > 0.0
+    assert {"u_min_1", "u_max_1", "sigma_mean_1"} <= set(run.columns())
+    fig = run.plot()
+    for ax, name in ((_torque_axis(fig), "u"), (_sigma_axis(fig), "sigma")):
+        band, = [c for c in ax.collections if isinstance(c, PolyCollection)]
+        drawn = band.get_paths()[0].vertices[:, 1]
+        assert max(drawn) == run[f"{name}_max"].max() and min(drawn) == run[f"{name}_min"].min()
+        line = next(line for line in ax.get_lines() if line.get_label() == "sgn")
+        assert line.get_marker() == "None" and np.array_equal(line.get_ydata(), run[f"{name}_mean"])
+    assert not [p for p in _sigma_axis(fig).patches if p.get_gid() == BOUNDARY_LAYER]
+    assert "no layer" in _sigma_axis(fig).get_title()
+    note = " ".join(fig._suptitle.get_text().split())     # as wrapped to the figure's width
+    assert "chatters on the surface at the 0.2 ms step" in note
+    assert "min-max of u and sigma over each 10 ms log interval" in note
+    plt.close(fig)
+
+
+def test_sign_switching_without_its_step_record_is_drawn_as_samples_with_a_note():
+    """A diagram built without the every-step record: the 10 ms samples as dots, and a note
+    that they are not the range."""
+    from flexjoint_drake.diagram import build_kwan_yeung_diagram
+    cfg = sign_surface_config(SIGN_FIXED_STEP, t_final=0.2)
+    run = simulate(cfg, name="sgn", system=build_kwan_yeung_diagram(cfg, log_period=0.01))
+    assert "u_min" not in run.signals
     fig = run.plot()
     u_line = next(line for line in _torque_axis(fig).get_lines() if line.get_label() == "sgn")
     assert u_line.get_linestyle() == "None" and u_line.get_marker() == "."
-    assert not [p for p in _sigma_axis(fig).patches if p.get_gid() == BOUNDARY_LAYER]
-    assert "no layer" in _sigma_axis(fig).get_title()
     note = fig._suptitle.get_text()
     assert "chatters on the surface at the 0.2 ms step" in note and "--log-period 0.0002" in note
     plt.close(fig)

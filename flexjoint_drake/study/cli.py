@@ -18,11 +18,16 @@ from .spec import CONTROLLERS, StudySpec
 __all__ = ["add_cli_arguments", "spec_from_args", "cli_main"]
 
 
+#: Where a study goes without --out (or ``out`` in the study file): under ./results like the
+#: other commands' output, in its own directory, since a study's summary.json is not the
+#: ``{"runs": ...}`` file that reproduce / simulate / two-link-example merge into ./results.
+DEFAULT_OUT = "results/montecarlo"
+
 #: Defaults of the options a study file may also set (None on the command line: not given).
 _DEFAULTS = dict(samples=1000, seed=0, model="one-link", case="2",
                  uncertainty="mass=0.03,inertia=0.03,J=0.05,K=0.05", controller="kwan-yeung",
                  t_final=None, fixed_step=None, backend="processes", workers=None,
-                 batch_size=None, out=None, allow_outside_box=False)
+                 batch_size=None, out=DEFAULT_OUT, allow_outside_box=False)
 
 #: Options of one kind of study only, with what the other kind offers instead.
 _ONE_LINK_ONLY = {"param": "an n-link arm's uncertainty is --uncertainty",
@@ -84,7 +89,8 @@ def add_cli_arguments(p) -> None:
     p.add_argument("--resume", action="store_true", help="continue the study in --out, skipping "
                                                          "finished samples")
     p.add_argument("--overwrite", action="store_true", help="replace a study already in --out")
-    p.add_argument("--out", default=None, help="output directory (required, here or in --study)")
+    p.add_argument("--out", default=None,
+                   help=f"output directory (default ./{DEFAULT_OUT}, or the --study file's out)")
     p.add_argument("--no-plot", action="store_true", help="do not write figures")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -126,8 +132,6 @@ def resolved_options(a) -> tuple[dict, dict]:
     if model == "one-link" and options:
         raise ConfigError("the study file's [options] are simulate's n-link options: they do not "
                           "apply to --model one-link")
-    if values["out"] is None:
-        raise ConfigError("montecarlo needs --out DIR (or out = \"DIR\" in the --study file)")
     return values, options
 
 
@@ -166,7 +170,7 @@ def cli_main(a) -> int:
     spec = spec_from_args(a)
     v, _ = resolved_options(a)
     out = Path(v["out"])
-    if a.study:                       # the command line's --out was checked before
+    if a.out is None:                 # the command line's --out was checked before
         from ..results import check_writable
         check_writable(out)
     backend = "dask" if a.scheduler else v["backend"]
@@ -175,18 +179,18 @@ def cli_main(a) -> int:
         print(f"montecarlo: {spec.samples} sampled arms of {spec.model}, seed {spec.seed}, "
               f"cases {', '.join(map(str, spec.cases))}, {spec.args(spec.cases[0]).t_final:g} s "
               f"each, uncertainty {spec.uncertainty.to_text()}, backend {backend}", flush=True)
-        print("preparing (the arm, the derived box, the compiled laws; not counted in the "
-              "samples/s) ...", flush=True)
-        startup = prepare(spec)
-        print("  ready in " + ", ".join(f"{c} {t:.1f} s" for c, t in startup.items()), flush=True)
+        startup = _start_up("building the arm, its box and the diagrams, compiling the laws "
+                            "(or loading them from the cache)", prepare, spec)
         note = getattr(spec.nominal_arm().rigid, "base_note", None)
         if note:
             print(f"  {note} (choose another with --base-link)", flush=True)
     else:
-        startup = None
+        from .worker import prepare
         print(f"montecarlo: {spec.samples} samples, seed {spec.seed}, controllers "
               f"{', '.join(spec.controllers)}, {spec.base.simulation.t_final:g} s each, backend "
               f"{backend}" + (f" ({a.scheduler})" if a.scheduler else ""), flush=True)
+        startup = _start_up("building the diagram" + "s" * (len(spec.controllers) > 1), prepare,
+                            spec)
     try:
         summary = run_study(spec, out, backend=backend, workers=v["workers"],
                             batch_size=v["batch_size"], scheduler=a.scheduler, resume=a.resume,
@@ -208,12 +212,26 @@ def cli_main(a) -> int:
                   f"({rc['fraction_held']:.3f}; violation <= {rc['resolution']:g}), largest "
                   f"violation {_num(rc['largest_violation'])} rad^2/s^3")
     t = summary["timing"]
-    print(f"  {t['samples_this_run']} samples in {t['wall_time_s']:.1f} s "
-          f"({_num(summary['samples_per_s'])} samples/s, {t['workers']} workers, batch size "
-          f"{t['batch_size']})")
+    print(f"  {t['samples_this_run']} samples in {t['sampling_s']:.1f} s "
+          f"({_num(t['samples_per_s'])} samples/s after {t['startup_s']:.1f} s start-up; "
+          f"{t['workers']} worker{'s' * (t['workers'] != 1)}, batch size {t['batch_size']})")
     print(f"wrote {out / 'samples.csv'}, summary.json and {len(summary['files'])} files "
           f"in {out}")
     return 0
+
+
+def _start_up(what: str, prepare, spec) -> dict:
+    """Run ``prepare(spec)`` (the study's start-up, before any sample) on one line
+    ``start-up: WHAT ... 3.1 s`` (by part when there are several); returns its {part: s}."""
+    print(f"start-up: {what} ...", end="", flush=True)
+    try:
+        parts = prepare(spec)
+    except BaseException:
+        print(flush=True)             # end the line before the error
+        raise
+    each = f" ({', '.join(f'{k} {t:.1f} s' for k, t in parts.items())})" if len(parts) > 1 else ""
+    print(f" {sum(parts.values()):.1f} s{each}; not counted in the samples/s", flush=True)
+    return parts
 
 
 def _num(x) -> str:

@@ -8,7 +8,8 @@ again without simulating: :func:`summarize_study`.
   :data:`MAX_LISTED` per controller), quantiles of each metric over the ``ok``
   samples, the worst sample of each metric, Spearman rank correlations of each
   metric (and of divergence) with each varied parameter ("which parameter
-  drives the worst case"), and the run's timing (wall time, samples/s).
+  drives the worst case"), and the run's timing (start-up, sampling time,
+  samples/s over the sampling only).
   ``reaching_condition``: per controller, of the samples whose ``reaching_violation``
   was measured (``ok`` and ``diverged`` rows, up to the divergence; none for Spong's
   law), how many held sigma sigma' <= -eps |sigma| outside the layer at every log time:
