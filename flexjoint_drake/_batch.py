@@ -41,7 +41,7 @@ import warnings
 
 import numpy as np
 
-__all__ = ["jitable", "kernel", "compiled", "use_kernel", "vector_reader", "parameter_reader", "blocks"]
+__all__ = ["jitable", "kernel", "compiled", "compile_kernels", "use_kernel", "vector_reader", "parameter_reader", "blocks"]
 
 _JITABLE: list = []   # scalar functions kernels call (compiled together with them)
 _KERNELS: list = []
@@ -87,6 +87,11 @@ def compiled(k: _Kernel):
     if k._compiled is None:
         _compile()
     return k._compiled
+
+
+def compile_kernels() -> None:
+    """Compile (or load from numba's cache) every kernel declared so far."""
+    _compile()
 
 
 def use_kernel(x, count: int, kernels: bool) -> bool:

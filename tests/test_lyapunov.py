@@ -16,9 +16,20 @@ def surface_samples():
     return lyapunov_rate_on_surface(parameter_samples=16, state_samples=30, seed=1)
 
 
-def test_samples_lie_on_the_surface(surface_samples):
-    # eta = z - zd is computed from q2 = q1 + zd: rounding only (|zd| ~ 1e2).
-    assert np.max(np.abs(surface_samples.eta)) < 1e-11
+def test_samples_lie_on_the_sliding_surface(surface_samples):
+    """sigma = eta' + phi eta = 0: eta = 0 (q2 = q1 + zd) and eta' = 0 (q2' = q1' + zd')."""
+    c = surface_samples
+    # eta and eta' are formed from q2 = q1 + zd and q2' = q1' + zd': rounding only
+    # (|zd| ~ 1e2, |zd'| ~ 1e3: a few ulps of those)
+    assert np.max(np.abs(c.eta)) < 1e-11
+    assert np.max(np.abs(c.eta_dot)) < 1e-10
+    assert np.max(np.abs(c.sigma)) < 1e-9     # eta' + phi eta, phi ~ 10: the two above
+    # so the sliding law acts with sat(sigma/delta) = 0: its torque is the equivalent control
+    # k0 z - J0 f0 (the switching term vanishes); rounding relative to the terms (|u| ~ 1e3)
+    scale = np.maximum(1.0, np.abs(c.u_equivalent))
+    assert np.max(np.abs(c.u - c.u_equivalent) / scale) < 1e-9
+    # and the samples are not trivially at rest: the motor moves
+    assert np.median(np.abs(c.u)) > 1e-2
 
 
 def test_V_nonincreasing_on_sliding_surface_across_the_box(surface_samples):

@@ -2,8 +2,8 @@
 completion order.
 
 ``serial`` (in-process), ``processes`` (a forkserver
-``ProcessPoolExecutor``; the fork server preloads this module, so workers
-start with Drake imported) and ``dask`` (``dask.distributed``: a scheduler
+``ProcessPoolExecutor``; the fork server preloads this module and :mod:`.preload`, so
+workers start with Drake imported and the one-link kernels compiled) and ``dask`` (``dask.distributed``: a scheduler
 address, or a ``LocalCluster`` of one-thread worker processes; Dask is
 optional and imported only when used). Results come back in any order; the
 parent (:func:`~flexjoint_drake.study.run.run_study`) writes them in index
@@ -48,7 +48,7 @@ def _process_batches(spec, ranges, workers):
     recorded as ``error``.
     """
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload([__name__])
+    ctx.set_forkserver_preload([__name__, f"{__package__}.preload"])
 
     def new_pool():
         return ProcessPoolExecutor(workers, mp_context=ctx, initializer=_ignore_sigint)
