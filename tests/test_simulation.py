@@ -112,8 +112,11 @@ def test_disturbance_and_its_bound():
 
 
 def test_other_trajectories_track():
+    # 4 s (two waypoint segments, most of a sine period): the last second's error was 6.6e-4
+    # (sinusoid) and 1.4e-3 rad (waypoints) at 4 s, 1.3e-5 and 4.7e-4 at 10 s, at half the cost
+    sim = SimulationOptions(t_final=4.0)
     for kind in ("sinusoid", "waypoints"):
-        r = simulate(KwanYeungConfig(trajectory=TrajectoryConfig(kind=kind),
+        r = simulate(KwanYeungConfig(trajectory=TrajectoryConfig(kind=kind), simulation=sim,
                                      initial=InitialState(on_surface=True)), name=kind)
         assert not r.diverged
         assert r.summary()["max_abs_e1"]["last_second"] < 0.01  # 1 % of the trajectory's size
