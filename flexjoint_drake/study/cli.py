@@ -23,10 +23,17 @@ __all__ = ["add_cli_arguments", "spec_from_args", "cli_main"]
 #: ``{"runs": ...}`` file that reproduce / simulate / two-link-example merge into ./results.
 DEFAULT_OUT = "results/montecarlo"
 
+#: ``--backend auto`` (the default) runs a one-link study of at most this many samples in
+#: this process: below it starting a process pool (the fork server's imports, each worker's
+#: diagram) costs more than the second core saves (measured on 2 cores at 2000 samples:
+#: sampling 3.7 s serial against 5.9 s on 2 workers, benchmarks/study_command.py). Larger
+#: one-link studies and every n-link study (seconds per sample) use the process pool.
+AUTO_SERIAL_SAMPLES = 3000
+
 #: Defaults of the options a study file may also set (None on the command line: not given).
 _DEFAULTS = dict(samples=1000, seed=0, model="one-link", case="2",
                  uncertainty="mass=0.03,inertia=0.03,J=0.05,K=0.05", controller="kwan-yeung",
-                 t_final=None, fixed_step=None, backend="processes", workers=None,
+                 t_final=None, fixed_step=None, backend="auto", workers=None,
                  batch_size=None, out=DEFAULT_OUT, allow_outside_box=False)
 
 #: Options of one kind of study only, with what the other kind offers instead.
@@ -50,8 +57,11 @@ def add_cli_arguments(p) -> None:
     p.add_argument("--samples", type=int, default=None, help="number of samples (default 1000)")
     p.add_argument("--seed", type=int, default=None, help="study seed; sample i's seed derives from "
                                                          "(seed, i) (default 0)")
-    p.add_argument("--backend", choices=BACKENDS, default=None,
-                   help="serial (this process), processes (all cores) or dask (default processes)")
+    p.add_argument("--backend", choices=("auto",) + BACKENDS, default=None,
+                   help="serial (this process), processes (all cores), dask, or auto (the "
+                        f"default: serial for a one-link study of up to {AUTO_SERIAL_SAMPLES} "
+                        "samples, where starting worker processes costs more than it saves; "
+                        "else processes)")
     p.add_argument("--workers", type=int, default=None, help="parallel workers (default: all cores)")
     p.add_argument("--scheduler", default=None, metavar="ADDR",
                    help="Dask scheduler address, e.g. tcp://HOST:8786 (implies --backend dask; "
@@ -174,6 +184,10 @@ def cli_main(a) -> int:
         from ..results import check_writable
         check_writable(out)
     backend = "dask" if a.scheduler else v["backend"]
+    if backend == "auto":
+        one_link = not hasattr(spec, "cases")
+        backend = ("serial" if one_link and spec.samples <= AUTO_SERIAL_SAMPLES
+                   and v["workers"] is None else "processes")
     if hasattr(spec, "cases"):
         from .arms import prepare
         print(f"montecarlo: {spec.samples} sampled arms of {spec.model}, seed {spec.seed}, "
