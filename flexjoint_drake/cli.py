@@ -278,22 +278,42 @@ def stability_map_command(args) -> dict:
 class _Parser(argparse.ArgumentParser):
     """argparse with "did you mean" for a mistyped option (exit status 2, as argparse's)."""
 
+    #: The sub-command of the command line being parsed (set by :func:`main`), whose options
+    #: a "did you mean" suggests first.
+    command = None
+
     def error(self, message):
         match = re.search(r"unrecognized arguments: (\S+)", message)
         if match:
-            options = [s for a in self._actions for s in a.option_strings]
+            word = match.group(1).split("=")[0]
+            own = [s for a in self._actions for s in a.option_strings]
+            others: dict = {}
             for sub in self._subparsers._group_actions if self._subparsers else ():
-                for parser in getattr(sub, "choices", {}).values():
-                    options += [s for a in parser._actions for s in a.option_strings]
-            close = difflib.get_close_matches(match.group(1).split("=")[0], options, n=1)
+                for name, parser in getattr(sub, "choices", {}).items():
+                    options = [s for a in parser._actions for s in a.option_strings]
+                    if name == self.command:
+                        own += options
+                    else:
+                        for o in options:
+                            others.setdefault(o, name)
+            close = difflib.get_close_matches(word, own, n=1)
             if close:
                 message += f" (did you mean {close[0]}?)"
+            else:
+                close = difflib.get_close_matches(word, list(others), n=1)
+                if close:
+                    message += (f" ({close[0]} is an option of `{others[close[0]]}`, not of "
+                                f"`{self.command}`)" if self.command else
+                                f" (did you mean {close[0]}?)")
         super().error(message)
 
 
 def main(argv=None) -> int:
     argv = _alias(list(sys.argv[1:] if argv is None else argv))
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    commands = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)][0].choices
+    parser.command = next((a for a in argv if a in commands), None)
+    args = parser.parse_args(argv)
     try:
         out = getattr(args, "out", None)
         if out is not None and args.command in ("reproduce", "simulate", "montecarlo",

@@ -53,6 +53,8 @@ distal links: chain7 (K = 500) takes about 1e5 steps for 2 s with it, 507 with
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 import numpy as np
@@ -120,8 +122,8 @@ def _uncertain_arms(args, rigid_nom):
     if choice in TRUE_ARM_CHOICES:
         states = None
         if choice == "vertex":
-            if not args.t_final > 0.0:
-                raise ConfigError("--t-final must be > 0")
+            if not (math.isfinite(args.t_final) and args.t_final > 0.0):
+                raise ConfigError(f"--t-final must be finite and > 0, got {args.t_final:g}")
             states = jerk_states(nominal, _trajectories(args, nominal.n), args.t_final)
         true, record = choose_true_arm(nominal, uncertainty, args.case, choice, seed=args.seed,
                                        states=states)
@@ -208,8 +210,9 @@ def nlink_config(args, arms=None):
     (the n-link studies pass their derived box)."""
     from .nlink.config import NLinkConfig
     from .nlink.model import NLinkGains
-    if not args.t_final > 0.0 or not args.log_period > 0.0:
-        raise ConfigError("--t-final and --log-period must be > 0")
+    for option, value in (("--t-final", args.t_final), ("--log-period", args.log_period)):
+        if not (math.isfinite(value) and value > 0.0):
+            raise ConfigError(f"{option} must be finite and > 0, got {value:g}")
     nominal, true, box = _arms(args) if arms is None else arms
     n, K = nominal.n, np.asarray(nominal.K, float)
     kd = _kd(args, nominal)

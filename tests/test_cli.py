@@ -85,6 +85,18 @@ def test_input_errors_stop_before_simulating_and_point_the_way(tmp_path, capsys)
     with pytest.raises(SystemExit) as stop:
         main(["simulate", "--stifness", "5", "--out", str(tmp_path)])
     assert stop.value.code == 2 and "did you mean --stiffness?" in capsys.readouterr().err
+    # the suggestion comes from the command's own options; another command's is named as such
+    with pytest.raises(SystemExit) as stop:
+        main(["montecarlo", "--sampels", "5"])
+    assert stop.value.code == 2 and "did you mean --samples?" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        main(["montecarlo", "--stifness", "5"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "--stiffness is an option of `simulate`" in err
+    # n-link runs name the option at fault, and that it must be finite
+    for option in ("--t-final", "--log-period"):
+        assert main(["simulate", "--model", "two-link", option, "nan", "--out", str(tmp_path)]) == 2
+        assert f"{option} must be finite and > 0, got nan" in capsys.readouterr().err
     assert main(["simulate", "--stiffness", "100", "--out", str(tmp_path)]) == 2
     assert "--box-k0" in capsys.readouterr().err
     with pytest.raises(SystemExit) as stop:
