@@ -95,6 +95,31 @@ def config_of(case: int, variant: str, t_final: float, log_period: float, refere
     return cfg.replace(gains=g)
 
 
+def theta_true(case: int) -> np.ndarray:
+    """The true arm's value of what each case estimates: theta_r (Case 1), theta_r / k
+    (Case 2), the active blocks of theta_r / K_i (Case 3), in the nominal arm's basis."""
+    from flexjoint_drake.nlink import craig
+    from flexjoint_drake.two_link_example import K_TRUE, example_arms
+    true, nominal, _ = example_arms(case)
+    reg = nominal.rigid.regressor_model
+    theta_r = np.asarray(reg.theta(true.rigid.lumped_parameters()), float)
+    if case == 1:
+        return theta_r
+    if case == 2:
+        return theta_r / K_TRUE
+    return craig.case3_theta(craig.active_columns(reg), theta_r, np.full(2, K_TRUE))
+
+
+def distance_to_true(t, theta, truth) -> dict:
+    """||th(t) - th_true|| / ||th_true|| at 0, 50, 100, 150 s and the end, and its slope
+    over the last 100 s: a drift moves away from the truth, a slow convergence towards it."""
+    rel = np.linalg.norm(theta - truth, axis=1) / np.linalg.norm(truth)
+    at = {f"t={x:g}": float(rel[min(np.searchsorted(t, x), len(t) - 1)])
+          for x in (0.0, 50.0, 100.0, 150.0, float(t[-1]))}
+    fit = t >= t[-1] - min(FIT, t[-1] / 2)
+    return {"relative": at, "slope_last_100s_per_s": float(np.polyfit(t[fit], rel[fit], 1)[0])}
+
+
 def _replace(gains, **kw):
     import dataclasses
     return dataclasses.replace(gains, **kw)
@@ -178,12 +203,14 @@ def label(case, variant, radius):
     return LABELS.get(variant, variant)
 
 
-def plot(out: Path, runs: dict, t_final: float, reference: str = "moves"):
+def plot(out: Path, runs: dict, t_final: float, reference: str = "moves", truths=None):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     cases = sorted({c for c, _ in runs})
-    fig, axes = plt.subplots(2, len(cases), figsize=(5.0 * len(cases), 7.6), squeeze=False)
+    rows = 2 if truths is None else 3
+    fig, axes = plt.subplots(rows, len(cases), figsize=(5.0 * len(cases), 3.5 * rows + 0.6),
+                             squeeze=False)
     styles = {"none": ("C3", "-"), "dz_auto": ("C0", "--"), "noproj": ("C1", ":")}
     extra = iter(["C2", "C4", "C5", "C6"])
     for k, case in enumerate(cases):
@@ -219,7 +246,19 @@ def plot(out: Path, runs: dict, t_final: float, reference: str = "moves"):
                      fontsize=10)
         ax.set_ylabel("(th_j(t) - th_j(0)) / ||th(0)||")
         ax.grid(alpha=0.3)
-        ax.set_xlabel("t [s]")
+        if truths is not None:     # the distance to the true arm's value, every variant
+            ax = axes[2, k]
+            for variant, d in mine.items():
+                rel = (np.linalg.norm(d["theta_hat"] - truths[case], axis=1)
+                       / np.linalg.norm(truths[case]))
+                color, ls = styles.get(variant) or ("C2", "-.")
+                ax.plot(d["t"], rel, color=color, ls=ls, lw=1.1,
+                        label=label(case, variant, float(d["radius"])))
+            ax.set_title(f"Case {case}: distance to the true arm's value", fontsize=10)
+            ax.set_ylabel("||th(t) - th_true|| / ||th_true||")
+            ax.legend(fontsize=7, loc="best")
+            ax.grid(alpha=0.3)
+        axes[-1, k].set_xlabel("t [s]")
     for ax in axes.ravel():
         ax.set_xlim(0.0, t_final)
     ref = ("q1d = 0.5 sin(0.5 t), 0.4 sin(0.8 t) rad" if reference == "sinusoid" else
@@ -228,7 +267,7 @@ def plot(out: Path, runs: dict, t_final: float, reference: str = "moves"):
                  f"drift of the estimates th = theta_hat", fontsize=11)
     fig.tight_layout()
     path = out / "drift.png"
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=72)
     plt.close(fig)
     return path
 
@@ -304,7 +343,13 @@ def main(argv=None):
     summary.setdefault("meta", {})["reference_kind"] = ref
     summary_path.write_text(json.dumps(summary, indent=1))
     runs = load_runs(out)
-    path = plot(out, runs, a.t_final, ref) if runs else None
+    truths = {c: theta_true(c) for c in {c for c, _ in runs}}
+    for (c, v), d in runs.items():
+        if v in summary.get(f"case{c}", {}):
+            summary[f"case{c}"][v]["distance_to_true"] = distance_to_true(
+                d["t"], d["theta_hat"], truths[c])
+    summary_path.write_text(json.dumps(summary, indent=1))
+    path = plot(out, runs, a.t_final, ref, truths) if runs else None
     print(f"[drift] wrote {summary_path}" + (f" and {path}" if path else ""), flush=True)
     if a.table:
         print(table(summary))
