@@ -20,8 +20,9 @@ For the planar 2-link arm and chain7:
    value's ratio (sup over model.jerk_deviation_linear at margin 1, for comparison).
    States where the certificate fails are counted (the law would raise there).
 3. Case 3 (K diagonal): the CLI's box (+/-2 % theta_r, +/-6 % K, K = 500): the same
-   conservatism; and D1_hat's certificate over the widened projection box (the builder
-   still samples D1_hat, craig.check_invertible_over_box): rho(|D1c^-1| B) at the sampled
+   conservatism; and D1_hat's Neumann certificate over the widened projection box (the
+   builder proves D1_hat invertible by craig.certify_invertible_over_box's vertex argument
+   instead, where tractable; chain7 is sampled): rho(|D1c^-1| B) at the sampled
    configurations, where B bounds the rows' deviations (module doc of certified.py, applied
    to D1_hat's independent rows).
 

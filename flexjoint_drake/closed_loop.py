@@ -150,6 +150,10 @@ def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -
     record["f_bound"] = getattr(system.reference, "f_bound", None)
     record["bound"] = bound_kind(record["f_bound"])     # "certified" | "first-order" | "vertices"
     record["certificate_rho"] = getattr(system.reference, "rho", None)   # sampled max rho(E_bar)
+    d1 = getattr(system, "d1_certificate", None)        # Case 3: D1_hat invertible over the box
+    if d1 is not None:
+        record["d1_hat_invertible"] = d1.method          # "certified" | "sampled"
+        record["d1_hat_certificate"] = d1.record()
     result = simulate_nlink(system, opts.t_final, context, accuracy=opts.accuracy,
                             max_step=opts.max_step, integrator=opts.integrator,
                             bounds=opts.divergence, progress=progress, name=name or config.name,

@@ -39,7 +39,8 @@ Case 3 (Craig's law): Kp = lambda^2, Kv = 2 lambda, Q = I, gamma_inv = 0.005
 so the Case 2 value would be ~100x too fast on the planar arm), projection on.
 Case 3 takes any diagonal K (one --stiffness value per joint); the true K is
 K (1 + --k-error), inside the per-joint +/-6 % box, with a +/-2 % base-parameter
-box (wider boxes make the sampled D1_hat = K^-1 D singular on the planar arm).
+box (D1_hat = K^-1 D proven invertible over it on the planar arm; wider boxes make
+it singular there).
 
 Cost: the plain install has CasADi (compiled laws); the
 README's n-link section has the measured cost per evaluation and per run

@@ -11,8 +11,8 @@ runs compare the controllers, not the plants:
   k unknown) and a +/-3 % base-parameter box; Case 3 has K0 = diag(20, 20),
   each K_i in [18.8, 21.2], unknown, and a +/-2 % box (Case 3's box is the
   interval quotient of the theta_r and K bounds, and on the +/-3 %, +/-10 %
-  box of Case 2 the sampled D1_hat turns singular near the stretched arm,
-  q2 = 0: see craig.check_invertible_over_box);
+  box of Case 2 D1_hat turns singular near the stretched arm,
+  q2 = 0: see craig.certify_invertible_over_box);
 * desired moves: joint 1 0 -> 0.6 -> -0.3 -> 0 rad, joint 2 0 -> -0.5 -> 0.4
   -> 0 rad, C^4 rest-to-rest segments of 2 s each (then held);
 * start at rest on the trajectory with the motors pre-tensioned against

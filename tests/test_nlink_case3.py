@@ -249,6 +249,10 @@ def test_two_link_example_command_writes_figure_summary_and_csv(tmp_path):
     assert main(["two-link-example", "--t-final", "0.05", "--out", str(tmp_path)]) == 0
     runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
     assert set(runs) == {"two_link_case1", "two_link_case2", "two_link_case3"}
+    # D1_hat's invertibility over the +/-2 %, +/-6 % box is proven (tests/test_nlink_d1_certificate.py)
+    assert runs["two_link_case3"]["d1_hat_invertible"] == "certified"
+    assert runs["two_link_case3"]["d1_hat_certificate"]["joints"] == [1]
+    assert "d1_hat_invertible" not in runs["two_link_case2"]
     for run in runs.values():
         assert run["diverged"] is False and abs(run["t_final"] - 0.05) < 1e-12
         assert len(run["per_joint"]["max_abs_e1"]["whole"]) == 2 and run["V"]["initial"] > 0.0

@@ -30,17 +30,24 @@ Parameter projection (Craig; "needed to ensure the invertibility of D1^"):
 theta^ is kept in the box the parameter bounds give, theta_i in
 [theta_r lower, upper] / [K_i lower, upper] (interval division); a component
 at a bound whose unprojected rate points out of the box is frozen. The box
-guarantees D1^ invertible only if D1 is invertible for every theta in it:
-:func:`check_invertible_over_box` samples that (random q and theta in the
-box), and the builder refuses a box where the sampled D1^ gets singular. It
-is a sampled check, not a proof. The Neumann-series certificate of
-:mod:`.certified` applied to D1^'s independently estimated rows (centre D1c of the
-widened projection box, |D1^ - D1c| <= B elementwise, rho(|D1c^-1| B) < 1) would prove
-it at each configuration, but it does not hold on the boxes used here: sampled
-rho 1.56 (2-link) and 3.9 (chain7) on the CLI's +/-2 % theta_r, +/-6 % K box;
-it holds only from about +/-0.5 %, +/-2 % on the 2-link arm
-(benchmarks/certified_bound.py). The row-wise K scaling, harmless for
-invertibility, counts as a perturbation there.
+guarantees D1^ invertible only if D1 is invertible for every theta in it (the widened
+projection box, as theta^ may enter the band): :func:`certify_invertible_over_box`
+proves that (:mod:`.d1_certificate`). Row i of D1^ is linear in row i's own block
+theta_i only, so at a fixed q det D1^ is affine in each block separately and its minimum
+over the product box is attained at a vertex; det > 0 at every vertex is det > 0 on
+the whole box. Over q, det at each vertex is a trigonometric polynomial in the angles D
+depends on (the planar 2-link arm: q2 only), with exact FFT coefficients that bound
+|d det/dq_j|, so det >= (min over a grid) - L h / 2 > 0 covers the torus. Where that is
+not tractable (chain7: D depends on 6 angles) the builder samples (4096 random q and
+theta, :func:`check_invertible_over_box`, no proof) and says so: the run's summary
+records ``d1_hat_invertible`` "certified" or "sampled". The builder refuses a box where
+det D1^ <= 0 is found. Measured on the planar 2-link arm (K 20, 15): the CLI's
++/-2 % theta_r, +/-6 % K box certifies (det >= 8.0e-5, 128 vertices, 256 points over q2);
+along (2 %, 6 %) x s it certifies up to s = 1.167. The Neumann-series certificate of
+:mod:`.certified` applied to D1^'s rows (centre D1c, |D1^ - D1c| <= B, rho(|D1c^-1| B) < 1)
+does not hold on these boxes (sampled rho 1.56 on the 2-link arm, 3.9 on chain7): the
+row-wise K scaling, harmless for invertibility, counts as a perturbation there; the
+vertex argument is exact in theta.
 
 Step 2 (sliding) is the code of Cases 1 and 2 with per-joint nominal
 stiffness K0 and mismatch dK_i = max |K_i - K0_i| over the box:
@@ -75,6 +82,7 @@ from ..config import ConfigError
 from ..rigid import fast
 from ..rigid.regressor import sample_points
 from . import _linalg as _la
+from . import d1_certificate as _d1c
 from . import model
 from .model import MAX_CORNERS, NLinkBox
 
@@ -82,7 +90,8 @@ from .model import MAX_CORNERS, NLinkBox
 PROJECTION_BAND = 0.1
 
 __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
-           "check_invertible_over_box", "max_d1_hat_inverse_norm", "dead_zone_radius",
+           "check_invertible_over_box", "certify_invertible_over_box", "max_d1_hat_inverse_norm",
+           "dead_zone_radius",
            "craig_reference_signals", "craig_regressors", "fast_craig_reference_signals",
            "jerk_deviation_bound_diag", "jerk_deviation_linear_diag", "case3_theta",
            "project_rate", "projected_entry", "projection_band", "adaptation_terms", "d1_hat"]
@@ -201,7 +210,7 @@ def _sampled_d1_hat(reg, mask, lower, upper, samples, seed):
 
 
 def check_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, seed: int = 2,
-                              min_rcond: float = 1e-6) -> float:
+                              min_rcond: float = 1e-6, note: str = "sampled") -> float:
     """Smallest sampled 1/cond(D1^) over random q and theta in [lower, upper].
 
     ConfigError if it is below ``min_rcond`` or det D1^ takes both signs
@@ -209,19 +218,61 @@ def check_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, seed
 
     A sampled check (random q; half the points uniform in the box, half at
     random vertices, plus the all-lower and all-upper corners), not a proof
-    that D1^ is invertible on the whole box.
+    that D1^ is invertible on the whole box: :func:`certify_invertible_over_box` proves it
+    where tractable and calls this otherwise (``note`` heads the message's detail).
     """
-    M = _sampled_d1_hat(reg, mask, lower, upper, samples, seed)
+    return _check_sampled(_sampled_d1_hat(reg, mask, lower, upper, samples, seed), min_rcond, note)
+
+
+def _check_sampled(M, min_rcond=1e-6, note="sampled"):
+    """:func:`check_invertible_over_box` on the sampled D1^ ``M`` (samples, n, n)."""
     rcond = 1.0 / np.linalg.cond(M)
     worst = float(np.min(rcond))
     sign = np.sign(np.linalg.det(M))
     # det D1^ is continuous on the connected set (q, theta in the box): both signs => a zero
     if not worst > min_rcond or np.any(sign != sign[0]):
         raise ConfigError(f"Case 3 parameter box too wide: D1_hat = K^-1 D gets singular inside it "
-                          f"(sampled: det D1_hat changes sign: {bool(np.any(sign != sign[0]))}, "
+                          f"({note}: det D1_hat changes sign: {bool(np.any(sign != sign[0]))}, "
                           f"smallest 1/cond = {worst:.3g}, limit {min_rcond:g}); narrow the "
                           f"theta_r or K bounds")
     return worst
+
+
+def certify_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, seed: int = 2,
+                                strict: bool = False, **limits) -> _d1c.D1Certificate:
+    """Prove det D1^ > 0 for every q and every theta in [lower, upper] (:mod:`.d1_certificate`).
+
+    Returns a :class:`~.d1_certificate.D1Certificate`: ``method`` "certified" (the vertex
+    argument at fixed q, exact, and a grid over the joint angles D1^ depends on with a
+    Lipschitz bound from the determinant's exact trig coefficients) or, where that is not
+    tractable (more than ``MAX_JOINTS`` angles, e.g. chain7's 6; more than ``MAX_VERTICES``
+    vertices; T not a trig polynomial) or inconclusive, "sampled": then
+    :func:`check_invertible_over_box` (``samples``, ``seed``) runs and ``reason`` says why.
+
+    ConfigError "singular" when a grid point and vertex with det D1^ <= 0 is found (a real
+    sign change: D1^ is singular inside the box); with ``strict`` also when the certificate
+    is not obtained ("not certified": inconclusive or intractable) instead of sampling.
+    ``limits``: max_vertices, max_joints, max_grid_points, grid0 of
+    :func:`.d1_certificate.certify`.
+    """
+    cert, reason, singular = _d1c.certify(reg, mask, lower, upper, **limits)
+    if singular is not None:
+        det, q, theta = singular
+        raise ConfigError(
+            f"Case 3 parameter box too wide: D1_hat = K^-1 D is singular inside the (widened) "
+            f"projection box (certificate: det D1_hat = {det:.3g} <= 0 at q = "
+            f"{np.array2string(q, precision=4)} and the box vertex theta = "
+            f"{np.array2string(theta, precision=4)}, while det > 0 at the true parameters, which the "
+            f"box contains (K^-1 D, D positive definite): det changes sign in it); "
+            f"narrow the theta_r or K bounds")
+    if cert is not None:
+        return cert
+    if strict:
+        raise ConfigError(f"Case 3: D1_hat's invertibility over the projection box is not certified "
+                          f"({reason}); narrow the theta_r or K bounds or accept the sampled check")
+    M = _sampled_d1_hat(reg, mask, lower, upper, samples, seed)
+    _check_sampled(M, note=f"sampled, not certified: {reason}")
+    return _d1c.D1Certificate("sampled", float(np.linalg.det(M).min()), reason=reason)
 
 
 def max_d1_hat_inverse_norm(reg, mask, lower, upper, samples: int = 4096, seed: int = 3) -> float:
@@ -231,6 +282,10 @@ def max_d1_hat_inverse_norm(reg, mask, lower, upper, samples: int = 4096, seed: 
     the box, half at random vertices, plus the two extreme corners), more of
     them. A sampled maximum, **not a proven bound**: the supremum over the
     box can be larger (sigma_min is not monotone in theta, and q is sampled).
+    :func:`certify_invertible_over_box` gives a proven bound where it certifies
+    (``inverse_norm``: ||adj D1^||_F / det D1^ with the cofactors' vertex maxima; 2089
+    against this sampled 1615 on the CLI's 2-link box); the "auto" dead-zone radius still
+    uses this sampled value.
     ConfigError if det D1^ takes both signs among the samples (then D1^ is
     singular in the box and the supremum is infinite). Measured on the planar
     2-link arm (tests/test_nlink_dead_zone.py): on a +/-1 % theta_r, +/-5 % K

@@ -142,6 +142,9 @@ class NLinkDiagram:
     log_period: float | None = None
     #: The sliding port logged at every step of a sgn run (``chatter_step``), or None.
     step_log: object = None
+    #: Case 3 with projection: how D1_hat's invertibility over the widened projection box was
+    #: established (:class:`~.d1_certificate.D1Certificate`: "certified" or "sampled"), or None.
+    d1_certificate: object = None
 
     @property
     def n(self) -> int:
@@ -319,8 +322,10 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     lower, upper = craig.parameter_bounds(mask, box)
     adapt, band = craig.projection_band(lower, upper)
     lo_w, hi_w = lower - np.where(adapt, band, 0.0), upper + np.where(adapt, band, 0.0)
+    certificate = None
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
-        craig.check_invertible_over_box(reg, mask, lo_w, hi_w)
+        # proven where tractable (vertices x grid + Lipschitz), else sampled: certificate.method
+        certificate = craig.certify_invertible_over_box(reg, mask, lo_w, hi_w)
     if g["dead_zone"] == "auto":              # Remark 2 / 3 with the sampled max ||D1_hat^-1||
         if not g["projection"]:
             raise ConfigError("dead_zone 'auto' in Case 3 needs the projection: without it "
@@ -346,7 +351,9 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
         controller=sliding_controller(g, box, backend=backend, batch_size=N,
                                       detect_reaching=detect_reaching),
         monitor=LyapunovMonitor(g, N, law=laws.monitor_law(reg, mask=mask), backend=backend))
-    return _wire(systems, trajectories, disturbances, log_period, 3, chatter_step)
+    system = _wire(systems, trajectories, disturbances, log_period, 3, chatter_step)
+    system.d1_certificate = certificate
+    return system
 
 
 def _wire(systems, trajectories, disturbances, log_period, case,
