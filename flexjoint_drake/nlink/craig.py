@@ -42,8 +42,12 @@ not tractable (chain7: D depends on 6 angles) the builder samples (4096 random q
 theta, :func:`check_invertible_over_box`, no proof) and says so: the run's summary
 records ``d1_hat_invertible`` "certified" or "sampled". The builder refuses a box where
 det D1^ <= 0 is found. Measured on the planar 2-link arm (K 20, 15): the CLI's
-+/-2 % theta_r, +/-6 % K box certifies (det >= 8.0e-5, 128 vertices, 256 points over q2);
-along (2 %, 6 %) x s it certifies up to s = 1.167. The Neumann-series certificate of
++/-2 % theta_r, +/-6 % K box certifies (det >= 8.0e-5, 128 vertices, 256 points over q2).
+A box of :meth:`Case3Box.around` gives every theta_i component the relative half-width w
+with atanh w = atanh(theta_rel) + atanh(k_rel) (row scalings do not change det's sign), and
+it certifies up to w = 0.0932 (along (2 %, 6 %) x s: s = 1.1674; singular found from
+s = 1.1675, so the certificate is sharp; K only: k_rel 0.0932; at theta_rel 2 %: k_rel
+0.0734). The Neumann-series certificate of
 :mod:`.certified` applied to D1^'s rows (centre D1c, |D1^ - D1c| <= B, rho(|D1c^-1| B) < 1)
 does not hold on these boxes (sampled rho 1.56 on the 2-link arm, 3.9 on chain7): the
 row-wise K scaling, harmless for invertibility, counts as a perturbation there; the
