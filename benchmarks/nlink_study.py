@@ -1,130 +1,311 @@
 #!/usr/bin/env python
-"""Throughput of n-link Monte Carlo studies against a per-sample loop of single runs.
+"""Throughput of n-link Monte Carlo studies against a per-sample loop of single runs (issue 14).
 
-    python benchmarks/nlink_study.py [--samples 200] [--loop 3] [--chain7-samples 20]
-                                     [--memory 1000 10000] [--workers 2]
+    python benchmarks/nlink_study.py            # the issue's figures, ~20 min quiet, ~45 min under load
+    python benchmarks/nlink_study.py --quick    # smoke run, ~1 min: every part, small sizes
 
-Measured in one process (the machine is shared and noisy: compare the ratios):
+Everything is measured in one invocation (the machine is shared and noisy: the load
+average is recorded before and after each part; compare the ratios):
 
-1. 2-link arm, Case 2, 10 s runs, the default uncertainty: a study of ``--samples``
-   arms (``montecarlo``'s route: ensembles, fixed-step RK3, ``--workers`` processes)
-   against a loop of the library's own error-controlled single runs
-   (``flexjoint_drake.simulate`` of the same sampled arms, accuracy 1e-4, the n-link
-   default) over ``--loop`` of them. Reported: samples/s of each (start-up excluded:
-   the study's ``prepare`` is timed apart), their ratio, and the largest relative
-   difference of max |e1| between the two routes on the looped arms (matched accuracy).
-2. chain7, Case 2, 2 s runs (K = 500 N m/rad, uncertainty mass=0.02,inertia=0.02,J=0.05,
-   K=0.05, h = 0.5 ms): samples/s of a ``--chain7-samples`` study.
-3. Peak memory of the largest worker for 2-link studies of each ``--memory`` size
-   (0.5 s runs, so that the large one is affordable; the memory of a batch does not
-   depend on the run length, only the log): flat in the number of samples when the
-   batches are.
+1. **2-link arm, Case 2, 10 s runs**, the default uncertainty. The study is run as a user
+   runs it, ``flexjoint-drake montecarlo --model two-link --case 2 --samples N --seed 1
+   --t-final 10`` (a subprocess, ``--workers`` processes; its own ``summary.json`` gives
+   samples/s over the sampling, start-up apart). Then, in this process, a per-sample loop
+   of the library's own single runs, ``flexjoint_drake.simulate``, of the same sampled
+   arms (samples 0 .. ``--loop``-1, rebuilt from the study's seeds) in two variants:
 
-The last line of stdout is one JSON object with every figure. Not collected by pytest.
+   * ``fixed``: the same fixed-step RK3 at the ensemble's step (1 ms): the same
+     discretisation, hence the same accuracy by construction (Drake's RK3 in the single
+     run, the numpy stepper repeating it in the ensemble; the single run also isolates
+     its reaching-time witness, so a few steps differ);
+   * ``adaptive``: error-controlled RK3 at simulate's n-link default accuracy 1e-4.
+
+   The accuracy of each route is stated against a reference single run of sample 0
+   (error-controlled RK3 at ``--reference-accuracy``, default 1e-8): the relative error
+   of max |e1|, the error of max |u|, and max |e1| over the last second. The ratio
+   "study / loop" divides the study's samples/s by the loop's on the same cores: the
+   loop's single-process rate times ``--workers`` (ideal scaling, which favours the loop).
+   Targets: >= 10 samples/s and >= 10x the loop (the faster of its two variants).
+2. **chain7, Case 2, 2 s runs**, K = 500 N m/rad (the ``[options]`` of a study file), the
+   default uncertainty, fixed step ``--chain7-step`` (default 2e-4 s: the CLI's 1 ms and
+   5e-4, 4e-4 s diverge at ~0.8 s, 2.5e-4 s stays bounded but reaches max |u| ~ 1e5 N m
+   against ~39 N m; 2e-4 s matches the error-controlled single run, which the loop
+   here checks). With ``--cold`` (default) the study runs on an empty compile cache
+   (``FLEXJOINT_DRAKE_CACHE``), so its start-up line is the compile of chain7's laws; a
+   second, tiny study on that cache gives the warm start-up. Target >= 2 samples/s.
+3. **Peak memory per worker** (the largest worker's VmHWM, ``summary.json``
+   ``timing.peak_rss_mb.largest_worker``) of 2-link Case 2 studies of each ``--memory``
+   size at a fixed ``--memory-batch`` (so that flat means: does not grow with the number
+   of samples), ``--memory-t-final`` s runs (default 10, the issue's runs). A study of part
+   1 with the same size, batch and length is reused, not run again.
+
+The last line of stdout is one JSON object with every figure (``--json FILE`` also writes
+it). Not collected by pytest.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-from flexjoint_drake import simulate
-from flexjoint_drake.nlink.uncertainty import Uncertainty, sample_arms
-from flexjoint_drake.nlink import build_nlink_diagram
-from flexjoint_drake.study.arms import ArmStudySpec, prepare
-from flexjoint_drake.study.run import run_study
-
-CHAIN7 = Path(__file__).resolve().parents[1] / "flexjoint_drake" / "rigid" / "data" / "chain7.urdf"
+ROOT = Path(__file__).resolve().parents[1]
+CHAIN7 = ROOT / "flexjoint_drake" / "rigid" / "data" / "chain7.urdf"
 
 
-def _study(spec, workers, batch_size=None):
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def _montecarlo(args: list[str], out: Path, env: dict | None = None) -> dict:
+    """Run ``flexjoint-drake montecarlo ARGS --out OUT`` as a user would (a new process);
+    returns its summary.json with the outer wall time (process start included) and the load."""
+    cmd = [sys.executable, "-m", "flexjoint_drake", "montecarlo", *args, "--out", str(out),
+           "--no-plot", "--no-progress", "--overwrite"]
+    shown = "flexjoint-drake montecarlo " + " ".join(args)
+    print(f"$ {shown}", flush=True)
+    load0 = _load()
     t0 = time.perf_counter()
-    startup = prepare(spec)
-    t_prep = time.perf_counter() - t0
-    with tempfile.TemporaryDirectory() as out:
-        s = run_study(spec, out, backend="processes" if workers > 1 else "serial", workers=workers,
-                      batch_size=batch_size, progress=False, plot=False, startup=startup)
-    return s, t_prep
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})})
+    wall = time.perf_counter() - t0
+    print(proc.stdout.rstrip(), flush=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{shown} exited {proc.returncode}:\n{proc.stderr[-3000:]}")
+    summary = json.loads((out / "summary.json").read_text())
+    t = summary["timing"]
+    return {"command": shown, "samples": summary["study"]["samples"],
+            "samples_per_s": t["samples_per_s"], "sampling_s": t["sampling_s"],
+            "startup_s": t["startup_s"], "wall_time_s": t["wall_time_s"],
+            "process_wall_s": round(wall, 2), "workers": t["workers"], "batch_size": t["batch_size"],
+            "peak_rss_mb": t["peak_rss_mb"], "counts": summary["counts"],
+            "load_before": load0, "load_after": _load(), "_summary": summary}
 
 
-def two_link(samples, loop, workers) -> dict:
-    spec = ArmStudySpec(samples=samples, seed=1, cases=(2,), options={"t_final": 10.0})
-    s, t_prep = _study(spec, workers)
-    # the same arms as single runs (the first `loop` samples), error-controlled
+def _spec_of(summary: dict):
+    from flexjoint_drake.study.arms import ArmStudySpec
+    names = {f.name for f in dataclasses.fields(ArmStudySpec)}
+    return ArmStudySpec.from_dict({k: v for k, v in summary["study"].items() if k in names})
+
+
+def _rows(out: Path) -> dict:
+    from flexjoint_drake.study import load_samples
+    return load_samples(out)
+
+
+def _single(spec, case: int, index: int, fixed_step, accuracy: float = 1e-4) -> dict:
+    """Sample ``index`` of ``spec`` as one ``simulate`` run (fixed_step None: error-controlled)."""
+    from flexjoint_drake import simulate
+    from flexjoint_drake.nlink.uncertainty import sample_arms
     from flexjoint_drake.study.arms import _prepared
-    config, _ = _prepared(spec, 2)
-    config = config.replace(simulation=config.simulation.replace(fixed_step=None))
-    arms, _, _ = sample_arms(config.nominal_arm, spec.uncertainty, 2,
-                             [spec.sample_seed(i) for i in range(loop)])
-    walls, e1_single = [], []
-    for i in range(loop):
-        t0 = time.perf_counter()
-        system = build_nlink_diagram(arms.sample(i), config.nominal_arm, box=config.box,
-                                     gains=config.gains, trajectories=config.trajectories,
-                                     disturbances=config.disturbances,
-                                     theta_hat0=config.theta_hat0,
-                                     log_period=config.simulation.log_period)
-        res = simulate(config, system=system)
-        walls.append(time.perf_counter() - t0)
-        e1_single.append(res.summary()["max_abs_e1"]["whole"])
-    with tempfile.TemporaryDirectory() as out:     # the looped arms' study rows, for accuracy
-        run_study(ArmStudySpec(samples=loop, seed=1, cases=(2,), options={"t_final": 10.0}),
-                  out, backend="serial", progress=False, plot=False)   # the same first arms
-        from flexjoint_drake.study import load_samples
-        e1_ens = load_samples(out)["max_abs_e1"]
-    loop_rate = loop / sum(walls)
-    return {"samples": samples, "workers": workers, "study_samples_per_s": s["samples_per_s"],
-            "study_wall_s": s["wall_time_s"], "prepare_s": round(t_prep, 2),
-            "loop_samples_per_s": round(loop_rate, 4), "loop_wall_s_per_sample": round(sum(walls) / loop, 2),
-            "ratio": round(s["samples_per_s"] / loop_rate, 1),
-            "max_abs_e1_rel_diff": float(np.max(np.abs(np.array(e1_ens) / np.array(e1_single) - 1))),
-            "counts": s["counts"], "peak_rss_mb": s["timing"]["peak_rss_mb"]}
+    config, _ = _prepared(spec, case)
+    t0 = time.perf_counter()
+    arm = sample_arms(config.nominal_arm, spec.uncertainty, case, [spec.sample_seed(index)])[0]
+    run = config.replace(true_arm=arm, simulation=config.simulation.replace(
+        fixed_step=fixed_step, accuracy=accuracy))
+    res = simulate(run)           # builds its own diagram, as a user's loop would
+    wall = time.perf_counter() - t0
+    s = res.summary()
+    u = np.asarray(res.signals["u"])
+    return {"wall_s": wall, "steps": int(res.steps), "diverged": bool(res.diverged),
+            "max_abs_e1": s["max_abs_e1"]["whole"],
+            "max_abs_e1_last_second": s["max_abs_e1"]["last_second"],
+            "max_abs_u": float(np.nanmax(np.abs(u)))}
 
 
-def chain7(samples, workers) -> dict:
-    spec = ArmStudySpec(samples=samples, seed=1, model=str(CHAIN7), cases=(2,),
-                        uncertainty=Uncertainty.parse("mass=0.02,inertia=0.02,J=0.05,K=0.05"),
-                        options={"t_final": 2.0, "stiffness": [500.0]}, fixed_step=5e-4)
-    s, t_prep = _study(spec, workers)
-    return {"samples": samples, "workers": workers, "study_samples_per_s": s["samples_per_s"],
-            "study_wall_s": s["wall_time_s"], "prepare_s": round(t_prep, 2), "counts": s["counts"]}
+def _loop(spec, case: int, count: int, step: float, variants=("fixed", "adaptive")) -> dict:
+    """The per-sample loop, variants alternated sample by sample (same load for both)."""
+    runs = {v: [] for v in variants}
+    for i in range(count):
+        for v in variants:
+            r = _single(spec, case, i, step if v == "fixed" else None)
+            runs[v].append(r)
+            print(f"  loop {v} sample {i}: {r['wall_s']:.2f} s, {r['steps']} steps, "
+                  f"max|e1| {r['max_abs_e1']:.6e}, max|u| {r['max_abs_u']:.4g}", flush=True)
+    return runs
 
 
-def memory(sizes, workers) -> dict:
+def _accuracy(study_rows: dict, label: str, runs: dict, ref: dict | None) -> dict:
+    """Study row vs loop runs on the same samples; each route vs the reference (sample 0)."""
+    idx = [k for k, c in enumerate(study_rows["controller"]) if c == label]
+    ens = {m: np.asarray(study_rows[m], float)[idx]
+           for m in ("max_abs_e1", "max_abs_e1_last_second", "max_abs_u")}
     out = {}
-    for n in sizes:
-        spec = ArmStudySpec(samples=n, seed=2, cases=(2,), options={"t_final": 0.5})
-        s, _ = _study(spec, workers, batch_size=500)
-        out[str(n)] = {"largest_worker_mb": s["timing"]["peak_rss_mb"]["largest_worker"],
-                       "samples_per_s": s["samples_per_s"]}
+    for v, rs in runs.items():
+        n = len(rs)
+        e = np.array([r["max_abs_e1"] for r in rs])
+        u = np.array([r["max_abs_u"] for r in rs])
+        out[f"study_vs_{v}"] = {
+            "max_abs_e1_rel_diff": float(np.max(np.abs(ens["max_abs_e1"][:n] / e - 1))),
+            "max_abs_u_rel_diff": float(np.max(np.abs(ens["max_abs_u"][:n] / u - 1))),
+            "max_abs_e1_last_second_abs_diff": float(np.max(np.abs(
+                ens["max_abs_e1_last_second"][:n] - [r["max_abs_e1_last_second"] for r in rs])))}
+    if ref is not None:
+        routes = {"study": {m: float(ens[m][0]) for m in ens},
+                  **{v: rs[0] for v, rs in runs.items()}}
+        out["vs_reference_sample0"] = {
+            name: {"max_abs_e1_rel_err": abs(r["max_abs_e1"] / ref["max_abs_e1"] - 1),
+                   "max_abs_u_rel_err": abs(r["max_abs_u"] / ref["max_abs_u"] - 1),
+                   "max_abs_e1_last_second": r["max_abs_e1_last_second"]}
+            for name, r in routes.items()}
+        out["reference_sample0"] = {k: ref[k] for k in ("max_abs_e1", "max_abs_e1_last_second",
+                                                         "max_abs_u", "steps", "wall_s")}
+    return out
+
+
+def _strip(study: dict) -> dict:
+    return {k: v for k, v in study.items() if not k.startswith("_")}
+
+
+def two_link(a, tmp: Path) -> dict:
+    out = tmp / "two_link"
+    args = ["--model", "two-link", "--case", "2", "--samples", str(a.samples), "--seed", "1",
+            "--t-final", str(a.t_final), "--workers", str(a.workers)]
+    study = _montecarlo(args, out)
+    spec = _spec_of(study["_summary"])
+    step = spec.step(2)
+    load0 = _load()
+    runs = _loop(spec, 2, a.loop, step)
+    ref = None
+    if a.reference_accuracy:
+        ref = _single(spec, 2, 0, None, a.reference_accuracy)
+        print(f"  reference (accuracy {a.reference_accuracy:g}) sample 0: {ref['wall_s']:.1f} s, "
+              f"{ref['steps']} steps, max|e1| {ref['max_abs_e1']:.6e}, max|u| {ref['max_abs_u']:.4g}",
+              flush=True)
+    loop = {v: {"samples_per_s_one_process": round(len(rs) / sum(r["wall_s"] for r in rs), 4),
+                "s_per_sample": round(sum(r["wall_s"] for r in rs) / len(rs), 3),
+                "steps_per_sample": round(float(np.mean([r["steps"] for r in rs])))}
+            for v, rs in runs.items()}
+    rate = study["samples_per_s"]
+    for v in loop:
+        on_cores = loop[v]["samples_per_s_one_process"] * a.workers
+        loop[v]["samples_per_s_on_workers_cores"] = round(on_cores, 4)
+        loop[v]["study_over_loop"] = round(rate / on_cores, 1)
+        loop[v]["study_over_loop_one_process"] = round(rate / loop[v]["samples_per_s_one_process"], 1)
+    best = max(loop.values(), key=lambda x: x["samples_per_s_one_process"])
+    result = {**_strip(study), "t_final": a.t_final, "fixed_step": step,
+              "loop": {"count": a.loop, "variants": loop, "load_before": load0, "load_after": _load(),
+                       "accuracy": _accuracy(_rows(out), "case2", runs, ref),
+                       "reference_accuracy": a.reference_accuracy},
+              "targets": {"samples_per_s >= 10": rate >= 10,
+                          "study/loop >= 10 (faster loop, on the same cores)":
+                              rate / (best["samples_per_s_one_process"] * a.workers) >= 10}}
+    return result
+
+
+def chain7(a, tmp: Path) -> dict:
+    out = tmp / "chain7"
+    toml = tmp / "chain7.toml"
+    toml.write_text("[options]\nstiffness = [500.0]\n")
+    env = {}
+    cache = None
+    if a.cold:
+        cache = tempfile.mkdtemp(prefix="fjd-cache-", dir=tmp)
+        env["FLEXJOINT_DRAKE_CACHE"] = cache
+    base = ["--study", str(toml), "--model", str(CHAIN7.relative_to(ROOT)), "--case", "2",
+            "--fixed-step", str(a.chain7_step), "--seed", "1"]
+    study = _montecarlo(base + ["--samples", str(a.chain7_samples), "--t-final",
+                                str(a.chain7_t_final), "--workers", str(a.workers)], out, env)
+    result = {**_strip(study), "cold_cache": a.cold, "fixed_step": a.chain7_step,
+              "stiffness": 500.0, "t_final": a.chain7_t_final}
+    if a.cold:     # the warm start-up: the same laws from the cache just filled (0.1 s: >= the envelope period)
+        warm = _montecarlo(base + ["--samples", "1", "--t-final", "0.1", "--backend", "serial"],
+                           tmp / "chain7_warm", env)
+        result["warm_startup_s"] = warm["startup_s"]
+    rows = _rows(out)
+    q = study["_summary"]["quantiles"]["case2"]
+    result["max_abs_u_quantiles"] = {k: q["max_abs_u"].get(k) for k in ("q50", "q95", "max")}
+    if a.chain7_loop:
+        spec = _spec_of(study["_summary"])
+        runs = _loop(spec, 2, a.chain7_loop, a.chain7_step, variants=("adaptive",))
+        rs = runs["adaptive"]
+        one = len(rs) / sum(r["wall_s"] for r in rs)
+        result["loop"] = {"count": a.chain7_loop, "variant": "adaptive (accuracy 1e-4)",
+                          "samples_per_s_one_process": round(one, 4),
+                          "study_over_loop": round(study["samples_per_s"] / (one * a.workers), 1),
+                          "accuracy": _accuracy(rows, "case2", runs, None)}
+    result["targets"] = {"samples_per_s >= 2": study["samples_per_s"] >= 2}
+    return result
+
+
+def memory(a, tmp: Path, reuse: dict | None) -> dict:
+    out = {}
+    for n in a.memory:
+        if (reuse and reuse["samples"] == n and reuse["batch_size"] == a.memory_batch
+                and reuse["t_final"] == a.memory_t_final):
+            s, reused = reuse, True
+        else:
+            s, reused = _strip(_montecarlo(
+                ["--model", "two-link", "--case", "2", "--samples", str(n), "--seed", "1",
+                 "--t-final", str(a.memory_t_final), "--workers", str(a.workers),
+                 "--batch-size", str(a.memory_batch)], tmp / f"memory_{n}")), False
+        out[str(n)] = {"largest_worker_mb": s["peak_rss_mb"]["largest_worker"],
+                       "this_process_mb": s["peak_rss_mb"]["this_process"],
+                       "batch_size": s["batch_size"], "samples_per_s": s["samples_per_s"],
+                       "sampling_s": s["sampling_s"], "t_final": a.memory_t_final,
+                       "reused_from_two_link": reused, "load_before": s["load_before"],
+                       "load_after": s["load_after"], "command": s["command"]}
+        print(f"memory {n}: {out[str(n)]}", flush=True)
     return out
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--samples", type=int, default=200)
-    p.add_argument("--loop", type=int, default=3)
-    p.add_argument("--chain7-samples", type=int, default=20)
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run: small sizes and short runs (the figures mean little)")
+    p.add_argument("--samples", type=int, default=1000, help="2-link study size (default 1000)")
+    p.add_argument("--t-final", type=float, default=10.0, help="2-link run length [s] (default 10)")
+    p.add_argument("--loop", type=int, default=3, help="samples in the per-sample loop (default 3)")
+    p.add_argument("--reference-accuracy", type=float, default=1e-8,
+                   help="accuracy of the reference run of sample 0 (0: none; default 1e-8)")
+    p.add_argument("--chain7-samples", type=int, default=400)
+    p.add_argument("--chain7-t-final", type=float, default=2.0)
+    p.add_argument("--chain7-step", type=float, default=2e-4)
+    p.add_argument("--chain7-loop", type=int, default=1, help="chain7 loop samples (default 1)")
+    p.add_argument("--cold", action=argparse.BooleanOptionalAction, default=True,
+                   help="chain7 on an empty compile cache (default; --no-cold: the user's cache)")
     p.add_argument("--memory", type=int, nargs="*", default=[1000, 10000])
+    p.add_argument("--memory-batch", type=int, default=500)
+    p.add_argument("--memory-t-final", type=float, default=10.0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--skip", nargs="*", default=[], choices=("two-link", "chain7", "memory"))
+    p.add_argument("--json", default=None, help="also write the JSON result here")
     a = p.parse_args(argv)
-    result = {}
-    if "two-link" not in a.skip:
-        result["two_link_case2_10s"] = two_link(a.samples, a.loop, a.workers)
-        print("2-link:", result["two_link_case2_10s"], flush=True)
-    if "chain7" not in a.skip:
-        result["chain7_case2_2s"] = chain7(a.chain7_samples, a.workers)
-        print("chain7:", result["chain7_case2_2s"], flush=True)
-    if "memory" not in a.skip and a.memory:
-        result["memory_two_link_0.5s"] = memory(a.memory, a.workers)
-        print("memory:", result["memory_two_link_0.5s"], flush=True)
-    print(json.dumps(result))
+    if a.quick:
+        a.samples, a.t_final, a.loop, a.reference_accuracy = 40, 1.0, 1, 0.0
+        a.chain7_samples, a.chain7_t_final, a.chain7_loop, a.cold = 4, 0.2, 0, False
+        a.memory, a.memory_batch, a.memory_t_final = [40, 120], 20, 1.0
+    result = {"argv": sys.argv[1:] if argv is None else list(argv), "cpus": os.cpu_count(),
+              "load_start": _load()}
+    with tempfile.TemporaryDirectory(prefix="nlink_study-") as d:
+        tmp = Path(d)
+        parts = [("two-link", "two_link_case2", lambda: two_link(a, tmp)),
+                 ("chain7", "chain7_case2", lambda: chain7(a, tmp)),
+                 ("memory", "memory_two_link_case2",
+                  lambda: memory(a, tmp, result.get("two_link_case2")))]
+        for name, key, run in parts:
+            if name in a.skip or (name == "memory" and not a.memory):
+                continue
+            try:          # a part that fails is recorded; the others still run
+                result[key] = run()
+            except Exception as exc:  # noqa: BLE001
+                result[key] = {"error": f"{type(exc).__name__}: {exc}"}
+            print(f"{name}:", json.dumps(result[key]), flush=True)
+            if a.json:    # what was measured so far, in case a later part is interrupted
+                Path(a.json).write_text(json.dumps(result) + "\n")
+    result["load_end"] = _load()
+    line = json.dumps(result)
+    if a.json:
+        Path(a.json).write_text(line + "\n")
+    print(line)
     return result
 
 
