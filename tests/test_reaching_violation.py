@@ -243,3 +243,22 @@ def test_one_link_ensemble_reports_the_violation():
     from flexjoint_drake.spong import SpongConfig, simulate_spong_ensemble
     sp = simulate_spong_ensemble(SpongConfig(simulation=SimulationOptions(t_final=0.2)), plants[:1])
     assert np.isnan(sp.metrics["reaching_violation"][0])
+
+
+def test_summary_counts_a_diverged_sample_apart():
+    """The study summary's reaching_condition: ok samples within the resolution are "held";
+    a diverged one within it held only until its divergence; errors are not measured."""
+    import numpy as np
+
+    from flexjoint_drake.ensemble import REACHING_RESOLUTION
+    from flexjoint_drake.study.plots import reaching_condition_summary
+    status = np.array(["ok", "ok", "diverged", "diverged", "error"])
+    v = np.array([0.0, 2.0, 0.0, 5.0, np.nan])
+    rc = reaching_condition_summary({"reaching_violation": v}, status)
+    assert rc["measured"] == 4 and rc["held"] == 1 and rc["held_until_divergence"] == 1
+    assert rc["fraction_held"] == 0.25 and rc["largest_violation"] == 5.0
+    # a violation at the resolution itself counts as held (<=), just above it does not
+    edge = reaching_condition_summary(
+        {"reaching_violation": np.array([REACHING_RESOLUTION, 1.01 * REACHING_RESOLUTION])},
+        np.array(["ok", "ok"]))
+    assert edge["held"] == 1

@@ -222,9 +222,11 @@ def cli_main(a) -> int:
               f"max|u| 95 % {_num(q['max_abs_u'].get('q95'))} N m")
         rc = summary.get("reaching_condition", {}).get(c, {})
         if rc.get("measured"):
+            until = rc.get("held_until_divergence")
             print(f"    reaching condition held in {rc['held']} of {rc['measured']} samples "
-                  f"({rc['fraction_held']:.3f}; violation <= {rc['resolution']:g}), largest "
-                  f"violation {_num(rc['largest_violation'])} rad^2/s^3")
+                  f"({rc['fraction_held']:.3f}; violation <= {rc['resolution']:g})"
+                  + (f", until their divergence in {until} diverged ones" if until else "")
+                  + f"; largest violation {_num(rc['largest_violation'])} rad^2/s^3")
     t = summary["timing"]
     print(f"  {t['samples_this_run']} samples in {t['sampling_s']:.1f} s "
           f"({_num(t['samples_per_s'])} samples/s after {t['startup_s']:.1f} s start-up; "

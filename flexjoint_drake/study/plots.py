@@ -146,14 +146,18 @@ def _quantiles(v) -> dict:
 
 def reaching_condition_summary(d: dict, status) -> dict:
     """How many of the measured samples (status ok or diverged, finite violation) held the
-    reaching condition (violation <= REACHING_RESOLUTION), and the fraction."""
+    reaching condition (violation <= REACHING_RESOLUTION) over the whole run, and the
+    fraction. A diverged sample is measured up to its divergence: where the condition held
+    until then it counts in ``held_until_divergence``, not in ``held``."""
     v = np.asarray(d["reaching_violation"], float) if "reaching_violation" in d \
         else np.full(len(status), np.nan)           # an older study's samples.csv: none
     measured = (status != "error") & np.isfinite(v)
-    held = measured & (np.where(measured, v, np.inf) <= REACHING_RESOLUTION)
+    within = measured & (np.where(measured, v, np.inf) <= REACHING_RESOLUTION)
+    held, until = within & (status == "ok"), within & (status == "diverged")
     n, k = int(np.count_nonzero(measured)), int(np.count_nonzero(held))
     worst = float(np.max(v[measured])) if n else None
-    return {"measured": n, "held": k, "fraction_held": k / n if n else None,
+    return {"measured": n, "held": k, "held_until_divergence": int(np.count_nonzero(until)),
+            "fraction_held": k / n if n else None,
             "largest_violation": worst, "resolution": REACHING_RESOLUTION}
 
 
