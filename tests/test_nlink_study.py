@@ -253,3 +253,48 @@ def test_urdf_arm_study_tracks_and_holds_the_reaching_condition(tmp_path):
         # the condition was in force: sigma started outside the layer and reached it later
         # (measured 0.72-0.76 s in Cases 1, 2; 0.05 s in Case 3)
         assert np.all(data["reaching_time"][rows] > 0.02)
+
+
+def test_arm_study_figures_read_at_a_glance(tmp_path, monkeypatch):
+    """cases.png: a row whose values span decades (Case 3's |e1| ~1e3 x Case 1's) is drawn on
+    a log axis with log bins, a row that does not on a linear one; envelope.png has no
+    'fraction running' row when no sample diverged (a flat line at 1), and has it when one did."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from flexjoint_drake.plotting import plt
+    from flexjoint_drake.study.arm_plots import CASE_METRICS, plot_arm_study
+
+    figures = []
+    monkeypatch.setattr(plt, "close", lambda fig: figures.append(fig))
+    rng = np.random.default_rng(0)
+    cases = ("case1", "case3")
+    spec = SimpleNamespace(controllers=cases, model="two-link", seed=1,
+                           uncertainty=SimpleNamespace(to_text=lambda: "mass=0.03"))
+
+    def per(scale, status):
+        d = {m: rng.uniform(1.0, 2.0, 50) * scale for m in CASE_METRICS}
+        d["max_abs_u"] = rng.uniform(50.0, 60.0, 50)       # the same size in both cases
+        return {**d, "status": np.array(status)}
+
+    summary = {"study": {"completed": 50, "t_final": 2.0},
+               "counts": {c: {"ok": 50, "diverged": 0, "error": 0} for c in cases}}
+    t = np.linspace(0.0, 2.0, 41)
+    for diverged in (False, True):
+        figures.clear()
+        status = ["ok"] * 50
+        alive = np.full(len(t), 50.0)
+        if diverged:
+            alive[20:] = 49.0
+        data = {"case1": per(1e-5, status), "case3": per(1e-2, status)}
+        env = {c: (t, np.tile(np.linspace(1e-4, 1e-3, len(t)), (5, 1)), alive) for c in cases}
+        assert plot_arm_study(spec, tmp_path, data, env, summary) == ["cases.png", "envelope.png"]
+        cases_fig, envelope_fig = figures
+        scales = {ax.get_xlabel(): ax.get_xscale() for ax in cases_fig.axes}
+        assert scales[CASE_METRICS["max_abs_e1"] + " (log scale)"] == "log"
+        assert scales[CASE_METRICS["max_abs_u"]] == "linear"
+        ylabels = [ax.get_ylabel() for ax in envelope_fig.axes]
+        assert ("fraction running" in ylabels) is diverged
+        assert len(envelope_fig.axes) == (4 if diverged else 2)
+        assert (tmp_path / "cases.png").stat().st_size > 20_000    # a real picture

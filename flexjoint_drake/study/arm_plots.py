@@ -1,10 +1,12 @@
 """The figures of an n-link study (:class:`~.arms.ArmStudySpec`): the cases side by side.
 
 ``cases.png``: per case (columns) the histograms of the per-sample metrics (rows),
-on shared axes per row so the cases compare at a glance; a metric that is the same
+on shared axes per row so the cases compare at a glance (log-spaced bins on a log
+axis where the row's values span more than two decades); a metric that is the same
 for every sample (e.g. identically 0) is named in text instead of a one-bar
 histogram. ``envelope.png``: per case the quantiles over the samples of
-max_j |e1_j|(t), on a log axis, with the fraction of samples still running.
+max_j |e1_j|(t), on a log axis, with the fraction of samples still running when some
+sample diverged (the title says when none did).
 """
 
 from __future__ import annotations
@@ -43,7 +45,11 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
         ok = {c: per[c][m][(per[c]["status"] == "ok") & np.isfinite(per[c][m])] for c in cases}
         values = np.concatenate(list(ok.values()))
         spread = len(values) and np.ptp(values) > 1e-12 * max(1.0, np.max(np.abs(values)))
-        bins = np.linspace(values.min(), values.max(), 31) if spread else None
+        # cases whose values differ by orders of magnitude (Case 3's |e1| ~1e3 x Cases 1-2's)
+        # share log-spaced bins on a log axis, so that each case's histogram is visible
+        logx = bool(spread and values.min() > 0.0 and values.max() / values.min() > 100.0)
+        bins = (np.geomspace(values.min(), values.max(), 31) if logx else
+                np.linspace(values.min(), values.max(), 31) if spread else None)
         for k, c in enumerate(cases):
             ax = axes[r, k]
             v = ok[c]
@@ -60,7 +66,9 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
                         if rc.get("measured") else "")
                 ax.set_title(f"Case {c[-1]} (ok {n['ok']}, diverged {n['diverged']}, "
                              f"error {n['error']}){held}", fontsize=10)
-            ax.set_xlabel(label, fontsize=9)
+            if logx:
+                ax.set_xscale("log")
+            ax.set_xlabel(label + (" (log scale)" if logx else ""), fontsize=9)
             ax.grid(True, alpha=0.3)
             if k == 0:
                 ax.set_ylabel("samples")
@@ -70,8 +78,12 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
     plt.close(fig)
     written.append("cases.png")
 
-    fig, axes = plt.subplots(2, len(cases), figsize=(4.8 * len(cases) + 1, 6), squeeze=False,
-                             sharex=True, sharey="row", gridspec_kw={"height_ratios": [3, 1]})
+    # the fraction still running: a row only when some sample diverged (else a flat line at 1)
+    running = any(np.any(envelopes[c][2] < max(1, len(per[c]["status"]))) for c in cases)
+    fig, axes = plt.subplots(2 if running else 1, len(cases),
+                             figsize=(4.8 * len(cases) + 1, 6 if running else 4.6), squeeze=False,
+                             sharex=True, sharey="row",
+                             gridspec_kw={"height_ratios": [3, 1] if running else [1]})
     for k, c in enumerate(cases):
         t, q, alive = envelopes[c]
         n = max(1, len(per[c]["status"]))
@@ -87,6 +99,9 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
         ax.legend(fontsize=8)
         if k == 0:
             ax.set_ylabel("max over joints |e1| [rad]")
+        if not running:
+            ax.set_xlabel("time t [s]")
+            continue
         ax2 = axes[1, k]
         ax2.plot(t, alive / n, color="k")
         ax2.set_ylim(-0.02, 1.02)
@@ -94,8 +109,9 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
         ax2.grid(True, alpha=0.3)
         if k == 0:
             ax2.set_ylabel("fraction running")
-    fig.suptitle("Tracking error across the sampled arms, by case\n" + _title(spec, summary),
-                 fontsize=10)
+    fig.suptitle("Tracking error across the sampled arms, by case"
+                 + ("" if running else " (no sample diverged: all run to the end)") + "\n"
+                 + _title(spec, summary), fontsize=10)
     fig.tight_layout()
     fig.savefig(out / "envelope.png", dpi=100)
     plt.close(fig)
