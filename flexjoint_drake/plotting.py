@@ -27,7 +27,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import is_color_like
 
-__all__ = ["plot_run", "plot_runs", "plot_arm_run", "clip_spikes", "draw_signal",
+__all__ = ["plot_run", "plot_runs", "plot_arm_run", "clip_spikes", "clipped_legend", "draw_signal",
            "draw_lyapunov", "sign_sampling", "chatter_of", "top_title", "wrap_lines",
            "BAND_BINS"]
 
@@ -217,8 +217,31 @@ def clip_spikes(ax, series, unit: str = "") -> list:
                             label=f"{name + ': ' if name else ''}off scale, peak "
                                   f"{x[i, j]:.3g}{unit}{joint} at t = {t[i]:.3g} s")
             mark.set_gid(CLIPPED_PEAK)
+            mark.clipped_peak = (name, float(x[i, j]), float(t[i]))   # for clipped_legend
             marks.append(mark)
     return marks
+
+
+def clipped_legend(ax, marks, unit: str = "", **legend_kw):
+    """A legend of :func:`clip_spikes`' ``marks`` with one entry per signal (its peaks above
+    and below, and by when they occur) rather than one per triangle: for panels where
+    several signals are clipped at once. Returns the legend."""
+    from matplotlib.lines import Line2D
+    groups: dict = {}
+    for mark in marks:
+        name, value, t = mark.clipped_peak
+        groups.setdefault(name, []).append((mark, value, t))
+    handles = []
+    for name, items in groups.items():
+        peaks = " / ".join(f"{v:.3g}" for _, v, _ in items)
+        first = items[0][0]
+        handles.append(Line2D([], [], marker=first.get_marker(), color=first.get_color(),
+                              ls="none", ms=7,
+                              label=f"{name + ': ' if name else ''}off scale, peak"
+                                    f"{'s' * (len(items) > 1)} {peaks}{unit} "
+                                    f"(t <= {max(t for *_, t in items):.2g} s)"))
+    legend_kw.setdefault("fontsize", 7)
+    return ax.legend(handles=handles, **legend_kw)
 
 
 def draw_lyapunov(ax, series, unit: str = "", floor: float = 1e-300) -> bool:

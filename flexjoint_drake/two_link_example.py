@@ -150,7 +150,7 @@ def plot_cases(results: dict):
     on log axes (each decays by decades)."""
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
-    from .plotting import clip_spikes, top_title
+    from .plotting import clip_spikes, clipped_legend, top_title
     fig, axes = plt.subplots(4, 2, figsize=(11, 10), sharex=True)
     styles = {1: "-", 2: "--", 3: ":"}
     colors = {1: "C0", 2: "C1", 3: "C2"}
@@ -174,9 +174,9 @@ def plot_cases(results: dict):
         axes[0, i].set_ylabel("q1, q1d [rad]")
         axes[1, i].set_ylabel("e1 [rad]")
         axes[2, i].set_ylabel("u [N m]")
-        if clip_spikes(axes[2, i], torques[i], " N m"):
-            axes[2, i].legend(handles=[h for h in axes[2, i].get_lines() if h.get_label()[0] != "_"],
-                              fontsize=7, loc="best")
+        marks = clip_spikes(axes[2, i], torques[i], " N m")
+        if marks:
+            clipped_legend(axes[2, i], marks, " N m", loc="best")
     axes[3, 0].set_ylabel("V (each case's own; log)")
     axes[3, 1].set_ylabel("max_i |sigma_i| [rad/s] (log)")
     for ax in axes.ravel():

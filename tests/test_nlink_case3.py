@@ -283,6 +283,11 @@ def test_two_link_cases_figure_reads_at_a_glance(tmp_path):
     for ax in axes:
         legend = ax.get_legend()
         assert legend is None or ax in u_axes      # the panels' legends: clipped peaks only
+    for ax in u_axes:   # one entry per case, its peaks above and below together
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        cases = [label.split(":")[0] for label in labels]
+        assert len(cases) == len(set(cases)) and len(labels) <= 3, labels
+    assert any(f"{u1:.3g} N m" in t.get_text() for t in u_axes[0].get_legend().get_texts())
     log_axes = [ax for ax in axes if ax.get_yscale() == "log"]
     assert [ax.get_ylabel() for ax in log_axes] == ["V (each case's own; log)",
                                                     "max_i |sigma_i| [rad/s] (log)"]
