@@ -458,3 +458,24 @@ def test_spong_numpy_stepper_equals_simulator_bitwise():
     assert runs["numpy"].divergence_reason == runs["simulator"].divergence_reason
     assert runs["numpy"].steps == runs["simulator"].steps
     assert runs["numpy"].diverged.any()
+
+
+def test_cli_says_what_to_try_when_every_sample_diverged(tmp_path, monkeypatch, capsys):
+    """A study whose every sample diverged ends with advice on the fixed step (the usual
+    cause with a stiffer or lighter arm than the examples), naming the step it used."""
+    from flexjoint_drake.study import cli as study_cli
+
+    def all_diverged(spec, out, **kw):
+        c = spec.controllers[0]
+        q = {m: {"q50": None, "q95": None} for m in METRIC_NAMES}
+        return {"study": {"fixed_step": 0.002}, "counts": {c: {"ok": 0, "diverged": 3, "error": 0}},
+                "quantiles": {c: q}, "reaching_condition": {},
+                "timing": {"samples_this_run": 3, "sampling_s": 0.1, "samples_per_s": 30.0,
+                           "startup_s": 0.1, "workers": 1, "batch_size": 3}, "files": []}
+
+    monkeypatch.setattr(study_cli, "run_study", all_diverged)
+    assert cli_main(["montecarlo", "--samples", "3", "--out", str(tmp_path / "s"),
+                     "--no-plot", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "every sample diverged" in out and "fixed step 0.002 s" in out
+    assert "--fixed-step" in out

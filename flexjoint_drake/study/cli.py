@@ -227,6 +227,15 @@ def cli_main(a) -> int:
                   f"({rc['fraction_held']:.3f}; violation <= {rc['resolution']:g})"
                   + (f", until their divergence in {until} diverged ones" if until else "")
                   + f"; largest violation {_num(rc['largest_violation'])} rad^2/s^3")
+        if n["ok"] == 0 and n["diverged"] > 0:
+            # every sample diverged: most often the fixed step is too long for this arm's
+            # boundary layer (its fastest pole, (J0/J) k_s / delta, grows with the stiffness)
+            step = summary["study"].get("fixed_step")
+            step = step.get(c) if isinstance(step, dict) else step
+            print(f"    every sample diverged: if this arm is stiffer or lighter than the "
+                  f"examples, the fixed step{f' {step:g} s' if isinstance(step, float) else ''} "
+                  f"may not resolve its boundary layer; try a smaller --fixed-step "
+                  f"(e.g. half of it) on a few samples")
     t = summary["timing"]
     print(f"  {t['samples_this_run']} samples in {t['sampling_s']:.1f} s "
           f"({_num(t['samples_per_s'])} samples/s after {t['startup_s']:.1f} s start-up; "
