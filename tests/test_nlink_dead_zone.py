@@ -168,19 +168,23 @@ def test_case12_auto_radius_and_monitor_V_dot_at_worst_eta(arms, case):
 
 
 def _case3_setup(system):
-    """(P, Q, sampled max ||D1_hat^-1|| over the widened box) as the builder computes them."""
+    """(P, Q, the bound on ||D1_hat^-1|| over the widened box the builder uses: the
+    certificate's proven one where it certified, else the sampled max) as it computes them."""
     est = system.estimator
     ctx = est.CreateDefaultContext()
     p = est.parameters(ctx)
     adapt, band = craig.projection_band(p["lower"], p["upper"])
     lo_w, hi_w = p["lower"] - np.where(adapt, band, 0.0), p["upper"] + np.where(adapt, band, 0.0)
-    d = craig.max_d1_hat_inverse_norm(est.reg, est.mask, lo_w, hi_w)
+    cert = system.d1_certificate
+    d = (cert.inverse_norm if cert is not None and cert.method == "certified"
+         else craig.max_d1_hat_inverse_norm(est.reg, est.mask, lo_w, hi_w))
     P, _ = craig.lyapunov_matrix(p["kp"], p["kv"], np.eye(2 * system.n))
     return p["P"], P, d, (lo_w, hi_w)
 
 
 def test_case3_radius_against_brute_force(arms):
-    """V' bound -1/2 x^T Q x + d ||B^T P x|| e (d: the sampled max ||D1_hat^-1||) <= 0 at 1.01 R, > 0 at 0.9 R."""
+    """V' bound -1/2 x^T Q x + d ||B^T P x|| e (d: the builder's bound on ||D1_hat^-1||, proven
+    here) <= 0 at 1.01 R, > 0 at 0.9 R."""
     nominal, true, box = arms[3]
     system = build_nlink_diagram(true, nominal, box=box, gains=dataclasses.replace(GAINS3, dead_zone="auto"))
     n = system.n
@@ -209,11 +213,15 @@ def test_case3_sampled_inverse_norm_converges_on_the_narrow_box(arms):
     """4096 samples (the default) vs 65536: within 1 % on the +/-1 % / +/-5 % box."""
     nominal, true, box = arms[3]
     system = build_nlink_diagram(true, nominal, box=box, gains=GAINS3)
-    _, _, d, (lo_w, hi_w) = _case3_setup(system)
-    d_many = craig.max_d1_hat_inverse_norm(system.estimator.reg, system.estimator.mask, lo_w, hi_w,
-                                           samples=65536, seed=6)
+    _, _, proven, (lo_w, hi_w) = _case3_setup(system)
+    est = system.estimator
+    d = craig.max_d1_hat_inverse_norm(est.reg, est.mask, lo_w, hi_w)
+    d_many = craig.max_d1_hat_inverse_norm(est.reg, est.mask, lo_w, hi_w, samples=65536, seed=6)
     # measured: 652.5 vs 655.2 (0.4 %); a sampled maximum approaches the supremum from below
     assert d <= d_many * 1.001 and d >= 0.99 * d_many
+    # the builder's bound is the certificate's proven one: above every sampled value (no
+    # tolerance: sampled <= sup <= proven exactly); measured 742.6, 1.13x the 65536 samples'
+    assert system.d1_certificate.method == "certified" and proven >= d_many
 
 
 def test_case3_refuses_a_box_where_D1_hat_gets_singular(arms):

@@ -316,8 +316,10 @@ def dead_zone_radius(P, Q, delta, phi, d1_inv_norm) -> float:
         R = 2 ||D1^^-1||_max ||B^T P||_2 sqrt(n) (delta/phi) / lmin(Q),   delta = max delta_i, phi = min phi_i
 
     ``d1_inv_norm`` is ||D1^^-1||_max, a bound on ||D1^^-1||_2 over q and the
-    (widened) projection box; :func:`max_d1_hat_inverse_norm` gives a
-    *sampled* one, so the radius is as good as that sample.
+    (widened) projection box: the builder passes the proven bound of
+    :func:`certify_invertible_over_box` where it certified (``inverse_norm``), else the
+    *sampled* one of :func:`max_d1_hat_inverse_norm` (then the radius is as good as that
+    sample).
 
     Derivation. In the boundary layer x' = A x + B D1^^-1 (Y1 th~ + eta), and
     with A^T P + P A = -Q and theta^' = Proj(raw), raw = -Gamma^-1 Y1^T w,

@@ -326,11 +326,14 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
         # proven where tractable (vertices x grid + Lipschitz), else sampled: certificate.method
         certificate = craig.certify_invertible_over_box(reg, mask, lo_w, hi_w)
-    if g["dead_zone"] == "auto":              # Remark 2 / 3 with the sampled max ||D1_hat^-1||
+    if g["dead_zone"] == "auto":              # Remark 2 / 3 with a bound on ||D1_hat^-1||
         if not g["projection"]:
             raise ConfigError("dead_zone 'auto' in Case 3 needs the projection: without it "
                               "||D1_hat^-1|| has no bound (give a radius instead)")
-        g["d1_inv_norm"] = craig.max_d1_hat_inverse_norm(reg, mask, lo_w, hi_w)
+        # the certificate's proven bound where it certified, else the sampled maximum
+        proven = getattr(certificate, "inverse_norm", None)
+        g["d1_inv_norm"] = (float(proven) if proven is not None and certificate.method == "certified"
+                            else craig.max_d1_hat_inverse_norm(reg, mask, lo_w, hi_w))
         g["dead_zone"] = craig.dead_zone_radius(g["P"], g["Q"], g["delta"], g["phi"], g["d1_inv_norm"])
     theta_hat0 = craig.case3_theta(mask, box.theta0, box.K0) if theta_hat0 is None else theta_hat0
     theta_hat0 = np.array(theta_hat0, dtype=float)
