@@ -119,7 +119,15 @@ def _uncertain_arms(args, rigid_nom):
     nominal = FlexibleArm(rigid_nom, J=J0, K=K)
     uncertainty = Uncertainty.parse(args.uncertainty)
     box, _ = derive_box(nominal, uncertainty, args.case)
-    choice = args.true_arm or "nominal"
+    choice, index = args.true_arm or "nominal", 0
+    if choice.startswith("random:"):           # random:I, sample I of the study of --seed
+        try:
+            index = int(choice.split(":", 1)[1])
+        except ValueError:
+            index = -1
+        if index < 0:
+            raise ConfigError(f"--true-arm random:I takes a sample index I >= 0, got {choice!r}")
+        choice = "random"
     if choice in TRUE_ARM_CHOICES:
         states = None
         if choice == "vertex":
@@ -127,10 +135,11 @@ def _uncertain_arms(args, rigid_nom):
                 raise ConfigError(f"--t-final must be finite and > 0, got {args.t_final:g}")
             states = jerk_states(nominal, _trajectories(args, nominal.n), args.t_final)
         true, record = choose_true_arm(nominal, uncertainty, args.case, choice, seed=args.seed,
-                                       states=states)
+                                       states=states, index=index)
         return (nominal, true, box), record
     if Path(choice).suffix.lower() not in (".urdf", ".sdf"):
-        raise ConfigError(f"--true-arm takes {', '.join(TRUE_ARM_CHOICES)} or a .urdf/.sdf file, "
+        raise ConfigError(f"--true-arm takes {', '.join(TRUE_ARM_CHOICES)}, random:I or a "
+                          f".urdf/.sdf file, "
                           f"got {choice!r}")
     if not Path(choice).is_file():
         raise ConfigError(f"--true-arm {choice}: no such file")

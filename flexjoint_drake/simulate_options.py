@@ -270,14 +270,15 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                            "inertia=0.05,J=0.05,K=0.1 (relative half-widths, one value or one per "
                            "link): the controller's box is derived from it (default: a +/-3 %% "
                            "base-parameter box, Case 3 +/-2 %%, and --k-error)")
-    nl_g.add_argument("--true-arm", default=None, metavar="nominal|random|vertex|FILE",
+    nl_g.add_argument("--true-arm", default=None, metavar="nominal|random[:I]|vertex|FILE",
                       help="with --uncertainty: the simulated arm, the nominal one (default), one "
-                           "drawn with --seed, the corner of the uncertainty ranges worst for "
-                           "the bound F (vertex), or another URDF/SDF file of the same geometry; "
-                           "the summary's true_arm records the choice and the arm's physical "
-                           "values")
+                           "drawn with --seed (random:I: sample I of a montecarlo study with "
+                           "that seed, the same arm as its row; random = random:0), the corner "
+                           "of the uncertainty ranges worst for the bound F (vertex), or "
+                           "another URDF/SDF file of the same geometry; the summary's true_arm "
+                           "records the choice and the arm's physical values")
     nl_g.add_argument("--seed", type=int, default=None,
-                      help="--true-arm random: the draw's seed (default 0)")
+                      help="--true-arm random: the draw's (the study's) seed (default 0)")
     nl_g.add_argument("--uncertified", action="store_true", default=None,
                       help="run a box the certified bound refuses with the first-order bound "
                            "(--f-bound linear, not proven; warns)")

@@ -298,3 +298,30 @@ def test_arm_study_figures_read_at_a_glance(tmp_path, monkeypatch):
         assert ("fraction running" in ylabels) is diverged
         assert len(envelope_fig.axes) == (4 if diverged else 2)
         assert (tmp_path / "cases.png").stat().st_size > 20_000    # a real picture
+
+
+def test_a_study_sample_rerun_alone_with_simulate_matches_its_row(tmp_path):
+    """`simulate --true-arm random:I --seed S` runs study row I's arm: the same physical
+    values, and, with the study's fixed-step RK3, the same metrics to the integration's
+    agreement (the single run's reaching witness moves a few step boundaries: measured
+    3.6e-5 relative in max |e1| here, so 1e-3 relative, ~30x that; max |u| came out equal,
+    it peaks at t = 0, before any witness)."""
+    unc = "mass=0.03,inertia=0.03,J=0.05,K=0.05"
+    spec = ArmStudySpec(samples=3, seed=3, cases=(2,), uncertainty=Uncertainty.parse(unc),
+                        options={"t_final": 0.3})
+    run_study(spec, tmp_path / "study", backend="serial", progress=False, plot=False)
+    data = load_samples(tmp_path / "study")
+    out = tmp_path / "run"
+    assert main(["simulate", "--model", "two-link", "--case", "2", "--uncertainty", unc,
+                 "--true-arm", "random:2", "--seed", "3", "--t-final", "0.3",
+                 "--integrator", "runge_kutta3", "--fixed-step", "1e-3",
+                 "--out", str(out), "--no-plot"]) == 0
+    run = json.loads((out / "summary.json").read_text())["runs"]["nlink_two-link_case2"]
+    assert run["true_arm"]["sample_index"] == 2
+    for name, value in run["true_arm"]["factors"].items():   # the row's arm, exactly
+        assert data[name][2] == value, name
+    assert run["max_abs_e1"]["whole"] == pytest.approx(data["max_abs_e1"][2], rel=1e-3)
+    assert run["u_range"][1] - run["u_range"][0] > 0.0
+    assert max(abs(u) for u in run["u_range"]) == pytest.approx(data["max_abs_u"][2], rel=1e-3)
+    assert main(["simulate", "--model", "two-link", "--uncertainty", unc,
+                 "--true-arm", "random:x", "--out", str(out)]) == 2

@@ -232,8 +232,9 @@ def test_simulate_true_arm_vertex_cli(tmp_path, capsys):
     assert rec["factors"]["J_0"] == rec["factors"]["J_1"] == 1.05
     assert rec["factors"]["K_0"] in (19.0, 21.0)
     capsys.readouterr()
-    for bad, message in (("vertx", "--true-arm takes nominal, random, vertex or a .urdf/.sdf file, "
-                                   "got 'vertx'"),
+    for bad, message in (("vertx", "--true-arm takes nominal, random, vertex, random:I or a "
+                                   ".urdf/.sdf file, got 'vertx'"),
+                         ("random:-1", "random:I takes a sample index I >= 0"),
                          (str(tmp_path / "none.urdf"), "no such file")):
         assert main(["simulate", "--model", "two-link", "--uncertainty", "mass=0.05",
                      "--true-arm", bad, "--out", str(out)]) == 2

@@ -321,12 +321,12 @@ def nominal_factors(nominal_arm) -> np.ndarray:
 
 
 def choose_true_arm(nominal_arm, uncertainty: Uncertainty, case: int, choice: str = "nominal",
-                    seed: int = 0, states=None):
+                    seed: int = 0, states=None, index: int = 0):
     """(true arm, record) of ``simulate --true-arm nominal|random|vertex`` (the Python twin).
 
     ``nominal``: ``nominal_arm`` itself; ``random``: :func:`sample_arms` with the seed of
-    sample 0 of a study with seed ``seed`` (:func:`~flexjoint_drake._math.sample_seed`:
-    the study's first arm); ``vertex``: :func:`worst_corner` at ``states`` (None: its
+    sample ``index`` of a study with seed ``seed`` (:func:`~flexjoint_drake._math.sample_seed`:
+    that study row's arm); ``vertex``: :func:`worst_corner` at ``states`` (None: its
     random states). The arm is a FlexibleArm (nominal) or the :class:`ArmParameters` of one
     arm, for :class:`~.config.NLinkConfig`'s ``true_arm``. The record (JSON-ready):
     ``choice``, ``seed`` (random only, else None), ``factors`` (the true arm's physical
@@ -336,10 +336,12 @@ def choose_true_arm(nominal_arm, uncertainty: Uncertainty, case: int, choice: st
     from .._math import sample_seed
     names = factor_names(nominal_arm)
     record = {"choice": choice, "seed": int(seed) if choice == "random" else None}
+    if choice == "random":
+        record["sample_index"] = int(index)
     if choice == "nominal":
         arm, factors = nominal_arm, nominal_factors(nominal_arm)
     elif choice == "random":
-        arm, f, redraws = sample_arms(nominal_arm, uncertainty, case, [sample_seed(seed, 0)])
+        arm, f, redraws = sample_arms(nominal_arm, uncertainty, case, [sample_seed(seed, index)])
         factors, record["redraws"] = f[0], int(redraws[0])
     elif choice == "vertex":
         arm, factors, record["worst_corner"] = worst_corner(nominal_arm, uncertainty, case, states)
