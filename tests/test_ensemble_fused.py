@@ -17,11 +17,10 @@ from flexjoint_drake.ensemble import (METRIC_NAMES, build_ensemble_system, freez
                                       fused_derivatives, simulate_ensemble)
 from flexjoint_drake.study import StudySpec, Uniform
 
+from test_ensemble_kernels import N, PLANTS   # the 7 sampled plants of the kernel tests
+
 pytest.importorskip("numba")
 
-N = 7
-SPEC = StudySpec(samples=N, seed=4)
-PLANTS = [PlantParameters(**SPEC.sample_parameters(i)) for i in range(N)]
 CASES = {
     "paper": KwanYeungConfig(),
     # ideal signum switching, a dead zone holding some samples (Remark 2), a disturbance
