@@ -49,8 +49,9 @@ def freeze_samples(context, index, samples) -> None:
 
 
 def require_fused(system, ok: bool) -> None:
-    """Raise unless ``system`` can hand out fused calcs (``fused_calcs``): a float ensemble
-    (more than one sample) of the one-link closed form whose backend runs kernels."""
+    """Raise unless ``system`` can hand its numeric parameters to the numpy stepper's fused
+    evaluation (``fused_parameters``): a float ensemble (more than one sample) of the
+    one-link closed form whose backend runs kernels."""
     if not (ok and system.backend.kernels):
         raise ValueError(f"{system.get_name() or type(system).__name__}: fused calcs need a "
                          "float one-link ensemble (batch_size > 1) built with kernels")

@@ -624,10 +624,9 @@ def fused_derivatives(system, context):
     sources["d_bound"](d_bound)
     qd, d = np.empty(5), np.empty(1)
     kernel = batch.compiled(_closed_loop_kernel)
+    sigma_kernel = batch.compiled(_closed_loop_sigma_kernel)
     px, ex = parts
     N = system.batch_size
-
-    sigma_kernel = batch.compiled(_closed_loop_sigma_kernel)
 
     def derivatives(t, x, out):
         q1d(t, qd)
@@ -639,10 +638,9 @@ def fused_derivatives(system, context):
 
     def sigma_at(t, x):
         """sigma (N,) at (t, x): the controller's sliding port's first block."""
-        q1d(t, qd)
-        sources["d"](t, d)
+        q1d(t, qd)                       # sigma does not depend on d(t): not evaluated
         sigma = np.empty(N)
-        sigma_kernel(qd, d[0], d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N),
+        sigma_kernel(qd, d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N),
                      lam, g1, g2, dz, ref, sl, saturate, sigma)
         return sigma
 
@@ -692,7 +690,7 @@ def _closed_loop_kernel(qd, d, d_bound, p, x, theta, plant_active, estimator_act
 
 
 @batch.kernel
-def _closed_loop_sigma_kernel(qd, d, d_bound, p, x, theta, lam, g1, g2, dz, ref, sl, saturate,
+def _closed_loop_sigma_kernel(qd, d_bound, p, x, theta, lam, g1, g2, dz, ref, sl, saturate,
                               out_sigma):
     """sigma per sample (the sliding port's first block): :func:`_closed_loop_law` and the
     sliding law, as in :func:`_closed_loop_kernel`. A kernel of its own: a store of sigma

@@ -16,8 +16,8 @@ from flexjoint_drake.cli import main
 
 
 def _run(argv):
-    """(exit status, stderr) of the command line ``argv``: argparse's errors raise
-    SystemExit, the library's are returned."""
+    """The exit status of the command line ``argv``: argparse's errors raise SystemExit,
+    the library's are returned."""
     try:
         return main(argv)
     except SystemExit as exc:
