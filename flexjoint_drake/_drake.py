@@ -2,8 +2,21 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 from pydrake.systems.framework import BasicVector_
+from pydrake.systems.scalar_conversion import TemplateSystem
+
+
+def template_system(name: str, module: str):
+    """``TemplateSystem.define(name)`` for a template defined in ``module`` (its ``__name__``).
+
+    Without a scope pydrake finds the defining module with ``inspect.stack()``, which reads
+    the source of every frame on the stack: ~7 ms a template, 0.2 s of the package's
+    0.54 s import (measured; the study command pays it at every start).
+    """
+    return TemplateSystem.define(name, scope=sys.modules[module])
 
 
 def declare_parameter(system, T, values) -> int:

@@ -4,16 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_
-from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _math as m
-from ._drake import declare_parameter, parameters
+from ._drake import declare_parameter, parameters, template_system
 from .config import ConfigError, DisturbanceConfig
 
 __all__ = ["DisturbanceSource", "DisturbanceSource_", "disturbance", "disturbance_bound"]
 
 
-@TemplateSystem.define("DisturbanceSource_")
+@template_system("DisturbanceSource_", __name__)
 def DisturbanceSource_(T):
 
     class Impl(LeafSystem_[T]):

@@ -40,6 +40,7 @@ the other integrators.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -56,6 +57,7 @@ from .reference import reference_signal
 from .sliding import _sliding_law
 from .tracking import tracking_signals
 from .simulation import DivergenceGuard, make_simulator
+from .lyapunov import lyapunov_function
 from .testing import largest_rise
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
@@ -90,6 +92,26 @@ STEPPERS = ("numpy", "simulator")
 #: Drake's IntegratorBase stretch factor (not exposed to Python): a fixed step that would
 #: end within 1 % of h before an event is stretched to end on the event.
 _STRETCH = 1.01
+
+#: Most steps the fused evaluation takes in one compiled call (:func:`_closed_loop_steps`); a
+#: call ends earlier at the next log time or torque check (every log period), where the
+#: loop hands back to Python (the logs, the guard).
+STEP_CHUNK = 32
+
+
+def _next_step(t: float, T: float, period: float, h_max: float) -> tuple[float, bool]:
+    """(the end of the step from t, whether it ends on a log time), as Drake's fixed-step
+    RK3 with periodic publish events every ``period`` up to ``T`` computes them."""
+    # The next log time as Drake's periodic events compute it (offset 0).
+    k = math.ceil(t / period)
+    next_log = k * period
+    if next_log <= t:
+        next_log = (k + 1) * period
+    # IntegratorBase::IntegrateNoFurtherThanTime in fixed-step mode.
+    target, at_log = (next_log, True) if next_log <= T else (T, False)
+    if (t + h_max < target) if not at_log else (t + h_max * _STRETCH < target):
+        target, at_log = t + h_max, False
+    return target, at_log
 
 
 def default_stepper(integrator: str = "runge_kutta3", stepper: str | None = None) -> str:
@@ -283,7 +305,7 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
                       integrator: str = "runge_kutta3", system=None,
                       stepper: str | None = None,
                       backend: Backend | None = None,
-                      fused: bool | None = None) -> EnsembleResult:
+                      fused: bool | None = None, threads: int = 1) -> EnsembleResult:
     """Simulate one closed loop per entry of ``plants`` (PlantParameters), all in one diagram.
 
     ``config`` supplies everything but the true plant (gains, box, initial state,
@@ -295,14 +317,17 @@ def simulate_ensemble(config: KwanYeungConfig, plants, *, fixed_step: float | No
     :func:`build_ensemble_system` (ignored with ``system``, which has its own).
     ``fused``: the numpy stepper evaluates the derivatives with :func:`fused_derivatives`
     (bitwise the same, without the ports' cost); None: wherever it applies (more than one
-    sample, a backend with kernels); False: through the ports.
+    sample, a backend with kernels); False: through the ports. ``threads``: the fused
+    evaluation's compiled steps run the samples in that many threads (contiguous blocks;
+    the results do not depend on it, each sample's arithmetic being its own).
     """
     stepper = default_stepper(integrator, stepper)
     return run_ensemble(config, plants, lambda c, p: build_ensemble_system(c, p, stepper, backend),
                         _kwan_yeung_signals, fixed_step=fixed_step, integrator=integrator,
                         system=system, stepper=stepper, probes=_kwan_yeung_probes,
                         rate_probes=_kwan_yeung_rates,
-                        fused=fused_derivatives if fused is not False else None,
+                        fused=(None if fused is False else fused_derivatives if threads == 1
+                               else functools.partial(fused_derivatives, threads=threads)),
                         fused_required=bool(fused))
 
 
@@ -479,12 +504,26 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
     rows = {key: [(j, probe[2], width[j]) for j, probe in enumerate(probes)
                   if probe is not None and (id(probe[0]), probe[1]) == key] for key in ports}
 
+    # Fused: the probes (e1, sigma, u, V) from the compiled law, and u for the guard's
+    # torque checks (the port's value, without evaluating the diagram), at the current (t, x)
+    fused_log = (fused is not None and hasattr(derivatives, "signals")
+                 and [p[:3] for p in probes] == [p[:3] for p in _kwan_yeung_probes(system)])
+    scratch = [np.empty(N) for _ in range(4)]
+
+    def fused_signals(t):
+        derivatives.signals(t, x, *scratch)
+        return scratch
+
     def log(t):
         nonlocal n_log
-        for key, (port, ctx) in ports.items():
-            value = port.EvalBasicVector(ctx).get_value()  # a view: copied out right away
-            for j, block, w in rows[key]:
-                rec[j][n_log] = value[block * w:(block + 1) * w]
+        if fused_log:
+            for j, value in enumerate(fused_signals(t)):
+                rec[j][n_log] = value
+        else:
+            for key, (port, ctx) in ports.items():
+                value = port.EvalBasicVector(ctx).get_value()  # a view: copied out right away
+                for j, block, w in rows[key]:
+                    rec[j][n_log] = value[block * w:(block + 1) * w]
         times[n_log] = t
         n_log += 1
         if rates is not None and fused is None:
@@ -517,26 +556,63 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
             return False
         if t >= next_torque:
             next_torque = t + guard.torque_period
-        found = guard.check_samples(context)
+        found = guard.check_samples(context, u=fused_signals(t)[2] if fused_log else None)
         for i, why in found.items():
             guard.samples.setdefault(i, (t, why))
         return bool(found)
 
     stage = [np.empty_like(x) for _ in range(2)]  # the stages' states, and the next state
+
+    def _frozen() -> bool:
+        """Where the Simulator's run would stop: freeze the samples the guard found, go on;
+        True when the run ends here instead (one sample, the end time, or none left)."""
+        nonlocal x, derivatives, chunked
+        new = sorted(set(guard.samples) - guard.ignore)
+        if N == 1 or t >= T:
+            return True
+        freeze(system, context, new, restart)
+        guard.ignore.update(new)
+        if len(guard.ignore) == N:
+            return True
+        x = read_state()
+        if fused is not None:   # the frozen samples' masks are bound anew
+            getattr(derivatives, "close", lambda: None)()
+            derivatives = fused(system, context)
+            chunked = getattr(derivatives, "steps", None)
+        for s, part in zip(leaves, parts):
+            if s is system.plant:       # (4, N, n): joint signals
+                bound[part].reshape(4, N, -1)[:, new] = np.inf
+            elif s is system.estimator:  # (p, N): parameter-indexed
+                bound[part].reshape(-1, N)[:, new] = np.inf
+        return False
+
     start = time.perf_counter()
     t, steps, failure = 0.0, 0, None
     log(t)        # the Simulator publishes the periodic logs at the start time ...
     monitor(t)    # ... then calls its monitor (a sample found is frozen after the first step)
+    chunked = getattr(derivatives, "steps", None)   # the fused evaluation's compiled steps
     while t < T:
-        # The next log time as Drake's periodic events compute it (offset 0).
-        k = math.ceil(t / period)
-        next_log = k * period
-        if next_log <= t:
-            next_log = (k + 1) * period
-        # IntegratorBase::IntegrateNoFurtherThanTime in fixed-step mode.
-        target, at_log = (next_log, True) if next_log <= T else (T, False)
-        if (t + h_max < target) if not at_log else (t + h_max * _STRETCH < target):
-            target, at_log = t + h_max, False
+        if chunked is not None:
+            # Steps up to the next log time or torque check (or STEP_CHUNK), in one call: the
+            # steps between are those where the guard's only test is the bound check, which
+            # the call makes after each step, handing back at the first step that fails it.
+            plan, tj = [], t
+            while tj < T and len(plan) < STEP_CHUNK:
+                target, at_log = _next_step(tj, T, period, h_max)
+                plan.append((tj, target - tj, target, at_log))
+                tj = target
+                if at_log or tj >= next_torque:
+                    break
+            taken = chunked([(a, h) for a, h, _, _ in plan], x, bound)
+            _, _, t, at_log = plan[taken - 1]
+            steps += taken
+            set_state(t, x)
+            if at_log:
+                log(t)
+            if monitor(t) and _frozen():
+                break
+            continue
+        target, at_log = _next_step(t, T, period, h_max)
         h = target - t
         try:  # RungeKutta3Integrator::DoStep, sums in PlusEqScaled's order (see _rk3_*)
             # The context holds (t, x) (set after the last step, or the initial / refrozen
@@ -554,22 +630,9 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
         steps += 1
         if at_log:
             log(t)
-        if monitor(t):  # where the Simulator's run would stop: freeze, go on
-            new = sorted(set(guard.samples) - guard.ignore)
-            if N == 1 or t >= T:
-                break
-            freeze(system, context, new, restart)
-            guard.ignore.update(new)
-            if len(guard.ignore) == N:
-                break
-            x = read_state()
-            if fused is not None:   # the frozen samples' masks are bound anew
-                derivatives = fused(system, context)
-            for s, part in zip(leaves, parts):
-                if s is system.plant:       # (4, N, n): joint signals
-                    bound[part].reshape(4, N, -1)[:, new] = np.inf
-                elif s is system.estimator:  # (p, N): parameter-indexed
-                    bound[part].reshape(-1, N)[:, new] = np.inf
+        if monitor(t) and _frozen():
+            break
+    getattr(derivatives, "close", lambda: None)()
     wall = time.perf_counter() - start
     div_t, reasons = _divergence_report(guard, N, failure, context.get_time())
     signals = []
@@ -586,7 +649,7 @@ def state_parts(diagram):
     return leaves, [slice(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends)]
 
 
-def fused_derivatives(system, context):
+def fused_derivatives(system, context, threads: int = 1):
     """``derivatives(t, x, out)`` of a one-link Kwan-Yeung ensemble (:func:`build_ensemble_system`)
     without its ports: the time derivatives ``EvalTimeDerivatives`` gives at (t, x), computed
     by one compiled loop over the samples (:func:`_closed_loop_kernel`) that calls, per
@@ -605,6 +668,10 @@ def fused_derivatives(system, context):
     15,000) or the arrays between the calcs. Parameters are read once: call again after a
     change of the context's parameters (a frozen sample's mask). Raises ValueError for a
     diagram it does not describe (not one-link, N = 1, no kernels, a reaching witness).
+
+    ``derivatives.steps(plan, x, bound)`` takes several steps in one compiled call
+    (:func:`_closed_loop_steps`), its samples split over ``threads`` threads in contiguous
+    blocks (the results do not depend on it: each sample's arithmetic is its own).
     """
     plant, estimator = system.plant, system.estimator
     leaves, parts = state_parts(system.diagram)
@@ -644,12 +711,68 @@ def fused_derivatives(system, context):
                      lam, g1, g2, dz, ref, sl, saturate, sigma)
         return sigma
 
+    steps_kernel = batch.compiled(_closed_loop_steps)
+    qds, ds, hs = np.empty((STEP_CHUNK, 3, 5)), np.empty((STEP_CHUNK, 3)), np.empty(STEP_CHUNK)
+    d_stage = np.empty(1)
+    blocks = [(N * j // threads, N * (j + 1) // threads) for j in range(threads)]
+    if not isinstance(threads, int) or threads < 1:
+        raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+    pool = None
+    if threads > 1:
+        from concurrent.futures import ThreadPoolExecutor
+        pool = ThreadPoolExecutor(threads, thread_name_prefix="flexjoint-steps")
+
+    def steps(plan, x, bound):
+        """Take the steps ``plan`` ((t, h) each, at most :data:`STEP_CHUNK`) from (t, x), x
+        in place; returns how many were taken (fewer when a state left ``bound``)."""
+        m = len(plan)
+        for j, (t, h) in enumerate(plan):
+            hs[j] = h
+            for s, ts in enumerate((t, t + h / 2, t + h)):   # the stage times of the loop
+                q1d(ts, qds[j, s])
+                sources["d"](ts, d_stage)
+                ds[j, s] = d_stage[0]
+        xs, th, bx, bt = (x[px].reshape(4, N), x[ex].reshape(2, N), bound[px].reshape(4, N),
+                          bound[ex].reshape(2, N))
+
+        def run(k, lo, hi):
+            return steps_kernel(qds[:k], ds[:k], hs[:k], d_bound[0], p, xs, th, plant_active,
+                                estimator_active, lam, g1, g2, dz, ref, sl, saturate, bx, bt,
+                                lo, hi)
+
+        if pool is None:
+            return run(m, 0, N)
+        # Each block of samples in its own thread (the kernel releases the GIL). A block
+        # that stops early (a state out of bound) makes every block redo the chunk up to
+        # that step, from the chunk's start, so that all samples stand at the same time.
+        x0 = x.copy()
+        taken = list(pool.map(lambda b: run(m, *b), blocks))
+        k = min(taken)
+        if k < m and max(taken) > k:
+            x[:] = x0
+            list(pool.map(lambda b: run(k, *b), blocks))
+        return k
+
+    log_kernel = batch.compiled(_closed_loop_log_kernel)
+    mon = np.array(system.monitor.fused_parameters(own(system.monitor)))
+
+    def signals(t, x, e1, sigma, u, V):
+        """The logged signals at (t, x) into e1, sigma, u, V (N each), as the ports give
+        them (the probes of :func:`_kwan_yeung_probes`)."""
+        q1d(t, qd)
+        log_kernel(qd, d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N), lam, g1, g2,
+                   dz, ref, sl, saturate, mon, e1, sigma, u, V)
+
     derivatives.sigma = sigma_at
+    derivatives.signals = signals
+    derivatives.steps = steps
+    derivatives.close = (lambda: None) if pool is None else pool.shutdown  # the threads end
     return derivatives
 
 
 def _closed_loop_law(qd, I, MgL, k, q1, q1dot, q2, q2dot, th1, th2, lam, g1, g2, dz, ref):
-    """One sample's (measurement, th1' and th2' (the flagged rates), zd): the calcs of
+    """One sample's (measurement, th1' and th2' (the flagged rates), zd, the tracking
+    signals): the calcs of
     plant.measurement, estimator.tracking_error / adaptation / theta_hat and reference.zd,
     as their kernels run them; the sliding law follows in each kernel."""
     q1ddot = model.link_acceleration(I, MgL, k, q1, q2 - q1)
@@ -663,30 +786,91 @@ def _closed_loop_law(qd, I, MgL, k, q1, q1dot, q2, q2dot, th1, th2, lam, g1, g2,
     rate1, rate2 = flag * rate1, flag * rate2
     zd = reference_signal(meas, qd, (th1, th2, rate1, rate2), flag, ref[0], ref[1], ref[2],
                           ref[3], (ref[4], ref[5], ref[6]), ref[7], ref[8])
-    return meas, rate1, rate2, zd
+    return meas, rate1, rate2, zd, tr
 
 
 batch.jitable(_closed_loop_law, inline=True)
 
 
+def _closed_loop_rates(qd, d, d_bound, I, MgL, J, k, q1, q1dot, q2, q2dot, th1, th2, a, b,
+                       lam, g1, g2, dz, ref, sl, saturate):
+    """One sample's time derivatives (q1', q1'', q2', q2'', th1', th2'): :func:`_closed_loop_law`,
+    the sliding law's u (controller.sliding) and the plant's q2'', times the plant's and the
+    estimator's 0/1 sample masks ``a``, ``b``, as the two DoCalcTimeDerivatives apply them."""
+    meas, rate1, rate2, zd, _ = _closed_loop_law(qd, I, MgL, k, q1, q1dot, q2, q2dot, th1,
+                                                 th2, lam, g1, g2, dz, ref)
+    u = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5], sl[6],
+                     sl[7], saturate)[0]
+    q2ddot = model.motor_acceleration(J, k, q2 - q1, u, d)
+    return q1dot * a, meas[2] * a, q2dot * a, q2ddot * a, rate1 * b, rate2 * b
+
+
+batch.jitable(_closed_loop_rates, inline=True)
+
+
 @batch.kernel
 def _closed_loop_kernel(qd, d, d_bound, p, x, theta, plant_active, estimator_active,
                         lam, g1, g2, dz, ref, sl, saturate, out_x, out_theta):
-    """The one-link closed loop's time derivatives per sample (column): :func:`_closed_loop_law`,
-    the sliding law's u (controller.sliding) and the plant's q2'', times each system's 0/1
-    sample mask, as the two DoCalcTimeDerivatives apply them."""
+    """The one-link closed loop's time derivatives per sample (column): :func:`_closed_loop_rates`."""
     for i in range(x.shape[1]):
-        meas, rate1, rate2, zd = _closed_loop_law(
-            qd, p[0, i], p[1, i], p[3, i], x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i],
-            theta[1, i], lam, g1, g2, dz, ref)
-        u = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5], sl[6],
-                         sl[7], saturate)[0]
-        q2ddot = model.motor_acceleration(p[2, i], p[3, i], x[2, i] - x[0, i], u, d)
-        a = plant_active[i]
-        out_x[0, i], out_x[1, i], out_x[2, i] = x[1, i] * a, meas[2] * a, x[3, i] * a
-        out_x[3, i] = q2ddot * a
-        b = estimator_active[i]
-        out_theta[0, i], out_theta[1, i] = rate1 * b, rate2 * b
+        (out_x[0, i], out_x[1, i], out_x[2, i], out_x[3, i], out_theta[0, i],
+         out_theta[1, i]) = _closed_loop_rates(
+            qd, d, d_bound, p[0, i], p[1, i], p[2, i], p[3, i], x[0, i], x[1, i], x[2, i],
+            x[3, i], theta[0, i], theta[1, i], plant_active[i], estimator_active[i], lam, g1,
+            g2, dz, ref, sl, saturate)
+
+
+@batch.kernel
+def _closed_loop_steps(qds, ds, hs, d_bound, p, x, theta, plant_active, estimator_active,
+                       lam, g1, g2, dz, ref, sl, saturate, bound_x, bound_theta, lo, hi):
+    """``len(hs)`` fixed RK3 steps of every sample (column), in place on ``x`` (4, N) and
+    ``theta`` (2, N): the numpy stepper's stages and sums (:func:`_rk3_stage2`,
+    :func:`_rk3_stage3`, :func:`_rk3_step`, each entry as their kernels form it) with the
+    derivatives of :func:`_closed_loop_rates`, step j of size ``hs[j]`` with q1d and d at the
+    stage times in ``qds[j, s]`` (5) and ``ds[j, s]`` (s = 0, 1, 2: t, t + h/2, t + h).
+    Returns the number of steps taken: all of them, or fewer when after a step some entry is
+    not within its bound (|x| <= bound, false for NaN: the guard's cheap test,
+    :func:`_within_kernel`), so that the guard looks at that step. A sample's arithmetic is
+    its own, so it is bitwise the per-stage loop's whatever the samples beside it."""
+    for j in range(hs.shape[0]):
+        h = hs[j]
+        c1, c2, c3 = h / 2, -h, 2 * h
+        h6 = h / 6.0
+        h46 = 4 * h6
+        ok = True
+        for i in range(lo, hi):
+            I, MgL, J, k = p[0, i], p[1, i], p[2, i], p[3, i]
+            a, b = plant_active[i], estimator_active[i]
+            s0, s1, s2, s3, s4, s5 = x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i], theta[1, i]
+            k10, k11, k12, k13, k14, k15 = _closed_loop_rates(
+                qds[j, 0], ds[j, 0], d_bound, I, MgL, J, k, s0, s1, s2, s3, s4, s5, a, b,
+                lam, g1, g2, dz, ref, sl, saturate)
+            k20, k21, k22, k23, k24, k25 = _closed_loop_rates(
+                qds[j, 1], ds[j, 1], d_bound, I, MgL, J, k,
+                s0 + (0.0 + k10 * c1), s1 + (0.0 + k11 * c1), s2 + (0.0 + k12 * c1),
+                s3 + (0.0 + k13 * c1), s4 + (0.0 + k14 * c1), s5 + (0.0 + k15 * c1), a, b,
+                lam, g1, g2, dz, ref, sl, saturate)
+            k30, k31, k32, k33, k34, k35 = _closed_loop_rates(
+                qds[j, 2], ds[j, 2], d_bound, I, MgL, J, k,
+                s0 + ((0.0 + k10 * c2) + k20 * c3), s1 + ((0.0 + k11 * c2) + k21 * c3),
+                s2 + ((0.0 + k12 * c2) + k22 * c3), s3 + ((0.0 + k13 * c2) + k23 * c3),
+                s4 + ((0.0 + k14 * c2) + k24 * c3), s5 + ((0.0 + k15 * c2) + k25 * c3), a, b,
+                lam, g1, g2, dz, ref, sl, saturate)
+            x[0, i] = s0 + (((0.0 + k10 * h6) + k20 * h46) + k30 * h6)
+            x[1, i] = s1 + (((0.0 + k11 * h6) + k21 * h46) + k31 * h6)
+            x[2, i] = s2 + (((0.0 + k12 * h6) + k22 * h46) + k32 * h6)
+            x[3, i] = s3 + (((0.0 + k13 * h6) + k23 * h46) + k33 * h6)
+            theta[0, i] = s4 + (((0.0 + k14 * h6) + k24 * h46) + k34 * h6)
+            theta[1, i] = s5 + (((0.0 + k15 * h6) + k25 * h46) + k35 * h6)
+            for r in range(4):
+                if not abs(x[r, i]) <= bound_x[r, i]:
+                    ok = False
+            for r in range(2):
+                if not abs(theta[r, i]) <= bound_theta[r, i]:
+                    ok = False
+        if not ok:
+            return j + 1
+    return hs.shape[0]
 
 
 @batch.kernel
@@ -697,11 +881,30 @@ def _closed_loop_sigma_kernel(qd, d_bound, p, x, theta, lam, g1, g2, dz, ref, sl
     in :func:`_closed_loop_kernel`'s loop made that loop ~1.7x slower (measured at N = 1000),
     and sigma is wanted only at log times (:class:`LoopRates`)."""
     for i in range(x.shape[1]):
-        meas, _, _, zd = _closed_loop_law(
+        meas, _, _, zd, _ = _closed_loop_law(
             qd, p[0, i], p[1, i], p[3, i], x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i],
             theta[1, i], lam, g1, g2, dz, ref)
         out_sigma[i] = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5],
                                     sl[6], sl[7], saturate)[1]
+
+
+@batch.kernel
+def _closed_loop_log_kernel(qd, d_bound, p, x, theta, lam, g1, g2, dz, ref, sl, saturate, mon,
+                            e1, sigma, u, V):
+    """The logged signals per sample, as the ports give them: e1 (the estimator's
+    tracking_error[0]), sigma and u (the controller's sliding[0], [5]) and V (the monitor's
+    lyapunov[0], :func:`~flexjoint_drake.lyapunov.lyapunov_function` with the monitor's
+    parameters ``mon`` = (lambda, k_D, g1, g2)). None depends on d(t)."""
+    for i in range(x.shape[1]):
+        meas, _, _, zd, tr = _closed_loop_law(
+            qd, p[0, i], p[1, i], p[3, i], x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i],
+            theta[1, i], lam, g1, g2, dz, ref)
+        out = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5], sl[6],
+                           sl[7], saturate)
+        e1[i], sigma[i], u[i] = tr[0], out[1], out[0]
+        V[i] = lyapunov_function(tr[0], tr[3], (theta[0, i], theta[1, i]),
+                                 (p[0, i], p[1, i], p[2, i], p[3, i]), mon[0], mon[1], mon[2],
+                                 mon[3])
 
 
 # The RK3 sums, x + sum_j (c_j k_j) as PlusEqScaled forms them ((0.0 + c1 k1) + c2 k2 ...),

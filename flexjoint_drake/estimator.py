@@ -17,12 +17,11 @@ import math
 
 import numpy as np
 from pydrake.systems.framework import NumericParameterIndex, BasicVector_, LeafSystem_, SystemScalarConverter
-from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
 from . import _math as m
-from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribute, pack, parameters,
-                     require_fused, unpack)
+from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribute, pack,
+                     parameters, require_fused, template_system, unpack)
 from .backend import resolve
 from .config import Gains
 from .tracking import tracking_errors, tracking_signals
@@ -77,7 +76,7 @@ def dead_zone_radius(gains: Gains) -> float:
     return math.sqrt(1.0 + gains.lam**2) * (gains.delta / gains.phi) / lmin
 
 
-@TemplateSystem.define("AdaptiveEstimator_")
+@template_system("AdaptiveEstimator_", __name__)
 def AdaptiveEstimator_(T):
 
     class Impl(LeafSystem_[T]):

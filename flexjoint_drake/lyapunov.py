@@ -16,10 +16,11 @@ n-link monitor's (flexjoint_drake.nlink) at n = 1, and its port layouts.
 from __future__ import annotations
 
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_, SystemScalarConverter
-from pydrake.systems.scalar_conversion import TemplateSystem
 
+from . import _batch as batch
 from . import _math as m
-from ._drake import declare_parameter, law_attribute, pack, parameters, unpack
+from ._drake import (declare_parameter, law_attribute, pack, parameters, require_fused,
+                     template_system, unpack)
 from .backend import resolve
 from .config import Gains
 
@@ -34,6 +35,9 @@ def lyapunov_function(e1, r, theta_hat, true_params, lam, k_D, g1, g2):
     I, MgL, _, k = true_params
     t1, t2 = theta_hat[0] - I / k, theta_hat[1] - MgL / k
     return 0.5 * (I / k) * r * r + lam * k_D * e1 * e1 + 0.5 * (t1 * t1 / g1 + t2 * t2 / g2)
+
+
+batch.jitable(lyapunov_function)   # the fused log of the numpy stepper (ensemble.py)
 
 
 def lyapunov_derivative(q1, tracking, theta_hat, true_params, eta, lam, k_D, g1, g2):
@@ -51,7 +55,7 @@ def lyapunov_derivative(q1, tracking, theta_hat, true_params, eta, lam, k_D, g1,
     return -k_D * e1dot * e1dot - k_D * lam * lam * e1 * e1 + r_eta + frozen, r_eta
 
 
-@TemplateSystem.define("LyapunovMonitor_")
+@template_system("LyapunovMonitor_", __name__)
 def LyapunovMonitor_(T):
 
     class Impl(LeafSystem_[T]):
@@ -108,6 +112,13 @@ def LyapunovMonitor_(T):
                             backend=other.backend, law=other._law)
 
         __getattr__ = law_attribute
+
+        def fused_parameters(self, context) -> tuple:
+            """(lambda, k_D, g1, g2): the numeric parameter this one-joint ensemble's port calc
+            reads from ``context`` (this system's), for the numpy stepper's fused evaluation
+            (:func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+            require_fused(self, self._law is None and T is float and self.batch_size > 1)
+            return tuple(parameters(context, self._p))
 
         def set_gains(self, context, gains: Gains) -> None:
             context.get_mutable_numeric_parameter(self._p).SetFromVector(

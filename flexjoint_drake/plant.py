@@ -9,14 +9,13 @@ from typing import Sequence
 
 import numpy as np
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_, SystemScalarConverter
-from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
 from . import _math as m
 from . import model
 from .backend import resolve
 from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribute, pack,
-                     require_fused, unpack)
+                     require_fused, template_system, unpack)
 from .config import PlantParameters
 
 __all__ = ["FlexibleJointPlant", "FlexibleJointPlant_", "MEASUREMENT_NAMES", "STATE_NAMES"]
@@ -25,7 +24,7 @@ STATE_NAMES = ("q1", "q1_dot", "q2", "q2_dot")
 MEASUREMENT_NAMES = ("q1", "q1_dot", "q1_ddot", "q2", "q2_dot")
 
 
-@TemplateSystem.define("FlexibleJointPlant_")
+@template_system("FlexibleJointPlant_", __name__)
 def FlexibleJointPlant_(T):
 
     class Impl(LeafSystem_[T]):

@@ -18,7 +18,10 @@ The helpers here are shared by the one-link and the n-link figures:
 
 from __future__ import annotations
 
+import os
+import sys
 import textwrap
+import traceback
 from pathlib import Path
 
 # No backend is forced here: matplotlib falls back to Agg on a machine without a
@@ -29,7 +32,7 @@ from matplotlib.colors import is_color_like
 
 __all__ = ["plot_run", "plot_runs", "plot_arm_run", "clip_spikes", "clipped_legend", "draw_signal",
            "draw_lyapunov", "sign_sampling", "chatter_of", "top_title", "wrap_lines",
-           "BAND_BINS"]
+           "BAND_BINS", "save_figures"]
 
 #: Bins of a min/max band across a panel: about one per pixel column (the panels of these
 #: figures are 400-700 pixels wide). A signal with more than 4 samples a bin is banded.
@@ -53,6 +56,58 @@ CLIPPED_PEAK = "clipped_peak"
 BOUNDARY_LAYER = "boundary_layer"
 #: Dashes of the desired trajectory q1d, drawn over q1 (longer than matplotlib's "--").
 Q1D_DASHES = (0, (4, 3))
+
+
+def save_figures(jobs, out, *, dpi: int = 100, parallel: bool = True) -> list[str]:
+    """Draw and write figures: ``jobs`` = [(file name, make), ...], ``make()`` returning a
+    Figure, saved as ``out / name`` at ``dpi`` and closed. Returns the names, in order.
+
+    matplotlib draws in Python, one artist at a time (a 24-panel figure takes ~2 s, mostly
+    ticks and text), so with ``parallel`` the first job (give the largest first) is drawn
+    in a forked child process while this one draws the rest: on two cores the figures of a
+    study take about the time of the largest. Only where forking is safe and useful: a
+    POSIX ``os.fork``, more than one core, and not inside a Jupyter kernel (whose threads
+    and sockets a child would inherit); elsewhere, and with ``parallel=False``, one by one
+    here. A child that fails (its traceback is printed) leaves its figure to be drawn here
+    after all, so no figure is lost to the fork.
+    """
+    out = Path(out)
+
+    def draw(name, make):
+        fig = make()
+        try:
+            fig.savefig(out / name, dpi=dpi)
+        finally:
+            plt.close(fig)
+
+    jobs = list(jobs)
+    fork = (parallel and len(jobs) > 1 and hasattr(os, "fork") and (os.cpu_count() or 1) > 1
+            and "ipykernel" not in sys.modules)
+    child = None
+    if fork:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        child = os.fork()
+        if child == 0:          # the child: the first figure, then leave without cleanup
+            code = 1
+            try:
+                draw(*jobs[0])
+                code = 0
+            except BaseException:   # noqa: BLE001 - reported; the parent draws it instead
+                traceback.print_exc()
+            finally:
+                sys.stderr.flush()
+                os._exit(code)
+    try:
+        for job in jobs[1:] if child else jobs:
+            draw(*job)
+    finally:
+        if child:
+            _, status = os.waitpid(child, 0)
+    if child and os.waitstatus_to_exitcode(status) != 0:
+        print(f"drawing {jobs[0][0]} in a child process failed; drawn here", file=sys.stderr)
+        draw(*jobs[0])
+    return [name for name, _ in jobs]
 
 
 def wrap_lines(fig, text: str, fontsize: float, share: float = 0.9) -> str:

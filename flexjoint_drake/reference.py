@@ -21,12 +21,12 @@ and f - f0 = -(zd'' - zd''_0) (see sliding.py), so |f - f0| <= F.
 from __future__ import annotations
 
 from pydrake.systems.framework import NumericParameterIndex, LeafSystem_, SystemScalarConverter
-from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
 from . import _math as m
 from . import model
-from ._drake import declare_parameter, law_attribute, pack, parameters, require_fused, unpack
+from ._drake import (declare_parameter, law_attribute, pack, parameters, require_fused,
+                     template_system, unpack)
 from .backend import resolve
 from .config import Gains, ParameterBox
 from .estimator import adaptation_law
@@ -70,7 +70,7 @@ def _parameter_values(gains: Gains, box: ParameterBox):
     return [gains.lam, gains.k_D, *gains.gamma_inv, nom.I, nom.MgL, nom.k, a_z, a_g]
 
 
-@TemplateSystem.define("ReferenceGenerator_")
+@template_system("ReferenceGenerator_", __name__)
 def ReferenceGenerator_(T):
 
     class Impl(LeafSystem_[T]):

@@ -67,8 +67,10 @@ class DivergenceGuard:
         self.samples: dict[int, tuple[float, str]] = {}
         self.ignore: set[int] = set()
 
-    def check_samples(self, context) -> dict[int, str]:
-        """{sample index: reason} for every sample not finite or out of bounds at ``context``."""
+    def check_samples(self, context, u=None) -> dict[int, str]:
+        """{sample index: reason} for every sample not finite or out of bounds at ``context``;
+        ``u``: the controller's u port value at ``context`` when the caller has it already
+        (the numpy stepper's fused evaluation), read when a torque check is due."""
         N, n, b = self._N, self._n, self.bounds
         x = self._plant.GetMyContextFromRoot(context).get_continuous_state_vector().CopyToVector()
         rows = [("q1", b.angle), ("q1_dot", b.velocity), ("q2", b.angle), ("q2_dot", b.velocity)]
@@ -81,7 +83,8 @@ class DivergenceGuard:
         if t >= self._next_torque:
             self._next_torque = t + self.torque_period
             rows.append(("u", b.torque))
-            values.append(self._u_port.Eval(self._controller.GetMyContextFromRoot(context)))
+            values.append(self._u_port.Eval(self._controller.GetMyContextFromRoot(context))
+                          if u is None else u)
         found: dict[int, str] = {}
         for (name, bound), v in zip(rows, values):
             unit = " N m" if name == "u" else ""

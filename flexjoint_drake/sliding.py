@@ -27,11 +27,10 @@ import numpy as np
 from pydrake.systems.framework import (
     NumericParameterIndex,
     EventStatus, LeafSystem_, UnrestrictedUpdateEvent_, WitnessFunctionDirection)
-from pydrake.systems.scalar_conversion import TemplateSystem
 
 from . import _batch as batch
 from . import _math as m
-from ._drake import declare_parameter, pack, parameters, require_fused, unpack
+from ._drake import declare_parameter, pack, parameters, require_fused, template_system, unpack
 from .backend import resolve
 from .config import ConfigError, Gains, ParameterBox
 
@@ -98,7 +97,7 @@ def _parameter_values(gains: Gains, box: ParameterBox):
     return [gains.phi, gains.delta, gains.eps, nom.J, dJ, hi.J, nom.k, dk]
 
 
-@TemplateSystem.define("SlidingController_")
+@template_system("SlidingController_", __name__)
 def SlidingController_(T):
 
     class Impl(LeafSystem_[T]):

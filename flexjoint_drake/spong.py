@@ -81,9 +81,8 @@ from typing import ClassVar
 import numpy as np
 from pydrake.systems.framework import DiagramBuilder, LeafSystem_, NumericParameterIndex
 from pydrake.systems.primitives import LogVectorOutput
-from pydrake.systems.scalar_conversion import TemplateSystem
 
-from ._drake import declare_parameter, pack, parameters, unpack
+from ._drake import declare_parameter, pack, parameters, template_system, unpack
 from . import _math as m
 from .config import (ClosedLoopConfig, ConfigError, Gains, ParameterBox, PlantParameters, _Replaceable, _nonnegative, _positive)
 from .diagram import ClosedLoopHandles
@@ -202,7 +201,7 @@ def spong_control(meas, tracking, theta, K_D, Kv):
     return u_s + u_f, u_s, u_f
 
 
-@TemplateSystem.define("SpongController_")
+@template_system("SpongController_", __name__)
 def SpongController_(T):
 
     class Impl(LeafSystem_[T]):

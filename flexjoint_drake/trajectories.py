@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 from pydrake.systems.framework import LeafSystem_
-from pydrake.systems.scalar_conversion import TemplateSystem
 
+from ._drake import template_system
 from .config import ConfigError, TrajectoryConfig
 
 __all__ = ["DesiredTrajectory", "DesiredTrajectory_", "trajectory_derivatives"]
@@ -106,7 +106,7 @@ def _segment(times, t):
     return i, T, _poly_derivatives(_SMOOTHSTEP, (t - times[i]) / T, N_DERIVATIVES - 1)
 
 
-@TemplateSystem.define("DesiredTrajectory_")
+@template_system("DesiredTrajectory_", __name__)
 def DesiredTrajectory_(T):
 
     class Impl(LeafSystem_[T]):

@@ -77,15 +77,60 @@ def test_fused_run_equals_port_run(case):
     else:
         cfg = CASES[case].replace(simulation=SimulationOptions(t_final=1.0))
         plants = PLANTS
-    runs = {f: simulate_ensemble(cfg, plants, fused=f) for f in (True, False)}
-    a, b = runs[True], runs[False]
-    assert np.array_equal(a.t, b.t) and np.array_equal(a.e1, b.e1, equal_nan=True)
-    assert np.array_equal(a.divergence_time, b.divergence_time, equal_nan=True)
-    assert a.divergence_reason == b.divergence_reason and a.steps == b.steps
-    for m in METRIC_NAMES:
-        assert np.array_equal(a.metrics[m], b.metrics[m], equal_nan=True), m
+    b = simulate_ensemble(cfg, plants, fused=False)
+    # fused in one thread, and in 5 threads (blocks of 2-3 samples, unequal)
+    for a in (simulate_ensemble(cfg, plants, fused=True, threads=k) for k in (1, 5)):
+        assert np.array_equal(a.t, b.t) and np.array_equal(a.e1, b.e1, equal_nan=True)
+        assert np.array_equal(a.divergence_time, b.divergence_time, equal_nan=True)
+        assert a.divergence_reason == b.divergence_reason and a.steps == b.steps
+        for m in METRIC_NAMES:
+            assert np.array_equal(a.metrics[m], b.metrics[m], equal_nan=True), m
     if case == "paper_divergences":   # the case exercises freezing: some, not all, diverge
         assert 0 < a.diverged.sum() < len(plants)
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_fused_steps_stop_where_a_state_leaves_its_bound(threads):
+    """derivatives.steps: several RK3 steps in one compiled call equal the same steps taken
+    one evaluation at a time (the numpy stepper's stages and sums, the ports' derivatives),
+    bitwise; a call stops after the first step at which a state is out of its bound, in
+    every thread's block of samples (3 threads: the other blocks redo the chunk up to it)."""
+    from flexjoint_drake.ensemble import _rk3_stage2, _rk3_stage3, _rk3_step
+
+    system, context = _context(CASES["sign_dead_zone"])
+    t0, x0 = context.get_time(), context.get_continuous_state_vector().CopyToVector()
+    h = 2e-3
+    plan = [(t0 + j * h, h) for j in range(6)]
+    by_step = [x0]
+    for t, hj in plan:   # one evaluation at a time, as the stepper's per-stage loop
+        x = by_step[-1]
+
+        def f(tt, xx):
+            context.SetTime(tt)
+            context.SetContinuousState(xx)
+            return system.diagram.EvalTimeDerivatives(context).CopyToVector()
+
+        k1 = f(t, x)
+        k2 = f(t + hj / 2, _rk3_stage2(x, k1, hj / 2, None, False))
+        k3 = f(t + hj, _rk3_stage3(x, k1, k2, -hj, 2 * hj, None, False))
+        by_step.append(_rk3_step(x, k1, k2, k3, hj / 6.0, 4 * (hj / 6.0), None, False))
+    context.SetTime(t0)
+    context.SetContinuousState(x0)
+    steps = fused_derivatives(system, context, threads=threads).steps
+    x = x0.copy()
+    assert steps(plan, x, np.full_like(x, np.inf)) == len(plan)
+    assert np.array_equal(x, by_step[-1])
+    # a bound on sample N - 1's q1' (the last block's) that its value crosses before the
+    # chunk's end: the third smallest |q1'| after steps 1..6, exceeded first after `crossed`
+    speed = [abs(xs.reshape(6, N)[1, N - 1]) for xs in by_step[1:]]
+    B = sorted(speed)[2]
+    crossed = 1 + next(j for j, v in enumerate(speed) if v > B)
+    assert crossed < len(plan)        # mid-chunk: the other blocks have gone further
+    bound = np.full_like(x0, np.inf)
+    bound.reshape(6, N)[1, N - 1] = B
+    x = x0.copy()
+    assert steps(plan, x, bound) == crossed
+    assert np.array_equal(x, by_step[crossed])   # every sample stands after that step
 
 
 def test_fused_refused_where_it_does_not_apply():

@@ -135,8 +135,8 @@ def test_resume_after_interrupt(reference, tmp_path, monkeypatch):
     """
     real = backends.run_batch
 
-    def interrupted(spec, a, b):
-        res = real(spec, a, b)
+    def interrupted(spec, a, b, *threads):
+        res = real(spec, a, b, *threads)
         if a >= 6:
             raise KeyboardInterrupt
         return res

@@ -178,8 +178,8 @@ def test_arm_study_resume_after_interrupt_is_byte_identical(tmp_path, monkeypatc
     assert main(args + ["--batch-size", "6", "--out", str(ref)]) == 0
     real = backends.run_batch
 
-    def interrupted(spec, a, b):
-        res = real(spec, a, b)
+    def interrupted(spec, a, b, *threads):
+        res = real(spec, a, b, *threads)
         if a >= 4:
             raise KeyboardInterrupt
         return res

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import signal
 import threading
 from collections import deque
@@ -29,6 +30,10 @@ __all__ = ["BACKENDS"]
 
 BACKENDS = ("serial", "processes", "dask")
 
+#: Most threads a serial study's compiled steps use (past a few, a batch of a few thousand
+#: samples is split too thinly for the threads' hand-off to pay).
+MAX_THREADS = 4
+
 
 def _ignore_sigint():
     # Workers ignore Ctrl-C: the parent stops them and keeps the files consistent.
@@ -36,8 +41,10 @@ def _ignore_sigint():
 
 
 def _serial_batches(spec, ranges, workers):
+    # In this process: the compiled steps use every core (a pool's workers use one each).
+    threads = min(os.cpu_count() or 1, MAX_THREADS)
     for a, b in ranges:
-        yield run_batch(spec, a, b)
+        yield run_batch(spec, a, b, threads)
 
 
 def _process_batches(spec, ranges, workers):

@@ -269,20 +269,18 @@ def _write_envelope_csv(path: Path, envelopes: dict):
 # pyplot is imported where a figure is drawn: every worker process imports this package
 # (flexjoint_drake.study), and none of them draws.
 def _plot_all(out, spec, per, envelopes, summary) -> list[str]:
-    from ..plotting import plt
-    written = []
-    for name, fn in (("e1_envelope.png", _plot_envelope), ("metric_histograms.png", _plot_histograms),
-                     ("metric_vs_parameter.png", _plot_scatter)):
-        fig = fn(out, spec, per, envelopes, summary)
-        fig.savefig(out / name, dpi=100)
-        plt.close(fig)
-        written.append(name)
+    from ..plotting import save_figures
+    args = (out, spec, per, envelopes, summary)
+    jobs = [("metric_vs_parameter.png", _plot_scatter), ("e1_envelope.png", _plot_envelope),
+            ("metric_histograms.png", _plot_histograms)]   # the largest first (save_figures)
     if len(spec.controllers) > 1:
-        fig = _plot_controllers(out, spec, per, envelopes, summary)
-        fig.savefig(out / "controllers.png", dpi=100)
-        plt.close(fig)
-        written.append("controllers.png")
-    return written
+        jobs.append(("controllers.png", _plot_controllers))
+    save_figures([(name, lambda fn=fn: fn(*args)) for name, fn in jobs], out)
+    return [name for name, _ in sorted(jobs, key=lambda j: _ORDER.index(j[0]))]
+
+
+#: The figures' order in summary.json's file list.
+_ORDER = ("e1_envelope.png", "metric_histograms.png", "metric_vs_parameter.png", "controllers.png")
 
 
 def _colors():
@@ -396,7 +394,8 @@ def _plot_histograms(out, spec, per, envelopes, summary):
         bins = np.geomspace(lo, hi, 41) if log else np.linspace(lo, hi, 41)
         for i, c in enumerate(cs):
             if len(finite[c]):
-                ax.hist(finite[c], bins=bins, color=colors[i], alpha=0.6,
+                # one filled outline, not a patch per bin (the same picture, drawn faster)
+                ax.hist(finite[c], bins=bins, color=colors[i], alpha=0.6, histtype="stepfilled",
                         label=f"{LABELS.get(c, c)} ({len(finite[c])})")
         if log:
             ax.set_xscale("log")

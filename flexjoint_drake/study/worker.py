@@ -104,14 +104,16 @@ def _cached_system(key, build):
     return _SYSTEMS[key]
 
 
-def _kwan_yeung_outcomes(spec: StudySpec, plants: list) -> list[_Outcome]:
-    """Simulate ``plants`` in one ensemble; if it raises, each sample alone."""
+def _kwan_yeung_outcomes(spec: StudySpec, plants: list, threads: int = 1) -> list[_Outcome]:
+    """Simulate ``plants`` in one ensemble (its compiled steps in ``threads`` threads); if it
+    raises, each sample alone."""
     try:
         stepper = default_stepper(spec.integrator)
         system = _cached_system(("kwan_yeung", spec.base, len(plants), stepper),
                                 lambda: build_ensemble_system(spec.base, plants, stepper))
         res = simulate_ensemble(spec.base, plants, fixed_step=spec.fixed_step,
-                                integrator=spec.integrator, system=system, stepper=stepper)
+                                integrator=spec.integrator, system=system, stepper=stepper,
+                                threads=threads)
     except Exception as exc:  # noqa: BLE001 - recorded, the study goes on
         if len(plants) == 1:
             return [_error_outcome(spec, _reason(exc))]
@@ -207,8 +209,10 @@ def _assemble(spec, start, stop, seeds, params, outcomes, wall) -> BatchResult:
                        counts, wall)
 
 
-def run_batch(spec: StudySpec, start: int, stop: int) -> BatchResult:
+def run_batch(spec: StudySpec, start: int, stop: int, threads: int = 1) -> BatchResult:
     """Simulate samples ``start`` .. ``stop - 1`` of ``spec`` (module level: workers call it).
+    ``threads``: threads of the one-link ensembles' compiled steps (a serial study runs
+    its batches with one a core; the rows do not depend on it).
 
     Never raises for a sample's sake: invalid parameters, simulation errors
     and divergences are rows with their status and reason. A spec with its own
@@ -236,7 +240,7 @@ def run_batch(spec: StudySpec, start: int, stop: int) -> BatchResult:
             got[k] = _error_outcome(spec, why)
         if valid:
             if ctrl == "kwan_yeung":
-                sims = _kwan_yeung_outcomes(spec, [plants[k] for k in valid])
+                sims = _kwan_yeung_outcomes(spec, [plants[k] for k in valid], threads)
             else:
                 sims = _spong_outcomes(spec, [plants[k] for k in valid])
             for k, o in zip(valid, sims):
