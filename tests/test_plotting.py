@@ -255,3 +255,45 @@ def test_fig2_estimates_on_their_own_axes_legends_and_units():
     fig = plot_fig2([spong])  # a Spong run alone: no Kwan-Yeung estimate row
     assert not [ax for ax in fig.axes if "I/k" in ax.get_ylabel()] and len(fig.axes) == 10
     plt.close(fig)
+
+
+def _figure(label):
+    fig, ax = plt.subplots(figsize=(3, 2))
+    ax.plot([0, 1, 2], [0, 1, 0 if label == "a" else 2])
+    ax.set_title(label)
+    return fig
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="forks a child process")
+def test_save_figures_in_a_child_equals_drawn_here(tmp_path):
+    """save_figures: the figure the forked child draws is the file drawing it here writes
+    (byte for byte: Agg and the PNG writer are deterministic); the list keeps the order."""
+    from flexjoint_drake.plotting import save_figures
+    jobs = [("a.png", lambda: _figure("a")), ("b.png", lambda: _figure("b"))]
+    (tmp_path / "fork").mkdir()
+    (tmp_path / "here").mkdir()
+    assert save_figures(jobs, tmp_path / "fork", parallel=True) == ["a.png", "b.png"]
+    assert save_figures(jobs, tmp_path / "here", parallel=False) == ["a.png", "b.png"]
+    for name in ("a.png", "b.png"):
+        assert (tmp_path / "fork" / name).read_bytes() == (tmp_path / "here" / name).read_bytes()
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="forks a child process")
+def test_save_figures_draws_here_what_the_child_failed_to_draw(tmp_path, capfd):
+    """A child that fails (here: the first job raises in any process but this one) is
+    reported, and its figure is drawn here after all: no figure is lost to the fork."""
+    import os
+
+    from flexjoint_drake.plotting import save_figures
+    parent = os.getpid()
+
+    def fails_in_a_child():
+        if os.getpid() != parent:
+            raise RuntimeError("drawing failed in the child")
+        return _figure("a")
+
+    save_figures([("a.png", fails_in_a_child), ("b.png", lambda: _figure("b"))], tmp_path)
+    assert (tmp_path / "a.png").stat().st_size > 0 and (tmp_path / "b.png").stat().st_size > 0
+    err = capfd.readouterr().err
+    if (os.cpu_count() or 1) > 1:    # (one core: no child, nothing to report)
+        assert "drawing failed in the child" in err and "drawn here" in err
