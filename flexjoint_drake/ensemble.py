@@ -209,13 +209,19 @@ class LoopRates:
         """Whether ``t`` is one of the periodic log times k * period (Drake's event times)."""
         return round(t / self.period) * self.period == t
 
-    def record(self, context, xdot=None, evaluate=None):
+    def record(self, context, xdot=None, rates=None):
         """Measure the rates at ``context`` (once per time: the first call wins, as the
-        log's first entry at a time does, :func:`logged_signal`). ``evaluate(t, x)``: the
-        probes' values at (t, x) without the ports (the fused evaluation's; bitwise the
-        ports' values); None: the ports, on a clone of ``context``."""
+        log's first entry at a time does, :func:`logged_signal`): through the ports, on a
+        clone of ``context``; or ``rates(t, x, s1, s2)``, the probes' rates themselves with
+        the difference below formed by the caller along (t + s, x + s x') at s = 0, s1 = h,
+        s2 = 2h (the fused evaluation's compiled loop, bitwise the ports' values).
+        """
         t = context.get_time()
         if t in self._values:
+            return
+        if rates is not None:
+            x = context.get_continuous_state_vector().CopyToVector()
+            self._values[t] = rates(t, x, self.h, 2 * self.h)
             return
         if xdot is None:
             xdot = self.system.diagram.EvalTimeDerivatives(context).CopyToVector()
@@ -225,15 +231,12 @@ class LoopRates:
             return [sub.GetOutputPort(name).Eval(sub.GetMyContextFromRoot(ctx))
                     [block * w:(block + 1) * w].copy() for sub, name, block, w in self.probes]
 
-        if evaluate is not None:
-            vals = [evaluate(t + s, x + s * xdot) for s in (0.0, self.h, 2 * self.h)]
-        else:
-            vals = [read(context)]       # s = 0: the values the log has just read (cached)
-            c = context.Clone()
-            for s in (self.h, 2 * self.h):
-                c.SetTime(t + s)
-                c.SetContinuousState(x + s * xdot)
-                vals.append(read(c))
+        vals = [read(context)]       # s = 0: the values the log has just read (cached)
+        c = context.Clone()
+        for s in (self.h, 2 * self.h):
+            c.SetTime(t + s)
+            c.SetContinuousState(x + s * xdot)
+            vals.append(read(c))
         self._values[t] = [(4.0 * b - 3.0 * a - c2) / (2.0 * self.h) for a, b, c2 in zip(*vals)]
 
     def signals(self, t) -> list:
@@ -476,13 +479,9 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
         return out
 
     derivatives = port_derivatives if fused is None else fused(system, context)
-    along = None
     if fused is not None and rates is not None:
         if [p[:3] for p in rates.probes] != [(system.controller, "sliding", 0)]:
             raise ValueError("fused derivatives measure the rate of sigma only")
-
-        def along(t, x):    # the probes' values (sigma) at (t, x), as the ports give them
-            return [derivatives.sigma(t, x)]
 
     def read_state():
         return np.concatenate([c.get_continuous_state_vector().CopyToVector() for c in contexts])
@@ -531,8 +530,8 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
             # first stage reuses (so this changes no value and adds no evaluation)
             rates.record(context, derivatives(t, None, xdot[0]).copy())
         elif rates is not None:
-            # fused: x' and sigma along the line from the same compiled loop, no clone
-            rates.record(context, derivatives(t, x, xdot[0]).copy(), evaluate=along)
+            # fused: x', sigma along the line and the difference in one compiled loop
+            rates.record(context, rates=derivatives.sigma_rate)
 
     times = np.empty(n_max)
     guard = DivergenceGuard(system, opts.divergence, torque_period=opts.log_period)
@@ -554,9 +553,17 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
         nonlocal next_torque
         if t < next_torque and _within(x, bound, kernels):
             return False
-        if t >= next_torque:
+        torque_due = t >= next_torque
+        if torque_due:
             next_torque = t + guard.torque_period
-        found = guard.check_samples(context, u=fused_signals(t)[2] if fused_log else None)
+        u = fused_signals(t)[2] if fused_log else None
+        if (torque_due and u is not None and _within(x, bound, kernels)
+                and np.all(np.abs(u) <= b.torque)):     # (false for NaN)
+            # every state and torque within its bound: the guard would find nothing; it
+            # is only told that its torque check is done (its schedule stays the same)
+            guard.torque_checked(t)
+            return False
+        found = guard.check_samples(context, u=u)
         for i, why in found.items():
             guard.samples.setdefault(i, (t, why))
         return bool(found)
@@ -691,7 +698,6 @@ def fused_derivatives(system, context, threads: int = 1):
     sources["d_bound"](d_bound)
     qd, d = np.empty(5), np.empty(1)
     kernel = batch.compiled(_closed_loop_kernel)
-    sigma_kernel = batch.compiled(_closed_loop_sigma_kernel)
     px, ex = parts
     N = system.batch_size
 
@@ -702,14 +708,6 @@ def fused_derivatives(system, context, threads: int = 1):
                plant_active, estimator_active, lam, g1, g2, dz, ref, sl, saturate,
                out[px].reshape(4, N), out[ex].reshape(2, N))
         return out
-
-    def sigma_at(t, x):
-        """sigma (N,) at (t, x): the controller's sliding port's first block."""
-        q1d(t, qd)                       # sigma does not depend on d(t): not evaluated
-        sigma = np.empty(N)
-        sigma_kernel(qd, d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N),
-                     lam, g1, g2, dz, ref, sl, saturate, sigma)
-        return sigma
 
     steps_kernel = batch.compiled(_closed_loop_steps)
     qds, ds, hs = np.empty((STEP_CHUNK, 3, 5)), np.empty((STEP_CHUNK, 3)), np.empty(STEP_CHUNK)
@@ -763,7 +761,22 @@ def fused_derivatives(system, context, threads: int = 1):
         log_kernel(qd, d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N), lam, g1, g2,
                    dz, ref, sl, saturate, mon, e1, sigma, u, V)
 
-    derivatives.sigma = sigma_at
+    rate_kernel = batch.compiled(_closed_loop_sigma_rate_kernel)
+    qd3 = np.empty((3, 5))
+
+    def sigma_rate(t, x, s1, s2):
+        """[sigma' (N,)] at (t, x): :class:`LoopRates`' difference along (t + s, x + s x'),
+        s = 0, s1, s2 = h, 2h, with x' the loop's own derivatives."""
+        for j, s in enumerate((0.0, s1, s2)):
+            q1d(t if j == 0 else t + s, qd3[j])
+        sources["d"](t, d)
+        out = np.empty(N)
+        rate_kernel(qd3, d[0], d_bound[0], p, x[px].reshape(4, N), x[ex].reshape(2, N),
+                    plant_active, estimator_active, lam, g1, g2, dz, ref, sl, saturate, s1, s2,
+                    out)
+        return [out]
+
+    derivatives.sigma_rate = sigma_rate
     derivatives.signals = signals
     derivatives.steps = steps
     derivatives.close = (lambda: None) if pool is None else pool.shutdown  # the threads end
@@ -873,19 +886,41 @@ def _closed_loop_steps(qds, ds, hs, d_bound, p, x, theta, plant_active, estimato
     return hs.shape[0]
 
 
+def _closed_loop_sigma(qd, I, MgL, k, q1, q1dot, q2, q2dot, th1, th2, d_bound, lam, g1, g2, dz,
+                       ref, sl, saturate):
+    """One sample's sigma (the sliding port's first block): :func:`_closed_loop_law` and the
+    sliding law."""
+    meas, _, _, zd, _ = _closed_loop_law(qd, I, MgL, k, q1, q1dot, q2, q2dot, th1, th2, lam, g1,
+                                         g2, dz, ref)
+    return _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5], sl[6],
+                        sl[7], saturate)[1]
+
+
+batch.jitable(_closed_loop_sigma, inline=True)
+
+
 @batch.kernel
-def _closed_loop_sigma_kernel(qd, d_bound, p, x, theta, lam, g1, g2, dz, ref, sl, saturate,
-                              out_sigma):
-    """sigma per sample (the sliding port's first block): :func:`_closed_loop_law` and the
-    sliding law, as in :func:`_closed_loop_kernel`. A kernel of its own: a store of sigma
-    in :func:`_closed_loop_kernel`'s loop made that loop ~1.7x slower (measured at N = 1000),
-    and sigma is wanted only at log times (:class:`LoopRates`)."""
+def _closed_loop_sigma_rate_kernel(qd3, d, d_bound, p, x, theta, plant_active, estimator_active,
+                                   lam, g1, g2, dz, ref, sl, saturate, s1, s2, out):
+    """sigma' per sample as :class:`LoopRates` measures it, in one pass: x' at (t, x)
+    (:func:`_closed_loop_rates`, d = d(t)), sigma at (t, x) and (t + s, x + s x') for s = s1,
+    s2 (q1d at t, t + s1, t + s2 in ``qd3``), and (4 sigma(s1) - 3 sigma(0) - sigma(s2)) / (2 s1),
+    each entry formed as the numpy expressions form it."""
     for i in range(x.shape[1]):
-        meas, _, _, zd, _ = _closed_loop_law(
-            qd, p[0, i], p[1, i], p[3, i], x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i],
-            theta[1, i], lam, g1, g2, dz, ref)
-        out_sigma[i] = _sliding_law(meas, zd, d_bound, sl[0], sl[1], sl[2], sl[3], sl[4], sl[5],
-                                    sl[6], sl[7], saturate)[1]
+        I, MgL, J, k = p[0, i], p[1, i], p[2, i], p[3, i]
+        s0, v0, s2_, v2, t0, t1 = x[0, i], x[1, i], x[2, i], x[3, i], theta[0, i], theta[1, i]
+        r0, r1, r2, r3, r4, r5 = _closed_loop_rates(
+            qd3[0], d, d_bound, I, MgL, J, k, s0, v0, s2_, v2, t0, t1, plant_active[i],
+            estimator_active[i], lam, g1, g2, dz, ref, sl, saturate)
+        a = _closed_loop_sigma(qd3[0], I, MgL, k, s0, v0, s2_, v2, t0, t1, d_bound, lam, g1, g2,
+                               dz, ref, sl, saturate)   # s = 0: at x itself, as the ports read it
+        b = _closed_loop_sigma(qd3[1], I, MgL, k, s0 + s1 * r0, v0 + s1 * r1, s2_ + s1 * r2,
+                               v2 + s1 * r3, t0 + s1 * r4, t1 + s1 * r5, d_bound, lam, g1,
+                               g2, dz, ref, sl, saturate)
+        c = _closed_loop_sigma(qd3[2], I, MgL, k, s0 + s2 * r0, v0 + s2 * r1, s2_ + s2 * r2,
+                               v2 + s2 * r3, t0 + s2 * r4, t1 + s2 * r5, d_bound, lam, g1,
+                               g2, dz, ref, sl, saturate)
+        out[i] = (4.0 * b - 3.0 * a - c) / (2.0 * s1)
 
 
 @batch.kernel

@@ -100,6 +100,13 @@ class DivergenceGuard:
                                  f"{bound:.3g}{unit}")
         return found
 
+    def torque_checked(self, t: float) -> None:
+        """Record a torque check at time ``t`` made by the caller (which found every state
+        and torque within its bound, so :meth:`check_samples` would find nothing): the next
+        torque check falls where it would had :meth:`check_samples` made this one."""
+        if t >= self._next_torque:
+            self._next_torque = t + self.torque_period
+
     def check(self, context) -> str | None:
         """The reason the state at ``context`` counts as diverged (first sample), or None."""
         self._next_torque = -math.inf  # always include the torque here

@@ -13,7 +13,7 @@ import pytest
 
 from flexjoint_drake import (Backend, DisturbanceConfig, DivergenceBounds, Gains,
                              KwanYeungConfig, PlantParameters, SimulationOptions, TrajectoryConfig)
-from flexjoint_drake.ensemble import (METRIC_NAMES, build_ensemble_system, freeze,
+from flexjoint_drake.ensemble import (METRIC_NAMES, LoopRates, build_ensemble_system, freeze,
                                       fused_derivatives, simulate_ensemble)
 from flexjoint_drake.study import StudySpec, Uniform
 
@@ -62,6 +62,24 @@ def test_fused_derivatives_equal_the_ports(case):
     if case == "sign_dead_zone":   # the dead zone holds some samples and not others
         rates = got.reshape(6, N)[4:]
         assert 0 < np.count_nonzero(rates[0] == 0.0) < N
+    # sigma' along the loop (LoopRates) from the ports, on a clone, and from the one compiled
+    # pass (derivatives.sigma_rate); and the logged signals (e1, sigma, u, V) from the ports
+    # and from derivatives.signals: bitwise
+    probes = [(system.controller, "sliding", 0, N)]
+    by_ports, fused = LoopRates(system, probes, 0.01), LoopRates(system, probes, 0.01)
+    by_ports.record(context)
+    derivs = fused_derivatives(system, context)
+    fused.record(context, rates=derivs.sigma_rate)
+    t = np.array([context.get_time()])
+    assert np.array_equal(by_ports.signals(t)[0], fused.signals(t)[0])
+    assert np.isfinite(fused.signals(t)[0]).all()
+    logged = [np.empty(N) for _ in range(4)]
+    derivs.signals(context.get_time(), x, *logged)
+    ports = [(system.estimator, "tracking_error", 0), (system.controller, "sliding", 0),
+             (system.controller, "sliding", 5), (system.monitor, "lyapunov", 0)]
+    for (sub, name, block), value in zip(ports, logged):
+        port = sub.GetOutputPort(name).Eval(sub.GetMyContextFromRoot(context))
+        assert np.array_equal(port[block * N:(block + 1) * N], value), name
 
 
 @pytest.mark.parametrize("case", ["paper_divergences", "sign_dead_zone"])
