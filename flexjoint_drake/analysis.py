@@ -507,7 +507,7 @@ def eigenvalue_record(config) -> dict:
 
 def plot_stability_map(result: dict, path=None):
     """Largest real part vs k (log axis) per controller; crosses mark diverged runs."""
-    from .plotting import plt
+    from .plotting import plt, tight_layout
     fig, ax = plt.subplots(figsize=(8, 5))
     colors = {"kwan-yeung": "tab:blue", "spong": "tab:red"}
     for name, pts in result["controllers"].items():
@@ -542,7 +542,7 @@ def plot_stability_map(result: dict, path=None):
     top.xaxis.set_minor_locator(plt.NullLocator())
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, loc="center right")
-    fig.tight_layout()
+    tight_layout(fig)
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=110)

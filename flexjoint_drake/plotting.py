@@ -32,7 +32,7 @@ from matplotlib.colors import is_color_like
 
 __all__ = ["plot_run", "plot_runs", "plot_arm_run", "clip_spikes", "clipped_legend", "draw_signal",
            "draw_lyapunov", "sign_sampling", "chatter_of", "top_title", "wrap_lines",
-           "BAND_BINS", "save_figures"]
+           "BAND_BINS", "save_figures", "tight_layout"]
 
 #: Bins of a min/max band across a panel: about one per pixel column (the panels of these
 #: figures are 400-700 pixels wide). A signal with more than 4 samples a bin is banded.
@@ -56,6 +56,18 @@ CLIPPED_PEAK = "clipped_peak"
 BOUNDARY_LAYER = "boundary_layer"
 #: Dashes of the desired trajectory q1d, drawn over q1 (longer than matplotlib's "--").
 Q1D_DASHES = (0, (4, 3))
+
+
+def tight_layout(fig, **kwargs) -> None:
+    """``fig.tight_layout(**kwargs)``, then no layout engine left on ``fig``.
+
+    ``Figure.tight_layout`` leaves a placeholder engine behind, and ``savefig`` then draws
+    the whole figure once more (with rendering off) before drawing it for the file: every
+    tick and text laid out again, ~40 % of a study figure's save (measured). The layout is
+    the same; a figure laid out here and changed afterwards needs this called again.
+    """
+    fig.tight_layout(**kwargs)
+    fig.set_layout_engine(None)
 
 
 def save_figures(jobs, out, *, dpi: int = 100, parallel: bool = True) -> list[str]:
@@ -390,7 +402,7 @@ def plot_runs(results, path=None, title="Kwan & Yeung (1993), Fig. 1: one-link f
     top_title(fig, title + "\n(dotted verticals: reaching time, first |sigma| <= delta"
               + ("; shaded: min-max of the samples in each bin, line: their mean"
                  if banded else "") + ")" + "".join("\n" + note for note in notes))
-    fig.tight_layout()
+    tight_layout(fig)
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=110)
@@ -484,7 +496,7 @@ def plot_arm_run(res, path=None, title: str = "", axes=None):
         lines.append(_sign_note(res))
     if lines:
         top_title(fig, "\n".join(lines))
-    fig.tight_layout()
+    tight_layout(fig)
     if path is not None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=100)

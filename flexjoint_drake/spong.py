@@ -517,7 +517,7 @@ def plot_fig2(results, path=None, title="Kwan & Yeung (1993), Fig. 2: Spong's ad
     """
     from matplotlib.lines import Line2D
 
-    from .plotting import plt, top_title
+    from .plotting import plt, tight_layout, top_title
     rows = _fig2_rows(results)
     fig, axes = plt.subplots(len(rows), 2, figsize=(11, 2.5 * len(rows) + 1.0), sharex=True)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -556,7 +556,7 @@ def plot_fig2(results, path=None, title="Kwan & Yeung (1993), Fig. 2: Spong's ad
     for ax in axes[-1]:
         ax.set_xlabel("time t [s]")
     top_title(fig, title + "\n(paper's Fig. 2: link angle ~4e4 rad, torque ~2e8 N m within 5 s)")
-    fig.tight_layout()
+    tight_layout(fig)
     if path is not None:
         from pathlib import Path
         Path(path).parent.mkdir(parents=True, exist_ok=True)

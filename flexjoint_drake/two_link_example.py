@@ -150,7 +150,7 @@ def plot_cases(results: dict):
     on log axes (each decays by decades)."""
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
-    from .plotting import clip_spikes, clipped_legend, top_title
+    from .plotting import clip_spikes, clipped_legend, tight_layout, top_title
     fig, axes = plt.subplots(4, 2, figsize=(11, 10), sharex=True)
     styles = {1: "-", 2: "--", 3: ":"}
     colors = {1: "C0", 2: "C1", 3: "C2"}
@@ -189,5 +189,5 @@ def plot_cases(results: dict):
                frameon=False, bbox_to_anchor=(0.5, 1.0 - 0.45 / fig.get_figheight()))
     top_title(fig, "Planar 2-link flexible-joint arm: Kwan-Yeung Cases 1-3, parameter "
                    "uncertainty, torque ripple 0.5 N m")
-    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.45 / fig.get_figheight()))
+    tight_layout(fig, rect=(0.0, 0.0, 1.0, 1.0 - 0.45 / fig.get_figheight()))
     return fig

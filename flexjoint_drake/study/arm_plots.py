@@ -35,7 +35,7 @@ def _title(spec, summary) -> str:
 
 def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
     """Write ``cases.png`` and ``envelope.png``; returns their names."""
-    from ..plotting import plt
+    from ..plotting import plt, tight_layout
     out = Path(out)
     cases = spec.controllers
     written = []
@@ -73,7 +73,7 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
             if k == 0:
                 ax.set_ylabel("samples")
     fig.suptitle("Per-sample metrics by case (dashed: median)\n" + _title(spec, summary), fontsize=10)
-    fig.tight_layout()
+    tight_layout(fig)
     fig.savefig(out / "cases.png", dpi=100)
     plt.close(fig)
     written.append("cases.png")
@@ -112,7 +112,7 @@ def plot_arm_study(spec, out, per, envelopes, summary) -> list[str]:
     fig.suptitle("Tracking error across the sampled arms, by case"
                  + ("" if running else " (no sample diverged: all run to the end)") + "\n"
                  + _title(spec, summary), fontsize=10)
-    fig.tight_layout()
+    tight_layout(fig)
     fig.savefig(out / "envelope.png", dpi=100)
     plt.close(fig)
     written.append("envelope.png")

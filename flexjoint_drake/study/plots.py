@@ -302,7 +302,7 @@ def _layout(fig, title, left_out=(), fontsize: float = 11.0) -> None:
     """Title ``fig`` with the lines ``title``, write ``left_out`` (what the figure does not
     draw, and why) at its bottom, both wrapped to its width, and lay the panels out
     between them."""
-    from ..plotting import top_title, wrap_lines
+    from ..plotting import tight_layout, top_title, wrap_lines
     top_title(fig, "\n".join(title), fontsize)
     bottom = 0.0
     if left_out:
@@ -310,7 +310,7 @@ def _layout(fig, title, left_out=(), fontsize: float = 11.0) -> None:
                           share=0.95)
         fig.text(0.01, 0.005, note, fontsize=10.0, va="bottom", ha="left", gid="left_out")
         bottom = _height(fig, note, 10.0)
-    fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
+    tight_layout(fig, rect=(0.0, bottom, 1.0, 1.0))
 
 
 def _nothing_to_draw(values: np.ndarray, label: str, samples: str, empty: str):
