@@ -58,7 +58,6 @@ from .sliding import _sliding_law
 from .tracking import tracking_signals
 from .simulation import DivergenceGuard, make_simulator
 from .lyapunov import lyapunov_function
-from .testing import largest_rise
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
            "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
@@ -126,17 +125,21 @@ def default_stepper(integrator: str = "runge_kutta3", stepper: str | None = None
     return stepper
 
 
-def reaching_time_from_log(t, sigma, delta) -> float:
-    """First time |sigma| <= delta, linearly interpolated between logged samples (NaN if never)."""
-    a = np.abs(sigma)
-    inside = np.flatnonzero(a <= delta)
-    if len(inside) == 0:
-        return math.nan
-    k = int(inside[0])
-    if k == 0:
-        return float(t[0])
-    frac = (a[k - 1] - delta) / (a[k - 1] - a[k])
-    return float(t[k - 1] + frac * (t[k] - t[k - 1]))
+def reaching_time_from_log(t, sigma, delta):
+    """First time |sigma| <= delta, linearly interpolated between logged samples (NaN if
+    never): a float for ``sigma`` (len(t),), an array for rows (..., len(t)) of samples."""
+    a = np.abs(np.asarray(sigma, float))
+    inside = a <= delta
+    k = np.argmax(inside, axis=-1)
+    found = np.take_along_axis(inside, k[..., None], axis=-1)[..., 0]
+    km = np.maximum(k - 1, 0)
+    ak = np.take_along_axis(a, k[..., None], axis=-1)[..., 0]
+    am = np.take_along_axis(a, km[..., None], axis=-1)[..., 0]
+    with np.errstate(invalid="ignore", divide="ignore"):   # (k = 0: not used)
+        frac = (am - delta) / (am - ak)
+        inter = t[km] + frac * (t[k] - t[km])
+    out = np.where(~found, np.nan, np.where(k == 0, t[0], inter))
+    return float(out) if out.ndim == 0 else out
 
 
 def reaching_violation(sigma, sigma_dot, delta, eps, axis: int = 0):
@@ -1048,27 +1051,45 @@ def _kwan_yeung_signals(system, context, N):
 
 
 def _metrics(t, e1, sigma, u, V, div_t, config, sigma_dot):
+    """Per-sample metrics (:data:`METRIC_NAMES`, (N,) each) of the logs (N, len(t)), each
+    sample's over its logs up to its divergence time: the samples that did not diverge in
+    one pass over their rows, each diverged sample over its own prefix."""
     N = e1.shape[0]
     T = config.simulation.t_final
     delta = getattr(config.gains, "delta", math.nan)  # Spong: no sliding layer
     eps = getattr(config.gains, "eps", math.nan)
     out = {name: np.full(N, np.nan) for name in METRIC_NAMES}
-    for i in range(N):
-        valid = t <= div_t[i] if np.isfinite(div_t[i]) else np.ones(len(t), bool)
-        ti, ei, ui = t[valid], e1[i, valid], u[i, valid]
-        if len(ti) == 0:
-            continue
-        out["max_abs_e1"][i] = np.max(np.abs(ei))
-        last = ti >= T - 1.0
-        out["max_abs_e1_last_second"][i] = np.max(np.abs(ei[last])) if np.any(last) else np.nan
-        out["rms_e1"][i] = math.sqrt(float(np.mean(ei * ei)))
-        out["max_abs_u"][i] = np.max(np.abs(ui))
-        out["tv_u"][i] = float(np.sum(np.abs(np.diff(ui))))
-        reach = reaching_time_from_log(ti, sigma[i, valid], delta)
-        out["reaching_time"][i] = reach
-        out["reaching_violation"][i] = reaching_violation(sigma[i, valid], sigma_dot[i, valid],
-                                                          delta, eps)
-        if np.isfinite(reach):
-            after = ti >= reach
-            out["V_rise_after_reaching"][i] = largest_rise(ti[after], V[i, valid][after])[0]
+    whole = ~np.isfinite(div_t)
+    groups = [(np.flatnonzero(whole), np.ones(len(t), bool))]
+    groups += [(np.array([i]), t <= div_t[i]) for i in np.flatnonzero(~whole)]
+    for rows, valid in groups:
+        if len(rows) and valid.any():
+            v = np.ix_(rows, valid)
+            for name, value in _metric_rows(t[valid], e1[v], sigma[v], u[v], V[v], sigma_dot[v],
+                                            T, delta, eps).items():
+                out[name][rows] = value
+    return out
+
+
+def _metric_rows(t, e1, sigma, u, V, sigma_dot, T, delta, eps) -> dict:
+    """The metrics of rows (samples) of logs at the times ``t`` (at least one), as arrays over
+    the rows; every reduction is along a row (a sample's values do not depend on the others)."""
+    a = np.abs(e1)
+    last = t >= T - 1.0
+    n = len(e1)
+    out = {"max_abs_e1": np.max(a, axis=1),
+           "max_abs_e1_last_second": np.max(a[:, last], axis=1) if last.any() else np.full(n, np.nan),
+           "rms_e1": np.sqrt(np.mean(e1 * e1, axis=1)),
+           "max_abs_u": np.max(np.abs(u), axis=1),
+           "tv_u": np.sum(np.abs(np.diff(u, axis=1)), axis=1),
+           "reaching_violation": reaching_violation(sigma, sigma_dot, delta, eps, axis=1)}
+    reach = reaching_time_from_log(t, sigma, delta)
+    out["reaching_time"] = reach
+    # the largest rise of V after reaching: V(t2) - min V over [reach, t2], over t2 >= reach
+    after = t[None, :] >= reach[:, None]              # (False everywhere where never reached)
+    Va = np.where(after, V, np.inf)
+    with np.errstate(invalid="ignore"):               # inf - inf before reaching: not used
+        rise = np.where(after, Va - np.minimum.accumulate(Va, axis=1), -np.inf)
+    out["V_rise_after_reaching"] = np.where(after.any(axis=1), np.max(rise, axis=1, initial=0.0),
+                                            np.where(np.isfinite(reach), 0.0, np.nan))
     return out
