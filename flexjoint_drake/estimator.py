@@ -25,7 +25,7 @@ from ._drake import (apply_mask, declare_parameter, freeze_samples, law_attribut
                      require_fused, unpack)
 from .backend import resolve
 from .config import Gains
-from .tracking import tracking_errors, tracking_signals
+from .tracking import outside_dead_zone, tracking_errors, tracking_signals
 
 __all__ = ["AdaptiveEstimator", "AdaptiveEstimator_", "adaptation_law", "adapting",
            "outside_dead_zone", "dead_zone_radius",
@@ -43,11 +43,6 @@ def adaptation_law(q1, q1dot, tracking, g1, g2):
     s, c = m.sin(q1), m.cos(q1)
     return (-g1 * a * r, -g2 * s * r,
             -g1 * (adot * r + a * rdot), -g2 * (c * q1dot * r + s * rdot))
-
-
-def outside_dead_zone(e1, e1dot, dead_zone):
-    """||[e1, e1']|| > ``dead_zone`` (on float values or arrays of them), the Remark 2 test."""
-    return e1 * e1 + e1dot * e1dot > dead_zone * dead_zone
 
 
 def adapting(e1, e1dot, dead_zone):

@@ -4,12 +4,15 @@
 
 Pure arithmetic on floats, AutoDiffXd, numpy arrays (joints, batches) and CasADi
 symbols alike: the estimator, the reference generator, the n-link laws and their
-recorded (compiled) versions all call these two functions.
+recorded (compiled) versions all call these two functions; and the Remark 2
+dead-zone test on y = [e1; e1'] (:func:`outside_dead_zone`), which the one-link
+and n-link estimators, Case 3's :func:`~flexjoint_drake.nlink.craig.adaptation_terms`
+(also recorded on CasADi SX) and the one-link numba kernels all call.
 """
 
 from __future__ import annotations
 
-__all__ = ["tracking_errors", "tracking_signals", "TRACKING_NAMES"]
+__all__ = ["tracking_errors", "tracking_signals", "outside_dead_zone", "TRACKING_NAMES"]
 
 TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "v", "a", "a_dot")
 
@@ -26,3 +29,18 @@ def tracking_signals(q1, q1dot, q1ddot, qd, lam):
     """The ``tracking_error`` port's signals [e1, e1', e1'', r, r', v, a, a'] (v = q1d' - lambda e1)."""
     e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
     return e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot
+
+
+def outside_dead_zone(e1, e1dot, dead_zone, axis=None):
+    """||[e1; e1']|| > ``dead_zone`` (a radius), the Remark 2 test: True where theta_hat adapts.
+
+    One joint (``axis`` None): e1, e1' floats or float arrays, elementwise (a batch of
+    samples); the one-link numba kernels call it so. n joints: the joints on axis ``axis``
+    of e1, e1' (float arrays, or object arrays of CasADi SX: the result is then an SX 0/1),
+    the squares summed over them, e1's and e1''s apiece, then added. A radius of 0 (the
+    dead zone off) is the callers' switch: they skip the test, which would be False at y = 0.
+    """
+    squares, rate_squares = e1 * e1, e1dot * e1dot
+    if axis is not None:
+        squares, rate_squares = squares.sum(axis), rate_squares.sum(axis)
+    return squares + rate_squares > dead_zone * dead_zone

@@ -6,7 +6,8 @@ SX symbols it records itself as a CasADi expression (nlink/fused.py). numpy's
 linalg has no object path, so those calls go through here: float arrays get
 exactly np.linalg.solve / inv; SX arrays get CasADi's symbolic solve (QR),
 matrix by matrix over leading batch axes; comparisons of SX give SX, so where /
-clip / maximum / logic_and / greater / less go through CasADi's if_else / fmin / fmax / logic_and.
+clip / maximum / logic_and / logic_not / greater / less go through CasADi's if_else / fmin /
+fmax / logic_and / logic_not.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from ..rigid.fast import _matrix
 
-__all__ = ["solve", "inv", "amax", "where", "clip", "maximum", "logic_and", "greater", "less", "symbolic"]
+__all__ = ["solve", "inv", "amax", "where", "clip", "maximum", "logic_and", "logic_not", "greater", "less", "symbolic"]
 
 
 def _is_sx(a) -> bool:
@@ -71,6 +72,7 @@ greater = _pointwise(np.greater, lambda ca: lambda x, y: x > y, "a > b elementwi
 less = _pointwise(np.less, lambda ca: lambda x, y: x < y, "a < b elementwise.")
 logic_and = _pointwise(np.logical_and, lambda ca: ca.logic_and,
                        "np.logical_and(a, b) (SX: logic_and, 1.0 / 0.0).")
+logic_not = _pointwise(np.logical_not, lambda ca: ca.logic_not, "np.logical_not(a) (SX: logic_not, 1.0 / 0.0).")
 
 
 def solve(A, B):

@@ -85,6 +85,7 @@ from .. import _batch as batch
 from ..config import ConfigError
 from ..rigid import fast
 from ..rigid.regressor import sample_points
+from ..tracking import outside_dead_zone
 from . import _linalg as _la
 from . import d1_certificate as _d1c
 from . import model
@@ -457,11 +458,11 @@ def adaptation_terms(reg, mask, meas, qd, kp, kv, P, theta, gamma_inv, lower, up
     else:
         rate, c, dc = raw, np.ones_like(raw), np.zeros_like(raw)
     if _la.symbolic(x, dead_zone):           # recorded: the zone as a symbolic factor
-        inside = _la.logic_and(dead_zone > 0.0, x @ x <= dead_zone * dead_zone)
+        inside = _la.logic_and(dead_zone > 0.0, _la.logic_not(outside_dead_zone(e, ed, dead_zone, axis=-1)))
         rate, c, dc = (_la.where(inside, 0.0, v) for v in (rate, c, dc))
         adapting = _la.where(inside, 0.0, 1.0)
     else:
-        adapting = not (dead_zone > 0.0 and x @ x <= dead_zone * dead_zone)
+        adapting = not dead_zone > 0.0 or bool(outside_dead_zone(e, ed, dead_zone, axis=-1))
         if not adapting:                     # Remark 2 dead zone folded into the factor c
             rate, c, dc = np.zeros_like(raw), np.zeros_like(raw), np.zeros_like(raw)
     return dict(x=x, s=s, w=w, M=M, Y1=Y1, T=T, raw_rate=raw, rate=rate, c=c, dc=dc, adapting=adapting)

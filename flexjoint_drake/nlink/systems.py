@@ -20,7 +20,7 @@ from pydrake.systems.framework import BasicVector, NumericParameterIndex
 
 from .._drake import freeze_samples
 from ..config import ConfigError, Gains
-from ..tracking import tracking_signals
+from ..tracking import outside_dead_zone, tracking_signals
 from ..backend import Backend
 from ..rigid import fast
 from ..rigid.base import ModelError
@@ -279,9 +279,8 @@ class NLinkEstimatorLaw:
         flags = np.ones(self.N)
         if dz > 0.0:
             e1, e1dot = _blocks(self._tracking.Eval(context), self.N * self.n)[:2]
-            for i in range(self.N):
-                a, b = e1[i * self.n:(i + 1) * self.n], e1dot[i * self.n:(i + 1) * self.n]
-                flags[i] = 0.0 if bool(a @ a + b @ b <= dz * dz) else 1.0
+            by_sample = (self.N, self.n)          # the samples' joints side by side
+            flags[:] = outside_dead_zone(e1.reshape(by_sample), e1dot.reshape(by_sample), dz, axis=1)
         output.SetFromVector(flags)
 
     def _calc_theta(self, context, output):
