@@ -30,7 +30,7 @@ from ._drake import declare_parameter, law_attribute, pack, parameters, require_
 from .backend import resolve
 from .config import Gains, ParameterBox
 from .estimator import adaptation_law
-from .tracking import tracking_signals
+from .tracking import reference_jet, tracking_signals
 
 __all__ = ["ReferenceGenerator", "ReferenceGenerator_", "reference_signal", "ZD_NAMES"]
 
@@ -55,11 +55,12 @@ def reference_signal(meas, qd, theta, adapt, lam, k_D, g1, g2, nominal, a_z, a_g
     zdot = q2dot - q1dot
     e1dddot = model.link_jerk(*nominal, q1, q1dot, zdot) - qd[3]
     addot = qd[4] - lam * e1dddot
-    rddot = e1dddot + lam * e1ddot
-    zd = th1 * a + th2 * s - k_D * r
-    zd_dot = th1d * a + th1 * adot + th2d * s + th2 * c * q1dot - k_D * rdot
-    zd_ddot0 = (th1dd * a + 2.0 * th1d * adot + th1 * addot + th2dd * s
-                + 2.0 * th2d * c * q1dot + th2 * (c * q1ddot - s * q1dot * q1dot) - k_D * rddot)
+    zd, zd_dot, zd_ddot0 = reference_jet(   # Y theta_hat = th1 a + th2 sin q1 and its jet
+        th1 * a + th2 * s,
+        th1d * a + th1 * adot + th2d * s + th2 * c * q1dot,
+        (th1dd * a + 2.0 * th1d * adot + th1 * addot + th2dd * s
+         + 2.0 * th2d * c * q1dot + th2 * (c * q1ddot - s * q1dot * q1dot)),
+        k_D, lam, r, rdot, e1ddot, e1dddot)
     F = m.abs(lam * th1 + k_D) * (a_z * m.abs(zdot) + a_g * m.abs(c * q1dot))
     return zd, zd_dot, zd_ddot0, F
 
@@ -161,6 +162,7 @@ def ReferenceGenerator_(T):
 ReferenceGenerator = ReferenceGenerator_[None]
 
 batch.jitable(model.link_jerk)
+batch.jitable(reference_jet)
 batch.jitable(reference_signal)
 
 

@@ -4,7 +4,10 @@
 
 Pure arithmetic on floats, AutoDiffXd, numpy arrays (joints, batches) and CasADi
 symbols alike: the estimator, the reference generator, the n-link laws and their
-recorded (compiled) versions all call these two functions; and the Remark 2
+recorded (compiled) versions all call these two functions; Step 1's reference
+zd = Y theta_hat - K_D r and its two derivatives from the jet of Y theta_hat
+(:func:`reference_jet`: the one-link closed form, the n-link regressor route and
+its recording on CasADi SX call it); and the Remark 2
 dead-zone test on y = [e1; e1'] (:func:`outside_dead_zone`), which the one-link
 and n-link estimators, Case 3's :func:`~flexjoint_drake.nlink.craig.adaptation_terms`
 (also recorded on CasADi SX) and the one-link numba kernels all call.
@@ -12,7 +15,8 @@ and n-link estimators, Case 3's :func:`~flexjoint_drake.nlink.craig.adaptation_t
 
 from __future__ import annotations
 
-__all__ = ["tracking_errors", "tracking_signals", "outside_dead_zone", "TRACKING_NAMES"]
+__all__ = ["tracking_errors", "tracking_signals", "reference_jet", "outside_dead_zone",
+           "TRACKING_NAMES"]
 
 TRACKING_NAMES = ("e1", "e1_dot", "e1_ddot", "r", "r_dot", "v", "a", "a_dot")
 
@@ -29,6 +33,19 @@ def tracking_signals(q1, q1dot, q1ddot, qd, lam):
     """The ``tracking_error`` port's signals [e1, e1', e1'', r, r', v, a, a'] (v = q1d' - lambda e1)."""
     e1, e1dot, e1ddot, r, rdot, a, adot = tracking_errors(q1, q1dot, q1ddot, qd, lam)
     return e1, e1dot, e1ddot, r, rdot, qd[1] - lam * e1, a, adot
+
+
+def reference_jet(Yth, Yth_dot, Yth_ddot, k_D, lam, r, rdot, e1ddot, e1dddot):
+    """(zd, zd', zd'') of Step 1, (2.14a) / (2.3a) / (3.3): zd = Y theta_hat - K_D r.
+
+    ``Yth``, ``Yth_dot``, ``Yth_ddot``: Y theta_hat and its first two time derivatives,
+    formed by the caller's model (the one-link closed form, the n-link regressor jet, or
+    its Newton-Euler recording on SX); r, r' as :func:`tracking_errors` gives them; r'' =
+    e1''' + lambda e1'' with the link jerk in ``e1dddot`` = q1''' - q1d''' (the nominal
+    jerk's for zd''_0). Elementwise, on every scalar type of this module (numba too).
+    """
+    rddot = e1dddot + lam * e1ddot
+    return Yth - k_D * r, Yth_dot - k_D * rdot, Yth_ddot - k_D * rddot
 
 
 def outside_dead_zone(e1, e1dot, dead_zone, axis=None):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flexjoint_drake import KwanYeungConfig, simulate
+from flexjoint_drake import KwanYeungConfig, simulate, tracking
 from flexjoint_drake.config import SimulationOptions, TrajectoryConfig
 from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, simulate_nlink
 from flexjoint_drake.rigid import (FlexibleArm, ModelError, MultibodyArm, PlanarTwoLinkParameters,
@@ -490,11 +490,39 @@ def test_cli_nlink_bad_input_exits_2(tmp_path, capsys):
     assert "--stiffness must be finite and > 0" in capsys.readouterr().err
 
 
+def step_by_step_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, j0):
+    """(zd, zd', zd''_0, Psi, theta_hat''): Step 1 signals with the link jerk j0, the oracle of
+    model.fast_reference_signals: one regressor jet per jerk j0, j0 + e_i (zd'' is affine
+    in j, so Psi = its differences; nlink/model.py, module doc) and zd = Y theta_hat - K_D r
+    written out here, not through tracking.reference_jet.
+
+    ``meas`` = (q1, q1', q1'', q2, q2'); ``qd`` = (5, n) stack [q1d, ..., q1d''''].
+    """
+    n = reg.n
+    q, qdot, qddot = meas[0], meas[1], meas[2]
+    e1, e1dot, e1ddot, r, rdot, v, a, adot = tracking.tracking_signals(q, qdot, qddot, qd, lam)
+    jerks = j0 + np.vstack([np.zeros(n), np.eye(n)])            # (n + 1, n)
+    addot = qd[4] - lam * (jerks - qd[3])
+    b = np.broadcast_to
+    Yj = reg.jet(b(np.stack([q, qdot, qddot])[:, None], (3, n + 1, n)),
+                 np.stack([b(qdot, (n + 1, n)), b(qddot, (n + 1, n)), jerks]),
+                 b(np.stack([v, a, adot])[:, None], (3, n + 1, n)),
+                 np.stack([b(a, (n + 1, n)), b(adot, (n + 1, n)), addot]))
+    Y, Yd, Ydd = Yj[0, 0], Yj[1, 0], Yj[2]                       # Y, Y' do not depend on j
+    theta_hat_ddot = -gamma_inv * (Yd.T @ r + Y.T @ rdot)
+    zd = Y @ theta_hat - k_D * r
+    zd_dot = Yd @ theta_hat + Y @ theta_hat_dot - k_D * rdot
+    rddot = (jerks - qd[3]) + lam * e1ddot
+    zd_ddot = (Ydd @ theta_hat + 2.0 * Yd @ theta_hat_dot + Y @ theta_hat_ddot - k_D * rddot)
+    Psi = (zd_ddot[1:] - zd_ddot[0]).T                           # column i: d zd''/d j_i
+    return zd, zd_dot, zd_ddot[0], Psi, theta_hat_ddot
+
+
 @pytest.mark.parametrize("backend", ["numpy", "casadi"])
 def test_fused_reference_equals_the_step_by_step_route(arms, backend):
     """NLinkReferenceLaw.signals (one regressor call, Psi in closed form) and the plant's
     q1'' (products with theta_r) equal the step-by-step route: mass_and_bias_regressors,
-    jerk_bias_regressor, nominal_jerk, reference_signals and link_acceleration.
+    jerk_bias_regressor, nominal_jerk, step_by_step_reference_signals and link_acceleration.
 
     Tolerance 1e-12 of each quantity's scale: both are the same double-precision sums in
     another order (~1e-15 relative). For Psi the scale is |zd''|: the step-by-step Psi is a
@@ -522,7 +550,7 @@ def test_fused_reference_equals_the_step_by_step_route(arms, backend):
         T, _, Yh = model.mass_and_bias_regressors(ref.reg, meas[0], meas[1], b)
         Yb = model.jerk_bias_regressor(ref.reg, meas[0], meas[1], meas[2])
         j0 = model.nominal_jerk(T, Yb, theta0, 1.0, K0 * (meas[4] - meas[1]))
-        zd, zd_dot, zd_ddot0, Psi, th_ddot = model.reference_signals(
+        zd, zd_dot, zd_ddot0, Psi, th_ddot = step_by_step_reference_signals(
             ref.reg, meas, qd, lam, k_D, gamma_inv, th[:p], th[p:], j0)
         zd_ddot_scale = max(1.0, np.abs(zd_ddot0).max())
         for name, expected, scale in (("zd", zd, None), ("zd_dot", zd_dot, None),

@@ -397,3 +397,25 @@ def test_run_crosses_into_the_dead_zone_and_stops_adapting(arms):
                                                                          theta[last_out + 1:].shape))
     assert np.any(theta[last_out] != theta0)                     # it adapted while outside
     assert np.all(np.abs(r.sigma) <= 1.05 * 0.1)                 # 5 %: integrator error at the layer edge
+
+
+# ---- the one dead-zone test every estimator calls -------------------------------------------
+def test_outside_dead_zone_on_floats_batches_joints_and_symbols():
+    """tracking.outside_dead_zone: ||y|| = radius counts as inside (3-4-5: exact squares); one
+    joint elementwise over samples; n joints summed over an axis; recorded on CasADi SX
+    (craig.adaptation_terms' route) it gives the float flags."""
+    from flexjoint_drake.tracking import outside_dead_zone
+    assert not outside_dead_zone(3.0, 4.0, 5.0) and outside_dead_zone(3.0, 4.0, 4.99)
+    np.testing.assert_array_equal(outside_dead_zone(np.array([3.0, 0.1]), np.array([4.0, 0.1]), 1.0),
+                                  [True, False])
+    e1, e1dot = np.array([[3.0, 0.0], [0.1, 0.1]]), np.array([[0.0, 4.0], [0.1, 0.1]])
+    np.testing.assert_array_equal(outside_dead_zone(e1, e1dot, 5.0, axis=1), [False, False])
+    np.testing.assert_array_equal(outside_dead_zone(e1, e1dot, 4.9, axis=1), [True, False])
+    ca = pytest.importorskip("casadi")
+    x, r = ca.SX.sym("x", 4), ca.SX.sym("r")
+    flag = ca.Function("f", [x, r], [outside_dead_zone(np.array([x[0], x[1]]), np.array([x[2], x[3]]),
+                                                       r, axis=-1)])
+    for row, row_dot in zip(e1, e1dot):
+        for radius in (5.0, 4.9, 0.1, 0.2):
+            assert float(flag(np.concatenate([row, row_dot]), radius)) == float(
+                outside_dead_zone(row, row_dot, radius, axis=-1)), (row, radius)

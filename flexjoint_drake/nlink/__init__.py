@@ -20,7 +20,7 @@ paper                                       here
 ==========================================  ==============================================
 (2.1)-(2.2) plant, K diagonal              systems.NLinkPlantLaw
 e1, v, r, a; adaptation (2.3b) / (2.14b)    systems.NLinkEstimatorLaw
-zd (2.3a) / (2.14a), zd', zd''_0, jerk      model.reference_signals, model.nominal_jerk,
+zd (2.3a) / (2.14a), zd', zd''_0, jerk      model.fast_reference_signals, model.nominal_jerk,
 elimination                                 model.case_stiffness, systems.NLinkReferenceLaw
 bound F >= |f - f0|, proven over the box    certified.jerk_deviation_certified (default),
 (uncertified: vertices, first order x       certified.choose_bound; model.jerk_deviation_bound,

@@ -47,7 +47,7 @@ import hashlib
 
 import numpy as np
 
-from ..tracking import tracking_errors, tracking_signals
+from ..tracking import reference_jet, tracking_errors, tracking_signals
 from ..compile_cache import source_hash
 from ..rigid.fast import _column, _cse, _elements, _matrix
 from . import craig, model
@@ -439,10 +439,8 @@ def _record_reference_law(cr, ca, m=0, certified=False):
     x1 = np.array([x12[i, 0] for i in range(n)], dtype=object)
     x2 = np.array([x12[i, 1] for i in range(n)], dtype=object)
     j0 = x1 - x2                                            # D0^-1 (K0 z' - b0)
-    rdd = (j0 - qd[3]) + lam * e1dd
-    zd = Yjet[0] - k_D * r
-    zd_dot = Yjet[1] - k_D * rd
-    zd_ddot0 = Yjet[2] + PsiY @ j0 - k_D * rdd
+    zd, zd_dot, zd_ddot0 = reference_jet(Yjet[0], Yjet[1], Yjet[2] + PsiY @ j0, k_D, lam, r, rd,
+                                         e1dd, j0 - qd[3])
     Psi = zscale[:, None] * (PsiY - np.diag(k_D))
     if m or certified:       # T[:, k] = Y(q, 0, 0, e_k) without gravity: no G to subtract
         free = cr.block("Y_free")

@@ -32,12 +32,13 @@ and ``b`` is computed *by machine*: it is row 1 of the regressor jet with the
 stacks q1: [q1, q1'], q1': [q1', q1''], v: [q1', q1''], a: [q1'', 0], times
 theta_r (:func:`jerk_bias_regressor`; the a-row 1 = q1''' part is D j, left
 out). The controller uses the nominal model, j0 = D0^-1 (k0 z' - b0), which
-gives zd''_0. zd'' is affine in j (:func:`reference_signals`):
+gives zd''_0. zd'' is affine in j (:func:`fast_reference_signals`):
 
     zd'' - zd''_0 = Psi (j - j0),    Psi = d zd'' / d j   (n x n, exact: two jet rows)
 
-Psi is obtained exactly from the same jet by evaluating zd'' at j0 and at
-j0 + e_i (one batched call).
+Psi is exact in closed form (:func:`reference_regressors`: Y'' is affine in j);
+tests/test_nlink.py checks it, and every other output, against the step-by-step
+route that evaluates the regressor jet's zd'' at j0 and at j0 + e_i.
 
 Bound F >= |f - f0| (f - f0 = -(zd'' - zd''_0), sliding.py). Split
 
@@ -92,7 +93,7 @@ theta_hat estimates the rigid theta_r itself (not theta_r / k) and
     u = J0 (-f0 - k_s sat(sigma/delta)) + K z                             (2.7), K known
 
 K^-1 is constant, so zd', zd'' and Psi are the Case 2 expressions (with
-theta_hat = rigid estimate) times K^-1: :func:`reference_signals` is reused
+theta_hat = rigid estimate) times K^-1: :func:`fast_reference_signals` is reused
 unchanged and its outputs are scaled row-wise (``zscale`` = K^-1; Case 2:
 1). The jerk is j = D^-1 (K z' - b) in both cases, so the code works on
 K0 z' (K0 = k0 1 in Case 2, K in Case 1) with unit stiffness in
@@ -122,7 +123,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import ConfigError
-from ..tracking import tracking_signals
+from ..tracking import reference_jet, tracking_signals
 from ..rigid import fast
 from . import _linalg as _la
 from ..rigid.base import ModelError
@@ -130,7 +131,7 @@ from ..rigid.base import ModelError
 __all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias", "jerk_bias_regressor",
            "reference_regressors", "fast_reference_signals",
            "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound",
-           "jerk_deviation_linear", "F_BOUNDS", "reference_signals",
+           "jerk_deviation_linear", "F_BOUNDS",
            "lyapunov_values", "dead_zone_radius", "check_dead_zone", "MAX_CORNERS"]
 
 #: Above this many box vertices, a fixed random subset of vertices is used (chain7: 2^43).
@@ -492,43 +493,18 @@ def jerk_deviation_linear(T, Yb, zdot, theta0, dtheta, dk, margin=1.0):
     return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + dk * np.abs(x[:, 0]))
 
 
-def reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, j0):
-    """(zd, zd', zd''_0, Psi, theta_hat''): Step 1 signals with the link jerk j0 (see module doc).
-
-    ``meas`` = (q1, q1', q1'', q2, q2'); ``qd`` = (5, n) stack [q1d, ..., q1d''''].
-    """
-    n = reg.n
-    q, qdot, qddot = meas[0], meas[1], meas[2]
-    e1, e1dot, e1ddot, r, rdot, v, a, adot = tracking_signals(q, qdot, qddot, qd, lam)
-    jerks = j0 + np.vstack([np.zeros(n), np.eye(n)])            # (n + 1, n)
-    addot = qd[4] - lam * (jerks - qd[3])
-    b = np.broadcast_to
-    Yj = reg.jet(b(np.stack([q, qdot, qddot])[:, None], (3, n + 1, n)),
-                 np.stack([b(qdot, (n + 1, n)), b(qddot, (n + 1, n)), jerks]),
-                 b(np.stack([v, a, adot])[:, None], (3, n + 1, n)),
-                 np.stack([b(a, (n + 1, n)), b(adot, (n + 1, n)), addot]))
-    Y, Yd, Ydd = Yj[0, 0], Yj[1, 0], Yj[2]                       # Y, Y' do not depend on j
-    theta_hat_ddot = -gamma_inv * (Yd.T @ r + Y.T @ rdot)
-    zd = Y @ theta_hat - k_D * r
-    zd_dot = Yd @ theta_hat + Y @ theta_hat_dot - k_D * rdot
-    rddot = (jerks - qd[3]) + lam * e1ddot
-    zd_ddot = (Ydd @ theta_hat + 2.0 * Yd @ theta_hat_dot + Y @ theta_hat_ddot - k_D * rddot)
-    Psi = (zd_ddot[1:] - zd_ddot[0]).T                           # column i: d zd''/d j_i
-    return zd, zd_dot, zd_ddot[0], Psi, theta_hat_ddot
-
-
 def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0, backend=None):
     """Every regressor the reference needs at one sample, from one batched jet call.
 
     Returns (T, Yg, Yb, Y, Yd, Ydd0, Yq): T, Yg as :func:`mass_and_bias_regressors`;
     Yb as :func:`jerk_bias_regressor`; Y, Y', Y'' of the Step 1 trajectory
-    (:func:`reference_signals`) at link jerk j = 0 (a'' = ``addot0``);
+    at link jerk j = 0 (a'' = ``addot0``);
     Yq (n, n, p) with Yq[i] = Y(q, e_i, v, 0) - Yg, the regressor of C(q, e_i) v.
 
     Y'' is affine in j, which enters only through the jerk row of q1' and through
     a'' = addot0 - Lambda j: Y''(j) = Ydd0 + sum_i j_i (Yq[i] - lambda_i T[:, i])
     (Y is linear in a and bilinear in (q', v)), so one jet at j = 0 and the
-    plain points Yq replace the n + 1 jets of :func:`reference_signals`. All
+    plain points Yq replace n + 1 jets (one per jerk j0, j0 + e_i). All
     points share the configuration jet [q, q', q''] (kinematics once); a plain
     point is a jet with constant rows, whose row 0 is the plain Y.
     """
@@ -557,7 +533,8 @@ def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0, backend=None):
 
 def fast_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, theta0,
                            Kzdot, backend=None):
-    """:func:`reference_signals` with j0 = :func:`nominal_jerk` (T, Yb, theta0, 1, Kzdot), fused.
+    """(zd, zd', zd''_0, Psi) of Step 1 (:func:`~flexjoint_drake.tracking.reference_jet`) with
+    j0 = :func:`nominal_jerk` (T, Yb, theta0, 1, Kzdot), fused.
 
     Returns (zd, zd', zd''_0, Psi, theta_hat'', j0, T, Yb) from one regressor
     call (:func:`reference_regressors`); the same values to rounding
@@ -570,12 +547,11 @@ def fast_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_
     T, _, Yb, Y, Yd, Ydd0, Yq = reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0, backend)
     j0 = nominal_jerk(T, Yb, theta0, 1.0, Kzdot)
     theta_hat_ddot = -gamma_inv * (Yd.T @ r + Y.T @ rdot)
-    zd = Y @ theta_hat - k_D * r
-    zd_dot = Yd @ theta_hat + Y @ theta_hat_dot - k_D * rdot
     PsiY = (Yq @ theta_hat).T - (T @ theta_hat) * lam[None, :]   # d (Y'' theta_hat) / d j
-    rddot = (j0 - qd[3]) + lam * e1ddot
-    zd_ddot0 = (Ydd0 @ theta_hat + PsiY @ j0 + 2.0 * Yd @ theta_hat_dot
-                + Y @ theta_hat_ddot - k_D * rddot)
+    zd, zd_dot, zd_ddot0 = reference_jet(
+        Y @ theta_hat, Yd @ theta_hat + Y @ theta_hat_dot,
+        Ydd0 @ theta_hat + PsiY @ j0 + 2.0 * Yd @ theta_hat_dot + Y @ theta_hat_ddot,
+        k_D, lam, r, rdot, e1ddot, j0 - qd[3])
     return zd, zd_dot, zd_ddot0, PsiY - np.diag(k_D), theta_hat_ddot, j0, T, Yb
 
 
