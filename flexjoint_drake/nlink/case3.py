@@ -19,8 +19,8 @@ from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_te
                     jerk_deviation_bound_diag, jerk_deviation_linear_diag)
 from .._drake import freeze_samples
 from .samples import Layout, joint_signals, rows_into
-from .systems import (_blocks, _param, _split, _split_vector, monitor_layouts, monitor_rows,
-                      tracking_vector)
+from .systems import (_blocks, _param, _split, _split_vector, choose_bound, monitor_layouts,
+                      monitor_rows, tracking_vector)
 
 __all__ = ["Case3EstimatorLaw", "Case3ReferenceLaw", "Case3MonitorLaw"]
 
@@ -210,8 +210,8 @@ class Case3ReferenceLaw:
         self._dtheta = np.maximum(r.theta_upper - r.theta0, r.theta0 - r.theta_lower)
         self._dK = np.maximum(box.K_upper - box.K0, box.K0 - box.K_lower)
         # "auto" = "certified" (refused here if the box cannot be certified, as NLinkReferenceLaw)
-        self.f_bound, self.rho = certified.choose_bound(gains.get("f_bound", "auto"), regressor,
-                                                        r.theta0, self._dtheta)
+        self.f_bound, self.rho = choose_bound(gains.get("f_bound", "auto"), regressor,
+                                              r.theta0, self._dtheta)
         # the fused law's constants (nlink/fused.py): the linear bound's box, or the vertices
         self._m = len(K_c) if self.f_bound == "vertices" else 0
         self._law_constants = np.concatenate([self._dtheta, self._dK, [self.f_margin]] + (

@@ -32,6 +32,35 @@ __all__ = ["NLinkPlantLaw", "NLinkEstimatorLaw", "NLinkReferenceLaw", "NLinkMoni
            "sliding_controller", "sliding_joint_values"]
 
 
+#: The certified bound's build-time box checks passed in this process (:func:`choose_bound`).
+_BOUND_CHOICES: dict = {}
+
+
+def choose_bound(f_bound: str, reg, theta0, dtheta):
+    """:func:`certified.choose_bound <flexjoint_drake.nlink.certified.choose_bound>`, its
+    certified routes remembered per box: ``(bound, rho)`` for ``NLinkGains.f_bound``.
+
+    The check of a box (:func:`~flexjoint_drake.nlink.certified.check_box`, ~0.3-0.5 s on
+    chain7: 1024 sampled configurations) depends on the regressor and the box alone, and
+    every diagram on that box repeats it (a study's start-up, its derived fixed step, each
+    worker's batch sizes): a box that passed is not checked again in this process (keyed by
+    the regressor object, theta0, dtheta and the check function itself, so a test that
+    replaces the check is not answered from before). A box that fails raises each time;
+    the uncertified routes warn each time."""
+    if f_bound not in ("auto", "certified"):
+        return certified.choose_bound(f_bound, reg, theta0, dtheta, stacklevel=4)
+    check = certified.check_box
+    key = (id(check), id(reg), np.asarray(theta0, float).tobytes(),
+           np.asarray(dtheta, float).tobytes())
+    hit = _BOUND_CHOICES.get(key)
+    if hit is None or hit[0] is not reg or hit[1] is not check:
+        if len(_BOUND_CHOICES) >= 64:      # a long session trying many boxes: start over
+            _BOUND_CHOICES.clear()
+        hit = _BOUND_CHOICES[key] = (reg, check, certified.choose_bound(f_bound, reg, theta0,
+                                                                        dtheta))
+    return hit[2]
+
+
 def _param(system, values):
     return system.DeclareNumericParameter(BasicVector(np.asarray(values, dtype=float)))
 
@@ -395,9 +424,10 @@ class NLinkReferenceLaw:
         self._dtheta = np.maximum(box.theta_upper - box.theta0, box.theta0 - box.theta_lower)
         self._dk = float(np.max(np.abs(self.corners[1] - 1.0)))
         # "auto" = "certified" (refused here if the box cannot be certified; rho: its sampled
-        # max spectral radius); "linear" / "vertices" warn (certified.choose_bound)
-        self.f_bound, self.rho = certified.choose_bound(gains.get("f_bound", "auto"), regressor,
-                                                        box.theta0, self._dtheta)
+        # max spectral radius); "linear" / "vertices" warn (certified.choose_bound; the
+        # certified check remembered per box: choose_bound)
+        self.f_bound, self.rho = choose_bound(gains.get("f_bound", "auto"), regressor,
+                                              box.theta0, self._dtheta)
         # The fused law's constant inputs (rigid/fast.py): the linear bound's box, and for
         # the vertex bound its m vertices.
         self._m = len(self.corners[1]) if self.f_bound == "vertices" else 0

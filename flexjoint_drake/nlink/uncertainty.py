@@ -48,7 +48,8 @@ from .diagram import ArmParameters
 from .model import NLinkBox
 
 __all__ = ["Uncertainty", "QUANTITIES", "TRUE_ARM_CHOICES", "sample_arms", "derive_box",
-           "body_parameters", "choose_true_arm", "jerk_states", "nominal_factors", "worst_corner"]
+           "body_parameters", "choose_true_arm", "fast_corner", "jerk_states", "nominal_factors",
+           "worst_corner"]
 
 #: The uncertain quantities, as ``--uncertainty`` names them.
 QUANTITIES = ("mass", "com", "inertia", "J", "K")
@@ -189,6 +190,33 @@ def sample_arms(nominal_arm, uncertainty: Uncertainty, case: int, seeds):
         redraws.append(tries)
     return (ArmParameters(np.array(thetas), np.array(Js), np.array(Ks)), np.array(factors),
             np.array(redraws))
+
+
+def fast_corner(nominal_arm, uncertainty: Uncertainty, case: int) -> ArmParameters:
+    """The corner of the arms ``uncertainty`` allows whose closed loop is expected fastest
+    (:mod:`.step` evaluates it beside the nominal arm): every link's mass and principal
+    moments at the low end of their ranges (the centre of mass kept), every motor inertia
+    J_i at its low end and the stiffness at its high end (Cases 2 and 3; Case 1 keeps the
+    nominal K, which it knows). Lighter links and motors and stiffer joints speed up the
+    joint modes (~ sqrt(K / J)) and the sliding law's pole (J0 / J) k_s / delta. Measured on
+    chain7 at K = 500 N m/rad, Case 2, the default uncertainty, at the state on the
+    reference where the loop is fastest: |lambda| = 7730 1/s against the nominal 7243 and
+    7112-7570 for the 8 sampled arms of seed 0; each factor alone moves it in the direction
+    taken here (K high: 7422, J low: 7430, moments low: 7353; the masses barely: 7244).
+    Scaling a link's three moments by one factor keeps its triangle inequalities (every
+    corner is a valid arm). Returns the :class:`ArmParameters` of that one arm."""
+    reg = nominal_arm.rigid.regressor_model
+    bodies = body_parameters(nominal_arm.rigid.lumped_parameters())
+    nb, n = len(bodies), nominal_arm.n
+    w_m, w_i = (uncertainty.per(k, nb, "links") for k in ("mass", "inertia"))
+    w_J, w_K = (uncertainty.per(k, n, "joints") for k in ("J", "K"))
+    J0 = np.broadcast_to(np.asarray(nominal_arm.J, float), (n,))
+    K0 = np.broadcast_to(np.asarray(nominal_arm.K, float), (n,))
+    pis = [_lumped(b["m"] * (1.0 - wm), b["c"], b["l"] * (1.0 - wi), b["R"]) if b["m"] > 0.0
+           else np.zeros(N_LUMPED) for b, wm, wi in zip(bodies, w_m, w_i)]
+    K = {1: K0, 2: K0 * (1.0 + w_K[0]), 3: K0 * (1.0 + w_K)}[case]
+    return ArmParameters(reg.theta(np.concatenate(pis))[None], (J0 * (1.0 - w_J))[None],
+                         np.array(K, float)[None])
 
 
 def factor_names(nominal_arm) -> list[str]:

@@ -43,8 +43,13 @@ from .worker import BatchResult, _on_grid, _peak_rss_mb, _reason
 
 __all__ = ["ArmStudySpec", "CASE_FIXED_STEPS", "prepare"]
 
-#: Default fixed step [s] per case: stable for the planar 2-link arm from the ``rest``
-#: start (tests/test_nlink_ensemble.py; Case 3's default gains are stiffer).
+#: The largest default fixed step [s] per case. Without ``fixed_step`` a study derives its
+#: step from its own closed loop (:func:`~flexjoint_drake.nlink.step.derive_fixed_step`:
+#: 0.85 of RK3's stability limit at its fastest mode, on the nominal arm and the fast corner
+#: of the uncertainty), capped at these: the planar 2-link arm's loop would allow
+#: 3.3e-3 / 3.3e-3 / 1e-2 s, so it keeps these steps (and its studies their samples.csv);
+#: they also keep its results accurate, which stability alone does not (Case 3's tv_u
+#: changes by 1.3 % from 1 ms to 2 ms, by 0.14 % from 0.5 ms to 1 ms).
 CASE_FIXED_STEPS = {1: 1e-3, 2: 1e-3, 3: 5e-4}
 
 #: Per-joint metrics (``<name>_<joint>`` columns).
@@ -79,7 +84,8 @@ class ArmStudySpec:
         ``flexjoint-drake simulate --help``, dashes as underscores); ``t_final``
         defaults to 2 s here.
     fixed_step : float, optional
-        The ensembles' RK3 step [s]; None: :data:`CASE_FIXED_STEPS` per case.
+        The ensembles' RK3 step [s] for every case; None: derived per case from the case's
+        closed loop, at most :data:`CASE_FIXED_STEPS` (:meth:`step_derivation`).
     envelope_period : float
         Spacing [s] of the grid on which max_j |e1_j| is kept for the envelope.
     """
@@ -187,7 +193,30 @@ class ArmStudySpec:
         return argparse.Namespace(**values)
 
     def step(self, case: int) -> float:
-        return self.fixed_step if self.fixed_step is not None else CASE_FIXED_STEPS[case]
+        """The fixed RK3 step [s] of ``case``'s ensembles: ``fixed_step`` if given, else the
+        derived one (:meth:`step_derivation`)."""
+        if self.fixed_step is not None:
+            return self.fixed_step
+        return self.step_derivation(case).step
+
+    def step_derivation(self, case: int):
+        """How ``case``'s default step is derived (a
+        :class:`~flexjoint_drake.nlink.step.DerivedStep`): from the closed loop's fastest
+        modes on the nominal arm and the fast corner of ``uncertainty``, at the start and
+        on the reference, capped at :data:`CASE_FIXED_STEPS`. A deterministic function of
+        the spec (not of the batch, the backend or the seed); derived once per spec object
+        and kept in it, so the workers it is sent to do not derive it again. None when
+        ``fixed_step`` is given."""
+        if self.fixed_step is not None:
+            return None
+        if case not in self.cases:
+            raise ConfigError(f"case {case!r} is not one of the study's cases {list(self.cases)}")
+        derived = self.__dict__.setdefault("_derived_steps", {})   # frozen: its fields only
+        if case not in derived:
+            from ..nlink.step import derive_fixed_step
+            config, _ = _configured(self, case)
+            derived[case] = derive_fixed_step(config, self.uncertainty, cap=CASE_FIXED_STEPS[case])
+        return derived[case]
 
     def to_dict(self) -> dict:
         return {"kind": "n-link", "samples": self.samples, "seed": self.seed, "model": self.model,
@@ -200,14 +229,22 @@ class ArmStudySpec:
     def from_dict(cls, d: Mapping) -> "ArmStudySpec":
         d = dict(d)
         d.pop("kind", None)
-        d.pop("fixed_steps", None)
+        for k in ("fixed_steps", "fixed_step_source", "fixed_step_derivation"):
+            d.pop(k, None)
         d["uncertainty"] = Uncertainty(**d["uncertainty"])
         d["cases"] = tuple(d["cases"])
         return cls(**d)
 
     def describe(self) -> dict:
-        """The ``study`` entry of ``summary.json``: the resolved specification and the boxes."""
+        """The ``study`` entry of ``summary.json``: the resolved specification, how the
+        fixed steps were chosen (``fixed_step_source``: ``"given"`` or ``"derived"``;
+        ``fixed_step_derivation``: per case :meth:`DerivedStep.to_dict
+        <flexjoint_drake.nlink.step.DerivedStep.to_dict>`, None when given) and the boxes."""
+        given = self.fixed_step is not None
         return {**self.to_dict(), "t_final": self.args(self.cases[0]).t_final,
+                "fixed_step_source": "given" if given else "derived",
+                "fixed_step_derivation": None if given else {
+                    f"case{c}": self.step_derivation(c).to_dict() for c in self.cases},
                 "boxes": {f"case{c}": _prepared(self, c)[1] for c in self.cases}}
 
     def plot_study(self, out, per, envelopes, summary) -> list[str]:
@@ -228,6 +265,7 @@ class ArmStudySpec:
 
 # --- per-process caches (plain data in, Drake objects built here) ------------------
 _NOMINAL: dict = {}
+_CONFIGURED: dict = {}
 _PREPARED: dict = {}
 _SYSTEMS: dict = {}
 
@@ -240,17 +278,28 @@ def _nominal(spec: ArmStudySpec):
     return _NOMINAL[key]
 
 
-def _prepared(spec: ArmStudySpec, case: int):
-    """(NLinkConfig, box record) of ``case``: the nominal arm, the derived box, the gains."""
+def _configured(spec: ArmStudySpec, case: int):
+    """(NLinkConfig without a fixed step, box record) of ``case``: the nominal arm, the
+    derived box, the gains (what the step is derived from)."""
     key = (spec.model, repr(sorted(spec.options.items())), spec.uncertainty, case)
-    if key not in _PREPARED:
+    if key not in _CONFIGURED:
         from ..simulate_arm import nlink_config
         nominal = _nominal(spec)
         box, record = derive_box(nominal, spec.uncertainty, case)
-        args = spec.args(case)
-        config = nlink_config(args, arms=(nominal, nominal, box))
-        config = config.replace(simulation=config.simulation.replace(fixed_step=spec.step(case)))
-        _PREPARED[key] = (config, record)
+        config = nlink_config(spec.args(case), arms=(nominal, nominal, box))
+        _CONFIGURED[key] = (config.replace(simulation=config.simulation.replace(fixed_step=None)),
+                            record)
+    return _CONFIGURED[key]
+
+
+def _prepared(spec: ArmStudySpec, case: int):
+    """(NLinkConfig, box record) of ``case``: :func:`_configured`'s, at the study's step."""
+    step = spec.step(case)
+    key = (spec.model, repr(sorted(spec.options.items())), spec.uncertainty, case, step)
+    if key not in _PREPARED:
+        config, record = _configured(spec, case)
+        _PREPARED[key] = (config.replace(simulation=config.simulation.replace(fixed_step=step)),
+                          record)
     return _PREPARED[key]
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from ..config import NAMES, ConfigError, KwanYeungConfig, SimulationOptions
 from ..ensemble import ENSEMBLE_FIXED_STEP
+from ..nlink.step import STEP_SAFETY
 from .arms import CASE_FIXED_STEPS
 from .backends import BACKENDS
 from .distributions import parse_distribution
@@ -72,8 +73,12 @@ def add_cli_arguments(p) -> None:
     p.add_argument("--t-final", type=float, default=None,
                    help=f"duration [s] (default: one-link {s.t_final:g}, n-link 2)")
     p.add_argument("--fixed-step", type=float, default=None,
-                   help=f"fixed RK3 step [s] (default: one-link {ENSEMBLE_FIXED_STEP:g}; n-link "
-                        + ", ".join(f"Case {c} {h:g}" for c, h in CASE_FIXED_STEPS.items()) + ")")
+                   help=f"fixed RK3 step [s] (default: one-link {ENSEMBLE_FIXED_STEP:g}; n-link: "
+                        f"derived per case from the arm's own closed loop, {STEP_SAFETY:g} of "
+                        "RK3's stability limit at its fastest pole, a divisor of the log period, "
+                        "at most "
+                        + ", ".join(f"Case {c} {h:g}" for c, h in CASE_FIXED_STEPS.items())
+                        + "; summary.json records how)")
     one = p.add_argument_group("one-link studies (--model one-link)")
     one.add_argument("--controller", choices=("kwan-yeung", "spong", "both"), default=None,
                      help="controller(s) run on the same samples (default kwan-yeung)")
@@ -195,6 +200,10 @@ def cli_main(a) -> int:
               f"each, uncertainty {spec.uncertainty.to_text()}, backend {backend}", flush=True)
         startup = _start_up("building the arm, its box and the diagrams, compiling the laws "
                             "(or loading them from the cache)", prepare, spec)
+        for c in spec.cases:
+            derived = spec.step_derivation(c)
+            print(f"  case {c}: fixed step " + (derived.describe() if derived is not None else
+                                                 f"{spec.step(c):g} s (given)"), flush=True)
         note = getattr(spec.nominal_arm().rigid, "base_note", None)
         if note:
             print(f"  {note} (choose another with --base-link)", flush=True)
@@ -229,13 +238,16 @@ def cli_main(a) -> int:
                   + f"; largest violation {_num(rc['largest_violation'])} rad^2/s^3")
         if n["ok"] == 0 and n["diverged"] > 0:
             # every sample diverged: most often the fixed step is too long for this arm's
-            # boundary layer (its fastest pole, (J0/J) k_s / delta, grows with the stiffness)
-            step = summary["study"].get("fixed_step")
-            step = step.get(c) if isinstance(step, dict) else step
-            print(f"    every sample diverged: if this arm is stiffer or lighter than the "
-                  f"examples, the fixed step{f' {step:g} s' if isinstance(step, float) else ''} "
-                  f"may not resolve its boundary layer; try a smaller --fixed-step "
-                  f"(e.g. half of it) on a few samples")
+            # fastest pole (a joint mode, or the boundary layer's (J0/J) k_s / delta)
+            study = summary["study"]
+            step = (study.get("fixed_steps") or {}).get(c, study.get("fixed_step"))
+            derived = study.get("fixed_step_source") == "derived"
+            print(f"    every sample diverged: the fixed step"
+                  f"{f' {step:g} s' if isinstance(step, float) else ''}"
+                  + (" (derived from the loop's poles at its start and on its reference: "
+                     "the runs may pass through faster states)" if derived else
+                     " may not resolve this arm's fastest pole")
+                  + "; try a smaller --fixed-step (e.g. half of it) on a few samples")
     t = summary["timing"]
     print(f"  {t['samples_this_run']} samples in {t['sampling_s']:.1f} s "
           f"({_num(t['samples_per_s'])} samples/s after {t['startup_s']:.1f} s start-up; "
