@@ -27,12 +27,16 @@ average is recorded before and after each part; compare the ratios):
    loop's single-process rate times ``--workers`` (ideal scaling, which favours the loop).
    Targets: >= 10 samples/s and >= 10x the loop (the faster of its two variants).
 2. **chain7, Case 2, 2 s runs**, K = 500 N m/rad (the ``[options]`` of a study file), the
-   default uncertainty, fixed step ``--chain7-step`` (default 2e-4 s: the CLI's 1 ms and
-   5e-4, 4e-4 s diverge at ~0.8 s, 2.5e-4 s stays bounded but reaches max |u| ~ 1e5 N m
-   against ~39 N m; 2e-4 s matches the error-controlled single run, which the loop
-   here checks). With ``--cold`` (default) the study runs on an empty compile cache
-   (``FLEXJOINT_DRAKE_CACHE``), so its start-up line is the compile of chain7's laws; a
-   second, tiny study on that cache gives the warm start-up. Target >= 2 samples/s.
+   default uncertainty, at the study's default fixed step: derived from chain7's own loop
+   (flexjoint_drake.nlink.step: 0.85 of RK3's stability limit at its fastest pole,
+   -32 + 7730i 1/s, on the fast corner of the uncertainty at t = 1.4 s: 1.923e-4 s =
+   10 ms / 52), or ``--chain7-step`` if given. Before the derivation the default was the
+   planar arm's 1 ms, with which every chain7 sample diverged at ~0.8 s, as at 5e-4 and
+   4e-4 s; 2.5e-4 s stays bounded but reaches max |u| ~ 1e5 N m against ~39 N m; 2e-4 s
+   matches the error-controlled single run, which the loop here checks. With ``--cold``
+   (default) the study runs on an empty compile cache (``FLEXJOINT_DRAKE_CACHE``), so its
+   start-up line is the compile of chain7's laws; a second, tiny study on that cache gives
+   the warm start-up. Target >= 2 samples/s.
 3. **Peak memory per worker** (the largest worker's VmHWM, ``summary.json``
    ``timing.peak_rss_mb.largest_worker``) of 2-link Case 2 studies of each ``--memory``
    size at a fixed ``--memory-batch`` (so that flat means: does not grow with the number
@@ -211,10 +215,14 @@ def chain7(a, tmp: Path) -> dict:
         cache = tempfile.mkdtemp(prefix="fjd-cache-", dir=tmp)
         env["FLEXJOINT_DRAKE_CACHE"] = cache
     base = ["--study", str(toml), "--model", str(CHAIN7.relative_to(ROOT)), "--case", "2",
-            "--fixed-step", str(a.chain7_step), "--seed", "1"]
+            "--seed", "1"] + ([] if a.chain7_step is None else ["--fixed-step", str(a.chain7_step)])
     study = _montecarlo(base + ["--samples", str(a.chain7_samples), "--t-final",
                                 str(a.chain7_t_final), "--workers", str(a.workers)], out, env)
-    result = {**_strip(study), "cold_cache": a.cold, "fixed_step": a.chain7_step,
+    described = study["_summary"]["study"]
+    step = described["fixed_steps"]["case2"]
+    result = {**_strip(study), "cold_cache": a.cold, "fixed_step": step,
+              "fixed_step_source": described.get("fixed_step_source", "given"),
+              "fixed_step_derivation": (described.get("fixed_step_derivation") or {}).get("case2"),
               "stiffness": 500.0, "t_final": a.chain7_t_final}
     if a.cold:     # the warm start-up: the same laws from the cache just filled (0.1 s: >= the envelope period)
         warm = _montecarlo(base + ["--samples", "1", "--t-final", "0.1", "--backend", "serial"],
@@ -225,7 +233,7 @@ def chain7(a, tmp: Path) -> dict:
     result["max_abs_u_quantiles"] = {k: q["max_abs_u"].get(k) for k in ("q50", "q95", "max")}
     if a.chain7_loop:
         spec = _spec_of(study["_summary"])
-        runs = _loop(spec, 2, a.chain7_loop, a.chain7_step, variants=("adaptive",))
+        runs = _loop(spec, 2, a.chain7_loop, step, variants=("adaptive",))
         rs = runs["adaptive"]
         one = len(rs) / sum(r["wall_s"] for r in rs)
         result["loop"] = {"count": a.chain7_loop, "variant": "adaptive (accuracy 1e-4)",
@@ -268,7 +276,8 @@ def main(argv=None) -> dict:
                    help="accuracy of the reference run of sample 0 (0: none; default 1e-8)")
     p.add_argument("--chain7-samples", type=int, default=400)
     p.add_argument("--chain7-t-final", type=float, default=2.0)
-    p.add_argument("--chain7-step", type=float, default=2e-4)
+    p.add_argument("--chain7-step", type=float, default=None,
+                   help="chain7's fixed step [s] (default: the study's own, derived from its loop)")
     p.add_argument("--chain7-loop", type=int, default=1, help="chain7 loop samples (default 1)")
     p.add_argument("--cold", action=argparse.BooleanOptionalAction, default=True,
                    help="chain7 on an empty compile cache (default; --no-cold: the user's cache)")

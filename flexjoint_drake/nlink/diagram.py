@@ -325,7 +325,7 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     certificate = None
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
         # proven where tractable (vertices x grid + Lipschitz), else sampled: certificate.method
-        certificate = craig.certify_invertible_over_box(reg, mask, lo_w, hi_w)
+        certificate = _box_check(craig.certify_invertible_over_box, reg, mask, lo_w, hi_w)
     if g["dead_zone"] == "auto":              # Remark 2 / 3 with a bound on ||D1_hat^-1||
         if not g["projection"]:
             raise ConfigError("dead_zone 'auto' in Case 3 needs the projection: without it "
@@ -333,7 +333,7 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
         # the certificate's proven bound where it certified, else the sampled maximum
         proven = getattr(certificate, "inverse_norm", None)
         g["d1_inv_norm"] = (float(proven) if proven is not None and certificate.method == "certified"
-                            else craig.max_d1_hat_inverse_norm(reg, mask, lo_w, hi_w))
+                            else _box_check(craig.max_d1_hat_inverse_norm, reg, mask, lo_w, hi_w))
         g["dead_zone"] = craig.dead_zone_radius(g["P"], g["Q"], g["delta"], g["phi"], g["d1_inv_norm"])
     theta_hat0 = craig.case3_theta(mask, box.theta0, box.K0) if theta_hat0 is None else theta_hat0
     theta_hat0 = np.array(theta_hat0, dtype=float)
@@ -357,6 +357,28 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     system = _wire(systems, trajectories, disturbances, log_period, 3, chatter_step)
     system.d1_certificate = certificate
     return system
+
+
+#: Case 3's box checks done in this process (:func:`_box_check`).
+_BOX_CHECKS: dict = {}
+
+
+def _box_check(check, reg, mask, lower, upper):
+    """``check(reg, mask, lower, upper)`` (craig.certify_invertible_over_box,
+    craig.max_d1_hat_inverse_norm), remembered per box: they depend on the regressor and the
+    box alone, and every Case 3 diagram on a box repeats them (chain7: ~1-3 s of sampled
+    D1_hat; a study builds one per case at start-up, one for its derived fixed step and one
+    per worker and batch size). Keyed by the check itself (a test that replaces it is not
+    answered from before), the regressor object and the arrays' values; a check that
+    raises is not remembered."""
+    arrays = [np.asarray(a) for a in (mask, lower, upper)]
+    key = (id(check), id(reg), *((a.dtype.str, a.shape, a.tobytes()) for a in arrays))
+    hit = _BOX_CHECKS.get(key)
+    if hit is None or hit[0] is not reg or hit[1] is not check:
+        if len(_BOX_CHECKS) >= 64:        # a long session trying many boxes: start over
+            _BOX_CHECKS.clear()
+        hit = _BOX_CHECKS[key] = (reg, check, check(reg, mask, lower, upper))
+    return hit[2]
 
 
 def _wire(systems, trajectories, disturbances, log_period, case,
