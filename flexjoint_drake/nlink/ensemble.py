@@ -10,10 +10,12 @@ function, so each sample's trajectory is bitwise the same whatever batch it is i
 whatever the batch size (tests/test_nlink_ensemble.py). A sample that diverges is
 frozen and reported; the others go on. Cases 1, 2 and 3, any arm.
 
-The fixed step must resolve the fastest pole of the loop, inside the boundary layer
-near -(J0/J) k_s/delta; :data:`NLINK_FIXED_STEP` does for the shipped arms and gains
-from the default ``rest`` start (an ``surface`` start has k_s(0) ~ 1e6: use an
+The fixed step must resolve the fastest pole of the loop (a joint mode, or the boundary
+layer's near -(J0/J) k_s/delta); :data:`NLINK_FIXED_STEP` does for the shipped arms and
+gains from the default ``rest`` start (an ``surface`` start has k_s(0) ~ 1e6: use an
 error-controlled single run, or a much smaller step).
+:func:`~flexjoint_drake.nlink.step.derive_fixed_step` derives a step from the loop's own
+poles (the n-link studies' default).
 """
 
 from __future__ import annotations
