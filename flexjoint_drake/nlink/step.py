@@ -51,8 +51,12 @@ and with 2e-4 s, which matches the error-controlled single run.
 The step is then ``safety`` (:data:`STEP_SAFETY`) times the limit, rounded down to
 log_period / k (the largest step at most that which divides the log period, so that the
 log times fall on steps) and capped at ``cap`` (the studies' per-case defaults, so an arm
-whose loop allows more keeps them). The criterion is stability, not accuracy: it is what
-a user's own arm needs first; the caps keep the shipped arms' accuracy.
+whose loop allows more keeps them). The criterion is linear stability, not accuracy: it
+is what a user's own arm needs first; the caps keep the shipped arms' accuracy. A loop
+that leaves the linear regime is not covered: chain7 at K = 500 under Case 3's default
+gains chatters (tv_u grows as 1/h: 1205, 2996, 6070 at 5e-5, 2e-5, 1e-5 s in 0.1 s runs), and a
+sampled arm of a 0.2 s study diverges at 9.3e-5 s (the derived step) and at 5e-5 s,
+where the Jacobian along its own fine run (2e-5 s) allows 1.2e-4 s throughout.
 
 The sliding law's real pole inside the boundary layer limits itself: past RK3's reach
 sigma leaves the layer, where sat() is flat and the pole absent (the 2-link arm's
