@@ -268,3 +268,37 @@ def test_bad_input_names_the_parameter():
         step.derive_fixed_step("two-link")
     with pytest.raises(ConfigError, match="case 3 is not one of the study's cases"):
         ArmStudySpec(samples=1, cases=(2,)).step_derivation(3)
+
+
+def test_box_checks_are_remembered_per_box(monkeypatch):
+    """The derivation builds one more diagram per case: the box checks every build runs
+    (the certified bound's, Case 3's D1_hat certificate) are done once per box and process.
+    A check that is replaced (a test's patch) is called, not answered from before; a box
+    that fails raises at every build."""
+    from flexjoint_drake.nlink import NLinkBox, certified
+    from flexjoint_drake.nlink.diagram import build_nlink_diagram
+    nominal, true, box = planar_two_link_arms()
+    calls = {"check_box": 0, "certify": 0}
+
+    def counting(name, real):
+        def wrapped(*args, **kwargs):
+            calls[name] += 1
+            return real(*args, **kwargs)
+        return wrapped
+
+    monkeypatch.setattr(certified, "check_box", counting("check_box", certified.check_box))
+    monkeypatch.setattr(craig, "certify_invertible_over_box",
+                        counting("certify", craig.certify_invertible_over_box))
+    for _ in range(2):
+        build_nlink_diagram(true, nominal, box=box)
+    assert calls["check_box"] == 1
+    case3 = _two_link_case3()
+    for _ in range(2):
+        build_nlink_diagram(nominal, nominal, box=case3.box, gains=case3.gains)
+    assert calls["certify"] == 1
+    wide = NLinkBox.around(nominal.rigid.theta(), nominal.J, 20.0, theta_rel=0.12)  # rho 1.07
+    before = calls["check_box"]
+    for _ in range(2):
+        with pytest.raises(ConfigError, match="narrow theta_rel"):
+            build_nlink_diagram(true, nominal, box=wide)
+    assert calls["check_box"] == before + 2

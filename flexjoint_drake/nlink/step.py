@@ -89,11 +89,12 @@ __all__ = ["DerivedStep", "STEP_SAFETY", "STEP_STATES", "derive_fixed_step", "rk
            "rk3_step_limit", "closed_loop_eigenvalues"]
 
 #: The derived step is this fraction of RK3's stability limit over the evaluated states:
-#: the margin for the states between them and the run's departures from the reference (the
-#: estimates adapt, samples differ from the two arms evaluated). Measured on chain7
-#: (K = 500, Case 2): the limit of the 8 sampled arms of seed 0 lies 2.4-10 % above the
-#: fast corner's, and 2e-4 s (0.89 of the corner's 2.24e-4 s) matches the error-controlled
-#: run (benchmarks/README.md).
+#: the margin for the states between them and the runs' departures from the reference (the
+#: estimates adapt, the samples are neither of the two arms evaluated). Measured on chain7
+#: (K = 500, Case 2, 2 s, the 8 sampled arms of seed 0): their own limits lie 2-8 % above
+#: the fast corner's 2.277e-4 s; 2.5e-4 s (1.10 of it) lets 6 of them reach 2e4-1e5 N m,
+#: 2.38e-4 s (1.05) and below run as 2e-4 s, which matches the error-controlled run
+#: (benchmarks/README.md). 0.85 gives 1.923e-4 s there, 0.81 of the arms' empirical edge.
 STEP_SAFETY = 0.85
 
 #: States on the reference at which the loop is linearized (the start state is one more).
