@@ -302,3 +302,26 @@ def test_box_checks_are_remembered_per_box(monkeypatch):
         with pytest.raises(ConfigError, match="narrow theta_rel"):
             build_nlink_diagram(true, nominal, box=wide)
     assert calls["check_box"] == before + 2
+
+
+def test_cli_names_the_derived_step_when_every_sample_diverged(tmp_path, monkeypatch, capsys):
+    """Every sample of an n-link study diverged: the advice names the case's own step (from
+    ``fixed_steps``) and says it was derived, so that a smaller --fixed-step is the next try."""
+    from flexjoint_drake.ensemble import METRIC_NAMES
+    from flexjoint_drake.study import cli as study_cli
+
+    def all_diverged(spec, out, **kw):
+        q = {m: {"q50": None, "q95": None} for m in METRIC_NAMES}
+        return {"study": {"fixed_step": None, "fixed_steps": {"case2": 1.25e-4},
+                          "fixed_step_source": "derived"},
+                "counts": {"case2": {"ok": 0, "diverged": 3, "error": 0}},
+                "quantiles": {"case2": q}, "reaching_condition": {},
+                "timing": {"samples_this_run": 3, "sampling_s": 0.1, "samples_per_s": 30.0,
+                           "startup_s": 0.1, "workers": 1, "batch_size": 3}, "files": []}
+
+    monkeypatch.setattr(study_cli, "run_study", all_diverged)
+    assert main(["montecarlo", "--model", "two-link", "--samples", "3", "--t-final", "0.05",
+                 "--out", str(tmp_path / "s"), "--no-plot", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "every sample diverged: the fixed step 0.000125 s (derived from the loop's poles" in out
+    assert "try a smaller --fixed-step" in out
