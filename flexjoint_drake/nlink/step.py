@@ -155,7 +155,8 @@ class DerivedStep:
 
     ``step`` [s]: the step to use; ``limit`` [s]: RK3's stability limit over the states
     and arms evaluated; ``rho``: the largest |lambda| met [1/s]; ``eigenvalue``: the mode
-    that sets the limit, met at time ``time`` [s] of arm ``arm`` (``"nominal"`` or
+    that sets the limit (of a conjugate pair, the one with Im >= 0), met at time ``time`` [s]
+    of arm ``arm`` (``"nominal"`` or
     ``"fast corner"``); ``safety``; ``divided``: safety x limit rounded down to
     log_period / k; ``cap``: the cap (None: none) and ``capped``: whether it was taken.
     """
@@ -365,11 +366,15 @@ def derive_fixed_step(config: NLinkConfig, uncertainty=None, cap: float | None =
     """The fixed RK3 step of ``config``'s loop from its fastest modes (module notes).
 
     ``uncertainty`` (:class:`~.uncertainty.Uncertainty`, optional): also evaluate the fast
-    corner of the arms it allows (Case ``config.gains.case``); ``cap`` [s]: the largest
-    step returned; ``safety`` in (0, 1]; ``states``: the reference states (>= 1) plus one,
-    the start. The step divides ``config.simulation.log_period`` unless capped (the cap is
-    returned as it is). Returns a :class:`DerivedStep`; raises ConfigError for a bad
-    argument or a loop whose Jacobian is not finite there.
+    corner of the arms it allows (Case ``config.gains.case``); without it only the nominal
+    arm is, and another true arm may be faster (the planar 2-link test arm of
+    tests/test_nlink_ensemble.py, masses +2 %, I1 0.085, J +3 %, K +5 %, has a 25 % smaller limit
+    under Case 3). ``cap`` [s]: the largest step returned; ``safety`` in (0, 1];
+    ``states`` (>= 2): the states evaluated, at t = t_final k / (states - 1), k = 0 (the
+    start) .. states - 1 (on the reference). The step divides
+    ``config.simulation.log_period`` unless capped (the cap is returned as it is).
+    Returns a :class:`DerivedStep`; raises ConfigError for a bad argument or a loop whose
+    Jacobian is not finite there.
     """
     if not isinstance(config, NLinkConfig):
         raise ConfigError(f"config must be an NLinkConfig, got {type(config).__name__}")
@@ -399,10 +404,13 @@ def derive_fixed_step(config: NLinkConfig, uncertainty=None, cap: float | None =
                           "eigenvalue 0): give a fixed step (--fixed-step)")
     a, k, _ = np.unravel_index(i, lam.shape)
     L = opts.log_period
-    divided = L / math.ceil(L / (safety * limit) - 1e-9)
+    # the largest L / k <= safety x limit (the 1e-9: a quotient that is an integer but for
+    # rounding is not pushed to the next one)
+    divided = L / max(1, math.ceil(L / (safety * limit) - 1e-9))
     capped = cap is not None and cap <= divided
     return DerivedStep(step=float(cap if capped else divided), limit=limit,
-                       rho=float(np.max(np.abs(lam))), eigenvalue=complex(lam.ravel()[i]),
+                       rho=float(np.max(np.abs(lam))), eigenvalue=complex(lam.ravel()[i].real,
+                                                                     abs(lam.ravel()[i].imag)),
                        time=float(times[k]), arm=names[a], safety=float(safety),
                        divided=float(divided), cap=None if cap is None else float(cap),
                        capped=bool(capped))
