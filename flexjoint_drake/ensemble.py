@@ -271,7 +271,9 @@ class EnsembleResult:
 
     @property
     def batch_size(self) -> int:
-        return len(self.plants)
+        """N, the number of samples (``plants`` is a list for one link, an
+        :class:`~flexjoint_drake.nlink.diagram.ArmParameters` of N arms for n links)."""
+        return len(self.diverged)
 
 
 def _divergence_report(guard, N, failure, t_now):

@@ -68,7 +68,7 @@ def test_each_sample_is_bitwise_the_same_in_any_batch(arms, case):
     batch = _samples(config, 5, seed=case)
     full = simulate_nlink_ensemble(config, batch)
     assert not full.diverged.any(), full.divergence_reason
-    assert full.e1.shape == (5, len(full.t), 2)
+    assert full.e1.shape == (5, len(full.t), 2) and full.batch_size == 5
     alone = simulate_nlink_ensemble(config, batch.sample(3))
     pair = simulate_nlink_ensemble(config, _subset(batch, [4, 3]))
     assert np.array_equal(alone.e1[0], full.e1[3])
