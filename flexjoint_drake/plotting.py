@@ -70,6 +70,14 @@ def tight_layout(fig, **kwargs) -> None:
     fig.set_layout_engine(None)
 
 
+def _in_jupyter_kernel() -> bool:
+    """Whether this process is a Jupyter (IPython ZMQ) kernel: ipykernel merely imported
+    (e.g. by a notebook runner) does not count."""
+    ipython = sys.modules.get("IPython")
+    shell = ipython.get_ipython() if ipython is not None else None
+    return shell is not None and type(shell).__name__ == "ZMQInteractiveShell"
+
+
 def save_figures(jobs, out, *, dpi: int = 100, parallel: bool = True) -> list[str]:
     """Draw and write figures: ``jobs`` = [(file name, make), ...], ``make()`` returning a
     Figure, saved as ``out / name`` at ``dpi`` and closed. Returns the names, in order.
@@ -94,7 +102,7 @@ def save_figures(jobs, out, *, dpi: int = 100, parallel: bool = True) -> list[st
 
     jobs = list(jobs)
     fork = (parallel and len(jobs) > 1 and hasattr(os, "fork") and (os.cpu_count() or 1) > 1
-            and "ipykernel" not in sys.modules)
+            and not _in_jupyter_kernel())
     child = None
     if fork:
         sys.stdout.flush()

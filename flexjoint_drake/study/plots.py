@@ -441,7 +441,7 @@ def _plot_scatter(out, spec, per, envelopes, summary):
     rows = [m for m in chosen if left_out[m] is None]
     fig, axes = plt.subplots(max(1, len(rows)), len(params),
                              figsize=(3.8 * len(params), 2.8 * max(1, len(rows)) + 1.2),
-                             squeeze=False, sharex="col")
+                             squeeze=False, sharex="col", sharey="row")
     for r, m in enumerate(rows):
         for k, n in enumerate(params):
             ax = axes[r, k]
