@@ -29,6 +29,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Mapping
 
+import numpy as np
+
 __all__ = [
     "ConfigError",
     "PlantParameters",
@@ -55,28 +57,92 @@ class ConfigError(ValueError):
     """A configuration value broke a rule; the message names it and the rule."""
 
 
-def _finite(name: str, value: Any) -> float:
+#: The rules a number may have to keep: name -> (test of a finite value, the words of the rule).
+RULES = {"finite": (lambda x: True, "finite"),
+         "positive": (lambda x: x > 0.0, "finite and > 0"),
+         "nonnegative": (lambda x: x >= 0.0, "finite and >= 0")}
+
+
+def _rule(rule: str):
+    try:
+        return RULES[rule]
+    except KeyError:
+        raise ValueError(f"rule must be one of {tuple(RULES)}, got {rule!r}") from None
+
+
+def check_real(name: str, value: Any, rule: str = "finite", *, error: type = ConfigError,
+               whole_rule: bool = False) -> float:
+    """``value`` as a float that keeps ``rule`` (:data:`RULES`), or ``error`` naming ``name``.
+
+    The message names the part of the rule broken ("must be finite" for a NaN or an
+    infinity, "must be > 0" for -1); ``whole_rule``: the whole rule ("must be finite
+    and > 0") either way.
+    """
+    keeps, words = _rule(rule)
     try:
         x = float(value)
     except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a real number, got {value!r}") from None
-    if not math.isfinite(x):
-        raise ConfigError(f"{name} must be finite, got {x}")
+        raise error(f"{name} must be a real number, got {value!r}") from None
+    finite = math.isfinite(x)
+    if not (finite and keeps(x)):
+        part = words if whole_rule else ("finite" if not finite else words.removeprefix("finite and "))
+        raise error(f"{name} must be {part}, got {x}")
     return x
+
+
+def check_values(name: str, value: Any, n: int | None = None, rule: str = "finite", *,
+                 scalar: bool = True, error: type = ConfigError) -> np.ndarray:
+    """``value`` as a float array of ``n`` entries (one per joint) that all keep ``rule``.
+
+    ``scalar``: a scalar stands for all n entries (repeated); ``n=None``: any 1-d length.
+    A wrong shape, a value that is not a number, a NaN or a broken rule raises ``error``
+    naming ``name`` and the whole rule.
+    """
+    keeps, words = _rule(rule)
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise error(f"{name} must be real numbers, got {value!r}") from None
+    if n is None:
+        if arr.ndim != 1:
+            raise error(f"{name} must be a 1-d sequence of numbers, got shape {arr.shape}")
+    else:
+        if scalar and arr.ndim == 0:
+            arr = np.full(n, float(arr))
+        if arr.shape != (n,):
+            raise error(f"{name} must {'be a scalar or ' if scalar else ''}have {n} entries "
+                        f"(one per joint), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)) or not all(keeps(x) for x in arr):
+        raise error(f"{name} must be {words}, got {arr.tolist()}")
+    return arr
+
+
+def check_entries(name: str, value: Any, count: int, rule: str = "finite", *,
+                  labels=None, why: str = "") -> tuple[float, ...]:
+    """``value`` as a tuple of ``count`` floats that keep ``rule``, each checked by
+    :func:`check_real` under its label (``labels[i]``, default ``name[i]``); a wrong
+    count names ``name`` and ``why`` (what the entries are)."""
+    entries = tuple(value)
+    if len(entries) != count:
+        raise ConfigError(f"{name} must have {count} entries{why}, got {len(entries)}")
+    labels = labels or [f"{name}[{i}]" for i in range(count)]
+    return tuple(check_real(label, x, rule) for label, x in zip(labels, entries))
+
+
+#: The names of the one-link adaptation gains gamma_inv = (g1, g2) in error messages.
+ADAPTATION_GAIN_LABELS = ("adaptation gain g1", "adaptation gain g2")
+
+
+def _finite(name: str, value: Any) -> float:
+    return check_real(name, value, "finite")
 
 
 def _positive(name: str, value: Any) -> float:
-    x = _finite(name, value)
-    if x <= 0.0:
-        raise ConfigError(f"{name} must be > 0, got {x}")
-    return x
+    return check_real(name, value, "positive")
 
 
 def _nonnegative(name: str, value: Any) -> float:
-    x = _finite(name, value)
-    if x < 0.0:
-        raise ConfigError(f"{name} must be >= 0, got {x}")
-    return x
+    return check_real(name, value, "nonnegative")
 
 
 def _replace(obj, changes: Mapping[str, Any]):
@@ -246,12 +312,9 @@ class Gains(_Replaceable):
         for name, label in (("lam", "lambda"), ("k_D", "k_D"), ("phi", "phi"),
                             ("delta", "delta (boundary layer)"), ("eps", "eps (reaching margin)")):
             object.__setattr__(self, name, _positive(f"gain {label}", getattr(self, name)))
-        g = tuple(self.gamma_inv)
-        if len(g) != 2:
-            raise ConfigError(
-                f"gamma_inv must have 2 entries (g1, g2) for theta = [I/k, MgL/k], got {len(g)}")
-        object.__setattr__(self, "gamma_inv",
-                           tuple(_positive(f"adaptation gain g{i + 1}", x) for i, x in enumerate(g)))
+        object.__setattr__(self, "gamma_inv", check_entries(
+            "gamma_inv", self.gamma_inv, 2, "positive", labels=ADAPTATION_GAIN_LABELS,
+            why=" (g1, g2) for theta = [I/k, MgL/k]"))
         if self.switching not in SWITCHING:
             raise ConfigError(f"switching must be one of {SWITCHING}, got {self.switching!r}")
         object.__setattr__(self, "dead_zone", _nonnegative("dead_zone", self.dead_zone))
@@ -280,11 +343,7 @@ class InitialState(_Replaceable):
         for name in ("q1", "q1dot", "q2", "q2dot"):
             object.__setattr__(self, name, _finite(f"initial {name}", getattr(self, name)))
         if self.theta_hat is not None:
-            th = tuple(self.theta_hat)
-            if len(th) != 2:
-                raise ConfigError(f"initial theta_hat must have 2 entries, got {len(th)}")
-            object.__setattr__(self, "theta_hat",
-                               tuple(_finite(f"initial theta_hat[{i}]", x) for i, x in enumerate(th)))
+            object.__setattr__(self, "theta_hat", check_entries("initial theta_hat", self.theta_hat, 2))
 
 
 @dataclass(frozen=True)

@@ -54,13 +54,11 @@ distal links: chain7 (K = 500) takes about 1e5 steps for 2 s with it, 507 with
 
 from __future__ import annotations
 
-import math
-
 from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, DisturbanceConfig, SimulationOptions, TrajectoryConfig
+from .config import ConfigError, DisturbanceConfig, SimulationOptions, TrajectoryConfig, check_real, check_values
 from .results import write_summary
 from .simulate_options import dead_zone_value
 
@@ -99,8 +97,7 @@ def _joint_values(args, n):
     for name, x in (("--stiffness", K), ("--motor-inertia", J0)):
         if x.shape not in ((1,), (n,)):
             raise ConfigError(f"{name} takes 1 or {n} values (one per joint), got {len(x)}")
-        if not np.all(np.isfinite(x)) or np.any(x <= 0.0):
-            raise ConfigError(f"{name} must be finite and > 0, got {x.tolist()}")
+        check_values(name, x, None, "positive")
     if args.case == 2 and K.shape != (1,) and not np.all(K == K[0]):
         raise ConfigError("Case 2 needs K = k I: give one --stiffness (or use --case 1 or 3)")
     return np.broadcast_to(J0, (n,)).copy(), np.broadcast_to(K, (n,)).copy()
@@ -131,8 +128,7 @@ def _uncertain_arms(args, rigid_nom):
     if choice in TRUE_ARM_CHOICES:
         states = None
         if choice == "vertex":
-            if not (math.isfinite(args.t_final) and args.t_final > 0.0):
-                raise ConfigError(f"--t-final must be finite and > 0, got {args.t_final:g}")
+            check_real("--t-final", args.t_final, "positive", whole_rule=True)
             states = jerk_states(nominal, _trajectories(args, nominal.n), args.t_final)
         true, record = choose_true_arm(nominal, uncertainty, args.case, choice, seed=args.seed,
                                        states=states, index=index)
@@ -221,8 +217,7 @@ def nlink_config(args, arms=None):
     from .nlink.config import NLinkConfig
     from .nlink.model import NLinkGains
     for option, value in (("--t-final", args.t_final), ("--log-period", args.log_period)):
-        if not (math.isfinite(value) and value > 0.0):
-            raise ConfigError(f"{option} must be finite and > 0, got {value:g}")
+        check_real(option, value, "positive", whole_rule=True)
     nominal, true, box = _arms(args) if arms is None else arms
     n, K = nominal.n, np.asarray(nominal.K, float)
     kd = _kd(args, nominal)

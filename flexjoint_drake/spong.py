@@ -84,7 +84,8 @@ from pydrake.systems.primitives import LogVectorOutput
 
 from ._drake import declare_parameter, pack, parameters, template_system, unpack
 from . import _math as m
-from .config import (ClosedLoopConfig, ConfigError, Gains, ParameterBox, PlantParameters, _Replaceable, _nonnegative, _positive)
+from .config import (ADAPTATION_GAIN_LABELS, ClosedLoopConfig, ConfigError, Gains, ParameterBox, PlantParameters,
+                     _Replaceable, _nonnegative, _positive, check_entries)
 from .diagram import ClosedLoopHandles
 from .disturbance import DisturbanceSource
 from .ensemble import default_stepper, logged_signal, run_ensemble
@@ -139,12 +140,9 @@ class SpongGains(_Replaceable):
             object.__setattr__(self, "Kv", _nonnegative("Spong fast damping Kv", self.Kv))
         object.__setattr__(self, "zeta_f", _positive("fast-mode damping ratio zeta_f", self.zeta_f))
         object.__setattr__(self, "dead_zone", _nonnegative("dead_zone", self.dead_zone))
-        g = tuple(self.gamma_inv)
-        if len(g) != 2:
-            raise ConfigError(
-                f"gamma_inv must have 2 entries (g1, g2) for theta_s = [I + J, MgL], got {len(g)}")
-        object.__setattr__(self, "gamma_inv",
-                           tuple(_positive(f"adaptation gain g{i + 1}", x) for i, x in enumerate(g)))
+        object.__setattr__(self, "gamma_inv", check_entries(
+            "gamma_inv", self.gamma_inv, 2, "positive", labels=ADAPTATION_GAIN_LABELS,
+            why=" (g1, g2) for theta_s = [I + J, MgL]"))
 
     def estimator_gains(self) -> Gains:
         """The shared estimator's gains (lambda, Gamma^-1, dead zone); the rest unused."""

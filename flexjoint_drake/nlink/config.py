@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import (ConfigError, DisturbanceConfig, SimulationOptions, TrajectoryConfig,
-                      _Replaceable)
+                      _Replaceable, check_values)
 from ..rigid import FlexibleArm
 from .craig import Case3Box
 from .diagram import ArmParameters
@@ -61,18 +61,12 @@ def _joint_configs(name: str, value, typ: type, n: int):
     return items
 
 
-def _finite_vector(name: str, value, size: int | None, what: str):
+def _finite_vector(name: str, value, size: int | None):
+    """None, or ``value`` as a tuple of finite floats (``size`` of them, one per joint;
+    None: any number), checked by :func:`..config.check_values`."""
     if value is None:
         return None
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be {what} real numbers, got {value!r}") from None
-    if arr.ndim != 1 or (size is not None and arr.shape != (size,)):
-        raise ConfigError(f"{name} must have {what} entries, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{name} must be finite, got {arr.tolist()}")
-    return tuple(float(x) for x in arr)
+    return tuple(float(x) for x in check_values(name, value, size, scalar=False))
 
 
 @dataclass(frozen=True, eq=False)
@@ -141,10 +135,10 @@ class NLinkConfig(_Replaceable):
         set_ = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
         set_("trajectories", _joint_configs("trajectories", self.trajectories, TrajectoryConfig, n))
         set_("disturbances", _joint_configs("disturbances", self.disturbances, DisturbanceConfig, n))
-        set_("theta_hat0", _finite_vector("theta_hat0", self.theta_hat0, None, "1-d"))
+        set_("theta_hat0", _finite_vector("theta_hat0", self.theta_hat0, None))
         if self.start not in STARTS:
             raise ConfigError(f"start must be one of {STARTS}, got {self.start!r}")
-        set_("q1", _finite_vector("q1", self.q1, n, f"{n} (one per joint)"))
+        set_("q1", _finite_vector("q1", self.q1, n))
         if not isinstance(self.simulation, SimulationOptions):
             raise ConfigError(f"simulation must be a SimulationOptions, got "
                               f"{type(self.simulation).__name__}")

@@ -82,7 +82,7 @@ import numpy as np
 from pydrake.math import RealContinuousLyapunovEquation
 
 from .. import _batch as batch
-from ..config import ConfigError
+from ..config import ConfigError, check_values
 from ..rigid import fast
 from ..rigid.regressor import sample_points
 from ..tracking import outside_dead_zone
@@ -118,7 +118,7 @@ class Case3Box:
     def __post_init__(self):
         n = self.rigid.n
         for name in ("K0", "K_lower", "K_upper"):
-            object.__setattr__(self, name, model._per_joint(name, getattr(self, name), n))
+            object.__setattr__(self, name, check_values(name, getattr(self, name), n, "positive"))
         if not np.all((self.K_lower <= self.K0) & (self.K0 <= self.K_upper)):
             raise ConfigError(f"K box [{self.K_lower}, {self.K_upper}] does not contain K0 = {self.K0}")
 

@@ -122,7 +122,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ConfigError
+from ..config import ConfigError, check_values
 from ..tracking import reference_jet, tracking_signals
 from ..rigid import fast
 from . import _linalg as _la
@@ -139,18 +139,6 @@ MAX_CORNERS = 256
 
 #: Choices of NLinkGains.f_bound ("auto" is "certified", :mod:`.certified`).
 F_BOUNDS = ("auto", "certified", "vertices", "linear")
-
-
-def _per_joint(name, value, n, positive=True) -> np.ndarray:
-    arr = np.array(value, dtype=float)
-    if arr.ndim == 0:
-        arr = np.full(n, float(arr))
-    if arr.shape != (n,):
-        raise ConfigError(f"{name} must be a scalar or have {n} entries (one per joint), "
-                          f"got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)) or (positive and np.any(arr <= 0.0)):
-        raise ConfigError(f"{name} must be finite{' and > 0' if positive else ''}, got {arr}")
-    return arr
 
 
 @dataclass(frozen=True)
@@ -203,14 +191,16 @@ class NLinkGains:
         if self.case not in (1, 2, 3):
             raise ConfigError(f"case must be 1 (K known), 2 (K = k I, k unknown) or 3 (K diagonal, "
                               f"unknown), got {self.case!r}")
-        out = {k: _per_joint(f"gain {k}", getattr(self, k), n)
+        out = {k: check_values(f"gain {k}", getattr(self, k), n, "positive")
                for k in ("lam", "k_D", "phi", "delta", "eps")}
         if self.case == 3:
-            out["kp"] = _per_joint("gain kp", out["lam"] ** 2 if self.kp is None else self.kp, n)
-            out["kv"] = _per_joint("gain kv", 2.0 * out["lam"] if self.kv is None else self.kv, n)
+            kp = out["lam"] ** 2 if self.kp is None else self.kp
+            kv = 2.0 * out["lam"] if self.kv is None else self.kv
+            out["kp"] = check_values("gain kp", kp, n, "positive")
+            out["kv"] = check_values("gain kv", kv, n, "positive")
             Q = np.array(self.Q, dtype=float)
             if Q.ndim == 0 or Q.ndim == 1:
-                Q = np.diag(_per_joint("gain Q", Q, 2 * n))
+                Q = np.diag(check_values("gain Q", Q, 2 * n, "positive"))
             if Q.shape != (2 * n, 2 * n) or not np.all(np.isfinite(Q)) or not np.allclose(Q, Q.T) \
                     or np.linalg.eigvalsh(0.5 * (Q + Q.T)).min() <= 0.0:
                 raise ConfigError(f"gain Q must be a positive scalar, {2 * n} positive entries or a "
@@ -324,7 +314,7 @@ class NLinkBox:
             object.__setattr__(self, name, arr)
         n = np.asarray(self.J0).shape
         for name in ("J0", "J_lower", "J_upper"):
-            object.__setattr__(self, name, _per_joint(name, getattr(self, name), n[0]))
+            object.__setattr__(self, name, check_values(name, getattr(self, name), n[0], "positive"))
         if not np.all((self.theta_lower <= self.theta0) & (self.theta0 <= self.theta_upper)):
             raise ConfigError("theta box does not contain theta0")
         if not np.all((self.J_lower <= self.J0) & (self.J0 <= self.J_upper)):
@@ -589,15 +579,10 @@ def case_stiffness(case, box, K, n):
         raise ConfigError(f"case must be 1 or 2, got {case!r}")
     if K is None:
         raise ModelError("Case 1 needs the known stiffness K (n entries)")
-    K = check_joint_vector("K (known stiffness)", np.broadcast_to(K, (n,)) if np.ndim(K) == 0 else K, n)
-    if np.any(K <= 0.0):
-        raise ModelError(f"K must be > 0, got {K}")
+    K = check_values("K (known stiffness)", K, n, "positive", error=ModelError)
     return K, 1.0 / K, dataclasses.replace(box, k_lower=box.k0, k_upper=box.k0)
 
 
 def check_joint_vector(name, x, n):
-    """``x`` as a float array of n entries, or a ModelError naming it."""
-    arr = np.array(x, dtype=float)
-    if arr.shape != (n,):
-        raise ModelError(f"{name} must have {n} entries (one per joint), got shape {arr.shape}")
-    return arr
+    """``x`` as a float array of n finite entries, or a ModelError naming it."""
+    return check_values(name, x, n, scalar=False, error=ModelError)
