@@ -15,8 +15,7 @@ from ..rigid import fast
 from ..rigid.base import ModelError
 from . import certified, fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
-                    fast_craig_reference_signals,
-                    jerk_deviation_bound_diag, jerk_deviation_linear_diag)
+                    fast_craig_reference_signals, jerk_deviation_linear_diag)
 from .._drake import freeze_samples
 from .samples import Layout, joint_signals, rows_into
 from .systems import (_blocks, _param, _split, _split_vector, choose_bound, monitor_layouts,
@@ -263,7 +262,7 @@ class Case3ReferenceLaw:
             dev = jerk_deviation_linear_diag(T, Yb, q2dot - q1dot, theta0, K0, self._dtheta,
                                              self._dK, self.f_margin)
         else:
-            dev = jerk_deviation_bound_diag(T, Yb, q2dot - q1dot, theta0, K0, self.corners)
+            dev = model.jerk_deviation_bound(T, Yb, q2dot - q1dot, theta0, K0, self.corners)
         F = np.abs(Psi) @ dev
         return dict(zd=zd, zd_dot=zd_dot, zd_ddot0=zd_ddot0, F=F, Psi=Psi, j0=j0, theta_hat_ddot=thdd,
                     T=T, Yb=Yb)

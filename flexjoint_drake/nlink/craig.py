@@ -616,20 +616,12 @@ def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_do
     return zd, zd_dot, zd_ddot0, Psi, thdd[mask], j0, T, Yb
 
 
-def jerk_deviation_bound_diag(T, Yb, zdot, theta0, K0, corners):
-    """Per joint: max_c |(D_c^-1 K_c - D0^-1 K0) z'| + max_c |D_c^-1 b_c - D0^-1 b0| (K diagonal)."""
-    theta_c, K_c = corners
-    th = np.vstack([theta0, theta_c])
-    K = np.vstack([K0, K_c])
-    D = np.einsum("ikp,mp->mik", T, th)
-    rhs = np.stack([K * zdot, np.einsum("ip,mp->mi", Yb, th)], -1)
-    sol = _la.solve(D, rhs)
-    dev = np.abs(sol[1:] - sol[0])
-    return _la.amax(dev[..., 0], 0) + _la.amax(dev[..., 1], 0)
+#: The vertex bound with K diagonal: model.jerk_deviation_bound with K0 (n) and K_c (m, n).
+jerk_deviation_bound_diag = model.jerk_deviation_bound
 
 
 def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0, T_times=None):
-    """The linearized bound of :func:`jerk_deviation_bound_diag` (see model.jerk_deviation_linear).
+    """The linearized bound of the vertex bound with K diagonal (see model.jerk_deviation_linear).
 
     With x1 = D0^-1 K0 z', x2 = D0^-1 b0, over the whole box |theta - theta0| <= dtheta,
     |K_i - K0_i| <= dK_i, the first-order change is bounded by

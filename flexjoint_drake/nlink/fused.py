@@ -183,7 +183,7 @@ def case3_reference_law(cr, mask, x, vertices: int = 0, certified: bool = False)
     itself, run once on SX symbols (its regressors from the Case 3 bundle, recorded inline),
     with the linear bound (``vertices`` 0, craig.jerk_deviation_linear_diag), the certified
     one (``certified``, certified.jerk_deviation_certified) or the bound over ``vertices``
-    vertices (craig.jerk_deviation_bound_diag).
+    vertices (model.jerk_deviation_bound, K per joint).
 
     ``x`` = [meas (5n), qd (5n), theta_hat port (5m + n), kp, kv (n), gamma_inv (m),
     theta0 (p), K0 (n), P (4n^2), dtheta (p), dK (n), margin] (+ the vertices: theta_c
@@ -267,7 +267,7 @@ def _record_case3_reference(cr, ca, mask, vertices, certified=False):
         None, mask, meas, qd, E["kp"], E["kv"], E["P"].reshape(2 * n, 2 * n), theta, rate, raw,
         c, dc, w, E["gamma_inv"], E["theta0"], E["K0"] * zdot, craig=record_regressors)
     if vertices:
-        dev = craig.jerk_deviation_bound_diag(T, Yb, zdot, E["theta0"], E["K0"], (
+        dev = model.jerk_deviation_bound(T, Yb, zdot, E["theta0"], E["K0"], (
             E["theta_c"].reshape(vertices, p), E["K_c"].reshape(vertices, n)))
     elif certified:
         dev = jerk_deviation_certified(T, Yb, E["K0"] * zdot, E["theta0"], E["dtheta"],

@@ -450,14 +450,24 @@ def nominal_jerk(T, Yb, theta_r, k, zdot):
     return _la.solve(D, rhs[..., None])[..., 0]
 
 
-def jerk_deviation_bound(T, Yb, zdot, theta0, k0, corners):
-    """Per joint: max_c |(k_c D_c^-1 - k0 D0^-1) z'| + max_c |D_c^-1 b_c - D0^-1 b0| (see module doc)."""
-    theta_c, k_c = corners[0], corners[1]
+def jerk_deviation_bound(T, Yb, zdot, theta0, K0, corners):
+    """Per joint: max_c |(D_c^-1 K_c - D0^-1 K0) z'| + max_c |D_c^-1 b_c - D0^-1 b0| (module doc).
+
+    ``K0`` a scalar or one stiffness per joint (n); ``corners`` = (theta_c (m, p), K_c):
+    K_c (m,) one scalar per vertex (Cases 1 and 2: called with z' = K0 z', K0 = 1 and
+    K_c = k_c / k0) or (m, n) per joint (Case 3's diagonal K, craig.py). Runs on floats and
+    on object arrays of SX (nlink/fused.py records it). D and b by :func:`_rows_times`, as
+    :func:`nominal_jerk` (Case 3 used einsum before: the same sums to rounding).
+    """
+    theta_c, K_c = corners
     th = np.vstack([theta0, theta_c])
     n = T.shape[0]
+    K_c = np.asarray(K_c)
+    K = (np.append(K0, K_c)[:, None] if K_c.ndim == 1
+         else np.vstack([np.broadcast_to(K0, K_c.shape[1:]), K_c]))
     D = _rows_times(th, T.reshape(n * n, -1)).reshape(-1, n, n)
-    rhs = np.stack([np.outer(np.append(k0, k_c), zdot), _rows_times(th, Yb)], -1)
-    sol = _la.solve(D, rhs)                      # (m+1, n, 2): D^-1 k z', D^-1 b
+    rhs = np.stack([K * zdot, _rows_times(th, Yb)], -1)
+    sol = _la.solve(D, rhs)                      # (m+1, n, 2): D^-1 K z', D^-1 b
     dev = np.abs(sol[1:] - sol[0])
     return _la.amax(dev[..., 0], 0) + _la.amax(dev[..., 1], 0)
 
