@@ -621,10 +621,9 @@ jerk_deviation_bound_diag = model.jerk_deviation_bound
 
 
 def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0, T_times=None):
-    """The linearized bound of the vertex bound with K diagonal (see model.jerk_deviation_linear).
-
-    With x1 = D0^-1 K0 z', x2 = D0^-1 b0, over the whole box |theta - theta0| <= dtheta,
-    |K_i - K0_i| <= dK_i, the first-order change is bounded by
+    """The linearized bound with K diagonal: model.jerk_deviation_linear with K0 z' and the K
+    part |D0^-1| (|z'| dK), i.e. over the whole box |theta - theta0| <= dtheta,
+    |K_i - K0_i| <= dK_i, with x1 = D0^-1 K0 z', x2 = D0^-1 b0,
 
         sum_m |D0^-1 T_m x1| dtheta_m + sum_i |D0^-1 e_i| |z'_i| dK_i      (the K z' part)
       + sum_m |D0^-1 (Yb_m - T_m x2)| dtheta_m                             (the b part),
@@ -633,13 +632,5 @@ def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0, 
     ``T_times(x)`` = sum_k T[:, k] x_k (n, p), if given, replaces the products with T
     (nlink/fused.py: one regressor point each).
     """
-    n = T.shape[0]
-    D0 = model._rows_times(theta0, T.reshape(n * n, -1)).reshape(n, n)   # as model.nominal_jerk
-    D0inv = _la.inv(D0)
-    x = D0inv @ np.stack([K0 * zdot, Yb @ theta0], -1)               # (n, 2)
-    if T_times is None:
-        Tx = np.einsum("ijm,jc->cim", T, x)                          # (2, n, p)
-    else:
-        Tx = np.stack([T_times(x[:, 0]), T_times(x[:, 1])])
-    L = D0inv @ np.concatenate([-Tx[0], Yb - Tx[1]], 1)              # (n, 2p)
-    return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + np.abs(D0inv) @ (np.abs(zdot) * dK))
+    return model.jerk_deviation_linear(T, Yb, K0 * zdot, theta0, dtheta, margin=margin,
+                                       dKzdot=np.abs(zdot) * dK, T_times=T_times)

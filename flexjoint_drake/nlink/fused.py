@@ -72,7 +72,7 @@ def _source() -> str:
         from .. import tracking
         from . import _linalg, certified, craig
         key = _source.key = source_hash(
-            [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs, _linear_deviation,
+            [reference_law_sizes, case3_sizes, case3_adaptation_sizes, _inputs,
              _record_reference_law, _record_adaptation_rate, _record_plant_measurement,
              _record_case3_reference, _record_case3_adaptation, _craig_regressors, monitor_sizes,
              _record_monitor],
@@ -404,7 +404,6 @@ def _record_reference_law(cr, ca, m=0, certified=False):
     s, parts, E = _inputs(ca, reference_law_sizes(n, p, m))
     meas, qd = E["meas"].reshape(5, n), E["qd"].reshape(5, n)
     lam, k_D, zscale, dth = E["lam"], E["k_D"], E["zscale"], E["dtheta"]
-    dk, margin = E["dk"][0], E["margin"][0]
     gi = np.array([g * E["adaptation"][0] for g in E["gamma_inv"]], dtype=object)  # 0: dead zone
     th, thd, th0 = parts["theta_hat"], parts["theta_hat_dot"], parts["theta0"]
     q, qdot, qddot = meas[0], meas[1], meas[2]
@@ -454,28 +453,12 @@ def _record_reference_law(cr, ca, m=0, certified=False):
         # certified.jerk_deviation_certified itself on SX (dk as a (1,) array: not SX * array)
         dev = jerk_deviation_certified(T, Yb, Kzdot, E["theta0"], dth, E["dk"])
     else:
-        dev = _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin)
+        # model.jerk_deviation_linear itself on SX: T x as the regressor of the accelerations x
+        # (minus gravity's), D0 the products above (dk, margin as (1,): not SX * array)
+        dev = model.jerk_deviation_linear(None, Yb, Kzdot, E["theta0"], dth, E["dk"], E["margin"],
+                                          T_times=lambda x: reg(x) - Yg, D0=D0)
     F = [sum((ca.fabs(Psi[i, k]) * dev[k] for k in range(n)), ca.SX(0)) for i in range(n)]
     out = _cse(ca, ca.vertcat(_column(ca, zscale * zd), _column(ca, zscale * zd_dot),
                               _column(ca, zscale * zd_ddot0), ca.vertcat(*F)))
     return ca.Function(_reference_name(m, certified), [s], [ca.densify(out)])
 
-
-def _linear_deviation(cr, ca, reg, Yg, Yb, D0m, x1, x2, dth, dk, margin):
-    # model.jerk_deviation_linear: T x as the regressor of the accelerations x (minus
-    # gravity's), Yb as the bias point's jet row 1.
-    n, p = cr.n, cr.p
-    TX1, TX2 = reg(x1) - Yg, reg(x2) - Yg
-    rhs = ca.SX(n, 2 * p)
-    for i in range(n):
-        for k in range(p):
-            rhs[i, k] = -TX1[i, k]
-            rhs[i, p + k] = Yb[i, k] - TX2[i, k]
-    L = ca.solve(D0m, rhs)
-    dev = []
-    for i in range(n):
-        t = dk * ca.fabs(x1[i])
-        for k in range(p):
-            t = t + (ca.fabs(L[i, k]) + ca.fabs(L[i, p + k])) * dth[k]
-        dev.append(margin * t)
-    return dev

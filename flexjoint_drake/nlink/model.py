@@ -472,25 +472,51 @@ def jerk_deviation_bound(T, Yb, zdot, theta0, K0, corners):
     return _la.amax(dev[..., 0], 0) + _la.amax(dev[..., 1], 0)
 
 
-def jerk_deviation_linear(T, Yb, zdot, theta0, dtheta, dk, margin=1.0):
-    """The linearized bound: ``margin`` (sum_m |dx1/dtheta_m| dtheta_m + dk |x1|) + the same for x2.
+def jerk_deviation_linear(T, Yb, Kzdot, theta0, dtheta, dk=0.0, margin=1.0, dKzdot=None,
+                          T_times=None, D0=None):
+    """The linearized bound: ``margin`` (first-order change of x1 and of x2 over the box).
 
-    x1 = D0^-1 z' and x2 = D0^-1 b0 (b0 = Yb theta0) are the two parts of the
-    nominal jerk (j0 = x1 - x2). Over the whole box |theta - theta0| <= dtheta,
-    |k/k0 - 1| <= dk, their first-order change is exactly bounded by
+    x1 = D0^-1 K0 z' and x2 = D0^-1 b0 (b0 = Yb theta0) are the two parts of the
+    nominal jerk (j0 = x1 - x2; ``Kzdot`` = K0 z'). Over the whole box
+    |theta - theta0| <= dtheta and the stiffness box, their first-order change is exactly
+    bounded by
 
-        |d(k D^-1 z')| <= sum_m |D0^-1 T_m x1| dtheta_m + dk |x1|,
+        |d(D^-1 K z')| <= sum_m |D0^-1 T_m x1| dtheta_m + (K part),
         |d(D^-1 b)|    <= sum_m |D0^-1 (Yb_m - T_m x2)| dtheta_m,
 
-    (T_m x = d(D x)/d theta_m, Yb_m = column m of Yb). The second-order rest
-    is left to ``margin`` (module doc, "Bound F"). Cost O(n^2 p), against
-    O(2^p n^2 p) for the vertices: the bound for arms with many parameters.
+    (T_m x = d(D x)/d theta_m, Yb_m = column m of Yb). K part: Cases 1 and 2 (K = k K0,
+    ``dk`` >= |k/k0 - 1|, Case 1: 0) dk |x1|; Case 3 (K diagonal, ``dKzdot`` = |z'| dK (n),
+    then ``dk`` is unused) sum_i |D0^-1 e_i| |z'_i| dK_i = |D0^-1| dKzdot
+    (craig.jerk_deviation_linear_diag). The second-order rest is left to ``margin``
+    (module doc, "Bound F"). Cost O(n^2 p), against O(2^p n^2 p) for the vertices: the
+    bound for arms with many parameters.
+
+    Runs on floats and on object arrays of SX (nlink/fused.py records it; pass ``dk`` and
+    ``margin`` as (1,) arrays there: not SX * array). ``T_times(x)`` = sum_k T[:, k] x_k
+    (n, p) and ``D0`` (n, n), if given, replace the products with T (fused.py: one
+    regressor point each; then ``T`` may be None). Case 3 (``dKzdot``) needs D0^-1 itself
+    and multiplies by it; otherwise it solves with D0 (numpy's LU, CasADi's QR). These are
+    the operations of the copies this replaced (here, craig's _diag and fused.py's Case 2
+    recording), but for D0 = :func:`_rows_times` as in :func:`nominal_jerk` (was T @ theta0
+    here) and, in fused.py's Case 2, the sum's order (was dk |x1| first, then
+    (|L_m| + |L_p+m|) dtheta_m per m): the same values to rounding (~1e-15 relative).
     """
-    D0 = T @ theta0
-    x = np.linalg.solve(D0, np.stack([zdot, Yb @ theta0], -1))          # (n, 2)
-    Tx = np.einsum("ijm,jc->cim", T, x)                                  # (2, n, p)
-    L = np.linalg.solve(D0, np.concatenate([-Tx[0], Yb - Tx[1]], 1))     # (n, 2p)
-    return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + dk * np.abs(x[:, 0]))
+    n = len(Kzdot)
+    if D0 is None:
+        D0 = _rows_times(theta0, T.reshape(n * n, -1)).reshape(n, n)   # as nominal_jerk
+    if dKzdot is None:
+        solve = lambda B: _la.solve(D0, B)                         # noqa: E731
+    else:
+        D0inv = _la.inv(D0)
+        solve = lambda B: D0inv @ B                                # noqa: E731
+    x = solve(np.stack([Kzdot, Yb @ theta0], -1))                  # (n, 2)
+    if T_times is None:
+        Tx = np.einsum("ijm,jc->cim", T, x)                        # (2, n, p)
+    else:
+        Tx = np.stack([T_times(x[:, 0]), T_times(x[:, 1])])
+    L = solve(np.concatenate([-Tx[0], Yb - Tx[1]], 1))             # (n, 2p)
+    K_part = dk * np.abs(x[:, 0]) if dKzdot is None else np.abs(D0inv) @ dKzdot
+    return margin * (np.abs(L) @ np.concatenate([dtheta, dtheta]) + K_part)
 
 
 def reference_regressors(reg, q, qdot, qddot, v, a, adot, addot0, backend=None):
