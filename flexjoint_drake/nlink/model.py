@@ -431,21 +431,28 @@ def link_acceleration(T, Yh, theta_r, k, z):
 
 
 def _rows_times(x, M):
-    """x @ M.T for x (..., p), M (k, p): the same sums as einsum, as a stack of vector products.
+    """x @ M.T for x (..., p), M (..., k, p) (leading axes broadcast): the same sums as
+    einsum, as a stack of vector products.
 
     Not one matrix product: for chain7's 257 vertices (257 x 43 times 43 x 49) that
     is a gemm, which multithreaded OpenBLAS runs on its threads; woken between the
     Python calls of a simulation it costs ~1 ms, against ~0.07 ms for the stack of
     row products (measured, 2 shared cores); einsum costs ~0.14-0.5 ms.
     """
-    return np.matmul(x[..., None, :], M.T)[..., 0, :]
+    return np.matmul(x[..., None, :], np.swapaxes(M, -1, -2))[..., 0, :]
 
 
 def nominal_jerk(T, Yb, theta_r, k, zdot):
-    """j = D^-1 (k z' - b) for parameters (theta_r, k); batches of theta_r (m, p), k (m,) allowed."""
+    """j = D^-1 (k z' - b) for parameters (theta_r, k); batches of theta_r (m, p), k (m,) allowed.
+
+    States may be batched too: T (..., n, n, p), Yb (..., n, p), zdot (..., n) broadcast
+    against theta_r (..., p) and k (...) (uncertainty.py's corners x states: theta_r
+    (m, 1, p), k = 1 with zdot = K z' (m, S, n) for a K per joint).
+    """
     theta_r = np.asarray(theta_r)
-    n = T.shape[0]
-    D = _rows_times(theta_r, T.reshape(n * n, -1)).reshape(theta_r.shape[:-1] + (n, n))
+    n = T.shape[-3]
+    D = _rows_times(theta_r, T.reshape(T.shape[:-3] + (n * n, -1)))
+    D = D.reshape(D.shape[:-1] + (n, n))
     rhs = np.asarray(k)[..., None] * zdot - _rows_times(theta_r, Yb)
     return _la.solve(D, rhs[..., None])[..., 0]
 

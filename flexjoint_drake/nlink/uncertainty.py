@@ -549,10 +549,10 @@ class _CornerSpace:
         return U
 
     def jerks(self, theta, K):
-        """j (m, S, n) = D^-1 (K z' - b) of arms (theta (m, p), K (m, n)) at the states."""
-        D = np.einsum("sikp,mp->msik", self.T, theta)
-        rhs = K[:, None, :] * self.zdot[None] - np.einsum("sip,mp->msi", self.Yb, theta)
-        return np.linalg.solve(D, rhs[..., None])[..., 0]
+        """j (m, S, n) = D^-1 (K z' - b) of arms (theta (m, p), K (m, n)) at the states
+        (model.nominal_jerk with a states axis)."""
+        from .model import nominal_jerk
+        return nominal_jerk(self.T, self.Yb, theta[:, None, :], 1.0, K[:, None, :] * self.zdot[None])
 
     def ratios(self, theta, K):
         """|j - j0| / B (m, S, n) of arms; 0 at the states and joints left out."""
