@@ -36,6 +36,16 @@ kernels (numba), the RK3 sums and the guard's bound check are compiled loops (th
 operations in the same order; the calcs' kernels are described in :mod:`._batch`). ``"simulator"``, the
 reference, runs Drake's Simulator with log sinks; it is the only choice for
 the other integrators.
+
+Fused (one-link ensembles with kernels, the default there; :func:`fused_derivatives`):
+the numpy stepper then never evaluates the ports. The steps between two guard events
+(a log time, a torque check) are one compiled call (:func:`_closed_loop_steps`), and
+at the log times e1, sigma, u, V (:func:`_closed_loop_log_kernel`) and the rate sigma'
+(:func:`_closed_loop_sigma_rate_kernel`) come from the same inline law
+(:func:`_closed_loop_law`, :func:`_closed_loop_rates`) that the port calcs' kernels
+call, in the wires' order: bitwise the ports' values (tests/test_ensemble_fused.py).
+The wiring is thus stated in :data:`~.diagram.WIRES` and, for this loop, in those
+kernels' call order; the bitwise tests guard the two against each other.
 """
 
 from __future__ import annotations
