@@ -123,11 +123,36 @@ def save_figures(jobs, out, *, dpi: int = 100, parallel: bool = True) -> list[st
             draw(*job)
     finally:
         if child:
-            _, status = os.waitpid(child, 0)
-    if child and os.waitstatus_to_exitcode(status) != 0:
-        print(f"drawing {jobs[0][0]} in a child process failed; drawn here", file=sys.stderr)
+            code = _wait_child(child, FIGURE_TIMEOUT)
+    if child and code != 0:
+        why = (f"took more than {FIGURE_TIMEOUT:g} s (stopped)" if code is None
+               else "failed")
+        print(f"drawing {jobs[0][0]} in a child process {why}; drawn here", file=sys.stderr)
         draw(*jobs[0])
     return [name for name, _ in jobs]
+
+
+#: Seconds a figure's child process may take (:func:`save_figures`) before it is stopped and
+#: its figure drawn in the parent instead: far above the ~2 s a study figure takes, so
+#: only a child that hangs (e.g. on a lock held by another thread when it was forked).
+FIGURE_TIMEOUT = 300.0
+
+
+def _wait_child(pid: int, timeout: float):
+    """The exit code of child ``pid``, or None if it ran past ``timeout`` seconds (then it
+    is killed and reaped)."""
+    import signal
+    import time
+    end = time.monotonic() + timeout
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            return os.waitstatus_to_exitcode(status)
+        if time.monotonic() > end:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            return None
+        time.sleep(0.005)
 
 
 def wrap_lines(fig, text: str, fontsize: float, share: float = 0.9) -> str:

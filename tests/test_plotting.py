@@ -297,3 +297,29 @@ def test_save_figures_draws_here_what_the_child_failed_to_draw(tmp_path, capfd):
     err = capfd.readouterr().err
     if (os.cpu_count() or 1) > 1:    # (one core: no child, nothing to report)
         assert "drawing failed in the child" in err and "drawn here" in err
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork") or (__import__("os").cpu_count() or 1) < 2,
+                    reason="forks a child process")
+def test_save_figures_stops_a_child_that_hangs(tmp_path, capfd, monkeypatch):
+    """A child that runs past FIGURE_TIMEOUT (here 1 s; the child sleeps 60 s) is stopped
+    and its figure drawn here, so a hung child cannot hang the study."""
+    import os
+    import time
+
+    from flexjoint_drake import plotting
+    monkeypatch.setattr(plotting, "FIGURE_TIMEOUT", 1.0)
+    parent = os.getpid()
+
+    def hangs_in_a_child():
+        if os.getpid() != parent:
+            time.sleep(60.0)
+        return _figure("a")
+
+    t0 = time.perf_counter()
+    plotting.save_figures([("a.png", hangs_in_a_child), ("b.png", lambda: _figure("b"))],
+                          tmp_path)
+    # 1 s of timeout plus drawing two small figures; far below the child's 60 s sleep
+    assert time.perf_counter() - t0 < 30.0
+    assert (tmp_path / "a.png").stat().st_size > 0 and (tmp_path / "b.png").stat().st_size > 0
+    assert "took more than 1 s (stopped); drawn here" in capfd.readouterr().err
