@@ -520,7 +520,7 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
 
     # Fused: the probes (e1, sigma, u, V) from the compiled law, and u for the guard's
     # torque checks (the port's value, without evaluating the diagram), at the current (t, x)
-    fused_log = (fused is not None and hasattr(derivatives, "signals")
+    fused_log = (fused is not None
                  and [p[:3] for p in probes] == [p[:3] for p in _kwan_yeung_probes(system)])
     scratch = [np.empty(N) for _ in range(4)]
 
@@ -727,9 +727,9 @@ def fused_derivatives(system, context, threads: int = 1):
     steps_kernel = batch.compiled(_closed_loop_steps)
     qds, ds, hs = np.empty((STEP_CHUNK, 3, 5)), np.empty((STEP_CHUNK, 3)), np.empty(STEP_CHUNK)
     d_stage = np.empty(1)
-    blocks = [(N * j // threads, N * (j + 1) // threads) for j in range(threads)]
     if not isinstance(threads, int) or threads < 1:
         raise ValueError(f"threads must be an integer >= 1, got {threads!r}")
+    blocks = [(N * j // threads, N * (j + 1) // threads) for j in range(threads)]
     pool = None
     if threads > 1:
         from concurrent.futures import ThreadPoolExecutor

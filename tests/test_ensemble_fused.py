@@ -158,6 +158,10 @@ def test_fused_refused_where_it_does_not_apply():
         simulate_ensemble(cfg, PLANTS[:1], fused=True)
     with pytest.raises(ValueError, match="kernels"):
         simulate_ensemble(cfg, PLANTS, fused=True, backend=Backend("numpy", kernels=False))
+    system, context = _context(KwanYeungConfig())
+    for bad in (0, 1.5, "2"):     # the thread count names itself and its rule
+        with pytest.raises(ValueError, match="threads must be an integer >= 1"):
+            fused_derivatives(system, context, threads=bad)
     numpy = build_ensemble_system(KwanYeungConfig(), PLANTS, backend=Backend("numpy", kernels=False))
     with pytest.raises(ValueError, match="kernels"):
         fused_derivatives(numpy, numpy.diagram.CreateDefaultContext())
