@@ -20,6 +20,7 @@ from .estimator import dead_zone_radius
 from .analysis import nominal_stiffness_box
 from .closed_loop import simulate
 from . import __version__
+from ._process import freeze_long_lived, own_process
 from .simulate_options import ONE_LINK, add_simulate_arguments, dead_zone_value, resolve
 from .spong import SpongConfig, SpongGains
 
@@ -309,11 +310,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def main(argv=None) -> int:
+    if argv is None:                # the console command: this process is the command's
+        own_process()
     argv = _alias(list(sys.argv[1:] if argv is None else argv))
     parser = build_parser()
     commands = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)][0].choices
     parser.command = next((a for a in argv if a in commands), None)
     args = parser.parse_args(argv)
+    freeze_long_lived()             # the imports' objects live as long as this process
     try:
         out = getattr(args, "out", None)
         if out is not None and args.command in ("reproduce", "simulate", "montecarlo",

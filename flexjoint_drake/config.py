@@ -60,7 +60,8 @@ class ConfigError(ValueError):
 #: The rules a number may have to keep: name -> (test of a finite value, the words of the rule).
 RULES = {"finite": (lambda x: True, "finite"),
          "positive": (lambda x: x > 0.0, "finite and > 0"),
-         "nonnegative": (lambda x: x >= 0.0, "finite and >= 0")}
+         "nonnegative": (lambda x: x >= 0.0, "finite and >= 0"),
+         "at_least_one": (lambda x: x >= 1.0, "finite and >= 1")}
 
 
 def _rule(rule: str):
@@ -91,8 +92,10 @@ def check_real(name: str, value: Any, rule: str = "finite", *, error: type = Con
 
 
 def check_values(name: str, value: Any, n: int | None = None, rule: str = "finite", *,
-                 scalar: bool = True, error: type = ConfigError) -> np.ndarray:
-    """``value`` as a float array of ``n`` entries (one per joint) that all keep ``rule``.
+                 scalar: bool = True, error: type = ConfigError,
+                 each: str = "joint") -> np.ndarray:
+    """``value`` as a float array of ``n`` entries (one per ``each``: joint by default) that
+    all keep ``rule``.
 
     ``scalar``: a scalar stands for all n entries (repeated); ``n=None``: any 1-d length.
     A wrong shape, a value that is not a number, a NaN or a broken rule raises ``error``
@@ -111,7 +114,7 @@ def check_values(name: str, value: Any, n: int | None = None, rule: str = "finit
             arr = np.full(n, float(arr))
         if arr.shape != (n,):
             raise error(f"{name} must {'be a scalar or ' if scalar else ''}have {n} entries "
-                        f"(one per joint), got shape {arr.shape}")
+                        f"(one per {each}), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)) or not all(keeps(x) for x in arr):
         raise error(f"{name} must be {words}, got {arr.tolist()}")
     return arr

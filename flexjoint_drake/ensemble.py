@@ -68,6 +68,7 @@ from .sliding import _sliding_law
 from .tracking import tracking_signals
 from .simulation import DivergenceGuard, make_simulator
 from .lyapunov import lyapunov_function
+from .testing import rise_after
 
 __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
            "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
@@ -1097,11 +1098,5 @@ def _metric_rows(t, e1, sigma, u, V, sigma_dot, T, delta, eps) -> dict:
            "reaching_violation": reaching_violation(sigma, sigma_dot, delta, eps, axis=1)}
     reach = reaching_time_from_log(t, sigma, delta)
     out["reaching_time"] = reach
-    # the largest rise of V after reaching: V(t2) - min V over [reach, t2], over t2 >= reach
-    after = t[None, :] >= reach[:, None]              # (False everywhere where never reached)
-    Va = np.where(after, V, np.inf)
-    with np.errstate(invalid="ignore"):               # inf - inf before reaching: not used
-        rise = np.where(after, Va - np.minimum.accumulate(Va, axis=1), -np.inf)
-    out["V_rise_after_reaching"] = np.where(after.any(axis=1), np.max(rise, axis=1, initial=0.0),
-                                            np.where(np.isfinite(reach), 0.0, np.nan))
+    out["V_rise_after_reaching"] = rise_after(t, V, reach)
     return out

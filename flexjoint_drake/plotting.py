@@ -58,16 +58,56 @@ BOUNDARY_LAYER = "boundary_layer"
 Q1D_DASHES = (0, (4, 3))
 
 
-def tight_layout(fig, **kwargs) -> None:
-    """``fig.tight_layout(**kwargs)``, then no layout engine left on ``fig``.
+def tight_layout(fig, *, rect=None, **kwargs) -> None:
+    """``fig.tight_layout(rect=rect, **kwargs)`` at half its cost, then no layout engine left
+    on ``fig``.
 
-    ``Figure.tight_layout`` leaves a placeholder engine behind, and ``savefig`` then draws
-    the whole figure once more (with rendering off) before drawing it for the file: every
-    tick and text laid out again, ~40 % of a study figure's save (measured). The layout is
-    the same; a figure laid out here and changed afterwards needs this called again.
+    ``Figure.tight_layout(rect=...)`` measures every Axes' decorations (ticks, labels,
+    titles: most of a study figure's layout time) twice, at the same positions, so both
+    passes measure the same extents; the second only fits the result into ``rect``. Here
+    the layout without ``rect`` is measured once and fitted into ``rect`` as that second
+    pass does (same margins, same absolute gaps between the panels: see :func:`_fit_into`;
+    equal to matplotlib's own to rounding, tests/test_plotting.py).
+
+    ``Figure.tight_layout`` also leaves a placeholder engine behind, and ``savefig`` then
+    draws the whole figure once more (with rendering off) before drawing it for the file:
+    every tick and text laid out again, ~40 % of a study figure's save (measured). A figure
+    laid out here and changed afterwards needs this called again.
     """
     fig.tight_layout(**kwargs)
     fig.set_layout_engine(None)
+    if rect is not None:
+        _fit_into(fig, rect)
+
+
+def _fit_into(fig, rect) -> None:
+    """Fit ``fig``'s tight subplot parameters into ``rect`` = (left, bottom, right, top),
+    as matplotlib's second tight-layout pass does: each margin grows by ``rect``'s offset
+    from the figure's edge (``None``: unchanged), and wspace and hspace (fractions of the
+    Axes' mean width and height) are rescaled so that the gaps between the Axes stay the
+    same in figure units."""
+    p = fig.subplotpars
+    rows, cols = _grid_shape(fig)
+    left, bottom, right, top = rect
+    new = {"left": p.left + (left or 0.0), "bottom": p.bottom + (bottom or 0.0),
+           "right": p.right - (0.0 if right is None else 1.0 - right),
+           "top": p.top - (0.0 if top is None else 1.0 - top)}
+    if cols > 1:                # the gap in figure units, then as a fraction again
+        gap = p.wspace * (p.right - p.left) / (cols + p.wspace * (cols - 1))
+        width = (new["right"] - new["left"] - gap * (cols - 1)) / cols
+        new["wspace"] = gap / width
+    if rows > 1:
+        gap = p.hspace * (p.top - p.bottom) / (rows + p.hspace * (rows - 1))
+        height = (new["top"] - new["bottom"] - gap * (rows - 1)) / rows
+        new["hspace"] = gap / height
+    fig.subplots_adjust(**new)
+
+
+def _grid_shape(fig) -> tuple[int, int]:
+    """(rows, columns) of the largest grid among ``fig``'s subplots, as tight_layout uses."""
+    specs = [ax.get_subplotspec() for ax in fig.axes]
+    grids = [ss.get_gridspec() for ss in specs if ss is not None]
+    return (max((g.nrows for g in grids), default=1), max((g.ncols for g in grids), default=1))
 
 
 def _in_jupyter_kernel() -> bool:

@@ -24,7 +24,7 @@ from .plant import MEASUREMENT_NAMES
 from .reference import ZD_NAMES
 from .trajectories import Q1D_NAMES
 from .sliding import SLIDING_NAMES
-from .testing import largest_rise
+from .testing import rise_after
 
 __all__ = ["Result", "run_contract", "collect_result", "write_summary", "check_writable", "CSV_COLUMNS",
            "max_rise", "load_trajectory_csv", "logged_ports", "signals_of", "config_record",
@@ -43,12 +43,7 @@ def max_rise(t, V, t_from: float | None = None) -> float:
 
     Returns NaN when ``t_from`` is None (no such window).
     """
-    if t_from is None or not np.isfinite(t_from):
-        return float("nan")
-    sel = t >= t_from
-    if not np.any(sel):
-        return float("nan")
-    return largest_rise(t[sel], V[sel])[0]
+    return float("nan") if t_from is None else rise_after(t, V, t_from)
 
 
 def _window_max(t, x, t_lo):

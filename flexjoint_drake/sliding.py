@@ -32,7 +32,7 @@ from . import _batch as batch
 from . import _math as m
 from ._drake import declare_parameter, pack, parameters, require_fused, template_system, unpack
 from .backend import resolve
-from .config import ConfigError, Gains, ParameterBox
+from .config import ConfigError, Gains, ParameterBox, check_values
 
 __all__ = ["SlidingController", "SlidingController_", "switching_gain", "sliding_control",
            "SLIDING_NAMES"]
@@ -78,16 +78,11 @@ def _joint_values(joints: dict) -> dict:
     if unknown or missing:
         raise ConfigError(f"sliding controller joint values: unknown {sorted(unknown)}, "
                           f"missing {sorted(missing)} (need {', '.join(PARAMETER_NAMES)})")
-    out = {k: np.atleast_1d(np.asarray(joints[k], dtype=float)) for k in PARAMETER_NAMES}
-    n = len(out["phi"])
-    for k, v in out.items():
-        if v.shape != (n,) or not np.all(np.isfinite(v)):
-            raise ConfigError(f"sliding controller {k} must be {n} finite values, got {joints[k]!r}")
-        low = 0.0 if k in ("eps", "dJ", "dk") else None
-        if (np.any(v < 0.0) if low is not None else np.any(v <= 0.0)):
-            raise ConfigError(f"sliding controller {k} must be {'>= 0' if low is not None else '> 0'}"
-                              f", got {v}")
-    return out
+    n = len(np.atleast_1d(np.asarray(joints["phi"], dtype=float)))
+    return {k: check_values(f"sliding controller {k}", np.atleast_1d(joints[k]), n,
+                            "nonnegative" if k in ("eps", "dJ", "dk") else "positive",
+                            scalar=False)
+            for k in PARAMETER_NAMES}
 
 
 def _parameter_values(gains: Gains, box: ParameterBox):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "largest_rise",
+__all__ = ["LyapunovIncreaseError", "assert_lyapunov_nonincreasing", "largest_rise", "rise_after",
            "boundary_layer_allowance"]
 
 
@@ -21,6 +21,25 @@ def largest_rise(t, V):
     j = int(np.argmax(rise))
     i = int(np.argmin(V[: j + 1]))
     return float(rise[j]), float(t[i]), float(t[j])
+
+
+def rise_after(t, V, t_from):
+    """The largest rise max V(t2) - V(t1) over t_from <= t1 <= t2 (0 if V never rises) of
+    each row of ``V`` (..., len(t)), with ``t_from`` one time per row (broadcast).
+
+    NaN for a row whose ``t_from`` is not finite (e.g. never reached) or later than every
+    ``t``. The one definition of "V's rise after reaching" for single runs
+    (results.max_rise), one-link and n-link ensembles."""
+    t, V = np.asarray(t, float), np.asarray(V, float)
+    t_from = np.asarray(t_from, float)[..., None]
+    with np.errstate(invalid="ignore"):          # NaN t_from: compares False, masked below
+        after = t >= t_from
+    Va = np.where(after, V, np.inf)
+    with np.errstate(invalid="ignore"):          # inf - inf before t_from: not used
+        rise = np.where(after, Va - np.minimum.accumulate(Va, axis=-1), -np.inf)
+    some = after.any(axis=-1)
+    out = np.where(some, np.max(rise, axis=-1, initial=0.0), np.nan)
+    return float(out) if out.ndim == 0 else out
 
 
 def boundary_layer_allowance(result, t_from=None) -> float:

@@ -139,3 +139,32 @@ def test_helper_argument_errors(paper_run):
         assert_lyapunov_nonincreasing(paper_run, t_from=50.0)
     with pytest.raises(LyapunovIncreaseError, match="not finite"):
         assert_lyapunov_nonincreasing(t=[0.0, 1.0], V=[1.0, np.nan])
+
+
+def _rise_brute_force(t, V, t_from):
+    """max V(t2) - V(t1) over t_from <= t1 <= t2 by enumerating every pair (the oracle)."""
+    idx = [i for i in range(len(t)) if t[i] >= t_from]
+    if not np.isfinite(t_from) or not idx:
+        return float("nan")
+    return max(V[j] - V[i] for i in idx for j in idx if j >= i)
+
+
+def test_rise_after_is_the_largest_increase_over_every_pair_of_times():
+    """testing.rise_after (the one definition of V's rise after reaching: single runs,
+    one-link and n-link ensembles) against the pairwise enumeration, row by row."""
+    from flexjoint_drake.testing import largest_rise, rise_after
+    rng = np.random.default_rng(3)
+    t = np.linspace(0.0, 2.0, 41)
+    V = np.cumsum(rng.normal(size=(7, len(t))), axis=1)
+    t_from = np.array([0.0, 0.5, 1.0, 1.97, 2.0, 2.5, np.nan])   # last two: no window
+    rows = rise_after(t, V, t_from)
+    for i in range(len(V)):
+        want = _rise_brute_force(t, V[i], t_from[i])
+        scalar = rise_after(t, V[i], t_from[i])
+        if np.isnan(want):
+            assert np.isnan(rows[i]) and np.isnan(scalar)
+        else:
+            # the same max of the same differences (no arithmetic beyond one subtraction)
+            assert rows[i] == want == scalar
+    assert rise_after(t, -t, 0.0) == 0.0                      # V never rises
+    assert rise_after(t, V[0], 0.0) == largest_rise(t, V[0])[0]

@@ -291,7 +291,7 @@ def test_regressor_model_systems_are_float_only_and_reject_unknown_options(arms)
     (dict(trajectories=[TrajectoryConfig()]), "one entry per joint (2)"),
     (dict(theta_hat0=[1.0, 2.0]), "theta_hat0 must have 6 entries"),
     (dict(gains=NLinkGains(lam=[1.0, 2.0, 3.0])), "gain lam must be a scalar or have 2 entries"),
-    (dict(gains=NLinkGains(gamma_inv=[1.0, 2.0])), "gamma_inv must be a positive scalar or have 6"),
+    (dict(gains=NLinkGains(gamma_inv=[1.0, 2.0])), "gamma_inv must be a scalar or have 6 entries (one per base parameter)"),
 ])
 def test_wrong_vector_lengths_give_clear_errors(arms, kwargs, words):
     nominal, true, _ = arms

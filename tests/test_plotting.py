@@ -323,3 +323,40 @@ def test_save_figures_stops_a_child_that_hangs(tmp_path, capfd, monkeypatch):
     assert time.perf_counter() - t0 < 30.0
     assert (tmp_path / "a.png").stat().st_size > 0 and (tmp_path / "b.png").stat().st_size > 0
     assert "took more than 1 s (stopped); drawn here" in capfd.readouterr().err
+
+
+def _tight_test_figure(rows, cols, suptitle):
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows + 1.0), squeeze=False,
+                             sharex="col", sharey="row")
+    for k, ax in enumerate(axes.flat):
+        ax.plot(np.arange(10) * (k + 1), np.arange(10) ** 2 * 1e3)
+        ax.set_title(f"panel {k}: a title of some length", fontsize=9)
+        ax.set_ylabel("a label\nover two lines [unit]")
+        ax.set_xlabel("x [s]")
+    if suptitle:
+        fig.suptitle("A figure title\nand its second line", y=0.99)
+    return fig
+
+
+@pytest.mark.parametrize("rows, cols, rect, suptitle", [
+    (6, 4, (0.0, 0.08, 1.0, 1.0), True),      # the study scatter figure's shape
+    (2, 3, (0.05, 0.0, 0.9, 0.93), False),   # every side of rect moved
+    (1, 3, (0.0, 0.12, 1.0, 1.0), True),      # one row: no hspace
+    (3, 1, (0.0, 0.0, 1.0, 0.95), False),     # one column: no wspace
+])
+def test_tight_layout_into_rect_equals_matplotlibs_two_passes(rows, cols, rect, suptitle):
+    """plotting.tight_layout measures the decorations once and fits them into rect; the
+    subplot parameters must be matplotlib's own Figure.tight_layout(rect=...)."""
+    from flexjoint_drake.plotting import tight_layout
+    theirs = _tight_test_figure(rows, cols, suptitle)
+    theirs.tight_layout(rect=rect)
+    ours = _tight_test_figure(rows, cols, suptitle)
+    tight_layout(ours, rect=rect)
+    for name in ("left", "bottom", "right", "top", "wspace", "hspace"):
+        # both are the same sums and quotients of the same measured extents, evaluated in
+        # a different order: they agree to rounding (1e-12 is ~1e-9 of a pixel)
+        assert getattr(ours.subplotpars, name) == pytest.approx(
+            getattr(theirs.subplotpars, name), abs=1e-12), name
+    assert ours.get_layout_engine() is None
+    plt.close(theirs)
+    plt.close(ours)

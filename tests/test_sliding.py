@@ -197,9 +197,9 @@ def test_ensemble_of_n_joint_controllers_equals_each_sample(kernels):
 
 
 @pytest.mark.parametrize("change, words", [
-    (dict(delta=[0.1]), "delta must be 2 finite"),
-    (dict(delta=[0.1, -0.1]), "delta must be > 0"),
-    (dict(dk=[0.0, float("nan")]), "dk must be 2 finite"),
+    (dict(delta=[0.1]), r"^sliding controller delta must have 2 entries \(one per joint\)"),
+    (dict(delta=[0.1, -0.1]), r"^sliding controller delta must be finite and > 0, got \[0.1, -0.1\]"),
+    (dict(dk=[0.0, float("nan")]), r"^sliding controller dk must be finite and >= 0, got \[0.0, nan\]"),
     (dict(extra=[1.0, 1.0]), "unknown"),
 ])
 def test_sliding_joint_values_are_checked(change, words):

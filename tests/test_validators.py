@@ -59,3 +59,47 @@ def test_fixed_count_of_named_entries():
         check_entries("gamma_inv", [1, -2], 2, "positive", labels=("adaptation gain g1", "adaptation gain g2"))
     with pytest.raises(ConfigError, match=r"^theta_hat\[1\] must be finite, got nan$"):
         check_entries("theta_hat", [1, math.nan], 2)
+
+
+@pytest.mark.parametrize("gains, words", [
+    (dict(gamma_inv=[1.0, 2.0]), r"gamma_inv must be a scalar or have 6 entries \(one per base "
+                                 r"parameter\), got shape \(2,\)"),
+    (dict(gamma_inv=-1.0), r"gamma_inv must be finite and > 0, got \[-1.0, -1.0"),
+    (dict(gamma_inv=math.nan), r"gamma_inv must be finite and > 0, got \[nan"),
+    (dict(f_margin=0.5), r"^f_margin must be >= 1, got 0.5$"),
+    (dict(f_margin=math.inf), r"^f_margin must be finite, got inf$"),
+    (dict(f_margin=[1.5, 2.0]), r"^f_margin must be a real number, got \[1.5, 2.0\]$"),
+])
+def test_nlink_gains_name_the_gain_and_the_rule(gains, words):
+    from flexjoint_drake.nlink import NLinkGains
+    with pytest.raises(ConfigError, match=words):
+        NLinkGains(**gains).resolved(2, 6)
+
+
+def test_sliding_controller_values_name_the_value_and_the_rule():
+    from flexjoint_drake.sliding import PARAMETER_NAMES, _joint_values
+    good = {k: [1.0, 2.0] for k in PARAMETER_NAMES}
+    assert np.array_equal(_joint_values(good)["phi"], [1.0, 2.0])
+    for k, bad, words in (("delta", [1.0, 0.0], "must be finite and > 0"),
+                          ("eps", [-1.0, 0.0], "must be finite and >= 0"),
+                          ("dk", [1.0, math.nan], "must be finite and >= 0"),
+                          ("J0", [1.0], r"must have 2 entries \(one per joint\)")):
+        with pytest.raises(ConfigError, match=f"^sliding controller {k} {words}"):
+            _joint_values({**good, k: bad})
+
+
+def test_nlink_plant_parameters_name_J_or_K_and_the_rule():
+    from conftest import planar_two_link_arms
+
+    from flexjoint_drake.nlink import build_nlink_diagram
+    nominal, true, box = planar_two_link_arms()
+    plant = build_nlink_diagram(true, nominal, box=box).plant
+    context = plant.CreateDefaultContext()
+    n, p = plant.n, plant.p
+    vec = context.get_numeric_parameter(0).get_value()
+    theta_r, J, K = vec[:p], vec[p:p + n], vec[p + n:p + 2 * n]
+    plant.set_parameters(context, theta_r, J, K)                       # the valid arm passes
+    with pytest.raises(ModelError, match=r"^K \(joint stiffness\) must be finite and > 0"):
+        plant.set_parameters(context, theta_r, J, -K)
+    with pytest.raises(ModelError, match=r"^J \(motor inertia\) must be finite and > 0"):
+        plant.set_parameters(context, theta_r, [J[0], math.nan], K)

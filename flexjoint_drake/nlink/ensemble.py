@@ -29,7 +29,7 @@ from ..config import ConfigError
 from ..ensemble import (EnsembleResult, LoopRates, advance_ensemble, advance_numpy,
                         default_stepper, logged_signal, reaching_time_from_log,
                         reaching_violation)
-from ..testing import largest_rise
+from ..testing import rise_after
 from .config import NLinkConfig
 from .diagram import ArmParameters, NLinkDiagram, build_nlink_diagram
 
@@ -188,8 +188,7 @@ def nlink_metrics(t, e1, sigma, u, V, div_t, t_final: float, delta, sigma_dot=No
             out["reaching_violation"][i] = per["reaching_violation"][i].max()
         if np.all(np.isfinite(reach)):
             out["reaching_time"][i] = reach.max()
-            after = ti >= reach.max()
-            out["V_rise_after_reaching"][i] = largest_rise(ti[after], V[i, valid][after])[0]
+            out["V_rise_after_reaching"][i] = rise_after(ti, V[i, valid], reach.max())
             left = [np.any(np.abs(si[ti > reach[j], j]) > delta[j]) for j in range(n)]
             out["left_layer_after_reaching"][i] = float(any(left))
     out.update({f"{name}_per_joint": value for name, value in per.items()})

@@ -117,12 +117,11 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ConfigError, check_values
+from ..config import ConfigError, check_real, check_values
 from ..tracking import reference_jet, tracking_signals
 from ..rigid import fast
 from . import _linalg as _la
@@ -207,19 +206,13 @@ class NLinkGains:
                                   f"{2 * n} x {2 * n} symmetric positive definite matrix")
             out["Q"] = 0.5 * (Q + Q.T)
             out["projection"] = bool(self.projection)
-        g = np.array(self.gamma_inv, dtype=float)
-        g = np.full(p, float(g)) if g.ndim == 0 else g
-        if g.shape != (p,) or not np.all(g > 0.0):
-            raise ConfigError(f"gamma_inv must be a positive scalar or have {p} entries "
-                              f"(one per base parameter), got {self.gamma_inv!r}")
-        out["gamma_inv"] = g
+        out["gamma_inv"] = check_values("gamma_inv", self.gamma_inv, p, "positive",
+                                        each="base parameter")
         out["dead_zone"] = check_dead_zone(self.dead_zone)
         if self.f_bound not in F_BOUNDS:
             raise ConfigError(f"f_bound must be one of {F_BOUNDS}, got {self.f_bound!r}")
-        margin = float(self.f_margin) if np.ndim(self.f_margin) == 0 else math.nan
-        if not margin >= 1.0 or not math.isfinite(margin):
-            raise ConfigError(f"f_margin must be a finite number >= 1, got {self.f_margin!r}")
-        out["f_bound"], out["f_margin"] = self.f_bound, margin
+        out["f_bound"] = self.f_bound
+        out["f_margin"] = check_real("f_margin", self.f_margin, "at_least_one")
         return out
 
 

@@ -78,7 +78,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import ConfigError
+from ..config import ConfigError, check_real
 from ..ensemble import state_parts
 from .config import NLinkConfig
 from .diagram import ArmParameters
@@ -380,8 +380,8 @@ def derive_fixed_step(config: NLinkConfig, uncertainty=None, cap: float | None =
         raise ConfigError(f"config must be an NLinkConfig, got {type(config).__name__}")
     if not (isinstance(safety, (int, float)) and 0.0 < safety <= 1.0):
         raise ConfigError(f"safety must lie in (0, 1], got {safety!r}")
-    if cap is not None and not (cap > 0.0 and math.isfinite(cap)):
-        raise ConfigError(f"cap must be > 0 (or None), got {cap!r}")
+    if cap is not None:
+        check_real("cap", cap, "positive")
     if isinstance(states, bool) or not isinstance(states, int) or states < 2:
         raise ConfigError(f"states must be an integer >= 2, got {states!r}")
     opts = config.simulation

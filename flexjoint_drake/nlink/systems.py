@@ -19,7 +19,7 @@ import numpy as np
 from pydrake.systems.framework import BasicVector, NumericParameterIndex
 
 from .._drake import freeze_samples
-from ..config import ConfigError, Gains
+from ..config import ConfigError, Gains, check_values
 from ..tracking import outside_dead_zone, tracking_signals
 from ..backend import Backend
 from ..rigid import fast
@@ -165,10 +165,8 @@ class NLinkPlantLaw:
                 raise ModelError(f"{name} must have {self.n} entries (one per joint) or shape "
                                  f"({N}, {self.n}) (one row per sample), got shape {np.shape(x)}")
             for i in range(N):
-                rows[i, at:at + self.n] = model.check_joint_vector(name, x[i], self.n)
-        J, K = rows[:, self.p:self.p + self.n], rows[:, self.p + self.n:]
-        if np.any(K <= 0.0) or np.any(J <= 0.0):
-            raise ModelError(f"J and K must be > 0, got J = {J.squeeze()}, K = {K.squeeze()}")
+                rows[i, at:at + self.n] = check_values(name, x[i], self.n, "positive",
+                                                       scalar=False, error=ModelError)
         return self._params.vector(rows)
 
     def set_parameters(self, context, theta_r, J, K) -> None:

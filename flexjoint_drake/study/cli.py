@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .._process import freeze_long_lived
 from ..config import NAMES, ConfigError, KwanYeungConfig, SimulationOptions
 from ..ensemble import ENSEMBLE_FIXED_STEP
 from ..nlink.step import STEP_SAFETY
@@ -266,6 +267,7 @@ def _start_up(what: str, prepare, spec) -> dict:
     except BaseException:
         print(flush=True)             # end the line before the error
         raise
+    freeze_long_lived()               # the diagrams and compiled laws live to the end
     each = f" ({', '.join(f'{k} {t:.1f} s' for k, t in parts.items())})" if len(parts) > 1 else ""
     print(f" {sum(parts.values()):.1f} s{each}; not counted in the samples/s", flush=True)
     return parts

@@ -14,3 +14,10 @@ if Backend.default().kernels:
         _batch.compile_kernels()
     except Exception:  # noqa: BLE001 - a worker then compiles, or runs numpy, as without this
         pass
+
+# The fork server lives only to fork workers: what it loaded is theirs for life, and frozen
+# objects are neither scanned by the workers' collections nor copied on write by them.
+from .._process import freeze_long_lived, own_process  # noqa: E402
+
+own_process()
+freeze_long_lived()
