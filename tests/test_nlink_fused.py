@@ -333,7 +333,9 @@ def _case3_box(arm, rel):
 def test_case3_linear_bound_is_the_vertex_maximum_of_a_tiny_box(arms):
     """Case 3 (K diagonal): as the Case 2 test above, box +/-1e-5, all 2^(6+2) vertices; the
     same error budget (second-order rest <= 1.6e-4 relative, rounding ~1e-11)."""
-    from flexjoint_drake.nlink.craig import jerk_deviation_bound_diag, jerk_deviation_linear_diag
+    from flexjoint_drake.nlink.craig import jerk_deviation_linear_diag
+    # the vertex bound with K diagonal is model's, with K0 (n) and the corners K_c (m, n)
+    from flexjoint_drake.nlink.model import jerk_deviation_bound
     nominal, _ = arms
     box = _case3_box(nominal, 1e-5)
     theta_c, K_c, exhaustive = box.corners()
@@ -345,7 +347,7 @@ def test_case3_linear_bound_is_the_vertex_maximum_of_a_tiny_box(arms):
     rng = np.random.default_rng(3)
     for _ in range(10):
         T, Yb, zdot = _state(reg, rng)
-        exact = jerk_deviation_bound_diag(T, Yb, zdot, r.theta0, box.K0, (theta_c, K_c))
+        exact = jerk_deviation_bound(T, Yb, zdot, r.theta0, box.K0, (theta_c, K_c))
         linear = jerk_deviation_linear_diag(T, Yb, zdot, r.theta0, box.K0, dth, dK)
         assert np.all(np.abs(linear - exact) <= 1e-3 * exact), (linear, exact)
 

@@ -98,7 +98,7 @@ __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
            "check_invertible_over_box", "certify_invertible_over_box", "max_d1_hat_inverse_norm",
            "dead_zone_radius",
            "craig_reference_signals", "craig_regressors", "fast_craig_reference_signals",
-           "jerk_deviation_bound_diag", "jerk_deviation_linear_diag", "case3_theta",
+           "jerk_deviation_linear_diag", "case3_theta",
            "project_rate", "projected_entry", "projection_band", "adaptation_terms", "d1_hat"]
 
 
@@ -614,10 +614,6 @@ def fast_craig_reference_signals(reg, mask, meas, qd, kp, kv, P, theta, theta_do
     zd_ddot0 = (np.einsum("ip,ip->i", R["Yc_dd0"], th) + PA @ j0
                 + 2.0 * np.einsum("ip,ip->i", Yc_d, thd) + np.einsum("ip,ip->i", Yc, thdd))
     return zd, zd_dot, zd_ddot0, Psi, thdd[mask], j0, T, Yb
-
-
-#: The vertex bound with K diagonal: model.jerk_deviation_bound with K0 (n) and K_c (m, n).
-jerk_deviation_bound_diag = model.jerk_deviation_bound
 
 
 def jerk_deviation_linear_diag(T, Yb, zdot, theta0, K0, dtheta, dK, margin=1.0, T_times=None):
