@@ -16,26 +16,39 @@ stay the lower-level API.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from .backend import Backend
 from .config import ConfigError, KwanYeungConfig, chatter_step_of
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
-from .nlink.certified import bound_kind
-from .nlink.config import NLinkConfig
-from .nlink.diagram import NLinkDiagram, build_nlink_diagram, simulate_nlink
 from .results import Result
 from .simulation import simulate_kwan_yeung
 from .spong import SpongConfig, SpongDiagram, build_spong_diagram, simulate_spong
 
-__all__ = ["build_closed_loop", "simulate", "CONFIG_TYPES"]
+if TYPE_CHECKING:
+    from .nlink.config import NLinkConfig
+    from .nlink.diagram import NLinkDiagram
 
-#: The configs :func:`build_closed_loop` and :func:`simulate` accept.
-CONFIG_TYPES = (KwanYeungConfig, SpongConfig, NLinkConfig)
+__all__ = ["build_closed_loop", "simulate"]
+
+
+
+def __getattr__(name: str):
+    # CONFIG_TYPES, the configs build_closed_loop and simulate accept: NLinkConfig's module
+    # (the n-link laws, Drake's multibody parser) is imported when first needed, not here
+    if name == "CONFIG_TYPES":
+        from .nlink.config import NLinkConfig
+        return (KwanYeungConfig, SpongConfig, NLinkConfig)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _check_config(config) -> None:
-    if not isinstance(config, CONFIG_TYPES):
+    if isinstance(config, (KwanYeungConfig, SpongConfig)):
+        return
+    from .nlink.config import NLinkConfig
+    if not isinstance(config, NLinkConfig):
         raise ConfigError(f"config must be a KwanYeungConfig, a SpongConfig or an NLinkConfig, "
                           f"got {type(config).__name__}")
 
@@ -78,6 +91,7 @@ def build_closed_loop(config, *, log_period: float | None = None,
             raise ConfigError("backend: Spong's closed loop has one numeric route; pass "
                               "backend=None for a SpongConfig")
         return build_spong_diagram(config, log_period=log_period)
+    from .nlink.diagram import build_nlink_diagram
     return build_nlink_diagram(config.true_arm, config.nominal_arm, box=config.box,
                                gains=config.gains, trajectories=config.trajectories,
                                disturbances=config.disturbances, theta_hat0=config.theta_hat0,
@@ -142,6 +156,8 @@ def simulate(config=KwanYeungConfig(), *, name: str | None = None, system=None,
 
 
 def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -> Result:
+    from .nlink.certified import bound_kind
+    from .nlink.diagram import simulate_nlink
     opts = config.simulation
     context = system.create_context(q1=None if config.q1 is None else np.array(config.q1),
                                     on_surface=config.start == "surface",

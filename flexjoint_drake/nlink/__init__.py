@@ -41,14 +41,33 @@ and hence the diagram, cannot be converted to AutoDiffXd; derivative checks
 in tests use finite differences along runs instead.
 """
 
-from .diagram import (ArmParameters, NLinkDiagram, build_nlink_diagram, case1_stiffness,
-                      case2_stiffness, simulate_nlink)
-from .ensemble import build_nlink_ensemble, simulate_nlink_ensemble
-from .craig import Case3Box
-from .config import NLinkConfig
-from .model import NLinkBox, NLinkGains
-from .systems import sliding_controller
+import importlib
+
+#: Where each exported name lives. The package imports a module the first time one of its
+#: names is used (PEP 562), so that importing ``flexjoint_drake`` or a light submodule of
+#: this package (for the one-link example and its studies) does not load Drake's
+#: multibody parser and the n-link laws (~0.2 s).
+_EXPORTS = {
+    "ArmParameters": "diagram", "NLinkDiagram": "diagram", "build_nlink_diagram": "diagram",
+    "case1_stiffness": "diagram", "case2_stiffness": "diagram", "simulate_nlink": "diagram",
+    "build_nlink_ensemble": "ensemble", "simulate_nlink_ensemble": "ensemble",
+    "Case3Box": "craig", "NLinkConfig": "config", "NLinkBox": "model", "NLinkGains": "model",
+    "sliding_controller": "systems",
+}
 
 __all__ = ["ArmParameters", "Case3Box", "NLinkBox", "NLinkConfig", "NLinkDiagram", "NLinkGains",
            "sliding_controller", "build_nlink_diagram", "build_nlink_ensemble", "case1_stiffness",
            "case2_stiffness", "simulate_nlink", "simulate_nlink_ensemble"]
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value           # once imported, an ordinary attribute
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

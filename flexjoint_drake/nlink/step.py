@@ -78,15 +78,31 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from typing import TYPE_CHECKING
+
 from ..config import ConfigError, check_real
 from ..ensemble import state_parts
-from .config import NLinkConfig
-from .diagram import ArmParameters
-from .ensemble import build_nlink_ensemble
 from .samples import Layout, joint_signals
 
-__all__ = ["DerivedStep", "STEP_SAFETY", "STEP_STATES", "derive_fixed_step", "rk3_reach",
-           "rk3_step_limit", "closed_loop_eigenvalues"]
+if TYPE_CHECKING:
+    from .config import NLinkConfig
+    from .diagram import ArmParameters
+
+# The n-link config, arm parameters and ensembles (Drake's multibody parser, the laws) are
+# imported where a step is derived, not with this module: the command line reads the
+# constants below for its help text, also for a one-link study.
+
+__all__ = ["DerivedStep", "CASE_FIXED_STEPS", "STEP_SAFETY", "STEP_STATES", "derive_fixed_step",
+           "rk3_reach", "rk3_step_limit", "closed_loop_eigenvalues"]
+
+#: The largest default fixed step [s] per case. Without ``fixed_step`` a study derives its
+#: step from its own closed loop (:func:`derive_fixed_step`: :data:`STEP_SAFETY` of RK3's
+#: stability limit at its fastest mode, on the nominal arm and the fast corner of the
+#: uncertainty), capped at these: the planar 2-link arm's loop would allow
+#: 3.3e-3 / 3.3e-3 / 1e-2 s, so it keeps these steps (and its studies their samples.csv);
+#: they also keep its results accurate, which stability alone does not (Case 3's tv_u
+#: changes by 1.3 % from 1 ms to 2 ms, by 0.14 % from 0.5 ms to 1 ms).
+CASE_FIXED_STEPS = {1: 1e-3, 2: 1e-3, 3: 5e-4}
 
 #: The derived step is this fraction of RK3's stability limit over the evaluated states:
 #: the margin for the states between them and the runs' departures from the reference (the
@@ -238,6 +254,8 @@ class _Copies:
     ``EvalTimeDerivatives``, what the ensembles' numpy stepper integrates)."""
 
     def __init__(self, config: NLinkConfig, arms: ArmParameters, M: int):
+        from .diagram import ArmParameters
+        from .ensemble import build_nlink_ensemble
         self.A, self.M = arms.batch_size, M
         copies = ArmParameters(*(np.repeat(a, M, axis=0) for a in (arms.theta_r, arms.J, arms.K)))
         self.system = system = build_nlink_ensemble(config, copies)
@@ -376,6 +394,8 @@ def derive_fixed_step(config: NLinkConfig, uncertainty=None, cap: float | None =
     Returns a :class:`DerivedStep`; raises ConfigError for a bad argument or a loop whose
     Jacobian is not finite there.
     """
+    from .config import NLinkConfig
+    from .diagram import ArmParameters
     if not isinstance(config, NLinkConfig):
         raise ConfigError(f"config must be an NLinkConfig, got {type(config).__name__}")
     if not (isinstance(safety, (int, float)) and 0.0 < safety <= 1.0):

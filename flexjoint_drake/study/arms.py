@@ -38,19 +38,12 @@ from ..config import ConfigError
 from ..nlink.ensemble import (NLINK_METRIC_NAMES, NLINK_PER_JOINT, build_nlink_ensemble,
                               simulate_nlink_ensemble)
 from ..nlink.uncertainty import Uncertainty, derive_box, factor_names, sample_arms
+from ..nlink.step import CASE_FIXED_STEPS
 from .spec import STATUSES, sample_seed
 from .worker import BatchResult, _on_grid, _peak_rss_mb, _reason
 
 __all__ = ["ArmStudySpec", "CASE_FIXED_STEPS", "prepare"]
 
-#: The largest default fixed step [s] per case. Without ``fixed_step`` a study derives its
-#: step from its own closed loop (:func:`~flexjoint_drake.nlink.step.derive_fixed_step`:
-#: 0.85 of RK3's stability limit at its fastest mode, on the nominal arm and the fast corner
-#: of the uncertainty), capped at these: the planar 2-link arm's loop would allow
-#: 3.3e-3 / 3.3e-3 / 1e-2 s, so it keeps these steps (and its studies their samples.csv);
-#: they also keep its results accurate, which stability alone does not (Case 3's tv_u
-#: changes by 1.3 % from 1 ms to 2 ms, by 0.14 % from 0.5 ms to 1 ms).
-CASE_FIXED_STEPS = {1: 1e-3, 2: 1e-3, 3: 5e-4}
 
 #: Per-joint metrics (``<name>_<joint>`` columns).
 _PER_JOINT = NLINK_PER_JOINT

@@ -10,8 +10,7 @@ from pathlib import Path
 from .._process import freeze_long_lived
 from ..config import NAMES, ConfigError, KwanYeungConfig, SimulationOptions
 from ..ensemble import ENSEMBLE_FIXED_STEP
-from ..nlink.step import STEP_SAFETY
-from .arms import CASE_FIXED_STEPS
+from ..nlink.step import CASE_FIXED_STEPS, STEP_SAFETY
 from .backends import BACKENDS
 from .distributions import parse_distribution
 from .run import MAX_AUTO_BATCH, run_study
