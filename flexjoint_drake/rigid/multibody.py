@@ -109,6 +109,7 @@ class MultibodyArm:
                     "(a URDF link without <inertial> gets mass 0)")
         self._check_positive_definite()
         self._regressor = None
+        self.zero_parameters: tuple[str, ...] = ()
         self.welded_base: str | None = None
         self.base_note: str | None = None
 
@@ -179,8 +180,21 @@ class MultibodyArm:
     def regressor_model(self) -> Regressor:
         """The base-parameter :class:`~.regressor.Regressor` (built on first use)."""
         if self._regressor is None:
-            self._regressor = Regressor(self.chain)
+            self._regressor = Regressor(self.chain, zero=self.zero_parameters)
         return self._regressor
+
+    def assume_zero(self, names) -> MultibodyArm:
+        """Build the regressor with these lumped parameters (e.g. ``"link1.mcz"``) known to be
+        0 (:class:`~.regressor.Regressor`'s ``zero``: fewer base parameters); returns self.
+        Call it before the regressor is first used (it is rebuilt, so an earlier one and
+        thetas computed with it belong to another basis)."""
+        names = (names,) if isinstance(names, str) else tuple(names)
+        unknown = [z for z in names if z not in self.chain.parameter_names]
+        if unknown:
+            raise ModelError(f"{self.source}: no lumped parameter {', '.join(map(repr, unknown))}; "
+                             f"valid: {', '.join(self.chain.parameter_names)}")
+        self.zero_parameters, self._regressor = names, None
+        return self
 
     @property
     def n_theta(self) -> int:

@@ -136,6 +136,15 @@ class Regressor:
         Seed of those points (the reduction is deterministic).
     tol : float
         Rank tolerance, see :data:`RANK_TOL`.
+    zero : sequence of str
+        Lumped parameters (``chain.parameter_names``, e.g. ``"link1.mcz"``) known to be 0
+        for every arm this regressor serves (true, nominal and the box): their columns are
+        left out of the reduction, as parameters that never act, so theta has fewer
+        entries. Y theta = W pi then holds for the lumped vectors pi with those entries 0;
+        :meth:`theta` refuses a float vector with any of them nonzero. Default: none (the
+        full base parameters). Example: a one-link pendulum whose centre of mass lies on
+        the link's x axis (``link1.mcz`` = 0) has theta = [m cx, Iyy], Y = [g sin q, a]
+        instead of three base parameters (:mod:`.pendulum`).
 
     Attributes
     ----------
@@ -151,15 +160,25 @@ class Regressor:
     of AutoDiffXd element by element (slow, for scalar conversion only).
     """
 
+    #: Indices of the lumped parameters known to be 0 (``zero``); none by default.
+    zero = np.zeros(0, int)
+
     def __init__(self, chain: SerialChain, *, samples: int | None = None, seed: int = 0,
-                 tol: float = RANK_TOL):
+                 tol: float = RANK_TOL, zero=()):
         start = time.perf_counter()
         self.chain = chain
         self.n = chain.n
         P = N_LUMPED * chain.n_bodies
+        names = chain.parameter_names
+        unknown = [z for z in zero if z not in names]
+        if isinstance(zero, str) or unknown:
+            raise ModelError(f"zero must be a sequence of lumped parameter names (one of "
+                             f"{', '.join(names)}), got {zero!r}")
+        self.zero = np.array(sorted(names.index(z) for z in set(zero)), int)
         count = samples if samples is not None else max(16, -(-4 * P // self.n))
-        W = _Terms(chain, *sample_points(self.n, count, seed), PLAIN).regressor()
-        self.independent, self.dependent, self.beta = base_parameters(W.reshape(-1, P), tol)
+        W = _Terms(chain, *sample_points(self.n, count, seed), PLAIN).regressor().reshape(-1, P)
+        W[:, self.zero] = 0.0          # known zero: a column that never acts
+        self.independent, self.dependent, self.beta = base_parameters(W, tol)
         self.n_theta = len(self.independent)
         self.derivation_time = time.perf_counter() - start
 
@@ -175,6 +194,10 @@ class Regressor:
             raise ModelError(
                 f"lumped parameters need {N_LUMPED * self.chain.n_bodies} entries "
                 f"(10 per body: {', '.join(self.chain.body_names)}), got shape {pi.shape}")
+        if self.zero.size and pi.dtype != object and np.any(pi[..., self.zero] != 0.0):
+            names = [self.chain.parameter_names[k] for k in self.zero]
+            raise ModelError(f"this regressor assumes {', '.join(names)} = 0 (zero=...), "
+                             f"got {pi[..., self.zero].tolist()}")
         return pi[..., self.independent] + pi[..., self.dependent] @ self.beta.T
 
     def lumped_from_theta(self, theta) -> np.ndarray:
