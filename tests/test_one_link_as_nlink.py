@@ -1,0 +1,216 @@
+"""The paper's one-link example (Section 3, Case 2) through the generic n-link path.
+
+The n = 1, p = 2 instance: the pendulum URDF of flexjoint_drake.rigid.pendulum
+(theta_r = [MgL, I], Y = [sin q1, a]) in an NLinkConfig made by
+nlink.one_link.one_link_nlink_config from KwanYeungConfig(), run by the same
+flexjoint_drake.simulate as the one-link closed forms.
+
+Measured (``python /tmp/ol/compare.py vertices|certified`` in the session that wrote
+this; the same numbers come out of the fixtures below), paper run 10 s, RK3 at 1e-6:
+
+    f_bound      steps   reaching [s]   max|de1| [rad]  max|du| [N m]  last-1 s max|e1|
+    one-link     2449    8.63998        -               -              7.554e-3
+    "vertices"   2449    8.63998        1.6e-14         7.0e-11        7.554e-3
+    "certified"  2293    none (10.25)   6.1e-2          6.6            8.943e-3
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from flexjoint_drake import KwanYeungConfig, build_closed_loop, simulate
+from flexjoint_drake.config import ConfigError, InitialState, TRUE_PLANT, NOMINAL
+from flexjoint_drake.nlink.one_link import PAPER_ORDER, one_link_nlink_config
+from flexjoint_drake.rigid import ModelError
+from flexjoint_drake.rigid.pendulum import one_link_arm, one_link_urdf
+
+pytestmark = pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")
+
+
+def _flat(x):
+    return np.asarray(x, float).reshape(len(x), -1)[:, 0]
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """The paper's run on both paths: one-link closed forms, n-link with the one-link F
+    ("vertices"), n-link with its default F ("certified")."""
+    paper = KwanYeungConfig()
+    return {"one-link": simulate(paper),
+            "vertices": simulate(one_link_nlink_config(paper)),
+            "certified": simulate(one_link_nlink_config(paper, f_bound="certified"))}
+
+
+def test_pendulum_urdf_is_the_papers_one_link_model():
+    """D = I, C = 0, G = MgL sin q1 and the base parameters theta_r = [MgL, I] with
+    Y = [sin q1, a] (the paper's Y = [a, sin q1] permuted). Tolerance 1e-12: the regressor
+    and Drake's dynamics are O(10) sums in double precision (~1e-15 relative)."""
+    arm = one_link_arm(TRUE_PLANT)
+    reg = arm.rigid.regressor_model
+    assert reg.n_theta == 2
+    assert np.allclose(arm.rigid.theta(), [TRUE_PLANT.MgL, TRUE_PLANT.I], rtol=1e-12, atol=0)
+    assert np.allclose(arm.rigid.theta()[PAPER_ORDER] / arm.K[0], TRUE_PLANT.theta, rtol=1e-12)
+    rng = np.random.default_rng(3)
+    q, qdot, v, a = rng.uniform(-3, 3, (4, 20, 1))
+    Y = reg(q, qdot, v, a)
+    assert np.allclose(Y[..., 0, 0], np.sin(q[:, 0]), rtol=0, atol=1e-12)
+    assert np.allclose(Y[..., 0, 1], a[:, 0], rtol=0, atol=1e-12)
+    assert np.allclose(arm.rigid.gravity(q)[:, 0], TRUE_PLANT.MgL * np.sin(q[:, 0]), atol=1e-12)
+    assert np.allclose(arm.rigid.mass_matrix(q)[:, 0, 0], TRUE_PLANT.I, rtol=1e-12)
+    assert np.allclose(arm.rigid.coriolis_times(q, qdot, v), 0.0, atol=1e-12)
+    assert np.all(arm.J == TRUE_PLANT.J) and np.all(arm.K == TRUE_PLANT.k)
+
+
+def test_known_zero_parameter_is_what_makes_p_two_and_is_checked():
+    """Without the known zero m cz, a URDF link has three base parameters (m cx, m cz,
+    Iyy); with it, a lumped vector whose m cz is not 0 is refused (Y theta = W pi would
+    not hold)."""
+    from flexjoint_drake.rigid import MultibodyArm
+    full = MultibodyArm.from_string(one_link_urdf(1.0, 10.0), gravity=[0, 0, -1.0])
+    assert full.regressor_model.n_theta == 3
+    arm = one_link_arm(NOMINAL).rigid
+    pi = arm.lumped_parameters()
+    pi[arm.chain.parameter_names.index("link1.mcz")] = 0.3
+    with pytest.raises(ModelError, match=r"assumes link1\.mcz = 0"):
+        arm.theta(pi)
+    with pytest.raises(ModelError, match="no lumped parameter 'link1.mzz'"):
+        arm.assume_zero(["link1.mzz"])
+
+
+def test_nlink_path_with_the_one_link_bound_reproduces_the_papers_run(runs):
+    """Same equations, same integrator and, as measured, the same 2449 steps: the two paths
+    differ only by the order of floating-point operations (closed forms vs the regressor,
+    a 1 x 1 solve), measured max |de1| 1.6e-14 rad, |du| 7.0e-11 N m, |dsigma| 2.2e-12,
+    |dtheta_hat| 2.7e-13, |dV| 1.6e-13. Tolerances 1e-9 (e1, theta_hat, V) and 1e-7 (u,
+    sigma: ~1e2 times larger signals whose sliding gain amplifies rounding) leave >1e3
+    margin and are far below any formula difference: the certified F alone moves e1 by
+    6e-2 (next test), gamma_inv in the wrong order by 8e-2."""
+    a, b = runs["one-link"], runs["vertices"]
+    assert np.array_equal(a.t, b.t) and a.steps == b.steps
+    assert b.signals["e1"].shape == a.t.shape       # one joint: (T,) signals, as one link
+    for name, tol in (("e1", 1e-9), ("V", 1e-9), ("u", 1e-7), ("sigma", 1e-7), ("k_s", 1e-7)):
+        diff = np.max(np.abs(_flat(a.signals[name]) - _flat(b.signals[name])))
+        assert diff < tol, (name, diff)
+    th_a = np.column_stack([a.signals["theta_hat_1"], a.signals["theta_hat_2"]])
+    th_b = np.asarray(b.signals["theta_hat"])[:, :2][:, PAPER_ORDER]
+    assert np.max(np.abs(th_a - th_b)) < 1e-9
+    # the same witness function: reaching times equal to the event isolation's rounding
+    assert abs(a.reaching_time - b.reaching_time) < 1e-9
+
+
+@pytest.mark.parametrize("f_bound", ["vertices", "certified"])
+def test_nlink_path_tracks_the_papers_trajectory(runs, f_bound):
+    """max |e1| over the last second (t in [9, 10] s of q1d = 1 - e^-t): measured 7.55e-3 rad
+    (vertices, = the one-link run) and 8.94e-3 rad (certified, not yet in the boundary
+    layer at 10 s). Bound 1.5e-2 rad (1.5 % of the 1 rad move, twice the paper run's own
+    value): a run that adapts the wrong parameters (gamma_inv not permuted to the
+    regressor's order) is measured at 8.0e-2 and fails it."""
+    r = runs[f_bound]
+    assert not r.diverged
+    e1 = _flat(r.signals["e1"])
+    assert np.max(np.abs(e1[r.t >= r.t[-1] - 1.0])) < 1.5e-2
+
+
+def test_certified_bound_is_a_different_valid_run(runs):
+    """The n-link default F (certified) is smaller than the one-link F where z' and
+    cos q1 q1' share a sign, so k_s is smaller and the reaching phase slower: measured
+    max |de1| = 6.1e-2 rad against the paper's run, reaching after 10 s (10.25 s in a 30 s
+    run) instead of 8.64 s. A difference > 1e-2 rad (6x below the measured one) shows the
+    choice of bound is not cosmetic; the reaching condition it keeps is checked at matched
+    states in the next test."""
+    a, c = runs["one-link"], runs["certified"]
+    assert c.reaching_time is None and a.reaching_time == pytest.approx(8.64, abs=0.01)
+    e_a, e_c = _flat(a.signals["e1"]), _flat(np.interp(a.t, c.t, _flat(c.signals["e1"])))
+    assert np.max(np.abs(e_a - e_c)) > 1e-2
+
+
+def _states(rng, count):
+    for _ in range(count):
+        q1, q1dot, dz, dzdot = rng.uniform(-1.5, 1.5, 4)
+        th = np.array(NOMINAL.theta) * rng.uniform(0.5, 1.5, 2)
+        yield dict(t=rng.uniform(0, 5), q1=q1, q1dot=q1dot, q2=q1 + dz, q2dot=q1dot + 5 * dzdot,
+                   theta_hat=th)
+
+
+def _one_link_ports(system, s):
+    ctx = system.create_context()
+    system.set_initial_state(ctx, InitialState(q1=s["q1"], q1dot=s["q1dot"], q2=s["q2"],
+                                               q2dot=s["q2dot"], theta_hat=tuple(s["theta_hat"])))
+    ctx.SetTime(s["t"])
+    return _ports(system, ctx)
+
+
+def _nlink_ports(system, s):
+    ctx = system.create_context(q1=[s["q1"]], q1dot=[s["q1dot"]], q2=[s["q2"]], q2dot=[s["q2dot"]])
+    system.estimator.GetMyMutableContextFromRoot(ctx).SetContinuousState(s["theta_hat"][PAPER_ORDER])
+    ctx.SetTime(s["t"])
+    return _ports(system, ctx)
+
+
+def _ports(system, ctx):
+    zd = system.reference.GetOutputPort("zd").Eval(system.reference.GetMyContextFromRoot(ctx))
+    sl = system.controller.GetOutputPort("sliding").Eval(system.controller.GetMyContextFromRoot(ctx))
+    meas = system.plant.GetOutputPort("measurement").Eval(system.plant.GetMyContextFromRoot(ctx))
+    return np.array(zd), np.array(sl), np.array(meas)
+
+
+def test_reference_and_switching_gain_at_matched_states():
+    """At 8 random states (q1, q1', q2, q2', theta_hat, t) both paths' zd port
+    [zd, zd', zd''_0, F] and sliding port [sigma, eta, eta', k_s, f0, u]:
+
+    * "vertices": every entry equal (1e-12 of its size: the same formulas in another
+      order of operations);
+    * "certified": zd, zd', zd''_0, sigma, eta, f0 equal; F is the closed form of the
+      certified bound for n = 1, |Psi| (dk |k0 z'| + dMgL |c q1'| + dI |j0|) / (I0 - dI)
+      (Psi = -(lambda th1 + k_D), j0 = (k0 z' - MgL0 c q1')/I0), never above the one-link
+      F, and at least the sup of |Psi (j - j0)| over an 11^3 grid of the (I, MgL, k) box
+      (a valid bound); k_s differs by exactly (Jmax/J0) (F_cert - F_one) (same k_s formula).
+    """
+    paper = KwanYeungConfig()
+    one = build_closed_loop(paper)
+    vert = build_closed_loop(one_link_nlink_config(paper))
+    cert = build_closed_loop(one_link_nlink_config(paper, f_bound="certified"))
+    box, g = paper.box, paper.gains
+    nom, lo, hi = box.nominal, box.lower, box.upper
+    grid = np.array(list(itertools.product(*(np.linspace(a, b, 11) for a, b in
+                                             ((lo.I, hi.I), (lo.MgL, hi.MgL), (lo.k, hi.k))))))
+    rng = np.random.default_rng(11)
+    smaller = 0
+    for s in _states(rng, 8):
+        zd1, sl1, meas = _one_link_ports(one, s)
+        zdv, slv, _ = _nlink_ports(vert, s)
+        zdc, slc, _ = _nlink_ports(cert, s)
+        close = lambda x, y: np.allclose(x, y, rtol=1e-12, atol=1e-12 * max(1.0, np.abs(y).max()))  # noqa: E731
+        assert close(zdv, zd1) and close(slv, sl1), (s, zdv - zd1, slv - sl1)
+        assert close(zdc[:3], zd1[:3]) and close(slc[[0, 1, 2, 4]], sl1[[0, 1, 2, 4]])
+        q1, q1dot = meas[0], meas[1]
+        zdot, cq = meas[4] - meas[1], np.cos(q1) * q1dot
+        psi = abs(g.lam * s["theta_hat"][0] + g.k_D)
+        j0 = (nom.k * zdot - nom.MgL * cq) / nom.I
+        dI, dMgL, dk = nom.I - lo.I, nom.MgL - lo.MgL, (nom.k - lo.k) / nom.k
+        F_formula = psi * (dk * abs(nom.k * zdot) + dMgL * abs(cq) + dI * abs(j0)) / (nom.I - dI)
+        F_cert, F_one = zdc[3], zd1[3]
+        assert F_cert == pytest.approx(F_formula, rel=1e-12)
+        assert F_cert <= F_one * (1 + 1e-12)
+        smaller += F_cert < F_one * (1 - 1e-6)
+        j = (grid[:, 2] * zdot - grid[:, 1] * cq) / grid[:, 0]
+        assert np.max(psi * np.abs(j - j0)) <= F_cert * (1 + 1e-12)
+        Jmax, J0 = hi.J, nom.J
+        assert slc[3] - sl1[3] == pytest.approx((Jmax / J0) * (F_cert - F_one), rel=1e-9, abs=1e-9)
+    assert smaller > 0      # the two bounds are not the same function at these states
+
+
+def test_translation_maps_start_and_estimates_or_refuses():
+    """on_surface -> start "surface", theta_hat permuted to theta_r's order; a moving link
+    or a loaded motor at t = 0 has no NLinkConfig start and is refused by name."""
+    cfg = one_link_nlink_config(KwanYeungConfig(initial=InitialState(on_surface=True,
+                                                                     theta_hat=(0.3, 2.5))))
+    assert cfg.start == "surface" and cfg.theta_hat0 == (2.5, 0.3)
+    assert list(cfg.gains.gamma_inv) == [80.0, 1.0]
+    with pytest.raises(ConfigError, match="q1dot"):
+        one_link_nlink_config(KwanYeungConfig(initial=InitialState(q1dot=1.0)))
+    with pytest.raises(ConfigError, match="q2 = 0.5"):
+        one_link_nlink_config(KwanYeungConfig(initial=InitialState(q2=0.5)))
