@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from flexjoint_drake import KwanYeungConfig, build_closed_loop, simulate
-from flexjoint_drake.config import ConfigError, InitialState, TRUE_PLANT, NOMINAL
+from flexjoint_drake.config import (ConfigError, DisturbanceConfig, Gains, InitialState, NOMINAL,
+                                    SimulationOptions, TRUE_PLANT, TrajectoryConfig)
 from flexjoint_drake.nlink.one_link import PAPER_ORDER, one_link_nlink_config
 from flexjoint_drake.rigid import ModelError
 from flexjoint_drake.rigid.pendulum import one_link_arm, one_link_urdf
@@ -84,7 +85,8 @@ def test_nlink_path_with_the_one_link_bound_reproduces_the_papers_run(runs):
     """Same equations, same integrator and, as measured, the same 2449 steps: the two paths
     differ only by the order of floating-point operations (closed forms vs the regressor,
     a 1 x 1 solve), measured max |de1| 1.6e-14 rad, |du| 7.0e-11 N m, |dsigma| 2.2e-12,
-    |dtheta_hat| 2.7e-13, |dV| 1.6e-13. Tolerances 1e-9 (e1, theta_hat, V) and 1e-7 (u,
+    |dtheta_hat| 2.7e-13, |dV| 1.6e-13 (default backend, compiled CasADi laws; the numpy
+    laws: |de1| 2.9e-14, |du| 3.0e-11, 11 s a run, so not run here). Tolerances 1e-9 (e1, theta_hat, V) and 1e-7 (u,
     sigma: ~1e2 times larger signals whose sliding gain amplifies rounding) leave >1e3
     margin and are far below any formula difference: the certified F alone moves e1 by
     6e-2 (next test), gamma_inv in the wrong order by 8e-2."""
@@ -99,6 +101,49 @@ def test_nlink_path_with_the_one_link_bound_reproduces_the_papers_run(runs):
     assert np.max(np.abs(th_a - th_b)) < 1e-9
     # the same witness function: reaching times equal to the event isolation's rounding
     assert abs(a.reaching_time - b.reaching_time) < 1e-9
+
+
+# (one-link config, tolerance on max |de1| [rad], on max |du| / max |u|), each measured by
+# the test's own comparison (session of this file; default backend):
+_OPTIONS = {
+    # Remark 2 dead zone, radius 0.05, entered in 45 % of the samples: the adaptation flag
+    # is discontinuous in the state, so a rounding-level difference in ||[e1, e1']|| at a
+    # crossing shifts a switch; measured |de1| 5.1e-11, |du| 2.9e-6 (2.0e-7 of max |u|)
+    "dead zone": (dict(gains=Gains(dead_zone=0.05)), 1e-8, 1e-5),
+    # sigma(0) = 0 start: a 3.5e4 N m torque spike in the first steps, where the error
+    # control picks 3 steps more on one path (5594 vs 5591); |de1| 7.6e-12,
+    # |du| 2.9e-3 (8.3e-8 of max |u|, at t = 0.01 s)
+    "on surface": (dict(initial=InitialState(on_surface=True), simulation=SimulationOptions(
+        t_final=4.0)), 1e-8, 1e-5),
+    # the smooth cases: same steps, rounding only; |de1| <= 1.0e-13, |du| <= 1.9e-12 of max |u|
+    "sinusoid, d offset, theta_hat(0)": (dict(
+        trajectory=TrajectoryConfig(kind="sinusoid"), disturbance=DisturbanceConfig(offset=0.2),
+        initial=InitialState(theta_hat=(0.3, 2.5)), simulation=SimulationOptions(t_final=4.0)),
+        1e-9, 1e-8),
+    "q1(0) = 0.4": (dict(initial=InitialState(q1=0.4, q2=0.4),
+                         simulation=SimulationOptions(t_final=4.0)), 1e-9, 1e-8),
+    # ideal sgn at the fixed step 2e-4 s: |de1| 1.1e-16, |du| 1.8e-14 of max |u|
+    "sign": (dict(gains=Gains(switching="sign"), simulation=SimulationOptions(t_final=1.0)),
+             1e-9, 1e-8),
+}
+
+
+@pytest.mark.parametrize("case", list(_OPTIONS))
+def test_every_one_link_option_maps_onto_the_same_run(case):
+    """Dead zone, start on the surface, other trajectory / disturbance / estimates, another
+    q1(0), sgn switching: the translated n-link run is the one-link run (tolerances and
+    measured values at _OPTIONS; a formula difference is >= 1e-3 rad, as the certified F's
+    6e-2). Both paths keep the same reaching time (witness, same isolation)."""
+    changes, tol_e1, tol_u = _OPTIONS[case]
+    paper = KwanYeungConfig(**changes)
+    a, b = simulate(paper), simulate(one_link_nlink_config(paper))
+    assert np.max(np.abs(_flat(a.signals["e1"]) - _flat(b.signals["e1"]))) < tol_e1
+    du = np.max(np.abs(_flat(a.signals["u"]) - _flat(b.signals["u"])))
+    assert du < tol_u * np.max(np.abs(a.signals["u"]))
+    assert (a.reaching_time is None) == (b.reaching_time is None)
+    if a.reaching_time is not None:
+        # measured <= 3.5e-11 s (dead zone); 1e-6 s: far below a step (>= 1e-4 s here)
+        assert abs(a.reaching_time - b.reaching_time) < 1e-6
 
 
 @pytest.mark.parametrize("f_bound", ["vertices", "certified"])
@@ -157,7 +202,8 @@ def _ports(system, ctx):
     return np.array(zd), np.array(sl), np.array(meas)
 
 
-def test_reference_and_switching_gain_at_matched_states():
+@pytest.mark.parametrize("route", ["numpy", "casadi"])
+def test_reference_and_switching_gain_at_matched_states(route):
     """At 8 random states (q1, q1', q2, q2', theta_hat, t) both paths' zd port
     [zd, zd', zd''_0, F] and sliding port [sigma, eta, eta', k_s, f0, u]:
 
@@ -168,11 +214,15 @@ def test_reference_and_switching_gain_at_matched_states():
       (Psi = -(lambda th1 + k_D), j0 = (k0 z' - MgL0 c q1')/I0), never above the one-link
       F, and at least the sup of |Psi (j - j0)| over an 11^3 grid of the (I, MgL, k) box
       (a valid bound); k_s differs by exactly (Jmax/J0) (F_cert - F_one) (same k_s formula).
+
+    Both routes of the n-link laws (numpy, CasADi) against the one-link closed form.
     """
+    from conftest import casadi_backend, numpy_backend
+    backend = numpy_backend() if route == "numpy" else casadi_backend()
     paper = KwanYeungConfig()
     one = build_closed_loop(paper)
-    vert = build_closed_loop(one_link_nlink_config(paper))
-    cert = build_closed_loop(one_link_nlink_config(paper, f_bound="certified"))
+    vert = build_closed_loop(one_link_nlink_config(paper), backend=backend)
+    cert = build_closed_loop(one_link_nlink_config(paper, f_bound="certified"), backend=backend)
     box, g = paper.box, paper.gains
     nom, lo, hi = box.nominal, box.lower, box.upper
     grid = np.array(list(itertools.product(*(np.linspace(a, b, 11) for a, b in
