@@ -12,6 +12,7 @@ what                                  where
 ====================================  =============================================
 interface (n, D, C v, G, Y, theta)    base.RigidArm
 closed-form planar 2-link (reference) planar.PlanarTwoLink, planar.planar_two_link_urdf
+the paper's one-link arm (URDF, p=2)  pendulum.one_link_arm, pendulum.one_link_urdf
 URDF / SDFormat arm via Drake         multibody.MultibodyArm (from_string, from_file)
 7-joint iiwa-like arm (package data)  multibody.chain7_urdf_path, MultibodyArm.chain7
 geometry + lumped parameters          chain.SerialChain
@@ -39,6 +40,7 @@ from .chain import LUMPED_NAMES, SerialChain, lumped_regressor
 from .flexible import FlexibleArm
 from .jet import JetOps
 from .multibody import MultibodyArm, chain7_urdf_path
+from .pendulum import one_link_arm, one_link_urdf
 from .planar import PlanarTwoLink, PlanarTwoLinkParameters, planar_two_link_urdf
 from .regressor import Regressor, base_parameters
 
@@ -57,5 +59,7 @@ __all__ = [
     "chain7_urdf_path",
     "inverse_dynamics",
     "lumped_regressor",
+    "one_link_arm",
+    "one_link_urdf",
     "planar_two_link_urdf",
 ]
