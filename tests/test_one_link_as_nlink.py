@@ -5,13 +5,14 @@ The n = 1, p = 2 instance: the pendulum URDF of flexjoint_drake.rigid.pendulum
 nlink.one_link.one_link_nlink_config from KwanYeungConfig(), run by the same
 flexjoint_drake.simulate as the one-link closed forms.
 
-Measured (``python /tmp/ol/compare.py vertices|certified`` in the session that wrote
-this; the same numbers come out of the fixtures below), paper run 10 s, RK3 at 1e-6:
+Measured with ``python -m flexjoint_drake.one_link_paths`` (one_link_paths.compare; the
+fixtures below make the same runs), the paper's 10 s run, RK3 at 1e-6, default backend:
 
     f_bound      steps   reaching [s]   max|de1| [rad]  max|du| [N m]  last-1 s max|e1|
-    one-link     2449    8.63998        -               -              7.554e-3
-    "vertices"   2449    8.63998        1.6e-14         7.0e-11        7.554e-3
+    one-link     2449    8.640          -               -              7.554e-3
+    "vertices"   2449    8.640          1.6e-14         7.0e-11        7.554e-3
     "certified"  2293    none (10.25)   6.1e-2          6.6            8.943e-3
+    "linear"     2584    5.125          1.4e-1          9.2            1.07e-4
 """
 
 from __future__ import annotations
@@ -264,3 +265,16 @@ def test_translation_maps_start_and_estimates_or_refuses():
         one_link_nlink_config(KwanYeungConfig(initial=InitialState(q1dot=1.0)))
     with pytest.raises(ConfigError, match="q2 = 0.5"):
         one_link_nlink_config(KwanYeungConfig(initial=InitialState(q2=0.5)))
+
+
+def test_compare_reports_the_two_paths():
+    """one_link_paths.compare (the command that measures this file's numbers) on a 1 s run:
+    one row per path, the vertex bound's differences at rounding (1e-9 rad: as in
+    test_nlink_path_with_the_one_link_bound_reproduces_the_papers_run), the certified one's
+    not (measured 5.9e-4 rad over this 1 s; > 1e-4 is 6x below it)."""
+    from flexjoint_drake.one_link_paths import compare
+    rows = compare(KwanYeungConfig(simulation=SimulationOptions(t_final=1.0)),
+                   f_bounds=("vertices", "certified"))
+    assert [r["path"] for r in rows] == ["one-link", "n-link vertices", "n-link certified"]
+    assert rows[1]["steps"] == rows[0]["steps"] and rows[1]["max_de1"] < 1e-9
+    assert rows[2]["max_de1"] > 1e-4

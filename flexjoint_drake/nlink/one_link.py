@@ -88,3 +88,4 @@ def one_link_nlink_config(config: KwanYeungConfig = KwanYeungConfig(), *,
                        disturbances=(config.disturbance,), theta_hat0=theta_hat0,
                        start=_start(config.initial), q1=(config.initial.q1,),
                        simulation=config.simulation)
+
