@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from flexjoint_drake import KwanYeungConfig, simulate, tracking
-from flexjoint_drake.config import SimulationOptions, TrajectoryConfig
+from flexjoint_drake.config import ConfigError, SimulationOptions, TrajectoryConfig
 from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, simulate_nlink
 from flexjoint_drake.rigid import (FlexibleArm, ModelError, MultibodyArm, PlanarTwoLinkParameters,
                                    planar_two_link_urdf)
@@ -563,3 +563,26 @@ def test_fused_reference_equals_the_step_by_step_route(arms, backend):
         theta_r, _, K = system.plant.get_parameters(system.plant.GetMyContextFromRoot(ctx))
         expected = model.link_acceleration(T, Yh, theta_r, K, meas[3] - meas[0])
         assert np.abs(meas[2] - expected).max() <= 1e-12 * max(1.0, np.abs(expected).max())
+
+
+def test_nlink_config_refuses_a_true_arm_outside_its_box():
+    """Assumption 1 in Python as on the command line: NLinkConfig names the true parameters
+    outside the box (Cases 2 and 3), and allow_outside_box=True runs such an arm."""
+    from flexjoint_drake.nlink import Case3Box, NLinkConfig, NLinkGains
+    from flexjoint_drake.rigid import FlexibleArm
+    nominal, true, box = planar_two_link_arms()          # box: J +/-5 %, k in [18, 22]
+    assert NLinkConfig(true, nominal, box=box).outside_box() == []
+    soft = FlexibleArm(true.rigid, J=[1.03, 1.2], K=25.0)
+    with pytest.raises(ConfigError, match=r"true_arm lies outside box .*J\[1\] = 1\.2 not in "
+                                          r"\[0\.95, 1\.05\]; k\[0\] = 25 not in \[18, 22\]; "
+                                          r"widen the box or pass allow_outside_box=True"):
+        NLinkConfig(soft, nominal, box=box)
+    loose = NLinkConfig(soft, nominal, box=box, allow_outside_box=True)
+    assert len(loose.outside_box()) == 2
+    box3 = Case3Box.around(nominal.rigid.theta(), nominal.J, [20.0, 20.0], theta_rel=0.03,
+                           J_rel=0.05, k_rel=0.1)
+    stiff = FlexibleArm(true.rigid, J=[1.03, 1.03], K=[21.0, 23.0])
+    with pytest.raises(ConfigError, match=r"K\[1\] = 23 not in \[18, 22\]"):
+        NLinkConfig(stiff, nominal, box=box3, gains=NLinkGains(case=3))
+    with pytest.raises(ConfigError, match="allow_outside_box must be True or False"):
+        NLinkConfig(true, nominal, box=box, allow_outside_box="yes")

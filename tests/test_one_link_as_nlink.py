@@ -29,7 +29,8 @@ from flexjoint_drake.nlink.one_link import PAPER_ORDER, one_link_nlink_config
 from flexjoint_drake.rigid import ModelError
 from flexjoint_drake.rigid.pendulum import one_link_arm, one_link_urdf
 
-pytestmark = pytest.mark.filterwarnings("ignore:f_bound=:UserWarning")
+# only the first-order bound warns here ("vertices" on one joint is a proof: test below)
+pytestmark = pytest.mark.filterwarnings("ignore:f_bound='linear':UserWarning")
 
 
 def _flat(x):
@@ -278,3 +279,25 @@ def test_compare_reports_the_two_paths():
     assert [r["path"] for r in rows] == ["one-link", "n-link vertices", "n-link certified"]
     assert rows[1]["steps"] == rows[0]["steps"] and rows[1]["max_de1"] < 1e-9
     assert rows[2]["max_de1"] > 1e-4
+
+
+def test_the_vertex_bound_warns_on_two_joints_not_on_one():
+    """choose_bound: on one joint the vertex bound is a proof (j - j0 is linear-fractional
+    in the parameters: its extremes over the box are at vertices, and all 2^(p+1) are
+    evaluated), so it does not warn; on the planar 2-link arm it still does."""
+    import warnings
+
+    from conftest import planar_two_link_arms
+
+    from flexjoint_drake.nlink.certified import choose_bound
+    arm = one_link_arm(NOMINAL)
+    reg1, theta1 = arm.rigid.regressor_model, arm.rigid.theta()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert choose_bound("vertices", reg1, theta1, 0.1 * theta1) == ("vertices", None)
+    nominal, _, _ = planar_two_link_arms()
+    theta2 = nominal.rigid.theta()
+    with pytest.warns(UserWarning, match="not proven over the box"):
+        choose_bound("vertices", nominal.rigid.regressor_model, theta2, 0.03 * np.abs(theta2))
+    with pytest.warns(UserWarning, match="not proven over the box"):
+        choose_bound("linear", reg1, theta1, 0.1 * theta1)

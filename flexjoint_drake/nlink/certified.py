@@ -76,7 +76,7 @@ import numpy as np
 
 from ..config import ConfigError
 from . import _linalg as _la
-from .model import _rows_times, mass_and_bias_regressors
+from .model import MAX_CORNERS, _rows_times, mass_and_bias_regressors
 
 __all__ = ["BUILD_SAMPLES", "CertificateError", "bound_kind", "check_box", "check_certified",
            "choose_bound", "deviation_matrix", "jerk_deviation_certified", "sampled_mass_columns",
@@ -193,10 +193,17 @@ def choose_bound(f_bound: str, reg, theta0, dtheta, stacklevel: int = 3):
 
     "auto" and "certified": "certified", after :func:`check_box` (ConfigError when the box
     cannot be certified). "linear" and "vertices" (uncertified, the --uncertified route):
-    used as asked, with a warning that F is not proven over the box.
+    used as asked, with a warning that F is not proven over the box; except "vertices" on
+    one joint, where every vertex is evaluated and the vertices are a proof (below).
     """
     if f_bound in ("auto", "certified"):
         return "certified", check_box(reg, theta0, dtheta)
+    if f_bound == "vertices" and reg.n == 1 and 2 ** (len(theta0) + 1) <= MAX_CORNERS:
+        # one joint: j - j0 = (k z' - b(theta)) / D(theta) - j0 with b and D linear in
+        # theta, a linear-fractional (quasi-linear) function of the parameters, so its
+        # largest and smallest values over the box are at vertices, and every vertex is
+        # evaluated (2^(p+1) of them): the vertex bound is a proof here, no warning
+        return f_bound, None
     warnings.warn(f"f_bound={f_bound!r}: F is {bound_kind(f_bound)}, not proven over the box "
                   f"(f_bound='certified' is)", UserWarning, stacklevel=stacklevel)
     return f_bound, None

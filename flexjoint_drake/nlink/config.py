@@ -101,6 +101,11 @@ class NLinkConfig(_Replaceable):
         Integration and logging; default ``t_final=2.0`` s, ``accuracy=1e-4``.
     name : str, optional
         The run's name; None: the diagram's (``kwan_yeung_nlink_case<c>``).
+    allow_outside_box : bool
+        The true arm must lie in ``box`` (Assumption 1: the controller's bounds hold for the
+        plant), or the config is refused naming the parameters outside; True runs such an
+        arm anyway (e.g. to study what leaving the box does). Not checked when ``box`` is
+        None (the builder's default box is around the nominal arm).
     """
 
     true_arm: FlexibleArm
@@ -114,6 +119,7 @@ class NLinkConfig(_Replaceable):
     q1: tuple | None = None
     simulation: SimulationOptions = field(default_factory=_default_simulation)
     name: str | None = None
+    allow_outside_box: bool = False
 
     def __post_init__(self):
         if not isinstance(self.nominal_arm, FlexibleArm):
@@ -144,6 +150,29 @@ class NLinkConfig(_Replaceable):
                               f"{type(self.simulation).__name__}")
         if self.name is not None and not isinstance(self.name, str):
             raise ConfigError(f"name must be a str or None, got {type(self.name).__name__}")
+        if not isinstance(self.allow_outside_box, bool):
+            raise ConfigError(f"allow_outside_box must be True or False, got "
+                              f"{self.allow_outside_box!r}")
+        if self.box is not None and not self.allow_outside_box:
+            outside = self.outside_box()
+            if outside:
+                raise ConfigError(
+                    f"true_arm lies outside box (Assumption 1: the controller's bounds must "
+                    f"hold for the plant): {'; '.join(outside[:3])}"
+                    + (f"; and {len(outside) - 3} more" if len(outside) > 3 else "")
+                    + "; widen the box or pass allow_outside_box=True")
+
+    def outside_box(self) -> list[str]:
+        """The true arm's parameters outside ``box`` (theta_r in the nominal arm's basis, J,
+        and the stiffness: Case 3 K per joint, else k = K[0]); empty inside or without box."""
+        if self.box is None:
+            return []
+        arm = self.true_arm if isinstance(self.true_arm, ArmParameters) else \
+            ArmParameters.of(self.nominal_arm.rigid.regressor_model, self.true_arm)
+        theta_r, J, K = arm.law_arguments()
+        if isinstance(self.box, Case3Box):
+            return self.box.contains(theta_r, J, K)
+        return self.box.contains(theta_r, J, float(K[0]))
 
     @property
     def n(self) -> int:
