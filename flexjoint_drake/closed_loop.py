@@ -150,6 +150,9 @@ def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -
     record["f_bound"] = getattr(system.reference, "f_bound", None)
     record["bound"] = bound_kind(record["f_bound"])     # "certified" | "first-order" | "vertices"
     record["certificate_rho"] = getattr(system.reference, "rho", None)   # sampled max rho(E_bar)
+    layer_choice = getattr(system, "layer_choice", None)   # Case 3: delta derived or checked
+    if layer_choice is not None:
+        record["boundary_layer"] = layer_choice.to_dict()
     d1 = getattr(system, "d1_certificate", None)        # Case 3: D1_hat invertible over the box
     if d1 is not None:
         record["d1_hat_invertible"] = d1.method          # "certified" | "sampled"

@@ -215,7 +215,7 @@ def nlink_config(args, arms=None):
     ``arms``: (nominal, true, box) instead of the ones ``--model`` and ``--k-error`` make
     (the n-link studies pass their derived box)."""
     from .nlink.config import NLinkConfig
-    from .nlink.model import NLinkGains
+    from .nlink.model import DEFAULT_DELTA, NLinkGains
     for option, value in (("--t-final", args.t_final), ("--log-period", args.log_period)):
         check_real(option, value, "positive", whole_rule=True)
     nominal, true, box = _arms(args) if arms is None else arms
@@ -223,8 +223,13 @@ def nlink_config(args, arms=None):
     kd = _kd(args, nominal)
     default_gi = {1: float(np.mean(K)), 2: 1.0, 3: 0.005}[args.case]
     gi = args.gamma_inv if args.gamma_inv is not None else default_gi
+    # boundary layer "auto" (no --boundary-layer): 0.1 in Cases 1, 2; Case 3 derives it when
+    # the diagram is built (nlink/layer.py; the run's record says which and how)
+    delta = args.boundary_layer
+    if isinstance(delta, str) and args.case != 3:
+        delta = DEFAULT_DELTA
     gains = NLinkGains(case=args.case, lam=args.lam, k_D=kd, gamma_inv=gi, phi=args.phi,
-                       delta=args.boundary_layer, eps=args.eps, switching=args.switching,
+                       delta=delta, eps=args.eps, switching=args.switching,
                        kp=args.kp, kv=args.kv, projection=not args.no_projection,
                        dead_zone=dead_zone_value(args.dead_zone), f_bound=_f_bound(args),
                        f_margin=args.f_margin)

@@ -87,7 +87,7 @@ DEFAULTS = {
                    box_k0=None, q1_0=0.0, q1dot_0=0.0, q2_0=0.0, q2dot_0=0.0, theta_hat_0=None,
                    controller="kwan-yeung", spong_kd=_SG.K_D, zeta_f=_SG.zeta_f),
     N_LINK: dict(stiffness=[20.0], motor_inertia=[1.0], lam=2.0, kd="auto", gamma_inv=None,
-                 phi=25.0, boundary_layer=0.1, eps=10.0, switching="sat", dead_zone="0", kv=None,
+                 phi=25.0, boundary_layer="auto", eps=10.0, switching="sat", dead_zone="0", kv=None,
                  disturbance_amplitude=0.0, disturbance_frequency=1.0, disturbance_offset=0.0,
                  trajectory="waypoints", amplitude=0.5, frequency=1.0,
                  t_final=0.5, log_period=0.01, integrator="runge_kutta3", accuracy=1e-4,
@@ -160,7 +160,10 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                      help="sliding slope phi [1/s] " + _both(one["phi"], nl["phi"]))
     ctl.add_argument("--boundary-layer", type=float, default=None, metavar="DELTA",
                      help="boundary-layer width delta [rad/s] "
-                          + _both(one["boundary_layer"], nl["boundary_layer"]))
+                          + _both(one["boundary_layer"], "Cases 1, 2: 0.1; Case 3: derived per "
+                                  "joint from the arm, box and gains, at most 0.1 (a given "
+                                  "delta is checked: a warning where the layer's loop is "
+                                  "unstable)"))
     ctl.add_argument("--eps", type=float, default=None,
                      help="reaching rate eps in sigma sigma' <= -eps|sigma| [rad/s^2] "
                           + _both(one["eps"], nl["eps"]))

@@ -14,8 +14,10 @@ integral, the reaching time within (|sigma(0)| - delta)/eps; (b) every joint rea
 layer and stayed in it; (c) tracking: Cases 1, 2 bring the offset down to a tenth; Case 3
 (Craig's law) tracks at its own level, which is the parameter error's response to the move,
 not below the offset (test_chain7_case3_tracks_at_craigs_level says what was measured).
-Case 3 at the CLI's default layer delta = 0.1 diverges for the random arms even from rest:
-test_chain7_case3_default_layer_tracks_random_arms, xfail(strict) with the measurements.
+Case 3 at the fixed layer delta = 0.1 (the CLI's former default) diverges for the random arms
+even from rest (test_chain7_case3_wide_layer_is_flagged_and_diverges, with the measurements);
+the CLI's default is now derived per joint (flexjoint_drake/nlink/layer.py) and with it they
+track (test_chain7_case3_default_layer_tracks_random_arms).
 
 Settings (measured on chain7, Case 2, these four arms unless said):
 
@@ -37,7 +39,8 @@ Settings (measured on chain7, Case 2, these four arms unless said):
   1 ms (the condition is checked at ~240-350 log times per joint outside the layer; Case 3
   reaches in 12 ms: 13 log times on its farthest joint).
 
-Test time: ~45 s (the three four-arm ensembles ~12 s each, the xfail's 0.45 s ~5 s).
+Test time: ~50 s (the three four-arm ensembles ~12 s each, the two 0.45 s Case 3 runs
+~5 s each).
 """
 
 from __future__ import annotations
@@ -74,7 +77,8 @@ SETTINGS = {
     2: (U12, dict(lam=5.0, q1_offset=1e-3)),
     # Case 3: Kp, Kv, gamma_inv as the README's chain7 run (the default gamma_inv 0.005 is
     # stiff on chain7: with it a 1 mrad start diverged at h = 2e-4 s within 20 ms); its own
-    # layer delta = 0.01, see test_chain7_case3_default_layer_tracks_random_arms; offset
+    # layer delta = 0.01 on every joint (joint 7: 3 % above the derived default's 0.0097,
+    # half its limit 0.0194, see test_chain7_case3_default_layer_tracks_random_arms); offset
     # 10 mrad: from 1 mrad sigma(0) stayed inside the layer (0.22 delta at delta = 0.1)
     3: (U3, dict(q1_offset=1e-2, boundary_layer=0.01, gamma_inv=1e-6, kp=100.0, kv=20.0)),
 }
@@ -246,26 +250,51 @@ def test_chain7_case3_tracks_at_craigs_level():
     assert e1[0, last].max() <= 0.5 * _offset(3), e1[0, last].max()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "chain7 Case 3 with the CLI's default boundary layer delta = 0.1 (the README's chain7 "
-    "gains --gamma-inv 1e-6 --kp 100 --kv 20, K = 500, box mass=0.02,inertia=0.02,J=0.05,"
-    "K=0.05): the study's random arms 0 and 1 (seed 0), inside the box, diverge from the "
-    "rest start: e1 of joint 7 grows ~5x per 50 ms while |sigma| <= 0.2 delta (0.06 and 0.3 "
-    "rad at 0.3 s), the guard stops them at 0.39 and 0.33 s (the CLI's error-controlled run "
-    "of --true-arm random:0 too, at 0.416 s). Not the step (h = 1e-4 s diverges too) nor "
-    "the adaptation (gamma_inv 1e-9: |e1| 1.3 rad by 0.6 s); at delta = 0.01 the same arms "
-    "track (the Case 3 runs above; the CLI's random:0 run to 1.8e-3 rad over 0.6 s). Likely "
-    "cause: in the layer eta = z - zd ~ sigma/phi drives e1'' through D1^^-1 = D0^-1 K0, "
-    "huge on the light distal links (Case 3's V' <= -x^T Q x / 2 + w^T eta needs the layer "
-    "thin for them), and nothing picks or checks delta for it"))
-def test_chain7_case3_default_layer_tracks_random_arms():
+def _case3_from_rest(delta=None, t_final=0.45):
+    """The random arms 0, 1 from rest under Case 3 at the CLI's defaults (delta None: its
+    default "auto", derived by nlink/layer.py) or at ``delta``, run ``t_final``."""
     uncertainty, options = SETTINGS[3]
     options = {k: v for k, v in options.items() if k not in ("boundary_layer", "q1_offset")}
+    if delta is not None:
+        options["boundary_layer"] = delta
     config, arms, _ = _setup(3, uncertainty, options, ("random 0", "random 1"))
-    assert config.gains.delta == 0.1 and config.q1 == (0.0,) * 7     # the CLI's defaults
-    config = config.replace(simulation=config.simulation.replace(t_final=0.45))
-    res = simulate_nlink_ensemble(config, arms, fixed_step=STEP)
+    assert config.q1 == (0.0,) * 7                                   # the rest start
+    config = config.replace(simulation=config.simulation.replace(t_final=t_final))
+    return simulate_nlink_ensemble(config, arms, fixed_step=STEP), config
+
+
+def test_chain7_case3_default_layer_tracks_random_arms():
+    """The CLI's Case 3 default layer is derived per joint (nlink/layer.py: half the widest
+    delta for which the layer's own loop is stable over the box, at most 0.1), and with it
+    the random arms track from rest. Formerly a strict xfail at the fixed 0.1 (see
+    test_chain7_case3_wide_layer_is_flagged_and_diverges)."""
+    res, config = _case3_from_rest()
+    assert config.gains.delta == "auto"                              # the CLI's default
+    layer = res.extra["boundary_layer"]
+    assert layer["method"] == "derived" and layer["wide"] == []
+    # measured: 0.1 on joints 1-4 and 6, 0.066 on joint 5, 0.0097 on joint 7 (half the
+    # limits 0.132, 0.0194); joint 7 the thinnest, and not the CLI's 0.1
+    delta = res.extra["delta"]
+    assert np.argmin(delta) == 6 and delta[6] < 0.02 and np.all(delta <= 0.1), delta
     # tracking at Craig's level (the bound of test_chain7_case3_tracks_at_craigs_level);
-    # measured: both arms diverged (the guard: |q2'| or |q2| out of bound) at 0.39, 0.33 s
+    # measured max |e1| 1.0e-3 rad over the 0.45 s (both arms)
     assert not res.diverged.any(), (res.divergence_time, res.divergence_reason)
     assert np.nanmax(np.abs(res.e1)) <= 2.5e-2
+
+
+def test_chain7_case3_wide_layer_is_flagged_and_diverges():
+    """delta = 0.1 given (the CLI's former Case 3 default): the builder warns, naming joint
+    7 (limit 0.0194), and the arms do diverge. Measured: e1 of joint 7 grows ~5x per 50 ms while
+    |sigma| <= 0.2 delta (0.06 and 0.3 rad at 0.3 s), the guard stops them at 0.39 and
+    0.33 s; not the step (h = 1e-4 s diverges too) nor the adaptation (gamma_inv 1e-9 too).
+    The mechanism (nlink/layer.py): inside the layer a motor lighter than J0 (these arms'
+    J_7 = 0.968, 0.964 J0) feeds the link acceleration back through -J0 q1'', with gain
+    (1 - J0/J) (D^-1 K)_77 ~ -1.3e4 1/s^2 against the layer's phi k_s/delta = 2.6e3; the
+    loop's modes at rest +21 +/- 10i and +34 1/s (closed_loop_eigenvalues at t = 0). Joint
+    7 alone decides: 0.1 except joint 7 at 0.01 tracks, 0.01 except joint 7 at 0.1 diverges
+    (tests/test_case3_layer.py's module notes)."""
+    with pytest.warns(RuntimeWarning, match=r"joint 7: delta 0\.1 > limit 0\.019"):
+        res, _ = _case3_from_rest(0.1)
+    assert res.extra["boundary_layer"]["wide"] == [6]
+    # both diverge before 0.45 s (measured 0.39, 0.33 s)
+    assert res.diverged.all(), res.divergence_time

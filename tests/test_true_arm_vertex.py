@@ -264,6 +264,14 @@ def _run(model_name, case, choice, t_final, stiffness=20.0):
     return simulate(config), config, record
 
 
+def _delta(res, config):
+    """The run's delta per joint: Case 3's default is derived when the diagram is built
+    (nlink/layer.py, recorded in the run's record), Cases 1, 2 keep the gains' value."""
+    layer = res.record.get("boundary_layer")
+    return (np.asarray(layer["delta"]) if layer is not None
+            else np.broadcast_to(config.gains.delta, (config.n,)))
+
+
 def _chords(res, delta):
     """sign(sigma) (sigma(t+h) - sigma(t)) / h (T-1, n) and where both ends lie outside the
     layer on one side. A chord is sigma'(xi) at some xi in the step (mean value theorem), so
@@ -306,7 +314,7 @@ def test_offnominal_two_link_reaching_condition_outside_the_layer(case, choice):
     """sigma_i sigma_i' <= -eps_i |sigma_i| where |sigma_i| > delta_i, by chords of the log."""
     res, config, _ = _run("two-link", case, choice, T_FINAL)
     n = config.n
-    delta = np.broadcast_to(config.gains.delta, (n,))
+    delta = _delta(res, config)
     eps = np.broadcast_to(config.gains.eps, (n,))
     chord, outside = _chords(res, delta)
     # started at rest, the off-nominal arm starts outside the layer (sigma(0) = -zd'(0)):
@@ -323,7 +331,7 @@ def test_offnominal_two_link_reaching_condition_outside_the_layer(case, choice):
 def test_offnominal_two_link_sigma_stays_in_the_layer_after_reaching(case, choice):
     res, config, _ = _run("two-link", case, choice, T_FINAL)
     n = config.n
-    delta = np.broadcast_to(config.gains.delta, (n,))
+    delta = _delta(res, config)
     assert all(t is not None and t < 0.05 for t in res.reaching_times)   # measured <= 30 ms
     sig = np.abs(res["sigma"])
     for i, t_r in enumerate(res.reaching_times):
@@ -353,6 +361,6 @@ def test_chain7_case2_at_the_worst_corner():
     # started in the layer (K = 500: the spring pre-tension error is small): the reaching
     # condition at the layer's edge keeps every joint inside all along; 1.01 delta as for
     # the 2-link runs (measured max 0.04 delta)
-    delta = np.broadcast_to(config.gains.delta, (7,))
+    delta = _delta(res, config)
     assert all(t == 0.0 for t in res.reaching_times)
     assert np.all(np.abs(res["sigma"]) <= 1.01 * delta)

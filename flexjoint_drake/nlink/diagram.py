@@ -32,7 +32,7 @@ from ..simulation import Progress, advance
 from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
-from . import laws, model
+from . import laws, layer, model
 from .model import NLinkBox, NLinkGains
 from ..backend import Backend, resolve
 from .systems import sliding_controller
@@ -145,6 +145,8 @@ class NLinkDiagram:
     #: Case 3 with projection: how D1_hat's invertibility over the widened projection box was
     #: established (:class:`~.d1_certificate.D1Certificate`: "certified" or "sampled"), or None.
     d1_certificate: object = None
+    #: Case 3 with sat: the boundary layer's :class:`~.layer.LayerChoice` (derived or checked).
+    layer_choice: object = None
 
     @property
     def n(self) -> int:
@@ -320,6 +322,15 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     g["P"], _ = craig.lyapunov_matrix(g["kp"], g["kv"], g["Q"])
     g["switching"], g["case"] = gains.switching, 3
     lower, upper = craig.parameter_bounds(mask, box)
+    # delta: derived ("auto") or checked against the layer's own loop (nlink/layer.py)
+    layer_choice = None
+    if g["switching"] == "sat":
+        A_range = _box_check(layer.d1_inverse_diagonal_range, reg, mask, lower, upper)
+        layer_choice = layer.choose_case3_layer(
+            g, box, A_range, delta=None if isinstance(g["delta"], str) else g["delta"])
+        g["delta"] = layer_choice.delta
+    elif isinstance(g["delta"], str):         # sgn: delta only marks the reaching log
+        g["delta"] = np.full(n, model.DEFAULT_DELTA)
     adapt, band = craig.projection_band(lower, upper)
     lo_w, hi_w = lower - np.where(adapt, band, 0.0), upper + np.where(adapt, band, 0.0)
     certificate = None
@@ -356,6 +367,7 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
         monitor=LyapunovMonitor(g, N, law=laws.monitor_law(reg, mask=mask), backend=backend))
     system = _wire(systems, trajectories, disturbances, log_period, 3, chatter_step)
     system.d1_certificate = certificate
+    system.layer_choice = layer_choice
     return system
 
 

@@ -153,7 +153,9 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
                           divergence_time=div_t, divergence_reason=reasons, t=t, e1=e1,
                           steps=steps, wall_time=wall,
                           extra={"fixed_step": h, "integrator": integrator, "stepper": stepper,
-                                 "n": n, "case": int(config.gains.case)})
+                                 "n": n, "case": int(config.gains.case), "delta": delta.copy(),
+                                 "boundary_layer": None if system.layer_choice is None
+                                 else system.layer_choice.to_dict()})
 
 
 def nlink_metrics(t, e1, sigma, u, V, div_t, t_final: float, delta, sigma_dot=None,

@@ -139,6 +139,10 @@ MAX_CORNERS = 256
 #: Choices of NLinkGains.f_bound ("auto" is "certified", :mod:`.certified`).
 F_BOUNDS = ("auto", "certified", "vertices", "linear")
 
+#: delta = "auto" in Cases 1, 2 (the CLI's n-link boundary layer [rad/s]); Case 3's "auto" is
+#: derived from the arm and the gains (:func:`.layer.choose_case3_layer`).
+DEFAULT_DELTA = 0.1
+
 
 @dataclass(frozen=True)
 class NLinkGains:
@@ -160,6 +164,10 @@ class NLinkGains:
     route; the builder warns), "vertices" (the largest deviation over the box's
     vertices) or "linear" (first order over the whole box, times ``f_margin``
     >= 1, default 1.5; O(n^2 p) a call).
+    ``delta`` may be "auto" (the default): :data:`DEFAULT_DELTA` in Cases 1, 2; in Case 3
+    the builder derives it per joint from the arm, the box and the gains
+    (:func:`.layer.choose_case3_layer`: half the widest delta for which the layer's own
+    loop is stable, at most 0.1) and checks a given one (a warning where it is too wide).
     ``dead_zone`` (Remark 2, every case): 0 (off, the default), a radius > 0,
     or "auto": adaptation stops while ||[e1; e1']|| <= radius; "auto" is
     :func:`dead_zone_radius` (Cases 1, 2) or :func:`.craig.dead_zone_radius`
@@ -171,7 +179,7 @@ class NLinkGains:
     k_D: object = 10.0
     gamma_inv: object = 1.0
     phi: object = 25.0
-    delta: object = 0.1
+    delta: object = "auto"
     eps: object = 10.0
     switching: str = "sat"
     case: int = 2
@@ -190,8 +198,17 @@ class NLinkGains:
         if self.case not in (1, 2, 3):
             raise ConfigError(f"case must be 1 (K known), 2 (K = k I, k unknown) or 3 (K diagonal, "
                               f"unknown), got {self.case!r}")
-        out = {k: check_values(f"gain {k}", getattr(self, k), n, "positive")
-               for k in ("lam", "k_D", "phi", "delta", "eps")}
+        delta = self.delta
+        if isinstance(delta, str):
+            if delta != "auto":
+                raise ConfigError(f"gain delta must be a number, one per joint or 'auto', "
+                                  f"got {delta!r}")
+            # Cases 1, 2: the CLI's 0.1; Case 3: derived by the diagram builder (.layer)
+            delta = DEFAULT_DELTA if self.case != 3 else 1.0
+        out = {k: check_values(f"gain {k}", delta if k == "delta" else getattr(self, k), n,
+                               "positive") for k in ("lam", "k_D", "phi", "delta", "eps")}
+        if isinstance(self.delta, str) and self.case == 3:
+            out["delta"] = "auto"     # build_nlink_diagram: layer.choose_case3_layer
         if self.case == 3:
             kp = out["lam"] ** 2 if self.kp is None else self.kp
             kv = 2.0 * out["lam"] if self.kv is None else self.kv
