@@ -12,6 +12,8 @@ regressor model's laws (``law=``, :mod:`.laws`); the same wires.
 
 from __future__ import annotations
 
+import warnings
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -322,21 +324,31 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     g["P"], _ = craig.lyapunov_matrix(g["kp"], g["kv"], g["Q"])
     g["switching"], g["case"] = gains.switching, 3
     lower, upper = craig.parameter_bounds(mask, box)
-    # delta: derived ("auto") or checked against the layer's own loop (nlink/layer.py)
-    layer_choice = None
-    if g["switching"] == "sat":
-        A_range = _box_check(layer.d1_inverse_diagonal_range, reg, mask, lower, upper)
-        layer_choice = layer.choose_case3_layer(
-            g, box, A_range, delta=None if isinstance(g["delta"], str) else g["delta"])
-        g["delta"] = layer_choice.delta
-    elif isinstance(g["delta"], str):         # sgn: delta only marks the reaching log
-        g["delta"] = np.full(n, model.DEFAULT_DELTA)
     adapt, band = craig.projection_band(lower, upper)
     lo_w, hi_w = lower - np.where(adapt, band, 0.0), upper + np.where(adapt, band, 0.0)
     certificate = None
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
         # proven where tractable (vertices x grid + Lipschitz), else sampled: certificate.method
         certificate = _box_check(craig.certify_invertible_over_box, reg, mask, lo_w, hi_w)
+    # delta: derived ("auto") or checked against the layer's own loop (nlink/layer.py),
+    # after D1_hat's invertibility over the box is established
+    layer_choice = None
+    if g["switching"] == "sat":
+        derive = isinstance(g["delta"], str)
+        try:
+            A_range = _box_check(layer.d1_inverse_diagonal_range, reg, mask, lower, upper)
+        except ConfigError as exc:
+            if derive:                        # no delta without diag(D1^-1) over the box
+                raise
+            warnings.warn(f"Case 3 boundary layer not checked: {exc}", RuntimeWarning,
+                          stacklevel=3)
+            A_range = None
+        if A_range is not None:
+            layer_choice = layer.choose_case3_layer(g, box, A_range,
+                                                    delta=None if derive else g["delta"])
+            g["delta"] = layer_choice.delta
+    elif isinstance(g["delta"], str):         # sgn: delta only marks the reaching log
+        g["delta"] = np.full(n, model.DEFAULT_DELTA)
     if g["dead_zone"] == "auto":              # Remark 2 / 3 with a bound on ||D1_hat^-1||
         if not g["projection"]:
             raise ConfigError("dead_zone 'auto' in Case 3 needs the projection: without it "
