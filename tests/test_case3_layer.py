@@ -2,18 +2,16 @@
 
 The measurements quoted here and in the module's docstring (chain7, K = 500, the README's
 chain7 Case 3 gains, box mass=0.02,inertia=0.02,J=0.05,K=0.05, tests/test_chain7_reaching.py's
-arms) were made with this file's ``_chain7`` set-up and:
+arms) are reproduced by ``PYTHONPATH=. python tests/measure_case3_layer.py runs|modes|rule``
+(runs: 2e-4 s fixed-step ensembles from rest, 1 s; modes: the whole loop's Jacobian at the
+rest start and on the moving reference, against layer_modes; rule: the limits).
 
-- the full loop's modes at rest: ``closed_loop_eigenvalues(config, arms, [0.0])`` with
-  ``config.gains`` delta per joint (:func:`test_rule_limit_agrees_with_the_full_loop_at_rest`);
-- the runs: ``simulate_nlink_ensemble(config, arms, fixed_step=2e-4)``, 0.45-1 s from rest.
-
-Measured (random arms 0, 1 of seed 0; "J-low": nominal links, every J at 0.95 J0): delta_7
-alone decides: delta = 0.1 except joint 7 at 0.01 tracks (max |e1| 1.0e-3 rad, 0.45 s), 0.01
-except joint 7 at 0.1 diverges (0.40, 0.33 s); joint 7 at 0.07 diverges random arm 1 (0.37 s),
-at 0.04 the J-low arm (0.62 s), at 0.02, 0.03 all three run 1 s with joint 7's |e1| over the
-last 0.1 s 1.2e-4 .. 1.8e-3 (0.02) and 1.3e-3 .. 6.2e-3 (0.03) rad, at the rule's 0.0097
-3e-5 .. 7e-4 rad.
+Measured (``runs``, 1 s; random arms 0, 1 of seed 0 and "J-low": nominal links, every J
+at 0.95 J0): delta_7 alone decides. 0.1 everywhere diverges (0.39, 0.33, 0.26 s), and so does
+0.01 except joint 7 at 0.1 (0.40, 0.33, 0.25 s); 0.1 except joint 7 at 0.01 tracks (max |e1|
+5.0e-3, 3.3e-3, 3.4e-3 rad). Joint 7 at 0.07 diverges all three (0.63, 0.37, 0.32 s), at 0.04
+the J-low arm (0.62 s); at 0.03 and 0.02 all three run the second, joint 7's |e1| over the
+last 0.1 s 4.0e-3 .. 6.2e-3 and 1.7e-3 .. 2.4e-3 rad; at the rule's 0.0097 1.0e-4 .. 7.3e-4.
 """
 
 from __future__ import annotations
@@ -150,3 +148,37 @@ def test_two_link_case3_keeps_the_default_layer():
     assert np.all(NLinkGains(case=2).resolved(2, 3)["delta"] == 0.1)
     with pytest.raises(ConfigError, match="gain delta"):
         NLinkGains(case=3, delta="wide").resolved(2, 3)
+
+
+def test_cli_case3_summary_records_the_layer(tmp_path):
+    """`simulate --model two-link --case 3` without --boundary-layer: the run's summary says
+    delta was derived (0.1 on the planar arm) and how; with --boundary-layer it was given."""
+    import json
+
+    from flexjoint_drake.cli import main
+    out = ["--t-final", "0.02", "--log-period", "0.01", "--no-plot", "--out", str(tmp_path)]
+    assert main(["simulate", "--model", "two-link", "--case", "3", "--name", "auto"] + out) == 0
+    assert main(["simulate", "--model", "two-link", "--case", "3", "--name", "given",
+                 "--boundary-layer", "0.05"] + out) == 0
+    runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
+    auto, given = runs["auto"]["boundary_layer"], runs["given"]["boundary_layer"]
+    assert auto["method"] == "derived" and auto["delta"] == [0.1, 0.1] and auto["wide"] == []
+    assert auto["rule"] == "flexjoint_drake.nlink.layer.layer_stability_limit"
+    assert all(x > 10.0 for x in auto["limit"]), auto["limit"]    # measured 219, 219
+    assert given["method"] == "given" and given["delta"] == [0.05, 0.05]
+    # Cases 1, 2 keep the fixed 0.1 and record no derivation
+    assert main(["simulate", "--model", "two-link", "--case", "2", "--name", "c2"] + out) == 0
+    runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
+    assert "boundary_layer" not in runs["c2"]
+
+
+def test_layer_choice_to_dict_is_strict_json():
+    # a joint stable at every delta (nominal motor: J box of zero width) has limit inf: null
+    import json
+    box = type("Box", (), dict(J0=np.ones(2), J_lower=np.ones(2), J_upper=np.ones(2),
+                               K0=np.full(2, 500.0), K_lower=np.full(2, 500.0),
+                               K_upper=np.full(2, 500.0)))()
+    g = dict(phi=np.full(2, 25.0), kp=np.full(2, 100.0), kv=np.full(2, 20.0), eps=np.full(2, 10.0))
+    choice = layer.choose_case3_layer(g, box, (np.full(2, 1e5), np.full(2, 4e5)))
+    assert np.all(np.isinf(choice.limit)) and np.all(choice.delta == 0.1)
+    assert json.loads(json.dumps(choice.to_dict(), allow_nan=False))["limit"] == [None, None]

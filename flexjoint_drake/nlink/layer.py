@@ -22,8 +22,8 @@ the motor's feed-forward -J0 q1'' covers J q1'' only to (1 - J0/J). The link sid
 D1 q1'' + C1 q1' + G1 = z = zd + eta and (2.16): e1'' + Kv e1' + Kp e1 = A eta + (forcing),
 A = D1^-1 = D^-1 K (the link's acceleration per unit spring deflection), and
 e1''' ~ A eta' + ..., D1^ A ~ 1. With eps_J = 1 - J0/J, c_K = (K - K0)/J, b = (J0/J) k_s/delta
-and only joint i's diagonal A = A_ii (off-diagonal terms dropped: on chain7 they move the
-modes by < 1.5 1/s, measured), the state [e1, e1', eta, sigma] obeys
+and only joint i's diagonal A = A_ii (the coupling through A's off-diagonal entries and the
+terms with speeds dropped; the measurements below show what that costs), the state [e1, e1', eta, sigma] obeys
 
     e1'    = e1'
     e1''   = -Kp e1 - Kv e1' + A eta
@@ -44,16 +44,20 @@ over q and the box (:func:`d1_inverse_diagonal_range`: D1^-1 of the box's D1 = K
 sampled q and box points; sampled, not proven).
 
 Measured on chain7 (K = 500, Case 3, the README's chain7 gains Kp 100, Kv 20, box
-mass=0.02,inertia=0.02,J=0.05,K=0.05; tests/test_chain7_reaching.py's random arms 0 and 1,
-J_7 = 0.968, 0.964 J0, A_77 = 3.8e5, 4.0e5 1/s^2 at q = 0; commands in tests/test_case3_layer.py):
-the model's rightmost mode at delta = 0.1, 0.05, 0.03, 0.02 is +21.4 +/- 2.4i, +7.4 +/- 21.8i,
--2.1 +/- 22.8i, -4.8 (arm 0) against +21.2 +/- 10.2i, +7.7 +/- 22.9i, stable, stable of the
-loop's full finite-difference Jacobian at the rest start (:func:`.step.closed_loop_eigenvalues`
-at t = 0); joint 7 alone at 0.01 (the others 0.1) tracks, joint 7 alone at 0.1 diverges.
+mass=0.02,inertia=0.02,J=0.05,K=0.05; ``python tests/measure_case3_layer.py modes``): the
+model with an arm's own J_7, K_7 and A_77 (at q = 0) against the whole loop's finite-difference
+Jacobian at the rest start (:func:`.step.closed_loop_eigenvalues` at t = 0), delta_7 varied,
+the other joints at 0.1. Random arm 0 of tests/test_chain7_reaching.py (J_7 = 0.968 J0):
+model / loop +20.9 +/- 5.3i / +21.2 +/- 10.2i at 0.1, +6.9 +/- 21.9i / +8.0 +/- 22.7i at 0.05,
+-2.4 +/- 22.7i / stable at 0.03. The J-low arm (every J = 0.95 J0, the box's corner): +63.4 /
++61.6 at 0.1, +6.7 +/- 23.0i / +6.2 +/- 22.9i at 0.03, +2.8 / +2.6 at 0.025, -1.4 / stable at
+0.02; its model limit 0.0216 against the loop's threshold in (0.020, 0.025). In the runs
+(``runs``) joint 7 alone decides: 0.1 except joint 7 at 0.01 tracks, 0.01 except joint 7 at
+0.1 diverges, and delta_7 = 0.04 diverges the J-low arm (0.62 s).
 
 Why the linearization along the reference is no criterion: :func:`.step.closed_loop_eigenvalues`
-at states t > 0 of the moving reference gives Re lambda = +25 1/s (t = 0.3 s) even for the
-nominal arm at delta = 0.01, whose error dynamics are the stable triangular system above. A
+at states t > 0 of the moving reference gives Re lambda = +26.6 1/s (t = 0.3 s) even for the
+nominal arm at delta_7 = 0.01 (``modes``; +45 at 0.02, +91 at 0.1), whose error dynamics are the stable triangular system above. A
 frozen-time Jacobian's eigenvalues are not invariant under the time-varying change to error
 coordinates (T A T^-1 + T' T^-1; T' grows with the reference's speed), so they say nothing
 about stability there; at rest (T' = 0) they are the error system's, which is why this module
@@ -74,10 +78,10 @@ __all__ = ["LAYER_SAFETY", "LayerChoice", "layer_modes", "layer_stability_limit"
 
 #: The chosen delta is this fraction of the widest stable one (:func:`layer_stability_limit`):
 #: the margin for what the model drops (off-diagonal terms, speeds) and for the light damping
-#: near the limit. Measured on chain7 (tests/test_case3_layer.py's notes, 1 s runs): joint 7
-#: at its limit 0.0194 ... 0.02 tracks, but its |e1| over the last 0.1 s is 1.2e-4 .. 1.8e-3
-#: rad across the three arms; at half of it (0.0097) 3e-5 .. 7e-4 rad, and the full loop's
-#: own threshold for the J-low arm lies 0.93-1.16 times the model's.
+#: near the limit. Measured on chain7 (``python tests/measure_case3_layer.py runs``, 1 s, the
+#: random arms 0, 1 and the J-low arm): joint 7 at 0.02 (its limit 0.0194) tracks, but its
+#: |e1| over the last 0.1 s is 1.7e-3 .. 2.4e-3 rad; at half of it (0.0097) 1.0e-4 .. 7.3e-4
+#: rad; at 0.04 the J-low arm diverges (0.62 s).
 LAYER_SAFETY = 0.5
 
 #: The widest default layer (the CLI's n-link boundary_layer), where the limit allows more.
@@ -170,7 +174,9 @@ class LayerChoice:
     A_range: tuple
 
     def to_dict(self) -> dict:
-        return dict(delta=self.delta.tolist(), limit=[float(x) for x in self.limit],
+        """JSON-ready (a limit of inf, stable up to the bisection's ceiling, is None)."""
+        return dict(delta=self.delta.tolist(),
+                    limit=[float(x) if np.isfinite(x) else None for x in self.limit],
                     method=self.method, safety=self.safety, wide=list(self.wide),
                     A_min=self.A_range[0].tolist(), A_max=self.A_range[1].tolist(),
                     rule="flexjoint_drake.nlink.layer.layer_stability_limit")
