@@ -12,6 +12,8 @@ regressor model's laws (``law=``, :mod:`.laws`); the same wires.
 
 from __future__ import annotations
 
+import warnings
+
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,7 +34,7 @@ from ..simulation import Progress, advance
 from ..sliding import SlidingController
 from ..trajectories import DesiredTrajectory
 from ..rigid.base import ModelError
-from . import laws, model
+from . import laws, layer, model
 from .model import NLinkBox, NLinkGains
 from ..backend import Backend, resolve
 from .systems import sliding_controller
@@ -145,6 +147,8 @@ class NLinkDiagram:
     #: Case 3 with projection: how D1_hat's invertibility over the widened projection box was
     #: established (:class:`~.d1_certificate.D1Certificate`: "certified" or "sampled"), or None.
     d1_certificate: object = None
+    #: Case 3 with sat: the boundary layer's :class:`~.layer.LayerChoice` (derived or checked).
+    layer_choice: object = None
 
     @property
     def n(self) -> int:
@@ -326,6 +330,25 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
         # proven where tractable (vertices x grid + Lipschitz), else sampled: certificate.method
         certificate = _box_check(craig.certify_invertible_over_box, reg, mask, lo_w, hi_w)
+    # delta: derived ("auto") or checked against the layer's own loop (nlink/layer.py),
+    # after D1_hat's invertibility over the box is established
+    layer_choice = None
+    if g["switching"] == "sat":
+        derive = isinstance(g["delta"], str)
+        try:
+            A_range = _box_check(layer.d1_inverse_diagonal_range, reg, mask, lower, upper)
+        except ConfigError as exc:
+            if derive:                        # no delta without diag(D1^-1) over the box
+                raise
+            warnings.warn(f"Case 3 boundary layer not checked: {exc}", RuntimeWarning,
+                          stacklevel=3)
+            A_range = None
+        if A_range is not None:
+            layer_choice = layer.choose_case3_layer(g, box, A_range,
+                                                    delta=None if derive else g["delta"])
+            g["delta"] = layer_choice.delta
+    elif isinstance(g["delta"], str):         # sgn: delta only marks the reaching log
+        g["delta"] = np.full(n, model.DEFAULT_DELTA)
     if g["dead_zone"] == "auto":              # Remark 2 / 3 with a bound on ||D1_hat^-1||
         if not g["projection"]:
             raise ConfigError("dead_zone 'auto' in Case 3 needs the projection: without it "
@@ -356,6 +379,7 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
         monitor=LyapunovMonitor(g, N, law=laws.monitor_law(reg, mask=mask), backend=backend))
     system = _wire(systems, trajectories, disturbances, log_period, 3, chatter_step)
     system.d1_certificate = certificate
+    system.layer_choice = layer_choice
     return system
 
 
