@@ -18,8 +18,6 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-import numpy as np
-
 from .backend import Backend
 from .config import ConfigError, KwanYeungConfig, chatter_step_of
 from .diagram import KwanYeungDiagram, build_kwan_yeung_diagram
@@ -131,8 +129,9 @@ def simulate(config=KwanYeungConfig(), *, name: str | None = None, system=None,
 
     Notes
     -----
-    N links: the initial state is ``config.start`` from the links at ``config.q1``
-    at rest (:meth:`~flexjoint_drake.nlink.NLinkDiagram.create_context`); the
+    N links: the initial state is ``config.initial_state()`` (``config.start`` from the
+    links at ``config.q1`` with speeds ``config.q1dot``;
+    :meth:`~flexjoint_drake.nlink.NLinkDiagram.create_context`); the
     ideal ``sign`` switching without a ``fixed_step`` runs at
     :data:`~flexjoint_drake.simulation.SIGN_FIXED_STEP`, as one link does. The
     summary's record is :meth:`~flexjoint_drake.nlink.NLinkConfig.record` (model,
@@ -159,9 +158,7 @@ def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -
     from .nlink.certified import bound_kind
     from .nlink.diagram import simulate_nlink
     opts = config.simulation
-    context = system.create_context(q1=None if config.q1 is None else np.array(config.q1),
-                                    on_surface=config.start == "surface",
-                                    pretension=config.start == "rest")
+    context = system.create_context(**config.initial_state())
     record = config.record(dead_zone=getattr(system.estimator, "dead_zone", None))
     record["f_bound"] = getattr(system.reference, "f_bound", None)
     record["bound"] = bound_kind(record["f_bound"])     # "certified" | "first-order" | "vertices"

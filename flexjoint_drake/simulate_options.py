@@ -36,7 +36,7 @@ ONE_LINK_ONLY = {
     "allow_outside_box": "an n-link arm's box is built around its nominal arm (see --k-error)",
     "box_k0": "an n-link arm's box is built around --stiffness (see --k-error)",
     "q1_0": "use --q1-offset for an n-link arm",
-    "q1dot_0": "an n-link arm starts at rest: use --start",
+    "q1dot_0": "the CLI starts an n-link arm's links at rest (use --start; in Python NLinkConfig.q1dot)",
     "q2_0": "use --start rest|surface|unloaded for an n-link arm",
     "q2dot_0": "use --start rest|surface|unloaded for an n-link arm",
     "theta_hat_0": "an n-link run starts its estimates at the nominal arm's",

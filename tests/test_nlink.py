@@ -586,3 +586,24 @@ def test_nlink_config_refuses_a_true_arm_outside_its_box():
         NLinkConfig(stiff, nominal, box=box3, gains=NLinkGains(case=3))
     with pytest.raises(ConfigError, match="allow_outside_box must be True or False"):
         NLinkConfig(true, nominal, box=box, allow_outside_box="yes")
+
+
+def test_nlink_config_starts_the_links_moving_and_the_motors_where_given():
+    """q1dot for every start; start="given" puts the motors at q2, q2dot; both are in the
+    run's record. The logged state at t = 0 is the initial state itself (exact: the log
+    copies the context's state), and a start that sets the motors refuses q2."""
+    from flexjoint_drake.nlink import NLinkConfig
+    nominal, true, box = planar_two_link_arms()
+    sim = SimulationOptions(t_final=0.02, log_period=0.01)
+    start = dict(q1=(0.1, -0.2), q1dot=(0.3, -0.1), q2=(0.12, -0.15), q2dot=(0.0, 0.4))
+    res = simulate(NLinkConfig(true, nominal, box=box, start="given", simulation=sim, **start))
+    for name, key in (("q1", "q1"), ("q1dot", "q1_dot"), ("q2", "q2"), ("q2dot", "q2_dot")):
+        assert np.array_equal(np.asarray(res[key])[0], start[name]), name
+    init = res.record["initial_state"]
+    assert init == dict(start="given", **{k: list(v) for k, v in start.items()})
+    moving = simulate(NLinkConfig(true, nominal, box=box, start="unloaded", simulation=sim,
+                                  q1dot=(0.3, -0.1)))
+    assert np.array_equal(np.asarray(moving["q1_dot"])[0], [0.3, -0.1])
+    assert np.array_equal(np.asarray(moving["q2_dot"])[0], [0.0, 0.0])
+    with pytest.raises(ConfigError, match=r"q2dot given with start='surface'"):
+        NLinkConfig(true, nominal, box=box, start="surface", q2dot=(0.0, 0.0))

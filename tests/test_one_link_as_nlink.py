@@ -124,6 +124,11 @@ _OPTIONS = {
         1e-9, 1e-8),
     "q1(0) = 0.4": (dict(initial=InitialState(q1=0.4, q2=0.4),
                          simulation=SimulationOptions(t_final=4.0)), 1e-9, 1e-8),
+    # a moving link and a loaded, moving motor at t = 0 (start "given"): the same steps
+    # (3115), rounding only; |de1| 7.1e-15, |du| 8.3e-13 of max |u|
+    "q1'(0), q2(0), q2'(0) given": (dict(initial=InitialState(q1=0.2, q1dot=0.5, q2=0.3,
+                                                               q2dot=-0.2),
+                                         simulation=SimulationOptions(t_final=4.0)), 1e-9, 1e-8),
     # ideal sgn at the fixed step 2e-4 s: |de1| 1.1e-16, |du| 1.8e-14 of max |u|
     "sign": (dict(gains=Gains(switching="sign"), simulation=SimulationOptions(t_final=1.0)),
              1e-9, 1e-8),
@@ -255,17 +260,22 @@ def test_reference_and_switching_gain_at_matched_states(route):
     assert smaller > 0      # the two bounds are not the same function at these states
 
 
-def test_translation_maps_start_and_estimates_or_refuses():
+def test_translation_maps_start_and_estimates():
     """on_surface -> start "surface", theta_hat permuted to theta_r's order; a moving link
-    or a loaded motor at t = 0 has no NLinkConfig start and is refused by name."""
+    and a loaded motor -> q1dot and start "given" with q2, q2dot; NLinkConfig refuses q2
+    with a start that sets the motors itself, naming the start to use."""
     cfg = one_link_nlink_config(KwanYeungConfig(initial=InitialState(on_surface=True,
                                                                      theta_hat=(0.3, 2.5))))
     assert cfg.start == "surface" and cfg.theta_hat0 == (2.5, 0.3)
     assert list(cfg.gains.gamma_inv) == [80.0, 1.0]
-    with pytest.raises(ConfigError, match="q1dot"):
-        one_link_nlink_config(KwanYeungConfig(initial=InitialState(q1dot=1.0)))
-    with pytest.raises(ConfigError, match="q2 = 0.5"):
-        one_link_nlink_config(KwanYeungConfig(initial=InitialState(q2=0.5)))
+    cfg = one_link_nlink_config(KwanYeungConfig(initial=InitialState(q1dot=1.0, q2=0.5)))
+    assert (cfg.start, cfg.q1dot, cfg.q2, cfg.q2dot) == ("given", (1.0,), (0.5,), (0.0,))
+    assert cfg.record()["initial_state"] == dict(start="given", q1=[0.0], q1dot=[1.0], q2=[0.5],
+                                                 q2dot=[0.0])
+    cfg = one_link_nlink_config(KwanYeungConfig(initial=InitialState(q1dot=1.0)))
+    assert (cfg.start, cfg.q1dot, cfg.q2) == ("unloaded", (1.0,), None)
+    with pytest.raises(ConfigError, match=r"q2 given with start='rest'.*pass start='given'"):
+        cfg.replace(start="rest", q2=(0.1,))
 
 
 def test_compare_reports_the_two_paths():
@@ -301,3 +311,28 @@ def test_the_vertex_bound_warns_on_two_joints_not_on_one():
         choose_bound("vertices", nominal.rigid.regressor_model, theta2, 0.03 * np.abs(theta2))
     with pytest.warns(UserWarning, match="not proven over the box"):
         choose_bound("linear", reg1, theta1, 0.1 * theta1)
+
+
+def test_the_nlink_ensemble_of_one_link_arms_is_the_one_link_ensemble():
+    """Ensembles as n = 1: 6 plants of the paper's box through the one-link ensemble (its
+    compiled closed-form kernel) and as pendulum arms through simulate_nlink_ensemble (the
+    generic regressor laws), same fixed step, 1 s. Measured max |de1| 1.8e-15 rad over 500
+    plants and 10 s (benchmarks/one_link_as_nlink.py; that script also measures the cost);
+    1e-12 rad: the two are the same arithmetic up to the order of operations (rounding,
+    ~1e-15 of the O(1) rad signals, grows slowly along a run), while a formula difference
+    (the certified F instead of the vertex one) is measured at >= 1e-4 rad over 1 s."""
+    import dataclasses
+
+    from flexjoint_drake.ensemble import simulate_ensemble
+    from flexjoint_drake.nlink.ensemble import simulate_nlink_ensemble
+    config = KwanYeungConfig(simulation=SimulationOptions(t_final=1.0))
+    lo, hi, rng = config.box.lower, config.box.upper, np.random.default_rng(0)
+    plants = [dataclasses.replace(TRUE_PLANT, **{k: rng.uniform(getattr(lo, k), getattr(hi, k))
+                                                 for k in ("I", "MgL", "J", "k")})
+              for _ in range(6)]
+    one = simulate_ensemble(config, plants, fixed_step=1e-3)       # the study's step
+    nl = simulate_nlink_ensemble(one_link_nlink_config(config), [one_link_arm(p) for p in plants],
+                                 fixed_step=1e-3)
+    assert not one.diverged.any() and not nl.diverged.any()
+    assert np.asarray(nl.e1).shape[:2] == (6, len(one.t))
+    assert np.max(np.abs(np.asarray(one.e1).reshape(6, -1) - np.asarray(nl.e1).reshape(6, -1))) < 1e-12

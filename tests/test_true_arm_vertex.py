@@ -330,7 +330,6 @@ def test_offnominal_two_link_reaching_condition_outside_the_layer(case, choice):
 @pytest.mark.parametrize("case, choice", RUNS)
 def test_offnominal_two_link_sigma_stays_in_the_layer_after_reaching(case, choice):
     res, config, _ = _run("two-link", case, choice, T_FINAL)
-    n = config.n
     delta = _delta(res, config)
     assert all(t is not None and t < 0.05 for t in res.reaching_times)   # measured <= 30 ms
     sig = np.abs(res["sigma"])

@@ -33,8 +33,9 @@ __all__ = ["NLinkConfig", "STARTS"]
 #: Initial states of :attr:`NLinkConfig.start`, as :meth:`NLinkDiagram.create_context` sets them:
 #: ``rest``: q2 = q1 + zd(0) (springs pre-tensioned, eta(0) = 0), motors at rest
 #: (``pretension=True``); ``surface``: also q2' = q1' + zd'(0), so sigma(0) = 0 (a motor
-#: speed step: a torque spike at t = 0; ``on_surface=True``); ``unloaded``: q2 = q1, q2' = 0.
-STARTS = ("rest", "surface", "unloaded")
+#: speed step: a torque spike at t = 0; ``on_surface=True``); ``unloaded``: q2 = q1, q2' = 0;
+#: ``given``: the motors at :attr:`NLinkConfig.q2`, :attr:`NLinkConfig.q2dot` (defaults q1, 0).
+STARTS = ("rest", "surface", "unloaded", "given")
 
 
 def _default_simulation() -> SimulationOptions:
@@ -91,12 +92,16 @@ class NLinkConfig(_Replaceable):
     theta_hat0 : tuple of float, optional
         Initial estimates (Case 2: theta_r/k, Case 1: theta_r, Case 3: the active blocks
         of theta_r/K_i); None: the nominal arm's. Their number is checked by the builder.
-    start : {"rest", "surface", "unloaded"}
+    start : {"rest", "surface", "unloaded", "given"}
         The initial motor state (:data:`STARTS`): ``rest`` pre-tensions the springs,
         q2 = q1 + zd(0), motors at rest; ``surface`` also sets q2' so sigma(0) = 0;
-        ``unloaded``: q2 = q1, q2' = 0. The links start at ``q1`` at rest.
-    q1 : tuple of n float, optional
-        Initial link angles [rad]; None: zeros.
+        ``unloaded``: q2 = q1, q2' = 0; ``given``: q2 = ``q2``, q2' = ``q2dot``. The links
+        start at ``q1`` with speeds ``q1dot``.
+    q1, q1dot : tuple of n float, optional
+        Initial link angles [rad] and speeds [rad/s]; None: zeros.
+    q2, q2dot : tuple of n float, optional
+        Initial motor angles [rad] and speeds [rad/s], with ``start="given"`` only (the
+        other starts set them); None: q2 = q1, q2' = 0.
     simulation : SimulationOptions
         Integration and logging; default ``t_final=2.0`` s, ``accuracy=1e-4``.
     name : str, optional
@@ -117,6 +122,9 @@ class NLinkConfig(_Replaceable):
     theta_hat0: tuple | None = None
     start: str = "rest"
     q1: tuple | None = None
+    q1dot: tuple | None = None
+    q2: tuple | None = None
+    q2dot: tuple | None = None
     simulation: SimulationOptions = field(default_factory=_default_simulation)
     name: str | None = None
     allow_outside_box: bool = False
@@ -144,7 +152,13 @@ class NLinkConfig(_Replaceable):
         set_("theta_hat0", _finite_vector("theta_hat0", self.theta_hat0, None))
         if self.start not in STARTS:
             raise ConfigError(f"start must be one of {STARTS}, got {self.start!r}")
-        set_("q1", _finite_vector("q1", self.q1, n))
+        for name in ("q1", "q1dot", "q2", "q2dot"):
+            set_(name, _finite_vector(name, getattr(self, name), n))
+        if self.start != "given":
+            given = [name for name in ("q2", "q2dot") if getattr(self, name) is not None]
+            if given:
+                raise ConfigError(f"{' and '.join(given)} given with start={self.start!r}, which "
+                                  f"sets the motor state itself: pass start='given'")
         if not isinstance(self.simulation, SimulationOptions):
             raise ConfigError(f"simulation must be a SimulationOptions, got "
                               f"{type(self.simulation).__name__}")
@@ -161,6 +175,14 @@ class NLinkConfig(_Replaceable):
                     f"hold for the plant): {'; '.join(outside[:3])}"
                     + (f"; and {len(outside) - 3} more" if len(outside) > 3 else "")
                     + "; widen the box or pass allow_outside_box=True")
+
+    def initial_state(self) -> dict:
+        """The keyword arguments of :meth:`.diagram.NLinkDiagram.create_context` (and
+        ``set_initial_state``) for this config's start: the one place the start is read."""
+        vector = lambda x: None if x is None else np.array(x)  # noqa: E731
+        return dict(q1=vector(self.q1), q1dot=vector(self.q1dot), q2=vector(self.q2),
+                    q2dot=vector(self.q2dot), on_surface=self.start == "surface",
+                    pretension=self.start == "rest")
 
     def outside_box(self) -> list[str]:
         """The true arm's parameters outside ``box`` (theta_r in the nominal arm's basis, J,
@@ -212,8 +234,14 @@ class NLinkConfig(_Replaceable):
             "nominal_parameters": arm(self.nominal_arm),
             "gains": gains,
             "initial_state": {"start": self.start,
-                              "q1": list(self.q1) if self.q1 is not None else [0.0] * n},
+                              **{name: list(getattr(self, name) or [0.0] * n)
+                                 for name in ("q1", "q1dot")},
+                              **({name: list(getattr(self, name) or default)
+                                  for name, default in (("q2", self.q1 or [0.0] * n),
+                                                        ("q2dot", [0.0] * n))}
+                                 if self.start == "given" else {})},
             "theta_hat0": list(self.theta_hat0) if self.theta_hat0 is not None else None,
+            "allow_outside_box": self.allow_outside_box,
             "trajectories": (None if self.trajectories is None else
                              [dataclasses.asdict(t) for t in self.trajectories]),
             "disturbances": (None if self.disturbances is None else

@@ -120,8 +120,7 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
     context = system.diagram.CreateDefaultContext()
     system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context),
                                 *arms.law_arguments())
-    start = dict(q1=None if config.q1 is None else np.array(config.q1),
-                 on_surface=config.start == "surface", pretension=config.start == "rest")
+    start = config.initial_state()
     system.set_initial_state(context, **start)
 
     def restart(bad):

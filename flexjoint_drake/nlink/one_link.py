@@ -22,9 +22,10 @@ What the translation maps, and where the two paths differ
   (tests/test_one_link_as_nlink.py measures both).
 * k_s, u, sigma, the disturbance bound, V: the same functions (sliding.SlidingController
   with per-joint values, the same DisturbanceSource; the monitor's V is the one-link V).
-* start: NLinkConfig starts the link at rest at q1 and offers three motor states; the
-  one-link InitialState maps onto them only with q1' = 0 and either q2 = q1, q2' = 0
-  ("unloaded", the paper's) or ``on_surface`` ("surface"). Other initial states raise.
+* start: the one-link InitialState (q1, q1', q2, q2', on_surface) is NLinkConfig's q1,
+  q1dot and start "unloaded" (q2 = q1, q2' = 0, the paper's), "surface" (``on_surface``)
+  or "given" (any other q2, q2').
+* allow_outside_box: the same flag (a true plant outside the box is refused otherwise).
 """
 
 from __future__ import annotations
@@ -48,16 +49,14 @@ def one_link_box(box) -> NLinkBox:
                     k0=nom.k, k_lower=lo.k, k_upper=hi.k)
 
 
-def _start(initial) -> str:
-    if initial.q1dot != 0.0:
-        raise ConfigError(f"initial q1dot = {initial.q1dot}: an NLinkConfig starts the links at "
-                          f"rest (q1' = 0)")
+def _start(initial) -> dict:
+    """The one-link InitialState as NLinkConfig's start fields (q1 and q1' are the links')."""
+    links = dict(q1=(initial.q1,), q1dot=(initial.q1dot,))
     if initial.on_surface:
-        return "surface"
+        return dict(links, start="surface")
     if initial.q2 == initial.q1 and initial.q2dot == 0.0:
-        return "unloaded"
-    raise ConfigError(f"initial q2 = {initial.q2}, q2dot = {initial.q2dot}: an NLinkConfig starts "
-                      f"the motors unloaded (q2 = q1, q2' = 0), pre-tensioned or on the surface")
+        return dict(links, start="unloaded")
+    return dict(links, start="given", q2=(initial.q2,), q2dot=(initial.q2dot,))
 
 
 def one_link_nlink_config(config: KwanYeungConfig = KwanYeungConfig(), *,
@@ -86,6 +85,6 @@ def one_link_nlink_config(config: KwanYeungConfig = KwanYeungConfig(), *,
     return NLinkConfig(true_arm=one_link_arm(config.plant, L), nominal_arm=one_link_arm(box.nominal, L),
                        gains=gains, box=one_link_box(box), trajectories=(config.trajectory,),
                        disturbances=(config.disturbance,), theta_hat0=theta_hat0,
-                       start=_start(config.initial), q1=(config.initial.q1,),
-                       simulation=config.simulation)
+                       simulation=config.simulation, allow_outside_box=config.allow_outside_box,
+                       **_start(config.initial))
 

@@ -20,7 +20,7 @@ estimator, reference and sliding controller: every leaf's ``EvalTimeDerivatives`
 :func:`~flexjoint_drake.ensemble.advance_numpy` evaluates them;
 :func:`closed_loop_eigenvalues`) at
 
-- the start state of the run (t = 0; ``config.start``, ``config.q1``), and
+- the start state of the run (t = 0; ``config.initial_state()``), and
 - :data:`STEP_STATES` - 1 states on the reference, t = t_final k / (STEP_STATES - 1),
   k = 1 .. STEP_STATES - 1: q1 = qd(t), q1' = qd'(t) and the motors on the sliding surface
   (q2, q2' with eta = eta' = 0, so sigma = 0: inside the boundary layer, where the sliding
@@ -322,7 +322,6 @@ def closed_loop_eigenvalues(config: NLinkConfig, arms: ArmParameters, times, fd:
     if loop.d != d:
         raise ValueError(f"the loop has {loop.d} states a sample, expected {d}")
     A, system, context = loop.A, loop.system, loop.context
-    q1 = None if config.q1 is None else np.array(config.q1)
     qd_port = system.trajectory.get_output_port(0)
     qd_context = system.trajectory.GetMyContextFromRoot(context)
     probe = np.random.default_rng(7).uniform(0.5, 1.5, d - P)    # the estimates' joint move
@@ -331,8 +330,7 @@ def closed_loop_eigenvalues(config: NLinkConfig, arms: ArmParameters, times, fd:
     for k, t in enumerate(times):
         context.SetTime(float(t))
         if t == 0.0:
-            system.set_initial_state(context, q1=q1, on_surface=config.start == "surface",
-                                     pretension=config.start == "rest")
+            system.set_initial_state(context, **config.initial_state())
         else:
             qd = qd_port.Eval(qd_context)
             system.set_initial_state(context, q1=qd[:n], q1dot=qd[n:2 * n], on_surface=True)
