@@ -17,6 +17,7 @@ last 0.1 s 4.0e-3 .. 6.2e-3 and 1.7e-3 .. 2.4e-3 rad; at the rule's 0.0097 1.0e-
 from __future__ import annotations
 
 import dataclasses
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -150,14 +151,17 @@ def test_two_link_case3_keeps_the_default_layer():
         NLinkGains(case=3, delta="wide").resolved(2, 3)
 
 
-def test_cli_case3_summary_records_the_layer(tmp_path):
+def test_cli_case3_summary_records_the_layer(tmp_path, capsys):
     """`simulate --model two-link --case 3` without --boundary-layer: the run's summary says
-    delta was derived (0.1 on the planar arm) and how; with --boundary-layer it was given."""
+    delta was derived (0.1 on the planar arm) and how, and the terminal says so; with
+    --boundary-layer it was given."""
     import json
 
     from flexjoint_drake.cli import main
     out = ["--t-final", "0.02", "--log-period", "0.01", "--no-plot", "--out", str(tmp_path)]
     assert main(["simulate", "--model", "two-link", "--case", "3", "--name", "auto"] + out) == 0
+    assert re.search(r"boundary layer delta \(derived, flexjoint_drake\.nlink\.layer\): 0\.1, "
+                     r"0\.1 rad/s; the layer loop's stability limits 219, 219", capsys.readouterr().out)
     assert main(["simulate", "--model", "two-link", "--case", "3", "--name", "given",
                  "--boundary-layer", "0.05"] + out) == 0
     runs = json.loads((tmp_path / "summary.json").read_text())["runs"]
