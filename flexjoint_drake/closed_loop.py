@@ -155,21 +155,11 @@ def simulate(config=KwanYeungConfig(), *, name: str | None = None, system=None,
 
 
 def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -> Result:
-    from .nlink.certified import bound_kind
     from .nlink.diagram import simulate_nlink
     opts = config.simulation
     context = system.create_context(**config.initial_state())
     record = config.record(dead_zone=getattr(system.estimator, "dead_zone", None))
-    record["f_bound"] = getattr(system.reference, "f_bound", None)
-    record["bound"] = bound_kind(record["f_bound"])     # "certified" | "first-order" | "vertices"
-    record["certificate_rho"] = getattr(system.reference, "rho", None)   # sampled max rho(E_bar)
-    layer_choice = getattr(system, "layer_choice", None)   # Case 3: delta derived or checked
-    if layer_choice is not None:
-        record["boundary_layer"] = layer_choice.to_dict()
-    d1 = getattr(system, "d1_certificate", None)        # Case 3: D1_hat invertible over the box
-    if d1 is not None:
-        record["d1_hat_invertible"] = d1.method          # "certified" | "sampled"
-        record["d1_hat_certificate"] = d1.record()
+    record.update(system.controller_record())   # F's bound, Case 3's layer and D1 certificate
     result = simulate_nlink(system, opts.t_final, context, accuracy=opts.accuracy,
                             max_step=opts.max_step, integrator=opts.integrator,
                             bounds=opts.divergence, progress=progress, name=name or config.name,

@@ -271,10 +271,8 @@ def run_nlink(args) -> dict:
     print(res.table(), flush=True)
     layer = res.record.get("boundary_layer")
     if layer is not None:             # Case 3: the layer delta chosen or checked per joint
-        limits = ", ".join("-" if x is None else f"{x:.3g}" for x in layer["limit"])
-        print(f"[nlink] boundary layer delta ({layer['method']}, flexjoint_drake.nlink.layer): "
-              f"{', '.join(f'{x:.3g}' for x in layer['delta'])} rad/s; the layer loop's "
-              f"stability limits {limits}", flush=True)
+        from .nlink.layer import LayerChoice
+        print(f"[nlink] {LayerChoice.describe(layer)}", flush=True)
     print(f"[nlink] wrote {csv_path} and run {name!r} in {out / 'summary.json'}")
     if not args.no_plot:
         import matplotlib

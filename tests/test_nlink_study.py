@@ -4,6 +4,7 @@ box, the study files and the command line (flexjoint_drake.study.arms, nlink.unc
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -104,6 +105,14 @@ def test_arm_study_files_and_batch_independence(tmp_path):
     assert np.all(data["K_0"][rows["case2"]] == data["K_1"][rows["case2"]])
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert summary["study"]["boxes"]["case2"]["method"].startswith("interval arithmetic")
+    # what the builder chose, recorded once per case: the certified F; Case 3's derived
+    # layer (0.1 on the planar arm: its limits are far wider) and D1_hat's certificate
+    built = summary["study"]["controllers_built"]
+    assert [built[c]["bound"] for c in ("case1", "case2", "case3")] == ["certified"] * 3
+    assert "boundary_layer" not in built["case2"]
+    layer = built["case3"]["boundary_layer"]
+    assert layer["method"] == "derived" and layer["delta"] == [0.1, 0.1] and layer["wide"] == []
+    assert built["case3"]["d1_hat_invertible"] == "certified"     # the 2-link arm: all q
     assert summary["quantiles"]["case2"]["max_abs_e1_0"]["n"] == 5
     # the reaching condition, per joint and over joints, and its summary: every sampled arm
     # lies in the derived box, so it held (measured violation 0) for every sample and case
@@ -139,6 +148,18 @@ def test_montecarlo_cli_n_link_options_and_study_file(tmp_path, capsys):
     bad.write_text('[study]\nsampels = 3\n')
     assert main(["montecarlo", "--study", str(bad), "--out", str(tmp_path / "y")]) == 2
     assert "unknown [study] key(s) ['sampels']" in capsys.readouterr().err
+
+
+def test_montecarlo_cli_case3_says_its_boundary_layer(tmp_path, capsys):
+    """The study's start-up names Case 3's derived layer, as summary.json records it."""
+    assert main(["montecarlo", "--model", "two-link", "--case", "3", "--samples", "1",
+                 "--t-final", "0.05", "--backend", "serial", "--no-plot", "--no-progress",
+                 "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"case 3: boundary layer delta \(derived, flexjoint_drake\.nlink\.layer\): "
+                     r"0\.1, 0\.1 rad/s", out), out
+    built = json.loads((tmp_path / "summary.json").read_text())["study"]["controllers_built"]
+    assert built["case3"]["boundary_layer"]["delta"] == [0.1, 0.1]
 
 
 def test_simulate_with_uncertainty_and_a_true_arm(tmp_path, capsys):

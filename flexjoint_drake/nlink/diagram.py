@@ -154,6 +154,24 @@ class NLinkDiagram:
     def n(self) -> int:
         return self.plant.n
 
+    def controller_record(self) -> dict:
+        """What the builder chose for the controller, JSON-ready, as single runs and studies
+        record it: ``f_bound`` and ``bound`` ("certified", "first-order" or "vertices"),
+        ``certificate_rho`` (the build-time sampled max rho(E_bar), or None) and, in Case 3,
+        ``boundary_layer`` (:meth:`.layer.LayerChoice.to_dict`), ``d1_hat_invertible`` (how
+        D1_hat's invertibility over the box was established) and ``d1_hat_certificate``."""
+        from .certified import bound_kind
+        f_bound = getattr(self.reference, "f_bound", None)
+        rho = getattr(self.reference, "rho", None)
+        out = {"f_bound": f_bound, "bound": bound_kind(f_bound),
+               "certificate_rho": None if rho is None else float(rho)}
+        if self.layer_choice is not None:
+            out["boundary_layer"] = self.layer_choice.to_dict()
+        if self.d1_certificate is not None:
+            out["d1_hat_invertible"] = self.d1_certificate.method
+            out["d1_hat_certificate"] = self.d1_certificate.record()
+        return out
+
     @property
     def batch_size(self) -> int:
         """Number of arms simulated together (1 for a single run)."""

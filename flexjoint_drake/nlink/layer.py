@@ -173,6 +173,15 @@ class LayerChoice:
     wide: tuple
     A_range: tuple
 
+    @staticmethod
+    def describe(record: dict) -> str:
+        """One line for the terminal from :meth:`to_dict`'s ``record`` (a run's or a
+        study's ``boundary_layer``)."""
+        limits = ", ".join("-" if x is None else f"{x:.3g}" for x in record["limit"])
+        return (f"boundary layer delta ({record['method']}, flexjoint_drake.nlink.layer): "
+                f"{', '.join(f'{x:.3g}' for x in record['delta'])} rad/s; the layer loop's "
+                f"stability limits {limits}")
+
     def to_dict(self) -> dict:
         """JSON-ready (a limit of inf, stable up to the bisection's ceiling, is None)."""
         return dict(delta=self.delta.tolist(),

@@ -211,6 +211,19 @@ class ArmStudySpec:
             derived[case] = derive_fixed_step(config, self.uncertainty, cap=CASE_FIXED_STEPS[case])
         return derived[case]
 
+    def controller_record(self, case: int) -> dict:
+        """What the diagram builder chose for ``case``'s controller
+        (:meth:`~flexjoint_drake.nlink.diagram.NLinkDiagram.controller_record`: the bound F,
+        Case 3's boundary layer and D1_hat certificate), from a one-arm build of the study's
+        config: a function of the spec, the same for every sample. Kept in the spec."""
+        if case not in self.cases:
+            raise ConfigError(f"case {case!r} is not one of the study's cases {list(self.cases)}")
+        records = self.__dict__.setdefault("_controller_records", {})   # frozen: its fields only
+        if case not in records:
+            config, _ = _prepared(self, case)
+            records[case] = build_nlink_ensemble(config, [config.nominal_arm]).controller_record()
+        return records[case]
+
     def to_dict(self) -> dict:
         return {"kind": "n-link", "samples": self.samples, "seed": self.seed, "model": self.model,
                 "cases": list(self.cases), "uncertainty": self.uncertainty.to_dict(),
@@ -222,7 +235,8 @@ class ArmStudySpec:
     def from_dict(cls, d: Mapping) -> "ArmStudySpec":
         d = dict(d)
         d.pop("kind", None)
-        for k in ("fixed_steps", "fixed_step_source", "fixed_step_derivation"):
+        for k in ("fixed_steps", "fixed_step_source", "fixed_step_derivation", "boxes",
+                  "controllers_built", "t_final"):
             d.pop(k, None)
         d["uncertainty"] = Uncertainty(**d["uncertainty"])
         d["cases"] = tuple(d["cases"])
@@ -232,13 +246,15 @@ class ArmStudySpec:
         """The ``study`` entry of ``summary.json``: the resolved specification, how the
         fixed steps were chosen (``fixed_step_source``: ``"given"`` or ``"derived"``;
         ``fixed_step_derivation``: per case :meth:`DerivedStep.to_dict
-        <flexjoint_drake.nlink.step.DerivedStep.to_dict>`, None when given) and the boxes."""
+        <flexjoint_drake.nlink.step.DerivedStep.to_dict>`, None when given), the boxes and
+        what the builder chose per case (``controllers_built``: :meth:`controller_record`)."""
         given = self.fixed_step is not None
         return {**self.to_dict(), "t_final": self.args(self.cases[0]).t_final,
                 "fixed_step_source": "given" if given else "derived",
                 "fixed_step_derivation": None if given else {
                     f"case{c}": self.step_derivation(c).to_dict() for c in self.cases},
-                "boxes": {f"case{c}": _prepared(self, c)[1] for c in self.cases}}
+                "boxes": {f"case{c}": _prepared(self, c)[1] for c in self.cases},
+                "controllers_built": {f"case{c}": self.controller_record(c) for c in self.cases}}
 
     def plot_study(self, out, per, envelopes, summary) -> list[str]:
         from .arm_plots import plot_arm_study
@@ -307,7 +323,11 @@ def prepare(spec: ArmStudySpec) -> dict:
         config, _ = _prepared(spec, c)
         one = sample_arms(config.nominal_arm, spec.uncertainty, c, [spec.sample_seed(0)])[0]
         opts = config.simulation
-        simulate_nlink_ensemble(config.replace(simulation=opts.replace(t_final=opts.log_period)), one)
+        system = build_nlink_ensemble(config, one)
+        # the builder's choices, kept in the spec (controller_record does not build again)
+        spec.__dict__.setdefault("_controller_records", {})[c] = system.controller_record()
+        simulate_nlink_ensemble(config.replace(simulation=opts.replace(t_final=opts.log_period)), one,
+                                system=system)
         times[f"case{c}"] = time.perf_counter() - t0
     return times
 

@@ -204,6 +204,10 @@ def cli_main(a) -> int:
             derived = spec.step_derivation(c)
             print(f"  case {c}: fixed step " + (derived.describe() if derived is not None else
                                                  f"{spec.step(c):g} s (given)"), flush=True)
+            layer = spec.controller_record(c).get("boundary_layer")
+            if layer is not None:
+                from ..nlink.layer import LayerChoice
+                print(f"  case {c}: {LayerChoice.describe(layer)}", flush=True)
         note = getattr(spec.nominal_arm().rigid, "base_note", None)
         if note:
             print(f"  {note} (choose another with --base-link)", flush=True)
