@@ -171,7 +171,7 @@ def _simulate_nlink(config: NLinkConfig, system: NLinkDiagram, name, progress) -
         record["boundary_layer"] = layer_choice.to_dict()
     d1 = getattr(system, "d1_certificate", None)        # Case 3: D1_hat invertible over the box
     if d1 is not None:
-        record["d1_hat_invertible"] = d1.method          # "certified" | "sampled"
+        record["d1_hat_invertible"] = d1.method          # "certified" | "per-configuration"
         record["d1_hat_certificate"] = d1.record()
     result = simulate_nlink(system, opts.t_final, context, accuracy=opts.accuracy,
                             max_step=opts.max_step, integrator=opts.integrator,

@@ -62,8 +62,9 @@ from flexjoint_drake.simulate_options import DEFAULTS, N_LINK
 CHAIN7 = Path(__file__).resolve().parents[1] / "flexjoint_drake" / "rigid" / "data" / "chain7.urdf"
 #: Cases 1, 2: every physical quantity uncertain (Case 1 keeps K at its nominal value: K
 #: known). Case 3 (Craig's law) with the box tests/test_true_arm_vertex.py gives it: D1^ =
-#: K^-1 D must stay invertible over it; on chain7 (D depends on 6 angles) the builder can
-#: only sample that (checked below), not prove it as on the planar arm.
+#: K^-1 D must stay invertible over it; on chain7 (D depends on 6 angles) that is proven per
+#: configuration (at sampled q by the builder, at every q of the run by the estimator; checked
+#: below), not for every q at once as on the planar arm.
 U12 = Uncertainty.parse("mass=0.05,com=0.02,inertia=0.05,J=0.05,K=0.05")
 U3 = Uncertainty.parse("mass=0.02,inertia=0.02,J=0.05,K=0.05")
 T_FINAL = 1.0
@@ -154,8 +155,9 @@ def test_chain7_offset_start_is_outside_the_layer_for_every_arm(case):
     assert all(not np.array_equal(theta[i], theta[j]) for i in range(4) for j in range(i))
     wc = record["worst_corner"]
     assert wc["uncertified_states"] == 0 and wc["ratio"] <= 1.0   # a corner F covers
-    if case == 3:   # D1^'s invertibility over the box: sampled (6 angles), not proven
-        assert system.d1_certificate.method == "sampled"
+    if case == 3:   # D1^'s invertibility over the box: per configuration (6 angles), checked in the run
+        assert system.d1_certificate.method == "per-configuration"
+        assert system.estimator.d1_check is not None and system.estimator.d1_check.calls > 0
     # the offset start: e1(0) = q1(0) - q1d(0) = +/-offset exactly (q1d(0) = 0)
     assert np.array_equal(res.e1[:, 0], np.broadcast_to(config.q1, (4, 7)))
     # at least one joint of every arm starts outside the layer (measured: joints 2, 4, 6 at

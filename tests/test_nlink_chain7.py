@@ -42,9 +42,10 @@ def test_chain7_simulates_and_tracks_with_each_case(tmp_path, case, extra, e1_bo
     # started on the surface at rest: the reaching condition keeps |sigma| <= delta = 0.1
     assert run["max_abs_sigma"] <= 0.1 and run["reaching_time"] == 0.0
     assert run["f_bound"] == "certified" and run["bound"] == "certified"
-    if case == 3:       # D1_hat depends on 6 angles: its invertibility is sampled, not proven
-        assert run["d1_hat_invertible"] == "sampled"
+    if case == 3:       # D1_hat depends on 6 angles: its invertibility is proven per configuration
+        assert run["d1_hat_invertible"] == "per-configuration"
         assert "6 joint angles" in run["d1_hat_certificate"]["reason"]
+        assert run["d1_hat_certificate"]["rho"] < 1.0
     csv = load_trajectory_csv(tmp_path / "c7" / "trajectory.csv")
     assert {"q1_7", "e1_7", "u_7", "sigma_7", "V", "V_dot"} <= set(csv)
     assert np.all(np.isfinite(csv["V"]))

@@ -131,16 +131,18 @@ def test_the_consistency_check_catches_a_broken_proof(arm, monkeypatch, mutation
     assert np.count_nonzero(det < bound) > 0
 
 
-def test_intractable_falls_back_to_sampling_and_says_so(arm):
-    """Too many angles for the grid (here max_joints=0; chain7 has 6): "sampled" with the reason;
-    strict refuses with "not certified"."""
+def test_intractable_falls_back_to_the_per_configuration_certificate(arm):
+    """Too many angles for the grid (here max_joints=0; chain7 has 6): "per-configuration"
+    with the reason; strict refuses with "not certified"; the singular +/-3 %, +/-10 % box
+    fails the per-configuration certificate at sampled q."""
     nominal, reg, mask = arm
     lo, hi = _widened(nominal, mask, 0.02, 0.06)
     cert = craig.certify_invertible_over_box(reg, mask, lo, hi, max_joints=0)
-    assert cert.method == "sampled" and "joint angles" in cert.reason and cert.min_det > 0.0
+    assert cert.method == "per-configuration" and "joint angles" in cert.reason
+    assert cert.rho < 1.0 and cert.samples == 4096 and cert.record()["min_det"] is None
     with pytest.raises(ConfigError, match="not certified"):
         craig.certify_invertible_over_box(reg, mask, lo, hi, max_joints=0, strict=True)
-    with pytest.raises(ConfigError, match="sampled, not certified"):
+    with pytest.raises(ConfigError, match="too wide for the per-configuration certificate"):
         craig.certify_invertible_over_box(reg, mask, *_widened(nominal, mask, 0.03, 0.1), max_joints=0)
 
 

@@ -13,9 +13,9 @@ from ..backend import Backend
 from ..config import ConfigError
 from ..rigid import fast
 from ..rigid.base import ModelError
-from . import certified, fused, model
+from . import certified, d1_certificate, fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
-                    fast_craig_reference_signals, jerk_deviation_linear_diag)
+                    fast_craig_reference_signals, jerk_deviation_linear_diag, widened_bounds)
 from .._drake import freeze_samples
 from .samples import Layout, joint_signals, rows_into
 from .systems import (_blocks, _param, _split, _split_vector, choose_bound, monitor_layouts,
@@ -47,6 +47,13 @@ class Case3EstimatorLaw:
     (a radius; Remark 2) c = dc = 0 while ||[e1; e1']|| <= radius, so theta^' = 0
     there and the reference's theta^'' = 0 (:func:`adaptation_terms`).
     Numeric parameter: [lambda, Kp, Kv (n), gamma_inv, lower, upper (m), P (4 n^2), dead_zone (1)].
+    ``d1_check`` (the builder sets it where D1^'s invertibility over the widened box is
+    proven per configuration, not for every q: chain7): every evaluation of ``theta_hat``
+    first checks that certificate at the measured q1 of each sample
+    (:class:`~.d1_certificate.RuntimeCheck` on the bounds given here, widened by ``band``)
+    and raises :class:`~.certified.CertificateError` (time, q, rho) where it fails. The
+    reference and the monitor use D1^ only at a state whose ``theta_hat`` they read, so
+    every D1^ the loop uses is proven nonsingular.
     Ensembles (``batch_size`` N): the ports and the state stacked as :mod:`.samples`
     describes (theta^ and the four rates m x N each, w N x n).
     """
@@ -54,13 +61,18 @@ class Case3EstimatorLaw:
     system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
 
     def __init__(self, system, regressor, mask, gains: dict, theta_hat0, lower, upper, projection=True,
-                 band=PROJECTION_BAND, *, backend: Backend, batch_size: int = 1):
+                 band=PROJECTION_BAND, *, backend: Backend, batch_size: int = 1,
+                 d1_check: bool = False):
         self.system, self.backend = system, backend
         self.reg, self.n, self.mask = regressor, regressor.n, mask
         self.m = m = int(mask.sum())
         self.N = N = int(batch_size)
         self.projection, self.band = bool(projection), float(band)
         self._band = np.array([self.band])
+        # D1^ invertible over the widened box proven per configuration: checked at every
+        # configuration the estimator is evaluated at (CertificateError where it fails)
+        self.d1_check = (d1_certificate.RuntimeCheck(regressor, mask, *widened_bounds(
+            lower, upper, self.band), backend) if d1_check and self.projection else None)
         # With numba the projection runs in a kernel on the free law's output (half the
         # compiled code: the projection's if_else are ~47 operations per parameter);
         # without it, the projected law records the projection too. The same values.
@@ -123,6 +135,9 @@ class Case3EstimatorLaw:
     def _calc_theta(self, context, output):
         theta = context.get_continuous_state_vector().CopyToVector()
         m, N = self.m, self.N
+        if self.d1_check is not None:      # every use of D1^ (w here, the reference's) is at this q
+            self.d1_check(self._meas.Eval(context)[:self.n * N].reshape(N, self.n),
+                          context.get_time())
         kernel = self.projection and self.backend.kernels
         law = (self._free_law if kernel else self._law).get()
         out = output.get_mutable_value()

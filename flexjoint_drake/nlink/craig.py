@@ -99,7 +99,8 @@ __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
            "dead_zone_radius",
            "craig_reference_signals", "craig_regressors", "fast_craig_reference_signals",
            "jerk_deviation_linear_diag", "case3_theta",
-           "project_rate", "projected_entry", "projection_band", "adaptation_terms", "d1_hat"]
+           "project_rate", "projected_entry", "projection_band", "widened_bounds",
+           "adaptation_terms", "d1_hat"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -251,12 +252,17 @@ def certify_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, se
     argument at fixed q, exact, and a grid over the joint angles D1^ depends on with a
     Lipschitz bound from the determinant's exact trig coefficients) or, where that is not
     tractable (more than ``MAX_JOINTS`` angles, e.g. chain7's 6; more than ``MAX_VERTICES``
-    vertices; T not a trig polynomial) or inconclusive, "sampled": then
-    :func:`check_invertible_over_box` (``samples``, ``seed``) runs and ``reason`` says why.
+    vertices; T not a trig polynomial) or inconclusive, "per-configuration": the
+    per-configuration certificate (:func:`.d1_certificate.certify_at`: D1^ nonsingular for
+    every theta in the box at that q) holds at ``samples`` random configurations (``seed``;
+    and q = 0), ``reason`` says why not "certified", and the run checks the certificate at
+    every configuration it reaches (:class:`.d1_certificate.RuntimeCheck`, in the estimator).
 
     ConfigError "singular" when a grid point and vertex with det D1^ <= 0 is found (a real
-    sign change: D1^ is singular inside the box); with ``strict`` also when the certificate
-    is not obtained ("not certified": inconclusive or intractable) instead of sampling.
+    sign change: D1^ is singular inside the box); ConfigError "too wide for the
+    per-configuration certificate" when that fails at a sampled q (rho(G_bar) >= 1 even
+    after splitting the box: :data:`.d1_certificate.MAX_PIECES` pieces); with ``strict`` also
+    when the all-q certificate is not obtained ("not certified": inconclusive or intractable).
     ``limits``: max_vertices, max_joints, max_grid_points, grid0 of
     :func:`.d1_certificate.certify`.
     """
@@ -274,10 +280,26 @@ def certify_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, se
         return cert
     if strict:
         raise ConfigError(f"Case 3: D1_hat's invertibility over the projection box is not certified "
-                          f"({reason}); narrow the theta_r or K bounds or accept the sampled check")
-    M = _sampled_d1_hat(reg, mask, lower, upper, samples, seed)
-    _check_sampled(M, note=f"sampled, not certified: {reason}")
-    return _d1c.D1Certificate("sampled", float(np.linalg.det(M).min()), reason=reason)
+                          f"for every q ({reason}); narrow the theta_r or K bounds or accept the "
+                          f"per-configuration certificate")
+    # the per-configuration certificate (d1_certificate.certify_at) at sampled configurations;
+    # the run checks it again wherever it goes (d1_certificate.RuntimeCheck)
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-np.pi, np.pi, (samples, reg.n))
+    q[0] = 0.0
+    per = _d1c.certify_at(reg, mask, lower, upper, q)
+    if not np.all(per.ok):
+        k = int(np.argmax(np.where(per.ok, -np.inf, per.radius)))      # the worst failure
+        raise ConfigError(
+            f"Case 3 parameter box too wide for the per-configuration certificate of D1_hat "
+            f"(the all-q proof is not tractable: {reason}): at {np.count_nonzero(~per.ok)} of "
+            f"{samples} sampled configurations, e.g. {_d1c.failure_text(per, k)}; narrow the "
+            f"theta_r or K bounds")
+    return _d1c.D1Certificate(
+        "per-configuration", float("nan"), reason=reason, rho=float(per.rho.max()),
+        radius=float(per.radius[per.pieces == 1].max(initial=0.0)),
+        pieces=int(per.pieces.max()), samples=int(samples),
+        inverse_norm=float(per.inverse_norm.max()))
 
 
 def max_d1_hat_inverse_norm(reg, mask, lower, upper, samples: int = 4096, seed: int = 3) -> float:
@@ -353,6 +375,13 @@ def projection_band(lower, upper, band=PROJECTION_BAND):
     width = upper - lower
     adapt = _la.greater(width, 1e-12 * _la.maximum(1.0, np.abs(upper)))
     return adapt, _la.where(adapt, band * width, 1.0)
+
+
+def widened_bounds(lower, upper, band=PROJECTION_BAND):
+    """(lo_w, hi_w): the box theta^ stays in under the projection, [lower, upper] widened by
+    the band on the adapting parameters (:func:`projection_band`)."""
+    adapt, width = projection_band(lower, upper, band)
+    return lower - np.where(adapt, width, 0.0), upper + np.where(adapt, width, 0.0)
 
 
 def project_rate(theta, raw, lower, upper, adapt, band):

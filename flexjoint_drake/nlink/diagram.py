@@ -145,7 +145,8 @@ class NLinkDiagram:
     #: The sliding port logged at every step of a sgn run (``chatter_step``), or None.
     step_log: object = None
     #: Case 3 with projection: how D1_hat's invertibility over the widened projection box was
-    #: established (:class:`~.d1_certificate.D1Certificate`: "certified" or "sampled"), or None.
+    #: established (:class:`~.d1_certificate.D1Certificate`: "certified" or
+    #: "per-configuration"), or None.
     d1_certificate: object = None
     #: Case 3 with sat: the boundary layer's :class:`~.layer.LayerChoice` (derived or checked).
     layer_choice: object = None
@@ -324,12 +325,13 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     g["P"], _ = craig.lyapunov_matrix(g["kp"], g["kv"], g["Q"])
     g["switching"], g["case"] = gains.switching, 3
     lower, upper = craig.parameter_bounds(mask, box)
-    adapt, band = craig.projection_band(lower, upper)
-    lo_w, hi_w = lower - np.where(adapt, band, 0.0), upper + np.where(adapt, band, 0.0)
+    lo_w, hi_w = craig.widened_bounds(lower, upper)
     certificate = None
     if g["projection"]:                       # theta_hat stays in the widened box [lo_w, hi_w]
-        # proven where tractable (vertices x grid + Lipschitz), else sampled: certificate.method
+        # proven for every q where tractable (vertices x grid + Lipschitz), else
+        # per configuration (at sampled q here, and by the estimator at every q of the run)
         certificate = _box_check(craig.certify_invertible_over_box, reg, mask, lo_w, hi_w)
+    per_q = certificate is not None and certificate.method == "per-configuration"
     # delta: derived ("auto") or checked against the layer's own loop (nlink/layer.py),
     # after D1_hat's invertibility over the box is established
     layer_choice = None
@@ -372,7 +374,8 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
     systems = dict(
         plant=FlexibleJointPlant(law=laws.plant_law(reg, *truth.law_arguments()), backend=backend),
         estimator=AdaptiveEstimator(g, theta_hat0, N, backend=backend, law=laws.estimator_law(
-            reg, mask=mask, lower=lower, upper=upper, projection=g["projection"])),
+            reg, mask=mask, lower=lower, upper=upper, projection=g["projection"],
+            d1_check=per_q)),
         reference=ReferenceGenerator(g, box, N, law=laws.reference_law(reg, mask=mask), backend=backend),
         controller=sliding_controller(g, box, backend=backend, batch_size=N,
                                       detect_reaching=detect_reaching),
