@@ -184,8 +184,12 @@ def advance(system, context, options: SimulationOptions, switching: str = "sat",
     wall = time.perf_counter() - start
     diverged = guard.tripped or failure is not None
     if failure is not None and not guard.tripped:
-        # Which signal went wrong? Check the last state the integrator reached.
-        reason = guard.check(context)
+        # Which signal went wrong? Check the last state the integrator reached (which may
+        # not evaluate either: a CertificateError of the laws there, the failure itself).
+        try:
+            reason = guard.check(context)
+        except RuntimeError:
+            reason = None
         guard.time, guard.reason = context.get_time(), failure + (f" ({reason})" if reason else "")
     return RunOutcome(diverged=diverged, divergence_time=guard.time if diverged else None,
                       divergence_reason=guard.reason if diverged else None, wall_time=wall,

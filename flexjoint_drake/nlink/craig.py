@@ -287,13 +287,15 @@ def certify_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, se
     rng = np.random.default_rng(seed)
     q = rng.uniform(-np.pi, np.pi, (samples, reg.n))
     q[0] = 0.0
-    per = _d1c.certify_at(reg, mask, lower, upper, q)
+    per = _d1c.certify_at(reg, mask, lower, upper, q, stop=True)
     if not np.all(per.ok):
-        k = int(np.argmax(np.where(per.ok, -np.inf, per.radius)))      # the worst failure
+        k = int(np.flatnonzero(~per.ok & (per.pieces > 1))[0])      # failed even split
+        whole = np.count_nonzero(~per.ok | (per.pieces > 1))
         raise ConfigError(
             f"Case 3 parameter box too wide for the per-configuration certificate of D1_hat "
-            f"(the all-q proof is not tractable: {reason}): at {np.count_nonzero(~per.ok)} of "
-            f"{samples} sampled configurations, e.g. {_d1c.failure_text(per, k)}; narrow the "
+            f"(the all-q proof is not tractable: {reason}): rho(G_bar) >= 1 over the whole box "
+            f"at {whole} of {samples} sampled configurations (largest "
+            f"{np.nanmax(per.radius):.4g}), e.g. at {_d1c.failure_text(per, k)}; narrow the "
             f"theta_r or K bounds")
     return _d1c.D1Certificate(
         "per-configuration", float("nan"), reason=reason, rho=float(per.rho.max()),

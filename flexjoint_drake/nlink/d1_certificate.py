@@ -502,26 +502,31 @@ def _split(T1, c, w, max_pieces, norm):
 
 
 def certify_at(reg, mask, lower, upper, q, T=None, max_pieces: int = MAX_PIECES,
-               norm: bool = True, spectral: bool = True) -> PerConfiguration:
+               norm: bool = True, spectral: bool = True, stop: bool = False) -> PerConfiguration:
     """D1^(q, theta) nonsingular for every theta in [lower, upper], at each configuration q
     (s, n) (module doc: "Per configuration"). ``T`` (s, n, n, p): the mass columns at q, if
     already computed (default :func:`mass_columns`); ``norm``: also bound ||D1^^-1||_2;
-    ``spectral``: rho(G_bar) by eigenvalues where certified too (else NaN there).
+    ``spectral``: rho(G_bar) by eigenvalues where certified too (else NaN there); ``stop``:
+    after the first configuration not certified even split, leave the others the whole box
+    fails at unsplit (not certified; the build-time refusal needs one).
     Vectorised over q for the whole box; the pieces of a split, where needed, one q at a time.
     """
     q = np.atleast_2d(np.asarray(q, float))
     T = mass_columns(reg, q) if T is None else np.asarray(T, float)
-    return _certify_blocks(q, T, *box_blocks(mask, lower, upper), max_pieces, norm, spectral)
+    return _certify_blocks(q, T, *box_blocks(mask, lower, upper), max_pieces, norm, spectral, stop)
 
 
-def _certify_blocks(q, T, c, w, max_pieces, norm, spectral):
+def _certify_blocks(q, T, c, w, max_pieces, norm, spectral, stop=False):
     """:func:`certify_at` on the box's (centre, half-width) blocks."""
     rho, Gb, _, inv = _neumann_test(T, c, w, norm)
     pieces = np.ones(len(q), int)
     radius = np.full(len(q), np.nan)
+    failed = False
     for k in np.flatnonzero(~np.isfinite(rho)):
         radius[k] = _perron(Gb[k])[0] if np.all(np.isfinite(Gb[k])) else np.inf
-        rho[k], inv[k], pieces[k] = _split(T[k], c, w, max_pieces, norm)
+        if not failed:
+            rho[k], inv[k], pieces[k] = _split(T[k], c, w, max_pieces, norm)
+            failed = stop and not np.isfinite(rho[k])
     done = pieces == 1
     if spectral and np.any(done):
         radius[done] = np.max(np.abs(np.linalg.eigvals(Gb[done])), axis=-1)
@@ -625,7 +630,7 @@ def failure_text(cert: PerConfiguration, k: int) -> str:
     split = "" if cert.pieces[k] <= 1 else f", still not after splitting the box into {cert.pieces[k]} pieces"
     return (f"q = {q}: D1_hat = K^-1 D is not proven invertible over the (widened) projection box "
             f"at this configuration: the spectral radius of G_bar = sup |(D1_hat - D1c) D1c^-1| "
-            f"over the box is {cert.radius[k]:.4g} >= 1{split}")
+            f"over the box is {cert.radius[k]:.6g} >= 1{split}")
 
 
 class RuntimeCheck:
