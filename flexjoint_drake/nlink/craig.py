@@ -38,20 +38,30 @@ over the product box is attained at a vertex; det > 0 at every vertex is det > 0
 the whole box. Over q, det at each vertex is a trigonometric polynomial in the angles D
 depends on (the planar 2-link arm: q2 only), with exact FFT coefficients that bound
 |d det/dq_j|, so det >= (min over a grid) - L h / 2 > 0 covers the torus. Where that is
-not tractable (chain7: D depends on 6 angles) the builder samples (4096 random q and
-theta, :func:`check_invertible_over_box`, no proof) and says so: the run's summary
-records ``d1_hat_invertible`` "certified" or "sampled". The builder refuses a box where
-det D1^ <= 0 is found. Measured on the planar 2-link arm (K 20, 15): the CLI's
-+/-2 % theta_r, +/-6 % K box certifies (det >= 8.0e-5, 128 vertices, 256 points over q2).
+not tractable (chain7: D depends on 6 angles) the proof is per configuration, as for the
+certified F (:mod:`.certified`): at a fixed q, with the box centre's D1c,
+G_bar = |D1c A - I| + sum_p w_i[p] |T_i^T A| (A ~ D1c^-1) bounds |(D1^ - D1c) A| over the
+whole box elementwise, and rho(G_bar) < 1 (tested as (I - G_bar) u = 1, u > 0,
+G_bar u < u) proves D1^ nonsingular for every theta in the box at that q
+(:func:`.d1_certificate.certify_at`, which splits the box where the whole one fails). The
+builder checks it at 4096 sampled q and refuses the box where it fails; the estimator
+checks it at every configuration the run reaches (CertificateError naming t, q and rho).
+The run's summary records ``d1_hat_invertible`` "certified" or "per-configuration". The
+builder refuses a box where det D1^ <= 0 is found. Measured on the planar 2-link arm
+(K 20, 15): the CLI's +/-2 % theta_r, +/-6 % K box certifies (det >= 8.0e-5, 128
+vertices, 256 points over q2).
 A box of :meth:`Case3Box.around` gives every theta_i component the relative half-width w
 with atanh w = atanh(theta_rel) + atanh(k_rel) (row scalings do not change det's sign), and
 it certifies up to w = 0.0932 (along (2 %, 6 %) x s: s = 1.1674; singular found from
 s = 1.1675, so the certificate is sharp; K only: k_rel 0.0932; at theta_rel 2 %: k_rel
-0.0734). The Neumann-series certificate of
-:mod:`.certified` applied to D1^'s rows (centre D1c, |D1^ - D1c| <= B, rho(|D1c^-1| B) < 1)
-does not hold on these boxes (sampled rho 1.56 on the 2-link arm, 3.9 on chain7): the
-row-wise K scaling, harmless for invertibility, counts as a perturbation there; the
-vertex argument is exact in theta.
+0.0734). The per-configuration certificate (with the splitting) accepts the same widths on
+the 2-link arm at the 4096 sampled q (s = 1.1674, k_rel 0.0932), and on chain7 (K 500)
+s = 1.0107 (the CLI box has a 1 % margin), K only k_rel 0.0807. On the CLI boxes
+rho(G_bar) of the whole box reaches 0.86 on the 2-link arm and 0.998 on chain7 (1.007 at
+one of 1024 other samples, certified there by splitting the box into 7 pieces). Left
+preconditioned (rho(|D1c^-1| B), B the bound on |D1^ - D1c|) it would not hold on them
+(sampled rho 1.56 on the 2-link arm, 3.9 on chain7): the row-wise K scaling, harmless for
+invertibility, counts as a perturbation there (:mod:`.d1_certificate`).
 
 Step 2 (sliding) is the code of Cases 1 and 2 with per-joint nominal
 stiffness K0 and mismatch dK_i = max |K_i - K0_i| over the box:

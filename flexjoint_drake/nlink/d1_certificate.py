@@ -591,19 +591,19 @@ def _neumann_kernel(Tt, c, w, out):
             for j in range(n):
                 acc += Dc[i, j] * A[j, k]
             G[i, k] = abs(acc)
-    B = np.zeros((p, n))
+    B = np.zeros((n, p))
     for i in range(n):                             # + sum_p w_i[p] |(T_i^T A)[p, k]|
-        for q in range(p):
-            B[q, :] = 0.0
-        for j in range(n):                         # B = T_i^T A, row i's p x n
+        B[:, :] = 0.0
+        for j in range(n):                         # B[k] = (T_i^T A)[:, k], contiguous in p
             for k in range(n):
                 a = A[j, k]
                 for q in range(p):
-                    B[q, k] += Tt[j, i, q] * a
-        for q in range(p):
-            if w[i, q] != 0.0:
-                for k in range(n):
-                    G[i, k] += w[i, q] * abs(B[q, k])
+                    B[k, q] += Tt[j, i, q] * a
+        for k in range(n):
+            acc = 0.0
+            for q in range(p):
+                acc += w[i, q] * abs(B[k, q])
+            G[i, k] += acc
     S = np.zeros((n, n + 1))                       # [I - G_bar | 1] -> u
     for i in range(n):
         for k in range(n):
