@@ -106,8 +106,8 @@ def test_where_it_certifies_det_has_one_sign_and_the_norm_bound_holds(which, the
     # same operations in another order: rtol 1e-12 (measured 1.4e-15 on chain7)
     out = np.zeros(1)
     for k in np.flatnonzero(cert.pieces == 1):
-        d1c._neumann_kernel(np.ascontiguousarray(np.swapaxes(T[k], 0, 1)), *d1c.box_blocks(mask, lo, hi),
-                            out)
+        d1c._neumann_kernel(np.ascontiguousarray(np.swapaxes(T[k], 0, 1)),
+                            *d1c.box_blocks(mask, lo, hi), out)
         assert out[0] == pytest.approx(cert.rho[k], rel=1e-12)
 
 

@@ -235,7 +235,7 @@ def check_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, seed
     A sampled check (random q; half the points uniform in the box, half at
     random vertices, plus the all-lower and all-upper corners), not a proof
     that D1^ is invertible on the whole box: :func:`certify_invertible_over_box` proves it
-    where tractable and calls this otherwise (``note`` heads the message's detail).
+    (for every q where tractable, else per configuration; ``note`` heads the message's detail).
     """
     return _check_sampled(_sampled_d1_hat(reg, mask, lower, upper, samples, seed), min_rcond, note)
 

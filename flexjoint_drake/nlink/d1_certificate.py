@@ -74,7 +74,8 @@ maximum over the box is
 
 (the first term is the rounding of the inverse, ~cond(Dc) eps). If rho(G_bar) < 1 then
 rho(E) <= rho(|E|) <= rho(G_bar) < 1 (Perron-Frobenius, monotone on nonnegative matrices),
-so I + E, hence D1^ = (I + E) A^-1, is nonsingular for every theta in the box at this q.
+(|E| <= G_bar holds for every theta in the box) so I + E, hence D1^ = (I + E) A^-1, is
+nonsingular for every theta in the box at this q.
 rho(G_bar) < 1 without eigenvalues, as :mod:`.certified`: solve (I - G_bar) u = 1; u > 0
 iff rho(G_bar) < 1, and then rho(G_bar) <= 1 - 1/max u (Collatz-Wielandt). The test is
 done on the computed u, whatever the solve's rounding: u > 0 and (G_bar u)_i < u_i for
@@ -91,9 +92,9 @@ and rho(|Dc^-1| R) = rho(R |Dc^-1|) >= rho(G) (G <= R |A| elementwise: the absol
 moved inside the sum over j). G keeps the cancellation over j within a row: a change of
 row i along its own centre (theta_i = (1 + e) c_i, the K_i part of the box) is dD A =
 e e_i e_i^T exactly, which G counts as e sum_p |c_i[p] B_i[p, :]| (the sum over p without
-its cancellation), A dD as the full e A e_i (row i of Dc). Measured at 1024 configurations on the
-CLI boxes (+/-2 % theta_r, +/-6 % K, widened): rho(|Dc^-1| R) up to 3.9 on chain7 and 1.56
-on the 2-link arm, rho(G) up to 1.01 and 0.86. Diagonal scalings of D1^ (rows or columns)
+its cancellation), A dD as the full e A e_i (row i of Dc). Measured at 1024 configurations
+on the CLI boxes (+/-2 % theta_r, +/-6 % K, widened): rho(|Dc^-1| R) up to 3.9 on chain7
+and 1.56 on the 2-link arm, rho(G) up to 1.007 and 0.86. Diagonal scalings of D1^ (rows or columns)
 leave both radii unchanged (similar matrices), and normalising each row by its A-weighted
 diagonal only rescales I - G by a positive diagonal (the same test).
 
@@ -142,8 +143,9 @@ class D1Certificate:
 
     ``method`` "certified" (proof: vertices x grid + Lipschitz, module doc) or
     "per-configuration" (below; ``reason`` says why not "certified"). ``min_det``: the
-    proven lower bound on det D1^ over every q and theta in the box. ``vertices``: vertices enumerated; ``grid``: points per joint of
-    ``joints`` (the angles D1^ depends on); ``lipschitz``: max over vertices of the bound
+    proven lower bound on det D1^ over every q and theta in the box. ``vertices``:
+    vertices enumerated; ``grid``: points per joint of ``joints`` (the angles D1^ depends
+    on); ``lipschitz``: max over vertices of the bound
     on |d det / d q_j| per joint of ``joints``; ``slack`` the largest sum_j L_j h / 2;
     ``inverse_norm``: a proven bound on ||D1^^-1||_2 over the box (certified only).
     ``grid_q`` (G^d, d) and ``grid_bound`` (G^d): the grid and min_v (det(g, v) - slack_v)
@@ -627,7 +629,8 @@ def _neumann_kernel(Tt, c, w, out):
 def failure_text(cert: PerConfiguration, k: int) -> str:
     """What failed at configuration k of ``cert``: q, rho(G_bar) and the pieces tried."""
     q = np.array2string(cert.q[k], precision=4)
-    split = "" if cert.pieces[k] <= 1 else f", still not after splitting the box into {cert.pieces[k]} pieces"
+    split = ("" if cert.pieces[k] <= 1 else
+             f", still not after splitting the box into {cert.pieces[k]} pieces")
     return (f"q = {q}: D1_hat = K^-1 D is not proven invertible over the (widened) projection box "
             f"at this configuration: the spectral radius of G_bar = sup |(D1_hat - D1c) D1c^-1| "
             f"over the box is {cert.radius[k]:.6g} >= 1{split}")
@@ -643,6 +646,10 @@ class RuntimeCheck:
     (:func:`.model.mass_and_bias_regressors` on ``backend``), one q at a time; with
     ``backend.kernels`` the whole box's test runs compiled (:func:`_neumann_kernel`), and
     only where it fails the numpy route (:func:`certify_at`, splitting the box, the message).
+    Measured on chain7 Case 3 (CLI box, one sample, compiled laws and kernels; a noisy
+    machine): ~17 us per check (T ~7 us, the kernel ~7 us); one evaluation of the loop's
+    time derivatives 117 -> 147 us (1.26x), the 1 s run of tests/test_nlink_chain7.py
+    0.64 -> 0.70 s (1.09x; 3.6 checks per step). Without kernels: ~70 us per check.
     """
 
     def __init__(self, reg, mask, lower, upper, backend=None, max_pieces: int = MAX_PIECES):

@@ -393,9 +393,9 @@ _BOX_CHECKS: dict = {}
 def _box_check(check, reg, mask, lower, upper):
     """``check(reg, mask, lower, upper)`` (craig.certify_invertible_over_box,
     craig.max_d1_hat_inverse_norm), remembered per box: they depend on the regressor and the
-    box alone, and every Case 3 diagram on a box repeats them (chain7: ~1-3 s of sampled
-    D1_hat; a study builds one per case at start-up, one for its derived fixed step and one
-    per worker and batch size). Keyed by the check itself (a test that replaces it is not
+    box alone, and every Case 3 diagram on a box repeats them (chain7: ~1.5 s of the
+    per-configuration certificate at 4096 q; a study builds one per case at start-up, one
+    for its derived fixed step and one per worker and batch size). Keyed by the check itself (a test that replaces it is not
     answered from before), the regressor object and the arrays' values; a check that
     raises is not remembered."""
     arrays = [np.asarray(a) for a in (mask, lower, upper)]
