@@ -38,20 +38,30 @@ over the product box is attained at a vertex; det > 0 at every vertex is det > 0
 the whole box. Over q, det at each vertex is a trigonometric polynomial in the angles D
 depends on (the planar 2-link arm: q2 only), with exact FFT coefficients that bound
 |d det/dq_j|, so det >= (min over a grid) - L h / 2 > 0 covers the torus. Where that is
-not tractable (chain7: D depends on 6 angles) the builder samples (4096 random q and
-theta, :func:`check_invertible_over_box`, no proof) and says so: the run's summary
-records ``d1_hat_invertible`` "certified" or "sampled". The builder refuses a box where
-det D1^ <= 0 is found. Measured on the planar 2-link arm (K 20, 15): the CLI's
-+/-2 % theta_r, +/-6 % K box certifies (det >= 8.0e-5, 128 vertices, 256 points over q2).
+not tractable (chain7: D depends on 6 angles) the proof is per configuration, as for the
+certified F (:mod:`.certified`): at a fixed q, with the box centre's D1c,
+G_bar = |D1c A - I| + sum_p w_i[p] |T_i^T A| (A ~ D1c^-1) bounds |(D1^ - D1c) A| over the
+whole box elementwise, and rho(G_bar) < 1 (tested as (I - G_bar) u = 1, u > 0,
+G_bar u < u) proves D1^ nonsingular for every theta in the box at that q
+(:func:`.d1_certificate.certify_at`, which splits the box where the whole one fails). The
+builder checks it at 4096 sampled q and refuses the box where it fails; the estimator
+checks it at every configuration the run reaches (CertificateError naming t, q and rho).
+The run's summary records ``d1_hat_invertible`` "certified" or "per-configuration". The
+builder refuses a box where det D1^ <= 0 is found. Measured on the planar 2-link arm
+(K 20, 15): the CLI's +/-2 % theta_r, +/-6 % K box certifies (det >= 8.0e-5, 128
+vertices, 256 points over q2).
 A box of :meth:`Case3Box.around` gives every theta_i component the relative half-width w
 with atanh w = atanh(theta_rel) + atanh(k_rel) (row scalings do not change det's sign), and
 it certifies up to w = 0.0932 (along (2 %, 6 %) x s: s = 1.1674; singular found from
 s = 1.1675, so the certificate is sharp; K only: k_rel 0.0932; at theta_rel 2 %: k_rel
-0.0734). The Neumann-series certificate of
-:mod:`.certified` applied to D1^'s rows (centre D1c, |D1^ - D1c| <= B, rho(|D1c^-1| B) < 1)
-does not hold on these boxes (sampled rho 1.56 on the 2-link arm, 3.9 on chain7): the
-row-wise K scaling, harmless for invertibility, counts as a perturbation there; the
-vertex argument is exact in theta.
+0.0734). The per-configuration certificate (with the splitting) accepts the same widths on
+the 2-link arm at the 4096 sampled q (s = 1.1674, k_rel 0.0932), and on chain7 (K 500)
+s = 1.0107 (the CLI box has a 1 % margin), K only k_rel 0.0807. On the CLI boxes
+rho(G_bar) of the whole box reaches 0.86 on the 2-link arm and 0.998 on chain7 (1.007 at
+one of 1024 other samples, certified there by splitting the box into 7 pieces). Left
+preconditioned (rho(|D1c^-1| B), B the bound on |D1^ - D1c|) it would not hold on them
+(sampled rho 1.56 on the 2-link arm, 3.9 on chain7): the row-wise K scaling, harmless for
+invertibility, counts as a perturbation there (:mod:`.d1_certificate`).
 
 Step 2 (sliding) is the code of Cases 1 and 2 with per-joint nominal
 stiffness K0 and mismatch dK_i = max |K_i - K0_i| over the box:
@@ -99,7 +109,8 @@ __all__ = ["Case3Box", "active_columns", "lyapunov_matrix", "parameter_bounds",
            "dead_zone_radius",
            "craig_reference_signals", "craig_regressors", "fast_craig_reference_signals",
            "jerk_deviation_linear_diag", "case3_theta",
-           "project_rate", "projected_entry", "projection_band", "adaptation_terms", "d1_hat"]
+           "project_rate", "projected_entry", "projection_band", "widened_bounds",
+           "adaptation_terms", "d1_hat"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,7 +235,7 @@ def check_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, seed
     A sampled check (random q; half the points uniform in the box, half at
     random vertices, plus the all-lower and all-upper corners), not a proof
     that D1^ is invertible on the whole box: :func:`certify_invertible_over_box` proves it
-    where tractable and calls this otherwise (``note`` heads the message's detail).
+    (for every q where tractable, else per configuration; ``note`` heads the message's detail).
     """
     return _check_sampled(_sampled_d1_hat(reg, mask, lower, upper, samples, seed), min_rcond, note)
 
@@ -251,12 +262,17 @@ def certify_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, se
     argument at fixed q, exact, and a grid over the joint angles D1^ depends on with a
     Lipschitz bound from the determinant's exact trig coefficients) or, where that is not
     tractable (more than ``MAX_JOINTS`` angles, e.g. chain7's 6; more than ``MAX_VERTICES``
-    vertices; T not a trig polynomial) or inconclusive, "sampled": then
-    :func:`check_invertible_over_box` (``samples``, ``seed``) runs and ``reason`` says why.
+    vertices; T not a trig polynomial) or inconclusive, "per-configuration": the
+    per-configuration certificate (:func:`.d1_certificate.certify_at`: D1^ nonsingular for
+    every theta in the box at that q) holds at ``samples`` random configurations (``seed``;
+    and q = 0), ``reason`` says why not "certified", and the run checks the certificate at
+    every configuration it reaches (:class:`.d1_certificate.RuntimeCheck`, in the estimator).
 
     ConfigError "singular" when a grid point and vertex with det D1^ <= 0 is found (a real
-    sign change: D1^ is singular inside the box); with ``strict`` also when the certificate
-    is not obtained ("not certified": inconclusive or intractable) instead of sampling.
+    sign change: D1^ is singular inside the box); ConfigError "too wide for the
+    per-configuration certificate" when that fails at a sampled q (rho(G_bar) >= 1 even
+    after splitting the box: :data:`.d1_certificate.MAX_PIECES` pieces); with ``strict`` also
+    when the all-q certificate is not obtained ("not certified": inconclusive or intractable).
     ``limits``: max_vertices, max_joints, max_grid_points, grid0 of
     :func:`.d1_certificate.certify`.
     """
@@ -274,10 +290,28 @@ def certify_invertible_over_box(reg, mask, lower, upper, samples: int = 4096, se
         return cert
     if strict:
         raise ConfigError(f"Case 3: D1_hat's invertibility over the projection box is not certified "
-                          f"({reason}); narrow the theta_r or K bounds or accept the sampled check")
-    M = _sampled_d1_hat(reg, mask, lower, upper, samples, seed)
-    _check_sampled(M, note=f"sampled, not certified: {reason}")
-    return _d1c.D1Certificate("sampled", float(np.linalg.det(M).min()), reason=reason)
+                          f"for every q ({reason}); narrow the theta_r or K bounds or accept the "
+                          f"per-configuration certificate")
+    # the per-configuration certificate (d1_certificate.certify_at) at sampled configurations;
+    # the run checks it again wherever it goes (d1_certificate.RuntimeCheck)
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-np.pi, np.pi, (samples, reg.n))
+    q[0] = 0.0
+    per = _d1c.certify_at(reg, mask, lower, upper, q, stop=True)
+    if not np.all(per.ok):
+        k = int(np.flatnonzero(~per.ok & (per.pieces > 1))[0])      # failed even split
+        whole = np.count_nonzero(~per.ok | (per.pieces > 1))
+        raise ConfigError(
+            f"Case 3 parameter box too wide for the per-configuration certificate of D1_hat "
+            f"(the all-q proof is not tractable: {reason}): rho(G_bar) >= 1 over the whole box "
+            f"at {whole} of {samples} sampled configurations (largest "
+            f"{np.nanmax(per.radius):.4g}), e.g. at {_d1c.failure_text(per, k)}; narrow the "
+            f"theta_r or K bounds")
+    return _d1c.D1Certificate(
+        "per-configuration", float("nan"), reason=reason, rho=float(per.rho.max()),
+        radius=float(per.radius[per.pieces == 1].max(initial=0.0)),
+        pieces=int(per.pieces.max()), samples=int(samples),
+        inverse_norm=float(per.inverse_norm.max()))
 
 
 def max_d1_hat_inverse_norm(reg, mask, lower, upper, samples: int = 4096, seed: int = 3) -> float:
@@ -353,6 +387,13 @@ def projection_band(lower, upper, band=PROJECTION_BAND):
     width = upper - lower
     adapt = _la.greater(width, 1e-12 * _la.maximum(1.0, np.abs(upper)))
     return adapt, _la.where(adapt, band * width, 1.0)
+
+
+def widened_bounds(lower, upper, band=PROJECTION_BAND):
+    """(lo_w, hi_w): the box theta^ stays in under the projection, [lower, upper] widened by
+    the band on the adapting parameters (:func:`projection_band`)."""
+    adapt, width = projection_band(lower, upper, band)
+    return lower - np.where(adapt, width, 0.0), upper + np.where(adapt, width, 0.0)
 
 
 def project_rate(theta, raw, lower, upper, adapt, band):
