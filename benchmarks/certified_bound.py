@@ -20,11 +20,11 @@ For the planar 2-link arm and chain7:
    value's ratio (sup over model.jerk_deviation_linear at margin 1, for comparison).
    States where the certificate fails are counted (the law would raise there).
 3. Case 3 (K diagonal): the CLI's box (+/-2 % theta_r, +/-6 % K, K = 500): the same
-   conservatism; and D1_hat's Neumann certificate over the widened projection box (the
-   builder proves D1_hat invertible by craig.certify_invertible_over_box's vertex argument
-   instead, where tractable; chain7 is sampled): rho(|D1c^-1| B) at the sampled
-   configurations, where B bounds the rows' deviations (module doc of certified.py, applied
-   to D1_hat's independent rows).
+   conservatism; and the builder's own check that D1_hat is invertible over the widened
+   projection box (craig.certify_invertible_over_box: the all-q vertex/grid proof where
+   tractable, the 2-link arm; else the per-configuration certificate of d1_certificate at
+   its sampled configurations, chain7): its method on that box and the widest box it
+   accepts, as a multiple of (2 %, 6 %) and for K or theta_r alone (bisection).
 
 The last line of stdout is one JSON object with every figure. Not collected by pytest.
 """
@@ -122,21 +122,41 @@ def conservatism(reg, theta0, rel, k_rel, states, points, dK=None):
             "sup_over_first_order": stats(lin_r)}
 
 
-def d1_hat_certificate(reg, theta0, rel, k_rel, K=500.0):
-    """Sampled max rho(|D1c^-1| B) over Case 3's widened projection box (see module doc)."""
+def _case3_box(reg, theta0, rel, k_rel, K=500.0):
+    """(mask, widened lower, widened upper) of Case 3's projection box around the arm."""
     n = reg.n
     mask = craig.active_columns(reg)
     box = craig.Case3Box.around(theta0, np.ones(n), np.full(n, K), theta_rel=rel, J_rel=0.05,
                                 k_rel=k_rel)
-    lo, hi = craig.parameter_bounds(mask, box)
-    adapt, band = craig.projection_band(lo, hi)
-    lo, hi = lo - np.where(adapt, band, 0.0), hi + np.where(adapt, band, 0.0)
-    c, h = np.zeros(mask.shape), np.zeros(mask.shape)
-    c[mask], h[mask] = (lo + hi) / 2, (hi - lo) / 2
-    _, T = certified.sampled_mass_columns(reg)
-    D1c = np.einsum("sikm,im->sik", T, c)
-    B = np.einsum("sikm,im->sik", np.abs(T), h)
-    return float(certified.spectral_radius(np.abs(np.linalg.inv(D1c)) @ B).max())
+    return (mask, *craig.widened_bounds(*craig.parameter_bounds(mask, box)))
+
+
+def d1_hat_accepts(reg, theta0, rel, k_rel) -> str | None:
+    """The builder's own D1_hat check on the (rel, k_rel) box (craig.certify_invertible_over_box:
+    the all-q proof where tractable, else the per-configuration certificate at its sampled
+    configurations): its method, or None where it refuses the box."""
+    from flexjoint_drake.config import ConfigError
+    try:
+        return craig.certify_invertible_over_box(reg, *_case3_box(reg, theta0, rel, k_rel)).method
+    except ConfigError:
+        return None
+
+
+def d1_hat_widest(reg, theta0, rel, k_rel, rtol=1e-3):
+    """The largest s for which the builder accepts the (s rel, s k_rel) box: bisection on s
+    (the boxes are nested) between an accepted s (from 0.25) and a refused one (doubled
+    from 1 up to 2^10; inf if none is refused)."""
+    lo, hi = 0.25, 1.0
+    if d1_hat_accepts(reg, theta0, lo * rel, lo * k_rel) is None:
+        return None
+    while d1_hat_accepts(reg, theta0, hi * rel, hi * k_rel) is not None:
+        lo, hi = hi, 2.0 * hi
+        if hi > 2.0 ** 10:
+            return float("inf")
+    while hi / lo > 1.0 + rtol:
+        mid = np.sqrt(lo * hi)
+        lo, hi = (mid, hi) if d1_hat_accepts(reg, theta0, mid * rel, mid * k_rel) else (lo, mid)
+    return lo
 
 
 def main():
@@ -171,12 +191,16 @@ def main():
         c3 = conservatism(reg, theta0, 0.02, 0.06, args.states, args.points,
                           dK=np.full(reg.n, 0.06 * 500.0))
         b = c3["bound_over_sup"]
-        d1 = {f"{r}/{k}": d1_hat_certificate(reg, theta0, r, k)
-              for r, k in ((0.02, 0.06), (0.01, 0.05), (0.005, 0.02))}
+        d1 = {"method": d1_hat_accepts(reg, theta0, 0.02, 0.06),
+              "widest_scale_of_2_6": d1_hat_widest(reg, theta0, 0.02, 0.06),
+              "widest_K_rel_theta_fixed_0": d1_hat_widest(reg, theta0, 1e-9, 0.06) * 0.06,
+              "widest_theta_rel_K_fixed_0": d1_hat_widest(reg, theta0, 0.02, 1e-9) * 0.02}
         print(f"  Case 3 (+/-2 %, K +/-6 %): bound/sup min {b['min']:.4f} median {b['median']:.3f} "
-              f"max {b['max']:.3f} | D1_hat certificate rho over the widened projection box: "
-              + ", ".join(f"{k} {v:.3f}" for k, v in d1.items()), flush=True)
-        out[name] = {"widest": w, "case2": rows, "case3": c3, "d1_hat_rho": d1,
+              f"max {b['max']:.3f} | D1_hat over the widened projection box: {d1['method']}; "
+              f"accepted up to {d1['widest_scale_of_2_6']:.4f} x (2 %, 6 %), K alone "
+              f"{d1['widest_K_rel_theta_fixed_0']:.4f}, theta_r alone "
+              f"{d1['widest_theta_rel_K_fixed_0']:.4f}", flush=True)
+        out[name] = {"widest": w, "case2": rows, "case3": c3, "d1_hat": d1,
                      "seconds": time.perf_counter() - t}
     print(json.dumps(out))
 

@@ -66,7 +66,7 @@ from .estimator import adaptation_law, outside_dead_zone
 from .reference import reference_signal
 from .sliding import _sliding_law
 from .tracking import tracking_signals
-from .simulation import DivergenceGuard, make_simulator
+from .simulation import DivergenceGuard, failure_reason, make_simulator
 from .lyapunov import lyapunov_function
 from .testing import rise_after
 
@@ -440,7 +440,7 @@ def advance_ensemble(system, context, opts, switching="sat", restart=None, rates
         try:
             simulator.AdvanceTo(opts.t_final)
         except RuntimeError as exc:  # not expected with fixed steps; recorded, not raised
-            failure = f"integrator failure: {str(exc).splitlines()[0]}"
+            failure = failure_reason(exc)
             break
         new = sorted(set(guard.samples) - guard.ignore)
         if not new or N == 1 or context.get_time() >= opts.t_final:
@@ -646,7 +646,7 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
             h6 = h / 6.0
             x, stage[1] = _rk3_step(x, k1, k2, k3, h6, 4 * h6, stage[1], kernels), x
         except RuntimeError as exc:  # as the Simulator path: recorded, not raised
-            failure = f"integrator failure: {str(exc).splitlines()[0]}"
+            failure = failure_reason(exc)
             break
         t = target
         set_state(t, x)

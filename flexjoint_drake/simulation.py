@@ -154,6 +154,14 @@ class RunOutcome:
     steps: int
 
 
+def failure_reason(exc: BaseException) -> str:
+    """The divergence reason of a run the integrator's ``AdvanceTo`` ended with ``exc``: its
+    first line, labelled by the exception's ``failure_label`` (e.g. a certificate of the
+    laws that fails at a state reached, :class:`~flexjoint_drake.nlink.certified.CertificateError`)
+    or "integrator failure" (step size, non-finite derivative)."""
+    return f"{getattr(exc, 'failure_label', 'integrator failure')}: {str(exc).splitlines()[0]}"
+
+
 def advance(system, context, options: SimulationOptions, switching: str = "sat",
             report=None) -> RunOutcome:
     """Advance ``system`` from ``context`` to ``options.t_final`` under a :class:`DivergenceGuard`.
@@ -180,7 +188,7 @@ def advance(system, context, options: SimulationOptions, switching: str = "sat",
         simulator.Initialize()
         simulator.AdvanceTo(options.t_final)
     except RuntimeError as exc:  # integrator gave up (step size, non-finite derivative)
-        failure = f"integrator failure: {str(exc).splitlines()[0]}"
+        failure = failure_reason(exc)
     wall = time.perf_counter() - start
     diverged = guard.tripped or failure is not None
     if failure is not None and not guard.tripped:

@@ -191,6 +191,7 @@ def test_a_run_reaching_a_configuration_where_it_fails_ends_cleanly(monkeypatch,
     r = simulate_nlink(system, 0.6, system.create_context(q1=[0.0, 0.6], on_surface=True))
     assert r.diverged and 0.05 < r.divergence_time < 0.5
     reason = r.divergence_reason
+    assert reason.startswith("certificate failure: "), reason       # not the integrator's
     assert "at t = " in reason and "q = [" in reason and "spectral radius" in reason, reason
     q2 = float(reason.split("q = [")[1].split("]")[0].split()[1])
     # it stopped at the band's edge (on a grid of 0.0087 rad it fails at |q2| <= 0.2531, not

@@ -87,7 +87,10 @@ BUILD_SAMPLES = 1024
 
 
 class CertificateError(RuntimeError):
-    """The certificate rho(E_bar) < 1 fails at a state reached by a run: no proven F there."""
+    """A certificate of the laws fails at a state reached by a run (rho(E_bar) < 1 for F,
+    or D1_hat's over the box): no proof there. A run it ends reports "certificate failure"."""
+
+    failure_label = "certificate failure"     # simulation.failure_reason
 
 
 def jerk_deviation_certified(T, Yb, Kzdot, theta0, dtheta, dk=0.0, dKzdot=None):
