@@ -199,3 +199,37 @@ def test_a_run_reaching_a_configuration_where_it_fails_ends_cleanly(monkeypatch,
     # at the trajectory's ~1.2 rad/s; measured 0.2584 at t = 0.264 s)
     assert 0.2 < q2 < 0.2618, reason
     assert np.all(np.isfinite(r.signals["e1"])) and r.t[-1] <= r.divergence_time + 1e-12
+
+
+def test_the_runtime_check_uses_the_contexts_projection_bounds(monkeypatch):
+    """The projection box is a numeric parameter: a context whose bounds are wider than the
+    built ones gets its D1_hat checked over *its* box. The 2-link (2 %, 6 %) box passes
+    along the run (the all-q proof holds there up to 1.167x); the same diagram with the
+    context's bounds set to the 1.3x box of the test above stops where |q2| < ~0.25 (a
+    check still on the built bounds lets this run finish: checked by disabling the update)."""
+    _forced_per_configuration(monkeypatch)
+    rigid, reg, mask = _setup("two-link")
+    arm = FlexibleArm(rigid, J=[1.0, 1.0], K=K2)
+    narrow = craig.Case3Box.around(rigid.theta(), arm.J, K2, theta_rel=0.02, J_rel=0.05, k_rel=0.06)
+    wide = craig.Case3Box.around(rigid.theta(), arm.J, K2, theta_rel=0.026, J_rel=0.05, k_rel=0.078)
+    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.0, 0.0)),
+            TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.6, 0.0))]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)       # the layer check's, not ours
+        system = build_nlink_diagram(arm, arm, box=narrow, trajectories=traj, log_period=0.01,
+                                     gains=NLinkGains(case=3, lam=2.0, delta=0.1, gamma_inv=0.005))
+    start = dict(q1=[0.0, 0.6], on_surface=True)
+    assert not simulate_nlink(system, 0.6, system.create_context(**start)).diverged
+    ctx = system.create_context(**start)
+    est = system.estimator
+    values = est.GetMyMutableContextFromRoot(ctx).get_mutable_numeric_parameter(est._p)
+    v = values.get_value().copy()
+    n, m = 2, int(mask.sum())
+    lower, upper = craig.parameter_bounds(mask, wide)
+    v[3 * n + m:3 * n + 2 * m], v[3 * n + 2 * m:3 * n + 3 * m] = lower, upper   # [.., lower, upper, ..]
+    values.SetFromVector(v)
+    assert np.array_equal(est.parameters(est.GetMyContextFromRoot(ctx))["upper"], upper)
+    r = simulate_nlink(system, 0.6, ctx)
+    assert r.diverged and r.divergence_reason.startswith("certificate failure: "), r.divergence_reason
+    q2 = float(r.divergence_reason.split("q = [")[1].split("]")[0].split()[1])
+    assert 0.2 < q2 < 0.2618, r.divergence_reason        # the band of the test above

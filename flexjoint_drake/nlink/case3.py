@@ -50,7 +50,8 @@ class Case3EstimatorLaw:
     ``d1_check`` (the builder sets it where D1^'s invertibility over the widened box is
     proven per configuration, not for every q: chain7): every evaluation of ``theta_hat``
     first checks that certificate at the measured q1 of each sample
-    (:class:`~.d1_certificate.RuntimeCheck` on the bounds given here, widened by ``band``)
+    (:class:`~.d1_certificate.RuntimeCheck` on the context's projection bounds, widened by
+    ``band``)
     and raises :class:`~.certified.CertificateError` (time, q, rho) where it fails. The
     reference and the monitor use D1^ only at a state whose ``theta_hat`` they read, so
     every D1^ the loop uses is proven nonsingular.
@@ -73,6 +74,8 @@ class Case3EstimatorLaw:
         # configuration the estimator is evaluated at (CertificateError where it fails)
         self.d1_check = (d1_certificate.RuntimeCheck(regressor, mask, *widened_bounds(
             lower, upper, self.band), backend) if d1_check and self.projection else None)
+        self._d1_bounds = (np.asarray(lower, float).tobytes()      # the bounds d1_check has
+                           + np.asarray(upper, float).tobytes())
         # With numba the projection runs in a kernel on the free law's output (half the
         # compiled code: the projection's if_else are ~47 operations per parameter);
         # without it, the projected law records the projection too. The same values.
@@ -136,6 +139,12 @@ class Case3EstimatorLaw:
         theta = context.get_continuous_state_vector().CopyToVector()
         m, N = self.m, self.N
         if self.d1_check is not None:      # every use of D1^ (w here, the reference's) is at this q
+            # over the projection box in this context (numeric parameters), widened
+            bounds = _split(context, self._p, self._sizes)[4:6]
+            key = bounds[0].tobytes() + bounds[1].tobytes()
+            if key != self._d1_bounds:
+                self.d1_check.set_bounds(*widened_bounds(*bounds, self.band))
+                self._d1_bounds = key
             self.d1_check(self._meas.Eval(context)[:self.n * N].reshape(N, self.n),
                           context.get_time())
         kernel = self.projection and self.backend.kernels

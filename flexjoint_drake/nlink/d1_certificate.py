@@ -656,10 +656,15 @@ class RuntimeCheck:
         self.reg, self.mask, self.backend = reg, np.asarray(mask, bool), backend
         self.kernels = bool(getattr(backend, "kernels", False))
         self._out = np.zeros(1)
-        self.lower, self.upper = np.array(lower, float), np.array(upper, float)
-        self._blocks = box_blocks(self.mask, self.lower, self.upper)
         self.max_pieces = int(max_pieces)
         self.calls = 0
+        self.set_bounds(lower, upper)
+
+    def set_bounds(self, lower, upper) -> None:
+        """Check over [lower, upper] from now on (the caller's current box: the Case 3
+        estimator passes its context's projection bounds, widened, when they change)."""
+        self.lower, self.upper = np.array(lower, float), np.array(upper, float)
+        self._blocks = box_blocks(self.mask, self.lower, self.upper)
         self._last = None
 
     def __call__(self, q, t=None):
