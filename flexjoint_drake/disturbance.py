@@ -65,18 +65,18 @@ def DisturbanceSource_(T):
             _fill(output, disturbance_bound(*self._params(context)), self.batch_size)
 
         def fused_calcs(self, context) -> dict:
-            """``d(t, out)`` and ``d_bound(out)`` (N n each): the ports' values as functions,
-            the numeric parameters of ``context`` (this system's) bound (the numpy stepper's
-            fused evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+            """``d(t, out)`` and ``d_bound(out)`` (N n each, or any multiple of n): the ports'
+            values as functions, the numeric parameters of ``context`` (this system's) bound
+            (the numpy stepper's fused evaluations,
+            :func:`~flexjoint_drake.ensemble.fused_derivatives` and
+            :func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`)."""
             values = self._params(context)
-            if self.n != 1:
-                raise ValueError("fused calcs are for one joint")
 
             def d(t, out):
-                out[:] = disturbance(*values, t)
+                _write(out, disturbance(*values, t))
 
             def d_bound(out):
-                out[:] = disturbance_bound(*values)
+                _write(out, disturbance_bound(*values))
 
             return {"d": d, "d_bound": d_bound}
 
@@ -111,11 +111,14 @@ def _values(configs) -> list:
 def _fill(output, value, N: int) -> None:
     """The output, N copies of ``value`` (a scalar, or n joints' values): written in place
     for floats, else set (AutoDiffXd...)."""
-    if type(value) is float:
-        output.get_mutable_value()[:] = value
-    elif isinstance(value, np.ndarray) and value.dtype == np.float64:
-        output.get_mutable_value()[:] = np.tile(value, N)
+    if type(value) is float or (isinstance(value, np.ndarray) and value.dtype == np.float64):
+        _write(output.get_mutable_value(), value)
     elif isinstance(value, np.ndarray):
         output.SetFromVector(np.tile(value, N))
     else:
         output.SetFromVector(np.array([value] * N))
+
+
+def _write(out, value) -> None:
+    """``out`` (float), copies of ``value`` (a scalar, or n joints' values) one after another."""
+    out.reshape(-1, np.size(value))[:] = value

@@ -523,7 +523,7 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
     # torque checks (the port's value, without evaluating the diagram), at the current (t, x)
     fused_log = (fused is not None
                  and [p[:3] for p in probes] == [p[:3] for p in _kwan_yeung_probes(system)])
-    scratch = [np.empty(N) for _ in range(4)]
+    scratch = [np.empty(w) for w in width]
 
     def fused_signals(t):
         derivatives.signals(t, x, *scratch)
@@ -572,7 +572,7 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
         torque_due = t >= next_torque
         if torque_due:
             next_torque = t + guard.torque_period
-        u = fused_signals(t)[2] if fused_log else None
+        u = fused_signals(t)[2] if fused_log and torque_due else None
         if (torque_due and u is not None and _within(x, bound, kernels)
                 and np.all(np.abs(u) <= b.torque)):     # (false for NaN)
             # every state and torque within its bound: the guard would find nothing; it

@@ -184,14 +184,12 @@ def SlidingController_(T):
             if self.n > 1:
                 self._calc_joints(context, output)
                 return
-            phi, delta, eps, J0, dJ, Jmax, k0, dk = parameters(context, self._p)
             meas, zd = self._read(self._meas, context), self._read(self._zd, context)
             d_bound = self._read(self._d_bound, context)
             if batch.use_kernel(meas, 5, self.backend.kernels):
-                _sliding_kernel(batch.blocks(meas, 5), batch.blocks(zd, 4), d_bound,
-                                phi, delta, eps, J0, dJ, Jmax, k0, dk, self.switching == "sat",
-                                batch.blocks(output.get_mutable_value(), 6))
+                self._ensemble_law(context)(meas, zd, d_bound, output.get_mutable_value())
                 return
+            phi, delta, eps, J0, dJ, Jmax, k0, dk = parameters(context, self._p)
             u, *rest = sliding_control(unpack(meas, 5), unpack(zd, 4), unpack(d_bound, 1)[0],
                                        phi, delta, eps, J0, dJ, Jmax, k0, dk, self.switching)
             output.SetFromVector(pack((*rest, u)))
@@ -212,9 +210,35 @@ def SlidingController_(T):
             output.SetFromVector(pack((*rest, u)))
 
         def _joints_kernel(self, context, meas, zd, out):
-            _joints_kernel(meas, zd, self._d_bound.Eval(context),
-                           context.get_numeric_parameter(self._p).get_value(), self.n,
-                           self.switching == "sat", out)
+            self._ensemble_law(context)(meas, zd, self._d_bound.Eval(context), out)
+
+        def _ensemble_law(self, context):
+            """``law(meas, zd, d_bound, out)``: the ``sliding`` port's value of a float
+            ensemble with kernels (6 N n, into ``out``) from the input ports' values, with the
+            numeric parameter of ``context`` (this system's) bound: the compiled kernel of
+            one joint (:func:`_sliding_kernel`) or of n (:func:`_joints_kernel`)."""
+            saturate = self.switching == "sat"
+            if self.n == 1:
+                phi, delta, eps, J0, dJ, Jmax, k0, dk = parameters(context, self._p)
+
+                def law(meas, zd, d_bound, out):
+                    _sliding_kernel(batch.blocks(meas, 5), batch.blocks(zd, 4), d_bound, phi,
+                                    delta, eps, J0, dJ, Jmax, k0, dk, saturate,
+                                    batch.blocks(out, 6))
+                return law
+            par, n = context.get_numeric_parameter(self._p).get_value(), self.n
+
+            def law(meas, zd, d_bound, out):
+                _joints_kernel(meas, zd, d_bound, par, n, saturate, out)
+            return law
+
+        def fused_law(self, context):
+            """:meth:`_ensemble_law`, checked: this system's law for the numpy stepper's fused
+            evaluation of n-link ensembles (a float ensemble with kernels, no witness;
+            :func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`), reading the
+            numeric parameter of ``context`` as it is at each call."""
+            require_fused(self, T is float and self.batch_size > 1 and not self.detect_reaching)
+            return self._ensemble_law(context)
 
         def _calc_u(self, context, output):
             W = self.batch_size * self.n

@@ -142,16 +142,23 @@ def DesiredTrajectory_(T):
             if self.n == 1:
                 output.SetFromVector(trajectory_derivatives(self.configs[0], t))
                 return
+            output.SetFromVector(self._joints(t))
+
+        def _joints(self, t):
+            # n joints: the port's value at t, [q1d (n), q1d' (n), ...]
             memo = {}                                   # one segment search per time grid
             rows = [trajectory_derivatives(c, t, memo) for c in self.configs]   # (n, 5)
             kind = float if isinstance(t, float) else object
-            output.SetFromVector(np.array(rows, dtype=kind).T.ravel())
+            return np.array(rows, dtype=kind).T.ravel()
 
         def fused_calcs(self, context=None) -> dict:
-            """``q1d(t, out)`` (5 entries): the one-joint port's value as a function of t (the
-            numpy stepper's fused evaluation, :func:`~flexjoint_drake.ensemble.fused_derivatives`)."""
+            """``q1d(t, out)`` (5 n entries): the port's value as a function of t (the numpy
+            stepper's fused evaluations, :func:`~flexjoint_drake.ensemble.fused_derivatives`
+            and :func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`)."""
             if self.n != 1:
-                raise ValueError("fused calcs are for one joint")
+                def q1d(t, out):
+                    out[:] = self._joints(t)
+                return {"q1d": q1d}
             cfg = self.configs[0]
 
             def q1d(t, out):

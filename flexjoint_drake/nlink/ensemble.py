@@ -28,13 +28,15 @@ from ..backend import Backend
 from ..config import ConfigError
 from ..ensemble import (EnsembleResult, LoopRates, advance_ensemble, advance_numpy,
                         default_stepper, logged_signal, reaching_time_from_log,
-                        reaching_violation)
+                        reaching_violation, state_parts)
 from ..testing import rise_after
 from .config import NLinkConfig
 from .diagram import ArmParameters, NLinkDiagram, build_nlink_diagram
+from .systems import NLinkEstimatorLaw, NLinkMonitorLaw, NLinkPlantLaw, NLinkReferenceLaw
 
 __all__ = ["NLINK_FIXED_STEP", "NLINK_METRIC_NAMES", "NLINK_PER_JOINT", "build_nlink_ensemble",
-           "simulate_nlink_ensemble", "nlink_metrics"]
+           "simulate_nlink_ensemble", "nlink_metrics", "fused_nlink_derivatives",
+           "fused_applies"]
 
 #: Default fixed step [s] of n-link ensembles (RK3).
 NLINK_FIXED_STEP = 1e-4
@@ -84,10 +86,128 @@ def build_nlink_ensemble(config: NLinkConfig, arms, stepper: str = "numpy",
                                backend=backend, detect_reaching=False)
 
 
+def fused_applies(system: NLinkDiagram) -> bool:
+    """Whether :func:`fused_nlink_derivatives` describes ``system``: an ensemble (N > 1) of
+    Case 1 or 2 (their plant, estimator, reference and monitor laws), float, whose
+    controller runs kernels and has no reaching witness."""
+    impls = [getattr(s, "_impl", None) for s in (system.plant, system.estimator,
+                                                  system.reference, system.monitor)]
+    c = system.controller
+    return (system.batch_size > 1 and c.backend.kernels and not c.detect_reaching
+            and all(isinstance(i, k) for i, k in zip(impls, (
+                NLinkPlantLaw, NLinkEstimatorLaw, NLinkReferenceLaw, NLinkMonitorLaw))))
+
+
+def fused_nlink_derivatives(system: NLinkDiagram, context):
+    """``derivatives(t, x, out)`` of a Case 1 / Case 2 n-link ensemble without its ports:
+    the time derivatives ``EvalTimeDerivatives`` gives at (t, x), the numpy stepper's
+    ``fused`` factory (:func:`~flexjoint_drake.ensemble.advance_numpy`).
+
+    Each evaluation calls, in the order the diagram's wires
+    (:data:`~flexjoint_drake.diagram.WIRES`) make them depend on each other, the methods
+    that the systems' port calcs themselves call, on the same values:
+
+        q1d(t), d(t), d_bound (the sources' ``fused_calcs``);
+        measurement rows (:meth:`.NLinkPlantLaw.measurement_rows`: the compiled law) ->
+        adaptation flags (:meth:`.NLinkEstimatorLaw.flags` on its ``tracking``, with a dead
+        zone) -> theta_hat' rows (``rate_rows``) -> the theta_hat port (``theta_port``) ->
+        zd (:meth:`.NLinkReferenceLaw.zd_port`, then its certificate ``check``) -> the
+        sliding port (the controller's ``fused_law``: its compiled kernel) -> the plant's
+        and the estimator's ``time_derivatives`` with their frozen-sample masks,
+
+    so the derivatives are bitwise the ports' (tests/test_nlink_fused_ensemble.py), without
+    Drake's port evaluations and caches and the port-layout copies between the calcs.
+    ``derivatives.signals(t, x, e1, sigma, u, V)``: the logged probes (e1, sigma, u: N n
+    each, V: N, the monitor's ``lyapunov``); ``derivatives.sigma_rate(t, x, s1, s2)``: sigma'
+    as :class:`~flexjoint_drake.ensemble.LoopRates` measures it. The parameters and masks
+    are read once: call again after samples are frozen. Raises ValueError where
+    :func:`fused_applies` is False.
+    """
+    if not fused_applies(system):
+        raise ValueError("fused n-link derivatives need a Case 1 or 2 ensemble (N > 1) whose "
+                         "controller runs kernels without a reaching witness")
+    leaves, (px, ex) = state_parts(system.diagram)
+    if [id(s) for s in leaves] != [id(system.plant), id(system.estimator)]:
+        raise ValueError("fused derivatives: the diagram's state is not [plant, estimator]")
+    plant, est, ref, mon = (s._impl for s in (system.plant, system.estimator, system.reference,
+                                              system.monitor))
+
+    def own(s):
+        return s.GetMyContextFromRoot(context)
+
+    def values(law):
+        return own(law.system).get_numeric_parameter(law._p).get_value().copy()
+
+    N, n, p = system.batch_size, system.n, est.p
+    W = N * n
+    p_values, e_values, r_values, m_values = (values(x) for x in (plant, est, ref, mon))
+    p_rows = plant._params.rows(p_values)
+    p_mask, e_mask = plant.state_mask(own(system.plant)), est.state_mask(own(system.estimator))
+    sliding = system.controller.fused_law(own(system.controller))
+    q1d = system.trajectory.fused_calcs()["q1d"]
+    sources = system.disturbance.fused_calcs(own(system.disturbance))
+    d_bound, d, qd = np.empty(W), np.empty(W), np.empty(5 * n)
+    sources["d_bound"](d_bound)
+    theta, zd, sl = np.empty(2 * p * N), np.empty(4 * W), np.empty(6 * W)
+    adapting = np.ones(N)
+    dead_zone = e_values[-1] > 0.0
+
+    def loop(t, x):
+        """The calcs at (t, x) up to the sliding port (into ``sl``); (measurement rows, the
+        measurement port, the tracking_error port or None)."""
+        q1d(t, qd)
+        meas_rows = plant.measurement_rows(plant._states.rows(x[px]), p_rows)
+        meas = plant._measurements.vector(meas_rows)
+        tracking = est.tracking(meas, qd, e_values) if dead_zone else None
+        flags = est.flags(lambda: tracking, e_values) if dead_zone else adapting
+        est.theta_port(x[ex], est.rate_rows(meas_rows, qd, e_values, lambda: flags), theta)
+        ref.zd_port(meas_rows, qd, ref._thetas.rows(theta), flags, r_values, zd)
+        ref.check(zd, meas_rows, r_values, t)
+        sliding(meas, zd, d_bound, sl)
+        return meas_rows, meas, tracking
+
+    def derivatives(t, x, out):
+        _, meas, _ = loop(t, x)
+        sources["d"](t, d)
+        out[px] = plant.time_derivatives(meas, p_values, sl[5 * W:], d, p_mask)
+        out[ex] = est.time_derivatives(theta, e_mask)
+        return out
+
+    def signals(t, x, e1, sigma, u, V):
+        """The logged probes at (t, x), as the ports give them: e1 (the estimator's
+        tracking_error[:N n]), sigma and u (the controller's sliding, blocks 0 and 5) and V
+        (the monitor's lyapunov[:N])."""
+        _, meas, tracking = loop(t, x)
+        if tracking is None:
+            tracking = est.tracking(meas, qd, e_values)
+        e1[:], sigma[:], u[:] = tracking[:W], sl[:W], sl[5 * W:]
+        V[:] = mon.lyapunov([meas, tracking, theta, sl, p_values], m_values)[:N]
+
+    xdot = np.empty(px.stop - px.start + ex.stop - ex.start)
+
+    def sigma_rate(t, x, s1, s2):
+        """[sigma' (N n)] at (t, x): LoopRates' difference along (t + s, x + s x'), s = 0, s1,
+        s2, with x' the loop's own derivatives (the ports' route's values and operations)."""
+        derivatives(t, x, xdot)
+        vals = []
+        for s in (0.0, s1, s2):
+            if s == 0.0:
+                loop(t, x)           # s = 0: at x itself, as the ports read it
+            else:
+                loop(t + s, x + s * xdot)
+            vals.append(sl[:W].copy())
+        a, b, c = vals
+        return [(4.0 * b - 3.0 * a - c) / (2.0 * s1)]
+
+    derivatives.signals = signals
+    derivatives.sigma_rate = sigma_rate
+    return derivatives
+
+
 def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | None = None,
                             integrator: str = "runge_kutta3", system: NLinkDiagram | None = None,
-                            stepper: str | None = None,
-                            backend: Backend | None = None) -> EnsembleResult:
+                            stepper: str | None = None, backend: Backend | None = None,
+                            fused: bool | None = None) -> EnsembleResult:
     """Simulate one closed loop per arm of ``arms``, all in one diagram (fixed step).
 
     ``config`` supplies everything but the true arms (nominal arm, gains, box, start,
@@ -97,6 +217,11 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
     ``stepper``: ``"numpy"`` (default for RK3) or ``"simulator"`` (Drake's Simulator
     with log sinks; bitwise the same). ``system``: a diagram from
     :func:`build_nlink_ensemble` for the same config, count and stepper, reused.
+    ``fused``: the numpy stepper evaluates the derivatives with
+    :func:`fused_nlink_derivatives` (bitwise the same, without the ports' cost); None:
+    wherever it applies (:func:`fused_applies`: Cases 1 and 2, more than one arm, kernels;
+    Case 3 keeps the ports), True: required (an error where it does not apply), False:
+    through the ports.
 
     Returns an :class:`~flexjoint_drake.ensemble.EnsembleResult`: ``metrics``
     (:data:`NLINK_METRIC_NAMES`, (N,) each, and ``<name>_per_joint`` (N, n)),
@@ -128,11 +253,16 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
 
     W = N * n
     rates = LoopRates(system, [(system.controller, "sliding", 0, W)], opts.log_period)  # sigma'
+    applies = stepper == "numpy" and fused_applies(system)
+    if fused and not applies:
+        raise ValueError("fused derivatives need the numpy stepper and a Case 1 or 2 ensemble "
+                         "(more than one arm) with kernels")
     if stepper == "numpy":
         probes = [(system.estimator, "tracking_error", 0, W), (system.controller, "sliding", 0, W),
                   (system.controller, "sliding", 5, W), (system.monitor, "lyapunov", 0, N)]
         div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
-            system, context, sim_opts, probes, restart, rates)
+            system, context, sim_opts, probes, restart, rates,
+            fused_nlink_derivatives if applies and fused is not False else None)
     else:
         div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts,
                                                        config.gains.switching, restart, rates)
@@ -153,6 +283,7 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
                           steps=steps, wall_time=wall,
                           extra={"fixed_step": h, "integrator": integrator, "stepper": stepper,
                                  "n": n, "case": int(config.gains.case), "delta": delta.copy(),
+                                 "fused": bool(applies and fused is not False),
                                  "boundary_layer": None if system.layer_choice is None
                                  else system.layer_choice.to_dict()})
 

@@ -45,6 +45,11 @@ class Layout:
             self.parts.append((at, int(width), bool(by_sample), row))
             at, row = at + int(width) * self.N, row + int(width)
         self.size, self.width = at, row
+        # Joint signals of one width (measurement, state, zd): each sample's row is a
+        # transposed view of the (count, N, width) port, copied in one numpy call
+        widths = {w for _, w, _, _ in self.parts}
+        self._joints = (len(widths) == 1 and all(b for _, _, b, _ in self.parts)
+                        and self.N > 1 and self.size > 0)
 
     def rows(self, x, out=None) -> np.ndarray:
         """(N, width): row s is sample s's vector (its signals concatenated)."""
@@ -53,6 +58,10 @@ class Layout:
         out = np.empty((N, self.width)) if out is None else out
         if N == 1:
             out[0] = x
+            return out
+        if self._joints:
+            w = self.parts[0][1]
+            out.reshape(N, -1, w)[:] = x.reshape(-1, N, w).transpose(1, 0, 2)
             return out
         for at, w, by_sample, r in self.parts:
             block = x[at:at + w * N]
@@ -64,6 +73,10 @@ class Layout:
         N = self.N
         if N == 1:
             out[:] = np.ravel(rows)
+            return
+        if self._joints:
+            w = self.parts[0][1]
+            out.reshape(-1, N, w)[:] = rows.reshape(N, -1, w).transpose(1, 0, 2)
             return
         for at, w, by_sample, r in self.parts:
             block = out[at:at + w * N]

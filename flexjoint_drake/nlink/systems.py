@@ -192,14 +192,21 @@ class NLinkPlantLaw:
             else:
                 output.SetFromVector(self._measurement(x, values))
             return
-        states, params = self._states.rows(x), self._params.rows(values)
+        out = self.measurement_rows(self._states.rows(x), self._params.rows(values))
+        self._measurements.write(out, output.get_mutable_value())
+
+    def measurement_rows(self, states, params) -> np.ndarray:
+        """The (N, 5n) measurement rows of an ensemble from its (N, 4n) state rows and its
+        (N, p + 2n) parameter rows: the port's calc, and the fused evaluation's
+        (:func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`)."""
+        law = self._law.get()
         out = np.empty((self.N, self._measurements.width))
         if law is not None:
             rows_into(law, (states, params), out)
         else:
             for i in range(self.N):
                 out[i] = self._measurement(states[i], params[i])
-        self._measurements.write(out, output.get_mutable_value())
+        return out
 
     def _measurement(self, x, values):
         """One sample's measurement from its state and [theta_r, J, K] (the numpy route)."""
@@ -219,17 +226,26 @@ class NLinkPlantLaw:
         # The cached measurement port: q1'' is computed once per evaluation (the
         # controller evaluated it already through its inputs). Entry by entry, so the
         # same for a sample alone or in an ensemble.
-        q1, q1dot, q1ddot, q2, q2dot = _blocks(self._meas.Eval(context), self.n * self.N)
-        values = context.get_numeric_parameter(self._p).get_value()
+        derivatives.get_mutable_vector().SetFromVector(self.time_derivatives(
+            self._meas.Eval(context), context.get_numeric_parameter(self._p).get_value(),
+            self._u.Eval(context), self._d.Eval(context), self.state_mask(context)))
+
+    def state_mask(self, context):
+        """The 0/1 mask of the state's entries (4 N n; a frozen sample's 0), None for one arm."""
+        if self._active is None:
+            return None
+        return np.tile(np.repeat(context.get_numeric_parameter(self._active).get_value(), self.n), 4)
+
+    def time_derivatives(self, meas, values, u, d, mask) -> np.ndarray:
+        """[q1', q1'', q2', q2''] (4 N n) from the ``measurement`` port's value, the numeric
+        parameter, the ``u`` and ``d`` ports' and :meth:`state_mask`: entry by entry, so the
+        same for a sample alone or in an ensemble (the calc, and the fused evaluation)."""
+        q1, q1dot, q1ddot, q2, q2dot = _blocks(meas, self.n * self.N)
         W = self.n * self.N
         J, k = values[self.p * self.N:self.p * self.N + W], values[self.p * self.N + W:]
-        u, d = self._u.Eval(context), self._d.Eval(context)
         q2ddot = (u + d - k * (q2 - q1)) / J
         xdot = np.concatenate([q1dot, q1ddot, q2dot, q2ddot])
-        if self._active is not None:
-            xdot = xdot * np.tile(np.repeat(context.get_numeric_parameter(self._active).get_value(),
-                                            self.n), 4)
-        derivatives.get_mutable_vector().SetFromVector(xdot)
+        return xdot if mask is None else xdot * mask
 
     def freeze(self, context, samples) -> None:
         """Stop the dynamics of the given samples of an ensemble (their state is kept)."""
@@ -295,20 +311,31 @@ class NLinkEstimatorLaw:
                                                         prerequisites_of_calc=deps)
 
     def _calc_tracking(self, context, output):
-        # entry by entry (the samples' joints side by side): the same for a sample alone
-        lam, _, _ = _split(context, self._p, (self.n, self.p, 1))
-        meas = _blocks(self._meas.Eval(context), self.n * self.N)
-        output.SetFromVector(tracking_vector(meas, np.tile(_blocks(self._qd.Eval(context), self.n),
-                                                           self.N), np.tile(lam, self.N)))
+        output.SetFromVector(self.tracking(self._meas.Eval(context), self._qd.Eval(context),
+                                           context.get_numeric_parameter(self._p).get_value()))
+
+    def tracking(self, meas, qd, values) -> np.ndarray:
+        """The ``tracking_error`` port's value from the ``measurement`` and ``q1d`` ports' and
+        the numeric parameter: entry by entry (the samples' joints side by side), the same for
+        a sample alone (the calc, and the fused evaluation)."""
+        lam = values[:self.n]
+        return tracking_vector(_blocks(meas, self.n * self.N),
+                               np.tile(_blocks(qd, self.n), self.N), np.tile(lam, self.N))
 
     def _calc_adaptation(self, context, output):
-        dz = context.get_numeric_parameter(self._p).get_value()[-1]
+        values = context.get_numeric_parameter(self._p).get_value()
+        output.SetFromVector(self.flags(lambda: self._tracking.Eval(context), values))
+
+    def flags(self, tracking, values) -> np.ndarray:
+        """The ``adaptation`` port's value (N): 1 while adapting, 0 inside the dead zone;
+        ``tracking()`` gives the ``tracking_error`` port's value (called only with a dead zone)."""
+        dz = values[-1]
         flags = np.ones(self.N)
         if dz > 0.0:
-            e1, e1dot = _blocks(self._tracking.Eval(context), self.N * self.n)[:2]
+            e1, e1dot = _blocks(tracking(), self.N * self.n)[:2]
             by_sample = (self.N, self.n)          # the samples' joints side by side
             flags[:] = outside_dead_zone(e1.reshape(by_sample), e1dot.reshape(by_sample), dz, axis=1)
-        output.SetFromVector(flags)
+        return flags
 
     def _calc_theta(self, context, output):
         values = context.get_numeric_parameter(self._p).get_value()  # [lambda, gamma_inv, dz]
@@ -327,16 +354,33 @@ class NLinkEstimatorLaw:
             else:
                 out[p:] = self._rate(self._meas.Eval(context), self._qd.Eval(context), values)
             return
-        meas, qd = self._measurements.rows(self._meas.Eval(context)), self._qd.Eval(context)
-        rates = np.empty((N, p))
+        rates = self.rate_rows(self._measurements.rows(self._meas.Eval(context)),
+                               self._qd.Eval(context), values,
+                               lambda: self._adaptation.Eval(context))
+        self.theta_port(theta, rates, out)
+
+    def theta_port(self, theta, rates, out) -> np.ndarray:
+        """The ensemble's ``theta_hat`` port [theta_hat (p x N), theta_hat' (p x N)] into
+        ``out`` from the state and the (N, p) :meth:`rate_rows`."""
+        N, p = self.N, self.p
+        out[:p * N] = theta
+        out[p * N:].reshape(p, N)[:] = rates.T
+        return out
+
+    def rate_rows(self, meas, qd, values, flags) -> np.ndarray:
+        """theta_hat' per sample (N, p) from the (N, 5n) measurement rows, the ``q1d`` port's
+        value and the numeric parameter; 0 where ``flags()`` (the ``adaptation`` port's value,
+        asked for only with a dead zone) is 0 (the calc, and the fused evaluation)."""
+        law = self._law.get()
+        rates = np.empty((self.N, self.p))
         if law is not None:
             rows_into(law, (meas, qd, values), rates)
         else:
-            for i in range(N):
+            for i in range(self.N):
                 rates[i] = self._rate(meas[i], qd, values)
         if values[-1] > 0.0:                                               # Remark 2 dead zone
-            rates[self._adaptation.Eval(context) == 0.0] = 0.0
-        out[p * N:].reshape(p, N)[:] = rates.T
+            rates[flags() == 0.0] = 0.0
+        return rates
 
     def _rate(self, meas, qd, values):
         """One sample's theta_hat' = -Gamma^-1 Y^T r (the numpy route)."""
@@ -346,10 +390,19 @@ class NLinkEstimatorLaw:
         return -gamma_inv * self.reg.transpose_times(meas[0], meas[1], v, a, r, backend=self.backend)
 
     def calc_time_derivatives(self, context, derivatives):
-        rates = self._theta.Eval(context)[self.p * self.N:]
-        if self._active is not None:
-            rates = rates * np.tile(context.get_numeric_parameter(self._active).get_value(), self.p)
-        derivatives.get_mutable_vector().SetFromVector(rates)
+        derivatives.get_mutable_vector().SetFromVector(
+            self.time_derivatives(self._theta.Eval(context), self.state_mask(context)))
+
+    def state_mask(self, context):
+        """The 0/1 mask of the state's entries (p N; a frozen sample's 0), None for one arm."""
+        if self._active is None:
+            return None
+        return np.tile(context.get_numeric_parameter(self._active).get_value(), self.p)
+
+    def time_derivatives(self, theta_port, mask) -> np.ndarray:
+        """theta_hat' (p N) from the ``theta_hat`` port's value and :meth:`state_mask`."""
+        rates = theta_port[self.p * self.N:]
+        return rates if mask is None else rates * mask
 
     def freeze(self, context, samples) -> None:
         """Stop adaptation for the given samples of an ensemble."""
@@ -495,29 +548,45 @@ class NLinkReferenceLaw:
                 output.SetFromVector(self._row(meas, qd, th, adapt[0], values))
             self._check(context, output)
             return
-        meas, th = self._measurements.rows(meas), self._thetas.rows(th)
-        out = np.empty((self.N, self._outputs.width))
+        meas_rows = self._measurements.rows(meas)
+        self.zd_port(meas_rows, qd, self._thetas.rows(th), adapt, values, output.get_mutable_value())
+        self.check(output.get_value(), meas_rows, values, context.get_time())
+
+    def zd_port(self, meas, qd, th, adapt, values, out) -> np.ndarray:
+        """The ensemble's ``zd`` port into ``out`` from the (N, 5n) measurement rows, the
+        ``q1d`` port's value, the (N, 2p) theta_hat rows, the ``adaptation`` port's value (N)
+        and the numeric parameter (the calc, and the fused evaluation; each then calls
+        :meth:`check`)."""
+        law = self._law.get()
+        rows = np.empty((self.N, self._outputs.width))
         if law is not None:
-            rows_into(law, (meas, qd, th, adapt[:, None], values, self._law_constants), out)
+            rows_into(law, (meas, qd, th, adapt[:, None], values, self._law_constants), rows)
         else:
             for i in range(self.N):
-                out[i] = self._row(meas[i], qd, th[i], adapt[i], values)
-        self._outputs.write(out, output.get_mutable_value())
-        self._check(context, output)
+                rows[i] = self._row(meas[i], qd, th[i], adapt[i], values)
+        self._outputs.write(rows, out)
+        return out
 
     def _check(self, context, output):
-        # certified F = inf: rho(E_bar) >= 1 at this q; CertificateError naming it
+        meas = self._meas.Eval(context)
+        self.check(output.get_value(), meas.reshape(1, -1) if self.N == 1 else
+                   self._measurements.rows(meas), context.get_numeric_parameter(self._p).get_value(),
+                   context.get_time())
+
+    def check(self, zd, meas, values, t) -> None:
+        """Certified F = inf (in the ``zd`` port's value ``zd``): rho(E_bar) >= 1 at this q;
+        CertificateError naming it (``meas``: the (N, 5n) measurement rows, ``values``: the
+        numeric parameter, ``t`` the time)."""
         if self.f_bound != "certified":
             return
         W = self.n * self.N
-        F = output.get_value()[3 * W:]
+        F = zd[3 * W:]
         if not np.all(np.isfinite(F)):
             i = int(np.flatnonzero(~np.isfinite(F))[0]) // self.n      # the first such sample
-            q1 = self._meas.Eval(context)[i * self.n:(i + 1) * self.n]
+            q1 = meas[i, :self.n]
             F = F[i * self.n:(i + 1) * self.n]
-            certified.check_certified(F, self.reg, q1,
-                                      _split(context, self._p, (self.n, self.n, self.p, self.p))[3],
-                                      self._dtheta, context.get_time(), self.backend)
+            theta0 = _split_vector(values, (self.n, self.n, self.p, self.p))[3]
+            certified.check_certified(F, self.reg, q1, theta0, self._dtheta, t, self.backend)
 
     def _fused_law(self, cr):
         # fused.reference_law's callable for the regressor's CasADi functions ``cr`` (None:
@@ -613,16 +682,22 @@ class NLinkMonitorLaw:
             system.all_input_ports_ticket(), _ticket(system, self._p)})
 
     def _calc(self, context, output):
-        values = context.get_numeric_parameter(self._p).get_value()
+        output.get_mutable_value()[:] = self.lyapunov(
+            [port.Eval(context) for port in self._ports],
+            context.get_numeric_parameter(self._p).get_value())
+
+    def lyapunov(self, inputs, values) -> np.ndarray:
+        """The ``lyapunov`` port's value [V (N), V' (N), term (N)] from the values of the input
+        ports (in :func:`monitor_layouts` order) and the numeric parameter (the calc, and the
+        fused evaluation's logs): one recorded (compiled) call per sample (a batch: CasADi's
+        serial map), or :meth:`sample` per sample."""
         law = self._law.get()
         if law is None:
-            output.SetFromVector(monitor_rows(self, context, values))
-            return
-        # one recorded (compiled) call per sample (a batch: CasADi's serial map)
-        rows = [layout.rows(port.Eval(context)) for layout, port in zip(self._layouts.values(), self._ports)]
+            return _monitor_samples(self, inputs, values)
+        rows = [layout.rows(x) for layout, x in zip(self._layouts.values(), inputs)]
         out = np.empty((self.N, 3))
         rows_into(law, (*rows, values), out)
-        output.get_mutable_value()[:] = out.T.ravel()
+        return out.T.ravel()
 
     def sample(self, values, meas, tr, th, sl, par):
         """[V, V', r^T eta] of one sample from its rows of the five input ports (numpy route)."""
@@ -649,6 +724,11 @@ def monitor_layouts(n: int, N: int, theta_hat: Layout, p: int) -> dict:
 
 def monitor_rows(law, context, values) -> np.ndarray:
     """The ``lyapunov`` port of a monitor law: ``law.sample`` per sample, stacked [V, V', term]."""
-    rows = [layout.rows(port.Eval(context)) for layout, port in zip(law._layouts.values(), law._ports)]
+    return _monitor_samples(law, [port.Eval(context) for port in law._ports], values)
+
+
+def _monitor_samples(law, inputs, values) -> np.ndarray:
+    """:func:`monitor_rows` from the input ports' values ``inputs``."""
+    rows = [layout.rows(x) for layout, x in zip(law._layouts.values(), inputs)]
     out = np.array([law.sample(values, *(r[i] for r in rows)) for i in range(law.N)])
     return out.T.ravel()
