@@ -16,6 +16,18 @@ each path's compilation (cold where the cache is cold); the ratio is taken over 
 This is the measurement behind "the one-link study still runs its own closed forms": the
 n-link path reproduces its trajectories, at the cost this prints. The last line of stdout
 is one JSON object with every figure. Not collected by pytest.
+
+    python benchmarks/one_link_as_nlink.py --fused-vs-ports [--samples 500] [--t-final 10]
+        [--two-link-samples 100 500] [--two-link-t-final 2] [--repeats 3]
+
+measures instead the n-link ensemble's two routes of the derivatives against each other,
+alternated in this process: through the diagram's ports (``fused=False``) and fused
+(nlink.ensemble.fused_nlink_derivatives, the default), for (a) the one-link arm as n = 1
+(``--samples`` plants as above, ``--t-final`` s) and (b) the planar 2-link arm of the tests
+(tests/conftest.py), Case 2, ``--two-link-samples`` copies of its true arm for
+``--two-link-t-final`` s; each at the 1 ms step. Reported per repeat: wall time of each
+route, their ratio (ports / fused) and whether e1 and the metrics are bitwise equal; the
+median ratio over the warm repeats (all but the first).
 """
 
 from __future__ import annotations
@@ -53,7 +65,13 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=500)
     ap.add_argument("--t-final", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--fused-vs-ports", action="store_true",
+                    help="the n-link ensemble's fused route against its ports (see above)")
+    ap.add_argument("--two-link-samples", type=int, nargs="*", default=[100, 500])
+    ap.add_argument("--two-link-t-final", type=float, default=2.0)
     a = ap.parse_args(argv)
+    if a.fused_vs_ports:
+        return fused_vs_ports(a)
     config = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
     plants = paper_plants(config, a.samples)
     nconfig = one_link_nlink_config(config)
@@ -84,6 +102,57 @@ def main(argv=None) -> int:
     print(f"median ratio (warm repeats): {out['median_ratio_warm']:.1f}; "
           f"max |de1| {out['max_de1']:.1e} rad")
     print(json.dumps(out))
+    return 0
+
+
+def _routes(label: str, config, arms, repeats: int) -> dict:
+    """The n-link ensemble of ``arms`` through the ports and fused, alternated ``repeats``
+    times: wall times, ratio, bitwise agreement."""
+    rows = []
+    for rep in range(repeats):
+        times, results = {}, {}
+        for fused in (False, True):
+            t0 = time.perf_counter()
+            results[fused] = simulate_nlink_ensemble(config, arms, fixed_step=STEP, fused=fused)
+            times[fused] = time.perf_counter() - t0
+        a, b = results[False], results[True]
+        same = bool(np.array_equal(a.e1, b.e1, equal_nan=True) and all(
+            np.array_equal(a.metrics[k], b.metrics[k], equal_nan=True) for k in a.metrics))
+        row = dict(repeat=rep, ports_s=times[False], fused_s=times[True],
+                   ratio=times[False] / times[True], bitwise_equal=same,
+                   evaluations=3 * a.steps, fused_route=bool(b.extra["fused"]))
+        rows.append(row)
+        print(f"{label} repeat {rep}: ports {row['ports_s']:6.2f} s   fused {row['fused_s']:6.2f} s"
+              f"   ratio {row['ratio']:4.2f}   bitwise equal {same}", flush=True)
+    warm = rows[1:] or rows
+    return dict(label=label, samples=len(arms) if isinstance(arms, list) else arms.batch_size,
+                repeats=rows, median_ports_s=statistics.median(r["ports_s"] for r in warm),
+                median_fused_s=statistics.median(r["fused_s"] for r in warm),
+                median_ratio_warm=statistics.median(r["ratio"] for r in warm))
+
+
+def fused_vs_ports(a) -> int:
+    """``--fused-vs-ports``: (a) the one-link arm as n = 1, (b) the planar 2-link arm, Case 2."""
+    import os
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+    from conftest import planar_two_link_arms
+    from flexjoint_drake.nlink import NLinkConfig
+
+    warnings.simplefilter("ignore")   # none expected (the vertex bound is a proof for n = 1)
+    config = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
+    arms = [one_link_arm(p) for p in paper_plants(config, a.samples)]
+    parts = [_routes(f"one-link as n=1, N={a.samples}, {a.t_final:g} s",
+                     one_link_nlink_config(config), arms, a.repeats)]
+    nominal, true, box = planar_two_link_arms()
+    two = NLinkConfig(true, nominal, box=box, simulation=SimulationOptions(t_final=a.two_link_t_final))
+    for N in a.two_link_samples:
+        parts.append(_routes(f"2-link Case 2, N={N}, {a.two_link_t_final:g} s", two, [true] * N,
+                             a.repeats))
+    for p in parts:
+        print(f"{p['label']}: ports {p['median_ports_s']:.2f} s, fused {p['median_fused_s']:.2f} s,"
+              f" ratio {p['median_ratio_warm']:.2f} (median of the warm repeats)")
+    print(json.dumps(dict(step=STEP, parts=parts)))
     return 0
 
 

@@ -156,8 +156,17 @@ def DesiredTrajectory_(T):
             stepper's fused evaluations, :func:`~flexjoint_drake.ensemble.fused_derivatives`
             and :func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`)."""
             if self.n != 1:
+                # n joints: the values at the last few times kept (an RK3 step's last stage
+                # time is the next step's first; a log time's rates revisit t)
+                recent: dict = {}
+
                 def q1d(t, out):
-                    out[:] = self._joints(t)
+                    value = recent.get(t)
+                    if value is None:
+                        if len(recent) >= 4:
+                            recent.clear()
+                        value = recent[t] = self._joints(t)
+                    out[:] = value
                 return {"q1d": q1d}
             cfg = self.configs[0]
 
