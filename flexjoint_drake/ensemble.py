@@ -45,7 +45,10 @@ at the log times e1, sigma, u, V (:func:`_closed_loop_log_kernel`) and the rate 
 (:func:`_closed_loop_law`, :func:`_closed_loop_rates`) that the port calcs' kernels
 call, in the wires' order: bitwise the ports' values (tests/test_ensemble_fused.py).
 The wiring is thus stated in :data:`~.diagram.WIRES` and, for this loop, in those
-kernels' call order; the bitwise tests guard the two against each other.
+kernels' call order; the bitwise tests guard the two against each other. The n-link
+ensembles of Cases 1 and 2 have their own ``fused`` factory
+(:func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`: per evaluation, the
+systems' law methods on the sample rows; no multi-step call).
 """
 
 from __future__ import annotations

@@ -10,6 +10,11 @@ function, so each sample's trajectory is bitwise the same whatever batch it is i
 whatever the batch size (tests/test_nlink_ensemble.py). A sample that diverges is
 frozen and reported; the others go on. Cases 1, 2 and 3, any arm.
 
+Cases 1 and 2 (more than one arm, kernels) evaluate the derivatives fused by default
+(:func:`fused_nlink_derivatives`): the same law methods the port calcs call, run on the
+sample rows without Drake's ports, bitwise the ports' results
+(tests/test_nlink_fused_ensemble.py); ``fused=False`` keeps the ports, Case 3 always does.
+
 The fixed step must resolve the fastest pole of the loop (a joint mode, or the boundary
 layer's near -(J0/J) k_s/delta); :data:`NLINK_FIXED_STEP` does for the shipped arms and
 gains from the default ``rest`` start (an ``surface`` start has k_s(0) ~ 1e6: use an
