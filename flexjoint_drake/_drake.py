@@ -61,13 +61,14 @@ def freeze_samples(context, index, samples) -> None:
     context.get_mutable_numeric_parameter(index).SetFromVector(mask)
 
 
-def require_fused(system, ok: bool) -> None:
-    """Raise unless ``system`` can hand its numeric parameters to the numpy stepper's fused
-    evaluation (``fused_parameters``): a float ensemble (more than one sample) of the
-    one-link closed form whose backend runs kernels."""
+def require_fused(system, ok: bool, what: str = "one-link ensemble") -> None:
+    """Raise unless ``system`` can hand its law to the numpy stepper's fused evaluation
+    (``fused_parameters``, ``fused_law``): a float ensemble (more than one sample) of
+    ``what`` (the one-link closed form, or an n-link arm's sliding law without the
+    reaching witness) whose backend runs kernels."""
     if not (ok and system.backend.kernels):
         raise ValueError(f"{system.get_name() or type(system).__name__}: fused calcs need a "
-                         "float one-link ensemble (batch_size > 1) built with kernels")
+                         f"float {what} (batch_size > 1) built with kernels")
 
 
 def parameters(context, index: int, count: int | None = None) -> list:

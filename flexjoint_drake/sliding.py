@@ -237,7 +237,8 @@ def SlidingController_(T):
             evaluation of n-link ensembles (a float ensemble with kernels, no witness;
             :func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`), reading the
             numeric parameter of ``context`` as it is at each call."""
-            require_fused(self, T is float and self.batch_size > 1 and not self.detect_reaching)
+            require_fused(self, T is float and self.batch_size > 1 and not self.detect_reaching,
+                          "ensemble without the reaching witness")
             return self._ensemble_law(context)
 
         def _calc_u(self, context, output):
