@@ -218,6 +218,15 @@ def nlink_config(args, arms=None):
     from .nlink.model import DEFAULT_DELTA, NLinkGains
     for option, value in (("--t-final", args.t_final), ("--log-period", args.log_period)):
         check_real(option, value, "positive", whole_rule=True)
+    # the scalar gains by their option names, before anything is built (NLinkGains checks
+    # them again, by the gains' names, for Python callers)
+    for option, value in (("--lambda", args.lam), ("--phi", args.phi), ("--eps", args.eps),
+                          ("--boundary-layer", args.boundary_layer), ("--kp", args.kp),
+                          ("--kv", args.kv)):
+        if value is not None and not isinstance(value, str):
+            check_real(option, value, "positive", whole_rule=True)
+    for value in np.ravel([] if args.gamma_inv is None else args.gamma_inv):
+        check_real("--gamma-inv", value, "positive", whole_rule=True)
     nominal, true, box = _arms(args) if arms is None else arms
     n, K = nominal.n, np.asarray(nominal.K, float)
     kd = _kd(args, nominal)

@@ -488,6 +488,13 @@ def test_cli_nlink_bad_input_exits_2(tmp_path, capsys):
     assert "--motor-inertia takes 1 or 2 values" in capsys.readouterr().err
     assert main(["simulate", "--model", "two-link", "--stiffness", "-1"] + out) == 2
     assert "--stiffness must be finite and > 0" in capsys.readouterr().err
+    # the gains by their option names, before anything is built or simulated
+    for option, value in (("--boundary-layer", "nan"), ("--phi", "-1"), ("--lambda", "0"),
+                          ("--gamma-inv", "0"), ("--kv", "nan")):
+        assert main(["simulate", "--model", "two-link", "--case", "3", option, value] + out) == 2
+        captured = capsys.readouterr()
+        assert f"{option} must be finite and > 0" in captured.err, (option, captured.err)
+        assert "simulating" not in captured.out
 
 
 def step_by_step_reference_signals(reg, meas, qd, lam, k_D, gamma_inv, theta_hat, theta_hat_dot, j0):
