@@ -29,6 +29,9 @@ sigma, u (2.7), k_s (inequality after 2.7)  sliding.SlidingController (per joint
 V, V' (2.9) (Case 2: divided by k)         systems.NLinkMonitorLaw
 Case 3: (2.16) zd, (2.23) + projection,     case3.Case3ReferenceLaw, case3.Case3EstimatorLaw,
 (2.21) V, (2.24) V', P from Q               case3.Case3MonitorLaw, craig.lyapunov_matrix
+Case 3: D1_hat invertible over the box      d1_certificate.certify (every q),
+                                            d1_certificate.certify_at (per configuration)
+Case 3: boundary layer delta per joint      layer.choose_case3_layer
 closed loop                                 config.NLinkConfig with flexjoint_drake.simulate;
                                             diagram.build_nlink_diagram, simulate_nlink
 N arms in one diagram (ensembles)           ensemble.simulate_nlink_ensemble with
