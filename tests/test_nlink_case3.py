@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 
 from flexjoint_drake.config import ConfigError, TrajectoryConfig
-from flexjoint_drake.nlink import NLinkGains, build_nlink_diagram, case3, craig, simulate_nlink
+from flexjoint_drake.nlink import NLinkGains, build_nlink_diagram, craig, simulate_nlink
 from flexjoint_drake.nlink import model as nmodel
 from flexjoint_drake.rigid import FlexibleArm, MultibodyArm, PlanarTwoLinkParameters, planar_two_link_urdf
 from flexjoint_drake.rigid.regressor import sample_points
+from flexjoint_drake.nlink.systems import _split
 from flexjoint_drake.nlink.verification import port_reader, rate_along_loop
 
 NOM = PlanarTwoLinkParameters()
@@ -357,7 +358,7 @@ def test_fused_case3_reference_equals_the_step_by_step_route(arms):
     for _ in range(4):
         ctx = _random_context(system, rng, box)
         rc = ref.GetMyContextFromRoot(ctx)
-        kp, kv, gi, theta0, K0, P = case3._split(rc, ref._p, ref._sizes)
+        kp, kv, gi, theta0, K0, P = _split(rc, ref._p, ref._sizes)
         P = P.reshape(2 * n, 2 * n)
         meas = port_reader(system, "plant", "measurement")(ctx).reshape(5, n)
         qd = port_reader(system, "trajectory", "q1d")(ctx).reshape(5, n)

@@ -16,15 +16,14 @@ from ..rigid.base import ModelError
 from . import certified, d1_certificate, fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
                     fast_craig_reference_signals, jerk_deviation_linear_diag, widened_bounds)
-from .._drake import freeze_samples
 from .samples import Layout, joint_signals, rows_into
-from .systems import (_blocks, _param, _split, _split_vector, choose_bound, monitor_layouts,
-                      monitor_rows, tracking_vector)
+from .systems import (EstimatorState, _blocks, _param, _split_vector,
+                      check_certified_F, choose_bound, monitor_layouts, monitor_rows)
 
 __all__ = ["Case3EstimatorLaw", "Case3ReferenceLaw", "Case3MonitorLaw"]
 
 
-class Case3EstimatorLaw:
+class Case3EstimatorLaw(EstimatorState):
     """theta^ (Case 3, Craig's law (2.23) with projection) as continuous state.
 
     .. pydrake_system::
@@ -67,6 +66,7 @@ class Case3EstimatorLaw:
         self.system, self.backend = system, backend
         self.reg, self.n, self.mask = regressor, regressor.n, mask
         self.m = m = int(mask.sum())
+        self.estimates = m          # EstimatorState: theta^ and its rate, m x N each
         self.N = N = int(batch_size)
         self.projection, self.band = bool(projection), float(band)
         self._band = np.array([self.band])
@@ -112,79 +112,97 @@ class Case3EstimatorLaw:
 
     def parameters(self, context) -> dict:
         """lam, kp, kv, gamma_inv, lower, upper, P from ``context``."""
+        return self._parameters(context.get_numeric_parameter(self._p).get_value())
+
+    def _parameters(self, values) -> dict:
+        # parameters() from the numeric parameter's value
         n = self.n
-        v = _split(context, self._p, self._sizes)
+        v = _split_vector(values, self._sizes)
         return dict(zip(("lam", "kp", "kv", "gamma_inv", "lower", "upper"), v[:6]), P=v[6].reshape(2 * n, 2 * n),
                     dead_zone=float(v[7][0]))
 
     def terms(self, context, sample: int = 0) -> dict:
         """:func:`~.craig.adaptation_terms` of one sample at ``context``."""
-        n, g = self.n, self.parameters(context)
         meas = self._measurements.rows(self._meas.Eval(context))[sample]
         theta = context.get_continuous_state_vector().CopyToVector().reshape(self.m, self.N)[:, sample]
+        return self._terms(meas, self._qd.Eval(context), theta,
+                           context.get_numeric_parameter(self._p).get_value())
+
+    def _terms(self, meas, qd, theta, values) -> dict:
+        # terms() of one sample from its measurement row, q1d, its theta^ and the parameter
+        n, g = self.n, self._parameters(values)
         return adaptation_terms(self.reg, self.mask, _blocks(meas, n),
-                                _blocks(self._qd.Eval(context), n), g["kp"], g["kv"], g["P"],
+                                _blocks(qd, n), g["kp"], g["kv"], g["P"],
                                 theta, g["gamma_inv"],
                                 g["lower"], g["upper"], self.band, self.projection, g["dead_zone"],
                                 backend=self.backend)
 
     def _calc_tracking(self, context, output):
-        # entry by entry (the samples' joints side by side): the same for a sample alone
-        lam = _split(context, self._p, self._sizes)[0]
-        meas = _blocks(self._meas.Eval(context), self.n * self.N)
-        output.SetFromVector(tracking_vector(meas, np.tile(_blocks(self._qd.Eval(context), self.n),
-                                                           self.N), np.tile(lam, self.N)))
+        output.SetFromVector(self.tracking(self._meas.Eval(context), self._qd.Eval(context),
+                                           context.get_numeric_parameter(self._p).get_value()))
 
     def _calc_theta(self, context, output):
+        meas, qd = self._meas.Eval(context), self._qd.Eval(context)
+        values = context.get_numeric_parameter(self._p).get_value()
+        self.check(meas, values, context.get_time())
         theta = context.get_continuous_state_vector().CopyToVector()
-        m, N = self.m, self.N
-        if self.d1_check is not None:      # every use of D1^ (w here, the reference's) is at this q
-            # over the projection box in this context (numeric parameters), widened
-            bounds = _split(context, self._p, self._sizes)[4:6]
-            key = bounds[0].tobytes() + bounds[1].tobytes()
-            if key != self._d1_bounds:
-                self.d1_check.set_bounds(*widened_bounds(*bounds, self.band))
-                self._d1_bounds = key
-            self.d1_check(self._meas.Eval(context)[:self.n * N].reshape(N, self.n),
-                          context.get_time())
+        m, out = self.m, output.get_mutable_value()
         kernel = self.projection and self.backend.kernels
         law = (self._free_law if kernel else self._law).get()
-        out = output.get_mutable_value()
-        out[:m * N] = theta
-        if law is None:             # the numpy route, sample by sample
-            rows = np.array([self._terms_row(context, i) for i in range(N)])
-            self._rates.write(rows, out[m * N:])
-            return
-        values = context.get_numeric_parameter(self._p).get_value()
-        lower, upper = _split(context, self._p, self._sizes)[4:6]
-        if N == 1:                  # the same, recorded as one (compiled) call (fused.py)
-            law.into((self._meas.Eval(context), self._qd.Eval(context), values, theta, self._band),
-                     out[m:])
+        if self.N == 1 and law is not None:    # one recorded (compiled) call (fused.py)
+            out[:m] = theta
+            law.into((meas, qd, values, theta, self._band), out[m:])
             if kernel:              # the projection, in place (_projection_kernel)
+                lower, upper = _split_vector(values, self._sizes)[4:6]
                 _projection_kernel(theta, lower, upper, self.band, out[m:])
             return
+        self.theta_port(theta, self.rate_rows(self._measurements.rows(meas), qd, values, theta), out)
+
+    def check(self, meas, values, t) -> None:
+        """The per-configuration D1^ certificate (``d1_check``; nothing without it) at the
+        measured q1 of every sample, over the projection box of the numeric parameter's value
+        ``values`` widened by the band (``meas``: the ``measurement`` port's value, ``t``
+        the time): every use of D1^ (w here, the reference's) is at this q. The ``theta_hat``
+        calc's first step, and the fused evaluation's."""
+        if self.d1_check is None:
+            return
+        bounds = _split_vector(values, self._sizes)[4:6]
+        key = bounds[0].tobytes() + bounds[1].tobytes()
+        if key != self._d1_bounds:
+            self.d1_check.set_bounds(*widened_bounds(*bounds, self.band))
+            self._d1_bounds = key
+        self.d1_check(meas[:self.n * self.N].reshape(self.N, self.n), t)
+
+    def rate_rows(self, meas, qd, values, theta) -> np.ndarray:
+        """The (N, 4m + n) rows [theta^', raw rate, c, dc, w] per sample from the (N, 5n)
+        measurement rows, the ``q1d`` port's value, the numeric parameter and the state
+        theta^ (m x N): the compiled law per sample (the free law and the projection's
+        kernel where kernels are on), else :meth:`terms` per sample (the calc, and the fused
+        evaluation)."""
+        m, N = self.m, self.N
+        kernel = self.projection and self.backend.kernels
+        law = (self._free_law if kernel else self._law).get()
         thetas = theta.reshape(m, N).T
+        if law is None:             # the numpy route, sample by sample
+            return np.array([self._terms_row(meas[i], qd, thetas[i], values) for i in range(N)])
         rows = np.empty((N, self._rates.width))
-        rows_into(law, (self._measurements.rows(self._meas.Eval(context)), self._qd.Eval(context),
-                        values, thetas, self._band), rows)
+        rows_into(law, (meas, qd, values, thetas, self._band), rows)
         if kernel:
+            lower, upper = _split_vector(values, self._sizes)[4:6]
             for i in range(N):
                 _projection_kernel(np.ascontiguousarray(thetas[i]), lower, upper, self.band, rows[i])
-        self._rates.write(rows, out[m * N:])
+        return rows
 
-    def _terms_row(self, context, sample):
-        t = self.terms(context, sample)
+    def theta_port(self, theta, rows, out) -> np.ndarray:
+        """The ``theta_hat`` port [theta^ (m x N), then :meth:`rate_rows`' signals stacked]
+        into ``out`` from the state and the rows."""
+        out[:self.m * self.N] = theta
+        self._rates.write(rows, out[self.m * self.N:])
+        return out
+
+    def _terms_row(self, meas, qd, theta, values):
+        t = self._terms(meas, qd, theta, values)
         return np.concatenate([t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]])
-
-    def calc_time_derivatives(self, context, derivatives):
-        rates = self._theta.Eval(context)[self.m * self.N:2 * self.m * self.N]
-        if self._active is not None:
-            rates = rates * np.tile(context.get_numeric_parameter(self._active).get_value(), self.m)
-        derivatives.get_mutable_vector().SetFromVector(rates)
-
-    def freeze(self, context, samples) -> None:
-        """Stop adaptation for the given samples of an ensemble."""
-        freeze_samples(context, self._active, samples)
 
 
 def case3_theta_layout(m: int, n: int, N: int) -> Layout:
@@ -296,39 +314,39 @@ class Case3ReferenceLaw:
         return np.concatenate([s["zd"], s["zd_dot"], s["zd_ddot0"], s["F"]])
 
     def _calc(self, context, output):
-        law = self._law.get()
         meas, qd, th = self._meas.Eval(context), self._qd.Eval(context), self._theta.Eval(context)
         values = context.get_numeric_parameter(self._p).get_value()
         if self.N == 1:
+            law = self._law.get()
             if law is not None:                           # one recorded (compiled) call
                 law.into((meas, qd, th, values, self._law_constants), output.get_mutable_value())
             else:
                 output.SetFromVector(self._row(meas, qd, th, values))
-            self._check(context, output)
+            self.check(output.get_value(), meas.reshape(1, -1), values, context.get_time())
             return
-        meas, th = self._measurements.rows(meas), self._thetas.rows(th)
-        out = np.empty((self.N, self._outputs.width))
+        meas_rows = self._measurements.rows(meas)
+        self.zd_port(meas_rows, qd, self._thetas.rows(th), values, output.get_mutable_value())
+        self.check(output.get_value(), meas_rows, values, context.get_time())
+
+    def zd_port(self, meas, qd, th, values, out) -> np.ndarray:
+        """The ensemble's ``zd`` port into ``out`` from the (N, 5n) measurement rows, the
+        ``q1d`` port's value, the (N, 5m + n) theta_hat rows and the numeric parameter (the
+        calc, and the fused evaluation; each then calls :meth:`check`)."""
+        law = self._law.get()
+        rows = np.empty((self.N, self._outputs.width))
         if law is not None:
-            rows_into(law, (meas, qd, th, values, self._law_constants), out)
+            rows_into(law, (meas, qd, th, values, self._law_constants), rows)
         else:
             for i in range(self.N):
-                out[i] = self._row(meas[i], qd, th[i], values)
-        self._outputs.write(out, output.get_mutable_value())
-        self._check(context, output)
+                rows[i] = self._row(meas[i], qd, th[i], values)
+        self._outputs.write(rows, out)
+        return out
 
-    def _check(self, context, output):
-        # certified F = inf: rho(E_bar) >= 1 at this q; CertificateError naming it
-        if self.f_bound != "certified":
-            return
-        W = self.n * self.N
-        F = output.get_value()[3 * W:]
-        if not np.all(np.isfinite(F)):
-            i = int(np.flatnonzero(~np.isfinite(F))[0]) // self.n      # the first such sample
-            q1 = self._meas.Eval(context)[i * self.n:(i + 1) * self.n]
-            F = F[i * self.n:(i + 1) * self.n]
-            certified.check_certified(F, self.reg, q1,
-                                      _split(context, self._p, self._sizes)[3], self._dtheta,
-                                      context.get_time(), self.backend)
+    def check(self, zd, meas, values, t) -> None:
+        """Certified F = inf (in the ``zd`` port's value ``zd``): rho(E_bar) >= 1 at this q;
+        CertificateError naming it (:func:`~.systems.check_certified_F`; ``meas``: the
+        (N, 5n) measurement rows, ``values``: the numeric parameter, ``t`` the time)."""
+        check_certified_F(self, zd, meas, _split_vector(values, self._sizes)[3], t)
 
 
 class Case3MonitorLaw:
@@ -370,7 +388,14 @@ class Case3MonitorLaw:
             system.all_input_ports_ticket(), system.all_parameters_ticket()})
 
     def _calc(self, context, output):
-        output.SetFromVector(monitor_rows(self, context, context.get_numeric_parameter(self._p).get_value()))
+        output.SetFromVector(self.lyapunov([port.Eval(context) for port in self._ports],
+                                           context.get_numeric_parameter(self._p).get_value()))
+
+    def lyapunov(self, inputs, values) -> np.ndarray:
+        """The ``lyapunov`` port's value [V (N), V' (N), w^T eta (N)] from the values of the
+        input ports (in :func:`~.systems.monitor_layouts` order) and the numeric parameter:
+        :meth:`sample` per sample (the calc, and the fused evaluation's logs)."""
+        return monitor_rows(self, inputs, values)
 
     def sample(self, values, meas, tr, th, sl, par):
         """[V, V', w^T eta] of one sample from its rows of the five input ports."""

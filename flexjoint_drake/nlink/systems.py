@@ -252,7 +252,47 @@ class NLinkPlantLaw:
         freeze_samples(context, self._active, samples)
 
 
-class NLinkEstimatorLaw:
+class EstimatorState:
+    """What the n-link estimator laws (Cases 1, 2: :class:`NLinkEstimatorLaw`, Case 3:
+    :class:`~.case3.Case3EstimatorLaw`) share: the ``tracking_error`` port's value, the
+    state's time derivatives (the ``theta_hat`` port's block after theta^, ``estimates`` x N
+    entries) with the frozen samples' mask, and freezing. Uses ``n``, ``N``, ``estimates``,
+    the ``_theta`` port and the ``_active`` parameter (None for one arm); the numeric
+    parameter begins with lambda (n)."""
+
+    system_glue = True   # port calcs of a system (compile_cache.source_hash skips them)
+
+    def tracking(self, meas, qd, values) -> np.ndarray:
+        """The ``tracking_error`` port's value from the ``measurement`` and ``q1d`` ports' and
+        the numeric parameter: entry by entry (the samples' joints side by side), the same for
+        a sample alone (the calc, and the fused evaluation)."""
+        lam = values[:self.n]
+        return tracking_vector(_blocks(meas, self.n * self.N),
+                               np.tile(_blocks(qd, self.n), self.N), np.tile(lam, self.N))
+
+    def calc_time_derivatives(self, context, derivatives):
+        derivatives.get_mutable_vector().SetFromVector(
+            self.time_derivatives(self._theta.Eval(context), self.state_mask(context)))
+
+    def state_mask(self, context):
+        """The 0/1 mask of the state's entries (``estimates`` N; a frozen sample's 0), None
+        for one arm."""
+        if self._active is None:
+            return None
+        return np.tile(context.get_numeric_parameter(self._active).get_value(), self.estimates)
+
+    def time_derivatives(self, theta_port, mask) -> np.ndarray:
+        """theta_hat' (``estimates`` N) from the ``theta_hat`` port's value and :meth:`state_mask`."""
+        k = self.estimates * self.N
+        rates = theta_port[k:2 * k]
+        return rates if mask is None else rates * mask
+
+    def freeze(self, context, samples) -> None:
+        """Stop adaptation for the given samples of an ensemble."""
+        freeze_samples(context, self._active, samples)
+
+
+class NLinkEstimatorLaw(EstimatorState):
     """theta_hat (p) as continuous state, driven by the adaptation law (2.14b).
 
     .. pydrake_system::
@@ -288,6 +328,7 @@ class NLinkEstimatorLaw:
                  batch_size: int = 1):
         self.system, self.backend = system, backend
         self.reg, self.n, self.p = regressor, regressor.n, regressor.n_theta
+        self.estimates = self.p     # EstimatorState: theta_hat and its rate, p x N each
         self.N = N = int(batch_size)
         n, p, W = self.n, self.p, N * self.n
         theta_hat0 = np.array(theta_hat0, dtype=float)
@@ -313,14 +354,6 @@ class NLinkEstimatorLaw:
     def _calc_tracking(self, context, output):
         output.SetFromVector(self.tracking(self._meas.Eval(context), self._qd.Eval(context),
                                            context.get_numeric_parameter(self._p).get_value()))
-
-    def tracking(self, meas, qd, values) -> np.ndarray:
-        """The ``tracking_error`` port's value from the ``measurement`` and ``q1d`` ports' and
-        the numeric parameter: entry by entry (the samples' joints side by side), the same for
-        a sample alone (the calc, and the fused evaluation)."""
-        lam = values[:self.n]
-        return tracking_vector(_blocks(meas, self.n * self.N),
-                               np.tile(_blocks(qd, self.n), self.N), np.tile(lam, self.N))
 
     def _calc_adaptation(self, context, output):
         values = context.get_numeric_parameter(self._p).get_value()
@@ -388,26 +421,6 @@ class NLinkEstimatorLaw:
         meas, qd = _blocks(meas, self.n), _blocks(qd, self.n)
         _, _, _, r, _, v, a, _ = tracking_signals(meas[0], meas[1], meas[2], qd, lam)
         return -gamma_inv * self.reg.transpose_times(meas[0], meas[1], v, a, r, backend=self.backend)
-
-    def calc_time_derivatives(self, context, derivatives):
-        derivatives.get_mutable_vector().SetFromVector(
-            self.time_derivatives(self._theta.Eval(context), self.state_mask(context)))
-
-    def state_mask(self, context):
-        """The 0/1 mask of the state's entries (p N; a frozen sample's 0), None for one arm."""
-        if self._active is None:
-            return None
-        return np.tile(context.get_numeric_parameter(self._active).get_value(), self.p)
-
-    def time_derivatives(self, theta_port, mask) -> np.ndarray:
-        """theta_hat' (p N) from the ``theta_hat`` port's value and :meth:`state_mask`."""
-        rates = theta_port[self.p * self.N:]
-        return rates if mask is None else rates * mask
-
-    def freeze(self, context, samples) -> None:
-        """Stop adaptation for the given samples of an ensemble."""
-        freeze_samples(context, self._active, samples)
-
 
 def _dead_zone_radius_value(gains: dict) -> float:
     """The resolved dead-zone radius in ``gains`` (0 when absent); "auto" must be resolved by the builder."""
@@ -577,16 +590,7 @@ class NLinkReferenceLaw:
         """Certified F = inf (in the ``zd`` port's value ``zd``): rho(E_bar) >= 1 at this q;
         CertificateError naming it (``meas``: the (N, 5n) measurement rows, ``values``: the
         numeric parameter, ``t`` the time)."""
-        if self.f_bound != "certified":
-            return
-        W = self.n * self.N
-        F = zd[3 * W:]
-        if not np.all(np.isfinite(F)):
-            i = int(np.flatnonzero(~np.isfinite(F))[0]) // self.n      # the first such sample
-            q1 = meas[i, :self.n]
-            F = F[i * self.n:(i + 1) * self.n]
-            theta0 = _split_vector(values, (self.n, self.n, self.p, self.p))[3]
-            certified.check_certified(F, self.reg, q1, theta0, self._dtheta, t, self.backend)
+        check_certified_F(self, zd, meas, _split_vector(values, (self.n, self.n, self.p, self.p))[3], t)
 
     def _fused_law(self, cr):
         # fused.reference_law's callable for the regressor's CasADi functions ``cr`` (None:
@@ -594,6 +598,21 @@ class NLinkReferenceLaw:
         if not (self.f_bound != "vertices" or fused.records_vertex_law(cr, self._m)):
             return None
         return fused.reference_function(cr, self._m, certified=self.f_bound == "certified")
+
+
+def check_certified_F(law, zd, meas, theta0, t) -> None:
+    """The certificate check of a reference law ``law`` (Cases 1, 2 and 3) with a certified
+    F: where F = inf in the ``zd`` port's value ``zd`` (rho(E_bar) >= 1 at that q), the
+    CertificateError of :func:`.certified.check_certified` for the first such sample
+    (``meas``: the (N, 5n) measurement rows, ``theta0`` the box's centre, ``t`` the time)."""
+    if law.f_bound != "certified":
+        return
+    n = law.n
+    F = zd[3 * n * law.N:]
+    if not np.all(np.isfinite(F)):
+        i = int(np.flatnonzero(~np.isfinite(F))[0]) // n      # the first such sample
+        certified.check_certified(F[i * n:(i + 1) * n], law.reg, meas[i, :n], theta0,
+                                  law._dtheta, t, law.backend)
 
 
 def sliding_joint_values(gains: dict, box, K=None) -> dict:
@@ -693,7 +712,7 @@ class NLinkMonitorLaw:
         serial map), or :meth:`sample` per sample."""
         law = self._law.get()
         if law is None:
-            return _monitor_samples(self, inputs, values)
+            return monitor_rows(self, inputs, values)
         rows = [layout.rows(x) for layout, x in zip(self._layouts.values(), inputs)]
         out = np.empty((self.N, 3))
         rows_into(law, (*rows, values), out)
@@ -722,13 +741,10 @@ def monitor_layouts(n: int, N: int, theta_hat: Layout, p: int) -> dict:
             "true_parameters": Layout([(p, False), (n, True), (n, True)], N)}
 
 
-def monitor_rows(law, context, values) -> np.ndarray:
-    """The ``lyapunov`` port of a monitor law: ``law.sample`` per sample, stacked [V, V', term]."""
-    return _monitor_samples(law, [port.Eval(context) for port in law._ports], values)
-
-
-def _monitor_samples(law, inputs, values) -> np.ndarray:
-    """:func:`monitor_rows` from the input ports' values ``inputs``."""
+def monitor_rows(law, inputs, values) -> np.ndarray:
+    """The ``lyapunov`` port of a monitor law from the values ``inputs`` of its input ports
+    (in :func:`monitor_layouts` order) and its numeric parameter: ``law.sample`` per sample,
+    stacked [V, V', term] (the numpy route)."""
     rows = [layout.rows(x) for layout, x in zip(law._layouts.values(), inputs)]
     out = np.array([law.sample(values, *(r[i] for r in rows)) for i in range(law.N)])
     return out.T.ravel()
