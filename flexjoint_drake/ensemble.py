@@ -643,9 +643,14 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
         try:  # RungeKutta3Integrator::DoStep, sums in PlusEqScaled's order (see _rk3_*)
             # The context holds (t, x) (set after the last step, or the initial / refrozen
             # state), so, as in Drake, k1 reuses what the logs and the guard just evaluated.
+            # ``now``: the stage's time, a failure's (the ports' context holds it then; the
+            # fused derivatives do not set the context)
+            now = t
             k1 = derivatives(t, None if fused is None else x, xdot[0])
-            k2 = derivatives(t + h / 2, _rk3_stage2(x, k1, h / 2, stage[0], kernels), xdot[1])
-            k3 = derivatives(t + h, _rk3_stage3(x, k1, k2, -h, 2 * h, stage[0], kernels), xdot[2])
+            now = t + h / 2
+            k2 = derivatives(now, _rk3_stage2(x, k1, h / 2, stage[0], kernels), xdot[1])
+            now = t + h
+            k3 = derivatives(now, _rk3_stage3(x, k1, k2, -h, 2 * h, stage[0], kernels), xdot[2])
             h6 = h / 6.0
             x, stage[1] = _rk3_step(x, k1, k2, k3, h6, 4 * h6, stage[1], kernels), x
         except RuntimeError as exc:  # as the Simulator path: recorded, not raised
@@ -660,7 +665,8 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
             break
     getattr(derivatives, "close", lambda: None)()
     wall = time.perf_counter() - start
-    div_t, reasons = _divergence_report(guard, N, failure, context.get_time())
+    div_t, reasons = _divergence_report(guard, N, failure,
+                                        context.get_time() if failure is None else now)
     signals = []
     while rec:  # one signal at a time: its time-major record is freed once transposed
         signals.append(np.ascontiguousarray(rec.pop(0)[:n_log].T))

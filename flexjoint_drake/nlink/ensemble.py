@@ -10,10 +10,10 @@ function, so each sample's trajectory is bitwise the same whatever batch it is i
 whatever the batch size (tests/test_nlink_ensemble.py). A sample that diverges is
 frozen and reported; the others go on. Cases 1, 2 and 3, any arm.
 
-Cases 1 and 2 (more than one arm, kernels) evaluate the derivatives fused by default
-(:func:`fused_nlink_derivatives`): the same law methods the port calcs call, run on the
-sample rows without Drake's ports, bitwise the ports' results
-(tests/test_nlink_fused_ensemble.py); ``fused=False`` keeps the ports, Case 3 always does.
+Ensembles (more than one arm, kernels) of every case evaluate the derivatives fused by
+default (:func:`fused_nlink_derivatives`): the same law methods the port calcs call, run on
+the sample rows without Drake's ports, bitwise the ports' results, the certificates' checks
+included (tests/test_nlink_fused_ensemble.py); ``fused=False`` keeps the ports.
 
 The fixed step must resolve the fastest pole of the loop (a joint mode, or the boundary
 layer's near -(J0/J) k_s/delta); :data:`NLINK_FIXED_STEP` does for the shipped arms and
@@ -37,6 +37,7 @@ from ..ensemble import (EnsembleResult, LoopRates, advance_ensemble, advance_num
 from ..testing import rise_after
 from .config import NLinkConfig
 from .diagram import ArmParameters, NLinkDiagram, build_nlink_diagram
+from .case3 import Case3EstimatorLaw, Case3MonitorLaw, Case3ReferenceLaw
 from .systems import NLinkEstimatorLaw, NLinkMonitorLaw, NLinkPlantLaw, NLinkReferenceLaw
 
 __all__ = ["NLINK_FIXED_STEP", "NLINK_METRIC_NAMES", "NLINK_PER_JOINT", "build_nlink_ensemble",
@@ -91,20 +92,29 @@ def build_nlink_ensemble(config: NLinkConfig, arms, stepper: str = "numpy",
                                backend=backend, detect_reaching=False)
 
 
+#: The law objects (plant, estimator, reference, monitor) :func:`fused_nlink_derivatives`
+#: runs: Cases 1, 2 and Case 3.
+_FUSED_LAWS = ((NLinkPlantLaw, NLinkEstimatorLaw, NLinkReferenceLaw, NLinkMonitorLaw),
+               (NLinkPlantLaw, Case3EstimatorLaw, Case3ReferenceLaw, Case3MonitorLaw))
+
+#: What :func:`fused_nlink_derivatives` needs (its ValueError's, and simulate_nlink_ensemble's).
+_FUSED_NEEDS = ("an ensemble (N > 1) of Case 1, 2 or 3 whose controller runs kernels without a "
+                "reaching witness")
+
+
 def fused_applies(system: NLinkDiagram) -> bool:
     """Whether :func:`fused_nlink_derivatives` describes ``system``: an ensemble (N > 1) of
-    Case 1 or 2 (their plant, estimator, reference and monitor laws), float, whose
+    Case 1, 2 or 3 (their plant, estimator, reference and monitor laws), float, whose
     controller runs kernels and has no reaching witness."""
     impls = [getattr(s, "_impl", None) for s in (system.plant, system.estimator,
                                                   system.reference, system.monitor)]
     c = system.controller
     return (system.batch_size > 1 and c.backend.kernels and not c.detect_reaching
-            and all(isinstance(i, k) for i, k in zip(impls, (
-                NLinkPlantLaw, NLinkEstimatorLaw, NLinkReferenceLaw, NLinkMonitorLaw))))
+            and any(all(isinstance(i, k) for i, k in zip(impls, laws)) for laws in _FUSED_LAWS))
 
 
 def fused_nlink_derivatives(system: NLinkDiagram, context):
-    """``derivatives(t, x, out)`` of a Case 1 / Case 2 n-link ensemble without its ports:
+    """``derivatives(t, x, out)`` of an n-link ensemble (Case 1, 2 or 3) without its ports:
     the time derivatives ``EvalTimeDerivatives`` gives at (t, x), the numpy stepper's
     ``fused`` factory (:func:`~flexjoint_drake.ensemble.advance_numpy`).
 
@@ -118,7 +128,13 @@ def fused_nlink_derivatives(system: NLinkDiagram, context):
         zone) -> theta_hat' rows (``rate_rows``) -> the theta_hat port (``theta_port``) ->
         zd (:meth:`.NLinkReferenceLaw.zd_port`, then its certificate ``check``) -> the
         sliding port (the controller's ``fused_law``: its compiled kernel) -> the plant's
-        and the estimator's ``time_derivatives`` with their frozen-sample masks,
+        and the estimator's ``time_derivatives`` with their frozen-sample masks;
+
+    in Case 3 the estimator's step is instead its D1^ certificate ``check`` (the
+    per-configuration :class:`~.d1_certificate.RuntimeCheck`, where the builder set one) ->
+    its ``rate_rows`` (the compiled law and the projection's kernel) -> ``theta_port``, and
+    the reference's :meth:`.Case3ReferenceLaw.zd_port` has no adaptation flags (the dead
+    zone is inside the law),
 
     so the derivatives are bitwise the ports' (tests/test_nlink_fused_ensemble.py), without
     Drake's port evaluations and caches and the port-layout copies between the calcs.
@@ -129,8 +145,7 @@ def fused_nlink_derivatives(system: NLinkDiagram, context):
     :func:`fused_applies` is False.
     """
     if not fused_applies(system):
-        raise ValueError("fused n-link derivatives need a Case 1 or 2 ensemble (N > 1) whose "
-                         "controller runs kernels without a reaching witness")
+        raise ValueError(f"fused n-link derivatives need {_FUSED_NEEDS}")
     leaves, (px, ex) = state_parts(system.diagram)
     if [id(s) for s in leaves] != [id(system.plant), id(system.estimator)]:
         raise ValueError("fused derivatives: the diagram's state is not [plant, estimator]")
@@ -143,7 +158,7 @@ def fused_nlink_derivatives(system: NLinkDiagram, context):
     def values(law):
         return own(law.system).get_numeric_parameter(law._p).get_value().copy()
 
-    N, n, p = system.batch_size, system.n, est.p
+    N, n = system.batch_size, system.n
     W = N * n
     p_values, e_values, r_values, m_values = (values(x) for x in (plant, est, ref, mon))
     p_rows = plant._params.rows(p_values)
@@ -153,9 +168,26 @@ def fused_nlink_derivatives(system: NLinkDiagram, context):
     sources = system.disturbance.fused_calcs(own(system.disturbance))
     d_bound, d, qd = np.empty(W), np.empty(W), np.empty(5 * n)
     sources["d_bound"](d_bound)
-    theta, zd, sl = np.empty(2 * p * N), np.empty(4 * W), np.empty(6 * W)
-    adapting = np.ones(N)
-    dead_zone = e_values[-1] > 0.0
+    theta, zd, sl = np.empty(ref._thetas.size), np.empty(4 * W), np.empty(6 * W)
+
+    if isinstance(est, Case3EstimatorLaw):
+        def estimate(t, x, meas_rows, meas):
+            """Case 3: the D1^ certificate, the theta_hat port, zd; no tracking_error port."""
+            est.check(meas, e_values, t)
+            est.theta_port(x[ex], est.rate_rows(meas_rows, qd, e_values, x[ex]), theta)
+            ref.zd_port(meas_rows, qd, ref._thetas.rows(theta), r_values, zd)
+    else:
+        adapting = np.ones(N)
+        dead_zone = e_values[-1] > 0.0
+
+        def estimate(t, x, meas_rows, meas):
+            """Cases 1, 2: the flags, the theta_hat port, zd; the tracking_error port read
+            for the flags (a dead zone) or None."""
+            tracking = est.tracking(meas, qd, e_values) if dead_zone else None
+            flags = est.flags(lambda: tracking, e_values) if dead_zone else adapting
+            est.theta_port(x[ex], est.rate_rows(meas_rows, qd, e_values, lambda: flags), theta)
+            ref.zd_port(meas_rows, qd, ref._thetas.rows(theta), flags, r_values, zd)
+            return tracking
 
     def loop(t, x):
         """The calcs at (t, x) up to the sliding port (into ``sl``); (measurement rows, the
@@ -163,10 +195,7 @@ def fused_nlink_derivatives(system: NLinkDiagram, context):
         q1d(t, qd)
         meas_rows = plant.measurement_rows(plant._states.rows(x[px]), p_rows)
         meas = plant._measurements.vector(meas_rows)
-        tracking = est.tracking(meas, qd, e_values) if dead_zone else None
-        flags = est.flags(lambda: tracking, e_values) if dead_zone else adapting
-        est.theta_port(x[ex], est.rate_rows(meas_rows, qd, e_values, lambda: flags), theta)
-        ref.zd_port(meas_rows, qd, ref._thetas.rows(theta), flags, r_values, zd)
+        tracking = estimate(t, x, meas_rows, meas)
         ref.check(zd, meas_rows, r_values, t)
         sliding(meas, zd, d_bound, sl)
         return meas_rows, meas, tracking
@@ -224,9 +253,8 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
     :func:`build_nlink_ensemble` for the same config, count and stepper, reused.
     ``fused``: the numpy stepper evaluates the derivatives with
     :func:`fused_nlink_derivatives` (bitwise the same, without the ports' cost); None:
-    wherever it applies (:func:`fused_applies`: Cases 1 and 2, more than one arm, kernels;
-    Case 3 keeps the ports), True: required (an error where it does not apply), False:
-    through the ports.
+    wherever it applies (:func:`fused_applies`: more than one arm, kernels, no reaching
+    witness), True: required (an error where it does not apply), False: through the ports.
 
     Returns an :class:`~flexjoint_drake.ensemble.EnsembleResult`: ``metrics``
     (:data:`NLINK_METRIC_NAMES`, (N,) each, and ``<name>_per_joint`` (N, n)),
@@ -260,8 +288,7 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
     rates = LoopRates(system, [(system.controller, "sliding", 0, W)], opts.log_period)  # sigma'
     applies = stepper == "numpy" and fused_applies(system)
     if fused and not applies:
-        raise ValueError("fused derivatives need the numpy stepper and a Case 1 or 2 ensemble "
-                         "(more than one arm) with kernels")
+        raise ValueError(f"fused derivatives need the numpy stepper and {_FUSED_NEEDS}")
     if stepper == "numpy":
         probes = [(system.estimator, "tracking_error", 0, W), (system.controller, "sliding", 0, W),
                   (system.controller, "sliding", 5, W), (system.monitor, "lyapunov", 0, N)]
