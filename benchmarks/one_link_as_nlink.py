@@ -28,6 +28,16 @@ alternated in this process: through the diagram's ports (``fused=False``) and fu
 ``--two-link-t-final`` s; each at the 1 ms step. Reported per repeat: wall time of each
 route, their ratio (ports / fused) and whether e1 and the metrics are bitwise equal; the
 median ratio over the warm repeats (all but the first).
+
+    python benchmarks/one_link_as_nlink.py --fused-vs-ports --case3 [--case3-samples 100]
+        [--two-link-t-final 2] [--chain7-samples 10] [--chain7-t-final 0.2] [--repeats 3]
+
+the same for Case 3 (Craig's law with projection) instead: (c) the planar 2-link arm,
+``--case3-samples`` arms sampled in the Case 3 box of tests/test_nlink_ensemble.py (the
+default gains, 0.5 ms step: 1 ms diverges) for ``--two-link-t-final`` s; (d) chain7
+(K = 500, the gains, box and 0.2 ms step of tests/test_chain7_reaching.py, whose D1^
+certificate is checked at every configuration), ``--chain7-samples`` random arms (seed 0)
+for ``--chain7-t-final`` s.
 """
 
 from __future__ import annotations
@@ -69,6 +79,11 @@ def main(argv=None) -> int:
                     help="the n-link ensemble's fused route against its ports (see above)")
     ap.add_argument("--two-link-samples", type=int, nargs="*", default=[100, 500])
     ap.add_argument("--two-link-t-final", type=float, default=2.0)
+    ap.add_argument("--case3", action="store_true",
+                    help="with --fused-vs-ports: Case 3 on the 2-link arm and chain7 (see above)")
+    ap.add_argument("--case3-samples", type=int, default=100)
+    ap.add_argument("--chain7-samples", type=int, default=10)
+    ap.add_argument("--chain7-t-final", type=float, default=0.2)
     a = ap.parse_args(argv)
     if a.fused_vs_ports:
         return fused_vs_ports(a)
@@ -105,34 +120,63 @@ def main(argv=None) -> int:
     return 0
 
 
-def _routes(label: str, config, arms, repeats: int) -> dict:
+def _routes(label: str, config, arms, repeats: int, step: float = STEP) -> dict:
     """The n-link ensemble of ``arms`` through the ports and fused, alternated ``repeats``
-    times: wall times, ratio, bitwise agreement."""
+    times at the fixed ``step``: wall times, ratio, bitwise agreement."""
     rows = []
     for rep in range(repeats):
         times, results = {}, {}
         for fused in (False, True):
             t0 = time.perf_counter()
-            results[fused] = simulate_nlink_ensemble(config, arms, fixed_step=STEP, fused=fused)
+            results[fused] = simulate_nlink_ensemble(config, arms, fixed_step=step, fused=fused)
             times[fused] = time.perf_counter() - t0
         a, b = results[False], results[True]
         same = bool(np.array_equal(a.e1, b.e1, equal_nan=True) and all(
             np.array_equal(a.metrics[k], b.metrics[k], equal_nan=True) for k in a.metrics))
         row = dict(repeat=rep, ports_s=times[False], fused_s=times[True],
                    ratio=times[False] / times[True], bitwise_equal=same,
-                   evaluations=3 * a.steps, fused_route=bool(b.extra["fused"]))
+                   evaluations=3 * a.steps, fused_route=bool(b.extra["fused"]),
+                   diverged=int(np.sum(b.diverged)))
         rows.append(row)
         print(f"{label} repeat {rep}: ports {row['ports_s']:6.2f} s   fused {row['fused_s']:6.2f} s"
               f"   ratio {row['ratio']:4.2f}   bitwise equal {same}", flush=True)
     warm = rows[1:] or rows
-    return dict(label=label, samples=len(arms) if isinstance(arms, list) else arms.batch_size,
+    return dict(label=label, step=step,
+                samples=len(arms) if isinstance(arms, list) else arms.batch_size,
                 repeats=rows, median_ports_s=statistics.median(r["ports_s"] for r in warm),
                 median_fused_s=statistics.median(r["fused_s"] for r in warm),
                 median_ratio_warm=statistics.median(r["ratio"] for r in warm))
 
 
+def _case3_parts(a) -> list:
+    """``--fused-vs-ports --case3``: (c) the planar 2-link arm, (d) chain7, Case 3."""
+    from conftest import planar_two_link_arms
+    from test_chain7_reaching import SETTINGS, STEP as CHAIN7_STEP, _setup
+    from flexjoint_drake.nlink import NLinkConfig, NLinkGains, craig
+    from flexjoint_drake.nlink.uncertainty import Uncertainty, sample_arms
+
+    nominal, true, _ = planar_two_link_arms()
+    box = craig.Case3Box.around(nominal.rigid.theta(), nominal.J, np.asarray(nominal.K, float),
+                                theta_rel=0.02, J_rel=0.05, k_rel=0.05)
+    two = NLinkConfig(true, nominal, box=box, gains=NLinkGains(case=3),
+                      simulation=SimulationOptions(t_final=a.two_link_t_final))
+    arms, _, _ = sample_arms(nominal, Uncertainty(mass=0.01, inertia=0.01, J=0.02, K=0.05), 3,
+                             range(a.case3_samples))
+    parts = [_routes(f"2-link Case 3, N={a.case3_samples}, {a.two_link_t_final:g} s", two, arms,
+                     a.repeats, step=5e-4)]
+    uncertainty, options = SETTINGS[3]
+    chain7, arms, _ = _setup(3, uncertainty, options,
+                             [f"random {i}" for i in range(a.chain7_samples)])
+    chain7 = dataclasses.replace(chain7, simulation=chain7.simulation.replace(
+        t_final=a.chain7_t_final))
+    parts.append(_routes(f"chain7 Case 3, N={a.chain7_samples}, {a.chain7_t_final:g} s", chain7,
+                         arms, a.repeats, step=CHAIN7_STEP))
+    return parts
+
+
 def fused_vs_ports(a) -> int:
-    """``--fused-vs-ports``: (a) the one-link arm as n = 1, (b) the planar 2-link arm, Case 2."""
+    """``--fused-vs-ports``: (a) the one-link arm as n = 1, (b) the planar 2-link arm, Case 2;
+    with ``--case3`` (c), (d) instead."""
     import os
     import sys
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
@@ -140,19 +184,23 @@ def fused_vs_ports(a) -> int:
     from flexjoint_drake.nlink import NLinkConfig
 
     warnings.simplefilter("ignore")   # none expected (the vertex bound is a proof for n = 1)
-    config = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
-    arms = [one_link_arm(p) for p in paper_plants(config, a.samples)]
-    parts = [_routes(f"one-link as n=1, N={a.samples}, {a.t_final:g} s",
-                     one_link_nlink_config(config), arms, a.repeats)]
-    nominal, true, box = planar_two_link_arms()
-    two = NLinkConfig(true, nominal, box=box, simulation=SimulationOptions(t_final=a.two_link_t_final))
-    for N in a.two_link_samples:
-        parts.append(_routes(f"2-link Case 2, N={N}, {a.two_link_t_final:g} s", two, [true] * N,
-                             a.repeats))
+    if a.case3:
+        parts = _case3_parts(a)
+    else:
+        config = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
+        arms = [one_link_arm(p) for p in paper_plants(config, a.samples)]
+        parts = [_routes(f"one-link as n=1, N={a.samples}, {a.t_final:g} s",
+                         one_link_nlink_config(config), arms, a.repeats)]
+        nominal, true, box = planar_two_link_arms()
+        two = NLinkConfig(true, nominal, box=box,
+                          simulation=SimulationOptions(t_final=a.two_link_t_final))
+        for N in a.two_link_samples:
+            parts.append(_routes(f"2-link Case 2, N={N}, {a.two_link_t_final:g} s", two,
+                                 [true] * N, a.repeats))
     for p in parts:
         print(f"{p['label']}: ports {p['median_ports_s']:.2f} s, fused {p['median_fused_s']:.2f} s,"
               f" ratio {p['median_ratio_warm']:.2f} (median of the warm repeats)")
-    print(json.dumps(dict(step=STEP, parts=parts)))
+    print(json.dumps(dict(step=None if a.case3 else STEP, parts=parts)))   # parts: their own
     return 0
 
 
