@@ -46,7 +46,7 @@ at the log times e1, sigma, u, V (:func:`_closed_loop_log_kernel`) and the rate 
 call, in the wires' order: bitwise the ports' values (tests/test_ensemble_fused.py).
 The wiring is thus stated in :data:`~.diagram.WIRES` and, for this loop, in those
 kernels' call order; the bitwise tests guard the two against each other. The n-link
-ensembles of Cases 1 and 2 have their own ``fused`` factory
+ensembles (Cases 1, 2 and 3) have their own ``fused`` factory
 (:func:`~flexjoint_drake.nlink.ensemble.fused_nlink_derivatives`: per evaluation, the
 systems' law methods on the sample rows; no multi-step call).
 """

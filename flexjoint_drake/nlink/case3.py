@@ -9,13 +9,15 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector
 
+from .. import _batch as batch
 from ..backend import Backend
 from ..config import ConfigError
 from ..rigid import fast
 from ..rigid.base import ModelError
 from . import certified, d1_certificate, fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
-                    fast_craig_reference_signals, jerk_deviation_linear_diag, widened_bounds)
+                    fast_craig_reference_signals, jerk_deviation_linear_diag, projected_entry,
+                    widened_bounds)
 from .samples import Layout, joint_signals, rows_into
 from .systems import (EstimatorState, _blocks, _param, _split_vector,
                       check_certified_F, choose_bound, monitor_layouts, monitor_rows)
@@ -187,10 +189,9 @@ class Case3EstimatorLaw(EstimatorState):
             return np.array([self._terms_row(meas[i], qd, thetas[i], values) for i in range(N)])
         rows = np.empty((N, self._rates.width))
         rows_into(law, (meas, qd, values, thetas, self._band), rows)
-        if kernel:
+        if kernel:                  # the projection, every sample in one call
             lower, upper = _split_vector(values, self._sizes)[4:6]
-            for i in range(N):
-                _projection_kernel(np.ascontiguousarray(thetas[i]), lower, upper, self.band, rows[i])
+            _projection_rows_kernel(theta.reshape(m, N), lower, upper, self.band, rows)
         return rows
 
     def theta_port(self, theta, rows, out) -> np.ndarray:
@@ -203,6 +204,21 @@ class Case3EstimatorLaw(EstimatorState):
     def _terms_row(self, meas, qd, theta, values):
         t = self._terms(meas, qd, theta, values)
         return np.concatenate([t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]])
+
+
+@batch.kernel
+def _projection_rows_kernel(theta, lower, upper, band, rows):
+    """:func:`~.craig._projection_kernel` on every sample of an ensemble in one call:
+    ``theta`` the estimator's state (m x N), ``rows`` the free law's (N, 4m + n) rows,
+    projected in place with the same operations per entry (so the same values; one call
+    instead of N, ~45 % of a fused 2-link Case 3 evaluation at N = 100 was that loop)."""
+    m, N = theta.shape
+    for i in range(N):
+        for j in range(m):
+            if rows[i, 2 * m + j] == 0.0:          # the dead zone: rate, c, dc stay 0
+                continue
+            rows[i, j], rows[i, 2 * m + j], rows[i, 3 * m + j] = projected_entry(
+                theta[j, i], rows[i, m + j], lower[j], upper[j], band)
 
 
 def case3_theta_layout(m: int, n: int, N: int) -> Layout:
