@@ -613,11 +613,14 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
         return False
 
     start = time.perf_counter()
-    t, steps, failure = 0.0, 0, None
-    log(t)        # the Simulator publishes the periodic logs at the start time ...
-    monitor(t)    # ... then calls its monitor (a sample found is frozen after the first step)
+    t, steps, failure, now = 0.0, 0, None, 0.0
+    try:
+        log(t)        # the Simulator publishes the periodic logs at the start time ...
+        monitor(t)    # ... then calls its monitor (a sample found is frozen after the first step)
+    except RuntimeError as exc:  # a law's certificate failing at the start state: recorded
+        failure = failure_reason(exc)
     chunked = getattr(derivatives, "steps", None)   # the fused evaluation's compiled steps
-    while t < T:
+    while t < T and failure is None:
         if chunked is not None:
             # Steps up to the next log time or torque check (or STEP_CHUNK), in one call: the
             # steps between are those where the guard's only test is the bound check, which
@@ -659,9 +662,14 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
         t = target
         set_state(t, x)
         steps += 1
-        if at_log:
-            log(t)
-        if monitor(t) and _frozen():
+        try:    # the logs and the guard evaluate the laws too (e.g. a certificate at t)
+            if at_log:
+                log(t)
+            stop = monitor(t) and _frozen()
+        except RuntimeError as exc:
+            failure, now = failure_reason(exc), t
+            break
+        if stop:
             break
     getattr(derivatives, "close", lambda: None)()
     wall = time.perf_counter() - start

@@ -233,3 +233,28 @@ def test_the_runtime_check_uses_the_contexts_projection_bounds(monkeypatch):
     assert r.diverged and r.divergence_reason.startswith("certificate failure: "), r.divergence_reason
     q2 = float(r.divergence_reason.split("q = [")[1].split("]")[0].split()[1])
     assert 0.2 < q2 < 0.2618, r.divergence_reason        # the band of the test above
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_an_ensemble_starting_where_it_fails_ends_cleanly_at_t0(monkeypatch, fused):
+    """The 1.3x box of the tests above, forced per configuration, two arms started at
+    q2 = 0.1 (inside the band |q2| < ~0.25 where the certificate fails): the first
+    evaluation is the start's log, outside the steps; the ensemble reports every sample
+    diverged at t = 0 with the certificate's reason instead of raising (both routes)."""
+    from flexjoint_drake.config import SimulationOptions
+    from flexjoint_drake.nlink import NLinkConfig
+    from flexjoint_drake.nlink.ensemble import simulate_nlink_ensemble
+    _forced_per_configuration(monkeypatch)
+    rigid, reg, mask = _setup("two-link")
+    arm = FlexibleArm(rigid, J=[1.0, 1.0], K=K2)
+    box = craig.Case3Box.around(rigid.theta(), arm.J, K2, theta_rel=0.026, J_rel=0.05, k_rel=0.078)
+    config = NLinkConfig(arm, arm, box=box, q1=(0.0, 0.1), start="unloaded",
+                         gains=NLinkGains(case=3, lam=2.0, delta=0.1, gamma_inv=0.005),
+                         simulation=SimulationOptions(t_final=0.05, log_period=0.01))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)       # the layer check's, not ours
+        res = simulate_nlink_ensemble(config, [arm, arm], fixed_step=5e-4, fused=fused)
+    assert res.extra["fused"] is fused
+    assert res.diverged.all() and np.all(res.divergence_time == 0.0), res.divergence_time
+    for reason in res.divergence_reason:
+        assert reason.startswith("certificate failure: ") and "q = [" in reason, reason
