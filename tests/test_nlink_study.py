@@ -346,3 +346,43 @@ def test_a_study_sample_rerun_alone_with_simulate_matches_its_row(tmp_path):
     assert max(abs(u) for u in run["u_range"]) == pytest.approx(data["max_abs_u"][2], rel=1e-3)
     assert main(["simulate", "--model", "two-link", "--uncertainty", unc,
                  "--true-arm", "random:x", "--out", str(out)]) == 2
+
+
+def test_a_study_wider_than_the_controllers_box_is_refused_or_marked(tmp_path, capsys):
+    """--box-uncertainty narrower than --uncertainty (a user error) is refused naming the
+    quantity; with --allow-outside-box the study runs and samples.csv marks each sampled arm
+    outside the case's box, checked here against the box itself. Without --box-uncertainty
+    the columns are as before (no outside_box)."""
+    from flexjoint_drake.nlink.config import outside_box
+    from flexjoint_drake.study.arms import _prepared
+    base = ["montecarlo", "--model", "two-link", "--case", "2", "--samples", "6", "--t-final",
+            "0.05", "--uncertainty", "mass=0.06,J=0.05,K=0.05", "--backend", "serial",
+            "--no-plot", "--no-progress"]
+    narrow = ["--box-uncertainty", "mass=0.03,J=0.05,K=0.05"]
+    assert main(base + narrow + ["--out", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err
+    assert "wider than the controller's box_uncertainty in mass 0.06 > 0.03" in err, err
+    assert "--allow-outside-box" in err
+    assert main(base + narrow + ["--allow-outside-box", "--out", str(tmp_path / "b")]) == 0
+    data = load_samples(tmp_path / "b")
+    spec = ArmStudySpec(samples=6, seed=0, model="two-link", cases=(2,),
+                        uncertainty=Uncertainty.parse("mass=0.06,J=0.05,K=0.05"),
+                        options={"t_final": 0.05},
+                        box_uncertainty=Uncertainty.parse("mass=0.03,J=0.05,K=0.05"),
+                        allow_outside_box=True)
+    config, _ = _prepared(spec, 2)
+    drawn, _, _ = sample_arms(config.nominal_arm, spec.uncertainty, 2,
+                              [spec.sample_seed(i) for i in range(6)])
+    expected = [1.0 if outside_box(config.box, drawn.theta_r[i], drawn.J[i], drawn.K[i]) else 0.0
+                for i in range(6)]
+    assert list(data["outside_box"]) == expected
+    # +/-6 % masses against a +/-3 % box: some arms leave it, some stay (measured 4 of 6
+    # outside; the derived box is wider than +/-3 % per mass), so marking all or none fails
+    assert 0.0 < np.mean(expected) < 1.0, expected
+    summary = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert summary["study"]["box_uncertainty"]["mass"] == [0.03]
+    assert main(base + ["--out", str(tmp_path / "c")]) == 0
+    assert "outside_box" not in load_samples(tmp_path / "c")
+    with pytest.raises(ConfigError, match="mass 0.1 > 0.03"):
+        ArmStudySpec(samples=2, uncertainty=Uncertainty.parse("mass=0.1"),
+                     box_uncertainty=Uncertainty.parse("mass=0.03"))

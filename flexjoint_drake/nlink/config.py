@@ -28,7 +28,7 @@ from .craig import Case3Box
 from .diagram import ArmParameters
 from .model import NLinkBox, NLinkGains
 
-__all__ = ["NLinkConfig", "STARTS"]
+__all__ = ["NLinkConfig", "STARTS", "outside_box"]
 
 #: Initial states of :attr:`NLinkConfig.start`, as :meth:`NLinkDiagram.create_context` sets them:
 #: ``rest``: q2 = q1 + zd(0) (springs pre-tensioned, eta(0) = 0), motors at rest
@@ -191,10 +191,7 @@ class NLinkConfig(_Replaceable):
             return []
         arm = self.true_arm if isinstance(self.true_arm, ArmParameters) else \
             ArmParameters.of(self.nominal_arm.rigid.regressor_model, self.true_arm)
-        theta_r, J, K = arm.law_arguments()
-        if isinstance(self.box, Case3Box):
-            return self.box.contains(theta_r, J, K)
-        return self.box.contains(theta_r, J, float(K[0]))
+        return outside_box(self.box, *arm.law_arguments())
 
     @property
     def n(self) -> int:
@@ -247,6 +244,15 @@ class NLinkConfig(_Replaceable):
             "disturbances": (None if self.disturbances is None else
                              [dataclasses.asdict(d) for d in self.disturbances]),
         }
+
+
+def outside_box(box, theta_r, J, K) -> list[str]:
+    """One arm's parameters outside ``box`` (theta_r in the box's basis, J and the stiffness:
+    a Case3Box's K per joint, an NLinkBox's k = K[0]), named with their values and intervals;
+    empty inside. The one test of Assumption 1 for configs and studies."""
+    if isinstance(box, Case3Box):
+        return box.contains(theta_r, J, K)
+    return box.contains(theta_r, J, float(np.ravel(K)[0]))
 
 
 def _plain(x):

@@ -37,6 +37,7 @@ import numpy as np
 from ..config import ConfigError
 from ..nlink.ensemble import (NLINK_METRIC_NAMES, NLINK_PER_JOINT, build_nlink_ensemble,
                               simulate_nlink_ensemble)
+from ..nlink.config import outside_box
 from ..nlink.uncertainty import Uncertainty, derive_box, factor_names, sample_arms
 from ..nlink.step import CASE_FIXED_STEPS
 from .spec import STATUSES, sample_seed
@@ -81,6 +82,14 @@ class ArmStudySpec:
         closed loop, at most :data:`CASE_FIXED_STEPS` (:meth:`step_derivation`).
     envelope_period : float
         Spacing [s] of the grid on which max_j |e1_j| is kept for the envelope.
+    box_uncertainty : Uncertainty, optional
+        The controller's: its box is derived from these half-widths (None: from
+        ``uncertainty``, so that every sampled arm lies in it). Narrower than
+        ``uncertainty`` in some quantity is refused (the sampled arms could leave the
+        controller's box: Assumption 1), unless ``allow_outside_box``.
+    allow_outside_box : bool
+        Study arms outside the controller's box anyway; ``samples.csv`` then has an
+        ``outside_box`` column (1.0 where the sampled arm lies outside the case's box).
     """
 
     samples: int
@@ -92,6 +101,8 @@ class ArmStudySpec:
     options: Mapping = field(default_factory=dict)
     fixed_step: float | None = None
     envelope_period: float = 0.05
+    box_uncertainty: Uncertainty | None = None
+    allow_outside_box: bool = False
 
     def __post_init__(self):
         for name, lo in (("samples", 1), ("seed", 0)):
@@ -105,6 +116,18 @@ class ArmStudySpec:
         object.__setattr__(self, "cases", tuple(int(c) for c in sorted(cases)))
         if not isinstance(self.uncertainty, Uncertainty):
             raise ConfigError(f"uncertainty must be an Uncertainty, got {type(self.uncertainty).__name__}")
+        if self.box_uncertainty is not None and not isinstance(self.box_uncertainty, Uncertainty):
+            raise ConfigError(f"box_uncertainty must be an Uncertainty or None, got "
+                              f"{type(self.box_uncertainty).__name__}")
+        if not isinstance(self.allow_outside_box, bool):
+            raise ConfigError(f"allow_outside_box must be True or False, got {self.allow_outside_box!r}")
+        wider = self.wider_than_box()
+        if wider and not self.allow_outside_box:
+            raise ConfigError(
+                f"uncertainty is wider than the controller's box_uncertainty in {'; '.join(wider)}: "
+                f"sampled arms could leave the controller's box (Assumption 1); narrow "
+                f"--uncertainty, widen --box-uncertainty, or pass --allow-outside-box to study "
+                f"them (samples.csv then marks them: outside_box)")
         unknown = sorted(set(self.options) - set(_OPTIONS))
         if unknown:
             raise ConfigError(f"unknown option(s) {unknown} for an n-link study; valid: {list(_OPTIONS)}")
@@ -120,6 +143,27 @@ class ArmStudySpec:
         if not log_period <= self.envelope_period <= t_final:
             raise ConfigError(f"envelope_period ({self.envelope_period}) must lie between the "
                               f"log period ({log_period}) and t_final ({t_final})")
+
+    def wider_than_box(self) -> list[str]:
+        """The quantities whose sampled half-width exceeds the controller's
+        (``box_uncertainty``), as "mass 0.05 > 0.03" (per link or joint where given so);
+        empty without ``box_uncertainty``."""
+        if self.box_uncertainty is None:
+            return []
+        out = []
+        for name in ("mass", "com", "inertia", "J", "K"):
+            sampled = np.asarray(getattr(self.uncertainty, name), float)
+            box = np.asarray(getattr(self.box_uncertainty, name), float)
+            try:
+                sampled, box = np.broadcast_arrays(sampled, box)
+            except ValueError:
+                raise ConfigError(f"uncertainty {name} has {sampled.size} values and "
+                                  f"box_uncertainty {name} {box.size}: give one, or as many "
+                                  f"as the other") from None
+            for i in np.flatnonzero(sampled > box):
+                where = f"[{i}]" if sampled.size > 1 else ""
+                out.append(f"{name}{where} {sampled[i]:g} > {box[i]:g}")
+        return out
 
     # --- what the study machinery reads ---------------------------------------
     @property
@@ -138,7 +182,8 @@ class ArmStudySpec:
 
     @property
     def columns(self) -> tuple[str, ...]:
-        return (("index", "controller", "seed", "status", "reason", "redraws")
+        marked = ("outside_box",) if self.box_uncertainty is not None else ()
+        return (("index", "controller", "seed", "status", "reason", "redraws") + marked
                 + self.parameter_names + ("divergence_time",) + self.metric_names)
 
     @property
@@ -229,7 +274,10 @@ class ArmStudySpec:
                 "cases": list(self.cases), "uncertainty": self.uncertainty.to_dict(),
                 "options": dict(self.options), "fixed_step": self.fixed_step,
                 "fixed_steps": {f"case{c}": self.step(c) for c in self.cases},
-                "envelope_period": self.envelope_period}
+                "envelope_period": self.envelope_period,
+                "box_uncertainty": (None if self.box_uncertainty is None
+                                    else self.box_uncertainty.to_dict()),
+                "allow_outside_box": self.allow_outside_box}
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "ArmStudySpec":
@@ -239,6 +287,8 @@ class ArmStudySpec:
                   "controllers_built", "t_final"):
             d.pop(k, None)
         d["uncertainty"] = Uncertainty(**d["uncertainty"])
+        if d.get("box_uncertainty") is not None:
+            d["box_uncertainty"] = Uncertainty(**d["box_uncertainty"])
         d["cases"] = tuple(d["cases"])
         return cls(**d)
 
@@ -266,7 +316,7 @@ class ArmStudySpec:
 
     def failed_batch(self, start: int, stop: int, reason: str) -> BatchResult:
         seeds = [self.sample_seed(i) for i in range(start, stop)]
-        nan = [math.nan] * len(self.parameter_names)
+        nan = [math.nan] * (int(self.box_uncertainty is not None) + len(self.parameter_names))
         outcomes = {c: [_error(self, reason) for _ in seeds] for c in self.controllers}
         return _assemble(self, start, stop, seeds, {c: [(nan, 0)] * len(seeds) for c in self.controllers},
                          outcomes, 0.0)
@@ -290,11 +340,12 @@ def _nominal(spec: ArmStudySpec):
 def _configured(spec: ArmStudySpec, case: int):
     """(NLinkConfig without a fixed step, box record) of ``case``: the nominal arm, the
     derived box, the gains (what the step is derived from)."""
-    key = (spec.model, repr(sorted(spec.options.items())), spec.uncertainty, case)
+    key = (spec.model, repr(sorted(spec.options.items())), spec.uncertainty, spec.box_uncertainty,
+           case)
     if key not in _CONFIGURED:
         from ..simulate_arm import nlink_config
         nominal = _nominal(spec)
-        box, record = derive_box(nominal, spec.uncertainty, case)
+        box, record = derive_box(nominal, spec.box_uncertainty or spec.uncertainty, case)
         config = nlink_config(spec.args(case), arms=(nominal, nominal, box))
         _CONFIGURED[key] = (config.replace(simulation=config.simulation.replace(fixed_step=None)),
                             record)
@@ -304,7 +355,8 @@ def _configured(spec: ArmStudySpec, case: int):
 def _prepared(spec: ArmStudySpec, case: int):
     """(NLinkConfig, box record) of ``case``: :func:`_configured`'s, at the study's step."""
     step = spec.step(case)
-    key = (spec.model, repr(sorted(spec.options.items())), spec.uncertainty, case, step)
+    key = (spec.model, repr(sorted(spec.options.items())), spec.uncertainty, spec.box_uncertainty,
+           case, step)
     if key not in _PREPARED:
         config, record = _configured(spec, case)
         _PREPARED[key] = (config.replace(simulation=config.simulation.replace(fixed_step=step)),
@@ -388,11 +440,15 @@ def run_arm_batch(spec: ArmStudySpec, start: int, stop: int) -> BatchResult:
         for k, seed in enumerate(seeds):
             try:
                 a, factors, redraws = sample_arms(config.nominal_arm, spec.uncertainty, case, [seed])
+                if spec.box_uncertainty is not None:   # the outside_box column
+                    outside = outside_box(config.box, a.theta_r[0], a.J[0], a.K[0])
+                    factors = [[1.0 if outside else 0.0] + list(factors[0])]
                 draws[label].append((factors[0], int(redraws[0])))
                 valid.append(k)
                 arms.append(a)
             except ConfigError as exc:
-                draws[label].append(([math.nan] * len(spec.parameter_names), 0))
+                marked = int(spec.box_uncertainty is not None)
+                draws[label].append(([math.nan] * (marked + len(spec.parameter_names)), 0))
                 got[k] = _error(spec, f"invalid sampled arm: {exc}")
         if valid:
             for k, o in zip(valid, _case_outcomes(spec, case, arms)):

@@ -35,14 +35,15 @@ AUTO_SERIAL_SAMPLES = 3000
 _DEFAULTS = dict(samples=1000, seed=0, model="one-link", case="2",
                  uncertainty="mass=0.03,inertia=0.03,J=0.05,K=0.05", controller="kwan-yeung",
                  t_final=None, fixed_step=None, backend="auto", workers=None,
-                 batch_size=None, out=DEFAULT_OUT, allow_outside_box=False)
+                 batch_size=None, out=DEFAULT_OUT, allow_outside_box=False, box_uncertainty=None)
 
 #: Options of one kind of study only, with what the other kind offers instead.
 _ONE_LINK_ONLY = {"param": "an n-link arm's uncertainty is --uncertainty",
-                  "controller": "n-link studies run Kwan-Yeung's Cases: use --case",
-                  "allow_outside_box": "an n-link study's box is derived from --uncertainty"}
+                  "controller": "n-link studies run Kwan-Yeung's Cases: use --case"}
 _N_LINK_ONLY = {"case": "the one-link example is Case 2: use --controller",
-                "uncertainty": "use --param NAME=DIST for --model one-link"}
+                "uncertainty": "use --param NAME=DIST for --model one-link",
+                "box_uncertainty": "the one-link box is the paper's; --param distributions "
+                                   "may leave it with --allow-outside-box"}
 
 
 def add_cli_arguments(p) -> None:
@@ -86,8 +87,10 @@ def add_cli_arguments(p) -> None:
                      help="distribution of I, J, MgL or k: uniform (the box, the default), "
                           "uniform:LO:HI, normal:MEAN:STD (truncated to the box), "
                           "normal:MEAN:STD:LO:HI, fixed:VALUE; repeatable")
-    one.add_argument("--allow-outside-box", action="store_true", default=None,
-                     help="let distributions leave the parameter box (invalid draws become error rows)")
+    p.add_argument("--allow-outside-box", action="store_true", default=None,
+                   help="one-link: let distributions leave the parameter box (invalid draws "
+                        "become error rows); n-link: let --uncertainty be wider than "
+                        "--box-uncertainty (samples.csv marks the arms outside: outside_box)")
     arm = p.add_argument_group("n-link studies (--model two-link or a URDF/SDF file)")
     arm.add_argument("--case", choices=("1", "2", "3", "all"), default=None,
                      help="Kwan-Yeung Case 1 (K known), 2 (K = k I) or 3 (K diagonal), or all "
@@ -98,6 +101,10 @@ def add_cli_arguments(p) -> None:
                           "mass=0.05,com=0.02,inertia=0.05,J=0.05,K=0.1 (one value for all links, "
                           "or one per link: mass=0.05:0.03); default "
                           + _DEFAULTS["uncertainty"] + "; the controller's box is derived from it")
+    arm.add_argument("--box-uncertainty", default=None, metavar="SPEC",
+                     help="the controller's half-widths, as --uncertainty (default: the sampled "
+                          "ones): the box is derived from these; wider sampled ones are refused "
+                          "unless --allow-outside-box")
     arm.add_argument("--base-link", default=None, metavar="NAME",
                      help="the link welded to the world for a URDF/SDF arm (default: its one root "
                           "link)")
@@ -162,9 +169,12 @@ def spec_from_args(a):
         if getattr(a, "base_link", None) is not None:
             options = {**options, "base_link": a.base_link}
         cases = (1, 2, 3) if v["case"] == "all" else (int(v["case"]),)
+        box_u = v["box_uncertainty"]
         return ArmStudySpec(samples=v["samples"], seed=v["seed"], model=v["model"], cases=cases,
                             uncertainty=Uncertainty.parse(v["uncertainty"]), options=options,
-                            fixed_step=v["fixed_step"])
+                            fixed_step=v["fixed_step"],
+                            box_uncertainty=None if box_u is None else Uncertainty.parse(box_u),
+                            allow_outside_box=bool(v["allow_outside_box"]))
     dists = {}
     for item in v["param"]:
         name, sep, text = item.partition("=")
