@@ -146,9 +146,10 @@ def _uncertain_arms(args, rigid_nom):
     missing = box.contains(true.rigid.theta(), J0, float(K[0])) if args.case != 3 else \
         box.rigid.contains(true.rigid.theta(), J0, float(K[0]))
     missing = [m for m in missing if not m.startswith("k")]
-    if missing:
+    if missing and not args.allow_outside_box:
         raise ConfigError(f"--true-arm {choice} lies outside the box --uncertainty derives: "
-                          f"{'; '.join(missing[:3])}")
+                          f"{'; '.join(missing[:3])}; pass --allow-outside-box to simulate it "
+                          f"anyway (no reaching guarantee)")
     # the file's link values (its principal moments in ascending order, as the nominal's)
     factors = dict(zip(factor_names(nominal), nominal_factors(true).tolist()))
     return (nominal, true, box), {"choice": choice, "seed": None, "factors": factors}
@@ -249,6 +250,7 @@ def nlink_config(args, arms=None):
                               offset=args.disturbance_offset, phase=float(i)) for i in range(n)]
     name = args.name or f"nlink_{Path(args.model).stem}_case{args.case}"
     return NLinkConfig(true_arm=true, nominal_arm=nominal, gains=gains, box=box,
+                       allow_outside_box=bool(getattr(args, "allow_outside_box", False)),
                        trajectories=tuple(traj), disturbances=tuple(dist), start=args.start,
                        q1=tuple(args.q1_offset * sign), name=name,
                        simulation=SimulationOptions(t_final=args.t_final, log_period=args.log_period,

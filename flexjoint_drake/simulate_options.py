@@ -33,7 +33,6 @@ _ARM_INERTIA = ("an n-link arm's link masses and inertias come from its model (t
 ONE_LINK_ONLY = {
     "link_inertia": _ARM_INERTIA,
     "mgl": _ARM_INERTIA,
-    "allow_outside_box": "an n-link arm's box is built around its nominal arm (see --k-error)",
     "box_k0": "an n-link arm's box is built around --stiffness (see --k-error)",
     "q1_0": "use --q1-offset for an n-link arm",
     "q1dot_0": "the CLI starts an n-link arm's links at rest (use --start; in Python NLinkConfig.q1dot)",
@@ -86,7 +85,8 @@ DEFAULTS = {
                    link_inertia=TRUE_PLANT.I, mgl=TRUE_PLANT.MgL, allow_outside_box=False,
                    box_k0=None, q1_0=0.0, q1dot_0=0.0, q2_0=0.0, q2dot_0=0.0, theta_hat_0=None,
                    controller="kwan-yeung", spong_kd=_SG.K_D, zeta_f=_SG.zeta_f),
-    N_LINK: dict(stiffness=[20.0], motor_inertia=[1.0], lam=2.0, kd="auto", gamma_inv=None,
+    N_LINK: dict(allow_outside_box=False, stiffness=[20.0], motor_inertia=[1.0], lam=2.0,
+                 kd="auto", gamma_inv=None,
                  phi=25.0, boundary_layer="auto", eps=10.0, switching="sat", dead_zone="0", kv=None,
                  disturbance_amplitude=0.0, disturbance_frequency=1.0, disturbance_offset=0.0,
                  trajectory="waypoints", amplitude=0.5, frequency=1.0,
@@ -218,13 +218,15 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
                           "nlink_<model>_case<case>)")
     out.add_argument("--no-plot", action="store_true", default=None, help="do not write the figure")
 
+    p.add_argument("--allow-outside-box", action="store_true", default=None,
+                   help="simulate a true plant (one link) or --true-arm FILE (n links) outside "
+                        "the controller's parameter box (no reaching guarantee; the summary "
+                        "records the parameters outside)")
     one_g = p.add_argument_group("one-link example only (--model one-link)")
     one_g.add_argument("--link-inertia", type=float, default=None, metavar="I",
                        help=f"true link inertia I [kg m^2] (default {one['link_inertia']})")
     one_g.add_argument("--mgl", type=float, default=None, metavar="MGL",
                        help=f"true gravity moment MgL [N m] (default {one['mgl']})")
-    one_g.add_argument("--allow-outside-box", action="store_true", default=None,
-                       help="simulate a true plant outside the parameter box (no reaching guarantee)")
     one_g.add_argument("--box-k0", type=float, default=None, metavar="K0",
                        help="nominal stiffness k0 of the parameter box, with delta k = k0/2 (the "
                             "paper's ratio); e.g. 1066.67 for k = 1600 (default the paper's box, "

@@ -386,3 +386,22 @@ def test_a_study_wider_than_the_controllers_box_is_refused_or_marked(tmp_path, c
     with pytest.raises(ConfigError, match="mass 0.1 > 0.03"):
         ArmStudySpec(samples=2, uncertainty=Uncertainty.parse("mass=0.1"),
                      box_uncertainty=Uncertainty.parse("mass=0.03"))
+
+
+def test_simulate_a_true_arm_file_outside_the_box_on_request(tmp_path, capsys):
+    """simulate --true-arm FILE whose second link is 20 % heavier than a +/-2 % box allows:
+    refused by default (exit 2, naming the parameter and --allow-outside-box); with
+    --allow-outside-box it runs and the summary records which parameters lie outside."""
+    from flexjoint_drake.rigid import PlanarTwoLinkParameters, planar_two_link_urdf
+    heavy = tmp_path / "heavy.urdf"
+    heavy.write_text(planar_two_link_urdf(PlanarTwoLinkParameters(m2=1.2)))
+    base = ["simulate", "--model", "two-link", "--uncertainty", "mass=0.02", "--true-arm",
+            str(heavy), "--t-final", "0.05", "--no-plot", "--out", str(tmp_path / "r")]
+    assert main(base) == 2
+    err = capsys.readouterr().err
+    assert "lies outside the box --uncertainty derives: theta_r[" in err and \
+        "--allow-outside-box" in err, err
+    assert main(base + ["--allow-outside-box"]) == 0
+    run = next(iter(json.loads((tmp_path / "r" / "summary.json").read_text())["runs"].values()))
+    assert run["allow_outside_box"] is True
+    assert run["outside_box"] and all(m.startswith("theta_r[") for m in run["outside_box"])

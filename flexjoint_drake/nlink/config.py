@@ -239,6 +239,7 @@ class NLinkConfig(_Replaceable):
                                  if self.start == "given" else {})},
             "theta_hat0": list(self.theta_hat0) if self.theta_hat0 is not None else None,
             "allow_outside_box": self.allow_outside_box,
+            "outside_box": self.outside_box(),        # the true parameters outside the box
             "trajectories": (None if self.trajectories is None else
                              [dataclasses.asdict(t) for t in self.trajectories]),
             "disturbances": (None if self.disturbances is None else
