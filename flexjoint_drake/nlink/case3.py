@@ -9,15 +9,13 @@ from __future__ import annotations
 import numpy as np
 from pydrake.systems.framework import BasicVector
 
-from .. import _batch as batch
 from ..backend import Backend
 from ..config import ConfigError
 from ..rigid import fast
 from ..rigid.base import ModelError
 from . import certified, d1_certificate, fused, model
 from .craig import (Case3Box, PROJECTION_BAND, _projection_kernel, adaptation_terms, case3_theta,
-                    fast_craig_reference_signals, jerk_deviation_linear_diag, projected_entry,
-                    widened_bounds)
+                    fast_craig_reference_signals, jerk_deviation_linear_diag, widened_bounds)
 from .samples import Layout, joint_signals, rows_into
 from .systems import (EstimatorState, _blocks, _param, _split_vector,
                       check_certified_F, choose_bound, monitor_layouts, monitor_rows)
@@ -154,9 +152,10 @@ class Case3EstimatorLaw(EstimatorState):
         if self.N == 1 and law is not None:    # one recorded (compiled) call (fused.py)
             out[:m] = theta
             law.into((meas, qd, values, theta, self._band), out[m:])
-            if kernel:              # the projection, in place (_projection_kernel)
+            if kernel:              # the projection, in place (_projection_kernel, N = 1)
                 lower, upper = _split_vector(values, self._sizes)[4:6]
-                _projection_kernel(theta, lower, upper, self.band, out[m:])
+                _projection_kernel(theta.reshape(m, 1), lower, upper, self.band,
+                                   out[m:].reshape(1, -1))
             return
         self.theta_port(theta, self.rate_rows(self._measurements.rows(meas), qd, values, theta), out)
 
@@ -191,7 +190,7 @@ class Case3EstimatorLaw(EstimatorState):
         rows_into(law, (meas, qd, values, thetas, self._band), rows)
         if kernel:                  # the projection, every sample in one call
             lower, upper = _split_vector(values, self._sizes)[4:6]
-            _projection_rows_kernel(theta.reshape(m, N), lower, upper, self.band, rows)
+            _projection_kernel(theta.reshape(m, N), lower, upper, self.band, rows)
         return rows
 
     def theta_port(self, theta, rows, out) -> np.ndarray:
@@ -204,21 +203,6 @@ class Case3EstimatorLaw(EstimatorState):
     def _terms_row(self, meas, qd, theta, values):
         t = self._terms(meas, qd, theta, values)
         return np.concatenate([t["rate"], t["raw_rate"], t["c"], t["dc"], t["w"]])
-
-
-@batch.kernel
-def _projection_rows_kernel(theta, lower, upper, band, rows):
-    """:func:`~.craig._projection_kernel` on every sample of an ensemble in one call:
-    ``theta`` the estimator's state (m x N), ``rows`` the free law's (N, 4m + n) rows,
-    projected in place with the same operations per entry (so the same values; one call
-    instead of N, ~45 % of a fused 2-link Case 3 evaluation at N = 100 was that loop)."""
-    m, N = theta.shape
-    for i in range(N):
-        for j in range(m):
-            if rows[i, 2 * m + j] == 0.0:          # the dead zone: rate, c, dc stay 0
-                continue
-            rows[i, j], rows[i, 2 * m + j], rows[i, 3 * m + j] = projected_entry(
-                theta[j, i], rows[i, m + j], lower[j], upper[j], band)
 
 
 def case3_theta_layout(m: int, n: int, N: int) -> Layout:

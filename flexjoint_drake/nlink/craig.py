@@ -440,16 +440,19 @@ def projected_entry(theta, raw, lower, upper, band):
 
 
 @batch.kernel
-def _projection_kernel(theta, lower, upper, band, out):
-    """Project the free law's output in place: ``out`` = [rate, raw, c, dc, w] (4m + n) of
-    ``case3_adaptation_free`` (rate = raw; c = 1, or 0 in the dead zone; dc = 0) becomes the
-    projected law's (:func:`projected_entry` per parameter; 0 in the dead zone, as there)."""
-    m = theta.shape[0]
-    for j in range(m):
-        if out[2 * m + j] == 0.0:          # the dead zone: rate, c, dc stay 0
-            continue
-        out[j], out[2 * m + j], out[3 * m + j] = projected_entry(
-            theta[j], out[m + j], lower[j], upper[j], band)
+def _projection_kernel(theta, lower, upper, band, rows):
+    """Project the free law's rows in place, every sample in one call: ``theta`` the
+    estimator's state (m x N), ``rows`` (N, 4m + n) of ``case3_adaptation_free``, each
+    [rate, raw, c, dc, w] (rate = raw; c = 1, or 0 in the dead zone; dc = 0), become the
+    projected law's (:func:`projected_entry` per parameter; 0 in the dead zone, as there).
+    One arm: N = 1 (a (m, 1) state and a (1, 4m + n) row)."""
+    m, N = theta.shape
+    for i in range(N):
+        for j in range(m):
+            if rows[i, 2 * m + j] == 0.0:          # the dead zone: rate, c, dc stay 0
+                continue
+            rows[i, j], rows[i, 2 * m + j], rows[i, 3 * m + j] = projected_entry(
+                theta[j, i], rows[i, m + j], lower[j], upper[j], band)
 
 
 def _mass_jets(reg, q, qdot):
