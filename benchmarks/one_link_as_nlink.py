@@ -38,6 +38,17 @@ default gains, 0.5 ms step: 1 ms diverges) for ``--two-link-t-final`` s; (d) cha
 (K = 500, the gains, box and 0.2 ms step of tests/test_chain7_reaching.py, whose D1^
 certificate is checked at every configuration), ``--chain7-samples`` random arms (seed 0)
 for ``--chain7-t-final`` s.
+
+    python benchmarks/one_link_as_nlink.py --steps-vs-evaluations [--samples 500]
+        [--t-final 10] [--two-link-samples 100 500] [--two-link-t-final 2]
+        [--chain7-samples 10] [--chain7-t-final 0.2] [--repeats 3]
+
+measures the fused route with its compiled steps (nlink/loop_kernel.py: the steps between
+guard events, the logs and sigma' in compiled calls of the laws' C code, the default where
+the laws are compiled) against its per-evaluation calls (``compiled_steps=False``), for (a)
+the one-link arm as n = 1, (b) the planar 2-link arm, Case 2 and Case 1 (gamma_inv 1), and
+(c) chain7 Case 2 (tests/test_chain7_reaching.py's box, gains and step); ratio is
+evaluations over steps.
 """
 
 from __future__ import annotations
@@ -79,6 +90,8 @@ def main(argv=None) -> int:
                     help="the n-link ensemble's fused route against its ports (see above)")
     ap.add_argument("--two-link-samples", type=int, nargs="*", default=[100, 500])
     ap.add_argument("--two-link-t-final", type=float, default=2.0)
+    ap.add_argument("--steps-vs-evaluations", action="store_true",
+                    help="the fused n-link route with and without its compiled steps")
     ap.add_argument("--case3", action="store_true",
                     help="with --fused-vs-ports: Case 3 on the 2-link arm and chain7 (see above)")
     ap.add_argument("--case3-samples", type=int, default=100)
@@ -87,6 +100,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.fused_vs_ports:
         return fused_vs_ports(a)
+    if a.steps_vs_evaluations:
+        return steps_vs_evaluations(a)
     config = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
     plants = paper_plants(config, a.samples)
     nconfig = one_link_nlink_config(config)
@@ -120,32 +135,88 @@ def main(argv=None) -> int:
     return 0
 
 
-def _routes(label: str, config, arms, repeats: int, step: float = STEP) -> dict:
-    """The n-link ensemble of ``arms`` through the ports and fused, alternated ``repeats``
-    times at the fixed ``step``: wall times, ratio, bitwise agreement."""
+#: The routes ``--fused-vs-ports`` compares (name, simulate_nlink_ensemble options).
+FUSED_VS_PORTS = (("ports", dict(fused=False)), ("fused", dict(fused=True, compiled_steps=False)))
+
+#: ``--steps-vs-evaluations``: the fused route's per-evaluation calls against its compiled steps.
+STEPS_VS_EVALUATIONS = (("evaluations", dict(fused=True, compiled_steps=False)),
+                        ("steps", dict(fused=True, compiled_steps=True)))
+
+
+def _routes(label: str, config, arms, repeats: int, step: float = STEP,
+            routes=FUSED_VS_PORTS) -> dict:
+    """The n-link ensemble of ``arms`` through the two ``routes`` (default: the ports and
+    fused), alternated ``repeats`` times at the fixed ``step``: wall times, ratio (first over
+    second), bitwise agreement."""
+    (name_a, opts_a), (name_b, opts_b) = routes
     rows = []
     for rep in range(repeats):
         times, results = {}, {}
-        for fused in (False, True):
+        for name, opts in routes:
             t0 = time.perf_counter()
-            results[fused] = simulate_nlink_ensemble(config, arms, fixed_step=step, fused=fused)
-            times[fused] = time.perf_counter() - t0
-        a, b = results[False], results[True]
+            results[name] = simulate_nlink_ensemble(config, arms, fixed_step=step, **opts)
+            times[name] = time.perf_counter() - t0
+        a, b = results[name_a], results[name_b]
         same = bool(np.array_equal(a.e1, b.e1, equal_nan=True) and all(
             np.array_equal(a.metrics[k], b.metrics[k], equal_nan=True) for k in a.metrics))
-        row = dict(repeat=rep, ports_s=times[False], fused_s=times[True],
-                   ratio=times[False] / times[True], bitwise_equal=same,
-                   evaluations=3 * a.steps, fused_route=bool(b.extra["fused"]),
-                   diverged=int(np.sum(b.diverged)))
+        row = {"repeat": rep, f"{name_a}_s": times[name_a], f"{name_b}_s": times[name_b],
+               "ratio": times[name_a] / times[name_b], "bitwise_equal": same,
+               "evaluations": 3 * a.steps, "fused_route": bool(b.extra["fused"]),
+               "compiled_steps": bool(b.extra["compiled_steps"]),
+               "diverged": int(np.sum(b.diverged))}
         rows.append(row)
-        print(f"{label} repeat {rep}: ports {row['ports_s']:6.2f} s   fused {row['fused_s']:6.2f} s"
-              f"   ratio {row['ratio']:4.2f}   bitwise equal {same}", flush=True)
+        print(f"{label} repeat {rep}: {name_a} {times[name_a]:6.2f} s   {name_b} "
+              f"{times[name_b]:6.2f} s   ratio {row['ratio']:4.2f}   bitwise equal {same}",
+              flush=True)
     warm = rows[1:] or rows
-    return dict(label=label, step=step,
-                samples=len(arms) if isinstance(arms, list) else arms.batch_size,
-                repeats=rows, median_ports_s=statistics.median(r["ports_s"] for r in warm),
-                median_fused_s=statistics.median(r["fused_s"] for r in warm),
-                median_ratio_warm=statistics.median(r["ratio"] for r in warm))
+    return {"label": label, "step": step, "routes": [name_a, name_b],
+            "samples": len(arms) if isinstance(arms, list) else arms.batch_size,
+            "repeats": rows,
+            f"median_{name_a}_s": statistics.median(r[f"{name_a}_s"] for r in warm),
+            f"median_{name_b}_s": statistics.median(r[f"{name_b}_s"] for r in warm),
+            "median_ratio_warm": statistics.median(r["ratio"] for r in warm)}
+
+
+def steps_vs_evaluations(a) -> int:
+    """``--steps-vs-evaluations``: the fused route with and without its compiled steps
+    (nlink/loop_kernel.py) for (a) the one-link arm as n = 1, (b) the planar 2-link arm,
+    Case 2 and Case 1, (c) chain7 Case 2 (the CLI's box and gains of tests/test_chain7_reaching.py)."""
+    import os
+    import sys
+    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+    from conftest import planar_two_link_arms
+    from flexjoint_drake.nlink import NLinkConfig, NLinkGains
+
+    warnings.simplefilter("ignore")   # none expected (the vertex bound is a proof for n = 1)
+    config = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
+    arms = [one_link_arm(p) for p in paper_plants(config, a.samples)]
+    parts = [_routes(f"one-link as n=1, N={a.samples}, {a.t_final:g} s",
+                     one_link_nlink_config(config), arms, a.repeats, routes=STEPS_VS_EVALUATIONS)]
+    from flexjoint_drake.rigid import FlexibleArm
+    nominal, true, box = planar_two_link_arms()
+    for case in (2, 1):
+        gains = NLinkGains(case=case, gamma_inv=1.0)
+        if case == 1:
+            true = FlexibleArm(true.rigid, J=true.J, K=nominal.K)     # Case 1: K known
+        two = NLinkConfig(true, nominal, box=box, gains=gains,
+                          simulation=SimulationOptions(t_final=a.two_link_t_final))
+        for N in a.two_link_samples:
+            parts.append(_routes(f"2-link Case {case}, N={N}, {a.two_link_t_final:g} s", two,
+                                 [true] * N, a.repeats, routes=STEPS_VS_EVALUATIONS))
+    from test_chain7_reaching import SETTINGS, STEP as CHAIN7_STEP, _setup
+    uncertainty, options = SETTINGS[2]
+    chain7, arms, _ = _setup(2, uncertainty, options,
+                             [f"random {i}" for i in range(a.chain7_samples)])
+    chain7 = dataclasses.replace(chain7, simulation=chain7.simulation.replace(
+        t_final=a.chain7_t_final))
+    parts.append(_routes(f"chain7 Case 2, N={a.chain7_samples}, {a.chain7_t_final:g} s", chain7,
+                         arms, a.repeats, step=CHAIN7_STEP, routes=STEPS_VS_EVALUATIONS))
+    for p in parts:
+        print(f"{p['label']}: evaluations {p['median_evaluations_s']:.2f} s, steps "
+              f"{p['median_steps_s']:.2f} s, ratio {p['median_ratio_warm']:.2f} (median of the "
+              "warm repeats)")
+    print(json.dumps(dict(step=STEP, parts=parts)))
+    return 0
 
 
 def _case3_parts(a) -> list:

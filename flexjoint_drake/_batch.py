@@ -23,8 +23,11 @@ where they do not agree fails those tests rather than drifting silently).
 
 numba caches a kernel by its own file's time stamp and does not notice edits
 of the functions it calls; :func:`_compile` therefore drops the kernels'
-cache files when the source of any compiled function (or of this module)
-changed since they were written. A numba that cannot compile the kernels
+cache files when any module that declares kernels or jitable functions (or
+this module, or :mod:`._math`) changed since they were written: the modules
+found on disk, so the stamp is the same whichever of them a process imported.
+A module imported after the first compilation has its jitable functions
+registered when its kernels first compile. A numba that cannot compile the kernels
 raises on the first ensemble evaluation; a diagram built with
 ``Backend(..., kernels=False)`` then runs the numpy path.
 """
@@ -33,15 +36,14 @@ from __future__ import annotations
 
 import glob
 import hashlib
-import inspect
 import math
 import os
-import sys
 import warnings
 
 import numpy as np
 
-__all__ = ["jitable", "kernel", "compiled", "compile_kernels", "use_kernel", "vector_reader", "parameter_reader", "blocks"]
+__all__ = ["jitable", "kernel", "compiled", "compile_kernels", "use_kernel", "vector_reader", "parameter_reader", "blocks",
+           "c_call"]
 
 _JITABLE: list = []   # scalar functions kernels call (compiled together with them)
 _KERNELS: list = []
@@ -58,6 +60,17 @@ def jitable(fn, inline: bool = False):
     if inline:
         _INLINE.add(fn)
     return fn
+
+
+def c_call(address, arg, res, iw, w):
+    """Inside a kernel: call the C function at ``address`` with the signature CasADi's code
+    generator gives every function, ``int f(const double **arg, double **res, long long *iw,
+    double *w, int mem)`` (``mem`` 0), and return its int. ``arg``, ``res``: addresses of
+    arrays of pointers (uint64) to the inputs and outputs; ``iw``, ``w``: addresses of its
+    work arrays (:func:`~flexjoint_drake.compile_cache.entry_point` gives the address and the
+    sizes). Compiled kernels only (an LLVM call through the pointer, ~10 ns); in Python it
+    raises."""
+    raise RuntimeError("c_call runs inside compiled kernels only")
 
 
 class _Kernel:
@@ -131,24 +144,47 @@ def _numba():
     return numba
 
 
+def _kernel_sources() -> list:
+    """The package's modules that declare kernels or jitable functions (or that those call
+    through :mod:`._math`), found on disk: the same list whichever of them a process has
+    imported, so the cache stamp does not change with the import order."""
+    root = os.path.dirname(os.path.abspath(__file__))
+    found = []
+    for folder, _, files in os.walk(root):
+        for name in sorted(files):
+            if name.endswith(".py"):
+                path = os.path.join(folder, name)
+                with open(path, encoding="utf-8") as f:
+                    text = f.read()
+                if ("batch.kernel" in text or "batch.jitable" in text
+                        or path in (__file__, os.path.join(root, "_math.py"))):
+                    found.append((os.path.relpath(path, root), text))
+    return sorted(found)
+
+
 def _fingerprint(numba) -> str:
     h = hashlib.sha256(numba.__version__.encode())
-    for fn in [*_JITABLE, *(k.py_func for k in _KERNELS)]:
-        h.update(inspect.getsource(fn).encode())
-    h.update(inspect.getsource(sys.modules[__name__]).encode())
+    for name, text in _kernel_sources():
+        h.update(name.encode())
+        h.update(text.encode())
     return h.hexdigest()
 
 
 def _drop_stale_caches(numba) -> None:
-    """Remove the kernels' numba cache files if any compiled function changed since."""
-    dirs = {os.path.join(os.path.dirname(inspect.getfile(k.py_func)), "__pycache__")
-            for k in _KERNELS}
+    """Remove the kernels' numba cache files (those of every module :func:`_kernel_sources`
+    lists) if any of those modules changed since they were written."""
     try:
+        sources = _kernel_sources()
         stamp = _fingerprint(numba)
     except (OSError, TypeError):  # no source to read: nothing to compare (numba's own stamp)
         return
+    root = os.path.dirname(os.path.abspath(__file__))
+    dirs: dict = {}
+    for name, _ in sources:
+        folder, module = os.path.split(os.path.splitext(name)[0])
+        dirs.setdefault(os.path.join(root, folder, "__pycache__"), []).append(module)
     stamp_name = "flexjoint_drake_kernels.sha256"
-    for d in dirs:
+    for d, modules in dirs.items():
         path = os.path.join(d, stamp_name)
         try:
             with open(path) as f:
@@ -156,9 +192,8 @@ def _drop_stale_caches(numba) -> None:
                     continue
         except OSError:
             pass
-        for k in _KERNELS:
-            module = os.path.splitext(os.path.basename(inspect.getfile(k.py_func)))[0]
-            for old in glob.glob(os.path.join(d, f"{module}.{k.py_func.__name__}-*.nb[ic]")):
+        for module in modules:
+            for old in glob.glob(os.path.join(d, f"{module}.*.nb[ic]")):
                 try:
                     os.remove(old)
                 except OSError:
@@ -173,9 +208,10 @@ def _drop_stale_caches(numba) -> None:
 
 def _register(numba) -> None:
     """Teach numba the scalar functions the kernels call: :mod:`._math`'s for floats (the
-    float branches of those functions) and every :func:`jitable` function as it is."""
+    float branches of those functions) and :func:`c_call` (every :func:`jitable` function:
+    :func:`_register_jitables`)."""
     from numba import types
-    from numba.extending import overload, register_jitable
+    from numba.extending import overload
 
     from . import _math as m
 
@@ -199,9 +235,36 @@ def _register(numba) -> None:
         if isinstance(cond, types.Boolean):
             return lambda cond, a, b: a if cond else b
 
+    from numba.extending import intrinsic
+    from llvmlite import ir
+
+    @intrinsic
+    def _c_call(typingctx, address, arg, res, iw, w):
+        def codegen(context, builder, signature, args):
+            ptr = ir.IntType(8).as_pointer()
+            fnty = ir.FunctionType(ir.IntType(32), [ptr, ptr, ptr, ptr, ir.IntType(32)])
+            fn = builder.inttoptr(args[0], fnty.as_pointer())
+            return builder.call(fn, [builder.inttoptr(a, ptr) for a in args[1:]]
+                                + [ir.Constant(ir.IntType(32), 0)])
+        return types.int32(address, arg, res, iw, w), codegen
+
+    @overload(c_call)
+    def _c_call_overload(address, arg, res, iw, w):
+        if all(isinstance(x, types.Integer) for x in (address, arg, res, iw, w)):
+            return lambda address, arg, res, iw, w: _c_call(address, arg, res, iw, w)
+
+
+
+def _register_jitables() -> None:
+    """Register with numba every :func:`jitable` function not registered yet (a module
+    imported after the first compilation adds its own)."""
+    from numba.extending import register_jitable
+    done = _register_jitables.__dict__.setdefault("done", set())
     for fn in _JITABLE:
-        options = {"inline": "always"} if fn in _INLINE else {}
-        register_jitable(error_model="numpy", **options)(fn)
+        if id(fn) not in done:
+            options = {"inline": "always"} if fn in _INLINE else {}
+            register_jitable(error_model="numpy", **options)(fn)
+            done.add(id(fn))
 
 
 def _compile() -> None:
@@ -213,6 +276,7 @@ def _compile() -> None:
         _register(numba)
         _drop_stale_caches(numba)
         _compile.done = True
+    _register_jitables()
     for k in _KERNELS:
         if k._compiled is None:
             with warnings.catch_warnings():

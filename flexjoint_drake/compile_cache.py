@@ -239,6 +239,25 @@ def load(ca, name, lib):
         return None
 
 
+_LIBRARIES: dict = {}   # path -> ctypes.CDLL: kept loaded while entry points are used
+
+
+def entry_point(lib: Path, name: str) -> tuple:
+    """The C entry point of the compiled ``name`` in ``lib``, for compiled loops that call it
+    without Python (:func:`~flexjoint_drake._batch.c_call`): (address, sizes of its arg and
+    res pointer arrays, of its integer and real work arrays), from the library's own
+    ``name_work``. The library stays loaded for the process."""
+    import ctypes
+    handle = _LIBRARIES.get(str(lib))
+    if handle is None:
+        handle = _LIBRARIES[str(lib)] = ctypes.CDLL(str(lib))
+    sizes = [ctypes.c_longlong() for _ in range(4)]
+    if getattr(handle, f"{name}_work")(*(ctypes.byref(x) for x in sizes)) != 0:
+        raise RuntimeError(f"{lib}: {name}_work failed")
+    address = ctypes.cast(getattr(handle, name), ctypes.c_void_p).value
+    return (address, *(int(x.value) for x in sizes))
+
+
 class _Compiled:
     """A CasADi Function evaluated through a preallocated buffer (zero-copy in and out).
 
@@ -246,8 +265,11 @@ class _Compiled:
     call). The buffers are shared, so a lock makes concurrent calls (threads) safe.
     """
 
-    def __init__(self, function):
+    def __init__(self, function, library: Path | None = None):
         self.function = function
+        #: The shared library the function was loaded from (compiled C), or None (CasADi's
+        #: virtual machine): :meth:`entry` is then None.
+        self.library = library if function.class_name() == "External" else None
         self._in = np.zeros(function.nnz_in(0))
         self._out = np.zeros(function.nnz_out(0))
         self._buf, self._trigger = function.buffer()
@@ -255,6 +277,13 @@ class _Compiled:
         self._buf.set_res(0, memoryview(self._out))
         self._lock = threading.Lock()
         self._maps: dict[int, _Compiled] = {}
+
+    def entry(self):
+        """:func:`entry_point` of this compiled function (one input, one output), or None
+        when it runs on CasADi's virtual machine or has another signature."""
+        if self.library is None or self.function.n_in() != 1 or self.function.n_out() != 1:
+            return None
+        return entry_point(self.library, self.function.name())
 
     def mapped(self, N: int) -> "_Compiled":
         """This function on N samples at once: CasADi's serial map, which calls the one

@@ -633,14 +633,17 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
                 if at_log or tj >= next_torque:
                     break
             taken = chunked([(a, h) for a, h, _, _ in plan], x, bound)
-            _, _, t, at_log = plan[taken - 1]
-            steps += taken
-            set_state(t, x)
-            if at_log:
-                log(t)
-            if monitor(t) and _frozen():
-                break
-            continue
+            if taken:
+                _, _, t, at_log = plan[taken - 1]
+                steps += taken
+                set_state(t, x)
+                if at_log:
+                    log(t)
+                if monitor(t) and _frozen():
+                    break
+                continue
+            # None taken: the compiled steps hand this one to the evaluations below (the
+            # n-link kernel where a certified F fails: the evaluation's check then raises)
         target, at_log = _next_step(t, T, period, h_max)
         h = target - t
         try:  # RungeKutta3Integrator::DoStep, sums in PlusEqScaled's order (see _rk3_*)

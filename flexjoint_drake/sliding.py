@@ -264,6 +264,15 @@ def SlidingController_(T):
                           and not self.detect_reaching)
             return tuple(parameters(context, self._p)), self.switching == "sat"
 
+        def fused_joint_parameters(self, context) -> tuple:
+            """(numeric parameter (PARAMETER_NAMES blocks of n, a copy), saturate): what
+            :func:`_joints_kernel` reads, for the compiled steps of n-link ensembles
+            (:mod:`flexjoint_drake.nlink.loop_kernel`, which calls :func:`_sliding_law` per
+            joint with these values)."""
+            require_fused(self, T is float and self.batch_size > 1 and not self.detect_reaching,
+                          "ensemble without the reaching witness")
+            return context.get_numeric_parameter(self._p).get_value().copy(), self.switching == "sat"
+
         # -- reaching time (witness) -------------------------------------------
         def reaching_times(self, context) -> np.ndarray:
             """First time |sigma| <= delta held, per entry of sigma (n joints of each sample;

@@ -25,19 +25,21 @@ poles (the n-link studies' default).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 
 from ..backend import Backend
 from ..config import ConfigError
-from ..ensemble import (EnsembleResult, LoopRates, advance_ensemble, advance_numpy,
+from ..ensemble import (STEP_CHUNK, EnsembleResult, LoopRates, advance_ensemble, advance_numpy,
                         default_stepper, logged_signal, reaching_time_from_log,
                         reaching_violation, state_parts)
 from ..testing import rise_after
 from .config import NLinkConfig
 from .diagram import ArmParameters, NLinkDiagram, build_nlink_diagram
 from .case3 import Case3EstimatorLaw, Case3MonitorLaw, Case3ReferenceLaw
+from .loop_kernel import loop_applies, loop_calls
 from .systems import NLinkEstimatorLaw, NLinkMonitorLaw, NLinkPlantLaw, NLinkReferenceLaw
 
 __all__ = ["NLINK_FIXED_STEP", "NLINK_METRIC_NAMES", "NLINK_PER_JOINT", "build_nlink_ensemble",
@@ -113,7 +115,22 @@ def fused_applies(system: NLinkDiagram) -> bool:
             and any(all(isinstance(i, k) for i, k in zip(impls, laws)) for laws in _FUSED_LAWS))
 
 
-def fused_nlink_derivatives(system: NLinkDiagram, context):
+#: What the compiled steps need besides the fused route (compiled_steps_apply).
+_STEPS_NEED = ("the plant, estimator and reference laws compiled to C (a C compiler; not on "
+               "CasADi's virtual machine), at most 7 joints with a dead zone")
+
+
+def compiled_steps_apply(system: NLinkDiagram) -> bool:
+    """Whether :mod:`.loop_kernel` steps ``system`` (with :func:`fused_applies`): Case 1 or 2
+    and the three laws compiled to C (:func:`.loop_kernel.loop_applies`)."""
+    plant, est, ref, mon = (s._impl for s in (system.plant, system.estimator, system.reference,
+                                              system.monitor))
+    return (isinstance(est, NLinkEstimatorLaw) and isinstance(ref, NLinkReferenceLaw)
+            and isinstance(mon, NLinkMonitorLaw) and loop_applies(plant, est, ref, mon,
+                                                                  est.dead_zone > 0.0))
+
+
+def fused_nlink_derivatives(system: NLinkDiagram, context, compiled_steps: bool = True):
     """``derivatives(t, x, out)`` of an n-link ensemble (Case 1, 2 or 3) without its ports:
     the time derivatives ``EvalTimeDerivatives`` gives at (t, x), the numpy stepper's
     ``fused`` factory (:func:`~flexjoint_drake.ensemble.advance_numpy`).
@@ -235,13 +252,23 @@ def fused_nlink_derivatives(system: NLinkDiagram, context):
 
     derivatives.signals = signals
     derivatives.sigma_rate = sigma_rate
+    if compiled_steps and not isinstance(est, Case3EstimatorLaw) \
+            and loop_applies(plant, est, ref, mon, dead_zone):
+        # Cases 1, 2 with the laws compiled to C: the steps between guard events, the logs
+        # and sigma' in compiled calls of the same laws (loop_kernel.py; bitwise these)
+        par, saturate = system.controller.fused_joint_parameters(own(system.controller))
+        for name, call in loop_calls(plant, est, ref, mon, par, saturate, N, p_rows, e_values,
+                                     r_values, m_values, p_mask, e_mask, d_bound, q1d,
+                                     sources["d"], STEP_CHUNK, signals, sigma_rate).items():
+            setattr(derivatives, name, call)
     return derivatives
 
 
 def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | None = None,
                             integrator: str = "runge_kutta3", system: NLinkDiagram | None = None,
                             stepper: str | None = None, backend: Backend | None = None,
-                            fused: bool | None = None) -> EnsembleResult:
+                            fused: bool | None = None,
+                            compiled_steps: bool | None = None) -> EnsembleResult:
     """Simulate one closed loop per arm of ``arms``, all in one diagram (fixed step).
 
     ``config`` supplies everything but the true arms (nominal arm, gains, box, start,
@@ -289,12 +316,18 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
     applies = stepper == "numpy" and fused_applies(system)
     if fused and not applies:
         raise ValueError(f"fused derivatives need the numpy stepper and {_FUSED_NEEDS}")
+    stepped = applies and fused is not False and compiled_steps_apply(system)
+    if compiled_steps and not stepped:
+        raise ValueError("compiled steps need the fused derivatives (the numpy stepper and "
+                         f"{_FUSED_NEEDS}), Case 1 or 2 and {_STEPS_NEED}")
+    stepped = stepped and compiled_steps is not False
     if stepper == "numpy":
         probes = [(system.estimator, "tracking_error", 0, W), (system.controller, "sliding", 0, W),
                   (system.controller, "sliding", 5, W), (system.monitor, "lyapunov", 0, N)]
         div_t, reasons, steps, wall, t, (e1, sigma, u, V) = advance_numpy(
             system, context, sim_opts, probes, restart, rates,
-            fused_nlink_derivatives if applies and fused is not False else None)
+            functools.partial(fused_nlink_derivatives, compiled_steps=stepped)
+            if applies and fused is not False else None)
     else:
         div_t, reasons, steps, wall = advance_ensemble(system, context, sim_opts,
                                                        config.gains.switching, restart, rates)
@@ -316,6 +349,7 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
                           extra={"fixed_step": h, "integrator": integrator, "stepper": stepper,
                                  "n": n, "case": int(config.gains.case), "delta": delta.copy(),
                                  "fused": bool(applies and fused is not False),
+                                 "compiled_steps": bool(stepped),
                                  "boundary_layer": None if system.layer_choice is None
                                  else system.layer_choice.to_dict()})
 

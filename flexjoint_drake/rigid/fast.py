@@ -257,7 +257,7 @@ class CasadiRegressor:
                 self.record_time += time.perf_counter() - start
                 if lib is not None:
                     function = compiled(function, lib, self.compiler)
-            c = _Compiled(function)
+            c = _Compiled(function, lib)
             self._compiled[name] = c
         return c
 

@@ -1,0 +1,449 @@
+"""The steps of an n-link ensemble (Cases 1, 2) in one compiled call: the laws' own C code.
+
+:func:`~.ensemble.fused_nlink_derivatives` evaluates an ensemble's time derivatives by
+calling, per evaluation, the systems' law methods on the sample rows: the compiled CasADi
+laws (the plant's measurement, the estimator's theta_hat', the reference's zd row) through
+CasADi's serial map, and numpy between them. Per evaluation that is some 20 Python calls
+and array copies, whatever N; for small arms (one link: ~0.1 us of law per sample) they
+cost many times the laws themselves.
+
+:func:`loop_steps` takes several RK3 steps of all samples in one numba call instead. Per
+sample and stage it calls the *same* compiled C functions (their entry points,
+:func:`~flexjoint_drake.compile_cache.entry_point`, through
+:func:`~flexjoint_drake._batch.c_call`) on the same inputs, and does what the numpy
+between them does, entry by entry in the same order:
+
+    measurement = plant_measurement(state, [theta_r, J, K])          (NLinkPlantLaw)
+    flag = ||e1||^2 + ||e1'||^2 > dz^2 (joints summed in order)      (NLinkEstimatorLaw.flags)
+    theta_hat' = adaptation_rate(measurement, q1d, values), 0 where flag is 0  (rate_rows)
+    [zd, zd', zd''_0, F] = reference_law(measurement, q1d, theta_hat, theta_hat', flag,
+                                         values, constants)          (NLinkReferenceLaw.zd_port)
+    u_j = sliding law of joint j (sliding._sliding_law, the controller's kernel)
+    q2''_j = (u_j + d_j - K_j (q2_j - q1_j)) / J_j                  (NLinkPlantLaw.time_derivatives)
+    x' = [q1', q1'', q2', q2''] * mask, theta_hat' * mask
+
+and the stage and step sums of :func:`~flexjoint_drake.ensemble.advance_numpy`
+(``x + (0.0 + k1 c1)``, ...). So a sample's trajectory is bitwise the per-evaluation
+route's and the ports' (tests/test_nlink_loop_kernel.py), and its own whatever the batch.
+
+A step where a certified F is not finite (the certificate fails at that state) is not
+taken: the call hands back before it (the samples restored to the step's start), and the
+stepper takes that step through the per-evaluation route, whose check raises the
+certificate's error with its time and configuration. After a step where a state entry
+left its bound (the divergence guard's cheap test) the call hands back too.
+
+Applies (:func:`loop_applies`) where all three laws run as compiled C (a C compiler, the
+CasADi route; not on CasADi's virtual machine) and, with a dead zone, n < 8 (numpy's sum of
+up to 7 squares is the sequential one the kernel makes).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import _batch as batch
+from ..sliding import _sliding_law
+
+__all__ = ["loop_applies", "loop_calls"]
+
+def _entries(*laws):
+    """The laws' entry points (address, sz_arg, sz_res, sz_iw, sz_w), or None."""
+    out = []
+    for law in laws:
+        compiled = law._law.get()
+        entry = None if compiled is None else compiled.entry()
+        if entry is None:
+            return None
+        out.append(entry)
+    return out
+
+
+def loop_applies(plant, est, ref, mon, dead_zone: bool) -> bool:
+    """Whether :func:`loop_calls` can run these laws (Cases 1, 2): each compiled to C, and
+    with a dead zone at most 7 joints."""
+    return (not dead_zone or plant.n < 8) and _entries(plant, est, ref, mon) is not None
+
+
+def loop_calls(plant, est, ref, mon, sliding_values, saturate: bool, N: int, p_rows, e_values,
+               r_values, m_values, p_mask, e_mask, d_bound, q1d, disturbance, chunk: int,
+               signals, sigma_rate) -> dict:
+    """The compiled ``steps``, ``signals`` and ``sigma_rate`` of the fused derivatives
+    (:func:`~.ensemble.fused_nlink_derivatives`; the numpy stepper's protocol,
+    :func:`~flexjoint_drake.ensemble.advance_numpy`) for the laws ``plant``, ``est``, ``ref``,
+    ``mon`` (NLinkPlantLaw, NLinkEstimatorLaw, NLinkReferenceLaw, NLinkMonitorLaw) of an
+    N-sample ensemble, with the values the per-evaluation route reads: the plant's parameter
+    rows ``p_rows`` (N, p + 2n), the estimator's, reference's and monitor's numeric
+    parameters, the state masks, the sliding controller's numeric parameter
+    ``sliding_values`` (8n) and switching, the disturbance bound (N n), and ``q1d(t, out)``,
+    ``disturbance(t, out)`` the sources. ``signals`` and ``sigma_rate``: the per-evaluation
+    route's, called where a certified F is not finite (their check raises there).
+
+    ``steps(plan, x, bound)``: ``plan`` at most ``chunk`` (t, h) steps; returns how many were
+    taken: all; or fewer, after a step that left ``bound``; or before a step where the
+    certified F is not finite (none: the stepper then takes it through the evaluations).
+    """
+    n, p = plant.n, plant.p
+    W = N * n
+    entries = _entries(plant, est, ref)
+    mon_law = mon._law.get()
+    mon_entry = None if mon_law is None else mon_law.entry()
+    if entries is None or mon_entry is None:
+        raise ValueError("loop_calls needs the four laws compiled to C")
+    entries.append(mon_entry)
+    (pf, *_), (af, *_), (rf, *_), (mf, *_) = entries
+    iw = np.zeros(max(1, *(e[3] for e in entries)), np.int64)
+    w = np.zeros(max(1, *(e[4] for e in entries)))
+    argp = np.zeros(max(1, *(e[1] for e in entries)), np.uint64)
+    resp = np.zeros(max(1, *(e[2] for e in entries)), np.uint64)
+    dz = float(e_values[-1])
+    lam = np.array(e_values[:n], float)
+    plant_in = np.empty(4 * n + p_rows.shape[1])
+    ada_in = np.concatenate([np.empty(10 * n), e_values])
+    ref_in = np.concatenate([np.empty(10 * n + 2 * p + 1), r_values, ref._law_constants])
+    mon_in = np.concatenate([np.empty(19 * n + 2 * p + p_rows.shape[1]), m_values])
+    sizes = [f.function.nnz_in(0) for f in (plant._law.get(), est._law.get(), ref._law.get(),
+                                            mon_law)]
+    if sizes != [len(plant_in), len(ada_in), len(ref_in), len(mon_in)]:
+        raise ValueError(f"loop_calls: the laws take {sizes} inputs, the kernels give "
+                         f"{[len(plant_in), len(ada_in), len(ref_in), len(mon_in)]}")
+    scratch = np.empty(15 * n + p)
+    ms = (np.asarray(p_mask, float).reshape(4, N, n) if p_mask is not None else np.ones((4, N, n)))
+    me = (np.asarray(e_mask, float).reshape(p, N) if e_mask is not None else np.ones((p, N)))
+    certified = ref.f_bound == "certified"
+    qds, ds, hs = np.empty((chunk, 3, 5 * n)), np.empty((chunk, 3, W)), np.empty(chunk)
+    d_stage, qd, qd3 = np.empty(W), np.empty(5 * n), np.empty((3, 5 * n))
+    x_prev, th_prev = np.empty((4, N, n)), np.empty((p, N))
+    px, ex = slice(0, 4 * W), slice(4 * W, 4 * W + p * N)
+    laws = (pf, af, rf)
+    work = (argp, resp, iw, w, plant_in, ada_in, ref_in)
+
+    def parts(x):
+        return x[px].reshape(4, N, n), x[ex].reshape(p, N)
+
+    step_kernel = batch.compiled(_loop_kernel)
+
+    def steps(plan, x, bound):
+        m = len(plan)
+        for j, (t, h) in enumerate(plan):
+            hs[j] = h
+            for s, ts in enumerate((t, t + h / 2, t + h)):   # the stage times
+                q1d(ts, qds[j, s])
+                disturbance(ts, d_stage)
+                ds[j, s] = d_stage
+        return step_kernel(qds[:m], ds[:m], hs[:m], d_bound, *laws, *work, scratch, p_rows,
+                           *parts(x), ms, me, sliding_values, n, p, dz, saturate, certified,
+                           *parts(bound), x_prev, th_prev)
+
+    signals_kernel = batch.compiled(_signals_kernel)
+
+    def compiled_signals(t, x, e1, sigma, u, V):
+        q1d(t, qd)
+        if not signals_kernel(qd, d_bound, *laws, mf, *work, mon_in, scratch, p_rows,
+                              *parts(x), sliding_values, lam, n, p, dz, saturate, certified,
+                              e1, sigma, u, V):
+            signals(t, x, e1, sigma, u, V)      # raises the certificate's error
+
+    rate_kernel = batch.compiled(_sigma_rate_kernel)
+
+    def compiled_sigma_rate(t, x, s1, s2):
+        for j, s in enumerate((0.0, s1, s2)):
+            q1d(t if j == 0 else t + s, qd3[j])
+        disturbance(t, d_stage)
+        out = np.empty(W)
+        if not rate_kernel(qd3, d_stage, d_bound, *laws, *work, scratch, p_rows, *parts(x),
+                           ms, me, sliding_values, n, p, dz, saturate, certified, s1, s2, out):
+            return sigma_rate(t, x, s1, s2)     # raises the certificate's error
+        return [out]
+
+    return {"steps": steps, "signals": compiled_signals, "sigma_rate": compiled_sigma_rate}
+
+
+def _call(address, argp, resp, iw, w, x, out):
+    argp[0] = x.ctypes.data
+    resp[0] = out.ctypes.data
+    return batch.c_call(address, argp.ctypes.data, resp.ctypes.data, iw.ctypes.data,
+                        w.ctypes.data)
+
+
+batch.jitable(_call, inline=True)
+
+
+def _loop_law(qd, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, ref_in,
+              p_row, s, sth, par, n, p, dz, saturate, certified, meas, rates, zd, sl):
+    """One sample's (``i``) calcs at state ``s`` (4n: q1, q1', q2, q2') and ``sth`` (p), the
+    module doc's list up to the sliding law: the measurement into ``meas`` (5n), theta_hat'
+    into ``rates`` (p), the zd row into ``zd`` (4n) and the sliding port's [sigma, eta, eta',
+    k_s, f0, u] into ``sl`` (6n). Returns False (the rest not formed) where the certified F
+    is not finite."""
+    for r in range(4 * n):
+        plant_in[r] = s[r]
+    for r in range(p_row.shape[0]):
+        plant_in[4 * n + r] = p_row[r]
+    _call(pf, argp, resp, iw, w, plant_in, meas)
+    flag = 1.0
+    if dz > 0.0:
+        squares = 0.0
+        rate_squares = 0.0
+        for k in range(n):
+            e1 = meas[k] - qd[k]
+            e1dot = meas[n + k] - qd[n + k]
+            squares += e1 * e1
+            rate_squares += e1dot * e1dot
+        flag = 1.0 if squares + rate_squares > dz * dz else 0.0
+    for r in range(5 * n):
+        ada_in[r] = meas[r]
+        ada_in[5 * n + r] = qd[r]
+        ref_in[r] = meas[r]
+        ref_in[5 * n + r] = qd[r]
+    _call(af, argp, resp, iw, w, ada_in, rates)
+    if dz > 0.0 and flag == 0.0:
+        for r in range(p):
+            rates[r] = 0.0
+    for r in range(p):
+        ref_in[10 * n + r] = sth[r]
+        ref_in[10 * n + p + r] = rates[r]
+    ref_in[10 * n + 2 * p] = flag
+    _call(rf, argp, resp, iw, w, ref_in, zd)
+    if certified:
+        for k in range(n):
+            if not np.isfinite(zd[3 * n + k]):
+                return False
+    for k in range(n):
+        (sl[5 * n + k], sl[k], sl[n + k], sl[2 * n + k], sl[3 * n + k],
+         sl[4 * n + k]) = _sliding_law(
+            (meas[k], meas[n + k], meas[2 * n + k], meas[3 * n + k], meas[4 * n + k]),
+            (zd[k], zd[n + k], zd[2 * n + k], zd[3 * n + k]), d_bound[i * n + k],
+            par[k], par[n + k], par[2 * n + k], par[3 * n + k], par[4 * n + k],
+            par[5 * n + k], par[6 * n + k], par[7 * n + k], saturate)
+    return True
+
+
+batch.jitable(_loop_law, inline=True)
+
+
+def _loop_rates(qd, d, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, ref_in,
+                scratch, p_row, s, sth, ms, me, par, n, p, dz, saturate, certified, kx, kth):
+    """One sample's (``i``) time derivatives at ``s``, ``sth`` (:func:`_loop_law`) into
+    ``kx`` (4n), ``kth`` (p); False where the certified F is not finite (not formed)."""
+    meas = scratch[:5 * n]
+    rates = scratch[5 * n:5 * n + p]
+    zd = scratch[5 * n + p:9 * n + p]
+    sl = scratch[9 * n + p:15 * n + p]
+    if not _loop_law(qd, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, ref_in,
+                     p_row, s, sth, par, n, p, dz, saturate, certified, meas, rates, zd, sl):
+        return False
+    pr = p_row.shape[0] - 2 * n          # p_row = [theta_r (p), J (n), K (n)]
+    for k in range(n):
+        J = p_row[pr + k]
+        K = p_row[pr + n + k]
+        q2ddot = (sl[5 * n + k] + d[i * n + k] - K * (meas[3 * n + k] - meas[k])) / J
+        kx[k] = meas[n + k] * ms[0, i, k]
+        kx[n + k] = meas[2 * n + k] * ms[1, i, k]
+        kx[2 * n + k] = meas[4 * n + k] * ms[2, i, k]
+        kx[3 * n + k] = q2ddot * ms[3, i, k]
+    for r in range(p):
+        kth[r] = rates[r] * me[r, i]
+    return True
+
+
+batch.jitable(_loop_rates, inline=True)
+
+
+@batch.kernel
+def _loop_kernel(qds, ds, hs, d_bound, pf, af, rf, argp, resp, iw, w, plant_in, ada_in,
+                 ref_in, scratch, p_rows, x, th, ms, me, par, n, p, dz, saturate, certified,
+                 bound_x, bound_th, x_prev, th_prev):
+    """``len(hs)`` RK3 steps of every sample in place on ``x`` (4, N, n) and ``th`` (p, N)
+    (module doc): the number taken (fewer after a step out of bound, or before a step whose
+    certified F is not finite)."""
+    N = x.shape[1]
+    m4 = 4 * n
+    s = np.empty(m4)
+    sth = np.empty(p)
+    s2 = np.empty(m4)
+    sth2 = np.empty(p)
+    k1, k2, k3 = np.empty(m4), np.empty(m4), np.empty(m4)
+    t1, t2, t3 = np.empty(p), np.empty(p), np.empty(p)
+    for j in range(hs.shape[0]):
+        h = hs[j]
+        c1, c2, c3 = h / 2, -h, 2 * h
+        h6 = h / 6.0
+        h46 = 4 * h6
+        ok = True
+        x_prev[:] = x
+        th_prev[:] = th
+        for i in range(N):
+            for b in range(4):
+                for k in range(n):
+                    s[b * n + k] = x[b, i, k]
+            for r in range(p):
+                sth[r] = th[r, i]
+            p_row = p_rows[i]
+            if not _loop_rates(qds[j, 0], ds[j, 0], d_bound, i, pf, af, rf, argp, resp, iw, w,
+                               plant_in, ada_in, ref_in, scratch, p_row, s, sth, ms, me, par,
+                               n, p, dz, saturate, certified, k1, t1):
+                x[:] = x_prev
+                th[:] = th_prev
+                return j
+            for r in range(m4):
+                s2[r] = s[r] + (0.0 + k1[r] * c1)
+            for r in range(p):
+                sth2[r] = sth[r] + (0.0 + t1[r] * c1)
+            if not _loop_rates(qds[j, 1], ds[j, 1], d_bound, i, pf, af, rf, argp, resp, iw, w,
+                               plant_in, ada_in, ref_in, scratch, p_row, s2, sth2, ms, me, par,
+                               n, p, dz, saturate, certified, k2, t2):
+                x[:] = x_prev
+                th[:] = th_prev
+                return j
+            for r in range(m4):
+                s2[r] = s[r] + ((0.0 + k1[r] * c2) + k2[r] * c3)
+            for r in range(p):
+                sth2[r] = sth[r] + ((0.0 + t1[r] * c2) + t2[r] * c3)
+            if not _loop_rates(qds[j, 2], ds[j, 2], d_bound, i, pf, af, rf, argp, resp, iw, w,
+                               plant_in, ada_in, ref_in, scratch, p_row, s2, sth2, ms, me, par,
+                               n, p, dz, saturate, certified, k3, t3):
+                x[:] = x_prev
+                th[:] = th_prev
+                return j
+            for b in range(4):
+                for k in range(n):
+                    r = b * n + k
+                    v = s[r] + (((0.0 + k1[r] * h6) + k2[r] * h46) + k3[r] * h6)
+                    x[b, i, k] = v
+                    if not abs(v) <= bound_x[b, i, k]:
+                        ok = False
+            for r in range(p):
+                v = sth[r] + (((0.0 + t1[r] * h6) + t2[r] * h46) + t3[r] * h6)
+                th[r, i] = v
+                if not abs(v) <= bound_th[r, i]:
+                    ok = False
+        if not ok:
+            return j + 1
+    return hs.shape[0]
+
+
+def _tracking_row(meas, qd, lam, n, out):
+    """The ``tracking_error`` port's row [e1, e1', e1'', r, r', v, a, a'] (8n) of one sample,
+    each entry as :func:`~flexjoint_drake.tracking.tracking_signals` forms it."""
+    for k in range(n):
+        e1 = meas[k] - qd[k]
+        e1dot = meas[n + k] - qd[n + k]
+        e1ddot = meas[2 * n + k] - qd[2 * n + k]
+        out[k], out[n + k], out[2 * n + k] = e1, e1dot, e1ddot
+        out[3 * n + k] = e1dot + lam[k] * e1
+        out[4 * n + k] = e1ddot + lam[k] * e1dot
+        out[5 * n + k] = qd[n + k] - lam[k] * e1
+        out[6 * n + k] = qd[2 * n + k] - lam[k] * e1dot
+        out[7 * n + k] = qd[3 * n + k] - lam[k] * e1ddot
+
+
+batch.jitable(_tracking_row, inline=True)
+
+
+@batch.kernel
+def _signals_kernel(qd, d_bound, pf, af, rf, mf, argp, resp, iw, w, plant_in, ada_in, ref_in,
+                    mon_in, scratch, p_rows, x, th, par, lam, n, p, dz, saturate, certified,
+                    e1, sigma, u, V):
+    """The logged signals at (t, x) per sample: e1, sigma, u (N n each, sample-major) and V
+    (N): the ports' tracking_error[0], sliding[0], sliding[5] and lyapunov[0], the monitor's
+    compiled law ``mf`` on [measurement, tracking_error, theta_hat, sliding, true_parameters]
+    rows and its constants (already in ``mon_in``). False where a certified F is not finite."""
+    N = x.shape[1]
+    s = np.empty(4 * n)
+    sth = np.empty(p)
+    meas = scratch[:5 * n]
+    rates = scratch[5 * n:5 * n + p]
+    zd = scratch[5 * n + p:9 * n + p]
+    sl = scratch[9 * n + p:15 * n + p]
+    tr = np.empty(8 * n)
+    out = np.empty(3)
+    m = p_rows.shape[1]
+    for i in range(N):
+        for b in range(4):
+            for k in range(n):
+                s[b * n + k] = x[b, i, k]
+        for r in range(p):
+            sth[r] = th[r, i]
+        p_row = p_rows[i]
+        if not _loop_law(qd, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in,
+                         ref_in, p_row, s, sth, par, n, p, dz, saturate, certified, meas, rates,
+                         zd, sl):
+            return False
+        _tracking_row(meas, qd, lam, n, tr)
+        at = 0
+        for r in range(5 * n):
+            mon_in[at + r] = meas[r]
+        at += 5 * n
+        for r in range(8 * n):
+            mon_in[at + r] = tr[r]
+        at += 8 * n
+        for r in range(p):
+            mon_in[at + r] = sth[r]
+            mon_in[at + p + r] = rates[r]
+        at += 2 * p
+        for r in range(6 * n):
+            mon_in[at + r] = sl[r]
+        at += 6 * n
+        for r in range(m):
+            mon_in[at + r] = p_row[r]
+        _call(mf, argp, resp, iw, w, mon_in, out)
+        for k in range(n):
+            e1[i * n + k] = tr[k]
+            sigma[i * n + k] = sl[k]
+            u[i * n + k] = sl[5 * n + k]
+        V[i] = out[0]
+    return True
+
+
+@batch.kernel
+def _sigma_rate_kernel(qd3, d, d_bound, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, ref_in,
+                       scratch, p_rows, x, th, ms, me, par, n, p, dz, saturate, certified, s1,
+                       s2, out):
+    """sigma' per sample and joint (N n) as :class:`~flexjoint_drake.ensemble.LoopRates`
+    measures it: x' at (t, x) (q1d(t) in ``qd3[0]``, d(t)), sigma at (t, x) and at
+    (t + s, x + s x') for s = s1, s2 (q1d in ``qd3[1]``, ``qd3[2]``), then
+    (4 sigma(s1) - 3 sigma(0) - sigma(s2)) / (2 s1), each entry as the numpy route forms it.
+    False where a certified F is not finite."""
+    N = x.shape[1]
+    m4 = 4 * n
+    s = np.empty(m4)
+    sth = np.empty(p)
+    s_ = np.empty(m4)
+    sth_ = np.empty(p)
+    kx = np.empty(m4)
+    kth = np.empty(p)
+    sig = np.empty((3, n))
+    sl = scratch[9 * n + p:15 * n + p]
+    for i in range(N):
+        for b in range(4):
+            for k in range(n):
+                s[b * n + k] = x[b, i, k]
+        for r in range(p):
+            sth[r] = th[r, i]
+        p_row = p_rows[i]
+        if not _loop_rates(qd3[0], d, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in,
+                           ada_in, ref_in, scratch, p_row, s, sth, ms, me, par, n, p, dz,
+                           saturate, certified, kx, kth):
+            return False
+        for j in range(3):
+            if j == 0:                    # at x itself, as the ports read it
+                for r in range(m4):
+                    s_[r] = s[r]
+                for r in range(p):
+                    sth_[r] = sth[r]
+            else:
+                h = s1 if j == 1 else s2
+                for r in range(m4):
+                    s_[r] = s[r] + h * kx[r]
+                for r in range(p):
+                    sth_[r] = sth[r] + h * kth[r]
+            if not _loop_law(qd3[j], d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in,
+                             ada_in, ref_in, p_row, s_, sth_, par, n, p, dz, saturate,
+                             certified, scratch[:5 * n], scratch[5 * n:5 * n + p],
+                             scratch[5 * n + p:9 * n + p], sl):
+                return False
+            for k in range(n):
+                sig[j, k] = sl[k]
+        for k in range(n):
+            out[i * n + k] = (4.0 * sig[1, k] - 3.0 * sig[0, k] - sig[2, k]) / (2.0 * s1)
+    return True
