@@ -134,7 +134,7 @@ def simulate(config=KwanYeungConfig(), *, name: str | None = None, system=None,
     :meth:`~flexjoint_drake.nlink.NLinkDiagram.create_context`); the
     ideal ``sign`` switching without a ``fixed_step`` runs at
     :data:`~flexjoint_drake.simulation.SIGN_FIXED_STEP`, as one link does. The
-    summary's record is :meth:`~flexjoint_drake.nlink.NLinkConfig.record` (model,
+    summary's record is :meth:`~flexjoint_drake.nlink.NLinkConfig.record` (arm, model,
     case, true and nominal theta_r, J, K, gains with the dead-zone radius used).
     """
     _check_config(config)

@@ -28,7 +28,7 @@ from .testing import rise_after
 
 __all__ = ["Result", "run_contract", "collect_result", "write_summary", "check_writable", "CSV_COLUMNS",
            "max_rise", "load_trajectory_csv", "logged_ports", "signals_of", "config_record",
-           "reaching_of", "PORT_SIGNALS", "chatter_band", "CHATTER_SIGNALS"]
+           "arm_record", "one_link_arm_record", "ONE_LINK_THETA_R", "reaching_of", "PORT_SIGNALS", "chatter_band", "CHATTER_SIGNALS"]
 
 JOINT_COLUMNS = ("q1", "q1_dot", "q1_ddot", "q2", "q2_dot", "q1d", "e1", "u", "d",
                  "sigma", "eta", "zd")
@@ -368,10 +368,43 @@ def signals_of(ports: dict, n: int) -> dict:
     return signals
 
 
+#: The one-link example's theta_r in the n-link pendulum basis
+#: (:mod:`flexjoint_drake.rigid.pendulum`, theta_r = [MgL, I]): per base parameter the
+#: paper's name and the pendulum regressor's (``Regressor.names()``: m c_x at gravity 1 m/s^2
+#: is MgL, Iyy about the joint is I), so a one-link record names theta_r as the n-link
+#: record of the same arm (:func:`~flexjoint_drake.nlink.one_link.one_link_nlink_config`) does.
+ONE_LINK_THETA_R = (("MgL", "link1.mcx"), ("I", "link1.Iyy"))
+
+
+def arm_record(theta_r, theta_r_names, J, K) -> dict:
+    """The true arm of a run as every RUN record carries it (``"arm"``), one link or n, Kwan-Yeung
+    or Spong: ``theta_r`` (the rigid base parameters in the controller's regressor basis),
+    ``theta_r_names`` (one name per entry, the regressor's), ``J`` [kg m^2] and ``K``
+    [N m/rad] per joint, all lists."""
+    theta_r = [float(x) for x in np.ravel(theta_r)]
+    names = [str(x) for x in theta_r_names]
+    if len(names) != len(theta_r):
+        raise ValueError(f"theta_r has {len(theta_r)} entries but {len(names)} names")
+    J, K = [float(x) for x in np.ravel(J)], [float(x) for x in np.ravel(K)]
+    if len(J) != len(K):
+        raise ValueError(f"J has {len(J)} joints, K {len(K)}")
+    return {"theta_r": theta_r, "theta_r_names": names, "J": J, "K": K}
+
+
+def one_link_arm_record(plant) -> dict:
+    """:func:`arm_record` of a one-link plant (I, J, MgL, k): theta_r = [MgL, I] in the n-link
+    pendulum basis (:data:`ONE_LINK_THETA_R`), J = [J], K = [k]."""
+    return arm_record([getattr(plant, paper) for paper, _ in ONE_LINK_THETA_R],
+                      [name for _, name in ONE_LINK_THETA_R], [plant.J], [plant.k])
+
+
 def config_record(config) -> dict:
     """The description of a one-link run (:class:`~flexjoint_drake.config.ClosedLoopConfig`)
-    in its summary: true and nominal parameters, box, gains, start, disturbance, trajectory."""
+    in its summary: the true arm (``arm``, :func:`one_link_arm_record`, the keys of every
+    arm's record), true and nominal parameters in the paper's names, box, gains, start,
+    disturbance, trajectory."""
     return {
+        "arm": one_link_arm_record(config.plant),
         "true_parameters": dataclasses.asdict(config.plant),
         "nominal_parameters": dataclasses.asdict(config.box.nominal),
         "parameter_box": {"lower": dataclasses.asdict(config.box.lower),

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..config import (ConfigError, DisturbanceConfig, SimulationOptions, TrajectoryConfig,
                       _Replaceable, check_values)
+from ..results import arm_record
 from ..rigid import FlexibleArm
 from .craig import Case3Box
 from .diagram import ArmParameters
@@ -205,10 +206,12 @@ class NLinkConfig(_Replaceable):
     def record(self, dead_zone: float | None = None) -> dict:
         """The description of the run in its summary (``Result.record``).
 
-        ``model`` (the arm's source file, if it has one), ``case``, the true and
-        nominal ``theta_r`` (in the nominal arm's base-parameter basis), ``J`` [kg m^2],
-        ``K`` [N m/rad], ``gains``, the start, the trajectories and disturbances (None:
-        the builder's defaults). ``dead_zone``: the radius the built estimator uses
+        ``arm``: the true arm with the keys every arm's record has
+        (:func:`~flexjoint_drake.results.arm_record`: ``theta_r`` with the regressor's
+        ``theta_r_names``, ``J``, ``K``); ``model`` (the arm's source file, if it has one),
+        ``case``, the true and nominal ``theta_r`` (in the nominal arm's base-parameter
+        basis), ``J`` [kg m^2], ``K`` [N m/rad], ``gains``, the start, the trajectories and
+        disturbances (None: the builder's defaults). ``dead_zone``: the radius the built estimator uses
         (resolves ``gains.dead_zone="auto"``).
         """
         reg = self.nominal_arm.rigid.regressor_model
@@ -221,13 +224,15 @@ class NLinkConfig(_Replaceable):
                     "J": np.asarray(a.J, float).tolist(),
                     "K": np.broadcast_to(np.asarray(a.K, float), (n,)).tolist()}
 
+        true = arm(self.true_arm)
         gains = {k: _plain(v) for k, v in dataclasses.asdict(self.gains).items()}
         if dead_zone is not None:
             gains["dead_zone"] = float(dead_zone)
         return {
             "model": getattr(self.nominal_arm.rigid, "source", type(self.nominal_arm.rigid).__name__),
             "case": int(self.gains.case),
-            "true_parameters": arm(self.true_arm),
+            "arm": arm_record(true["theta_r"], reg.names(), true["J"], true["K"]),
+            "true_parameters": true,
             "nominal_parameters": arm(self.nominal_arm),
             "gains": gains,
             "initial_state": {"start": self.start,
