@@ -5,7 +5,7 @@ The n = 1, p = 2 instance: the pendulum URDF of flexjoint_drake.rigid.pendulum
 nlink.one_link.one_link_nlink_config from KwanYeungConfig(), run by the same
 flexjoint_drake.simulate as the one-link closed forms.
 
-Measured with ``python -m flexjoint_drake.one_link_paths`` (one_link_paths.compare; the
+Measured with ``python -m flexjoint_drake.comparison`` (compare_one_link_paths; the
 fixtures below make the same runs), the paper's 10 s run, RK3 at 1e-6, default backend:
 
     f_bound      steps   reaching [s]   max|de1| [rad]  max|du| [N m]  last-1 s max|e1|
@@ -279,13 +279,13 @@ def test_translation_maps_start_and_estimates():
 
 
 def test_compare_reports_the_two_paths():
-    """one_link_paths.compare (the command that measures this file's numbers) on a 1 s run:
-    one row per path, the vertex bound's differences at rounding (1e-9 rad: as in
+    """comparison.compare_one_link_paths (the command that measures this file's numbers) on a
+    1 s run: one row per path, the vertex bound's differences at rounding (1e-9 rad: as in
     test_nlink_path_with_the_one_link_bound_reproduces_the_papers_run), the certified one's
     not (measured 5.9e-4 rad over this 1 s; > 1e-4 is 6x below it)."""
-    from flexjoint_drake.one_link_paths import compare
-    rows = compare(KwanYeungConfig(simulation=SimulationOptions(t_final=1.0)),
-                   f_bounds=("vertices", "certified"))
+    from flexjoint_drake.comparison import compare_one_link_paths
+    rows = compare_one_link_paths(KwanYeungConfig(simulation=SimulationOptions(t_final=1.0)),
+                                  f_bounds=("vertices", "certified"))
     assert [r["path"] for r in rows] == ["one-link", "n-link vertices", "n-link certified"]
     assert rows[1]["steps"] == rows[0]["steps"] and rows[1]["max_de1"] < 1e-9
     assert rows[2]["max_de1"] > 1e-4
