@@ -158,7 +158,9 @@ def _case3_parts(a) -> list:
     nominal, true, _ = planar_two_link_arms()
     box = craig.Case3Box.around(nominal.rigid.theta(), nominal.J, np.asarray(nominal.K, float),
                                 theta_rel=0.02, J_rel=0.05, k_rel=0.05)
-    two = NLinkConfig(true, nominal, box=box, gains=NLinkGains(case=3),
+    # gamma_inv = 1: the gains of the recorded results (NLinkGains' default before "auto",
+    # the per-case default 0.005)
+    two = NLinkConfig(true, nominal, box=box, gains=NLinkGains(case=3, gamma_inv=1.0),
                       simulation=SimulationOptions(t_final=a.two_link_t_final))
     arms, _, _ = sample_arms(nominal, Uncertainty(mass=0.01, inertia=0.01, J=0.02, K=0.05), 3,
                              range(a.case3_samples))

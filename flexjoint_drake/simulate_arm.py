@@ -32,7 +32,8 @@ k_D,i = bandwidth D_ii(0) / K_i, and Case 1 (zd = K^-1 (... - K_D r))
 k_D,i = bandwidth D_ii(0). A uniform k_D on an arm whose distal inertias
 are 1e3 times smaller than the proximal ones (the 7-joint chain) puts
 those poles at ~1e7 /s and the integrator at ~1e-6 s steps. gamma_inv
-defaults to 1 (Case 2) and mean K (Case 1: the same closed loop for
+defaults (:func:`flexjoint_drake.nlink.model.default_gamma_inv`, also the default of
+``NLinkGains``, "auto") to 1 (Case 2) and mean K (Case 1: the same closed loop for
 K = k I, see tests/test_nlink.py::test_case1_equals_case2_rescaled_when_k_is_known).
 Case 3 (Craig's law): Kp = lambda^2, Kv = 2 lambda, Q = I, gamma_inv = 0.005
 (its rate is driven by w = D1^^-T B^T P x, about K D^-1 times Case 2's r,
@@ -216,7 +217,7 @@ def nlink_config(args, arms=None):
     ``arms``: (nominal, true, box) instead of the ones ``--model`` and ``--k-error`` make
     (the n-link studies pass their derived box)."""
     from .nlink.config import NLinkConfig
-    from .nlink.model import DEFAULT_DELTA, NLinkGains
+    from .nlink.model import DEFAULT_DELTA, NLinkGains, default_gamma_inv
     for option, value in (("--t-final", args.t_final), ("--log-period", args.log_period)):
         check_real(option, value, "positive", whole_rule=True)
     # the scalar gains by their option names, before anything is built (NLinkGains checks
@@ -231,8 +232,8 @@ def nlink_config(args, arms=None):
     nominal, true, box = _arms(args) if arms is None else arms
     n, K = nominal.n, np.asarray(nominal.K, float)
     kd = _kd(args, nominal)
-    default_gi = {1: float(np.mean(K)), 2: 1.0, 3: 0.005}[args.case]
-    gi = args.gamma_inv if args.gamma_inv is not None else default_gi
+    # the per-case default: the one table, shared with NLinkGains(gamma_inv="auto")
+    gi = args.gamma_inv if args.gamma_inv is not None else default_gamma_inv(args.case, K)
     # boundary layer "auto" (no --boundary-layer): 0.1 in Cases 1, 2; Case 3 derives it when
     # the diagram is built (nlink/layer.py; the run's record says which and how)
     delta = args.boundary_layer

@@ -311,6 +311,8 @@ def test_wrong_initial_state_and_stiffness(arms):
 
 # ---- Case 1 (K known, (2.3)): identities at random states, no long runs ---------------
 K1 = np.array([20.0, 30.0])        # unequal: Case 1 allows any known diagonal K
+# These tests pass gamma_inv=1.0: the gains they were written with (NLinkGains' default
+# before "auto", whose Case 1 value is mean K = 25).
 
 
 @pytest.fixture(scope="module")
@@ -324,7 +326,8 @@ def arms1():
 def test_case1_zd_is_K_inverse_of_rigid_regressor_law(arms1):
     """(2.3a): K zd = Y(q1, q1', v, a) theta_hat - K_D r, theta_hat estimating theta_r itself."""
     nominal, true, box = arms1
-    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(case=1, k_D=[10.0, 7.0]))
+    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(case=1, k_D=[10.0, 7.0],
+                                                                          gamma_inv=1.0))
     assert system.diagram.get_name() == "kwan_yeung_nlink_case1"
     reg, n, p = system.estimator.reg, system.n, system.estimator.p
     est0 = system.estimator.GetMyContextFromRoot(system.diagram.CreateDefaultContext())
@@ -343,7 +346,7 @@ def test_case1_zd_is_K_inverse_of_rigid_regressor_law(arms1):
 def test_case1_sigma_dot_equals_nominal_model_with_nominal_plant(arms1):
     """Case 1, plant = nominal model: sigma' = f0 + J0^-1 (u - K z + d) (K the known diagonal)."""
     nominal, _, box = arms1
-    system = build_nlink_diagram(nominal, nominal, box=box, gains=NLinkGains(case=1))
+    system = build_nlink_diagram(nominal, nominal, box=box, gains=NLinkGains(case=1, gamma_inv=1.0))
     rng = np.random.default_rng(5)
     n = system.n
     for _ in range(4):
@@ -361,7 +364,8 @@ def test_case1_V_dot_identity_off_nominal_plant(arms1):
     """Case 1: V' = -e1'^T K_D e1' - e1^T Lam K_D Lam e1 + r^T K eta exactly (true plant != model)."""
     nominal, true, box = arms1
     system = build_nlink_diagram(true, nominal, box=box,
-                                 gains=NLinkGains(case=1, lam=[1.0, 2.0], k_D=[10.0, 5.0]))
+                                 gains=NLinkGains(case=1, lam=[1.0, 2.0], k_D=[10.0, 5.0],
+                                                  gamma_inv=1.0))
     rng = np.random.default_rng(6)
     n = system.n
     for _ in range(4):
@@ -380,7 +384,7 @@ def test_case1_bound_covers_true_jerk_deviation_at_random_states(arms1):
     """|f - f0| = |Psi (j - j0)| <= F with the true (interior) plant, Case 1 (only theta_r varies)."""
     from flexjoint_drake.nlink import model
     nominal, true, box = arms1
-    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(case=1))
+    system = build_nlink_diagram(true, nominal, box=box, gains=NLinkGains(case=1, gamma_inv=1.0))
     ref = system.reference
     # only the theta_r vertices (half of the theta_r x k box's), all with k ratio 1
     assert 2 * len(ref.corners[1]) == len(box.corners()[1]) and np.all(ref.corners[1] == 1.0)

@@ -52,7 +52,10 @@ def arms():
 
 
 def _gains(case, **kw):
-    return dataclasses.replace(GAINS3, **kw) if case == 3 else NLinkGains(case=case, **kw)
+    # Cases 1, 2: gamma_inv = 1 unless given (the gains these tests were measured with,
+    # NLinkGains' default before "auto", the per-case default)
+    return (dataclasses.replace(GAINS3, **kw) if case == 3
+            else NLinkGains(case=case, **{"gamma_inv": 1.0, **kw}))
 
 
 def _context_at_error(system, e1, e1dot, eta=None, t=0.0):
@@ -138,7 +141,7 @@ def test_case12_radius_against_brute_force(case, lam):
 def test_case12_auto_radius_and_monitor_V_dot_at_worst_eta(arms, case):
     """The diagram's "auto" radius, and its monitor's exact V' <= 0 at 1.01 R with the worst eta."""
     nominal, true, box = arms[case]
-    g = NLinkGains(case=case, lam=2.0, dead_zone="auto")
+    g = NLinkGains(case=case, lam=2.0, dead_zone="auto", gamma_inv=1.0)   # as measured (_gains)
     system = build_nlink_diagram(nominal, nominal, box=box, gains=g)
     n = system.n
     r = g.resolved(n, system.estimator.p)

@@ -18,7 +18,9 @@ from conftest import planar_two_link_arms
 
 #: Fixed steps per case [s]: stable for the planar 2-link arm from the ``rest`` start
 #: (Cases 1, 2: 2 ms diverges, the boundary layer's pole times h leaves RK3's stability
-#: interval; Case 3's default gains are stiffer: 1 ms diverges, 0.5 ms does not).
+#: interval; Case 3's default gains with gamma_inv = 1 are stiffer: 1 ms diverges, 0.5 ms does
+#: not). gamma_inv = 1 in every case (:func:`_config`): the gains these steps and tolerances
+#: were measured with (NLinkGains' default before "auto", the per-case default).
 H = {1: 1e-3, 2: 1e-3, 3: 5e-4}
 
 
@@ -34,7 +36,8 @@ def _config(arms, case, t_final=0.4, **sim):
     if case == 3:   # a box narrow enough for D1_hat = K^-1 D to stay invertible (test_nlink_case3)
         box = craig.Case3Box.around(nominal.rigid.theta(), nominal.J, np.asarray(nominal.K, float),
                                     theta_rel=0.02, J_rel=0.05, k_rel=0.05)
-    return NLinkConfig(true_arm=true, nominal_arm=nominal, box=box, gains=NLinkGains(case=case),
+    return NLinkConfig(true_arm=true, nominal_arm=nominal, box=box,
+                       gains=NLinkGains(case=case, gamma_inv=1.0),   # see H
                        simulation=SimulationOptions(t_final=t_final, log_period=0.01, fixed_step=H[case],
                                                     **sim))
 

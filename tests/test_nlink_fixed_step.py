@@ -70,12 +70,15 @@ def test_two_link_studies_keep_their_per_case_steps():
 
 
 def _two_link_case3(t_final=0.4, log_period=0.01):
-    """The nominal planar 2-link arm under Case 3's default gains (tests/test_nlink_ensemble.py's
-    box): a loop whose fastest mode is an oscillation (-0.02 + 2401i 1/s at t = 0.4 s)."""
+    """The nominal planar 2-link arm under Case 3's default gains but gamma_inv = 1 (the gains
+    these limits were measured with, NLinkGains' default before "auto";
+    tests/test_nlink_ensemble.py's box): a loop whose fastest mode is an oscillation
+    (-0.02 + 2401i 1/s at t = 0.4 s)."""
     nominal, _, _ = planar_two_link_arms()
     box = craig.Case3Box.around(nominal.rigid.theta(), nominal.J, np.asarray(nominal.K, float),
                                 theta_rel=0.02, J_rel=0.05, k_rel=0.05)
-    return NLinkConfig(true_arm=nominal, nominal_arm=nominal, box=box, gains=NLinkGains(case=3),
+    return NLinkConfig(true_arm=nominal, nominal_arm=nominal, box=box,
+                       gains=NLinkGains(case=3, gamma_inv=1.0),
                        simulation=SimulationOptions(t_final=t_final, log_period=log_period))
 
 

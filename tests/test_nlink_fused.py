@@ -135,7 +135,8 @@ def test_fused_reference_law_equals_the_numpy_route(arms, case, dead_zone, bound
     if case == 1:   # K known (and unequal): the same K in both arms
         nominal, true = (FlexibleArm(a.rigid, J=a.J, K=[20.0, 30.0]) for a in (nominal, true))
     box = _box(nominal, 0.03)
-    gains = NLinkGains(case=case, f_bound=bound, dead_zone=dead_zone)
+    # gamma_inv = 1: the gains this was measured with (NLinkGains' default before "auto")
+    gains = NLinkGains(case=case, f_bound=bound, dead_zone=dead_zone, gamma_inv=1.0)
     system, numpy_system = (build_nlink_diagram(true, nominal, box=box, gains=gains, backend=b)
                             for b in (casadi, numpy_backend()))
     ref, ref_np = system.reference, numpy_system.reference

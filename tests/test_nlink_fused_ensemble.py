@@ -59,7 +59,9 @@ def _config(arms, case, dead_zone=0.0, disturbed=True, t_final=0.3, theta_hat0=N
     nominal, true, box = arms
     if case == 1:
         true = FlexibleArm(true.rigid, J=true.J, K=nominal.K)       # Case 1: K known
-    gains = NLinkGains(**GAINS3) if case == 3 else NLinkGains(case=case)
+    # Cases 1, 2: gamma_inv = 1, the gains this was measured with (NLinkGains' default before
+    # "auto", the per-case default)
+    gains = NLinkGains(**GAINS3) if case == 3 else NLinkGains(case=case, gamma_inv=1.0)
     return NLinkConfig(true_arm=true, nominal_arm=nominal, box=_box3(nominal) if case == 3 else box,
                        gains=dataclasses.replace(gains, dead_zone=dead_zone), theta_hat0=theta_hat0,
                        disturbances=DISTURBANCE if disturbed else None,

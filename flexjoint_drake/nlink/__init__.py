@@ -55,12 +55,12 @@ _EXPORTS = {
     "case1_stiffness": "diagram", "case2_stiffness": "diagram", "simulate_nlink": "diagram",
     "build_nlink_ensemble": "ensemble", "simulate_nlink_ensemble": "ensemble",
     "Case3Box": "craig", "NLinkConfig": "config", "NLinkBox": "model", "NLinkGains": "model",
-    "sliding_controller": "systems",
+    "default_gamma_inv": "model", "sliding_controller": "systems",
 }
 
 __all__ = ["ArmParameters", "Case3Box", "NLinkBox", "NLinkConfig", "NLinkDiagram", "NLinkGains",
            "sliding_controller", "build_nlink_diagram", "build_nlink_ensemble", "case1_stiffness",
-           "case2_stiffness", "simulate_nlink", "simulate_nlink_ensemble"]
+           "case2_stiffness", "default_gamma_inv", "simulate_nlink", "simulate_nlink_ensemble"]
 
 
 def __getattr__(name: str):

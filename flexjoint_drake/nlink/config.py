@@ -207,7 +207,8 @@ class NLinkConfig(_Replaceable):
 
         ``model`` (the arm's source file, if it has one), ``case``, the true and
         nominal ``theta_r`` (in the nominal arm's base-parameter basis), ``J`` [kg m^2],
-        ``K`` [N m/rad], ``gains``, the start, the trajectories and disturbances (None:
+        ``K`` [N m/rad], ``gains`` (``gamma_inv`` "auto" as the number used,
+        :func:`.model.default_gamma_inv`), the start, the trajectories and disturbances (None:
         the builder's defaults). ``dead_zone``: the radius the built estimator uses
         (resolves ``gains.dead_zone="auto"``).
         """
@@ -222,6 +223,9 @@ class NLinkConfig(_Replaceable):
                     "K": np.broadcast_to(np.asarray(a.K, float), (n,)).tolist()}
 
         gains = {k: _plain(v) for k, v in dataclasses.asdict(self.gains).items()}
+        # the number(s) the builder uses, not "auto" (Case 1: the known K, the nominal arm's)
+        gains["gamma_inv"] = _plain(self.gains.resolved_gamma_inv(
+            np.broadcast_to(np.asarray(self.nominal_arm.K, float), (n,))))
         if dead_zone is not None:
             gains["dead_zone"] = float(dead_zone)
         return {

@@ -257,7 +257,8 @@ def build_nlink_diagram(true_arm, nominal_arm: FlexibleArm, box: NLinkBox | None
         "auto" is resolved here to :func:`model.dead_zone_radius` (Case 1 with
         W = K) or, Case 3, :func:`craig.dead_zone_radius` with the sampled
         max ||D1_hat^-1|| over the widened projection box; the radius used is
-        ``estimator.dead_zone``.
+        ``estimator.dead_zone``. ``gains.gamma_inv`` "auto" is resolved here too
+        (:func:`model.default_gamma_inv`; Case 1 with the known K, the nominal arm's).
     trajectories, disturbances : sequences of n TrajectoryConfig / DisturbanceConfig
         Default: smooth 0 -> 0.5 rad steps (9th-order smoothstep over 2 s) and no disturbance.
     theta_hat0 : array (p,), optional
@@ -287,10 +288,10 @@ def build_nlink_diagram(true_arm, nominal_arm: FlexibleArm, box: NLinkBox | None
         return _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories,
                             disturbances, theta_hat0, log_period, backend, detect_reaching,
                             chatter_step)
-    g = gains.resolved(n, reg.n_theta)      # validates gains.case first
     case = gains.case
+    K = case1_stiffness(truth, nominal_arm) if case == 1 else None
+    g = gains.resolved(n, reg.n_theta, K=K)  # validates gains.case; gamma_inv "auto" (Case 1: mean K)
     if case == 1:
-        K = case1_stiffness(truth, nominal_arm)
         k0 = float(np.mean(K))           # only a placeholder for the box's (ignored) k fields
     else:
         K, k0 = None, case2_stiffness(nominal_arm)
@@ -339,7 +340,7 @@ def _build_case3(truth, nominal_arm, reg, theta0, box, gains, trajectories, dist
         raise ConfigError(f"Case 3 needs a Case3Box or an NLinkBox, got {type(box).__name__}")
     mask = craig.active_columns(reg)
     m = int(mask.sum())
-    g = gains.resolved(n, m)
+    g = gains.resolved(n, m, K=K0)          # gamma_inv "auto": model.default_gamma_inv
     g["P"], _ = craig.lyapunov_matrix(g["kp"], g["kv"], g["Q"])
     g["switching"], g["case"] = gains.switching, 3
     lower, upper = craig.parameter_bounds(mask, box)

@@ -127,7 +127,8 @@ from ..rigid import fast
 from . import _linalg as _la
 from ..rigid.base import ModelError
 
-__all__ = ["NLinkGains", "NLinkBox", "mass_and_bias_regressors", "mass_and_bias", "jerk_bias_regressor",
+__all__ = ["NLinkGains", "NLinkBox", "default_gamma_inv", "DEFAULT_GAMMA_INV",
+           "mass_and_bias_regressors", "mass_and_bias", "jerk_bias_regressor",
            "reference_regressors", "fast_reference_signals",
            "link_acceleration", "nominal_jerk", "case_stiffness", "jerk_deviation_bound",
            "jerk_deviation_linear", "F_BOUNDS",
@@ -143,13 +144,47 @@ F_BOUNDS = ("auto", "certified", "vertices", "linear")
 #: derived from the arm and the gains (:func:`.layer.choose_case3_layer`).
 DEFAULT_DELTA = 0.1
 
+#: gamma_inv = "auto" of Cases 2 and 3 (Case 1's is the mean of the known K):
+#: :func:`default_gamma_inv`, the one table of the per-case defaults.
+DEFAULT_GAMMA_INV = {2: 1.0, 3: 0.005}
+
+
+def default_gamma_inv(case: int, K=None) -> float:
+    """The default adaptation gain Gamma^-1 (one value for every adapted parameter) of ``case``.
+
+    Case 1: the mean of the known stiffness ``K`` (required; theta_hat estimates theta_r
+    itself, so mean K gives the closed loop of Case 2's 1 for K = k I, tests/test_nlink.py::
+    test_case1_equals_case2_rescaled_when_k_is_known); Case 2: 1; Case 3: 0.005 (Craig's
+    rate is driven by w = D1_hat^-T B^T P x, about K D^-1 times Case 2's r, so 1 would be
+    ~100x too fast on the planar arm; see :mod:`flexjoint_drake.simulate_arm`). The one
+    place of these defaults: ``NLinkGains(gamma_inv="auto")`` and ``simulate``'s
+    ``--gamma-inv`` default both resolve here.
+    """
+    if case == 1:
+        if K is None:
+            raise ConfigError("gamma_inv 'auto' in Case 1 is the mean of the known stiffness K: "
+                              "give K (NLinkGains.resolved(n, p, K=...)) or a number")
+        return float(np.mean(check_values("K (known stiffness)", np.ravel(K), None, "positive",
+                                         scalar=False)))
+    if case not in DEFAULT_GAMMA_INV:
+        raise ConfigError(f"case must be 1 (K known), 2 (K = k I, k unknown) or 3 (K diagonal, "
+                          f"unknown), got {case!r}")
+    return DEFAULT_GAMMA_INV[case]
+
 
 @dataclass(frozen=True)
 class NLinkGains:
     """Design gains of the n-link Case 2 controller; scalars apply to every joint.
 
     ``lam``, ``k_D``, ``phi``, ``delta``, ``eps``: per joint (n); ``gamma_inv``:
-    per base parameter (p) or a scalar; ``switching``: "sat" or "sign";
+    per base parameter (p), a scalar, or "auto" (the default): the CLI's per-case default,
+    :func:`default_gamma_inv` (Case 1: mean of the known K, the closed loop of Case 2's
+    value for K = k I; Case 2: 1; Case 3: 0.005, since Craig's rate, driven by
+    w = D1_hat^-T B^T P x ~ K D^-1 times Case 2's r, would be ~100x too fast with 1 on the
+    planar arm; with 1, 32 of 100 sampled 2-link Case 3 arms diverged at a 0.5 ms fixed
+    step and ``dead_zone="auto"`` came out 11.3, adaptation always off). The diagram
+    builder resolves it (Case 1 with the nominal arm's K, the known one); runs record the
+    number; ``switching``: "sat" or "sign";
     ``case``: 1 (K known, (2.3): theta = theta_r, zd = K^-1 (...)), 2
     (K = k I, k unknown, (2.14): theta = theta_r / k) or 3 (K diagonal
     unknown, Craig's law (2.16)-(2.23), see :mod:`.case3`).
@@ -177,7 +212,7 @@ class NLinkGains:
 
     lam: object = 1.0
     k_D: object = 10.0
-    gamma_inv: object = 1.0
+    gamma_inv: object = "auto"
     phi: object = 25.0
     delta: object = "auto"
     eps: object = 10.0
@@ -191,8 +226,20 @@ class NLinkGains:
     f_bound: str = "auto"
     f_margin: float = 1.5
 
-    def resolved(self, n: int, p: int) -> dict:
-        """Validated per-joint arrays; ``p``: number of adapted parameters (Case 3: active blocks)."""
+    def resolved_gamma_inv(self, K=None):
+        """``gamma_inv`` with "auto" replaced by :func:`default_gamma_inv` (``K``: Case 1's
+        known stiffness); a number or sequence unchanged (checked by :meth:`resolved`)."""
+        gi = self.gamma_inv
+        if isinstance(gi, str):
+            if gi != "auto":
+                raise ConfigError(f"gamma_inv must be a positive number, one per base parameter "
+                                  f"or 'auto' (the case's default), got {gi!r}")
+            return default_gamma_inv(self.case, K)
+        return gi
+
+    def resolved(self, n: int, p: int, K=None) -> dict:
+        """Validated per-joint arrays; ``p``: number of adapted parameters (Case 3: active blocks);
+        ``K``: the known stiffness (n), needed by Case 1's ``gamma_inv="auto"``."""
         if self.switching not in ("sat", "sign"):
             raise ConfigError(f"switching must be 'sat' or 'sign', got {self.switching!r}")
         if self.case not in (1, 2, 3):
@@ -223,7 +270,7 @@ class NLinkGains:
                                   f"{2 * n} x {2 * n} symmetric positive definite matrix")
             out["Q"] = 0.5 * (Q + Q.T)
             out["projection"] = bool(self.projection)
-        out["gamma_inv"] = check_values("gamma_inv", self.gamma_inv, p, "positive",
+        out["gamma_inv"] = check_values("gamma_inv", self.resolved_gamma_inv(K), p, "positive",
                                         each="base parameter")
         out["dead_zone"] = check_dead_zone(self.dead_zone)
         if self.f_bound not in F_BOUNDS:
