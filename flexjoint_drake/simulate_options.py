@@ -155,7 +155,8 @@ def add_simulate_arguments(p: argparse.ArgumentParser) -> None:
     ctl.add_argument("--gamma-inv", type=float, nargs="+", default=None, metavar="G",
                      help="adaptation gains: one-link two values g1 g2 (default "
                           f"{one['gamma_inv'][0]:g} {one['gamma_inv'][1]:g}); n-link one value for "
-                          "every base parameter (default Case 1: mean K, Case 2: 1, Case 3: 0.005)")
+                          "every base parameter (default Case 1: mean K, Case 2: 1, Case 3: 0.005; "
+                          "nlink.model.default_gamma_inv)")
     ctl.add_argument("--phi", type=float, default=None,
                      help="sliding slope phi [1/s] " + _both(one["phi"], nl["phi"]))
     ctl.add_argument("--boundary-layer", type=float, default=None, metavar="DELTA",
