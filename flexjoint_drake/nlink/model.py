@@ -182,8 +182,9 @@ class NLinkGains:
     value for K = k I; Case 2: 1; Case 3: 0.005, since Craig's rate, driven by
     w = D1_hat^-T B^T P x ~ K D^-1 times Case 2's r, would be ~100x too fast with 1 on the
     planar arm; with 1, 32 of 100 sampled 2-link Case 3 arms diverged at the 0.5 ms fixed
-    step, none with 0.005, benchmarks/README.md). The diagram builder resolves it (Case 1 with the nominal arm's K, the known one); runs record the
-    number; ``switching``: "sat" or "sign";
+    step, none with 0.005, benchmarks/README.md). The diagram builder resolves it (Case 1
+    with the nominal arm's K, the known one); runs record the number; ``switching``: "sat"
+    or "sign";
     ``case``: 1 (K known, (2.3): theta = theta_r, zd = K^-1 (...)), 2
     (K = k I, k unknown, (2.14): theta = theta_r / k) or 3 (K diagonal
     unknown, Craig's law (2.16)-(2.23), see :mod:`.case3`).
