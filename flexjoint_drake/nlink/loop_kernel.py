@@ -262,8 +262,8 @@ def _loop_kernel(qds, ds, hs, d_bound, pf, af, rf, argp, resp, iw, w, plant_in, 
     sth = np.empty(p)
     s2 = np.empty(m4)
     sth2 = np.empty(p)
-    k1, k2, k3 = np.empty(m4), np.empty(m4), np.empty(m4)
-    t1, t2, t3 = np.empty(p), np.empty(p), np.empty(p)
+    kx = np.empty((3, m4))
+    kth = np.empty((3, p))
     for j in range(hs.shape[0]):
         h = hs[j]
         c1, c2, c3 = h / 2, -h, 2 * h
@@ -279,41 +279,38 @@ def _loop_kernel(qds, ds, hs, d_bound, pf, af, rf, argp, resp, iw, w, plant_in, 
             for r in range(p):
                 sth[r] = th[r, i]
             p_row = p_rows[i]
-            if not _loop_rates(qds[j, 0], ds[j, 0], d_bound, i, pf, af, rf, argp, resp, iw, w,
-                               plant_in, ada_in, ref_in, scratch, p_row, s, sth, ms, me, par,
-                               n, p, dz, saturate, certified, k1, t1):
-                x[:] = x_prev
-                th[:] = th_prev
-                return j
-            for r in range(m4):
-                s2[r] = s[r] + (0.0 + k1[r] * c1)
-            for r in range(p):
-                sth2[r] = sth[r] + (0.0 + t1[r] * c1)
-            if not _loop_rates(qds[j, 1], ds[j, 1], d_bound, i, pf, af, rf, argp, resp, iw, w,
-                               plant_in, ada_in, ref_in, scratch, p_row, s2, sth2, ms, me, par,
-                               n, p, dz, saturate, certified, k2, t2):
-                x[:] = x_prev
-                th[:] = th_prev
-                return j
-            for r in range(m4):
-                s2[r] = s[r] + ((0.0 + k1[r] * c2) + k2[r] * c3)
-            for r in range(p):
-                sth2[r] = sth[r] + ((0.0 + t1[r] * c2) + t2[r] * c3)
-            if not _loop_rates(qds[j, 2], ds[j, 2], d_bound, i, pf, af, rf, argp, resp, iw, w,
-                               plant_in, ada_in, ref_in, scratch, p_row, s2, sth2, ms, me, par,
-                               n, p, dz, saturate, certified, k3, t3):
-                x[:] = x_prev
-                th[:] = th_prev
-                return j
+            for stage in range(3):       # the stage states as _rk3_stage2 / _rk3_stage3 form them
+                if stage == 0:
+                    for r in range(m4):
+                        s2[r] = s[r]
+                    for r in range(p):
+                        sth2[r] = sth[r]
+                elif stage == 1:
+                    for r in range(m4):
+                        s2[r] = s[r] + (0.0 + kx[0, r] * c1)
+                    for r in range(p):
+                        sth2[r] = sth[r] + (0.0 + kth[0, r] * c1)
+                else:
+                    for r in range(m4):
+                        s2[r] = s[r] + ((0.0 + kx[0, r] * c2) + kx[1, r] * c3)
+                    for r in range(p):
+                        sth2[r] = sth[r] + ((0.0 + kth[0, r] * c2) + kth[1, r] * c3)
+                if not _loop_rates(qds[j, stage], ds[j, stage], d_bound, i, pf, af, rf, argp,
+                                   resp, iw, w, plant_in, ada_in, ref_in, scratch, p_row, s2,
+                                   sth2, ms, me, par, n, p, dz, saturate, certified, kx[stage],
+                                   kth[stage]):
+                    x[:] = x_prev
+                    th[:] = th_prev
+                    return j
             for b in range(4):
                 for k in range(n):
                     r = b * n + k
-                    v = s[r] + (((0.0 + k1[r] * h6) + k2[r] * h46) + k3[r] * h6)
+                    v = s[r] + (((0.0 + kx[0, r] * h6) + kx[1, r] * h46) + kx[2, r] * h6)
                     x[b, i, k] = v
                     if not abs(v) <= bound_x[b, i, k]:
                         ok = False
             for r in range(p):
-                v = sth[r] + (((0.0 + t1[r] * h6) + t2[r] * h46) + t3[r] * h6)
+                v = sth[r] + (((0.0 + kth[0, r] * h6) + kth[1, r] * h46) + kth[2, r] * h6)
                 th[r, i] = v
                 if not abs(v) <= bound_th[r, i]:
                     ok = False
