@@ -142,7 +142,9 @@ def test_montecarlo_cli_n_link_options_and_study_file(tmp_path, capsys):
     assert summary["study"]["uncertainty"]["mass"] == [0.02]
     timing = summary["timing"]
     assert timing["startup_parts_s"]["case2"] == timing["startup_s"] > 0.0
-    assert timing["samples_per_s"] == pytest.approx(2 / timing["sampling_s"], rel=1e-2)
+    # 1e-3 relative: samples_per_s is rounded to 1e-3 samples/s, sampling_s to 1 us of a
+    # sampling time of >= 10 ms (both roundings below 1e-4 relative)
+    assert timing["samples_per_s"] == pytest.approx(2 / timing["sampling_s"], rel=1e-3)
     assert "start-up: building the arm" in capsys.readouterr().out
     bad = tmp_path / "bad.toml"
     bad.write_text('[study]\nsampels = 3\n')

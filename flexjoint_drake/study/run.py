@@ -143,7 +143,9 @@ def run_study(spec, out, *, backend: str = "serial", workers: int | None = None,
     timing = {"wall_time_s": round(wall + (startup_s or 0.0), 3),
               "startup_s": None if startup_s is None else round(startup_s, 3),
               "startup_parts_s": {k: round(v, 3) for k, v in startup.items()} if startup else None,
-              "sampling_s": round(wall, 3), "samples_this_run": run_now,
+              # to the microsecond: samples_per_s is samples_this_run / sampling_s, and a
+              # fast study samples in ~20 ms (a millisecond would be 5 % of it)
+              "sampling_s": round(wall, 6), "samples_this_run": run_now,
               "samples_per_s": round(run_now / wall, 3) if wall > 0 and run_now else None,
               "worker_busy_s": round(sim_time, 3), "backend": backend, "workers": workers,
               "batch_size": B, "batches": len(ranges), "resumed_from": done0,
