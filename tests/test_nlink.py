@@ -12,7 +12,7 @@ import pytest
 
 from flexjoint_drake import KwanYeungConfig, simulate, tracking
 from flexjoint_drake.config import ConfigError, SimulationOptions, TrajectoryConfig
-from flexjoint_drake.nlink import NLinkBox, NLinkGains, build_nlink_diagram, simulate_nlink
+from flexjoint_drake.nlink import NLinkBox, NLinkConfig, NLinkGains, build_nlink_diagram, simulate_nlink
 from flexjoint_drake.rigid import (FlexibleArm, ModelError, MultibodyArm, PlanarTwoLinkParameters,
                                    planar_two_link_urdf)
 from flexjoint_drake.nlink.verification import port_reader, rate_along_loop
@@ -598,6 +598,25 @@ def test_nlink_config_refuses_a_true_arm_outside_its_box():
     with pytest.raises(ConfigError, match="allow_outside_box must be True or False"):
         NLinkConfig(true, nominal, box=box, allow_outside_box="yes")
 
+
+
+
+def test_case1_known_stiffness_is_not_tested_against_the_box():
+    """Case 1 knows K: the box's k interval is unused, so a known K = [20, 30] (its mean 25
+    the box's k0, 20 outside the +/-10 % interval) is inside the box (before: refused as
+    k[0] = 20 not in [22.5, 27.5]); Case 2 tests k = K[0] against that interval."""
+    from flexjoint_drake.nlink.config import outside_box
+    nominal, _, _ = planar_two_link_arms()
+    arm = FlexibleArm(nominal.rigid, J=nominal.J, K=[20.0, 30.0])
+    box = NLinkBox.around(nominal.rigid.theta(), nominal.J, 25.0, theta_rel=0.03, J_rel=0.05,
+                          k_rel=0.1)
+    theta_r = nominal.rigid.regressor_model.theta(nominal.rigid.lumped_parameters())
+    assert outside_box(box, theta_r, arm.J, arm.K, case=1) == []
+    assert outside_box(box, theta_r, arm.J, arm.K, case=2) == ["k[0] = 20 not in [22.5, 27.5]"]
+    config = NLinkConfig(arm, arm, box=box, gains=NLinkGains(case=1))
+    assert config.outside_box() == []
+    with pytest.raises(ConfigError, match=r"k\[0\] = 20 not in"):
+        NLinkConfig(arm, arm, box=box, gains=NLinkGains(case=2))
 
 def test_nlink_config_starts_the_links_moving_and_the_motors_where_given():
     """q1dot for every start; start="given" puts the motors at q2, q2dot; both are in the

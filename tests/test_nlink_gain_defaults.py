@@ -25,9 +25,9 @@ from flexjoint_drake.simulate_options import resolve
 from conftest import planar_two_link_arms
 
 #: --stiffness per case for the CLI comparison: unequal in Cases 1 and 3 (Case 1's default is
-#: their mean, 21, neither 1 nor an entry); Case 1's box is the k interval +/-10 % around the
-#: mean, which K[0] must lie in (NLinkConfig's Assumption-1 check), hence 20, 22.
-STIFFNESS = {1: ["20", "22"], 2: ["20"], 3: ["20", "30"]}
+#: their mean, 25, neither 1 nor an entry). Case 1's K is known, so the box's k interval (+/-10 %
+#: around the mean, which 20 lies outside) does not apply (nlink.config.outside_box).
+STIFFNESS = {1: ["20", "30"], 2: ["20"], 3: ["20", "30"]}
 
 
 def test_auto_resolves_per_case():

@@ -187,12 +187,13 @@ class NLinkConfig(_Replaceable):
 
     def outside_box(self) -> list[str]:
         """The true arm's parameters outside ``box`` (theta_r in the nominal arm's basis, J,
-        and the stiffness: Case 3 K per joint, else k = K[0]); empty inside or without box."""
+        and the stiffness: Case 3 K per joint, Case 2 k = K[0], Case 1 none: K is known);
+        empty inside or without box."""
         if self.box is None:
             return []
         arm = self.true_arm if isinstance(self.true_arm, ArmParameters) else \
             ArmParameters.of(self.nominal_arm.rigid.regressor_model, self.true_arm)
-        return outside_box(self.box, *arm.law_arguments())
+        return outside_box(self.box, *arm.law_arguments(), case=self.gains.case)
 
     @property
     def n(self) -> int:
@@ -256,13 +257,15 @@ class NLinkConfig(_Replaceable):
         }
 
 
-def outside_box(box, theta_r, J, K) -> list[str]:
+def outside_box(box, theta_r, J, K, case: int = 2) -> list[str]:
     """One arm's parameters outside ``box`` (theta_r in the box's basis, J and the stiffness:
-    a Case3Box's K per joint, an NLinkBox's k = K[0]), named with their values and intervals;
-    empty inside. The one test of Assumption 1 for configs and studies."""
+    a Case3Box's K per joint, an NLinkBox's k = K[0]; Case 1, K known, none: the builder
+    requires the true K to be the controller's, :func:`.diagram.case1_stiffness`, and the box's
+    k interval is unused), named with their values and intervals; empty inside. The one test
+    of Assumption 1 for configs and studies."""
     if isinstance(box, Case3Box):
         return box.contains(theta_r, J, K)
-    return box.contains(theta_r, J, float(np.ravel(K)[0]))
+    return box.contains(theta_r, J, box.k0 if case == 1 else float(np.ravel(K)[0]))
 
 
 def _plain(x):

@@ -441,7 +441,7 @@ def run_arm_batch(spec: ArmStudySpec, start: int, stop: int) -> BatchResult:
             try:
                 a, factors, redraws = sample_arms(config.nominal_arm, spec.uncertainty, case, [seed])
                 if spec.box_uncertainty is not None:   # the outside_box column
-                    outside = outside_box(config.box, a.theta_r[0], a.J[0], a.K[0])
+                    outside = outside_box(config.box, a.theta_r[0], a.J[0], a.K[0], case)
                     factors = [[1.0 if outside else 0.0] + list(factors[0])]
                 draws[label].append((factors[0], int(redraws[0])))
                 valid.append(k)
