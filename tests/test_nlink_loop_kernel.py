@@ -4,28 +4,35 @@ are bitwise the per-evaluation fused route's and the ports' (e1, every metric, d
 times and reasons, steps) for Cases 1 and 2, with and without a dead zone and a
 disturbance, for the one-link arm as n = 1 and the planar 2-link arm, in any batch, with a
 sample that diverges, and with the certified F failing mid-run (the same CertificateError
-message and time, through the step the kernel hands back); where they do not apply (Case 3,
-no compiled laws) the per-evaluation route runs, and asking for them is an error."""
+message and time, through the step the kernel hands back); for Case 3 (Craig's law with
+projection: the steps only) with and without a dead zone, with the projection clipping
+from the start, with the per-configuration D1^ certificate failing mid-run, and on chain7;
+where they do not apply (laws on CasADi's virtual machine) the per-evaluation route runs,
+and asking for them is an error. No tolerance anywhere: every comparison is bitwise."""
 
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
 
 from flexjoint_drake import KwanYeungConfig
 from flexjoint_drake.backend import Backend, find_compiler
-from flexjoint_drake.config import DivergenceBounds, SimulationOptions
-from flexjoint_drake.nlink import NLinkBox, NLinkConfig, certified
+from flexjoint_drake.config import DivergenceBounds, SimulationOptions, TrajectoryConfig
+from flexjoint_drake.nlink import NLinkBox, NLinkConfig, NLinkGains, certified, craig
 from flexjoint_drake.nlink.diagram import ArmParameters
 from flexjoint_drake.nlink.ensemble import (build_nlink_ensemble, compiled_steps_apply,
                                             fused_nlink_derivatives, simulate_nlink_ensemble)
 from flexjoint_drake.nlink.one_link import one_link_nlink_config
-from flexjoint_drake.rigid import FlexibleArm
+from flexjoint_drake.rigid import (FlexibleArm, MultibodyArm, PlanarTwoLinkParameters,
+                                   planar_two_link_urdf)
 from flexjoint_drake.rigid.pendulum import one_link_arm
 
-from test_nlink_fused_ensemble import DEAD_ZONE, _config, _sampled, _same_result, _subset
+from test_nlink_fused_ensemble import (DEAD_ZONE, GAINS3, H, _adapting, _config, _corner,
+                                       _forced_per_configuration, _sampled, _same_result,
+                                       _subset)
 from conftest import planar_two_link_arms
 
 pytestmark = pytest.mark.skipif(find_compiler() is None,
@@ -190,20 +197,101 @@ def test_compiled_steps_hand_back_a_step_where_F_fails(arms, monkeypatch):
 
 
 def test_where_compiled_steps_do_not_apply(arms):
-    """Case 3 (Craig's law), and laws on CasADi's virtual machine (no C code to call), run
+    """Case 3 (Craig's law) with its laws compiled takes the compiled steps (the default, and
+    asked for); laws on CasADi's virtual machine (no C code to call), Cases 2 and 3, run
     the per-evaluation route; asking for compiled steps there is a ValueError naming what
     they need."""
     _, true, _ = arms
     config3 = _config(arms, 3, t_final=0.02)
     r = simulate_nlink_ensemble(config3, [true, true])
-    assert r.extra["fused"] and not r.extra["compiled_steps"]
-    with pytest.raises(ValueError, match="compiled steps need"):
-        simulate_nlink_ensemble(config3, [true, true], compiled_steps=True)
+    assert r.extra["fused"] and r.extra["compiled_steps"]
+    asked = simulate_nlink_ensemble(config3, [true, true], compiled_steps=True)
+    _same_result(asked, r)
     config2 = _config(arms, 2, t_final=0.02)
     vm = Backend(laws="casadi-vm", kernels=True)
-    system = build_nlink_ensemble(config2, [true, true], backend=vm)
-    assert not compiled_steps_apply(system)
-    r = simulate_nlink_ensemble(config2, [true, true], system=system)
-    assert r.extra["fused"] and not r.extra["compiled_steps"]
-    with pytest.raises(ValueError, match="compiled to C"):
-        simulate_nlink_ensemble(config2, [true, true], system=system, compiled_steps=True)
+    for config in (config2, config3):
+        system = build_nlink_ensemble(config, [true, true], backend=vm)
+        assert not compiled_steps_apply(system)
+        r = simulate_nlink_ensemble(config, [true, true], system=system)
+        assert r.extra["fused"] and not r.extra["compiled_steps"]
+        with pytest.raises(ValueError, match="compiled steps need.*compiled to C"):
+            simulate_nlink_ensemble(config, [true, true], system=system, compiled_steps=True)
+
+
+@pytest.mark.parametrize("dead_zone,disturbed,corner", [
+    (0.0, True, False), (DEAD_ZONE, True, False), (0.0, True, True), (DEAD_ZONE, False, True)])
+def test_case3_compiled_steps_equal_the_evaluations_and_the_ports(arms, dead_zone, disturbed,
+                                                                  corner):
+    """Case 3 (Craig's law with projection; the dead zone inside its compiled law), sampled
+    2-link arms, with and without a dead zone and a disturbance; ``corner``: theta_hat(0) at
+    a corner of the widened projection box and q1(0) 30 mrad off the reference, the
+    projection clipping from the start (checked: c < 1 on some rate at t = 0, every sample
+    adapting). The three routes' results are bitwise equal (no tolerance)."""
+    config = _config(arms, 3, dead_zone, disturbed)
+    if corner:
+        config = dataclasses.replace(config, theta_hat0=_corner(config), q1=(0.03, -0.03))
+    batch = _sampled(config, 4, first=30)
+    if corner:
+        system = build_nlink_ensemble(config, batch)
+        context = system.diagram.CreateDefaultContext()
+        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context),
+                                    *batch.law_arguments())
+        system.set_initial_state(context, **config.initial_state())
+        flags, c = _adapting(system, context, dead_zone)
+        assert np.any(c < 1.0) and np.all(flags == 1.0)
+    steps, evaluations, ports = _three(config, batch)
+    assert not steps.diverged.any(), steps.divergence_reason
+    _same_result(steps, evaluations)
+    _same_result(steps, ports)
+
+
+def test_case3_d1_certificate_failure_ends_the_three_routes_alike(monkeypatch):
+    """Case 3 with the per-configuration D1^ certificate (the setup of
+    tests/test_nlink_fused_ensemble.py's test_a_d1_certificate_failure_ends_both_routes_alike:
+    the 2-link arm, a box where it fails for |q2| < ~0.25, q2 driven from 0.6 to 0): the
+    compiled steps test D1^ at each stage's q, hand back the step where it fails, and the
+    evaluation's check raises; the run ends at the same stage time with the same
+    "certificate failure" reason and the same logs on the three routes (bitwise)."""
+    _forced_per_configuration(monkeypatch)
+    rigid = MultibodyArm.from_string(planar_two_link_urdf(PlanarTwoLinkParameters()))
+    K = np.array([20.0, 15.0])
+    arm = FlexibleArm(rigid, J=[1.0, 1.0], K=K)
+    heavy = FlexibleArm(rigid, J=[1.02, 1.01], K=K * 1.01)
+    box = craig.Case3Box.around(rigid.theta(), arm.J, K, theta_rel=0.026, J_rel=0.05, k_rel=0.078)
+    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.0, 0.0)),
+            TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.6, 0.0))]
+    config = NLinkConfig(true_arm=arm, nominal_arm=arm, box=box, trajectories=traj, q1=[0.0, 0.6],
+                         gains=NLinkGains(**GAINS3),
+                         simulation=SimulationOptions(t_final=0.6, log_period=0.01, fixed_step=H))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)       # the layer check's, not ours
+        system = build_nlink_ensemble(config, [arm, heavy])
+        assert system.estimator.d1_check is not None and compiled_steps_apply(system)
+        steps, evaluations, ports = (
+            simulate_nlink_ensemble(config, [arm, heavy], system=system, **r) for r in ROUTES)
+    assert steps.extra["compiled_steps"] and not evaluations.extra["compiled_steps"]
+    assert evaluations.extra["fused"] and not ports.extra["fused"]
+    assert steps.diverged.all() and 0.05 < steps.divergence_time[0] < 0.5
+    reason = steps.divergence_reason[0]
+    assert reason.startswith("certificate failure: at t = ") and "spectral radius" in reason, reason
+    _same_result(steps, evaluations)
+    _same_result(steps, ports)
+
+
+def test_chain7_case3_compiled_steps_equal_the_other_routes():
+    """chain7, Case 3 (K = 500, the gains, box and step of tests/test_chain7_reaching.py; D1^'s
+    certificate per configuration, tested at every stage's q by the compiled steps), two
+    sampled arms, 0.05 s: the three routes bitwise equal."""
+    from test_chain7_reaching import SETTINGS, STEP, _setup
+    uncertainty, options = SETTINGS[3]
+    config, batch, _ = _setup(3, uncertainty, options, ("random 0", "random 1"))
+    config = dataclasses.replace(config, simulation=config.simulation.replace(t_final=0.05))
+    system = build_nlink_ensemble(config, batch)
+    check = system.estimator.d1_check
+    assert system.d1_certificate.method == "per-configuration" and check is not None
+    steps, evaluations, ports = (simulate_nlink_ensemble(config, batch, fixed_step=STEP,
+                                                         system=system, **r) for r in ROUTES)
+    assert steps.extra["compiled_steps"] and not evaluations.extra["compiled_steps"]
+    assert not steps.diverged.any(), steps.divergence_reason
+    _same_result(steps, evaluations)
+    _same_result(steps, ports)

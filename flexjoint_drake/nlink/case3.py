@@ -167,12 +167,20 @@ class Case3EstimatorLaw(EstimatorState):
         calc's first step, and the fused evaluation's."""
         if self.d1_check is None:
             return
+        self.d1_blocks(values)
+        self.d1_check(meas[:self.n * self.N].reshape(self.N, self.n), t)
+
+    def d1_blocks(self, values):
+        """``d1_check``'s box (centre, half-width blocks (n, p)) for the numeric parameter's
+        value ``values`` (its projection bounds widened by the band; set on ``d1_check`` where
+        they changed): what :meth:`check` tests, and the Case 3 compiled steps
+        (nlink/loop_kernel.py). ``d1_check`` must be set."""
         bounds = _split_vector(values, self._sizes)[4:6]
         key = bounds[0].tobytes() + bounds[1].tobytes()
         if key != self._d1_bounds:
             self.d1_check.set_bounds(*widened_bounds(*bounds, self.band))
             self._d1_bounds = key
-        self.d1_check(meas[:self.n * self.N].reshape(self.N, self.n), t)
+        return self.d1_check._blocks
 
     def rate_rows(self, meas, qd, values, theta) -> np.ndarray:
         """The (N, 4m + n) rows [theta^', raw rate, c, dc, w] per sample from the (N, 5n)

@@ -446,13 +446,24 @@ def _projection_kernel(theta, lower, upper, band, rows):
     [rate, raw, c, dc, w] (rate = raw; c = 1, or 0 in the dead zone; dc = 0), become the
     projected law's (:func:`projected_entry` per parameter; 0 in the dead zone, as there).
     One arm: N = 1 (a (m, 1) state and a (1, 4m + n) row)."""
-    m, N = theta.shape
+    N = theta.shape[1]
     for i in range(N):
-        for j in range(m):
-            if rows[i, 2 * m + j] == 0.0:          # the dead zone: rate, c, dc stay 0
-                continue
-            rows[i, j], rows[i, 2 * m + j], rows[i, 3 * m + j] = projected_entry(
-                theta[j, i], rows[i, m + j], lower[j], upper[j], band)
+        project_row(theta[:, i], lower, upper, band, rows[i])
+
+
+def project_row(theta, lower, upper, band, row):
+    """One sample's :func:`_projection_kernel`: its free law's row ``row`` (4m + n) projected
+    in place at its state ``theta`` (m) (:func:`projected_entry` per parameter; rate, c, dc
+    stay 0 in the dead zone). Also the Case 3 compiled steps' (nlink/loop_kernel.py)."""
+    m = theta.shape[0]
+    for j in range(m):
+        if row[2 * m + j] == 0.0:          # the dead zone: rate, c, dc stay 0
+            continue
+        row[j], row[2 * m + j], row[3 * m + j] = projected_entry(
+            theta[j], row[m + j], lower[j], upper[j], band)
+
+
+batch.jitable(project_row, inline=True)
 
 
 def _mass_jets(reg, q, qdot):

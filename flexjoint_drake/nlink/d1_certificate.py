@@ -115,6 +115,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import _batch as batch
+from ..rigid import fast
 from .certified import CertificateError
 from .model import mass_and_bias_regressors
 
@@ -565,12 +566,19 @@ batch.jitable(_gauss_jordan)
 @batch.kernel
 def _neumann_kernel(Tt, c, w, out):
     """The whole box's test (:func:`_neumann_test`) at one q, compiled: ``out[0]`` = the
-    bound max_i (G_bar u)_i / u_i on rho(G_bar), or +inf where not certified. ``Tt`` (n, n,
+    bound max_i (G_bar u)_i / u_i on rho(G_bar), or +inf where not certified
+    (:func:`neumann_ratio`)."""
+    out[0] = neumann_ratio(Tt, c, w)
+
+
+def neumann_ratio(Tt, c, w):
+    """The whole box's test (:func:`_neumann_test`) at one q, jitable (for
+    :func:`_neumann_kernel` and the Case 3 compiled steps, nlink/loop_kernel.py): the bound
+    max_i (G_bar u)_i / u_i on rho(G_bar), or +inf where not certified. ``Tt`` (n, n,
     p) the mass columns column-first (Tt[k, i] = T[i, k], as the regressor gives them), c
     and w (n, p). Gauss-Jordan with partial pivoting for A ~ Dc^-1 (its error is in G_bar
     through |Dc A - I|) and for u (the ratio is checked on the computed u)."""
     n, p = Tt.shape[0], Tt.shape[2]
-    out[0] = np.inf
     Dc = np.zeros((n, n))
     for k in range(n):
         for i in range(n):
@@ -584,7 +592,7 @@ def _neumann_kernel(Tt, c, w, out):
             M[i, k] = Dc[i, k]
         M[i, n + i] = 1.0
     if not _gauss_jordan(M):
-        return
+        return np.inf
     A = M[:, n:].copy()
     G = np.zeros((n, n))
     for i in range(n):                             # |Dc A - I|
@@ -612,18 +620,20 @@ def _neumann_kernel(Tt, c, w, out):
             S[i, k] = (1.0 if i == k else 0.0) - G[i, k]
         S[i, n] = 1.0
     if not _gauss_jordan(S):
-        return
+        return np.inf
     ratio = 0.0
     for i in range(n):
         u = S[i, n]
         if not u > 0.0:
-            return
+            return np.inf
         acc = 0.0
         for k in range(n):
             acc += G[i, k] * S[k, n]
         ratio = max(ratio, acc / u)
-    if ratio < 1.0:
-        out[0] = ratio
+    return ratio if ratio < 1.0 else np.inf
+
+
+batch.jitable(neumann_ratio)
 
 
 def failure_text(cert: PerConfiguration, k: int) -> str:
@@ -666,6 +676,14 @@ class RuntimeCheck:
         self.lower, self.upper = np.array(lower, float), np.array(upper, float)
         self._blocks = box_blocks(self.mask, self.lower, self.upper)
         self._last = None
+
+    def mass_law(self):
+        """The compiled function of the regressor whose output gives T (``mass_bias``: Y at
+        (q, 0, 0, 0), (q, 0, 0, e_k), (q, q', q', 0), (n + 2, n, p) flat, from [q, q']; the
+        route :func:`.model.mass_and_bias_regressors` takes here), or None (the numpy route):
+        the Case 3 compiled steps call its C code (nlink/loop_kernel.py)."""
+        f = fast.for_regressor(self.reg, self.backend)
+        return None if f is None else f._get("mass_bias")
 
     def __call__(self, q, t=None):
         q = np.atleast_2d(np.asarray(q, float))

@@ -42,7 +42,7 @@ from ..testing import rise_after
 from .config import NLinkConfig
 from .diagram import ArmParameters, NLinkDiagram, build_nlink_diagram
 from .case3 import Case3EstimatorLaw, Case3MonitorLaw, Case3ReferenceLaw
-from .loop_kernel import loop_applies, loop_calls
+from .loop_kernel import loop_applies, loop_calls, loop_calls3
 from .systems import NLinkEstimatorLaw, NLinkMonitorLaw, NLinkPlantLaw, NLinkReferenceLaw
 
 __all__ = ["NLINK_FIXED_STEP", "NLINK_METRIC_NAMES", "NLINK_PER_JOINT", "build_nlink_ensemble",
@@ -120,17 +120,20 @@ def fused_applies(system: NLinkDiagram) -> bool:
 
 #: What the compiled steps need besides the fused route (compiled_steps_apply).
 _STEPS_NEED = ("the plant, estimator and reference laws compiled to C (a C compiler; not on "
-               "CasADi's virtual machine), at most 7 joints with a dead zone")
+               "CasADi's virtual machine; Cases 1, 2 the monitor's too, and at most 7 joints "
+               "with a dead zone; Case 3 with a per-configuration D1_hat certificate the "
+               "regressor's mass_bias too)")
 
 
 def compiled_steps_apply(system: NLinkDiagram) -> bool:
-    """Whether :mod:`.loop_kernel` steps ``system`` (with :func:`fused_applies`): Case 1 or 2
-    and the three laws compiled to C (:func:`.loop_kernel.loop_applies`)."""
-    plant, est, ref, mon = (s._impl for s in (system.plant, system.estimator, system.reference,
-                                              system.monitor))
-    return (isinstance(est, NLinkEstimatorLaw) and isinstance(ref, NLinkReferenceLaw)
-            and isinstance(mon, NLinkMonitorLaw) and loop_applies(plant, est, ref, mon,
-                                                                  est.dead_zone > 0.0))
+    """Whether :mod:`.loop_kernel` steps ``system`` (with :func:`fused_applies`): Case 1, 2 or
+    3 and its laws compiled to C (:func:`.loop_kernel.loop_applies`)."""
+    impls = [s._impl for s in (system.plant, system.estimator, system.reference,
+                               system.monitor)]
+    if not any(all(isinstance(i, k) for i, k in zip(impls, laws)) for laws in _FUSED_LAWS):
+        return False
+    plant, est, ref, mon = impls
+    return loop_applies(plant, est, ref, mon, est.dead_zone > 0.0)
 
 
 def fused_nlink_derivatives(system: NLinkDiagram, context, compiled_steps: bool = True):
@@ -258,14 +261,19 @@ def fused_nlink_derivatives(system: NLinkDiagram, context, compiled_steps: bool 
 
     derivatives.signals = signals
     derivatives.sigma_rate = sigma_rate
-    if compiled_steps and not isinstance(est, Case3EstimatorLaw) \
-            and loop_applies(plant, est, ref, mon, dead_zone):
-        # Cases 1, 2 with the laws compiled to C: the steps between guard events, the logs
-        # and sigma' in compiled calls of the same laws (loop_kernel.py; bitwise these)
+    case3 = isinstance(est, Case3EstimatorLaw)
+    if compiled_steps and loop_applies(plant, est, ref, mon, not case3 and dead_zone):
+        # The laws compiled to C: the steps between guard events (Cases 1, 2: also the logs
+        # and sigma') in compiled calls of the same laws (loop_kernel.py; bitwise these)
         par, saturate = system.controller.fused_joint_parameters(own(system.controller))
-        for name, call in loop_calls(plant, est, ref, mon, par, saturate, N, p_rows, e_values,
-                                     r_values, m_values, p_mask, e_mask, d_bound, q1d,
-                                     sources["d"], STEP_CHUNK, signals, sigma_rate).items():
+        if case3:
+            calls = loop_calls3(plant, est, ref, par, saturate, N, p_rows, e_values, r_values,
+                                p_mask, e_mask, d_bound, q1d, sources["d"], STEP_CHUNK)
+        else:
+            calls = loop_calls(plant, est, ref, mon, par, saturate, N, p_rows, e_values,
+                               r_values, m_values, p_mask, e_mask, d_bound, q1d, sources["d"],
+                               STEP_CHUNK, signals, sigma_rate)
+        for name, call in calls.items():
             setattr(derivatives, name, call)
     return derivatives
 
@@ -329,7 +337,7 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
     stepped = applies and fused is not False and compiled_steps_apply(system)
     if compiled_steps and not stepped:
         raise ValueError("compiled steps need the fused derivatives (the numpy stepper and "
-                         f"{_FUSED_NEEDS}), Case 1 or 2 and {_STEPS_NEED}")
+                         f"{_FUSED_NEEDS}) and {_STEPS_NEED}")
     stepped = stepped and compiled_steps is not False
     if stepper == "numpy":
         probes = [(system.estimator, "tracking_error", 0, W), (system.controller, "sliding", 0, W),

@@ -43,8 +43,12 @@ import numpy as np
 
 from .. import _batch as batch
 from ..sliding import _sliding_law
+from .case3 import Case3EstimatorLaw
+from .craig import project_row
+from .d1_certificate import neumann_ratio
+from .systems import _split_vector
 
-__all__ = ["loop_applies", "loop_calls"]
+__all__ = ["loop_applies", "loop_calls", "loop_calls3"]
 
 def _entries(*laws):
     """The laws' entry points (address, sz_arg, sz_res, sz_iw, sz_w), or None."""
@@ -58,10 +62,108 @@ def _entries(*laws):
     return out
 
 
+def _case3_laws(plant, est, ref):
+    """Case 3's compiled laws the steps call: the plant's, the estimator's (the free law
+    where the projection runs in its kernel, as :meth:`.Case3EstimatorLaw.rate_rows`), the
+    reference's and, with ``d1_check``, the regressor's ``mass_bias``; None unless each has
+    an entry point (compiled to C)."""
+    kernel = est.projection and est.backend.kernels
+    laws = [plant._law.get(), (est._free_law if kernel else est._law).get(), ref._law.get()]
+    if est.d1_check is not None:
+        laws.append(est.d1_check.mass_law())
+    if any(law is None or law.entry() is None for law in laws):
+        return None
+    return laws
+
+
 def loop_applies(plant, est, ref, mon, dead_zone: bool) -> bool:
-    """Whether :func:`loop_calls` can run these laws (Cases 1, 2): each compiled to C, and
-    with a dead zone at most 7 joints."""
+    """Whether the compiled steps can run these laws: Cases 1, 2 (:func:`loop_calls`) each
+    of the four compiled to C, and with a dead zone at most 7 joints; Case 3
+    (:func:`loop_calls3`, ``est`` a Case3EstimatorLaw) the plant's, estimator's and
+    reference's (and D1^'s ``mass_bias`` with a ``d1_check``) compiled to C, any n (its dead
+    zone is in the compiled law)."""
+    if isinstance(est, Case3EstimatorLaw):
+        return _case3_laws(plant, est, ref) is not None
     return (not dead_zone or plant.n < 8) and _entries(plant, est, ref, mon) is not None
+
+
+def loop_calls3(plant, est, ref, sliding_values, saturate: bool, N: int, p_rows, e_values,
+                r_values, p_mask, e_mask, d_bound, q1d, disturbance, chunk: int) -> dict:
+    """Case 3's compiled ``steps`` (:func:`loop_calls`' protocol) for the laws ``plant``,
+    ``est``, ``ref`` (NLinkPlantLaw, Case3EstimatorLaw, Case3ReferenceLaw) of an N-sample
+    ensemble, with the values the per-evaluation route reads (:func:`loop_calls`). Per
+    sample and stage (:func:`_loop_law3`): the plant's law; D1^'s per-configuration test at
+    the measured q1 (``est.d1_check``: T from the regressor's compiled ``mass_bias``, the
+    whole box's test :func:`~.d1_certificate.neumann_ratio`, the kernel
+    :class:`~.d1_certificate.RuntimeCheck` runs first: where it fails the step is handed
+    back, and the evaluation's check decides, splitting the box, or raises); the adaptation
+    law (the free law and :func:`~.craig.project_row`, as ``rate_rows``); the theta_hat row
+    [theta^, that row] (``theta_port``, then ``ref._thetas.rows``); the reference's law
+    (certified F checked as in Cases 1, 2); the sliding law; q2''; masks; the RK3 sums.
+    ``d1_check.calls`` counts 3 a step taken (each stage's q of every sample checked).
+    The logs and sigma' stay the per-evaluation route's (the monitor runs numpy per sample).
+    """
+    laws = _case3_laws(plant, est, ref)
+    if laws is None:
+        raise ValueError("loop_calls3 needs the plant's, estimator's and reference's laws "
+                         "compiled to C")
+    n, p, m = plant.n, plant.p, est.m
+    W = N * n
+    entries = [law.entry() for law in laws]
+    addresses = [e[0] for e in entries] + [0] * (4 - len(entries))
+    iw = np.zeros(max(1, *(e[3] for e in entries)), np.int64)
+    w = np.zeros(max(1, *(e[4] for e in entries)))
+    argp = np.zeros(max(1, *(e[1] for e in entries)), np.uint64)
+    resp = np.zeros(max(1, *(e[2] for e in entries)), np.uint64)
+    d1 = est.d1_check is not None
+    plant_in = np.empty(4 * n + p_rows.shape[1])
+    ada_in = np.concatenate([np.empty(10 * n), e_values, np.empty(m), est._band])
+    ref_in = np.concatenate([np.empty(10 * n + 5 * m + n), r_values, ref._law_constants])
+    mass_in = np.zeros(2 * n)
+    inputs = [plant_in, ada_in, ref_in] + ([mass_in] if d1 else [])
+    outputs = [5 * n, 4 * m + n, 4 * n] + ([(n + 2) * n * p] if d1 else [])
+    got = [(law.function.nnz_in(0), law.function.nnz_out(0)) for law in laws]
+    if got != [(len(a), b) for a, b in zip(inputs, outputs)]:
+        raise ValueError(f"loop_calls3: the laws take and give {got}, the kernel "
+                         f"{[(len(a), b) for a, b in zip(inputs, outputs)]}")
+    Y = np.empty((n + 2) * n * p if d1 else 1)
+    Tt = np.empty((n, n, p) if d1 else (1, 1, 1))
+    c_box, w_box = ((np.ascontiguousarray(b, float) for b in est.d1_blocks(e_values)) if d1
+                    else (np.zeros((1, 1)), np.zeros((1, 1))))
+    lower, upper = (np.array(b, float) for b in _split_vector(e_values, est._sizes)[4:6])
+    project = bool(est.projection and est.backend.kernels)
+    scratch = np.empty(16 * n + 4 * m)    # meas, rows, zd, sl (_loop_kernel3)
+    ms = (np.asarray(p_mask, float).reshape(4, N, n) if p_mask is not None else np.ones((4, N, n)))
+    me = (np.asarray(e_mask, float).reshape(m, N) if e_mask is not None else np.ones((m, N)))
+    certified = ref.f_bound == "certified"
+    qds, ds, hs = np.empty((chunk, 3, 5 * n)), np.empty((chunk, 3, W)), np.empty(chunk)
+    d_stage = np.empty(W)
+    x_prev, th_prev = np.empty((4, N, n)), np.empty((m, N))
+    px, ex = slice(0, 4 * W), slice(4 * W, 4 * W + m * N)
+    work = (argp, resp, iw, w, plant_in, ada_in, ref_in, mass_in, Y, Tt, c_box, w_box, lower,
+            upper, est.band, project, d1)
+
+    def parts(x):
+        return x[px].reshape(4, N, n), x[ex].reshape(m, N)
+
+    step_kernel = batch.compiled(_loop_kernel3)
+
+    def steps(plan, x, bound):
+        k = len(plan)
+        for j, (t, h) in enumerate(plan):
+            hs[j] = h
+            for s, ts in enumerate((t, t + h / 2, t + h)):   # the stage times
+                q1d(ts, qds[j, s])
+                disturbance(ts, d_stage)
+                ds[j, s] = d_stage
+        taken = step_kernel(qds[:k], ds[:k], hs[:k], d_bound, *addresses, *work, scratch,
+                            p_rows, *parts(x), ms, me, sliding_values, n, m, saturate,
+                            certified, *parts(bound), x_prev, th_prev)
+        if d1:
+            est.d1_check.calls += 3 * taken
+        return taken
+
+    return {"steps": steps}
 
 
 def loop_calls(plant, est, ref, mon, sliding_values, saturate: bool, N: int, p_rows, e_values,
@@ -208,6 +310,16 @@ def _loop_law(qd, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, r
         for k in range(n):
             if not np.isfinite(zd[3 * n + k]):
                 return False
+    _sliding_rows(meas, zd, d_bound, i, par, n, saturate, sl)
+    return True
+
+
+batch.jitable(_loop_law, inline=True)
+
+
+def _sliding_rows(meas, zd, d_bound, i, par, n, saturate, sl):
+    """Sample ``i``'s sliding port [sigma, eta, eta', k_s, f0, u] into ``sl`` (6n) from its
+    measurement (5n) and zd (4n) rows: the controller's kernel per joint."""
     for k in range(n):
         (sl[5 * n + k], sl[k], sl[n + k], sl[2 * n + k], sl[3 * n + k],
          sl[4 * n + k]) = _sliding_law(
@@ -215,10 +327,27 @@ def _loop_law(qd, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, r
             (zd[k], zd[n + k], zd[2 * n + k], zd[3 * n + k]), d_bound[i * n + k],
             par[k], par[n + k], par[2 * n + k], par[3 * n + k], par[4 * n + k],
             par[5 * n + k], par[6 * n + k], par[7 * n + k], saturate)
-    return True
 
 
-batch.jitable(_loop_law, inline=True)
+batch.jitable(_sliding_rows, inline=True)
+
+
+def _plant_rates(meas, sl, d, i, p_row, ms, n, kx):
+    """Sample ``i``'s plant derivatives [q1', q1'', q2', q2''] * mask into ``kx`` (4n) from
+    its measurement, sliding rows, the disturbance ``d`` (N n) and its parameter row
+    [theta_r (p), J (n), K (n)]."""
+    pr = p_row.shape[0] - 2 * n
+    for k in range(n):
+        J = p_row[pr + k]
+        K = p_row[pr + n + k]
+        q2ddot = (sl[5 * n + k] + d[i * n + k] - K * (meas[3 * n + k] - meas[k])) / J
+        kx[k] = meas[n + k] * ms[0, i, k]
+        kx[n + k] = meas[2 * n + k] * ms[1, i, k]
+        kx[2 * n + k] = meas[4 * n + k] * ms[2, i, k]
+        kx[3 * n + k] = q2ddot * ms[3, i, k]
+
+
+batch.jitable(_plant_rates, inline=True)
 
 
 def _loop_rates(qd, d, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, ref_in,
@@ -232,15 +361,7 @@ def _loop_rates(qd, d, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_
     if not _loop_law(qd, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, ref_in,
                      p_row, s, sth, par, n, p, dz, saturate, certified, meas, rates, zd, sl):
         return False
-    pr = p_row.shape[0] - 2 * n          # p_row = [theta_r (p), J (n), K (n)]
-    for k in range(n):
-        J = p_row[pr + k]
-        K = p_row[pr + n + k]
-        q2ddot = (sl[5 * n + k] + d[i * n + k] - K * (meas[3 * n + k] - meas[k])) / J
-        kx[k] = meas[n + k] * ms[0, i, k]
-        kx[n + k] = meas[2 * n + k] * ms[1, i, k]
-        kx[2 * n + k] = meas[4 * n + k] * ms[2, i, k]
-        kx[3 * n + k] = q2ddot * ms[3, i, k]
+    _plant_rates(meas, sl, d, i, p_row, ms, n, kx)
     for r in range(p):
         kth[r] = rates[r] * me[r, i]
     return True
@@ -273,28 +394,10 @@ def _loop_kernel(qds, ds, hs, d_bound, pf, af, rf, argp, resp, iw, w, plant_in, 
         x_prev[:] = x
         th_prev[:] = th
         for i in range(N):
-            for b in range(4):
-                for k in range(n):
-                    s[b * n + k] = x[b, i, k]
-            for r in range(p):
-                sth[r] = th[r, i]
+            _sample_state(i, x, th, s, sth)
             p_row = p_rows[i]
-            for stage in range(3):       # the stage states as _rk3_stage2 / _rk3_stage3 form them
-                if stage == 0:
-                    for r in range(m4):
-                        s2[r] = s[r]
-                    for r in range(p):
-                        sth2[r] = sth[r]
-                elif stage == 1:
-                    for r in range(m4):
-                        s2[r] = s[r] + (0.0 + kx[0, r] * c1)
-                    for r in range(p):
-                        sth2[r] = sth[r] + (0.0 + kth[0, r] * c1)
-                else:
-                    for r in range(m4):
-                        s2[r] = s[r] + ((0.0 + kx[0, r] * c2) + kx[1, r] * c3)
-                    for r in range(p):
-                        sth2[r] = sth[r] + ((0.0 + kth[0, r] * c2) + kth[1, r] * c3)
+            for stage in range(3):
+                _stage_state(stage, s, sth, kx, kth, c1, c2, c3, s2, sth2)
                 if not _loop_rates(qds[j, stage], ds[j, stage], d_bound, i, pf, af, rf, argp,
                                    resp, iw, w, plant_in, ada_in, ref_in, scratch, p_row, s2,
                                    sth2, ms, me, par, n, p, dz, saturate, certified, kx[stage],
@@ -302,18 +405,168 @@ def _loop_kernel(qds, ds, hs, d_bound, pf, af, rf, argp, resp, iw, w, plant_in, 
                     x[:] = x_prev
                     th[:] = th_prev
                     return j
-            for b in range(4):
-                for k in range(n):
-                    r = b * n + k
-                    v = s[r] + (((0.0 + kx[0, r] * h6) + kx[1, r] * h46) + kx[2, r] * h6)
-                    x[b, i, k] = v
-                    if not abs(v) <= bound_x[b, i, k]:
-                        ok = False
-            for r in range(p):
-                v = sth[r] + (((0.0 + kth[0, r] * h6) + kth[1, r] * h46) + kth[2, r] * h6)
-                th[r, i] = v
-                if not abs(v) <= bound_th[r, i]:
-                    ok = False
+            if not _step_end(i, s, sth, kx, kth, h6, h46, x, th, bound_x, bound_th):
+                ok = False
+        if not ok:
+            return j + 1
+    return hs.shape[0]
+
+
+def _sample_state(i, x, th, s, sth):
+    """Sample ``i``'s state into ``s`` (4n: q1, q1', q2, q2') and ``sth`` (its estimates)."""
+    n = x.shape[2]
+    for b in range(4):
+        for k in range(n):
+            s[b * n + k] = x[b, i, k]
+    for r in range(th.shape[0]):
+        sth[r] = th[r, i]
+
+
+batch.jitable(_sample_state, inline=True)
+
+
+def _stage_state(stage, s, sth, kx, kth, c1, c2, c3, s2, sth2):
+    """The state of RK3 stage ``stage`` (0, 1, 2) of one sample into ``s2``, ``sth2``, as
+    _rk3_stage2 / _rk3_stage3 form it (c1 = h/2; c2 = -h, c3 = 2h)."""
+    if stage == 0:
+        for r in range(s.shape[0]):
+            s2[r] = s[r]
+        for r in range(sth.shape[0]):
+            sth2[r] = sth[r]
+    elif stage == 1:
+        for r in range(s.shape[0]):
+            s2[r] = s[r] + (0.0 + kx[0, r] * c1)
+        for r in range(sth.shape[0]):
+            sth2[r] = sth[r] + (0.0 + kth[0, r] * c1)
+    else:
+        for r in range(s.shape[0]):
+            s2[r] = s[r] + ((0.0 + kx[0, r] * c2) + kx[1, r] * c3)
+        for r in range(sth.shape[0]):
+            sth2[r] = sth[r] + ((0.0 + kth[0, r] * c2) + kth[1, r] * c3)
+
+
+batch.jitable(_stage_state, inline=True)
+
+
+def _step_end(i, s, sth, kx, kth, h6, h46, x, th, bound_x, bound_th):
+    """The step's sum (_rk3_step) of sample ``i`` into ``x`` (4, N, n), ``th`` (., N); False
+    where an entry left its bound."""
+    n = x.shape[2]
+    ok = True
+    for b in range(4):
+        for k in range(n):
+            r = b * n + k
+            v = s[r] + (((0.0 + kx[0, r] * h6) + kx[1, r] * h46) + kx[2, r] * h6)
+            x[b, i, k] = v
+            if not abs(v) <= bound_x[b, i, k]:
+                ok = False
+    for r in range(sth.shape[0]):
+        v = sth[r] + (((0.0 + kth[0, r] * h6) + kth[1, r] * h46) + kth[2, r] * h6)
+        th[r, i] = v
+        if not abs(v) <= bound_th[r, i]:
+            ok = False
+    return ok
+
+
+batch.jitable(_step_end, inline=True)
+
+
+def _loop_law3(qd, d_bound, i, pf, af, rf, mf, argp, resp, iw, w, plant_in, ada_in, ref_in,
+               mass_in, Y, Tt, c_box, w_box, lower, upper, band, project, d1, p_row, s, sth,
+               par, n, m, saturate, certified, meas, rows, zd, sl):
+    """Case 3: one sample's (``i``) calcs at state ``s`` (4n) and ``sth`` (theta^, m), the
+    module doc's Case 3 list up to the sliding law: the measurement into ``meas`` (5n), the
+    estimator's row [theta^', raw rate, c, dc, w] into ``rows`` (4m + n), zd into ``zd``
+    (4n), the sliding port's row into ``sl`` (6n). Returns False (the rest not formed) where
+    D1^'s per-configuration test fails at this q (``d1``) or the certified F is not finite."""
+    for r in range(4 * n):
+        plant_in[r] = s[r]
+    for r in range(p_row.shape[0]):
+        plant_in[4 * n + r] = p_row[r]
+    _call(pf, argp, resp, iw, w, plant_in, meas)
+    if d1:              # RuntimeCheck at q = q1: T from mass_bias at (q1, 0), the box's test
+        for k in range(n):
+            mass_in[k] = meas[k]            # mass_in[n:] = q' = 0
+        _call(mf, argp, resp, iw, w, mass_in, Y)
+        P = Tt.shape[2]
+        for k in range(n):                  # Tt[k, a] = Y[1 + k, a] - Y[0, a] (column k of D)
+            for a in range(n):
+                for j in range(P):
+                    Tt[k, a, j] = Y[((1 + k) * n + a) * P + j] - Y[a * P + j]
+        if not neumann_ratio(Tt, c_box, w_box) < 1.0:
+            return False
+    theta_at = ada_in.shape[0] - m - 1      # ada_in = [meas, q1d, values, theta^, band]
+    for r in range(5 * n):
+        ada_in[r] = meas[r]
+        ada_in[5 * n + r] = qd[r]
+        ref_in[r] = meas[r]
+        ref_in[5 * n + r] = qd[r]
+    for r in range(m):
+        ada_in[theta_at + r] = sth[r]
+    _call(af, argp, resp, iw, w, ada_in, rows)
+    if project:
+        project_row(sth, lower, upper, band, rows)
+    for r in range(m):                      # the theta_hat row [theta^, rows]
+        ref_in[10 * n + r] = sth[r]
+    for r in range(rows.shape[0]):
+        ref_in[10 * n + m + r] = rows[r]
+    _call(rf, argp, resp, iw, w, ref_in, zd)
+    if certified:
+        for k in range(n):
+            if not np.isfinite(zd[3 * n + k]):
+                return False
+    _sliding_rows(meas, zd, d_bound, i, par, n, saturate, sl)
+    return True
+
+
+batch.jitable(_loop_law3)
+
+
+@batch.kernel
+def _loop_kernel3(qds, ds, hs, d_bound, pf, af, rf, mf, argp, resp, iw, w, plant_in, ada_in,
+                  ref_in, mass_in, Y, Tt, c_box, w_box, lower, upper, band, project, d1,
+                  scratch, p_rows, x, th, ms, me, par, n, m, saturate, certified, bound_x,
+                  bound_th, x_prev, th_prev):
+    """Case 3: ``len(hs)`` RK3 steps of every sample in place on ``x`` (4, N, n) and ``th``
+    (m, N), as :func:`_loop_kernel` (:func:`_loop_law3` per stage): the number taken (fewer
+    after a step out of bound, or before a step where D1^'s test or the certified F fails)."""
+    N = x.shape[1]
+    m4 = 4 * n
+    s = np.empty(m4)
+    sth = np.empty(m)
+    s2 = np.empty(m4)
+    sth2 = np.empty(m)
+    kx = np.empty((3, m4))
+    kth = np.empty((3, m))
+    meas = scratch[:5 * n]
+    rows = scratch[5 * n:6 * n + 4 * m]
+    zd = scratch[6 * n + 4 * m:10 * n + 4 * m]
+    sl = scratch[10 * n + 4 * m:16 * n + 4 * m]
+    for j in range(hs.shape[0]):
+        h = hs[j]
+        c1, c2, c3 = h / 2, -h, 2 * h
+        h6 = h / 6.0
+        h46 = 4 * h6
+        ok = True
+        x_prev[:] = x
+        th_prev[:] = th
+        for i in range(N):
+            _sample_state(i, x, th, s, sth)
+            p_row = p_rows[i]
+            for stage in range(3):
+                _stage_state(stage, s, sth, kx, kth, c1, c2, c3, s2, sth2)
+                if not _loop_law3(qds[j, stage], d_bound, i, pf, af, rf, mf, argp, resp, iw,
+                                  w, plant_in, ada_in, ref_in, mass_in, Y, Tt, c_box, w_box,
+                                  lower, upper, band, project, d1, p_row, s2, sth2, par, n, m,
+                                  saturate, certified, meas, rows, zd, sl):
+                    x[:] = x_prev
+                    th[:] = th_prev
+                    return j
+                _plant_rates(meas, sl, ds[j, stage], i, p_row, ms, n, kx[stage])
+                for r in range(m):          # the estimator's theta^' * mask
+                    kth[stage, r] = rows[r] * me[r, i]
+            if not _step_end(i, s, sth, kx, kth, h6, h46, x, th, bound_x, bound_th):
+                ok = False
         if not ok:
             return j + 1
     return hs.shape[0]
