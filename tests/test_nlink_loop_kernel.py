@@ -295,3 +295,45 @@ def test_chain7_case3_compiled_steps_equal_the_other_routes():
     assert not steps.diverged.any(), steps.divergence_reason
     _same_result(steps, evaluations)
     _same_result(steps, ports)
+
+
+def test_case3_compiled_steps_hand_back_a_step_where_d1_fails(monkeypatch):
+    """The box of the test above, at q2 = 0.1 (D1^ not proven invertible there) and 0.6
+    (proven), the motors at the links ("unloaded": a start that evaluates no theta_hat,
+    whose check would raise at q2 = 0.1): the compiled steps take no step from the first, the state left as it was
+    (bitwise), so that the stepper takes it through the evaluations, whose check raises the
+    CertificateError; from the second they take the whole plan, and D1^'s check counts 3
+    calls a step (each stage's q)."""
+    _forced_per_configuration(monkeypatch)
+    rigid = MultibodyArm.from_string(planar_two_link_urdf(PlanarTwoLinkParameters()))
+    K = np.array([20.0, 15.0])
+    arm = FlexibleArm(rigid, J=[1.0, 1.0], K=K)
+    box = craig.Case3Box.around(rigid.theta(), arm.J, K, theta_rel=0.026, J_rel=0.05, k_rel=0.078)
+    taken = {}
+    for q2 in (0.1, 0.6):
+        traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.0, 0.0)),
+                TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(q2, q2))]
+        config = NLinkConfig(true_arm=arm, nominal_arm=arm, box=box, trajectories=traj,
+                             q1=[0.0, q2], gains=NLinkGains(**GAINS3), start="unloaded",
+                             simulation=SimulationOptions(t_final=0.1, fixed_step=H))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)       # the layer check's
+            system = build_nlink_ensemble(config, [arm, arm])
+        context = system.diagram.CreateDefaultContext()
+        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context),
+                                    *ArmParameters.of(rigid.regressor_model,
+                                                      [arm, arm]).law_arguments())
+        system.set_initial_state(context, **config.initial_state())
+        derivatives = fused_nlink_derivatives(system, context)
+        x = context.get_continuous_state_vector().CopyToVector()
+        x0 = x.copy()
+        check = system.estimator.d1_check
+        calls = check.calls
+        taken[q2] = derivatives.steps([(j * H, H) for j in range(4)], x, np.full(len(x), np.inf))
+        if q2 == 0.1:
+            assert np.array_equal(x, x0) and check.calls == calls
+            with pytest.raises(certified.CertificateError, match="spectral radius"):
+                derivatives(0.0, x, np.empty_like(x))
+        else:
+            assert check.calls == calls + 12
+    assert taken == {0.1: 0, 0.6: 4}
