@@ -41,14 +41,16 @@ for ``--chain7-t-final`` s.
 
     python benchmarks/one_link_as_nlink.py --steps-vs-evaluations [--samples 500]
         [--t-final 10] [--two-link-samples 100 500] [--two-link-t-final 2]
-        [--chain7-samples 10] [--chain7-t-final 0.2] [--repeats 3]
+        [--chain7-samples 10] [--chain7-t-final 0.2] [--case3] [--case3-samples 100] [--repeats 3]
 
 measures the fused route with its compiled steps (nlink/loop_kernel.py: the steps between
 guard events, the logs and sigma' in compiled calls of the laws' C code, the default where
 the laws are compiled) against its per-evaluation calls (``compiled_steps=False``), for (a)
 the one-link arm as n = 1, (b) the planar 2-link arm, Case 2 and Case 1 (gamma_inv 1), and
-(c) chain7 Case 2 (tests/test_chain7_reaching.py's box, gains and step); ratio is
-evaluations over steps.
+(c) chain7 Case 2 (tests/test_chain7_reaching.py's box, gains and step), and Case 3 as
+``--fused-vs-ports --case3`` runs it (the 2-link arm's ``--case3-samples`` sampled arms at
+0.5 ms for ``--two-link-t-final`` s; chain7 ``--chain7-samples`` arms for ``--chain7-t-final``
+s); with ``--case3`` only the Case 3 parts. Ratio is evaluations over steps.
 """
 
 from __future__ import annotations
@@ -93,7 +95,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps-vs-evaluations", action="store_true",
                     help="the fused n-link route with and without its compiled steps")
     ap.add_argument("--case3", action="store_true",
-                    help="with --fused-vs-ports: Case 3 on the 2-link arm and chain7 (see above)")
+                    help="with --fused-vs-ports or --steps-vs-evaluations: Case 3 on the 2-link "
+                    "arm and chain7 only (see above)")
     ap.add_argument("--case3-samples", type=int, default=100)
     ap.add_argument("--chain7-samples", type=int, default=10)
     ap.add_argument("--chain7-t-final", type=float, default=0.2)
@@ -180,7 +183,8 @@ def _routes(label: str, config, arms, repeats: int, step: float = STEP,
 def steps_vs_evaluations(a) -> int:
     """``--steps-vs-evaluations``: the fused route with and without its compiled steps
     (nlink/loop_kernel.py) for (a) the one-link arm as n = 1, (b) the planar 2-link arm,
-    Case 2 and Case 1, (c) chain7 Case 2 (the CLI's box and gains of tests/test_chain7_reaching.py)."""
+    Case 2 and Case 1, (c) chain7 Case 2 (the CLI's box and gains of tests/test_chain7_reaching.py),
+    then Case 3 (:func:`_case3_parts`); with ``--case3`` only Case 3."""
     import os
     import sys
     sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
@@ -188,6 +192,9 @@ def steps_vs_evaluations(a) -> int:
     from flexjoint_drake.nlink import NLinkConfig, NLinkGains
 
     warnings.simplefilter("ignore")   # none expected (the vertex bound is a proof for n = 1)
+    case3 = _case3_parts(a, routes=STEPS_VS_EVALUATIONS)
+    if a.case3:
+        return _report_steps(case3)
     config = KwanYeungConfig(simulation=SimulationOptions(t_final=a.t_final))
     arms = [one_link_arm(p) for p in paper_plants(config, a.samples)]
     parts = [_routes(f"one-link as n=1, N={a.samples}, {a.t_final:g} s",
@@ -211,6 +218,11 @@ def steps_vs_evaluations(a) -> int:
         t_final=a.chain7_t_final))
     parts.append(_routes(f"chain7 Case 2, N={a.chain7_samples}, {a.chain7_t_final:g} s", chain7,
                          arms, a.repeats, step=CHAIN7_STEP, routes=STEPS_VS_EVALUATIONS))
+    return _report_steps(parts + case3)
+
+
+def _report_steps(parts) -> int:
+    """``--steps-vs-evaluations``' summary lines and JSON."""
     for p in parts:
         print(f"{p['label']}: evaluations {p['median_evaluations_s']:.2f} s, steps "
               f"{p['median_steps_s']:.2f} s, ratio {p['median_ratio_warm']:.2f} (median of the "
@@ -219,8 +231,9 @@ def steps_vs_evaluations(a) -> int:
     return 0
 
 
-def _case3_parts(a) -> list:
-    """``--fused-vs-ports --case3``: (c) the planar 2-link arm, (d) chain7, Case 3."""
+def _case3_parts(a, routes=FUSED_VS_PORTS) -> list:
+    """``--fused-vs-ports --case3`` (and the Case 3 part of ``--steps-vs-evaluations``, with
+    ``routes``): (c) the planar 2-link arm, (d) chain7, Case 3."""
     from conftest import planar_two_link_arms
     from test_chain7_reaching import SETTINGS, STEP as CHAIN7_STEP, _setup
     from flexjoint_drake.nlink import NLinkConfig, NLinkGains, craig
@@ -236,14 +249,14 @@ def _case3_parts(a) -> list:
     arms, _, _ = sample_arms(nominal, Uncertainty(mass=0.01, inertia=0.01, J=0.02, K=0.05), 3,
                              range(a.case3_samples))
     parts = [_routes(f"2-link Case 3, N={a.case3_samples}, {a.two_link_t_final:g} s", two, arms,
-                     a.repeats, step=5e-4)]
+                     a.repeats, step=5e-4, routes=routes)]
     uncertainty, options = SETTINGS[3]
     chain7, arms, _ = _setup(3, uncertainty, options,
                              [f"random {i}" for i in range(a.chain7_samples)])
     chain7 = dataclasses.replace(chain7, simulation=chain7.simulation.replace(
         t_final=a.chain7_t_final))
     parts.append(_routes(f"chain7 Case 3, N={a.chain7_samples}, {a.chain7_t_final:g} s", chain7,
-                         arms, a.repeats, step=CHAIN7_STEP))
+                         arms, a.repeats, step=CHAIN7_STEP, routes=routes))
     return parts
 
 

@@ -13,9 +13,9 @@ frozen and reported; the others go on. Cases 1, 2 and 3, any arm.
 Ensembles (more than one arm, kernels) of every case evaluate the derivatives fused by
 default (:func:`fused_nlink_derivatives`): the same law methods the port calcs call, run on
 the sample rows without Drake's ports, bitwise the ports' results, the certificates' checks
-included (tests/test_nlink_fused_ensemble.py); ``fused=False`` keeps the ports. In Cases 1
-and 2, where the laws are compiled to C, the fused route takes the steps between guard events,
-the logs and sigma' in compiled calls of those laws' C code (:mod:`.loop_kernel`; bitwise the
+included (tests/test_nlink_fused_ensemble.py); ``fused=False`` keeps the ports. Where the
+laws are compiled to C, the fused route takes the steps between guard events (Cases 1, 2: also
+the logs and sigma') in compiled calls of those laws' C code (:mod:`.loop_kernel`; bitwise the
 same, tests/test_nlink_loop_kernel.py); ``compiled_steps=False`` evaluates once per stage.
 
 The fixed step must resolve the fastest pole of the loop (a joint mode, or the boundary
@@ -161,9 +161,10 @@ def fused_nlink_derivatives(system: NLinkDiagram, context, compiled_steps: bool 
 
     so the derivatives are bitwise the ports' (tests/test_nlink_fused_ensemble.py), without
     Drake's port evaluations and caches and the port-layout copies between the calcs.
-    ``compiled_steps`` (Cases 1, 2, where :func:`.loop_kernel.loop_applies`): ``steps``,
-    ``signals`` and ``sigma_rate`` are compiled calls of the laws' C code instead
-    (:func:`.loop_kernel.loop_calls`), the same values.
+    ``compiled_steps`` (where :func:`.loop_kernel.loop_applies`): ``steps`` (Cases 1, 2 also
+    ``signals`` and ``sigma_rate``) are compiled calls of the laws' C code instead
+    (:func:`.loop_kernel.loop_calls`, Case 3 :func:`.loop_kernel.loop_calls3`), the same
+    values.
     ``derivatives.signals(t, x, e1, sigma, u, V)``: the logged probes (e1, sigma, u: N n
     each, V: N, the monitor's ``lyapunov``); ``derivatives.sigma_rate(t, x, s1, s2)``: sigma'
     as :class:`~flexjoint_drake.ensemble.LoopRates` measures it. The parameters and masks
@@ -296,9 +297,9 @@ def simulate_nlink_ensemble(config: NLinkConfig, arms, *, fixed_step: float | No
     :func:`fused_nlink_derivatives` (bitwise the same, without the ports' cost); None:
     wherever it applies (:func:`fused_applies`: more than one arm, kernels, no reaching
     witness), True: required (an error where it does not apply), False: through the ports.
-    ``compiled_steps``: the fused route's steps, logs and sigma' in compiled calls of the laws'
-    C code (:mod:`.loop_kernel`, bitwise the same); None: where they apply
-    (:func:`compiled_steps_apply`: Cases 1, 2, the laws compiled to C), True: required,
+    ``compiled_steps``: the fused route's steps (Cases 1, 2: and logs and sigma') in compiled
+    calls of the laws' C code (:mod:`.loop_kernel`, bitwise the same); None: where they apply
+    (:func:`compiled_steps_apply`: the laws compiled to C), True: required,
     False: one fused evaluation per stage. ``extra`` records ``fused`` and ``compiled_steps``.
 
     Returns an :class:`~flexjoint_drake.ensemble.EnsembleResult`: ``metrics``

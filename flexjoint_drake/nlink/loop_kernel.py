@@ -1,4 +1,4 @@
-"""The steps of an n-link ensemble (Cases 1, 2) in one compiled call: the laws' own C code.
+"""The steps of an n-link ensemble (Cases 1, 2, 3) in one compiled call: the laws' own C code.
 
 :func:`~.ensemble.fused_nlink_derivatives` evaluates an ensemble's time derivatives by
 calling, per evaluation, the systems' law methods on the sample rows: the compiled CasADi
@@ -35,6 +35,24 @@ left its bound (the divergence guard's cheap test) the call hands back too.
 Applies (:func:`loop_applies`) where all three laws run as compiled C (a C compiler, the
 CasADi route; not on CasADi's virtual machine) and, with a dead zone, n < 8 (numpy's sum of
 up to 7 squares is the sequential one the kernel makes).
+
+Case 3 (Craig's law with projection, :func:`loop_calls3`, the steps only: its monitor runs
+numpy per sample, so the logs and sigma' stay the per-evaluation route's). Per sample and
+stage (:func:`_loop_law3`), as :func:`~.ensemble.fused_nlink_derivatives`' Case 3 calls:
+
+    measurement = plant_measurement(state, [theta_r, J, K])              (NLinkPlantLaw)
+    D1^'s per-configuration test at q1 (with ``d1_check``): T from the regressor's compiled
+        mass_bias at (q1, 0), the whole box's test (d1_certificate.neumann_ratio, the kernel
+        RuntimeCheck runs first); where it fails the step is handed back as for a certified
+        F (the evaluation's check then decides: it splits the box, or raises)
+    row = [theta^', raw, c, dc, w] = adaptation_law(measurement, q1d, values, theta^, band)
+        (the free law, then craig.project_row: Case3EstimatorLaw.rate_rows; the dead zone
+        is in the law)
+    [zd, zd', zd''_0, F] = reference_law(measurement, q1d, [theta^, row], values, constants)
+                                                      (theta_port, then Case3ReferenceLaw.zd_port)
+    u, q2'', x' = [..] * mask, theta^' * mask, the RK3 sums: as above.
+
+Bitwise the per-evaluation route's and the ports' (tests/test_nlink_loop_kernel.py).
 """
 
 from __future__ import annotations
@@ -329,7 +347,7 @@ def _sliding_rows(meas, zd, d_bound, i, par, n, saturate, sl):
             par[5 * n + k], par[6 * n + k], par[7 * n + k], saturate)
 
 
-batch.jitable(_sliding_rows, inline=True)
+batch.jitable(_sliding_rows)
 
 
 def _plant_rates(meas, sl, d, i, p_row, ms, n, kx):
@@ -347,7 +365,7 @@ def _plant_rates(meas, sl, d, i, p_row, ms, n, kx):
         kx[3 * n + k] = q2ddot * ms[3, i, k]
 
 
-batch.jitable(_plant_rates, inline=True)
+batch.jitable(_plant_rates)
 
 
 def _loop_rates(qd, d, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in, ref_in,
@@ -422,7 +440,7 @@ def _sample_state(i, x, th, s, sth):
         sth[r] = th[r, i]
 
 
-batch.jitable(_sample_state, inline=True)
+batch.jitable(_sample_state)
 
 
 def _stage_state(stage, s, sth, kx, kth, c1, c2, c3, s2, sth2):
@@ -445,7 +463,7 @@ def _stage_state(stage, s, sth, kx, kth, c1, c2, c3, s2, sth2):
             sth2[r] = sth[r] + ((0.0 + kth[0, r] * c2) + kth[1, r] * c3)
 
 
-batch.jitable(_stage_state, inline=True)
+batch.jitable(_stage_state)
 
 
 def _step_end(i, s, sth, kx, kth, h6, h46, x, th, bound_x, bound_th):
@@ -468,7 +486,7 @@ def _step_end(i, s, sth, kx, kth, h6, h46, x, th, bound_x, bound_th):
     return ok
 
 
-batch.jitable(_step_end, inline=True)
+batch.jitable(_step_end)
 
 
 def _loop_law3(qd, d_bound, i, pf, af, rf, mf, argp, resp, iw, w, plant_in, ada_in, ref_in,
