@@ -7,7 +7,8 @@ CasADi's serial map, and numpy between them. Per evaluation that is some 20 Pyth
 and array copies, whatever N; for small arms (one link: ~0.1 us of law per sample) they
 cost many times the laws themselves.
 
-:func:`loop_steps` takes several RK3 steps of all samples in one numba call instead. Per
+:func:`loop_calls` takes several RK3 steps of all samples in one numba call instead (and
+gives the log-time signals and sigma' from such calls too). Per
 sample and stage it calls the *same* compiled C functions (their entry points,
 :func:`~flexjoint_drake.compile_cache.entry_point`, through
 :func:`~flexjoint_drake._batch.c_call`) on the same inputs, and does what the numpy
@@ -32,9 +33,9 @@ stepper takes that step through the per-evaluation route, whose check raises the
 certificate's error with its time and configuration. After a step where a state entry
 left its bound (the divergence guard's cheap test) the call hands back too.
 
-Applies (:func:`loop_applies`) where all three laws run as compiled C (a C compiler, the
-CasADi route; not on CasADi's virtual machine) and, with a dead zone, n < 8 (numpy's sum of
-up to 7 squares is the sequential one the kernel makes).
+Applies (:func:`loop_applies`) where these laws and the monitor's run as compiled C (a C
+compiler, the CasADi route; not on CasADi's virtual machine) and, with a dead zone, n < 8
+(numpy's sum of up to 7 squares is the sequential one the kernel makes).
 
 Case 3 (Craig's law with projection, :func:`loop_calls3`, the steps only: its monitor runs
 numpy per sample, so the logs and sigma' stay the per-evaluation route's). Per sample and
