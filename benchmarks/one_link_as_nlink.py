@@ -210,14 +210,7 @@ def steps_vs_evaluations(a) -> int:
         for N in a.two_link_samples:
             parts.append(_routes(f"2-link Case {case}, N={N}, {a.two_link_t_final:g} s", two,
                                  [true] * N, a.repeats, routes=STEPS_VS_EVALUATIONS))
-    from test_chain7_reaching import SETTINGS, STEP as CHAIN7_STEP, _setup
-    uncertainty, options = SETTINGS[2]
-    chain7, arms, _ = _setup(2, uncertainty, options,
-                             [f"random {i}" for i in range(a.chain7_samples)])
-    chain7 = dataclasses.replace(chain7, simulation=chain7.simulation.replace(
-        t_final=a.chain7_t_final))
-    parts.append(_routes(f"chain7 Case 2, N={a.chain7_samples}, {a.chain7_t_final:g} s", chain7,
-                         arms, a.repeats, step=CHAIN7_STEP, routes=STEPS_VS_EVALUATIONS))
+    parts.append(_chain7_part(a, 2, STEPS_VS_EVALUATIONS))
     return _report_steps(parts + case3)
 
 
@@ -235,7 +228,6 @@ def _case3_parts(a, routes=FUSED_VS_PORTS) -> list:
     """``--fused-vs-ports --case3`` (and the Case 3 part of ``--steps-vs-evaluations``, with
     ``routes``): (c) the planar 2-link arm, (d) chain7, Case 3."""
     from conftest import planar_two_link_arms
-    from test_chain7_reaching import SETTINGS, STEP as CHAIN7_STEP, _setup
     from flexjoint_drake.nlink import NLinkConfig, NLinkGains, craig
     from flexjoint_drake.nlink.uncertainty import Uncertainty, sample_arms
 
@@ -250,14 +242,22 @@ def _case3_parts(a, routes=FUSED_VS_PORTS) -> list:
                              range(a.case3_samples))
     parts = [_routes(f"2-link Case 3, N={a.case3_samples}, {a.two_link_t_final:g} s", two, arms,
                      a.repeats, step=5e-4, routes=routes)]
-    uncertainty, options = SETTINGS[3]
-    chain7, arms, _ = _setup(3, uncertainty, options,
+    parts.append(_chain7_part(a, 3, routes))
+    return parts
+
+
+def _chain7_part(a, case: int, routes) -> dict:
+    """chain7 (K = 500, tests/test_chain7_reaching.py's gains, box and step for ``case``),
+    ``--chain7-samples`` random arms (seed 0) for ``--chain7-t-final`` s, through ``routes``."""
+    from test_chain7_reaching import SETTINGS, STEP as CHAIN7_STEP, _setup
+
+    uncertainty, options = SETTINGS[case]
+    chain7, arms, _ = _setup(case, uncertainty, options,
                              [f"random {i}" for i in range(a.chain7_samples)])
     chain7 = dataclasses.replace(chain7, simulation=chain7.simulation.replace(
         t_final=a.chain7_t_final))
-    parts.append(_routes(f"chain7 Case 3, N={a.chain7_samples}, {a.chain7_t_final:g} s", chain7,
-                         arms, a.repeats, step=CHAIN7_STEP, routes=routes))
-    return parts
+    return _routes(f"chain7 Case {case}, N={a.chain7_samples}, {a.chain7_t_final:g} s", chain7,
+                   arms, a.repeats, step=CHAIN7_STEP, routes=routes)
 
 
 def fused_vs_ports(a) -> int:

@@ -77,7 +77,7 @@ __all__ = ["ENSEMBLE_FIXED_STEP", "METRIC_NAMES", "STEPPERS", "EnsembleResult",
            "simulate_ensemble", "build_ensemble_system", "run_ensemble", "logged_signal",
            "reaching_time_from_log", "reaching_violation", "LoopRates", "RATE_STEP",
            "REACHING_RESOLUTION", "default_stepper", "advance_numpy", "advance_ensemble",
-           "freeze", "fused_derivatives", "state_parts"]
+           "freeze", "fused_derivatives", "state_parts", "stage_sources"]
 
 #: Default fixed step [s] of ensemble runs (RK3). The fastest pole of the loop,
 #: inside the boundary layer, is near -(J0/J) k_s/delta (a few hundred 1/s for
@@ -684,6 +684,19 @@ def advance_numpy(system, context, sim_opts, probes, restart=None, rates=None, f
     return div_t, reasons, steps, wall, times[:n_log].copy(), signals
 
 
+def stage_sources(plan, q1d, disturbance, qds, ds, hs, d_stage) -> None:
+    """For the compiled steps' ``plan`` ((t, h) each): ``hs[j]`` = h, and q1d and d at the
+    stage times t, t + h/2, t + h of step j into ``qds[j, s]`` and ``ds[j, s]`` (s = 0, 1,
+    2), the sources' own calls ``q1d(t, out)``, ``disturbance(t, out)`` (``d_stage`` its
+    buffer; ``ds[j, s]`` of the one-link steps is a scalar, of the n-link ones N n entries)."""
+    for j, (t, h) in enumerate(plan):
+        hs[j] = h
+        for s, ts in enumerate((t, t + h / 2, t + h)):   # the stage times of the loop
+            q1d(ts, qds[j, s])
+            disturbance(ts, d_stage)
+            ds[j, s] = d_stage.reshape(ds.shape[2:])
+
+
 def state_parts(diagram):
     """(leaves with continuous state, in GetSystems order; the slice of each one's state in
     the diagram's state vector, their concatenation)."""
@@ -760,12 +773,7 @@ def fused_derivatives(system, context, threads: int = 1):
         """Take the steps ``plan`` ((t, h) each, at most :data:`STEP_CHUNK`) from (t, x), x
         in place; returns how many were taken (fewer when a state left ``bound``)."""
         m = len(plan)
-        for j, (t, h) in enumerate(plan):
-            hs[j] = h
-            for s, ts in enumerate((t, t + h / 2, t + h)):   # the stage times of the loop
-                q1d(ts, qds[j, s])
-                sources["d"](ts, d_stage)
-                ds[j, s] = d_stage[0]
+        stage_sources(plan, q1d, sources["d"], qds, ds, hs, d_stage)
         xs, th, bx, bt = (x[px].reshape(4, N), x[ex].reshape(2, N), bound[px].reshape(4, N),
                           bound[ex].reshape(2, N))
 

@@ -267,12 +267,11 @@ def _forced_per_configuration(monkeypatch):
     monkeypatch.setattr(craig, "certify_invertible_over_box", accept)
 
 
-def test_a_d1_certificate_failure_ends_both_routes_alike(monkeypatch):
-    """Case 3 with the per-configuration D1^ certificate on the 2-link arm: the (2 %, 6 %) box
-    x 1.3, where it fails for |q2| < ~0.25 (tests/test_nlink_d1_per_configuration.py), q2
-    driven from 0.6 to 0; an ensemble of two arms: the run ends at the same stage time with
-    the same "certificate failure" reason (the CertificateError's message) on both routes,
-    with the same logs up to it."""
+def d1_failure_setup(monkeypatch):
+    """(config, [arm, heavy]): Case 3 with the per-configuration D1^ certificate on the 2-link
+    arm, the (2 %, 6 %) box x 1.3, where it fails for |q2| < ~0.25
+    (tests/test_nlink_d1_per_configuration.py), q2 driven from 0.6 to 0 (the builder's box
+    check replaced: :func:`_forced_per_configuration`)."""
     _forced_per_configuration(monkeypatch)
     rigid = MultibodyArm.from_string(planar_two_link_urdf(PlanarTwoLinkParameters()))
     K = np.array([20.0, 15.0])
@@ -284,6 +283,16 @@ def test_a_d1_certificate_failure_ends_both_routes_alike(monkeypatch):
     config = NLinkConfig(true_arm=arm, nominal_arm=arm, box=box, trajectories=traj, q1=[0.0, 0.6],
                          gains=NLinkGains(**GAINS3),
                          simulation=SimulationOptions(t_final=0.6, log_period=0.01, fixed_step=H))
+    return config, [arm, heavy]
+
+
+def test_a_d1_certificate_failure_ends_both_routes_alike(monkeypatch):
+    """Case 3 with the per-configuration D1^ certificate on the 2-link arm: the (2 %, 6 %) box
+    x 1.3, where it fails for |q2| < ~0.25 (tests/test_nlink_d1_per_configuration.py), q2
+    driven from 0.6 to 0; an ensemble of two arms: the run ends at the same stage time with
+    the same "certificate failure" reason (the CertificateError's message) on both routes,
+    with the same logs up to it."""
+    config, (arm, heavy) = d1_failure_setup(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)       # the layer check's, not ours
         system = build_nlink_ensemble(config, [arm, heavy])

@@ -21,22 +21,21 @@ import pytest
 from flexjoint_drake import KwanYeungConfig
 from flexjoint_drake.backend import Backend, find_compiler
 from flexjoint_drake.config import DivergenceBounds, SimulationOptions, TrajectoryConfig
-from flexjoint_drake.nlink import NLinkBox, NLinkConfig, NLinkGains, certified, craig
+from flexjoint_drake.nlink import NLinkBox, NLinkConfig, certified
 from flexjoint_drake.nlink.diagram import ArmParameters
 from flexjoint_drake.nlink.ensemble import (build_nlink_ensemble, compiled_steps_apply,
                                             fused_nlink_derivatives, simulate_nlink_ensemble)
 from flexjoint_drake.nlink.one_link import one_link_nlink_config
-from flexjoint_drake.rigid import (FlexibleArm, MultibodyArm, PlanarTwoLinkParameters,
-                                   planar_two_link_urdf)
+from flexjoint_drake.rigid import FlexibleArm
 from flexjoint_drake.rigid.pendulum import one_link_arm
 
-from test_nlink_fused_ensemble import (DEAD_ZONE, GAINS3, H, _adapting, _config, _corner,
-                                       _forced_per_configuration, _sampled, _same_result,
-                                       _subset)
+from test_nlink_fused_ensemble import (DEAD_ZONE, H, _adapting, _config, _corner, _sampled,
+                                       _same_result, _subset, d1_failure_setup)
 from conftest import planar_two_link_arms
 
 pytestmark = pytest.mark.skipif(find_compiler() is None,
                                 reason="the compiled steps call the laws' C code: no C compiler")
+
 
 @pytest.fixture(scope="module")
 def arms():
@@ -132,6 +131,31 @@ def test_a_step_too_long_diverges_the_same_with_compiled_steps(arms):
     _same_result(steps, ports)
 
 
+def _wide_box(nominal, monkeypatch):
+    """Case 2's box of +/-30 % of every base parameter around the 2-link arm, where
+    rho(E_bar(q)) < 1 only for |q2| in about (1.0, 2.1) (0.3 at q2 = pi/2, 0.88 at 1.05,
+    1.82 at 0.52: measured with certified.deviation_matrix); the builder's box check, which
+    would refuse it, replaced."""
+    theta0 = nominal.rigid.theta()
+    monkeypatch.setattr(certified, "check_box", lambda reg, theta0, dtheta, **kw: 0.5)
+    return NLinkBox(theta0=theta0, theta_lower=theta0 - 0.3 * np.abs(theta0),
+                    theta_upper=theta0 + 0.3 * np.abs(theta0), J0=nominal.J,
+                    J_lower=0.95 * nominal.J, J_upper=1.05 * nominal.J, k0=float(nominal.K[0]),
+                    k_lower=0.9 * float(nominal.K[0]), k_upper=1.1 * float(nominal.K[0]))
+
+
+def _fused_at_start(system, config, arms):
+    """(the fused derivatives, the state vector) of ``system`` with the true ``arms`` at
+    ``config``'s start."""
+    context = system.diagram.CreateDefaultContext()
+    system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context),
+                                *ArmParameters.of(config.nominal_arm.rigid.regressor_model,
+                                                  arms).law_arguments())
+    system.set_initial_state(context, **config.initial_state())
+    return (fused_nlink_derivatives(system, context),
+            context.get_continuous_state_vector().CopyToVector())
+
+
 def test_a_certified_F_failing_mid_run_ends_the_three_routes_alike(arms, monkeypatch):
     """Case 2's certified F on the 2-link arm over a box of +/-30 % of every base parameter:
     rho(E_bar(q)) < 1 only for |q2| in about (1.0, 2.1) and beyond (0.3 at q2 = pi/2, 0.88
@@ -143,12 +167,7 @@ def test_a_certified_F_failing_mid_run_ends_the_three_routes_alike(arms, monkeyp
     inf, the kernel hands that step back, the evaluation's check ends the run. The same
     "certificate failure" reason, time and logs on the three routes."""
     nominal, _, _ = arms
-    theta0 = nominal.rigid.theta()
-    wide = NLinkBox(theta0=theta0, theta_lower=theta0 - 0.3 * np.abs(theta0),
-                    theta_upper=theta0 + 0.3 * np.abs(theta0), J0=nominal.J,
-                    J_lower=0.95 * nominal.J, J_upper=1.05 * nominal.J, k0=float(nominal.K[0]),
-                    k_lower=0.9 * float(nominal.K[0]), k_upper=1.1 * float(nominal.K[0]))
-    monkeypatch.setattr(certified, "check_box", lambda reg, theta0, dtheta, **kw: 0.5)
+    wide = _wide_box(nominal, monkeypatch)
     heavy = [FlexibleArm(nominal.rigid, J=nominal.J * s, K=nominal.K) for s in (1e3, 1.1e3)]
     config = NLinkConfig(true_arm=nominal, nominal_arm=nominal, box=wide, q1=[0.0, 1.3],
                          q1dot=[0.0, -8.0],
@@ -169,25 +188,14 @@ def test_compiled_steps_hand_back_a_step_where_F_fails(arms, monkeypatch):
     through the evaluations, whose check raises; from a state where F is finite they take
     the whole plan."""
     nominal, _, _ = arms
-    theta0 = nominal.rigid.theta()
-    wide = NLinkBox(theta0=theta0, theta_lower=theta0 - 0.3 * np.abs(theta0),
-                    theta_upper=theta0 + 0.3 * np.abs(theta0), J0=nominal.J,
-                    J_lower=0.95 * nominal.J, J_upper=1.05 * nominal.J, k0=float(nominal.K[0]),
-                    k_lower=0.9 * float(nominal.K[0]), k_upper=1.1 * float(nominal.K[0]))
-    monkeypatch.setattr(certified, "check_box", lambda reg, theta0, dtheta, **kw: 0.5)
+    wide = _wide_box(nominal, monkeypatch)
     taken = {}
     for q2 in (0.3, np.pi / 2):
         config = NLinkConfig(true_arm=nominal, nominal_arm=nominal, box=wide, q1=[0.0, q2],
                              start="unloaded",
                              simulation=SimulationOptions(t_final=0.1, fixed_step=5e-4))
         system = build_nlink_ensemble(config, [nominal, nominal])
-        context = system.diagram.CreateDefaultContext()
-        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context),
-                                    *ArmParameters.of(nominal.rigid.regressor_model,
-                                                      [nominal, nominal]).law_arguments())
-        system.set_initial_state(context, **config.initial_state())
-        derivatives = fused_nlink_derivatives(system, context)
-        x = context.get_continuous_state_vector().CopyToVector()
+        derivatives, x = _fused_at_start(system, config, [nominal, nominal])
         x0 = x.copy()
         taken[q2] = derivatives.steps([(j * 5e-4, 5e-4) for j in range(4)], x,
                                       np.full(len(x), np.inf))
@@ -252,17 +260,7 @@ def test_case3_d1_certificate_failure_ends_the_three_routes_alike(monkeypatch):
     compiled steps test D1^ at each stage's q, hand back the step where it fails, and the
     evaluation's check raises; the run ends at the same stage time with the same
     "certificate failure" reason and the same logs on the three routes (bitwise)."""
-    _forced_per_configuration(monkeypatch)
-    rigid = MultibodyArm.from_string(planar_two_link_urdf(PlanarTwoLinkParameters()))
-    K = np.array([20.0, 15.0])
-    arm = FlexibleArm(rigid, J=[1.0, 1.0], K=K)
-    heavy = FlexibleArm(rigid, J=[1.02, 1.01], K=K * 1.01)
-    box = craig.Case3Box.around(rigid.theta(), arm.J, K, theta_rel=0.026, J_rel=0.05, k_rel=0.078)
-    traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.0, 0.0)),
-            TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.6, 0.0))]
-    config = NLinkConfig(true_arm=arm, nominal_arm=arm, box=box, trajectories=traj, q1=[0.0, 0.6],
-                         gains=NLinkGains(**GAINS3),
-                         simulation=SimulationOptions(t_final=0.6, log_period=0.01, fixed_step=H))
+    config, (arm, heavy) = d1_failure_setup(monkeypatch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)       # the layer check's, not ours
         system = build_nlink_ensemble(config, [arm, heavy])
@@ -304,28 +302,17 @@ def test_case3_compiled_steps_hand_back_a_step_where_d1_fails(monkeypatch):
     (bitwise), so that the stepper takes it through the evaluations, whose check raises the
     CertificateError; from the second they take the whole plan, and D1^'s check counts 3
     calls a step (each stage's q)."""
-    _forced_per_configuration(monkeypatch)
-    rigid = MultibodyArm.from_string(planar_two_link_urdf(PlanarTwoLinkParameters()))
-    K = np.array([20.0, 15.0])
-    arm = FlexibleArm(rigid, J=[1.0, 1.0], K=K)
-    box = craig.Case3Box.around(rigid.theta(), arm.J, K, theta_rel=0.026, J_rel=0.05, k_rel=0.078)
+    base, (arm, _) = d1_failure_setup(monkeypatch)
     taken = {}
     for q2 in (0.1, 0.6):
         traj = [TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(0.0, 0.0)),
                 TrajectoryConfig(kind="waypoints", times=(0.0, 0.5), waypoints=(q2, q2))]
-        config = NLinkConfig(true_arm=arm, nominal_arm=arm, box=box, trajectories=traj,
-                             q1=[0.0, q2], gains=NLinkGains(**GAINS3), start="unloaded",
-                             simulation=SimulationOptions(t_final=0.1, fixed_step=H))
+        config = dataclasses.replace(base, trajectories=traj, q1=[0.0, q2], start="unloaded",
+                                     simulation=SimulationOptions(t_final=0.1, fixed_step=H))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)       # the layer check's
             system = build_nlink_ensemble(config, [arm, arm])
-        context = system.diagram.CreateDefaultContext()
-        system.plant.set_parameters(system.plant.GetMyMutableContextFromRoot(context),
-                                    *ArmParameters.of(rigid.regressor_model,
-                                                      [arm, arm]).law_arguments())
-        system.set_initial_state(context, **config.initial_state())
-        derivatives = fused_nlink_derivatives(system, context)
-        x = context.get_continuous_state_vector().CopyToVector()
+        derivatives, x = _fused_at_start(system, config, [arm, arm])
         x0 = x.copy()
         check = system.estimator.d1_check
         calls = check.calls

@@ -61,6 +61,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import _batch as batch
+from ..ensemble import stage_sources
 from ..sliding import _sliding_law
 from .case3 import Case3EstimatorLaw
 from .craig import project_row
@@ -106,6 +107,38 @@ def loop_applies(plant, est, ref, mon, dead_zone: bool) -> bool:
     return (not dead_zone or plant.n < 8) and _entries(plant, est, ref, mon) is not None
 
 
+class _Buffers:
+    """What the Cases 1, 2 and Case 3 steps share for N samples of n joints and k estimates:
+    the C calls' pointer and work arrays (sized for every law's ``entries``), the state masks
+    as (4, N, n) and (k, N) (None: all 1), the stage inputs of a chunk of ``chunk`` steps, the
+    states at a step's start (restored where a step is handed back), and the views of a
+    state vector [plant (4 N n), estimator (k N)] the kernels take (:meth:`parts`)."""
+
+    def __init__(self, entries, N: int, n: int, k: int, p_mask, e_mask, chunk: int):
+        W = N * n
+        self.work = (np.zeros(max(1, *(e[1] for e in entries)), np.uint64),    # argp
+                     np.zeros(max(1, *(e[2] for e in entries)), np.uint64),    # resp
+                     np.zeros(max(1, *(e[3] for e in entries)), np.int64),     # iw
+                     np.zeros(max(1, *(e[4] for e in entries))))               # w
+        self.ms = (np.ones((4, N, n)) if p_mask is None
+                   else np.asarray(p_mask, float).reshape(4, N, n))
+        self.me = np.ones((k, N)) if e_mask is None else np.asarray(e_mask, float).reshape(k, N)
+        self._qds, self._ds = np.empty((chunk, 3, 5 * n)), np.empty((chunk, 3, W))
+        self._hs, self.d_stage = np.empty(chunk), np.empty(W)
+        self.prev = (np.empty((4, N, n)), np.empty((k, N)))
+        self._shapes = (slice(0, 4 * W), (4, N, n), slice(4 * W, 4 * W + k * N), (k, N))
+
+    def parts(self, x):
+        px, plant, ex, estimates = self._shapes
+        return x[px].reshape(plant), x[ex].reshape(estimates)
+
+    def stages(self, plan, q1d, disturbance):
+        """(q1d, d, h) of the ``plan``'s steps at their stage times (stage_sources)."""
+        m = len(plan)
+        stage_sources(plan, q1d, disturbance, self._qds, self._ds, self._hs, self.d_stage)
+        return self._qds[:m], self._ds[:m], self._hs[:m]
+
+
 def loop_calls3(plant, est, ref, sliding_values, saturate: bool, N: int, p_rows, e_values,
                 r_values, p_mask, e_mask, d_bound, q1d, disturbance, chunk: int) -> dict:
     """Case 3's compiled ``steps`` (:func:`loop_calls`' protocol) for the laws ``plant``,
@@ -127,13 +160,10 @@ def loop_calls3(plant, est, ref, sliding_values, saturate: bool, N: int, p_rows,
         raise ValueError("loop_calls3 needs the plant's, estimator's and reference's laws "
                          "compiled to C")
     n, p, m = plant.n, plant.p, est.m
-    W = N * n
     entries = [law.entry() for law in laws]
     addresses = [e[0] for e in entries] + [0] * (4 - len(entries))
-    iw = np.zeros(max(1, *(e[3] for e in entries)), np.int64)
-    w = np.zeros(max(1, *(e[4] for e in entries)))
-    argp = np.zeros(max(1, *(e[1] for e in entries)), np.uint64)
-    resp = np.zeros(max(1, *(e[2] for e in entries)), np.uint64)
+    buf = _Buffers(entries, N, n, m, p_mask, e_mask, chunk)
+    argp, resp, iw, w = buf.work
     d1 = est.d1_check is not None
     plant_in = np.empty(4 * n + p_rows.shape[1])
     ada_in = np.concatenate([np.empty(10 * n), e_values, np.empty(m), est._band])
@@ -152,32 +182,15 @@ def loop_calls3(plant, est, ref, sliding_values, saturate: bool, N: int, p_rows,
     lower, upper = (np.array(b, float) for b in _split_vector(e_values, est._sizes)[4:6])
     project = bool(est.projection and est.backend.kernels)
     scratch = np.empty(16 * n + 4 * m)    # meas, rows, zd, sl (_loop_kernel3)
-    ms = (np.asarray(p_mask, float).reshape(4, N, n) if p_mask is not None else np.ones((4, N, n)))
-    me = (np.asarray(e_mask, float).reshape(m, N) if e_mask is not None else np.ones((m, N)))
     certified = ref.f_bound == "certified"
-    qds, ds, hs = np.empty((chunk, 3, 5 * n)), np.empty((chunk, 3, W)), np.empty(chunk)
-    d_stage = np.empty(W)
-    x_prev, th_prev = np.empty((4, N, n)), np.empty((m, N))
-    px, ex = slice(0, 4 * W), slice(4 * W, 4 * W + m * N)
     work = (argp, resp, iw, w, plant_in, ada_in, ref_in, mass_in, Y, Tt, c_box, w_box, lower,
             upper, est.band, project, d1)
-
-    def parts(x):
-        return x[px].reshape(4, N, n), x[ex].reshape(m, N)
-
     step_kernel = batch.compiled(_loop_kernel3)
 
     def steps(plan, x, bound):
-        k = len(plan)
-        for j, (t, h) in enumerate(plan):
-            hs[j] = h
-            for s, ts in enumerate((t, t + h / 2, t + h)):   # the stage times
-                q1d(ts, qds[j, s])
-                disturbance(ts, d_stage)
-                ds[j, s] = d_stage
-        taken = step_kernel(qds[:k], ds[:k], hs[:k], d_bound, *addresses, *work, scratch,
-                            p_rows, *parts(x), ms, me, sliding_values, n, m, saturate,
-                            certified, *parts(bound), x_prev, th_prev)
+        taken = step_kernel(*buf.stages(plan, q1d, disturbance), d_bound, *addresses, *work,
+                            scratch, p_rows, *buf.parts(x), buf.ms, buf.me, sliding_values, n,
+                            m, saturate, certified, *buf.parts(bound), *buf.prev)
         if d1:
             est.d1_check.calls += 3 * taken
         return taken
@@ -212,10 +225,7 @@ def loop_calls(plant, est, ref, mon, sliding_values, saturate: bool, N: int, p_r
         raise ValueError("loop_calls needs the four laws compiled to C")
     entries.append(mon_entry)
     (pf, *_), (af, *_), (rf, *_), (mf, *_) = entries
-    iw = np.zeros(max(1, *(e[3] for e in entries)), np.int64)
-    w = np.zeros(max(1, *(e[4] for e in entries)))
-    argp = np.zeros(max(1, *(e[1] for e in entries)), np.uint64)
-    resp = np.zeros(max(1, *(e[2] for e in entries)), np.uint64)
+    buf = _Buffers(entries, N, n, p, p_mask, e_mask, chunk)
     dz = float(e_values[-1])
     lam = np.array(e_values[:n], float)
     plant_in = np.empty(4 * n + p_rows.shape[1])
@@ -228,32 +238,17 @@ def loop_calls(plant, est, ref, mon, sliding_values, saturate: bool, N: int, p_r
         raise ValueError(f"loop_calls: the laws take {sizes} inputs, the kernels give "
                          f"{[len(plant_in), len(ada_in), len(ref_in), len(mon_in)]}")
     scratch = np.empty(15 * n + p)
-    ms = (np.asarray(p_mask, float).reshape(4, N, n) if p_mask is not None else np.ones((4, N, n)))
-    me = (np.asarray(e_mask, float).reshape(p, N) if e_mask is not None else np.ones((p, N)))
+    ms, me, parts = buf.ms, buf.me, buf.parts
     certified = ref.f_bound == "certified"
-    qds, ds, hs = np.empty((chunk, 3, 5 * n)), np.empty((chunk, 3, W)), np.empty(chunk)
-    d_stage, qd, qd3 = np.empty(W), np.empty(5 * n), np.empty((3, 5 * n))
-    x_prev, th_prev = np.empty((4, N, n)), np.empty((p, N))
-    px, ex = slice(0, 4 * W), slice(4 * W, 4 * W + p * N)
+    qd, qd3 = np.empty(5 * n), np.empty((3, 5 * n))
     laws = (pf, af, rf)
-    work = (argp, resp, iw, w, plant_in, ada_in, ref_in)
-
-    def parts(x):
-        return x[px].reshape(4, N, n), x[ex].reshape(p, N)
-
+    work = (*buf.work, plant_in, ada_in, ref_in)
     step_kernel = batch.compiled(_loop_kernel)
 
     def steps(plan, x, bound):
-        m = len(plan)
-        for j, (t, h) in enumerate(plan):
-            hs[j] = h
-            for s, ts in enumerate((t, t + h / 2, t + h)):   # the stage times
-                q1d(ts, qds[j, s])
-                disturbance(ts, d_stage)
-                ds[j, s] = d_stage
-        return step_kernel(qds[:m], ds[:m], hs[:m], d_bound, *laws, *work, scratch, p_rows,
-                           *parts(x), ms, me, sliding_values, n, p, dz, saturate, certified,
-                           *parts(bound), x_prev, th_prev)
+        return step_kernel(*buf.stages(plan, q1d, disturbance), d_bound, *laws, *work, scratch,
+                           p_rows, *parts(x), ms, me, sliding_values, n, p, dz, saturate,
+                           certified, *parts(bound), *buf.prev)
 
     signals_kernel = batch.compiled(_signals_kernel)
 
@@ -269,9 +264,9 @@ def loop_calls(plant, est, ref, mon, sliding_values, saturate: bool, N: int, p_r
     def compiled_sigma_rate(t, x, s1, s2):
         for j, s in enumerate((0.0, s1, s2)):
             q1d(t if j == 0 else t + s, qd3[j])
-        disturbance(t, d_stage)
+        disturbance(t, buf.d_stage)
         out = np.empty(W)
-        if not rate_kernel(qd3, d_stage, d_bound, *laws, *work, scratch, p_rows, *parts(x),
+        if not rate_kernel(qd3, buf.d_stage, d_bound, *laws, *work, scratch, p_rows, *parts(x),
                            ms, me, sliding_values, n, p, dz, saturate, certified, s1, s2, out):
             return sigma_rate(t, x, s1, s2)     # raises the certificate's error
         return [out]
@@ -628,11 +623,7 @@ def _signals_kernel(qd, d_bound, pf, af, rf, mf, argp, resp, iw, w, plant_in, ad
     out = np.empty(3)
     m = p_rows.shape[1]
     for i in range(N):
-        for b in range(4):
-            for k in range(n):
-                s[b * n + k] = x[b, i, k]
-        for r in range(p):
-            sth[r] = th[r, i]
+        _sample_state(i, x, th, s, sth)
         p_row = p_rows[i]
         if not _loop_law(qd, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in, ada_in,
                          ref_in, p_row, s, sth, par, n, p, dz, saturate, certified, meas, rates,
@@ -684,11 +675,7 @@ def _sigma_rate_kernel(qd3, d, d_bound, pf, af, rf, argp, resp, iw, w, plant_in,
     sig = np.empty((3, n))
     sl = scratch[9 * n + p:15 * n + p]
     for i in range(N):
-        for b in range(4):
-            for k in range(n):
-                s[b * n + k] = x[b, i, k]
-        for r in range(p):
-            sth[r] = th[r, i]
+        _sample_state(i, x, th, s, sth)
         p_row = p_rows[i]
         if not _loop_rates(qd3[0], d, d_bound, i, pf, af, rf, argp, resp, iw, w, plant_in,
                            ada_in, ref_in, scratch, p_row, s, sth, ms, me, par, n, p, dz,
